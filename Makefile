@@ -1,0 +1,39 @@
+# RobotSlicer set-up and entry points. Everything runs in a local virtual environment (.venv).
+#   make test    create .venv if needed, install, run the test suite
+#   make demo    create .venv if needed, install, register the shared synthetic vessel pair
+# The torch requirement is installed first so that pip does not pull a multi-GB CUDA build on CPU machines;
+# override it for a GPU machine, e.g.  make test TORCH="torch==2.13.0 --index-url https://download.pytorch.org/whl/cu126"
+
+PYTHON ?= python3
+VENV ?= .venv
+TORCH ?= torch==2.13.0
+SHARED ?= $(abspath ../shared)
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.robotslicer-installed
+
+.PHONY: test demo bench lint install clean
+
+install: $(STAMP)
+
+$(STAMP): pyproject.toml
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet $(TORCH)
+	$(PY) -m pip install --quiet -e ".[test]"
+	touch $(STAMP)
+
+test: $(STAMP)
+	$(PY) -m ruff check RobotSlicer tests bench
+	ROBOTSLICER_SHARED=$(SHARED) $(PY) -m pytest -q
+
+demo: $(STAMP)
+	$(PY) -m RobotSlicer.Logic.demo --shared $(SHARED) --out demo_output
+
+bench: $(STAMP)
+	ROBOTSLICER_SHARED=$(SHARED) $(PY) bench/robot_matching.py
+
+lint: $(STAMP)
+	$(PY) -m ruff check RobotSlicer tests bench
+
+clean:
+	rm -rf $(VENV) demo_output .pytest_cache

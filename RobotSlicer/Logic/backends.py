@@ -1,0 +1,163 @@
+"""The two computational backends of the library: KeOps symbolic reductions and dense (row-chunked) torch.
+
+Every N x M interaction in RobotSlicer -- the log-sum-exp of the Sinkhorn updates, the soft-max averages of the RobOT
+matching, the Gaussian sums of the spline models -- goes through the functions of this module, which have one
+signature and two implementations:
+
+- ``"keops"``: KeOps ``LazyTensor`` reductions. The N x M matrix is never stored: O(N + M) memory, on CPU and CUDA.
+- ``"torch"``: dense torch, processed by blocks of rows so that at most ``block_elements`` pairs are held at once.
+  Exact same formulas; used for small problems and on machines where KeOps cannot compile. When gradients are
+  required, autograd keeps each block for the backward pass (O(N x M) memory): use it on small problems only.
+
+:func:`keops_available` compiles one tiny kernel the first time it is called, logs the outcome, and remembers it.
+"""
+
+from __future__ import annotations
+
+import functools
+import logging
+from collections.abc import Sequence
+
+import torch
+
+log = logging.getLogger(__name__)
+
+#: Number of (i, j) pairs a torch block holds at once (times the feature dimension for squared distances).
+BLOCK_ELEMENTS = 1 << 24
+
+BACKENDS = ("keops", "torch")
+
+
+@functools.lru_cache(maxsize=1)
+def keops_available() -> bool:
+    """Whether KeOps imports and compiles a log-sum-exp reduction here; checked once per process, logged."""
+    try:
+        from pykeops.torch import LazyTensor
+
+        x = torch.zeros(2, 3)
+        lse = (-(LazyTensor(x[:, None, :]) - LazyTensor(x[None, :, :])).sqnorm2()).logsumexp(dim=1)
+        ok = bool(torch.allclose(lse.view(-1), torch.full((2,), float(torch.log(torch.tensor(2.0))))))
+    except Exception as exc:  # noqa: BLE001 - any failure to build KeOps means "use torch"
+        log.warning("KeOps is unavailable (%s: %s); using the dense torch backend", type(exc).__name__, exc)
+        return False
+    if not ok:
+        log.warning("KeOps compiled but returned a wrong value; using the dense torch backend")
+        return False
+    log.info("KeOps backend available")
+    return True
+
+
+def resolve(backend: str) -> str:
+    """Map ``"auto"`` to ``"keops"`` when it works here, else ``"torch"``; validate explicit names."""
+    if backend == "auto":
+        return "keops" if keops_available() else "torch"
+    if backend not in BACKENDS:
+        raise ValueError(f"backend: expected one of {('auto',) + BACKENDS}, got {backend!r}")
+    if backend == "keops" and not keops_available():
+        raise ValueError("backend: 'keops' was requested but KeOps cannot compile on this machine")
+    return backend
+
+
+def _row_blocks(n: int, m: int, d: int) -> list[slice]:
+    """Slices of rows such that a block of the (N, M, D) difference tensor holds <= BLOCK_ELEMENTS numbers."""
+    step = max(1, BLOCK_ELEMENTS // max(1, m * d))
+    return [slice(s, min(s + step, n)) for s in range(0, n, step)]
+
+
+def _sqdist_block(p: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
+    """Exact squared distances |p_i - q_j|^2 of a block (differences first: no cancellation at mm scale)."""
+    return ((p[:, None, :] - q[None, :, :]) ** 2).sum(-1)
+
+
+def _keops_logits(p: torch.Tensor, q: torch.Tensor, h: torch.Tensor, eps: float):
+    from pykeops.torch import LazyTensor
+
+    p_i = LazyTensor(p[:, None, :].contiguous())
+    q_j = LazyTensor(q[None, :, :].contiguous())
+    h_j = LazyTensor(h[None, :, None].contiguous())
+    return h_j - (p_i - q_j).sqnorm2() / (2 * eps)
+
+
+def logsumexp_cost(p: torch.Tensor, q: torch.Tensor, h: torch.Tensor, eps: float, backend: str) -> torch.Tensor:
+    """``LSE_j [ h_j - |p_i - q_j|^2 / (2 eps) ]`` for every i, shape (N,).
+
+    The Sinkhorn "softmin" of GeomLoss: with ``h_j = log beta_j + g_j / eps`` it is the log of the row marginal
+    of the plan of Eq. ``trans_plan`` up to the factor ``alpha_i exp(f_i / eps)``.
+    """
+    if backend == "keops":
+        return _keops_logits(p, q, h, eps).logsumexp(dim=1).view(-1)
+    out = [
+        torch.logsumexp(h[None, :] - _sqdist_block(p[rows], q) / (2 * eps), dim=1)
+        for rows in _row_blocks(p.shape[0], q.shape[0], p.shape[1])
+    ]
+    return torch.cat(out)
+
+
+def softmax_average(
+    p: torch.Tensor, q: torch.Tensor, h: torch.Tensor, eps: float, lse: torch.Tensor, values: torch.Tensor, backend: str
+) -> torch.Tensor:
+    """``sum_j exp(h_j - |p_i - q_j|^2 / (2 eps) - lse_i) * values_j``, shape (N, K).
+
+    With ``lse`` from :func:`logsumexp_cost` this is the average of ``values_j`` under the normalised row i of the
+    plan: every exponent is <= 0, so the sum is stable in float32.
+    """
+    if backend == "keops":
+        from pykeops.torch import LazyTensor
+
+        logits = _keops_logits(p, q, h, eps) - LazyTensor(lse[:, None, None].contiguous())
+        return (logits.exp() * LazyTensor(values[None, :, :].contiguous())).sum(dim=1)
+    out = []
+    for rows in _row_blocks(p.shape[0], q.shape[0], p.shape[1]):
+        logits = h[None, :] - _sqdist_block(p[rows], q) / (2 * eps) - lse[rows, None]
+        out.append(logits.exp() @ values)
+    return torch.cat(out)
+
+
+def argmax_cost(p: torch.Tensor, q: torch.Tensor, h: torch.Tensor, eps: float, backend: str) -> torch.Tensor:
+    """``argmax_j [ h_j - |p_i - q_j|^2 / (2 eps) ]`` for every i, shape (N,), int64."""
+    with torch.no_grad():
+        if backend == "keops":
+            return _keops_logits(p, q, h, eps).argmax(dim=1).view(-1).long()
+        return torch.cat(
+            [
+                torch.argmax(h[None, :] - _sqdist_block(p[rows], q) / (2 * eps), dim=1)
+                for rows in _row_blocks(p.shape[0], q.shape[0], p.shape[1])
+            ]
+        )
+
+
+def gaussian_sum(
+    x: torch.Tensor,
+    c: torch.Tensor,
+    values: torch.Tensor,
+    sigmas: Sequence[float],
+    coefficients: Sequence[float],
+    backend: str,
+) -> torch.Tensor:
+    """``sum_j k(x_i, c_j) values_j`` with the multi-Gaussian kernel ``k = sum_s a_s exp(-|x - c|^2 / (2 s^2))``.
+
+    Shapes: ``x`` (N, 3), ``c`` (M, 3), ``values`` (M, K); returns (N, K). ``sigmas`` in the units of ``x``.
+    """
+    if backend == "keops":
+        from pykeops.torch import LazyTensor
+
+        d2 = (LazyTensor(x[:, None, :].contiguous()) - LazyTensor(c[None, :, :].contiguous())).sqnorm2()
+        k = sum(a * (-d2 / (2.0 * s * s)).exp() for s, a in zip(sigmas, coefficients, strict=True))
+        return (k * LazyTensor(values[None, :, :].contiguous())).sum(dim=1)
+    out = []
+    for rows in _row_blocks(x.shape[0], c.shape[0], x.shape[1]):
+        d2 = _sqdist_block(x[rows], c)
+        k = sum(a * torch.exp(-d2 / (2.0 * s * s)) for s, a in zip(sigmas, coefficients, strict=True))
+        out.append(k @ values)
+    return torch.cat(out)
+
+
+#: Up to this many (i, j) pairs, "auto" kernel sums use dense torch blocks (no KeOps compile needed).
+TORCH_MAX_PAIRS = 1_000_000
+
+
+def choose(pairs: int, backend: str = "auto") -> str:
+    """Reduction backend for a kernel sum over ``pairs`` (i, j) pairs: small or KeOps-less problems use torch."""
+    if backend == "auto":
+        return "torch" if pairs <= TORCH_MAX_PAIRS or not keops_available() else "keops"
+    return resolve(backend)

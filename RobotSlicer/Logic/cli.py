@@ -1,0 +1,119 @@
+"""The ``robotslicer`` command.
+
+``robotslicer register --moving M --fixed F [--moving-landmarks LM] [--fixed-landmarks LF] [--method NAME] --out DIR``
+
+Clouds in mm (``.vtk``/``.vtp`` polydata with a ``radius`` or ``weights`` point array, ``.csv``, ``.npz``); landmarks as
+``.csv`` with columns ``[label,]l,p,s`` (or ``r,a,s``). Writes ``DIR/moving_points_warped.vtk``,
+``DIR/moving_landmarks_warped.csv`` (with moving landmarks) and ``DIR/report.json``. Bad input: one line on stderr,
+exit code 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from . import io
+from .evaluation import tre_stats
+from .pipeline import METHODS, RegistrationOptions, register, warp_cloud
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str):  # one line, exit 2 (argparse prints usage too by default)
+        raise SystemExit(_fail(message))
+
+
+def _fail(message: str) -> int:
+    print(f"robotslicer: error: {message}", file=sys.stderr)
+    return 2
+
+
+def _reach(text: str) -> float | None:
+    if text.lower() in ("none", "inf", "balanced"):
+        return None
+    value = float(text)
+    if not math.isfinite(value) or value <= 0:
+        raise argparse.ArgumentTypeError(f"must be a positive number or 'inf', got {text!r}")
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="robotslicer", description="Lung vessel-tree registration with robust optimal transport.")
+    parser.add_argument("-v", "--verbose", action="store_true", help="log progress")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    reg = sub.add_parser("register", help="register a moving (exhale) cloud onto a fixed (inhale) cloud")
+    reg.add_argument("--moving", required=True, help="moving (exhale) vessel cloud, mm")
+    reg.add_argument("--fixed", required=True, help="fixed (inhale) vessel cloud, mm")
+    reg.add_argument("--moving-landmarks", help="moving landmarks .csv ([label,]l,p,s), mm")
+    reg.add_argument("--fixed-landmarks", help="fixed landmarks .csv, row i corresponding to moving row i")
+    reg.add_argument("--method", default="srobot-spline", choices=METHODS)
+    reg.add_argument("--out", required=True, help="output folder")
+    reg.add_argument("--blur", type=float, default=1.0, help="RobOT blur sigma, mm (default 1)")
+    reg.add_argument("--reach", type=_reach, default=None, help="RobOT reach tau, mm, or 'inf' (default: balanced)")
+    reg.add_argument("--backend", default="auto", choices=("auto", "tensorized", "online", "multiscale"))
+    reg.add_argument("--max-points", type=int, default=None, help="match on at most this many points per cloud")
+    reg.add_argument("--seed", type=int, default=0, help="seed of the point subsampling")
+    return parser
+
+
+def _register(args: argparse.Namespace) -> int:
+    if args.blur <= 0 or not math.isfinite(args.blur):
+        return _fail(f"--blur: must be a positive number, got {args.blur}")
+    if args.max_points is not None and args.max_points < 1:
+        return _fail(f"--max-points: must be >= 1, got {args.max_points}")
+    moving = io.read_cloud(args.moving, "--moving")
+    fixed = io.read_cloud(args.fixed, "--fixed")
+    lm_moving = io.read_landmarks(args.moving_landmarks, "--moving-landmarks") if args.moving_landmarks else None
+    lm_fixed = io.read_landmarks(args.fixed_landmarks, "--fixed-landmarks") if args.fixed_landmarks else None
+    if lm_moving is not None and lm_fixed is not None and len(lm_moving[0]) != len(lm_fixed[0]):
+        return _fail(f"--fixed-landmarks: {len(lm_fixed[0])} landmarks, but --moving-landmarks has "
+                     f"{len(lm_moving[0])}; rows must correspond")
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        return _fail(f"--out: {out} exists and is not a folder")
+
+    options = RegistrationOptions(blur=args.blur, reach=args.reach, backend=args.backend,
+                                  max_points=args.max_points, seed=args.seed)
+    result = register(moving, fixed, args.method, options, progress=logging.getLogger("robotslicer").info)
+
+    report: dict = {
+        "method": args.method, "coordinate_system": "LPS", "units": "mm",
+        "n_moving": len(moving), "n_fixed": len(fixed),
+        "parameters": options.describe(), "transform": result.transform.parameters(),
+        "matchings": result.matchings, "timings_s": result.timings_s,
+    }
+    io.write_cloud(out / "moving_points_warped.vtk", warp_cloud(result.transform, moving))
+    if lm_moving is not None:
+        warped = np.asarray(result.transform.transform_points(lm_moving[1]))
+        io.write_landmarks(out / "moving_landmarks_warped.csv", lm_moving[0], warped)
+        if lm_fixed is not None:
+            report["initial_tre_mm"] = tre_stats(lm_moving[1], lm_fixed[1])
+            report["tre_mm"] = tre_stats(warped, lm_fixed[1])
+    with io.atomic_output(out / "report.json") as tmp:
+        tmp.write_text(json.dumps(report, indent=2))
+    print(json.dumps({k: report[k] for k in ("method", "n_moving", "n_fixed", "timings_s")
+                      + (("initial_tre_mm", "tre_mm") if "tre_mm" in report else ())}, indent=2))
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the ``robotslicer`` console script; returns the exit code."""
+    try:
+        args = build_parser().parse_args(argv)
+    except SystemExit as exc:
+        return int(exc.code or 0)
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(name)s: %(message)s")
+    try:
+        return _register(args)
+    except (ValueError, FileNotFoundError, OSError) as exc:
+        return _fail(str(exc).splitlines()[0] if str(exc) else type(exc).__name__)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

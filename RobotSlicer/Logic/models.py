@@ -1,0 +1,236 @@
+r"""Transforms fitted to a weighted RobOT matching: the closed-form S-RobOT models of paper Sec. 3.1.
+
+A matching gives, for each moving point ``x_i`` (mm, LPS), a desired displacement ``v_i`` and a weight ``w_i``.
+The models below turn it into a transform phi that maps *any* moving-space point to fixed space (landmarks, image
+grids), composes with other transforms and reports its parameters. Points are rows: ``phi(x) = x A^T + t`` for
+the linear models (column-vector matrix ``A``, as ITK).
+
+- :func:`fit_rigid`  -- Eq. ``rigid``, weighted Kabsch (reflection-safe), optional isotropic scale (Umeyama).
+- :func:`fit_affine` -- Eq. ``affine``, weighted least squares.
+- :func:`fit_spline` -- Eq. ``spline``, Nadaraya--Watson interpolation with a (multi-)Gaussian kernel.
+- :class:`NearestNeighbourTransform` -- the raw matching, extended to other points by their nearest moving point.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+import torch
+
+from .arrays import as_tensor, check_points, check_weights, like_input, reference_tensor
+from .kernels import LUNG_KERNEL, MultiGaussianKernel
+
+
+class Transform:
+    """A map phi from moving (exhale) space to fixed (inhale) space, in mm, LPS."""
+
+    def transform_points(self, points: Any) -> Any:
+        """phi(points) for an (N, 3) array or tensor; output of the same kind as the input."""
+        device, dtype = self._device_dtype(points)
+        pts = check_points(as_tensor(points, "points", device, dtype), "points", dim=3)
+        return like_input(self._apply(pts), points)
+
+    __call__ = transform_points
+
+    def _device_dtype(self, points: Any) -> tuple[torch.device, torch.dtype]:
+        return reference_tensor(points)
+
+    def _apply(self, points: torch.Tensor) -> torch.Tensor:
+        raise NotImplementedError
+
+    def then(self, other: Transform) -> ComposedTransform:
+        """The composition ``other o self``: apply this transform first."""
+        return ComposedTransform([self, other])
+
+    def parameters(self) -> dict:
+        """JSON-ready description of the transform (type and parameters, mm)."""
+        raise NotImplementedError
+
+
+class ComposedTransform(Transform):
+    """``phi = phi_K o ... o phi_1``: the transforms are applied in list order."""
+
+    def __init__(self, transforms: list[Transform]) -> None:
+        flat: list[Transform] = []
+        for t in transforms:
+            flat.extend(t.transforms if isinstance(t, ComposedTransform) else [t])
+        if not flat:
+            raise ValueError("transforms: a composition needs at least one transform")
+        self.transforms = flat
+
+    def _apply(self, points: torch.Tensor) -> torch.Tensor:
+        for t in self.transforms:
+            points = t._apply(points)
+        return points
+
+    def parameters(self) -> dict:
+        return {"type": "composition", "transforms": [t.parameters() for t in self.transforms]}
+
+
+class AffineTransform(Transform):
+    """``phi(x) = A x + t`` (column vectors), stored in float64."""
+
+    def __init__(self, matrix: Any, translation: Any) -> None:
+        self.matrix = torch.as_tensor(np.asarray(matrix, dtype=np.float64))
+        self.translation = torch.as_tensor(np.asarray(translation, dtype=np.float64))
+        if self.matrix.shape != (3, 3) or self.translation.shape != (3,):
+            raise ValueError("matrix, translation: expected shapes (3, 3) and (3,)")
+
+    def _apply(self, points: torch.Tensor) -> torch.Tensor:
+        a = self.matrix.to(points.device, points.dtype)
+        return points @ a.T + self.translation.to(points.device, points.dtype)
+
+    def parameters(self) -> dict:
+        return {"type": "affine", "matrix": self.matrix.tolist(), "translation_mm": self.translation.tolist()}
+
+
+class RigidTransform(AffineTransform):
+    """``phi(x) = s R x + t`` with a rotation ``R`` (det +1) and an isotropic scale ``s`` (1 for a rigid motion)."""
+
+    def __init__(self, rotation: Any, translation: Any, scale: float = 1.0) -> None:
+        super().__init__(np.asarray(rotation, dtype=np.float64) * float(scale), translation)
+        self.rotation = torch.as_tensor(np.asarray(rotation, dtype=np.float64))
+        self.scale = float(scale)
+
+    @property
+    def angle_deg(self) -> float:
+        """Rotation angle of ``R`` in degrees."""
+        c = (float(torch.trace(self.rotation)) - 1.0) / 2.0
+        return math.degrees(math.acos(max(-1.0, min(1.0, c))))
+
+    def parameters(self) -> dict:
+        return {
+            "type": "rigid",
+            "rotation": self.rotation.tolist(),
+            "scale": self.scale,
+            "translation_mm": self.translation.tolist(),
+            "angle_deg": self.angle_deg,
+        }
+
+
+def _weighted_frames(x: Any, v: Any, w: Any) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor,
+                                                       torch.Tensor]:
+    """Float64 ``X = x - x_c``, ``Y = x + v - x_c - v_c``, normalised weights ``w``, ``x_c`` and ``v_c``."""
+    device, _ = reference_tensor(x)
+    xt = check_points(as_tensor(x, "x", device, torch.float64), "x", dim=3).detach()
+    vt = check_points(as_tensor(v, "v", device, torch.float64), "v", dim=3).detach()
+    if vt.shape[0] != xt.shape[0]:
+        raise ValueError(f"v: expected {xt.shape[0]} displacements (one per point), got {vt.shape[0]}")
+    if w is None:
+        wt = torch.ones(xt.shape[0], dtype=torch.float64, device=device)
+    else:
+        wt = check_weights(as_tensor(w, "w", device, torch.float64).detach(), "w", xt.shape[0])
+    wt = wt / wt.sum()
+    x_c = (wt[:, None] * xt).sum(0)
+    v_c = (wt[:, None] * vt).sum(0)
+    return xt - x_c, xt + vt - x_c - v_c, wt, x_c, v_c
+
+
+def fit_rigid(x: Any, v: Any, w: Any = None, *, scale: bool = False) -> RigidTransform:
+    r"""Weighted rigid fit of Eq. ``rigid``: ``x -> (x - x_c) s U D V^T + x_c + v_c`` (row vectors).
+
+    ``U S V^T`` is the SVD of ``X^T W Y``; ``D = diag(1, 1, sign det(U V^T))`` excludes reflections (Kabsch). With
+    ``scale=True`` the isotropic scale of Umeyama, ``s = tr(S D) / sum_i w_i |X_i|^2``, is fitted too.
+    """
+    xc, yc, wt, x_c, v_c = _weighted_frames(x, v, w)
+    u, sv, vh = torch.linalg.svd(xc.T @ (wt[:, None] * yc))
+    d = torch.ones(3, dtype=torch.float64, device=xc.device)
+    if float(torch.linalg.det(u @ vh)) < 0:
+        d[2] = -1.0
+    rotation = (u @ torch.diag(d) @ vh).T  # row-vector U D V^T -> column-vector R
+    s = float((sv * d).sum() / (wt * (xc**2).sum(1)).sum()) if scale else 1.0
+    return RigidTransform(rotation.cpu(), (x_c + v_c - s * rotation @ x_c).cpu(), scale=s)
+
+
+def fit_affine(x: Any, v: Any, w: Any = None) -> AffineTransform:
+    r"""Weighted affine fit of Eq. ``affine``: ``x -> (x - x_c) (X^T W X)^{-1} (X^T W Y) + x_c + v_c``.
+
+    Raises ``ValueError`` when the weighted moving points do not span 3D (``X^T W X`` singular).
+    """
+    xc, yc, wt, x_c, v_c = _weighted_frames(x, v, w)
+    gram = xc.T @ (wt[:, None] * xc)
+    eig = torch.linalg.eigvalsh(gram)
+    if float(eig[0]) <= 1e-10 * max(float(eig[-1]), 1e-300):
+        raise ValueError("x: the weighted points are (nearly) coplanar; an affine transform is not determined")
+    b_row = torch.linalg.solve(gram, xc.T @ (wt[:, None] * yc))
+    matrix = b_row.T
+    return AffineTransform(matrix.cpu(), (x_c + v_c - matrix @ x_c).cpu())
+
+
+class SplineTransform(Transform):
+    r"""Nadaraya--Watson spline of Eq. ``spline``::
+
+        phi(x) = x + sum_i w_i k(x_i, x) v_i / sum_i w_i k(x_i, x)
+
+    ``control_points`` x_i (mm), ``displacements`` v_i (mm), ``weights`` w_i, ``kernel`` k. Where the kernel mass
+    ``sum_i w_i k(x_i, x)`` underflows (points farther than about 10 kernel widths from every weighted control
+    point), the displacement is zero: such points are left in place.
+    """
+
+    def __init__(self, control_points: torch.Tensor, displacements: torch.Tensor, weights: torch.Tensor,
+                 kernel: MultiGaussianKernel, backend: str = "auto") -> None:
+        self.control_points = control_points.detach()
+        self.displacements = displacements.detach()
+        self.weights = weights.detach()
+        self.kernel = kernel
+        self.backend = backend
+
+    def _device_dtype(self, points: Any) -> tuple[torch.device, torch.dtype]:
+        return self.control_points.device, self.control_points.dtype
+
+    def displacement(self, points: torch.Tensor) -> torch.Tensor:
+        """``phi(x) - x`` at (N, 3) points (mm)."""
+        c = self.control_points
+        values = torch.cat([self.weights[:, None] * self.displacements, self.weights[:, None]], dim=1)
+        sums = self.kernel.weighted_sum(points.to(c.device, c.dtype), c, values, self.backend)
+        mass = sums[:, 3:]
+        tiny = torch.finfo(c.dtype).tiny * 1e3
+        return torch.where(mass > tiny, sums[:, :3] / mass.clamp_min(tiny), torch.zeros_like(sums[:, :3]))
+
+    def _apply(self, points: torch.Tensor) -> torch.Tensor:
+        return points + self.displacement(points).to(points.dtype)
+
+    def parameters(self) -> dict:
+        return {"type": "spline", "kernel": self.kernel.describe(), "n_control_points": int(self.weights.shape[0])}
+
+
+def fit_spline(x: Any, v: Any, w: Any = None, *, kernel: MultiGaussianKernel = LUNG_KERNEL,
+               backend: str = "auto") -> SplineTransform:
+    """Spline S-RobOT (Eq. ``spline``) on the matching ``(x_i, v_i, w_i)``; default kernel: the paper's lung kernel."""
+    device, dtype = reference_tensor(x)
+    xt = check_points(as_tensor(x, "x", device, dtype), "x", dim=3)
+    vt = check_points(as_tensor(v, "v", device, dtype), "v", dim=3)
+    if vt.shape[0] != xt.shape[0]:
+        raise ValueError(f"v: expected {xt.shape[0]} displacements (one per point), got {vt.shape[0]}")
+    wt = torch.ones(xt.shape[0], dtype=dtype, device=device) if w is None else check_weights(
+        as_tensor(w, "w", device, dtype), "w", xt.shape[0]
+    )
+    return SplineTransform(xt, vt, wt / wt.max(), kernel, backend)
+
+
+class NearestNeighbourTransform(Transform):
+    """The raw matching as a transform: ``phi(x) = x + v_{i*(x)}`` with ``i*(x)`` the nearest moving point.
+
+    At the moving points themselves this is exactly ``x_i + v_i``. Nearest neighbours come from scipy's cKDTree.
+    """
+
+    def __init__(self, points: Any, displacements: Any) -> None:
+        from scipy.spatial import cKDTree
+
+        device, dtype = reference_tensor(points)
+        self.points = check_points(as_tensor(points, "points", device, dtype), "points", dim=3).detach()
+        self.displacements = as_tensor(displacements, "displacements", device, dtype).detach()
+        if self.displacements.shape != self.points.shape:
+            raise ValueError(f"displacements: expected shape {tuple(self.points.shape)}, got "
+                             f"{tuple(self.displacements.shape)}")
+        self._tree = cKDTree(self.points.cpu().double().numpy())
+
+    def _apply(self, points: torch.Tensor) -> torch.Tensor:
+        _, idx = self._tree.query(points.detach().cpu().double().numpy())
+        disp = self.displacements[torch.as_tensor(idx, device=self.displacements.device)]
+        return points + disp.to(points.device, points.dtype)
+
+    def parameters(self) -> dict:
+        return {"type": "nearest-neighbour displacement field", "n_points": int(self.points.shape[0])}

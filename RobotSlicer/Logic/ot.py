@@ -1,0 +1,395 @@
+r"""The RobOT matching layer (paper Sec. 2).
+
+Two weighted shapes ``A = (alpha_i, x_i, p_i)`` (moving, N points) and ``B = (beta_j, y_j, q_j)`` (fixed, M points),
+with positions in mm and features ``p_i, q_j`` in R^D (default: the positions), are matched by the robust OT problem of
+Eq. ``unbalanced_Sinkhorn``::
+
+    OT_{sigma,tau}(A, B) = min_pi  sum_ij pi_ij |p_i - q_j|^2 / 2  +  sigma^2 KL(pi || alpha x beta)
+                                   + tau^2 KL(pi 1 || alpha) + tau^2 KL(pi^T 1 || beta)
+
+with blur ``sigma`` and reach ``tau`` (``None``: balanced OT, tau = +inf). Writing ``eps = sigma^2`` and
+``rho = tau^2``, the dual potentials ``f_i, g_j`` encode the plan of Eq. ``trans_plan``::
+
+    pi_ij = alpha_i beta_j exp[(f_i + g_j - |p_i - q_j|^2 / 2) / eps]
+
+and are the fixed point of the unbalanced Sinkhorn updates (lambda = 1 / (1 + eps / rho), 1 when balanced)::
+
+    f_i = -lambda eps LSE_j[log beta_j + (g_j - |p_i - q_j|^2 / 2) / eps]
+    g_j = -lambda eps LSE_i[log alpha_i + (f_i - |p_i - q_j|^2 / 2) / eps]
+
+The weighted RobOT matching of Eq. ``robot_matching`` summarises the plan with O(N) numbers::
+
+    v_i = sum_j pi_ij (y_j - x_i) / sum_j pi_ij,      w_i = sum_j pi_ij.
+
+How the potentials are computed: GeomLoss (``debias=False``) runs epsilon-scaling down to ``eps``; GeomLoss has no
+convergence test, and the plan rebuilt from its potentials can violate the marginals by tens of percent. This layer
+therefore finishes with plain log-domain Sinkhorn iterations at the target ``eps`` until the marginal residual
+(defined in :func:`marginal_residual`) is below ``tol``, and reports the residual reached.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+
+from . import backends
+from .arrays import as_tensor, check_points, check_positive, check_weights, like_input, reference_tensor
+
+log = logging.getLogger(__name__)
+
+#: Backends of the matching layer: (reduction backend, GeomLoss warm-start backend).
+MATCHING_BACKENDS = {
+    "tensorized": ("torch", "tensorized"),
+    "online": ("keops", "online"),
+    "multiscale": ("keops", "multiscale"),
+}
+#: Largest N x M for which the tensorized GeomLoss warm start and "auto" -> "tensorized" are used.
+TENSORIZED_MAX_PAIRS = 10_000_000
+#: Above this N x M, "auto" prefers the multiscale warm start (balanced, D <= 3) over the online one.
+MULTISCALE_MIN_PAIRS = 400_000_000
+#: Largest N x M for which :meth:`RobotMatching.plan` builds the explicit plan.
+PLAN_MAX_PAIRS = 25_000_000
+
+
+@dataclass
+class Shapes:
+    """Validated inputs of one matching problem, all on one device and dtype.
+
+    ``p`` and ``q`` are centred on the mean of ``q`` (the cost only depends on differences): this keeps float32
+    squared distances accurate for coordinates hundreds of mm away from the origin.
+    """
+
+    x: torch.Tensor
+    y: torch.Tensor
+    alpha: torch.Tensor
+    beta: torch.Tensor
+    p: torch.Tensor
+    q: torch.Tensor
+
+    @property
+    def pairs(self) -> int:
+        return self.x.shape[0] * self.y.shape[0]
+
+
+@dataclass
+class Potentials:
+    """Dual potentials of Eq. ``unbalanced_Sinkhorn`` (mm^2) and how they were obtained."""
+
+    f: torch.Tensor
+    g: torch.Tensor
+    eps: float
+    rho: float | None
+    residual: float
+    iterations: int
+    converged: bool
+    backend: str
+
+
+@dataclass
+class MatchingResult:
+    """The weighted RobOT matching (Eq. ``robot_matching``) and the potentials it came from.
+
+    ``v`` (N, 3) mm, desired displacements of the moving points; ``w`` (N,) confidence weights (row sums of the
+    plan, in the mass units of ``alpha``).
+    """
+
+    v: torch.Tensor
+    w: torch.Tensor
+    potentials: Potentials
+
+
+def _damping(eps: float, rho: float | None) -> float:
+    return 1.0 if rho is None else 1.0 / (1.0 + eps / rho)
+
+
+def marginal_residual(
+    alpha: torch.Tensor, f: torch.Tensor, lse: torch.Tensor, eps: float, rho: float | None
+) -> float:
+    r"""Relative L1 violation of the source optimality condition of Eq. ``unbalanced_Sinkhorn``.
+
+    At the optimum the row marginal satisfies ``sum_j pi_ij = alpha_i exp(-f_i / rho)`` (``= alpha_i`` when balanced);
+    with ``lse_i = LSE_j[log beta_j + (g_j - C_ij) / eps]`` the row marginal is ``alpha_i exp(f_i / eps + lse_i)``::
+
+        residual = sum_i | alpha_i exp(f_i/eps + lse_i) - alpha_i exp(-f_i/rho) | / sum_i alpha_i
+
+    For balanced OT this is the relative marginal error of the plan. Computed in float64.
+    """
+    a, f64, l64 = alpha.double(), f.double(), lse.double()
+    row = a * torch.exp(f64 / eps + l64)
+    target = a if rho is None else a * torch.exp(-f64 / rho)
+    return float((row - target).abs().sum() / a.sum())
+
+
+def epsilon_schedule(diameter: float, blur: float, scaling: float) -> list[float]:
+    """Epsilon-scaling schedule from ``diameter^2`` down to ``blur^2`` with ratio ``scaling^2`` per step (mm^2)."""
+    steps = max(0, math.ceil(math.log(blur / diameter) / math.log(scaling)))
+    return [max(diameter * scaling**k, blur) ** 2 for k in range(steps)] + [blur**2]
+
+
+class RobotMatching:
+    """The RobOT matching layer: potentials, matching ``(v, w)``, hard matching and explicit plan.
+
+    Parameters
+    ----------
+    blur : float
+        Entropic blur sigma (feature units, mm for coordinates); eps = sigma^2. About the sampling distance.
+    reach : float or None
+        Reach tau; rho = tau^2. ``None`` is balanced OT. About the largest plausible displacement.
+    backend : {"auto", "tensorized", "online", "multiscale"}
+        ``tensorized``: dense torch (small problems, no KeOps needed); ``online``: KeOps, O(N + M) memory;
+        ``multiscale``: GeomLoss multiscale warm start, then KeOps (D <= 3). ``auto`` picks by size and availability.
+    normalize : bool
+        Balanced OT needs equal total masses. If True, ``alpha`` and ``beta`` are each rescaled to total mass 1;
+        if False (default), unequal masses raise ``ValueError``.
+    tol : float
+        Target of :func:`marginal_residual` for the final Sinkhorn iterations at ``eps``.
+    max_iter : int
+        Most final Sinkhorn iterations; when reached, a warning states the residual.
+    scaling : float
+        Epsilon-scaling ratio of the GeomLoss warm start, in (0, 1).
+    """
+
+    def __init__(
+        self,
+        *,
+        blur: float,
+        reach: float | None = None,
+        backend: str = "auto",
+        normalize: bool = False,
+        tol: float = 1e-4,
+        max_iter: int = 1000,
+        scaling: float = 0.5,
+    ) -> None:
+        self.blur = check_positive(blur, "blur")
+        self.reach = None if reach is None else check_positive(reach, "reach")
+        if backend != "auto" and backend not in MATCHING_BACKENDS:
+            raise ValueError(f"backend: expected 'auto' or one of {tuple(MATCHING_BACKENDS)}, got {backend!r}")
+        self.backend = backend
+        self.normalize = bool(normalize)
+        self.tol = check_positive(tol, "tol")
+        if int(max_iter) < 0:
+            raise ValueError(f"max_iter: must be >= 0, got {max_iter!r}")
+        self.max_iter = int(max_iter)
+        if not 0 < float(scaling) < 1:
+            raise ValueError(f"scaling: must be in (0, 1), got {scaling!r}")
+        self.scaling = float(scaling)
+
+    @property
+    def eps(self) -> float:
+        return self.blur**2
+
+    @property
+    def rho(self) -> float | None:
+        return None if self.reach is None else self.reach**2
+
+    # ------------------------------------------------------------------ inputs
+    def shapes(self, x: Any, y: Any, alpha: Any = None, beta: Any = None, p: Any = None, q: Any = None) -> Shapes:
+        """Validate and convert the two weighted shapes (see :func:`robot_matching` for the arguments)."""
+        device, dtype = reference_tensor(x)
+        xt = check_points(as_tensor(x, "x", device, dtype), "x")
+        yt = check_points(as_tensor(y, "y", device, dtype), "y", dim=xt.shape[1])
+        n, m = xt.shape[0], yt.shape[0]
+        at = torch.full((n,), 1.0 / n, device=device, dtype=dtype) if alpha is None else as_tensor(
+            alpha, "alpha", device, dtype
+        )
+        bt = torch.full((m,), 1.0 / m, device=device, dtype=dtype) if beta is None else as_tensor(
+            beta, "beta", device, dtype
+        )
+        check_weights(at, "alpha", n)
+        check_weights(bt, "beta", m)
+        if (p is None) != (q is None):
+            raise ValueError("p, q: give features for both shapes or for neither")
+        pt = xt if p is None else check_points(as_tensor(p, "p", device, dtype), "p")
+        qt = yt if q is None else check_points(as_tensor(q, "q", device, dtype), "q")
+        if pt.shape[0] != n:
+            raise ValueError(f"p: expected {n} feature vectors (one per moving point), got {pt.shape[0]}")
+        if qt.shape[0] != m:
+            raise ValueError(f"q: expected {m} feature vectors (one per fixed point), got {qt.shape[0]}")
+        if pt.shape[1] != qt.shape[1]:
+            raise ValueError(f"p, q: feature dimensions differ ({pt.shape[1]} vs {qt.shape[1]})")
+        if self.reach is None:
+            sa, sb = float(at.sum()), float(bt.sum())
+            if abs(sa - sb) > 1e-5 * max(sa, sb):
+                if not self.normalize:
+                    raise ValueError(
+                        f"alpha, beta: balanced OT (reach=None) needs equal total masses, got {sa:.6g} and {sb:.6g}; "
+                        "pass normalize=True to rescale both to 1, or set a finite reach"
+                    )
+                at, bt = at / at.sum(), bt / bt.sum()
+        centre = qt.detach().mean(dim=0)
+        return Shapes(x=xt, y=yt, alpha=at, beta=bt, p=pt - centre, q=qt - centre)
+
+    def _backend_for(self, s: Shapes) -> tuple[str, str]:
+        """(reduction backend, GeomLoss warm-start backend or "annealing") for this problem."""
+        name = self.backend
+        if name == "auto":
+            if s.pairs <= TENSORIZED_MAX_PAIRS:
+                name = "tensorized"
+            elif backends.keops_available():
+                big = s.pairs >= MULTISCALE_MIN_PAIRS and s.p.shape[1] <= 3 and self.reach is None
+                name = "multiscale" if big else "online"
+            else:
+                name = "tensorized"
+                log.warning("KeOps unavailable: %d x %d problem runs on the chunked torch backend", *s.x.shape[:1],
+                            s.y.shape[0])
+        reduction, warm = MATCHING_BACKENDS[name]
+        if reduction == "keops" and not backends.keops_available():
+            raise ValueError(f"backend: {name!r} needs KeOps, which cannot compile on this machine")
+        if name == "multiscale" and s.p.shape[1] > 3:
+            raise ValueError(f"backend: 'multiscale' needs features of dimension <= 3, got {s.p.shape[1]}")
+        if warm == "tensorized" and s.pairs > TENSORIZED_MAX_PAIRS:
+            warm = "annealing"
+        return reduction, warm
+
+    # -------------------------------------------------------------- potentials
+    def _geomloss_potentials(self, s: Shapes, warm: str) -> tuple[torch.Tensor, torch.Tensor]:
+        from geomloss import SamplesLoss
+
+        loss = SamplesLoss(
+            "sinkhorn", p=2, blur=self.blur, reach=self.reach, debias=False, potentials=True,
+            scaling=self.scaling, backend=warm,
+        )
+        with torch.no_grad():
+            f, g = loss(s.alpha.detach(), s.p.detach().contiguous(), s.beta.detach(), s.q.detach().contiguous())
+        return f.view(-1), g.view(-1)
+
+    def _warm_start(self, s: Shapes, reduction: str, warm: str) -> tuple[torch.Tensor, torch.Tensor, str]:
+        if warm == "multiscale":
+            f, g = self._geomloss_potentials(s, "multiscale")
+            if bool(torch.isfinite(f).all() and torch.isfinite(g).all()):
+                return f, g, warm
+            log.warning("GeomLoss multiscale returned non-finite potentials; restarting from the online warm start")
+            warm = "online"
+        if warm in ("online", "tensorized"):
+            f, g = self._geomloss_potentials(s, warm)
+            return f, g, warm
+        # Epsilon-scaling with the chunked torch reductions (no KeOps, problem too large for dense GeomLoss).
+        f = torch.zeros_like(s.alpha)
+        g = torch.zeros_like(s.beta)
+        diameter = float((torch.cat([s.p, s.q]).amax(0) - torch.cat([s.p, s.q]).amin(0)).norm())
+        for eps in epsilon_schedule(max(diameter, self.blur), self.blur, self.scaling):
+            f, g = self._sinkhorn_step(s, f, g, eps, reduction)
+        return f, g, "annealing"
+
+    def _sinkhorn_step(
+        self, s: Shapes, f: torch.Tensor, g: torch.Tensor, eps: float, reduction: str
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        lam = _damping(eps, self.rho)
+        f = -lam * eps * backends.logsumexp_cost(s.p, s.q, s.beta.log() + g / eps, eps, reduction)
+        g = -lam * eps * backends.logsumexp_cost(s.q, s.p, s.alpha.log() + f / eps, eps, reduction)
+        return f, g
+
+    def potentials(self, s: Shapes) -> Potentials:
+        """Dual potentials ``(f, g)`` at ``eps = blur^2``, converged to ``tol`` on :func:`marginal_residual`.
+
+        The iterations run without autograd; if an input requires gradients, one last Sinkhorn update of both
+        potentials is taken with autograd on (GeomLoss's "last extrapolation"), so that ``f`` and ``g`` -- and the
+        matching built from them -- are differentiable with respect to positions, features and weights.
+        """
+        reduction, warm = self._backend_for(s)
+        eps, rho, lam = self.eps, self.rho, _damping(self.eps, self.rho)
+        with torch.no_grad():
+            f, g, warm = self._warm_start(s, reduction, warm)
+            residual, it = math.inf, 0
+            while True:
+                lse = backends.logsumexp_cost(s.p, s.q, s.beta.log() + g / eps, eps, reduction)
+                residual = marginal_residual(s.alpha, f, lse, eps, rho)
+                if residual <= self.tol or it >= self.max_iter:
+                    break
+                f = -lam * eps * lse
+                g = -lam * eps * backends.logsumexp_cost(s.q, s.p, s.alpha.log() + f / eps, eps, reduction)
+                it += 1
+        converged = residual <= self.tol
+        if not converged:
+            log.warning(
+                "RobOT Sinkhorn stopped after %d iterations with marginal residual %.3g > tol %.3g",
+                it, residual, self.tol,
+            )
+        if any(t.requires_grad for t in (s.x, s.y, s.p, s.q, s.alpha, s.beta)):
+            f_new = -lam * eps * backends.logsumexp_cost(s.p, s.q, s.beta.log() + g / eps, eps, reduction)
+            g_new = -lam * eps * backends.logsumexp_cost(s.q, s.p, s.alpha.log() + f / eps, eps, reduction)
+            f, g = f_new, g_new
+        return Potentials(f=f, g=g, eps=eps, rho=rho, residual=residual, iterations=it, converged=converged,
+                          backend=f"{reduction}+{warm}")
+
+    # ---------------------------------------------------------------- outputs
+    def match(self, x: Any, y: Any, *, alpha: Any = None, beta: Any = None, p: Any = None, q: Any = None
+              ) -> MatchingResult:
+        """The weighted RobOT matching ``(v, w)`` of Eq. ``robot_matching`` (torch tensors)."""
+        s = self.shapes(x, y, alpha, beta, p, q)
+        pot = self.potentials(s)
+        reduction = pot.backend.split("+")[0]
+        h = s.beta.log() + pot.g / pot.eps
+        lse = backends.logsumexp_cost(s.p, s.q, h, pot.eps, reduction)
+        w = s.alpha * torch.exp(pot.f / pot.eps + lse)
+        y_bar = backends.softmax_average(s.p, s.q, h, pot.eps, lse, s.y, reduction)
+        return MatchingResult(v=y_bar - s.x, w=w, potentials=pot)
+
+    def hard_match(self, x: Any, y: Any, *, alpha: Any = None, beta: Any = None, p: Any = None, q: Any = None
+                   ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Hard matching: ``j*(i) = argmax_j pi_ij`` and the displacement ``y_{j*(i)} - x_i``; returns (v, j*)."""
+        s = self.shapes(x, y, alpha, beta, p, q)
+        pot = self.potentials(s)
+        reduction = pot.backend.split("+")[0]
+        idx = backends.argmax_cost(s.p, s.q, s.beta.log() + pot.g / pot.eps, pot.eps, reduction)
+        return s.y[idx] - s.x, idx
+
+    def plan(self, x: Any, y: Any, *, alpha: Any = None, beta: Any = None, p: Any = None, q: Any = None
+             ) -> torch.Tensor:
+        """The explicit N x M transport plan of Eq. ``trans_plan``, for small problems (N x M <= PLAN_MAX_PAIRS)."""
+        s = self.shapes(x, y, alpha, beta, p, q)
+        if s.pairs > PLAN_MAX_PAIRS:
+            raise ValueError(
+                f"x, y: the explicit plan of a {s.x.shape[0]} x {s.y.shape[0]} problem is too large "
+                f"(limit {PLAN_MAX_PAIRS} entries); use match() for the O(N + M) matching"
+            )
+        pot = self.potentials(s)
+        cost = ((s.p[:, None, :] - s.q[None, :, :]) ** 2).sum(-1) / 2
+        logits = s.alpha.log()[:, None] + s.beta.log()[None, :] + (pot.f[:, None] + pot.g[None, :] - cost) / pot.eps
+        return logits.exp()
+
+
+def robot_matching(
+    x: Any,
+    y: Any,
+    *,
+    alpha: Any = None,
+    beta: Any = None,
+    p: Any = None,
+    q: Any = None,
+    blur: float,
+    reach: float | None = None,
+    backend: str = "auto",
+    normalize: bool = False,
+    tol: float = 1e-4,
+    max_iter: int = 1000,
+):
+    """The weighted RobOT matching ``(v, w)`` of Eq. ``robot_matching`` from moving ``x`` to fixed ``y``.
+
+    Parameters
+    ----------
+    x, y : (N, 3), (M, 3) arrays or tensors
+        Moving and fixed positions (mm).
+    alpha, beta : (N,), (M,) optional
+        Non-negative point masses; default uniform ``1/N`` and ``1/M``.
+    p, q : (N, D), (M, D) optional
+        Features used in the cost ``|p_i - q_j|^2 / 2``; default the positions.
+    blur, reach, backend, normalize, tol, max_iter
+        See :class:`RobotMatching`.
+
+    Returns
+    -------
+    v : (N, 3)
+        Desired displacements ``sum_j pi_ij (y_j - x_i) / sum_j pi_ij`` (mm).
+    w : (N,)
+        Confidence weights ``sum_j pi_ij``.
+
+    Numpy input gives numpy output; torch input gives torch output on the same device, differentiable.
+    """
+    layer = RobotMatching(blur=blur, reach=reach, backend=backend, normalize=normalize, tol=tol, max_iter=max_iter)
+    result = layer.match(x, y, alpha=alpha, beta=beta, p=p, q=q)
+    return like_input(result.v, x), like_input(result.w, x)

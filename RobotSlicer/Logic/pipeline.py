@@ -1,0 +1,171 @@
+"""Registration methods and their orchestration: moving (exhale) vessel cloud -> fixed (inhale) vessel cloud.
+
+Each method returns a transform phi mapping moving points (mm, LPS) to fixed space, with the effective parameters,
+per-stage timings and the diagnostics of every RobOT matching it solved.
+
+Methods (paper's lung hyperparameters, mm):
+
+- ``nn``: nearest-neighbour projection, the baseline of the paper's ablations.
+- ``robot-raw``: the RobOT matching ``x_i + v_i`` itself (no regularisation).
+- ``robot-rigid``: S-RobOT rigid (Eq. ``rigid``), re-matched until the transform settles.
+- ``robot-affine``: S-RobOT affine (Eq. ``affine``), re-matched likewise; the paper's pre-alignment
+  (blur 1 mm, balanced OT, radius-proportional masses).
+- ``srobot-spline``: affine pre-alignment, then RobOT + Nadaraya--Watson spline (Eq. ``spline``) with the lung
+  multi-Gaussian kernel (3, 6, 9 mm; 0.2, 0.3, 0.5).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from .cloud import VesselCloud
+from .kernels import LUNG_KERNEL, MultiGaussianKernel
+from .models import (
+    AffineTransform,
+    NearestNeighbourTransform,
+    Transform,
+    fit_affine,
+    fit_rigid,
+    fit_spline,
+)
+from .ot import RobotMatching
+from .projection import nearest_neighbour_matching
+
+METHODS = ("nn", "robot-raw", "robot-rigid", "robot-affine", "srobot-spline")
+
+Progress = Callable[[str], None]
+
+
+@dataclass
+class RegistrationOptions:
+    """Effective parameters of a registration (mm).
+
+    ``blur``/``reach``: RobOT scales (``reach=None``: balanced). ``iterations``: most re-matchings of the rigid and
+    affine models; they stop earlier when no moving point moves by more than ``settle_mm`` between two rounds.
+    ``max_points``: the matching uses a seeded random subset of at most this many points of each cloud (None: all);
+    the transform is applied to every point. ``kernel``: the spline kernel.
+    """
+
+    blur: float = 1.0
+    reach: float | None = None
+    backend: str = "auto"
+    tol: float = 1e-4
+    max_iter: int = 1000
+    iterations: int = 10
+    settle_mm: float = 0.01
+    max_points: int | None = None
+    seed: int = 0
+    kernel: MultiGaussianKernel = LUNG_KERNEL
+
+    def describe(self) -> dict:
+        return {
+            "blur_mm": self.blur, "reach_mm": self.reach, "backend": self.backend, "sinkhorn_tol": self.tol,
+            "sinkhorn_max_iter": self.max_iter, "model_iterations": self.iterations, "settle_mm": self.settle_mm,
+            "max_points": self.max_points, "seed": self.seed, "spline_kernel": self.kernel.describe(),
+        }
+
+
+@dataclass
+class RegistrationResult:
+    """A fitted transform (moving -> fixed) with what it took to get it."""
+
+    method: str
+    transform: Transform
+    options: RegistrationOptions
+    timings_s: dict[str, float] = field(default_factory=dict)
+    matchings: list[dict] = field(default_factory=list)
+
+
+class _Run:
+    """State of one registration: the clouds (as float32 tensors), the timer and the matching log."""
+
+    def __init__(self, moving: VesselCloud, fixed: VesselCloud, options: RegistrationOptions,
+                 progress: Progress | None) -> None:
+        self.options = options
+        self.progress = progress or (lambda message: None)
+        mov = moving.subsample(options.max_points, options.seed)
+        fix = fixed.subsample(options.max_points, options.seed + 1)
+        device = torch.device("cuda") if torch.cuda.is_available() else torch.device("cpu")
+        self.x = torch.as_tensor(mov.points, dtype=torch.float32, device=device)
+        self.y = torch.as_tensor(fix.points, dtype=torch.float32, device=device)
+        self.alpha = torch.as_tensor(mov.masses(), dtype=torch.float32, device=device)
+        self.beta = torch.as_tensor(fix.masses(), dtype=torch.float32, device=device)
+        self.timings: dict[str, float] = {}
+        self.matchings: list[dict] = []
+        self.layer = RobotMatching(blur=options.blur, reach=options.reach, backend=options.backend,
+                                   normalize=True, tol=options.tol, max_iter=options.max_iter)
+
+    def timed(self, stage: str, start: float) -> None:
+        self.timings[stage] = self.timings.get(stage, 0.0) + time.perf_counter() - start
+
+    def match(self, stage: str, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """RobOT matching of the (already transformed) moving points ``x`` onto the fixed cloud."""
+        start = time.perf_counter()
+        result = self.layer.match(x, self.y, alpha=self.alpha, beta=self.beta)
+        pot = result.potentials
+        self.matchings.append({"stage": stage, "backend": pot.backend, "sinkhorn_iterations": pot.iterations,
+                               "marginal_residual": pot.residual, "converged": pot.converged})
+        self.timed("matching", start)
+        return result.v, result.w
+
+    def linear(self, stage: str, fit: Callable[..., AffineTransform]) -> AffineTransform:
+        """Alternate RobOT matching and a closed-form fit (from the original points) until the model settles."""
+        transform: AffineTransform | None = None
+        x_cur = self.x
+        for k in range(max(1, self.options.iterations)):
+            self.progress(f"{stage}: matching round {k + 1}")
+            v, w = self.match(stage, x_cur)
+            start = time.perf_counter()
+            transform = fit(self.x, x_cur + v - self.x, w)
+            x_new = transform._apply(self.x)
+            moved = float((x_new - x_cur).norm(dim=1).max())
+            x_cur = x_new
+            self.timed("fit", start)
+            if k > 0 and moved < self.options.settle_mm:
+                break
+        assert transform is not None
+        return transform
+
+
+def register(moving: VesselCloud, fixed: VesselCloud, method: str = "srobot-spline",
+             options: RegistrationOptions | None = None, progress: Progress | None = None) -> RegistrationResult:
+    """Register the moving (exhale) cloud onto the fixed (inhale) cloud with ``method`` (see module docstring)."""
+    if method not in METHODS:
+        raise ValueError(f"method: expected one of {METHODS}, got {method!r}")
+    options = options or RegistrationOptions()
+    t0 = time.perf_counter()
+    run = _Run(moving, fixed, options, progress)
+    transform: Transform
+    if method == "nn":
+        start = time.perf_counter()
+        v, _ = nearest_neighbour_matching(run.x, run.y)
+        run.timed("matching", start)
+        transform = NearestNeighbourTransform(run.x, v)
+    elif method == "robot-raw":
+        v, _ = run.match("raw", run.x)
+        transform = NearestNeighbourTransform(run.x, v)
+    elif method == "robot-rigid":
+        transform = run.linear("rigid", fit_rigid)
+    elif method == "robot-affine":
+        transform = run.linear("affine", fit_affine)
+    else:
+        prealign = run.linear("affine", fit_affine)
+        x1 = prealign._apply(run.x)
+        run.progress("spline: matching")
+        v, w = run.match("spline", x1)
+        start = time.perf_counter()
+        transform = prealign.then(fit_spline(x1, v, w, kernel=options.kernel))
+        run.timed("fit", start)
+    run.timings["total"] = time.perf_counter() - t0
+    return RegistrationResult(method, transform, options, run.timings, run.matchings)
+
+
+def warp_cloud(transform: Transform, cloud: VesselCloud) -> VesselCloud:
+    """The moving cloud mapped by ``transform`` (per-point arrays kept)."""
+    points = transform.transform_points(torch.as_tensor(cloud.points, dtype=torch.float64))
+    return VesselCloud(np.asarray(points.cpu()), cloud.radius, cloud.weights, dict(cloud.arrays))

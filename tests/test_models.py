@@ -1,0 +1,125 @@
+"""Closed-form S-RobOT models (paper Eqs. rigid, affine, spline) and the nearest-neighbour transform."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from scipy.spatial.transform import Rotation
+
+from RobotSlicer.Logic import (
+    AffineTransform,
+    GaussianKernel,
+    MultiGaussianKernel,
+    NearestNeighbourTransform,
+    fit_affine,
+    fit_rigid,
+    fit_spline,
+)
+from RobotSlicer.Logic.kernels import LUNG_KERNEL
+
+
+@pytest.fixture
+def cloud():
+    return np.random.default_rng(0).normal(size=(500, 3)) * np.array([60.0, 40.0, 80.0]) + np.array([10, -200, 300])
+
+
+def test_rigid_recovers_rotation_translation_with_weights(cloud):
+    rot = Rotation.from_euler("xyz", [20, -35, 50], degrees=True).as_matrix()
+    t = np.array([12.0, -7.0, 30.0])
+    target = cloud @ rot.T + t
+    w = np.random.default_rng(1).uniform(0.1, 1.0, len(cloud))
+    phi = fit_rigid(cloud, target - cloud, w)
+    np.testing.assert_allclose(phi.rotation.numpy(), rot, atol=1e-10)
+    np.testing.assert_allclose(phi(cloud), target, atol=1e-8)
+    assert phi.scale == 1.0
+    assert abs(phi.angle_deg - np.degrees(Rotation.from_matrix(rot).magnitude())) < 1e-8
+
+
+def test_rigid_weights_ignore_zero_weight_outliers(cloud):
+    rot = Rotation.from_euler("z", 30, degrees=True).as_matrix()
+    target = cloud @ rot.T
+    target[:100] += 500.0  # corrupt 100 points, give them zero weight
+    w = np.ones(len(cloud))
+    w[:100] = 0
+    np.testing.assert_allclose(fit_rigid(cloud, target - cloud, w).rotation.numpy(), rot, atol=1e-10)
+
+
+def test_rigid_never_returns_a_reflection(cloud):
+    mirrored = cloud * np.array([-1.0, 1.0, 1.0])
+    phi = fit_rigid(cloud, mirrored - cloud)
+    assert np.linalg.det(phi.rotation.numpy()) == pytest.approx(1.0)
+
+
+def test_rigid_with_scale_recovers_isotropic_scale(cloud):
+    rot = Rotation.from_euler("y", 15, degrees=True).as_matrix()
+    target = 0.85 * cloud @ rot.T + 3.0
+    phi = fit_rigid(cloud, target - cloud, scale=True)
+    assert phi.scale == pytest.approx(0.85, rel=1e-10)
+    np.testing.assert_allclose(phi(cloud), target, atol=1e-8)
+
+
+def test_affine_recovers_general_affine_and_rejects_planar_points(cloud):
+    a = np.array([[1.1, 0.2, -0.1], [0.05, 0.9, 0.3], [-0.2, 0.1, 1.2]])
+    t = np.array([-4.0, 5.0, 6.0])
+    target = cloud @ a.T + t
+    phi = fit_affine(cloud, target - cloud, np.random.default_rng(2).uniform(0.5, 1, len(cloud)))
+    np.testing.assert_allclose(phi.matrix.numpy(), a, atol=1e-10)
+    np.testing.assert_allclose(phi.translation.numpy(), t, atol=1e-8)
+    flat = cloud.copy()
+    flat[:, 2] = 1.0
+    with pytest.raises(ValueError, match="coplanar"):
+        fit_affine(flat, np.zeros_like(flat))
+
+
+def test_spline_equals_nadaraya_watson_formula_on_new_points(cloud):
+    rng = np.random.default_rng(3)
+    v = rng.normal(size=cloud.shape) * 5
+    w = rng.uniform(0.1, 1.0, len(cloud))
+    query = cloud[:50] + rng.normal(size=(50, 3)) * 10
+    kernel = MultiGaussianKernel((3.0, 6.0, 9.0), (0.2, 0.3, 0.5))
+    d2 = ((query[:, None, :] - cloud[None, :, :]) ** 2).sum(-1)
+    k = sum(a * np.exp(-d2 / (2 * s**2)) for s, a in [(3, 0.2), (6, 0.3), (9, 0.5)])
+    expected = query + (k * w) @ v / (k * w).sum(1, keepdims=True)
+    for backend in ("torch", "keops"):
+        phi = fit_spline(cloud, v, w, kernel=kernel, backend=backend)
+        np.testing.assert_allclose(phi(query), expected, rtol=1e-9, atol=1e-9)
+
+
+def test_spline_reproduces_constant_field_and_leaves_far_points_in_place(cloud):
+    v = np.tile([[2.0, -1.0, 0.5]], (len(cloud), 1))
+    phi = fit_spline(torch.tensor(cloud, dtype=torch.float32), torch.tensor(v, dtype=torch.float32),
+                     kernel=LUNG_KERNEL)
+    out = phi(torch.tensor(cloud[:10], dtype=torch.float32))
+    np.testing.assert_allclose(out.numpy(), cloud[:10] + v[:10], atol=1e-3)
+    far = np.array([[1e5, 1e5, 1e5]])
+    np.testing.assert_allclose(phi(far), far)
+
+
+def test_composition_applies_in_order(cloud):
+    a = AffineTransform(np.diag([2.0, 1.0, 1.0]), np.zeros(3))
+    b = AffineTransform(np.eye(3), np.array([1.0, 0.0, 0.0]))
+    p = np.array([[1.0, 0.0, 0.0]])
+    np.testing.assert_allclose(a.then(b)(p), [[3.0, 0.0, 0.0]])  # b(a(p))
+    np.testing.assert_allclose(b.then(a)(p), [[4.0, 0.0, 0.0]])  # a(b(p))
+    params = a.then(b).then(fit_spline(cloud, np.zeros_like(cloud), kernel=GaussianKernel(5.0))).parameters()
+    assert [t["type"] for t in params["transforms"]] == ["affine", "affine", "spline"]
+
+
+def test_nearest_neighbour_transform_is_exact_at_points_and_nearest_elsewhere(cloud):
+    v = np.random.default_rng(4).normal(size=cloud.shape)
+    phi = NearestNeighbourTransform(cloud, v)
+    np.testing.assert_allclose(phi(cloud), cloud + v)
+    q = cloud[7:8] + 1e-3
+    np.testing.assert_allclose(phi(q), q + v[7:8])
+
+
+def test_bad_model_input_names_the_argument(cloud):
+    with pytest.raises(ValueError, match="^v:"):
+        fit_rigid(cloud, np.zeros((3, 3)))
+    with pytest.raises(ValueError, match="^w:"):
+        fit_affine(cloud, np.zeros_like(cloud), -np.ones(len(cloud)))
+    with pytest.raises(ValueError, match="^sigmas:"):
+        MultiGaussianKernel((0.0,))
+    with pytest.raises(ValueError, match="^points:"):
+        fit_spline(cloud, np.zeros_like(cloud))(np.full((2, 3), np.nan))
