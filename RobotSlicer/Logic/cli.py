@@ -54,7 +54,8 @@ def build_parser() -> argparse.ArgumentParser:
     reg.add_argument("--fixed-landmarks", help="fixed landmarks .csv, row i corresponding to moving row i")
     reg.add_argument("--method", default="srobot-spline", choices=METHODS)
     reg.add_argument("--out", required=True, help="output folder")
-    reg.add_argument("--blur", type=float, default=1.0, help="RobOT blur sigma, mm (default 1)")
+    reg.add_argument("--blur", type=float, default=None,
+                     help="RobOT blur sigma, mm (default: the mean sampling distance of the moving cloud, >= 1 mm)")
     reg.add_argument("--reach", type=_reach, default=None, help="RobOT reach tau, mm, or 'inf' (default: balanced)")
     reg.add_argument("--backend", default="auto", choices=("auto", "tensorized", "online", "multiscale"))
     reg.add_argument("--max-points", type=int, default=None, help="match on at most this many points per cloud")
@@ -63,7 +64,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _register(args: argparse.Namespace) -> int:
-    if args.blur <= 0 or not math.isfinite(args.blur):
+    if args.blur is not None and (args.blur <= 0 or not math.isfinite(args.blur)):
         return _fail(f"--blur: must be a positive number, got {args.blur}")
     if args.max_points is not None and args.max_points < 1:
         return _fail(f"--max-points: must be >= 1, got {args.max_points}")
@@ -85,7 +86,7 @@ def _register(args: argparse.Namespace) -> int:
     report: dict = {
         "method": args.method, "coordinate_system": "LPS", "units": "mm",
         "n_moving": len(moving), "n_fixed": len(fixed),
-        "parameters": options.describe(), "transform": result.transform.parameters(),
+        "parameters": result.options.describe(), "transform": result.transform.parameters(),
         "matchings": result.matchings, "timings_s": result.timings_s,
     }
     io.write_cloud(out / "moving_points_warped.vtk", warp_cloud(result.transform, moving))

@@ -16,6 +16,7 @@ Methods (paper's lung hyperparameters, mm):
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -45,19 +46,21 @@ Progress = Callable[[str], None]
 class RegistrationOptions:
     """Effective parameters of a registration (mm).
 
-    ``blur``/``reach``: RobOT scales (``reach=None``: balanced). ``iterations``: most re-matchings of the rigid and
+    ``blur``/``reach``: RobOT scales (``reach=None``: balanced). ``blur=None`` follows the paper's heuristic, blur =
+    average sampling distance: the mean nearest-neighbour distance of the moving points used for matching, at least
+    1 mm (about 1 mm for 60k-point lungs, the paper's value). ``iterations``: most re-matchings of the rigid and
     affine models; they stop earlier when no moving point moves by more than ``settle_mm`` between two rounds.
     ``max_points``: the matching uses a seeded random subset of at most this many points of each cloud (None: all);
     the transform is applied to every point. ``kernel``: the spline kernel.
     """
 
-    blur: float = 1.0
+    blur: float | None = None
     reach: float | None = None
     backend: str = "auto"
-    tol: float = 1e-4
-    max_iter: int = 1000
-    iterations: int = 10
-    settle_mm: float = 0.01
+    tol: float = 1e-3
+    max_iter: int = 500
+    iterations: int = 5
+    settle_mm: float = 0.05
     max_points: int | None = None
     seed: int = 0
     kernel: MultiGaussianKernel = LUNG_KERNEL
@@ -97,6 +100,8 @@ class _Run:
         self.beta = torch.as_tensor(fix.masses(), dtype=torch.float32, device=device)
         self.timings: dict[str, float] = {}
         self.matchings: list[dict] = []
+        if options.blur is None:
+            options.blur = max(1.0, sampling_distance(mov.points))
         self.layer = RobotMatching(blur=options.blur, reach=options.reach, backend=options.backend,
                                    normalize=True, tol=options.tol, max_iter=options.max_iter)
 
@@ -132,12 +137,22 @@ class _Run:
         return transform
 
 
+def sampling_distance(points: np.ndarray) -> float:
+    """Mean distance from each point to its nearest other point (mm), from scipy's cKDTree."""
+    from scipy.spatial import cKDTree
+
+    if len(points) < 2:
+        raise ValueError("points: at least two points are needed to estimate the sampling distance")
+    d, _ = cKDTree(points).query(points, k=2)
+    return float(d[:, 1].mean())
+
+
 def register(moving: VesselCloud, fixed: VesselCloud, method: str = "srobot-spline",
              options: RegistrationOptions | None = None, progress: Progress | None = None) -> RegistrationResult:
     """Register the moving (exhale) cloud onto the fixed (inhale) cloud with ``method`` (see module docstring)."""
     if method not in METHODS:
         raise ValueError(f"method: expected one of {METHODS}, got {method!r}")
-    options = options or RegistrationOptions()
+    options = dataclasses.replace(options) if options is not None else RegistrationOptions()
     t0 = time.perf_counter()
     run = _Run(moving, fixed, options, progress)
     transform: Transform
