@@ -283,8 +283,11 @@ class RobotMatching:
         g = -lam * eps * backends.logsumexp_cost(s.q, s.p, s.alpha.log() + f / eps, eps, reduction)
         return f, g
 
-    def potentials(self, s: Shapes) -> Potentials:
+    def potentials(self, s: Shapes, init: tuple[torch.Tensor, torch.Tensor] | None = None) -> Potentials:
         """Dual potentials ``(f, g)`` at ``eps = blur^2``, converged to ``tol`` on :func:`marginal_residual`.
+
+        ``init``: potentials ``(f, g)`` of a nearby problem (same points, slightly moved) to start from instead of
+        the GeomLoss warm start -- what the re-matching rounds of the rigid and affine models use.
 
         The iterations run without autograd; if an input requires gradients, one last Sinkhorn update of both
         potentials is taken with autograd on (GeomLoss's "last extrapolation"), so that ``f`` and ``g`` -- and the
@@ -293,7 +296,12 @@ class RobotMatching:
         reduction, warm = self._backend_for(s)
         eps, rho, lam = self.eps, self.rho, _damping(self.eps, self.rho)
         with torch.no_grad():
-            f, g, warm = self._warm_start(s, reduction, warm)
+            if init is None:
+                f, g, warm = self._warm_start(s, reduction, warm)
+            else:
+                f, g, warm = init[0].detach().to(s.alpha), init[1].detach().to(s.beta), "previous"
+                if f.shape != s.alpha.shape or g.shape != s.beta.shape:
+                    raise ValueError("init: potentials do not match the sizes of the two clouds")
             residual, it = math.inf, 0
             while True:
                 lse = backends.logsumexp_cost(s.p, s.q, s.beta.log() + g / eps, eps, reduction)
@@ -317,11 +325,14 @@ class RobotMatching:
                           backend=f"{reduction}+{warm}")
 
     # ---------------------------------------------------------------- outputs
-    def match(self, x: Any, y: Any, *, alpha: Any = None, beta: Any = None, p: Any = None, q: Any = None
-              ) -> MatchingResult:
-        """The weighted RobOT matching ``(v, w)`` of Eq. ``robot_matching`` (torch tensors)."""
+    def match(self, x: Any, y: Any, *, alpha: Any = None, beta: Any = None, p: Any = None, q: Any = None,
+              init: Potentials | None = None) -> MatchingResult:
+        """The weighted RobOT matching ``(v, w)`` of Eq. ``robot_matching`` (torch tensors).
+
+        ``init``: the potentials of a previous, nearby matching to start the Sinkhorn iterations from.
+        """
         s = self.shapes(x, y, alpha, beta, p, q)
-        pot = self.potentials(s)
+        pot = self.potentials(s, None if init is None else (init.f, init.g))
         reduction = pot.backend.split("+")[0]
         h = s.beta.log() + pot.g / pot.eps
         lse = backends.logsumexp_cost(s.p, s.q, h, pot.eps, reduction)

@@ -34,7 +34,7 @@ from .models import (
     fit_rigid,
     fit_spline,
 )
-from .ot import RobotMatching
+from .ot import Potentials, RobotMatching
 from .projection import nearest_neighbour_matching
 
 METHODS = ("nn", "robot-raw", "robot-rigid", "robot-affine", "srobot-spline")
@@ -100,6 +100,7 @@ class _Run:
         self.beta = torch.as_tensor(fix.masses(), dtype=torch.float32, device=device)
         self.timings: dict[str, float] = {}
         self.matchings: list[dict] = []
+        self.previous: Potentials | None = None
         if options.blur is None:
             options.blur = max(1.0, sampling_distance(mov.points))
         self.layer = RobotMatching(blur=options.blur, reach=options.reach, backend=options.backend,
@@ -109,10 +110,13 @@ class _Run:
         self.timings[stage] = self.timings.get(stage, 0.0) + time.perf_counter() - start
 
     def match(self, stage: str, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """RobOT matching of the (already transformed) moving points ``x`` onto the fixed cloud."""
+        """RobOT matching of the (already transformed) moving points ``x`` onto the fixed cloud.
+
+        Each matching starts from the potentials of the previous one: the moving points only moved a little.
+        """
         start = time.perf_counter()
-        result = self.layer.match(x, self.y, alpha=self.alpha, beta=self.beta)
-        pot = result.potentials
+        result = self.layer.match(x, self.y, alpha=self.alpha, beta=self.beta, init=self.previous)
+        pot = self.previous = result.potentials
         self.matchings.append({"stage": stage, "backend": pot.backend, "sinkhorn_iterations": pot.iterations,
                                "marginal_residual": pot.residual, "converged": pot.converged})
         self.timed("matching", start)

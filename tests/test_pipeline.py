@@ -1,0 +1,126 @@
+"""Registration methods end to end: robustness of rigid S-RobOT, and the ``robotslicer register`` command."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from RobotSlicer.Logic import RegistrationOptions, VesselCloud, io, register
+from RobotSlicer.Logic.cli import main
+
+
+def _rotated_with_outliers(points: np.ndarray, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    c = points.mean(0)
+    rot = Rotation.from_rotvec(np.radians(30) * np.array([1.0, 2.0, 3.0]) / np.sqrt(14)).as_matrix()
+    y = (points - c) @ rot.T + c + np.array([10.0, -5.0, 8.0])
+    n_out = len(y) // 5
+    lo, hi = y.min(0) - 50, y.max(0) + 50
+    y[rng.choice(len(y), n_out, replace=False)] = rng.uniform(lo, hi, (n_out, 3))
+    return y, rot
+
+
+def _rotation_error_deg(found: np.ndarray, true: np.ndarray) -> float:
+    return float(np.degrees(Rotation.from_matrix(found @ true.T).magnitude()))
+
+
+def test_rigid_robot_with_reach_rejects_outliers_and_balanced_does_worse(vessel_subset):
+    """30 degree rotation + translation, 20% of the target replaced by outliers (paper Sec. 2.2, partial matching)."""
+    x = vessel_subset[0].points
+    y, rot = _rotated_with_outliers(x)
+    robust = register(VesselCloud(x), VesselCloud(y), "robot-rigid",
+                      RegistrationOptions(reach=20.0, iterations=30, max_iter=300))
+    balanced = register(VesselCloud(x), VesselCloud(y), "robot-rigid",
+                        RegistrationOptions(reach=None, iterations=10, max_iter=100))
+    err_robust = _rotation_error_deg(robust.transform.rotation.numpy(), rot)
+    err_balanced = _rotation_error_deg(balanced.transform.rotation.numpy(), rot)
+    assert err_robust < 1.0
+    assert err_balanced > 2 * err_robust and err_balanced > 1.0
+
+
+@pytest.fixture(scope="module")
+def cli_inputs(vessel_subset, tmp_path_factory):
+    """The 1,500-point shared subset as mm clouds with 100 corresponding landmarks (csv, LPS)."""
+    source, target = vessel_subset
+    folder = tmp_path_factory.mktemp("inputs")
+    io.write_cloud(folder / "moving.vtk", source)
+    io.write_cloud(folder / "fixed.vtk", target)
+    labels = [f"L{i}" for i in range(100)]
+    io.write_landmarks(folder / "moving.csv", labels, source.points[:100])
+    io.write_landmarks(folder / "fixed.csv", labels, target.points[:100])
+    return folder
+
+
+def _args(folder, out, method):
+    return ["register", "--moving", str(folder / "moving.vtk"), "--fixed", str(folder / "fixed.vtk"),
+            "--moving-landmarks", str(folder / "moving.csv"), "--fixed-landmarks", str(folder / "fixed.csv"),
+            "--method", method, "--out", str(out), "--max-points", "800"]
+
+
+@pytest.mark.parametrize("method", ["nn", "robot-raw", "robot-affine", "srobot-spline"])
+def test_register_command_writes_outputs_and_report(cli_inputs, tmp_path, method, capsys):
+    out = tmp_path / method
+    assert main(_args(cli_inputs, out, method)) == 0
+    report = json.loads((out / "report.json").read_text())
+    for key in ("method", "n_moving", "n_fixed", "parameters", "timings_s", "initial_tre_mm", "tre_mm"):
+        assert key in report
+    assert report["method"] == method and report["n_moving"] == 1500 and report["n_fixed"] == 1500
+    assert set(report["tre_mm"]) == {"mean", "std", "p25", "median", "p75", "max"}
+    assert report["timings_s"]["total"] > 0
+    warped = io.read_cloud(out / "moving_points_warped.vtk")
+    assert len(warped) == 1500 and warped.radius is not None
+    assert b"SPACE=LPS" in (out / "moving_points_warped.vtk").read_bytes()[:200]
+    labels, points = io.read_landmarks(out / "moving_landmarks_warped.csv")
+    assert labels[:2] == ["L0", "L1"] and points.shape == (100, 3)
+    if method == "srobot-spline":
+        assert report["tre_mm"]["mean"] < 0.5 * report["initial_tre_mm"]["mean"]
+        assert report["transform"]["type"] == "composition"
+    if method == "robot-affine":
+        assert report["tre_mm"]["mean"] < report["initial_tre_mm"]["mean"]
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        ({"--moving": "missing.vtk"}, "--moving: no such file"),
+        ({"--method": "bogus"}, "--method"),
+        ({"--blur": "-1"}, "--blur"),
+        ({"--fixed-landmarks": "short.csv"}, "--fixed-landmarks"),
+        ({"--moving-landmarks": "nan.csv"}, "--moving-landmarks"),
+    ],
+)
+def test_register_bad_input_exits_2_with_one_line_and_no_output(cli_inputs, tmp_path, change, message, capsys):
+    (cli_inputs / "short.csv").write_text("label,l,p,s\nA,1,2,3\n")
+    (cli_inputs / "nan.csv").write_text("label,l,p,s\nA,1,nan,3\n")
+    args = _args(cli_inputs, tmp_path / "out", "nn")
+    for flag, value in change.items():
+        if flag in args:
+            i = args.index(flag)
+            args[i + 1] = value if "/" in value or flag in ("--method",) else str(cli_inputs / value)
+        else:
+            args += [flag, value]
+    assert main(args) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and message in err[0], err
+    assert not (tmp_path / "out").exists() or not any((tmp_path / "out").iterdir())
+
+
+def test_console_script_is_installed_and_reports_usage_errors():
+    result = subprocess.run([sys.executable, "-m", "RobotSlicer.Logic.cli", "register"], capture_output=True,
+                            text=True)
+    assert result.returncode == 2
+    assert len(result.stderr.strip().splitlines()) == 1 and "required" in result.stderr
+    exe = subprocess.run([str(Path(sys.executable).parent / "robotslicer"), "--help"], capture_output=True, text=True)
+    assert exe.returncode == 0 and "register" in exe.stdout
+
+
+def test_library_imports_without_slicer():
+    code = "import sys, RobotSlicer.Logic as L; assert 'slicer' not in sys.modules; print(L.robot_matching.__name__)"
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert result.returncode == 0 and "robot_matching" in result.stdout
