@@ -51,7 +51,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="robotslicer-demo", description=__doc__.splitlines()[0])
     parser.add_argument("--shared", type=Path, required=True, help="the shared/ folder beside the checkout")
     parser.add_argument("--out", type=Path, default=Path("demo_output"))
-    parser.add_argument("--max-points", type=int, default=10000, help="points per cloud used for matching")
+    parser.add_argument("--max-points", type=int, default=2000, help="points per cloud used for matching")
     parser.add_argument("--methods", nargs="+", default=["nn", "robot-affine", "srobot-spline"])
     args = parser.parse_args(argv)
 

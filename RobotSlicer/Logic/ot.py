@@ -234,8 +234,8 @@ class RobotMatching:
                 name = "multiscale" if big else "online"
             else:
                 name = "tensorized"
-                log.warning("KeOps unavailable: %d x %d problem runs on the chunked torch backend", *s.x.shape[:1],
-                            s.y.shape[0])
+                log.warning("KeOps unavailable: the %d x %d problem runs on the chunked torch backend",
+                            s.x.shape[0], s.y.shape[0])
         reduction, warm = MATCHING_BACKENDS[name]
         if reduction == "keops" and not backends.keops_available():
             raise ValueError(f"backend: {name!r} needs KeOps, which cannot compile on this machine")

@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from .arrays import default_device
 from .cloud import VesselCloud
 from .kernels import LUNG_KERNEL, MultiGaussianKernel
 from .models import (
@@ -93,7 +94,7 @@ class _Run:
         self.progress = progress or (lambda message: None)
         mov = moving.subsample(options.max_points, options.seed)
         fix = fixed.subsample(options.max_points, options.seed + 1)
-        device = torch.device("cuda") if torch.cuda.is_available() else torch.device("cpu")
+        device = default_device()
         self.x = torch.as_tensor(mov.points, dtype=torch.float32, device=device)
         self.y = torch.as_tensor(fix.points, dtype=torch.float32, device=device)
         self.alpha = torch.as_tensor(mov.masses(), dtype=torch.float32, device=device)
