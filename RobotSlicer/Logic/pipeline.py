@@ -59,7 +59,7 @@ class RegistrationOptions:
     reach: float | None = None
     backend: str = "auto"
     tol: float = 1e-3
-    max_iter: int = 500
+    max_iter: int = 200
     iterations: int = 5
     settle_mm: float = 0.05
     max_points: int | None = None
