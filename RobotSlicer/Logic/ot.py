@@ -270,7 +270,8 @@ class RobotMatching:
         # Epsilon-scaling with the chunked torch reductions (no KeOps, problem too large for dense GeomLoss).
         f = torch.zeros_like(s.alpha)
         g = torch.zeros_like(s.beta)
-        diameter = float((torch.cat([s.p, s.q]).amax(0) - torch.cat([s.p, s.q]).amin(0)).norm())
+        both = torch.cat([s.p, s.q])
+        diameter = float((both.amax(0) - both.amin(0)).norm())
         for eps in epsilon_schedule(max(diameter, self.blur), self.blur, self.scaling):
             f, g = self._sinkhorn_step(s, f, g, eps, reduction)
         return f, g, "annealing"
@@ -283,10 +284,10 @@ class RobotMatching:
         g = -lam * eps * backends.logsumexp_cost(s.q, s.p, s.alpha.log() + f / eps, eps, reduction)
         return f, g
 
-    def potentials(self, s: Shapes, init: tuple[torch.Tensor, torch.Tensor] | None = None) -> Potentials:
+    def potentials(self, s: Shapes, init: Potentials | None = None) -> Potentials:
         """Dual potentials ``(f, g)`` at ``eps = blur^2``, converged to ``tol`` on :func:`marginal_residual`.
 
-        ``init``: potentials ``(f, g)`` of a nearby problem (same points, slightly moved) to start from instead of
+        ``init``: the potentials of a nearby problem (same points, slightly moved) to start from instead of
         the GeomLoss warm start -- what the re-matching rounds of the rigid and affine models use.
 
         The iterations run without autograd; if an input requires gradients, one last Sinkhorn update of both
@@ -299,7 +300,7 @@ class RobotMatching:
             if init is None:
                 f, g, warm = self._warm_start(s, reduction, warm)
             else:
-                f, g, warm = init[0].detach().to(s.alpha), init[1].detach().to(s.beta), "previous"
+                f, g, warm = init.f.detach().to(s.alpha), init.g.detach().to(s.beta), "previous"
                 if f.shape != s.alpha.shape or g.shape != s.beta.shape:
                     raise ValueError("init: potentials do not match the sizes of the two clouds")
             residual, it = math.inf, 0
@@ -332,7 +333,7 @@ class RobotMatching:
         ``init``: the potentials of a previous, nearby matching to start the Sinkhorn iterations from.
         """
         s = self.shapes(x, y, alpha, beta, p, q)
-        pot = self.potentials(s, None if init is None else (init.f, init.g))
+        pot = self.potentials(s, init)
         reduction = pot.backend.split("+")[0]
         h = s.beta.log() + pot.g / pot.eps
         lse = backends.logsumexp_cost(s.p, s.q, h, pot.eps, reduction)
