@@ -2,10 +2,14 @@
 
 ``robotslicer register --moving M --fixed F [--moving-landmarks LM] [--fixed-landmarks LF] [--method NAME] --out DIR``
 
-Clouds in mm (``.vtk``/``.vtp`` polydata with a ``radius`` or ``weights`` point array, ``.csv``, ``.npz``); landmarks as
-``.csv`` with columns ``[label,]l,p,s`` (or ``r,a,s``). Writes ``DIR/moving_points_warped.vtk``,
-``DIR/moving_landmarks_warped.csv`` (with moving landmarks) and ``DIR/report.json``. Bad input: one line on stderr,
-exit code 2.
+``robotslicer evaluate --moving-landmarks A --fixed-landmarks B [--dirlab-case copdN] [--snap-to-voxel]``
+
+Clouds in mm: ``.vtk``/``.vtp`` polydata (a ``radius`` or ``weights`` point array, or Chest Imaging Platform particles),
+``.csv``, ``.npz``. Landmarks: ``.csv``, ``.fcsv``, ``.mrk.json`` or DIR-Lab ``.txt`` voxel indices, which need the
+image they index: ``--dirlab-case copdN`` or ``--moving-image`` / ``--fixed-image`` (any volume SimpleITK reads).
+``register`` writes ``DIR/moving_points_warped.vtk``, the warped moving landmarks as
+``DIR/moving_landmarks_warped.{csv,fcsv,mrk.json}`` (LPS) and ``DIR/report.json``; ``evaluate`` prints the TRE
+as JSON. Bad input: one line on stderr, exit code 2.
 """
 
 from __future__ import annotations
@@ -20,8 +24,10 @@ from pathlib import Path
 import numpy as np
 
 from . import io
-from .evaluation import tre_stats
+from .evaluation import snap_to_voxel, tre_stats
 from .pipeline import METHODS, RegistrationOptions, register, warp_cloud
+
+WARPED_LANDMARK_SUFFIXES = (".csv", ".fcsv", ".mrk.json")
 
 
 class _Parser(argparse.ArgumentParser):
@@ -50,8 +56,9 @@ def build_parser() -> argparse.ArgumentParser:
     reg = sub.add_parser("register", help="register a moving (exhale) cloud onto a fixed (inhale) cloud")
     reg.add_argument("--moving", required=True, help="moving (exhale) vessel cloud, mm")
     reg.add_argument("--fixed", required=True, help="fixed (inhale) vessel cloud, mm")
-    reg.add_argument("--moving-landmarks", help="moving landmarks .csv ([label,]l,p,s), mm")
-    reg.add_argument("--fixed-landmarks", help="fixed landmarks .csv, row i corresponding to moving row i")
+    reg.add_argument("--moving-landmarks", help="moving landmarks (.csv, .fcsv, .mrk.json, DIR-Lab .txt)")
+    reg.add_argument("--fixed-landmarks", help="fixed landmarks, row i corresponding to moving row i")
+    _geometry_arguments(reg)
     reg.add_argument("--method", default="srobot-spline", choices=METHODS)
     reg.add_argument("--out", required=True, help="output folder")
     reg.add_argument("--blur", type=float, default=None,
@@ -60,7 +67,47 @@ def build_parser() -> argparse.ArgumentParser:
     reg.add_argument("--backend", default="auto", choices=("auto", "tensorized", "online", "multiscale"))
     reg.add_argument("--max-points", type=int, default=None, help="match on at most this many points per cloud")
     reg.add_argument("--seed", type=int, default=0, help="seed of the point subsampling")
+    ev = sub.add_parser("evaluate", help="target registration error between two landmark files")
+    ev.add_argument("--moving-landmarks", required=True, help="moving (for example warped exhale) landmarks")
+    ev.add_argument("--fixed-landmarks", required=True, help="fixed landmarks, row i corresponding to moving row i")
+    _geometry_arguments(ev)
+    ev.add_argument("--snap-to-voxel", action="store_true",
+                    help="round the moving landmarks to the nearest voxel centre of the fixed image (DIR-Lab)")
     return parser
+
+
+def _geometry_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--dirlab-case", choices=tuple(io.DIRLAB_COPD),
+                        help="DIR-Lab COPD case whose voxel grid .txt landmarks index (both files)")
+    parser.add_argument("--moving-image", help="volume the moving .txt landmarks index (geometry only)")
+    parser.add_argument("--fixed-image", help="volume the fixed .txt landmarks index (geometry only)")
+
+
+def _geometries(args: argparse.Namespace) -> tuple[io.ImageGeometry | None, io.ImageGeometry | None]:
+    """The image grids of the moving and fixed landmarks: the DIR-Lab case, else each given image."""
+    if args.dirlab_case and (args.moving_image or args.fixed_image):
+        raise ValueError("--dirlab-case: give either a DIR-Lab case or --moving-image/--fixed-image, not both")
+    if args.dirlab_case:
+        grid = io.dirlab_geometry(args.dirlab_case)
+        return grid, grid
+    moving = io.read_volume_geometry(args.moving_image, "--moving-image") if args.moving_image else None
+    fixed = io.read_volume_geometry(args.fixed_image, "--fixed-image") if args.fixed_image else None
+    return moving, fixed
+
+
+def _landmark_pair(args: argparse.Namespace, required: bool) -> tuple[io.ImageGeometry | None, tuple | None,
+                                                                        tuple | None]:
+    """Read --moving-landmarks / --fixed-landmarks (with their image grids) and check that their rows pair up."""
+    moving_grid, fixed_grid = _geometries(args)
+    lm_moving = lm_fixed = None
+    if args.moving_landmarks or required:
+        lm_moving = io.read_landmarks(args.moving_landmarks, "--moving-landmarks", geometry=moving_grid)
+    if args.fixed_landmarks or required:
+        lm_fixed = io.read_landmarks(args.fixed_landmarks, "--fixed-landmarks", geometry=fixed_grid)
+    if lm_moving is not None and lm_fixed is not None and len(lm_moving[0]) != len(lm_fixed[0]):
+        raise ValueError(f"--fixed-landmarks: {len(lm_fixed[0])} landmarks, but --moving-landmarks has "
+                         f"{len(lm_moving[0])}; rows must correspond")
+    return fixed_grid, lm_moving, lm_fixed
 
 
 def _register(args: argparse.Namespace) -> int:
@@ -70,11 +117,7 @@ def _register(args: argparse.Namespace) -> int:
         return _fail(f"--max-points: must be >= 1, got {args.max_points}")
     moving = io.read_cloud(args.moving, "--moving")
     fixed = io.read_cloud(args.fixed, "--fixed")
-    lm_moving = io.read_landmarks(args.moving_landmarks, "--moving-landmarks") if args.moving_landmarks else None
-    lm_fixed = io.read_landmarks(args.fixed_landmarks, "--fixed-landmarks") if args.fixed_landmarks else None
-    if lm_moving is not None and lm_fixed is not None and len(lm_moving[0]) != len(lm_fixed[0]):
-        return _fail(f"--fixed-landmarks: {len(lm_fixed[0])} landmarks, but --moving-landmarks has "
-                     f"{len(lm_moving[0])}; rows must correspond")
+    _, lm_moving, lm_fixed = _landmark_pair(args, required=False)
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         return _fail(f"--out: {out} exists and is not a folder")
@@ -92,7 +135,8 @@ def _register(args: argparse.Namespace) -> int:
     io.write_cloud(out / "moving_points_warped.vtk", warp_cloud(result.transform, moving))
     if lm_moving is not None:
         warped = np.asarray(result.transform.transform_points(lm_moving[1]))
-        io.write_landmarks(out / "moving_landmarks_warped.csv", lm_moving[0], warped)
+        for suffix in WARPED_LANDMARK_SUFFIXES:
+            io.write_landmarks(out / f"moving_landmarks_warped{suffix}", lm_moving[0], warped)
         if lm_fixed is not None:
             report["initial_tre_mm"] = tre_stats(lm_moving[1], lm_fixed[1])
             report["tre_mm"] = tre_stats(warped, lm_fixed[1])
@@ -100,6 +144,19 @@ def _register(args: argparse.Namespace) -> int:
         tmp.write_text(json.dumps(report, indent=2))
     print(json.dumps({k: report[k] for k in ("method", "n_moving", "n_fixed", "timings_s")
                       + (("initial_tre_mm", "tre_mm") if "tre_mm" in report else ())}, indent=2))
+    return 0
+
+
+def _evaluate(args: argparse.Namespace) -> int:
+    fixed_grid, lm_moving, lm_fixed = _landmark_pair(args, required=True)
+    moving_points = lm_moving[1]
+    if args.snap_to_voxel:
+        if fixed_grid is None:
+            raise ValueError("--snap-to-voxel: needs the fixed image grid (--dirlab-case or --fixed-image)")
+        moving_points = snap_to_voxel(moving_points, fixed_grid)
+    print(json.dumps({"n_landmarks": len(lm_fixed[0]), "coordinate_system": "LPS", "units": "mm",
+                      "snap_to_voxel": bool(args.snap_to_voxel), "tre_mm": tre_stats(moving_points, lm_fixed[1])},
+                     indent=2))
     return 0
 
 
@@ -111,7 +168,7 @@ def main(argv: list[str] | None = None) -> int:
         return int(exc.code or 0)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(name)s: %(message)s")
     try:
-        return _register(args)
+        return _evaluate(args) if args.command == "evaluate" else _register(args)
     except (ValueError, FileNotFoundError, OSError) as exc:
         return _fail(str(exc).splitlines()[0] if str(exc) else type(exc).__name__)
 

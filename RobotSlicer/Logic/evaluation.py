@@ -19,3 +19,9 @@ def tre_stats(a: np.ndarray, b: np.ndarray) -> dict[str, float]:
     p25, median, p75 = np.percentile(d, [25, 50, 75])
     return {"mean": float(d.mean()), "std": float(d.std()), "p25": float(p25), "median": float(median),
             "p75": float(p75), "max": float(d.max())}
+
+
+def snap_to_voxel(points: np.ndarray, geometry) -> np.ndarray:
+    """The centres of the voxels of ``geometry`` (an :class:`~RobotSlicer.Logic.io.ImageGeometry`) nearest to
+    ``points`` (N, 3) mm LPS, as DIR-Lab evaluates warped landmarks (rounded to voxel indices of the fixed image)."""
+    return geometry.index_to_world(np.round(geometry.world_to_index(points)))
