@@ -24,9 +24,12 @@ PVT1010-style files carry a ``radius`` array (mm) and use it directly.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import os
 import re
+import zipfile
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -130,6 +133,23 @@ def _space_in_header(header: str) -> str | None:
     return match.group(1).upper() if match else None
 
 
+@contextlib.contextmanager
+def _vtk_messages_as_errors() -> Iterator[None]:
+    """Collect what VTK prints while reading; any error or warning (truncated, corrupt data) is a ValueError."""
+    import vtk
+
+    window = vtk.vtkStringOutputWindow()
+    previous = vtk.vtkOutputWindow.GetInstance()
+    vtk.vtkOutputWindow.SetInstance(window)
+    try:
+        yield
+    finally:
+        vtk.vtkOutputWindow.SetInstance(previous)
+    messages = [line.strip() for line in window.GetOutput().splitlines() if line.strip()]
+    if messages:
+        raise ValueError(f"VTK could not parse the file (truncated or corrupt?): {messages[-1]}")
+
+
 def _read_vtk(p: Path) -> VesselCloud:
     import vtk
 
@@ -139,9 +159,10 @@ def _read_vtk(p: Path) -> VesselCloud:
     reader.ReadAllVectorsOn()
     reader.ReadAllNormalsOn()
     reader.ReadAllFieldsOn()
-    if not reader.IsFilePolyData():
-        raise ValueError("not a legacy VTK polydata file")
-    reader.Update()
+    with _vtk_messages_as_errors():
+        if not reader.IsFilePolyData():
+            raise ValueError("not a legacy VTK polydata file")
+        reader.Update()
     return _from_polydata(reader.GetOutput(), _space_in_header(reader.GetHeader()) or default_system(p, "LPS"))
 
 
@@ -152,7 +173,8 @@ def _read_vtp(p: Path) -> VesselCloud:
     if not reader.CanReadFile(str(p)):
         raise ValueError("not a VTK XML polydata file")
     reader.SetFileName(str(p))
-    reader.Update()
+    with _vtk_messages_as_errors():
+        reader.Update()
     output = reader.GetOutput()
     space = output.GetFieldData().GetAbstractArray("SPACE")
     system = check_system(space.GetValue(0), "SPACE field") if space is not None else default_system(p, "LPS")
@@ -209,19 +231,20 @@ def _write_vtp(path: Path, points: np.ndarray, per_point: dict[str, np.ndarray],
 
 # ------------------------------------------------------------------------------------------- csv and npz
 def read_table(p: Path) -> tuple[list[str], list[list[str]]]:
-    """Header (lower-cased, stripped) and rows of a comma-separated file; ``#`` lines are comments."""
+    """Header (stripped) and rows of a comma-separated file; ``#`` lines are comments."""
     with open(p, newline="") as fh:
         rows = [r for r in csv.reader(line for line in fh if not line.lstrip().startswith("#")) if r]
     if not rows:
         raise ValueError("the file is empty")
-    return [h.strip().lower() for h in rows[0]], rows[1:]
+    return [h.strip() for h in rows[0]], rows[1:]
 
 
 def coordinate_columns(header: list[str]) -> tuple[list[int], str]:
-    """Column indices of the coordinates and their system: ``l,p,s`` (LPS) or ``r,a,s`` (RAS)."""
+    """Column indices of the coordinates and their system: ``l,p,s`` (LPS) or ``r,a,s`` (RAS), any case."""
+    lower = [h.lower() for h in header]
     for axes, system in ((("l", "p", "s"), "LPS"), (("r", "a", "s"), "RAS")):
-        if all(a in header for a in axes):
-            return [header.index(a) for a in axes], system
+        if all(a in lower for a in axes):
+            return [lower.index(a) for a in axes], system
     raise ValueError(f"expected coordinate columns l,p,s (LPS) or r,a,s (RAS) in the header, got {header}")
 
 
@@ -277,6 +300,13 @@ def _write_csv(path: Path, points: np.ndarray, per_point: dict[str, np.ndarray],
 
 
 def _read_npz(p: Path) -> VesselCloud:
+    try:
+        return _cloud_from_npz(p)
+    except (EOFError, OSError, zipfile.BadZipFile) as exc:
+        raise ValueError(f"not a readable .npz archive ({exc})") from None
+
+
+def _cloud_from_npz(p: Path) -> VesselCloud:
     with np.load(p, allow_pickle=False) as data:
         if "points" not in data:
             raise ValueError("an .npz cloud needs a 'points' array of shape (N, 3)")

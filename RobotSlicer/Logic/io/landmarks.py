@@ -116,8 +116,9 @@ def _num(x: float) -> str:
 # -------------------------------------------------------------------------------------------------- csv
 def _read_csv(p: Path) -> Landmarks:
     header, points, rows = read_points_table(p)
-    if "label" in header:
-        labels = [r[header.index("label")] for r in rows]
+    lower = [h.lower() for h in header]
+    if "label" in lower:
+        labels = [r[lower.index("label")] if len(r) > lower.index("label") else "" for r in rows]
     else:
         labels = [str(i + 1) for i in range(len(rows))]
     return labels, points
