@@ -135,6 +135,8 @@ def test_evaluate_snaps_to_the_fixed_image_voxels(tmp_path, capsys):
         (["--dirlab-case", "copd1", "--fixed-landmarks-short"], "--fixed-landmarks: 2 landmarks, but"),
         (["--snap-to-voxel", "--csv"], "--snap-to-voxel: needs the fixed image grid"),
         (["--dirlab-case", "copd99"], "--dirlab-case"),
+        (["--dirlab-case", "copd1", "--moving-image", "ct.nrrd"], "--dirlab-case: give either"),
+        (["--fixed-image", "missing.nrrd"], "--fixed-image: no such file"),
     ],
 )
 def test_evaluate_bad_input_exits_2_with_one_line(shared, tmp_path, capsys, extra, message):

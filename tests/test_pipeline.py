@@ -9,10 +9,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import SimpleITK as sitk  # noqa: N813
 from scipy.spatial.transform import Rotation
 
 from RobotSlicer.Logic import RegistrationOptions, VesselCloud, io, register
 from RobotSlicer.Logic.cli import main
+from RobotSlicer.Logic.evaluation import snap_to_voxel
 
 
 def _rotated_with_outliers(points: np.ndarray, seed: int = 0):
@@ -124,3 +126,27 @@ def test_library_imports_without_slicer():
     code = "import sys, RobotSlicer.Logic as L; assert 'slicer' not in sys.modules; print(L.robot_matching.__name__)"
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert result.returncode == 0 and "robot_matching" in result.stdout
+
+
+def test_register_reads_any_landmark_format_and_writes_all_three(cli_inputs, tmp_path):
+    """Moving landmarks as RAS .mrk.json, fixed as DIR-Lab voxel indices of a --fixed-image; warped landmarks come
+    out as .csv, .fcsv and .mrk.json with the same labels and points."""
+    labels, moving = io.read_landmarks(cli_inputs / "moving.csv")
+    _, fixed = io.read_landmarks(cli_inputs / "fixed.csv")
+    io.write_landmarks(tmp_path / "moving.mrk.json", labels, moving, coordinate_system="RAS")
+    grid = io.ImageGeometry((400, 400, 400), (0.5, 0.5, 0.5), fixed.min(0) - 10.0)
+    image = sitk.Image(list(grid.size), sitk.sitkUInt8)
+    grid.apply_to(image)
+    sitk.WriteImage(image, str(tmp_path / "fixed.nrrd"))
+    io.write_landmarks(tmp_path / "fixed.txt", labels, snap_to_voxel(fixed, grid), geometry=grid)
+    out = tmp_path / "out"
+    args = _args(cli_inputs, out, "nn")
+    args[args.index("--moving-landmarks") + 1] = str(tmp_path / "moving.mrk.json")
+    args[args.index("--fixed-landmarks") + 1] = str(tmp_path / "fixed.txt")
+    assert main([*args, "--fixed-image", str(tmp_path / "fixed.nrrd")]) == 0
+    report = json.loads((out / "report.json").read_text())
+    assert report["initial_tre_mm"]["mean"] == pytest.approx(np.linalg.norm(moving - fixed, axis=1).mean(), abs=0.5)
+    results = [io.read_landmarks(out / f"moving_landmarks_warped{suffix}") for suffix in (".csv", ".fcsv", ".mrk.json")]
+    for lab, pts in results:
+        assert lab == labels
+        np.testing.assert_array_equal(pts, results[0][1])
