@@ -29,7 +29,7 @@ import torch
 
 from ..models import AffineTransform, Transform
 from .files import atomic_output, error_message, existing_file, full_suffix
-from .volumes import ImageGeometry
+from .volumes import ImageGeometry, read_image
 
 FIELD_SUFFIXES = (".h5", ".nrrd")
 AFFINE_SUFFIXES = (".tfm", ".txt", ".h5", ".mat")
@@ -231,11 +231,7 @@ def _read_nrrd_field(p: Path, name: str) -> DisplacementField:
     if header.get("displacement field type", "resampling").lower() != "resampling":
         raise ValueError(f"{name}: {p} is a {header['displacement field type']!r} displacement field; only "
                          "'resampling' (ITK convention, fixed -> moving) fields are supported")
-    try:
-        image = sitk.ReadImage(str(p))
-    except RuntimeError as exc:
-        raise ValueError(f"{name}: cannot read {p}: {error_message(exc)}") from None
-    field = DisplacementField.from_sitk_image(image, f"{name}: {p}")
+    field = DisplacementField.from_sitk_image(read_image(p, name), f"{name}: {p}")
     space = header.get("space", "left-posterior-superior").lower()
     if space in ("right-anterior-superior", "ras"):
         field.vectors[..., :2] *= -1.0  # the vectors are expressed in the header's space (measurement frame = I)

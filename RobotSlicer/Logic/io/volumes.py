@@ -141,11 +141,15 @@ def read_volume(path: str | os.PathLike, name: str = "path") -> Volume:
     if suffix not in VOLUME_SUFFIXES:
         raise ValueError(f"{name}: unsupported volume format {suffix!r} (expected one of {VOLUME_SUFFIXES} or a "
                          "DICOM series folder)")
+    return Volume.from_sitk(read_image(p, name), p, name)
+
+
+def read_image(p: Path, name: str):
+    """``sitk.ReadImage`` whose failures (empty, truncated, corrupt file) become a ValueError naming the file."""
     try:
-        image = sitk.ReadImage(str(p))
+        return sitk.ReadImage(str(p))
     except RuntimeError as exc:
         raise ValueError(f"{name}: cannot read {p}: {error_message(exc)}") from None
-    return Volume.from_sitk(image, p, name)
 
 
 def read_volume_geometry(path: str | os.PathLike, name: str = "path") -> ImageGeometry:
