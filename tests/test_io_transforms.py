@@ -3,6 +3,8 @@ the file moves image content by +t, and the transform read back moves landmarks 
 
 from __future__ import annotations
 
+import logging
+
 import numpy as np
 import pytest
 import SimpleITK as sitk  # noqa: N813
@@ -88,6 +90,16 @@ def test_general_affine_round_trip_and_itk_point_mapping(tmp_path, suffix):
     back = io.read_transform(path)
     np.testing.assert_allclose(back.matrix.numpy(), phi.matrix.numpy(), atol=1e-12)
     np.testing.assert_allclose(back.translation.numpy(), phi.translation.numpy(), atol=1e-12)
+
+
+def test_points_without_preimage_in_the_field_are_reported(caplog):
+    """Near the grid's +t edge, x + t leaves the grid where u = 0: no fixed point; the closest iterate and a warning."""
+    field = _translation_field()
+    edge = GRID.index_to_world(np.array([[23.0, 10.0, 27.0], [10.0, 10.0, 10.0]]))
+    with caplog.at_level(logging.WARNING):
+        mapped = field.transform_points(edge)
+    assert "1 of 2 points have no exact preimage" in caplog.text
+    np.testing.assert_allclose(mapped[1], edge[1] + T)
 
 
 def test_rotated_grid_field_interpolates_like_itk_and_inverts(tmp_path):

@@ -28,7 +28,7 @@ import SimpleITK as sitk  # noqa: N813 (the library's own spelling)
 import torch
 
 from ..models import AffineTransform, Transform
-from .files import atomic_output, error_message, existing_file, full_suffix
+from .files import atomic_output, error_message, existing_file, full_suffix, log
 from .volumes import ImageGeometry, read_image
 
 FIELD_SUFFIXES = (".h5", ".nrrd")
@@ -55,12 +55,15 @@ class DisplacementField(Transform):
     @classmethod
     def from_inverse(cls, inverse: Callable[[np.ndarray], np.ndarray], geometry: ImageGeometry) -> DisplacementField:
         r"""Sample :math:`u(y) = \varphi^{-1}(y) - y` at every voxel of ``geometry`` from a function ``inverse``
-        mapping (N, 3) fixed points to moving points (mm, LPS)."""
+        mapping (N, 3) fixed points to moving points (mm, LPS). It is called once per slice, so a 512 x 512 x 121
+        CT grid needs memory for the field and one slice of points only."""
         nx, ny, nz = geometry.size
-        k, j, i = np.meshgrid(np.arange(nz), np.arange(ny), np.arange(nx), indexing="ij")
-        y = geometry.index_to_world(np.stack([i, j, k], axis=-1).reshape(-1, 3))
-        u = np.asarray(inverse(y), dtype=np.float64) - y
-        return cls(geometry, u.reshape(nz, ny, nx, 3))
+        j, i = np.meshgrid(np.arange(ny), np.arange(nx), indexing="ij")
+        vectors = np.empty((nz, ny, nx, 3))
+        for k in range(nz):
+            y = geometry.index_to_world(np.stack([i, j, np.full_like(i, k)], axis=-1).reshape(-1, 3))
+            vectors[k] = (np.asarray(inverse(y), dtype=np.float64) - y).reshape(ny, nx, 3)
+        return cls(geometry, vectors)
 
     def displacement(self, points: np.ndarray) -> np.ndarray:
         """:math:`u` at (N, 3) fixed-space points (mm, LPS), trilinear inside the grid, zero outside."""
@@ -83,17 +86,27 @@ class DisplacementField(Transform):
     def forward_points(self, points: np.ndarray, iterations: int = 100, tol: float = 1e-6) -> np.ndarray:
         r""":math:`\varphi(x)`: the fixed point :math:`y = x - u(y)` of the stored field (moving -> fixed, mm).
 
-        Converges when :math:`u` is a contraction (:math:`\|\nabla u\| < 1`, a fold-free field); points that do not
-        converge within ``iterations`` raise a ValueError.
+        Converges when :math:`u` is a contraction (:math:`\|\nabla u\| < 1`, a fold-free field). A point with no
+        fixed point (its image leaves the grid, where :math:`u` drops to zero) keeps the iterate of smallest residual
+        :math:`|y + u(y) - x|`, and a warning counts such points.
         """
         x = np.asarray(points, dtype=np.float64)
-        y = x - self.displacement(x)
+        y = x - self.displacement(x)  # the current iterate of every point
+        best = y.copy()
+        residual = np.linalg.norm(best + self.displacement(best) - x, axis=1)
+        todo = np.flatnonzero(residual > tol)
         for _ in range(iterations):
-            y_new = x - self.displacement(y)
-            if np.max(np.abs(y_new - y), initial=0.0) < tol:
-                return y_new
-            y = y_new
-        raise ValueError(f"points: the displacement field inverse did not converge in {iterations} iterations")
+            if todo.size == 0:
+                break
+            y[todo] = x[todo] - self.displacement(y[todo])
+            r = np.linalg.norm(y[todo] + self.displacement(y[todo]) - x[todo], axis=1)
+            better = r < residual[todo]
+            best[todo[better]], residual[todo[better]] = y[todo[better]], r[better]
+            todo = todo[residual[todo] > tol]
+        if todo.size:
+            log.warning("%d of %d points have no exact preimage in the displacement field (largest residual "
+                        "%.3g mm); kept the closest iterate", todo.size, len(x), residual[todo].max())
+        return best
 
     def _apply(self, points: torch.Tensor) -> torch.Tensor:
         mapped = self.forward_points(points.detach().cpu().double().numpy())
