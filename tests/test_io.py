@@ -11,6 +11,7 @@ import vtk
 from vtk.util.numpy_support import numpy_to_vtk, vtk_to_numpy
 
 from RobotSlicer.Logic import VesselCloud, io
+from RobotSlicer.Logic.io.files import full_suffix
 
 CLOUD_FORMATS = [".vtk", ".vtp", ".csv", ".npz"]
 LANDMARK_FORMATS = [".csv", ".fcsv", ".mrk.json"]
@@ -27,7 +28,7 @@ def cloud():
 
 def _raw_points(path):
     """Coordinates exactly as stored in the file, with the system it states."""
-    suffix = io.landmarks.full_suffix(path)
+    suffix = full_suffix(path)
     if suffix == ".npz":
         data = np.load(path)
         return data["points"], str(data["coordinate_system"])
