@@ -26,11 +26,13 @@ and the inverse is ``phi_S^-1 o phi_P^-1 o phi_L^-1``: the last two are linear i
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 from scipy.optimize import brentq
 
+from .grid import VolumeGrid
 from .trees import LungPair
 
 
@@ -198,3 +200,26 @@ class BreathingMotion:
         """JSON-ready description (mm, LPS)."""
         return {"type": "breathing", "phi": "exhale->inhale", "coordinate_system": "LPS", "units": "mm",
                 **{k: float(v) for k, v in self.__dict__.items()}}
+
+
+def warp_volumes(volumes: Sequence[np.ndarray], grid: VolumeGrid, motion: BreathingMotion, *,
+                 orders: Sequence[int], fills: Sequence[float], tol: float = 1e-6) -> list[np.ndarray]:
+    """Exhale volumes seen at inhale: ``inhale(y) = exhale(phi^-1(y))`` on the same ``grid``.
+
+    Each volume has shape ``(nz, ny, nx)``; ``orders`` are the spline orders of ``scipy.ndimage.map_coordinates``
+    (1 for CT, 0 for masks), ``fills`` the values given to voxels whose pre-image falls outside the volume.
+    ``phi^-1`` is evaluated once per slab of the grid (Newton tolerance ``tol`` mm) for all volumes.
+    """
+    from scipy.ndimage import map_coordinates
+
+    if not len(volumes) == len(orders) == len(fills):
+        raise ValueError("orders, fills: expected one order and one fill value per volume")
+    for v in volumes:
+        if tuple(v.shape) != grid.shape:
+            raise ValueError(f"volumes: expected arrays of shape {grid.shape}, got {v.shape}")
+    out = [np.empty(grid.shape, dtype=v.dtype) for v in volumes]
+    for zs, pts in grid.slabs():
+        coords = grid.world_to_array_coordinates(motion.inverse(pts, tol=tol))
+        for src, dst, order, fill in zip(volumes, out, orders, fills, strict=True):
+            dst[zs] = map_coordinates(src, coords, order=order, mode="constant", cval=fill)
+    return out

@@ -67,6 +67,20 @@ class VolumeGrid:
             pts[..., 2] = zs[:, None, None]
             yield slice(k0, k0 + zs.size), pts
 
+    def crop(self, lower: np.ndarray, upper: np.ndarray) -> tuple[VolumeGrid, tuple[slice, slice, slice]]:
+        """The sub-grid of the voxels whose centres lie in the box ``[lower, upper]`` (mm), and its array slices.
+
+        Raises ``ValueError`` when the box holds no voxel centre.
+        """
+        lo = np.ceil((np.asarray(lower) - self.origin) / self.spacing).astype(np.int64)
+        hi = np.floor((np.asarray(upper) - self.origin) / self.spacing).astype(np.int64) + 1
+        lo, hi = np.maximum(lo, 0), np.minimum(hi, self.size)
+        if np.any(hi <= lo):
+            raise ValueError(f"lower, upper: the box {lower} - {upper} mm holds no voxel of the grid")
+        origin = tuple(float(o + s * k) for o, s, k in zip(self.origin, self.spacing, lo, strict=True))
+        sub = VolumeGrid(tuple(int(n) for n in hi - lo), self.spacing, origin)
+        return sub, (slice(lo[2], hi[2]), slice(lo[1], hi[1]), slice(lo[0], hi[0]))
+
     def continuous_index(self, points: np.ndarray) -> np.ndarray:
         """Continuous voxel index ``(i, j, k)`` of world points (..., 3)."""
         return (np.asarray(points) - np.asarray(self.origin)) / np.asarray(self.spacing)
