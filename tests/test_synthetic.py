@@ -17,8 +17,8 @@ from RobotSlicer.Logic.synthetic.__main__ import main as synthetic_main
 from RobotSlicer.Logic.synthetic.breathing import BreathingMotion, warp_volumes
 from RobotSlicer.Logic.synthetic.grid import VolumeGrid
 from RobotSlicer.Logic.synthetic.pair import make_breathing_pair, write_breathing_pair
-from RobotSlicer.Logic.synthetic.phantom import PhantomParameters, lung_mask, render_ct
-from RobotSlicer.Logic.synthetic.trees import Lung, LungPair, grow_tree, sample_uniform
+from RobotSlicer.Logic.synthetic.phantom import PhantomParameters, lung_mask, render_ct, vessel_fraction
+from RobotSlicer.Logic.synthetic.trees import Lung, LungPair, VesselTree, grow_tree, sample_uniform
 
 SMALL_LUNGS = LungPair.default(0.35)
 SMALL_TREE = {"hilum_radius": 3.0, "terminal_radius": 0.6}
@@ -137,6 +137,22 @@ def test_warping_a_volume_matches_simpleitk_resampling_with_the_itk_convention()
 
 
 # ------------------------------------------------------------------------------------- CT phantom & pair
+def test_vessel_fraction_of_a_straight_tube_matches_the_analytic_profile():
+    """A tube of radius r along x: fraction ~1 on the axis, 1/2 at distance r, ~0 at r + 3 sigma; volume pi r^2 L."""
+    r, length = 2.0, 40.0
+    tube = VesselTree(start=np.array([[-length / 2, 0.0, 0.0]]), end=np.array([[length / 2, 0.0, 0.0]]),
+                      radius=np.array([r]), parent=np.array([-1]), lung=np.array([0]), generation=np.array([0]))
+    grid = VolumeGrid.centered((121, 41, 41), (0.5, 0.5, 0.5))
+    f = vessel_fraction(tube, grid, psf_mm=0.4)
+    sigma = np.sqrt(0.5**2 / 12 + 0.4**2)
+    row = f[:, 20, 60][20:]  # along +z from the axis, at mid-length: distances 0, 0.5, 1, ...
+    assert row[0] > 0.99
+    assert row[4] == pytest.approx(0.5, abs=0.03)  # d = r
+    assert row[int(np.ceil((r + 3 * sigma) / 0.5))] < 0.01
+    mid = f[:, :, 30:91].sum() * 0.5**3  # the middle 30 mm, away from the tube ends
+    assert mid == pytest.approx(np.pi * (r * r + sigma * sigma) * 30.5, rel=0.03)  # int Phi((r-d)/s) dA
+
+
 def test_same_seed_gives_the_same_pair(small_pair):
     again = make_breathing_pair(3, lungs=SMALL_LUNGS, grid=SMALL_GRID, mean_displacement_mm=8.0, n_landmarks=30,
                                 tree_options=SMALL_TREE)

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import json
 import os
+import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -100,6 +101,7 @@ def make_breathing_pair(seed: int = 0, *, lungs: LungPair | None = None, grid: V
     """
     lungs = LungPair.default() if lungs is None else lungs
     seeds = np.random.SeedSequence(int(seed)).generate_state(4)
+    clock = time.perf_counter()
     tree = grow_tree(lungs, seed=int(seeds[0]), **(tree_options or {}))
     motion = BreathingMotion.with_mean_displacement(lungs, mean_displacement_mm)
     labels, exhale_lm = select_landmarks(tree, n_landmarks, np.random.default_rng(seeds[1]))
@@ -116,17 +118,24 @@ def make_breathing_pair(seed: int = 0, *, lungs: LungPair | None = None, grid: V
                  "terminal_radius_mm": _stats(tree.radius[leaves]), "total_length_mm": float(tree.length.sum())},
         "landmark_displacement_mm": _stats(np.linalg.norm(pair.inhale_landmarks - exhale_lm, axis=1)),
         "centerline_displacement_mm": _stats(np.linalg.norm(inhale_cl.points - exhale_cl.points, axis=1)),
+        "timings_s": {"tree_motion_landmarks": time.perf_counter() - clock},
     }
     if volumes:
         grid = VolumeGrid.centered() if grid is None else grid
         phantom = PhantomParameters() if phantom is None else phantom
+        clock = time.perf_counter()
         clean, mask = render_ct(tree, lungs, grid, phantom, seed=int(seeds[2]))
+        pair.info["timings_s"]["exhale_phantom"] = time.perf_counter() - clock
+        clock = time.perf_counter()
         inhale_clean, inhale_mask = warp_volumes([clean, mask], grid, motion, orders=(1, 0),
                                                  fills=(phantom.air_hu, 0))
+        pair.info["timings_s"]["inhale_warp"] = time.perf_counter() - clock
+        clock = time.perf_counter()
         rng = np.random.default_rng(seeds[3])
         pair.grid = grid
         pair.exhale_ct, pair.exhale_mask = add_noise(clean, phantom.noise_hu, rng), mask
         pair.inhale_ct, pair.inhale_mask = add_noise(inhale_clean, phantom.noise_hu, rng), inhale_mask
+        pair.info["timings_s"]["noise"] = time.perf_counter() - clock
         voxel_ml = float(np.prod(grid.spacing)) / 1000.0
         pair.info["grid"] = asdict(grid)
         pair.info["phantom"] = asdict(phantom)
