@@ -300,18 +300,30 @@ def test_anisotropic_local_deformation_moves_one_vessel_together(tree):
     assert ratio["anisotropic"] < 0.75
 
 
-def test_nadaraya_watson_matches_the_direct_formula():
+def direct_nadaraya_watson(pts, ctr, val, cov):
+    d = pts[:, None, :] - ctr[None]
+    m2 = np.einsum("ica,cab,icb->ic", d, np.linalg.inv(cov), d)
+    w = np.exp(-0.5 * (m2 - m2.min(axis=1, keepdims=True)))
+    return w @ val / w.sum(1)[:, None]
+
+
+def test_nadaraya_watson_matches_the_direct_formula(tree):
     rng = np.random.default_rng(3)
     pts = rng.uniform(-100, 100, size=(3000, 3))
     ctr = rng.uniform(-100, 100, size=(50, 3))
     a = rng.standard_normal((50, 3, 3))
     cov = a @ a.transpose(0, 2, 1) + 4.0 * np.eye(3)
     val = rng.standard_normal((50, 2))
-    d = pts[:, None, :] - ctr[None]
-    m2 = np.einsum("ica,cab,icb->ic", d, np.linalg.inv(cov), d)
-    w = np.exp(-0.5 * (m2 - m2.min(axis=1, keepdims=True)))
-    np.testing.assert_allclose(aug.nadaraya_watson(pts, ctr, val, cov, chunk=500), w @ val / w.sum(1)[:, None],
-                               atol=1e-4)
+    np.testing.assert_allclose(aug.nadaraya_watson(pts, ctr, val, cov, chunk=500),
+                               direct_nadaraya_watson(pts, ctr, val, cov), atol=1e-4)
+    # vessel kernels on a tree: most centers are pruned in every chunk, the result must not change
+    cloud = tree.centerline(1.0).points
+    ctr = cloud[rng.choice(len(cloud), 1000, replace=False)]
+    cov = aug.vessel_covariances(cloud, ctr)
+    val = aug.uniform_ball(1000, 3.0, rng)
+    sub = rng.choice(len(cloud), 1500, replace=False)
+    np.testing.assert_allclose(aug.nadaraya_watson(cloud, ctr, val, cov)[sub],
+                               direct_nadaraya_watson(cloud[sub], ctr, val, cov), atol=2e-3)
 
 
 def test_augment_pair_on_the_shared_real_cloud(vessel_pair):

@@ -101,8 +101,8 @@ def voxel_grid_resample(cloud: VesselCloud, spacing: float) -> VesselCloud:
     h = check_positive(spacing, "spacing")
     w = _base_weights(cloud)
     cells = np.floor((cloud.points - cloud.points.min(axis=0)) / h).astype(np.int64)
-    _, inverse = np.unique(cells, axis=0, return_inverse=True)
-    inverse = inverse.reshape(-1)
+    extent = cells.max(axis=0) + 1
+    _, inverse = np.unique((cells[:, 0] * extent[1] + cells[:, 1]) * extent[2] + cells[:, 2], return_inverse=True)
     total = np.bincount(inverse, weights=w)
     safe = np.where(total > 0, total, 1.0)
     count = np.bincount(inverse).astype(np.float64)
@@ -198,30 +198,46 @@ def _quadratic_form_coefficients(centers: np.ndarray, precisions: np.ndarray) ->
 
 
 def nadaraya_watson(points: np.ndarray, centers: np.ndarray, values: np.ndarray, covariances: np.ndarray,
-                    chunk: int = 4096) -> np.ndarray:
+                    chunk: int = 1024, tail: float = 30.0) -> np.ndarray:
     r"""``sum_c k_c(x_c, x_i) v_c / sum_c k_c(x_c, x_i)`` with ``k_c = exp(-(x - x_c)^T Sigma_c^-1 (x - x_c) / 2)``.
 
-    Dense over all ``C`` centers, normalised in the log domain (a point far from every center takes the value of
-    its closest center in the Mahalanobis sense rather than 0 / 0). Points are processed in spatially coherent
-    chunks (k-d tree order); in each chunk the quadratic forms are one float32 matrix product
-    ``m^2_ic = F(x_i - o) . theta_c`` with coordinates relative to the chunk's centre ``o``, so that the terms that
-    matter (small ``m^2``) carry no cancellation. ``points`` (N, 3), ``centers`` (C, 3), ``values`` (C, K),
-    ``covariances`` (C, 3, 3) mm^2; returns (N, K).
+    The sum runs over all ``C`` centers, normalised in the log domain (a point far from every center takes the
+    value of its closest center in the Mahalanobis sense rather than 0 / 0), up to centers whose weight relative
+    to the best one is provably below ``exp(-tail)``: points are processed in spatially coherent chunks (k-d tree
+    order) of centre ``o`` and radius ``rho``; a center has ``m^2 >= (|x_c - o| - rho)_+^2 / lambda_max(Sigma_c)``
+    on the whole chunk, and is dropped when this bound exceeds ``U + 2 tail``, ``U`` an upper bound of every
+    point's smallest ``m^2`` (from its 32 most promising centers).
+
+    In each chunk the quadratic forms are one float32 matrix product ``m^2_ic = F(x_i - o) . theta_c`` with
+    coordinates relative to ``o``, so that the terms that matter (small ``m^2``) carry no cancellation.
+    ``points`` (N, 3), ``centers`` (C, 3), ``values`` (C, K), ``covariances`` (C, 3, 3) mm^2; returns (N, K).
     """
     pts = np.asarray(points, dtype=np.float64)
     ctr = np.asarray(centers, dtype=np.float64)
-    prec = np.linalg.inv(np.asarray(covariances, dtype=np.float64))
+    cov = np.asarray(covariances, dtype=np.float64)
+    prec = np.linalg.inv(cov)
+    lam_max = np.linalg.eigvalsh(cov)[:, -1]
     vals = torch.from_numpy(np.asarray(values, dtype=np.float32))
     order = cKDTree(pts, leafsize=64).indices
     out = np.empty((len(pts), vals.shape[1]))
+    n_first = min(32, len(ctr))
     for k0 in range(0, len(pts), chunk):
         idx = order[k0:k0 + chunk]
         o = pts[idx].mean(axis=0)
-        theta = torch.from_numpy(_quadratic_form_coefficients(ctr - o, prec).T.astype(np.float32))
+        rho = np.sqrt(((pts[idx] - o) ** 2).sum(1).max())
+        lower = np.maximum(np.linalg.norm(ctr - o, axis=1) - rho, 0.0) ** 2 / lam_max
         x = torch.from_numpy((pts[idx] - o).astype(np.float32))
         feats = torch.cat([x * x, 2 * x[:, [0, 0, 1]] * x[:, [1, 2, 2]], x, torch.ones(len(x), 1)], dim=1)
-        weights = torch.softmax(-0.5 * (feats @ theta), dim=1)
-        out[idx] = (weights @ vals).numpy()
+
+        def forms(active: np.ndarray, feats: torch.Tensor = feats, o: np.ndarray = o) -> torch.Tensor:
+            theta = _quadratic_form_coefficients(ctr[active] - o, prec[active])
+            return feats @ torch.from_numpy(theta.T.astype(np.float32))
+
+        first = np.argpartition(lower, n_first - 1)[:n_first]
+        bound = float(forms(first).min(dim=1).values.max())
+        active = np.flatnonzero(lower <= bound + 2.0 * tail)
+        weights = torch.softmax(-0.5 * forms(active), dim=1)
+        out[idx] = (weights @ vals[torch.from_numpy(active)]).numpy()
     return out
 
 
