@@ -83,6 +83,17 @@ def check_positive(value: float, name: str) -> float:
     return v
 
 
+def check_non_negative(value: float, name: str) -> float:
+    """Check a finite scalar >= 0 such as a displacement magnitude (mm) or a noise level."""
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name}: expected a non-negative number, got {value!r}") from None
+    if not np.isfinite(v) or v < 0:
+        raise ValueError(f"{name}: must be a finite, non-negative number, got {value!r}")
+    return v
+
+
 def like_input(t: torch.Tensor, reference: Any) -> ArrayLike:
     """Return ``t`` as a tensor if ``reference`` was one, else as a numpy array."""
     if isinstance(reference, torch.Tensor):

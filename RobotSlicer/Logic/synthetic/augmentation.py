@@ -36,15 +36,8 @@ import numpy as np
 import torch
 from scipy.spatial import cKDTree
 
-from ..arrays import check_positive
+from ..arrays import check_non_negative, check_positive
 from ..cloud import VesselCloud
-
-
-def _check_non_negative(value: float, name: str) -> float:
-    v = float(value)
-    if not np.isfinite(v) or v < 0:
-        raise ValueError(f"{name}: must be a finite, non-negative number, got {value!r}")
-    return v
 
 
 @dataclass(frozen=True)
@@ -71,7 +64,7 @@ class AugmentationParameters:
                      "source_sigma_global"):
             check_positive(getattr(self, name), name)
         for name in ("d_local", "d_global", "source_d_global", "s_radius"):
-            _check_non_negative(getattr(self, name), name)
+            check_non_negative(getattr(self, name), name)
         if not 0.0 < self.eigenvalue_min <= 1.0:
             raise ValueError(f"eigenvalue_min: must lie in (0, 1], got {self.eigenvalue_min}")
         if self.s_radius >= 1.0:
@@ -245,7 +238,7 @@ def local_deformation(cloud: VesselCloud, rng: np.random.Generator, *, n_control
                       d_local: float = 3.0, eigenvalue_min: float = 0.2, window_sigma: float = 2.0,
                       second_pass: bool = True) -> np.ndarray:
     """The vessel-preserving local displacement of every point (step 2), (N, 3) mm."""
-    _check_non_negative(d_local, "d_local")
+    check_non_negative(d_local, "d_local")
     if int(n_control) < 1:
         raise ValueError(f"n_control: must be >= 1, got {n_control}")
     pts = cloud.points
@@ -264,7 +257,7 @@ def global_deformation(cloud: VesselCloud, rng: np.random.Generator, *, spacing:
     in the ball of radius ``d_global``; isotropic Gaussian Nadaraya--Watson interpolation of deviation
     ``sigma_global``.
     """
-    _check_non_negative(d_global, "d_global")
+    check_non_negative(d_global, "d_global")
     sig = check_positive(sigma_global, "sigma_global")
     control = voxel_grid_resample(cloud, spacing).points
     cov = np.broadcast_to(np.eye(3) * sig * sig, (len(control), 3, 3))
@@ -274,7 +267,7 @@ def global_deformation(cloud: VesselCloud, rng: np.random.Generator, *, spacing:
 # ----------------------------------------------------------------------------------- 4. property distortion
 def distort_radius(cloud: VesselCloud, s_radius: float, rng: np.random.Generator) -> VesselCloud:
     """Multiply radius and weights by ``1 + U[-s_radius, s_radius]`` (step 4.a), independently per point."""
-    s = _check_non_negative(s_radius, "s_radius")
+    s = check_non_negative(s_radius, "s_radius")
     if s >= 1.0:
         raise ValueError(f"s_radius: must be < 1 (radii stay positive), got {s_radius}")
     factor = 1.0 + rng.uniform(-s, s, size=len(cloud))

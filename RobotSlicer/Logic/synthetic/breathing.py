@@ -32,15 +32,9 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import brentq
 
+from ..arrays import check_non_negative
 from .grid import VolumeGrid
 from .trees import LungPair
-
-
-def _check_amplitude(value: float, name: str) -> float:
-    v = float(value)
-    if not np.isfinite(v) or v < 0:
-        raise ValueError(f"{name}: must be a finite, non-negative displacement in mm, got {value!r}")
-    return v
 
 
 def _smoothstep(t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -78,7 +72,7 @@ class BreathingMotion:
 
     def __post_init__(self) -> None:
         for name in ("diaphragm_mm", "anterior_mm", "lateral_mm"):
-            _check_amplitude(getattr(self, name), name)
+            check_non_negative(getattr(self, name), name)
         if not self.z_apex > self.z_base:
             raise ValueError(f"z_apex: must lie above z_base ({self.z_apex} <= {self.z_base})")
         if not (self.ap_depth > 0 and self.x_lateral > 0):
@@ -89,14 +83,14 @@ class BreathingMotion:
     def for_lungs(cls, lungs: LungPair, diaphragm_mm: float = 25.0, anterior_mm: float | None = None,
                   lateral_mm: float | None = None) -> BreathingMotion:
         """The motion fitted to the exhale ``lungs``; AP and lateral amplitudes default to 35 % and 20 % of A_s."""
-        a_s = _check_amplitude(diaphragm_mm, "diaphragm_mm")
+        a_s = check_non_negative(diaphragm_mm, "diaphragm_mm")
         low, high = lungs.bounds()
         if not np.all(high > low):
             raise ValueError("lungs: the domain is empty")
         return cls(
             diaphragm_mm=a_s,
-            anterior_mm=0.35 * a_s if anterior_mm is None else _check_amplitude(anterior_mm, "anterior_mm"),
-            lateral_mm=0.2 * a_s if lateral_mm is None else _check_amplitude(lateral_mm, "lateral_mm"),
+            anterior_mm=0.35 * a_s if anterior_mm is None else check_non_negative(anterior_mm, "anterior_mm"),
+            lateral_mm=0.2 * a_s if lateral_mm is None else check_non_negative(lateral_mm, "lateral_mm"),
             z_base=float(low[2]), z_apex=float(high[2]),
             y_center=float((low[1] + high[1]) / 2), y_post=float(high[1]), ap_depth=float(high[1] - low[1]),
             x_medial=float(min(abs(lung.bounds()[0][0] if lung.center[0] > 0 else lung.bounds()[1][0])
@@ -114,9 +108,9 @@ class BreathingMotion:
         by Brent's method on a seeded uniform sample of ``n_samples`` lung points. DIR-Lab COPD pairs have mean
         landmark displacements of 10-30 mm.
         """
-        target = _check_amplitude(mean_mm, "mean_mm")
-        _check_amplitude(ap_ratio, "ap_ratio")
-        _check_amplitude(lateral_ratio, "lateral_ratio")
+        target = check_non_negative(mean_mm, "mean_mm")
+        check_non_negative(ap_ratio, "ap_ratio")
+        check_non_negative(lateral_ratio, "lateral_ratio")
         if target == 0:
             return cls.for_lungs(lungs, 0.0, 0.0, 0.0)
         from .trees import sample_uniform

@@ -29,7 +29,7 @@ import numpy as np
 from scipy.ndimage import gaussian_filter
 from scipy.special import ndtr
 
-from ..arrays import check_positive
+from ..arrays import check_non_negative, check_positive
 from .grid import VolumeGrid
 from .trees import LungPair, VesselTree
 
@@ -57,8 +57,7 @@ class PhantomParameters:
         for name in ("texture_mm", "psf_mm", "wall_mm", "fat_mm", "spine_radius_mm"):
             check_positive(getattr(self, name), name)
         for name in ("texture_hu", "noise_hu"):
-            if not float(getattr(self, name)) >= 0:
-                raise ValueError(f"{name}: must be a non-negative standard deviation in HU, got {getattr(self, name)}")
+            check_non_negative(getattr(self, name), name)
 
 
 def _psf_sigmas(grid: VolumeGrid, psf_mm: float) -> np.ndarray:
@@ -79,20 +78,6 @@ def lung_mask(lungs: LungPair, grid: VolumeGrid) -> np.ndarray:
     return mask
 
 
-def _centerline_samples(tree: VesselTree) -> tuple[np.ndarray, np.ndarray]:
-    """Dense centerline samples ``(points, radius)``: branch b every ``clip(r_b / 2, 0.5, 1)`` mm, ends included.
-
-    The distance from a voxel to the sampled centerline exceeds the distance to the segment by at most
-    ``h^2 / (8 r)`` at the tube surface (0.06 mm for r = 0.5 mm, h = 0.5 mm).
-    """
-    step = np.clip(tree.radius / 2.0, 0.5, 1.0)
-    n = np.maximum(np.ceil(tree.length / step).astype(np.int64), 1) + 1
-    branch = np.repeat(np.arange(len(tree)), n)
-    first = np.cumsum(n) - n
-    t = (np.arange(branch.size) - first[branch]) / (n[branch] - 1)
-    return tree.start[branch] + t[:, None] * (tree.end - tree.start)[branch], tree.radius[branch]
-
-
 def _stencil(reach: float, spacing: np.ndarray) -> np.ndarray:
     """Integer voxel offsets (O, 3) that can lie within ``reach`` mm of a point inside the central voxel."""
     half = np.ceil(reach / spacing + 0.5).astype(np.int64)
@@ -107,7 +92,10 @@ def vessel_fraction(tree: VesselTree, grid: VolumeGrid, psf_mm: float = 0.5,
     """The partial-volume vessel fraction ``f`` in [0, 1] on ``grid`` (float32, (nz, ny, nx)); module docstring."""
     sig2 = (_psf_sigmas(grid, check_positive(psf_mm, "psf_mm")) ** 2).astype(np.float32)
     spacing = np.asarray(grid.spacing)
-    points, radius = _centerline_samples(tree)
+    # h = clip(r / 2, 0.5, 1) mm: the distance to the sampled centerline exceeds the distance to the branch by at
+    # most h^2 / (8 r) at the tube surface (0.06 mm for r = 0.5 mm)
+    points, branch = tree.sample(np.clip(tree.radius / 2.0, 0.5, 1.0))
+    radius = tree.radius[branch]
     base = np.rint(grid.continuous_index(points)).astype(np.int64)
     size = np.asarray(grid.size)
     keep = np.all((base >= 0) & (base < size), axis=1)
@@ -204,7 +192,6 @@ def render_ct(tree: VesselTree, lungs: LungPair, grid: VolumeGrid, parameters: P
 
 def add_noise(hu: np.ndarray, noise_hu: float, rng: np.random.Generator) -> np.ndarray:
     """``hu`` plus white Gaussian noise of ``noise_hu``, rounded to int16 HU (clipped to [-1024, 3071])."""
-    if not noise_hu >= 0:
-        raise ValueError(f"noise_hu: must be >= 0, got {noise_hu}")
+    check_non_negative(noise_hu, "noise_hu")
     noisy = hu + np.float32(noise_hu) * rng.standard_normal(hu.shape, dtype=np.float32)
     return np.clip(np.rint(noisy), -1024, 3071).astype(np.int16)

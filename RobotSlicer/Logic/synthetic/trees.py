@@ -198,22 +198,27 @@ class VesselTree:
         branch = np.flatnonzero(self.children_count() > 0)
         return self.end[branch], branch
 
-    def centerline(self, spacing: float = 1.0) -> VesselCloud:
-        """Points along every branch, at most ``spacing`` mm apart, as a :class:`VesselCloud`.
+    def sample(self, step: float | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Points along every branch, at most ``step`` mm apart (a scalar or one value per branch).
 
-        Each branch contributes ``ceil(L / spacing)`` points at ``t = k / n``, ``k = 1..n`` (its end point
+        Branch b contributes ``n_b = ceil(L_b / step_b)`` points at ``t = k / n_b``, ``k = 1..n_b`` (its end point
         included, its start point left to the parent); roots also contribute their start point (the hilum).
-        Arrays: ``radius`` (mm) and ``arrays["branch"]`` (the branch index), ``arrays["lung"]``.
+        Returns ``(points (M, 3), branch (M,))``.
         """
-        step = check_positive(spacing, "spacing")
         n = np.maximum(np.ceil(self.length / step).astype(np.int64), 1)
         branch = np.repeat(np.arange(len(self)), n)
         first = np.cumsum(n) - n
         t = (np.arange(branch.size) - first[branch] + 1) / n[branch]
         points = self.start[branch] + t[:, None] * (self.end - self.start)[branch]
         roots = np.flatnonzero(self.parent < 0)
-        points = np.concatenate([self.start[roots], points])
-        branch = np.concatenate([roots, branch])
+        return np.concatenate([self.start[roots], points]), np.concatenate([roots, branch])
+
+    def centerline(self, spacing: float = 1.0) -> VesselCloud:
+        """The centerline sampled every ``spacing`` mm at most (:meth:`sample`) as a :class:`VesselCloud`.
+
+        Arrays: ``radius`` (mm) and ``arrays["branch"]`` (the branch index), ``arrays["lung"]``.
+        """
+        points, branch = self.sample(check_positive(spacing, "spacing"))
         return VesselCloud(points, radius=self.radius[branch],
                            arrays={"branch": branch.astype(np.float64), "lung": self.lung[branch].astype(np.float64)})
 
