@@ -12,9 +12,10 @@ from scipy.spatial import cKDTree
 
 from RobotSlicer.Logic import io
 from RobotSlicer.Logic.cloud import VesselCloud
+from RobotSlicer.Logic.models import AffineTransform
 from RobotSlicer.Logic.synthetic import augmentation as aug
 from RobotSlicer.Logic.synthetic.__main__ import main as synthetic_main
-from RobotSlicer.Logic.synthetic.breathing import BreathingMotion, warp_volumes
+from RobotSlicer.Logic.synthetic.breathing import BreathingMotion, BreathingTransform, warp_volumes
 from RobotSlicer.Logic.synthetic.grid import VolumeGrid
 from RobotSlicer.Logic.synthetic.pair import make_breathing_pair, write_breathing_pair
 from RobotSlicer.Logic.synthetic.phantom import PhantomParameters, lung_mask, render_ct, vessel_fraction
@@ -127,13 +128,27 @@ def test_warping_a_volume_matches_simpleitk_resampling_with_the_itk_convention()
 
     image = gaussian_filter(rng.standard_normal(grid.shape), 2.0).astype(np.float64) * 100
     (ours,) = warp_volumes([image], grid, motion, orders=(1,), fills=(0.0,))
-    pts = next(grid.slabs(10**9))[1]
-    field = grid.to_sitk(motion.inverse(pts) - pts)  # u(y) = phi^-1(y) - y on the fixed grid (ITK convention)
+    field = grid.to_sitk(motion.displacement_field(grid))  # u(y) = phi^-1(y) - y on the fixed grid (ITK convention)
     transform = sitk.DisplacementFieldTransform(sitk.Cast(field, sitk.sitkVectorFloat64))
     ref = sitk.GetArrayFromImage(sitk.Resample(grid.to_sitk(image), grid.to_sitk(image), transform,
                                                sitk.sitkLinear, 0.0))
     inner = (slice(3, -3),) * 3
     np.testing.assert_allclose(ours[inner], ref[inner], atol=1e-6 * np.abs(image).max())
+
+
+def test_breathing_transform_is_a_library_transform_and_a_translation_reads_as_itk_expects():
+    lungs = LungPair.default()
+    motion = BreathingMotion.with_mean_displacement(lungs, 15.0)
+    phi = BreathingTransform(motion)
+    x = lung_samples(lungs, 1000, 1).astype(np.float32)
+    assert phi(x).dtype == np.float32
+    np.testing.assert_allclose(phi(x), motion.apply(x), rtol=1e-6, atol=1e-4)
+    shift = AffineTransform(np.eye(3), [0.0, 0.0, 5.0])
+    np.testing.assert_allclose(phi.then(shift)(x.astype(np.float64)), motion.apply(x) + [0, 0, 5.0], atol=1e-9)
+    # the ITK-convention field of a pure diaphragm descent points up (+S): inhale voxels look higher in the exhale
+    grid = VolumeGrid.centered((20, 20, 30), (8.0, 8.0, 6.0))
+    field = motion.displacement_field(grid)
+    assert (field[..., 2] >= 0).all() and field[..., 2].max() > 10
 
 
 # ------------------------------------------------------------------------------------- CT phantom & pair

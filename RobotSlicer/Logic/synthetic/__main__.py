@@ -32,7 +32,8 @@ def main(argv: list[str] | None = None) -> int:
         start = time.perf_counter()
         pair = make_breathing_pair(args.seed, lungs=LungPair.default(args.scale),
                                    grid=VolumeGrid.centered(tuple(args.size), tuple(args.spacing)),
-                                   mean_displacement_mm=args.mean_displacement, n_landmarks=args.landmarks)
+                                   mean_displacement_mm=args.mean_displacement, n_landmarks=args.landmarks,
+                                   progress=lambda stage: print(f"{time.perf_counter() - start:6.1f} s  {stage}"))
         paths = write_breathing_pair(args.out, pair)
         picture = write_pair_picture(args.out / "pair.png", pair)
     except (ValueError, OSError) as exc:

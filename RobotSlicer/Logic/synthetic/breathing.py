@@ -30,9 +30,11 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+import torch
 from scipy.optimize import brentq
 
 from ..arrays import check_non_negative
+from ..models import Transform
 from .grid import VolumeGrid
 from .trees import LungPair
 
@@ -190,10 +192,36 @@ class BreathingMotion:
         e_ap, e_lat = self._expansion(p[..., 2] - a * g)
         return (1.0 - a * dg) * (1.0 + e_ap) * (1.0 + e_lat)
 
+    def displacement_field(self, grid: VolumeGrid, tol: float = 1e-6) -> np.ndarray:
+        """``u(y) = phi^-1(y) - y`` at the voxel centres of the fixed (inhale) ``grid``, (nz, ny, nx, 3) mm, LPS.
+
+        This is the ITK resampling convention of transform files (``sitk.DisplacementFieldTransform`` of this
+        field resamples an exhale image onto the inhale grid).
+        """
+        field = np.empty((*grid.shape, 3))
+        for zs, pts in grid.slabs():
+            field[zs] = self.inverse(pts, tol=tol) - pts
+        return field
+
     def parameters(self) -> dict:
         """JSON-ready description (mm, LPS)."""
         return {"type": "breathing", "phi": "exhale->inhale", "coordinate_system": "LPS", "units": "mm",
                 **{k: float(v) for k, v in self.__dict__.items()}}
+
+
+class BreathingTransform(Transform):
+    """A :class:`BreathingMotion` as a library :class:`~RobotSlicer.Logic.models.Transform` (exhale -> inhale):
+    the ground-truth phi of a synthetic pair, to compose with or compare against registration results."""
+
+    def __init__(self, motion: BreathingMotion) -> None:
+        self.motion = motion
+
+    def _apply(self, points: torch.Tensor) -> torch.Tensor:
+        moved = self.motion.apply(points.detach().cpu().to(torch.float64).numpy())
+        return torch.from_numpy(moved).to(device=points.device, dtype=points.dtype)
+
+    def parameters(self) -> dict:
+        return self.motion.parameters()
 
 
 def warp_volumes(volumes: Sequence[np.ndarray], grid: VolumeGrid, motion: BreathingMotion, *,

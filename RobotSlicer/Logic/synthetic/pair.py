@@ -19,6 +19,7 @@ from __future__ import annotations
 import json
 import os
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -83,7 +84,7 @@ def _stats(d: np.ndarray) -> dict:
 def make_breathing_pair(seed: int = 0, *, lungs: LungPair | None = None, grid: VolumeGrid | None = None,
                         mean_displacement_mm: float = 20.0, n_landmarks: int = 300, centerline_spacing: float = 1.0,
                         tree_options: dict | None = None, phantom: PhantomParameters | None = None,
-                        volumes: bool = True) -> BreathingPair:
+                        volumes: bool = True, progress: Callable[[str], None] | None = None) -> BreathingPair:
     """Generate a pair: tree, breathing motion, landmarks, centerlines and (``volumes``) both CTs and masks.
 
     Parameters
@@ -98,7 +99,10 @@ def make_breathing_pair(seed: int = 0, *, lungs: LungPair | None = None, grid: V
         Mean ``|phi(x) - x|`` over the exhale lung volume (DIR-Lab COPD: 10-30 mm).
     tree_options : dict
         Keyword arguments of :func:`grow_tree` (``hilum_radius``, ``terminal_radius``, ...).
+    progress : callable
+        Called with the name of each stage as it finishes (``"tree"``, ``"exhale CT"``, ``"inhale CT"``).
     """
+    report = progress or (lambda stage: None)
     lungs = LungPair.default() if lungs is None else lungs
     seeds = np.random.SeedSequence(int(seed)).generate_state(4)
     clock = time.perf_counter()
@@ -120,12 +124,14 @@ def make_breathing_pair(seed: int = 0, *, lungs: LungPair | None = None, grid: V
         "centerline_displacement_mm": _stats(np.linalg.norm(inhale_cl.points - exhale_cl.points, axis=1)),
         "timings_s": {"tree_motion_landmarks": time.perf_counter() - clock},
     }
+    report("tree")
     if volumes:
         grid = VolumeGrid.centered() if grid is None else grid
         phantom = PhantomParameters() if phantom is None else phantom
         clock = time.perf_counter()
         clean, mask = render_ct(tree, lungs, grid, phantom, seed=int(seeds[2]))
         pair.info["timings_s"]["exhale_phantom"] = time.perf_counter() - clock
+        report("exhale CT")
         clock = time.perf_counter()
         inhale_clean, inhale_mask = warp_volumes([clean, mask], grid, motion, orders=(1, 0),
                                                  fills=(phantom.air_hu, 0))
@@ -136,6 +142,7 @@ def make_breathing_pair(seed: int = 0, *, lungs: LungPair | None = None, grid: V
         pair.exhale_ct, pair.exhale_mask = add_noise(clean, phantom.noise_hu, rng), mask
         pair.inhale_ct, pair.inhale_mask = add_noise(inhale_clean, phantom.noise_hu, rng), inhale_mask
         pair.info["timings_s"]["noise"] = time.perf_counter() - clock
+        report("inhale CT")
         voxel_ml = float(np.prod(grid.spacing)) / 1000.0
         pair.info["grid"] = asdict(grid)
         pair.info["phantom"] = asdict(phantom)
