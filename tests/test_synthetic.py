@@ -203,6 +203,18 @@ def test_ct_trees_and_landmarks_of_a_pair_agree(small_pair):
     assert np.median(hu) < -750
     vol = p.info["lung_volume_ml"]
     assert vol["inhale"] > 1.05 * vol["exhale"]  # the lungs fill with air
+    assert np.median(p.inhale_ct[p.inhale_mask > 0]) < np.median(p.exhale_ct[p.exhale_mask > 0]) - 10  # less dense
+
+
+def test_inhale_parenchyma_keeps_its_mass():
+    """Change of variables: sum_y rho(phi^-1(y)) / det D phi(phi^-1(y)) dV = sum_x rho(x) dV."""
+    tree = grow_tree(SMALL_LUNGS, **SMALL_TREE)
+    exhale = render_ct(tree, SMALL_LUNGS, SMALL_GRID)
+    motion = BreathingMotion.with_mean_displacement(SMALL_LUNGS, 8.0)
+    warped, det = warp_volumes([exhale.parenchyma], SMALL_GRID, motion, orders=(1,), fills=(0.0,), jacobian=True)
+    assert det.min() > 1.0  # the lungs expand everywhere
+    assert (warped / det).sum() == pytest.approx(float(exhale.parenchyma.sum()), rel=0.01)
+    assert warped.sum() > 1.1 * exhale.parenchyma.sum()  # without the dilution the mass would grow
 
 
 def test_written_pair_is_lps_and_readable(small_pair, tmp_path):

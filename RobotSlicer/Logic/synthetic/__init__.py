@@ -12,12 +12,11 @@ from .augmentation import AugmentationParameters, AugmentedPair, augment_pair, v
 from .breathing import BreathingMotion, BreathingTransform, warp_volumes
 from .grid import VolumeGrid
 from .pair import BreathingPair, make_breathing_pair, write_breathing_pair
-from .phantom import PhantomParameters, render_ct
+from .phantom import PhantomParameters, PhantomVolumes, render_ct
 from .trees import Lung, LungPair, VesselTree, grow_tree
 
 __all__ = [
     "AugmentationParameters", "AugmentedPair", "BreathingMotion", "BreathingPair", "BreathingTransform", "Lung",
-    "LungPair",
-    "PhantomParameters", "VesselTree", "VolumeGrid", "augment_pair", "grow_tree", "make_breathing_pair",
-    "render_ct", "voxel_grid_resample", "warp_volumes", "write_breathing_pair",
+    "LungPair", "PhantomParameters", "PhantomVolumes", "VesselTree", "VolumeGrid", "augment_pair", "grow_tree",
+    "make_breathing_pair", "render_ct", "voxel_grid_resample", "warp_volumes", "write_breathing_pair",
 ]

@@ -12,8 +12,8 @@ The motion is the composition of three monotone one-coordinate maps, each of whi
 with ``g(z) = 1 - smoothstep((z - z_base) / (z_apex - z_base))`` (1 below the lung base, 0 above the apex),
 ``h(x, y) = (1 + 0.25 tanh((y - y_c) / 40)) (0.8 + 0.2 tanh((sqrt(x^2 + 1) - x_med) / 20))`` (the dorsal and lateral
 diaphragm move more than the ventral and medial parts) and ``m(z) = 0.5 + 0.5 g(z)`` (the lower chest expands more).
-``D_ap`` is the antero-posterior depth of the lungs and ``X_lat`` the lateral half-width, so that the anterior lung
-surface moves by ``A_p`` and the lateral surfaces by ``A_l`` at the base.
+``D_ap`` is the antero-posterior depth of the lungs' bounding box and ``X_lat`` its lateral half-width, so that the
+box's anterior face moves by ``A_p`` and its lateral faces by ``A_l`` at the base.
 
 Each factor changes one coordinate monotonically (``g' <= 0``, amplitudes ``>= 0``), so the Jacobian determinant is
 the product of three diagonal terms, all >= 1::
@@ -225,12 +225,14 @@ class BreathingTransform(Transform):
 
 
 def warp_volumes(volumes: Sequence[np.ndarray], grid: VolumeGrid, motion: BreathingMotion, *,
-                 orders: Sequence[int], fills: Sequence[float], tol: float = 1e-6) -> list[np.ndarray]:
+                 orders: Sequence[int], fills: Sequence[float], tol: float = 1e-6,
+                 jacobian: bool = False) -> list[np.ndarray]:
     """Exhale volumes seen at inhale: ``inhale(y) = exhale(phi^-1(y))`` on the same ``grid``.
 
     Each volume has shape ``(nz, ny, nx)``; ``orders`` are the spline orders of ``scipy.ndimage.map_coordinates``
     (1 for CT, 0 for masks), ``fills`` the values given to voxels whose pre-image falls outside the volume.
-    ``phi^-1`` is evaluated once per slab of the grid (Newton tolerance ``tol`` mm) for all volumes.
+    ``phi^-1`` is evaluated once per slab of the grid (Newton tolerance ``tol`` mm) for all volumes. With
+    ``jacobian``, one more float32 array is appended: ``det D phi`` at the pre-image ``phi^-1(y)`` of each voxel.
     """
     from scipy.ndimage import map_coordinates
 
@@ -240,8 +242,12 @@ def warp_volumes(volumes: Sequence[np.ndarray], grid: VolumeGrid, motion: Breath
         if tuple(v.shape) != grid.shape:
             raise ValueError(f"volumes: expected arrays of shape {grid.shape}, got {v.shape}")
     out = [np.empty(grid.shape, dtype=v.dtype) for v in volumes]
+    det = np.empty(grid.shape, dtype=np.float32) if jacobian else None
     for zs, pts in grid.slabs():
-        coords = grid.world_to_array_coordinates(motion.inverse(pts, tol=tol))
+        pre = motion.inverse(pts, tol=tol)
+        coords = grid.world_to_array_coordinates(pre)
         for src, dst, order, fill in zip(volumes, out, orders, fills, strict=True):
             dst[zs] = map_coordinates(src, coords, order=order, mode="constant", cval=fill)
-    return out
+        if det is not None:
+            det[zs] = motion.jacobian_determinant(pre)
+    return out if det is None else [*out, det]

@@ -2,8 +2,10 @@
 
 The exhale (moving) side is a vessel tree grown in the exhale lungs and its CT phantom; the inhale (fixed) side is
 its image under a :class:`BreathingMotion` phi: tree points and landmarks are mapped by phi, volumes are resampled
-with phi^-1 (``inhale(y) = exhale(phi^-1(y))``) and get fresh noise. Landmarks are labelled bifurcations of the
-tree, so row i of the exhale file corresponds to row i of the inhale file, as in DIR-Lab.
+with phi^-1 (``inhale(y) = exhale(phi^-1(y))``), the parenchyma's density above air is divided by ``det D phi``
+(its mass is conserved while the lungs fill with air; vessels and body keep their HU), and both get fresh noise.
+Landmarks are labelled bifurcations of the tree, so row i of the exhale file corresponds to row i of the inhale
+file, as in DIR-Lab.
 
 Folder written by :func:`write_breathing_pair`::
 
@@ -129,12 +131,16 @@ def make_breathing_pair(seed: int = 0, *, lungs: LungPair | None = None, grid: V
         grid = VolumeGrid.centered() if grid is None else grid
         phantom = PhantomParameters() if phantom is None else phantom
         clock = time.perf_counter()
-        clean, mask = render_ct(tree, lungs, grid, phantom, seed=int(seeds[2]))
+        exhale = render_ct(tree, lungs, grid, phantom, seed=int(seeds[2]))
+        clean, mask = exhale.hu, exhale.mask
         pair.info["timings_s"]["exhale_phantom"] = time.perf_counter() - clock
         report("exhale CT")
         clock = time.perf_counter()
-        inhale_clean, inhale_mask = warp_volumes([clean, mask], grid, motion, orders=(1, 0),
-                                                 fills=(phantom.air_hu, 0))
+        inhale_clean, inhale_mask, parenchyma, det = warp_volumes(
+            [clean, mask, exhale.parenchyma], grid, motion, orders=(1, 0, 1), fills=(phantom.air_hu, 0, 0.0),
+            jacobian=True)
+        inhale_clean += parenchyma * (1.0 / det - 1.0)  # the parenchyma's mass is spread over det D phi
+        del parenchyma, det
         pair.info["timings_s"]["inhale_warp"] = time.perf_counter() - clock
         clock = time.perf_counter()
         rng = np.random.default_rng(seeds[3])

@@ -155,9 +155,30 @@ def _body(lungs: LungPair, grid: VolumeGrid, p: PhantomParameters) -> np.ndarray
     return np.where(spine, p.bone_hu, body).astype(np.float32)
 
 
+@dataclass
+class PhantomVolumes:
+    """A noise-free phantom on its grid, arrays (nz, ny, nx).
+
+    Attributes
+    ----------
+    hu : float32
+        CT values in HU.
+    mask : uint8
+        Lung mask (1 inside either lung).
+    parenchyma : float32
+        ``L (1 - f) (P + 1000)``: the part of ``hu + 1000`` that belongs to the lung parenchyma (``L`` lung
+        fraction, ``f`` vessel fraction, ``P`` parenchyma HU). Breathing dilutes it: at inhale it becomes
+        ``parenchyma / det D phi`` (mass conservation), while vessels and the body keep their density.
+    """
+
+    hu: np.ndarray
+    mask: np.ndarray
+    parenchyma: np.ndarray
+
+
 def render_ct(tree: VesselTree, lungs: LungPair, grid: VolumeGrid, parameters: PhantomParameters | None = None,
-              seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
-    """The noise-free phantom ``(hu, mask)``: float32 HU and uint8 lung mask, both (nz, ny, nx) on ``grid``.
+              seed: int = 0) -> PhantomVolumes:
+    """The noise-free phantom of ``tree`` in ``lungs`` on ``grid`` (module docstring).
 
     The lung-related layers (partial-volume lung fraction, parenchyma, vessels) are computed on the sub-grid of
     the lungs' bounding box plus a margin of three point-spread deviations; the rest is the body.
@@ -181,13 +202,15 @@ def render_ct(tree: VesselTree, lungs: LungPair, grid: VolumeGrid, parameters: P
     depth = ((sub.axis(1) - 0.5 * (low[1] + high[1])) / (0.5 * (high[1] - low[1])))[None, :, None]
     paren = (p.parenchyma_hu + 0.5 * p.gravity_hu * depth).astype(np.float32)
     paren = paren + np.float32(p.texture_hu) * _smoothed_noise(sub, p.texture_mm, rng)
-    inner = hu[box]
+    lung_tissue = lung_part * (1.0 - vessel_fraction(tree, sub, p.psf_mm))  # L (1 - f)
+    inner = hu[box]  # a view: the updates below write into hu
     inner += lung_part * (paren - inner)
-    inner += lung_part * vessel_fraction(tree, sub, p.psf_mm) * (np.float32(p.vessel_hu) - inner)
-    hu[box] = inner
+    inner += (lung_part - lung_tissue) * (np.float32(p.vessel_hu) - inner)
     mask = np.zeros(grid.shape, dtype=np.uint8)
     mask[box] = mask_sub
-    return hu, mask
+    parenchyma = np.zeros(grid.shape, dtype=np.float32)
+    parenchyma[box] = lung_tissue * (paren - np.float32(p.air_hu))
+    return PhantomVolumes(hu, mask, parenchyma)
 
 
 def add_noise(hu: np.ndarray, noise_hu: float, rng: np.random.Generator) -> np.ndarray:
