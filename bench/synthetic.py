@@ -93,7 +93,12 @@ def main(argv: list[str] | None = None) -> int:
             write_breathing_pair(tmp, pair)
             rows.append(("  write (not in target)", "gzip NRRD x4 + csv + vtk", time.perf_counter() - clock, ""))
 
-    print(f"\nSynthetic data engine on {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
+    cpu = platform.machine()
+    if Path("/proc/cpuinfo").is_file():
+        names = [ln.split(":", 1)[1].strip() for ln in Path("/proc/cpuinfo").read_text().splitlines()
+                 if ln.startswith("model name")]
+        cpu = names[0] if names else cpu
+    print(f"\nSynthetic data engine on {cpu}, {os.cpu_count()} cores, "
           f"OMP_NUM_THREADS={os.environ['OMP_NUM_THREADS']}, torch threads {torch.get_num_threads()}, "
           f"python {platform.python_version()}, numpy {np.__version__}")
     print(f"{'case':<26}{'size':<52}{'time s':>9}  target")
