@@ -97,11 +97,10 @@ def voxel_grid_resample(cloud: VesselCloud, spacing: float) -> VesselCloud:
     extent = cells.max(axis=0) + 1
     _, inverse = np.unique((cells[:, 0] * extent[1] + cells[:, 1]) * extent[2] + cells[:, 2], return_inverse=True)
     total = np.bincount(inverse, weights=w)
-    safe = np.where(total > 0, total, 1.0)
     count = np.bincount(inverse).astype(np.float64)
-    # cells of zero total mass take the plain mean
-    wts = np.where(total[inverse] > 0, w, 1.0)
-    norm = np.where(total > 0, safe, count)
+    massless = total <= 0  # cells whose points all have zero mass take the plain mean
+    wts = np.where(massless[inverse], 1.0, w)
+    norm = np.where(massless, count, total)
     centers = np.stack([np.bincount(inverse, weights=wts * cloud.points[:, k]) for k in range(3)], 1) / norm[:, None]
     radius = None
     if cloud.radius is not None:

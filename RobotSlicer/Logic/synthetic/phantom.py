@@ -12,7 +12,7 @@ The volume is built in layers (all intensities in HU, lengths in mm):
   branch of radius ``r`` holds the vessel fraction ``f = Phi((r - d) / sigma_n)``, ``Phi`` the normal CDF and
   ``sigma_n^2 = sum_k n_k^2 sigma_k^2`` the point-spread variance along the unit direction ``n`` from the centerline
   to the voxel, with ``sigma_k^2 = spacing_k^2 / 12 + psf_mm^2`` (box slice profile plus in-plane blur);
-  ``HU <- HU + f (vessel_hu - HU)``;
+  ``HU <- HU + L f (vessel_hu - HU)`` with ``L`` the lung fraction (vessels end at the lung surface);
 - Gaussian noise of ``noise_hu`` (:func:`add_noise`), added separately so that a warped copy gets fresh noise.
 
 Vessel fractions are rasterised by splatting: the centerline is sampled densely (spacing ``clip(r / 2, 0.5,
