@@ -46,6 +46,7 @@ MATCHING_BACKENDS = {
     "tensorized": ("torch", "tensorized"),
     "online": ("keops", "online"),
     "multiscale": ("keops", "multiscale"),
+    "sparse": ("sparse", "sparse"),
 }
 #: Largest N x M for which the tensorized GeomLoss warm start and "auto" -> "tensorized" are used.
 TENSORIZED_MAX_PAIRS = 10_000_000
@@ -87,6 +88,7 @@ class Potentials:
     iterations: int
     converged: bool
     backend: str
+    support: Any = None  # sparse_ot.Support of the "sparse" backend: the pairs the plan is kept on
 
 
 @dataclass
@@ -139,9 +141,11 @@ class RobotMatching:
         Entropic blur sigma (feature units, mm for coordinates); eps = sigma^2. About the sampling distance.
     reach : float or None
         Reach tau; rho = tau^2. ``None`` is balanced OT. About the largest plausible displacement.
-    backend : {"auto", "tensorized", "online", "multiscale"}
+    backend : {"auto", "tensorized", "online", "multiscale", "sparse"}
         ``tensorized``: dense torch (small problems, no KeOps needed); ``online``: KeOps, O(N + M) memory;
-        ``multiscale``: GeomLoss multiscale warm start, then KeOps (D <= 3). ``auto`` picks by size and availability.
+        ``multiscale``: GeomLoss multiscale warm start, then KeOps (D <= 3); ``sparse``: truncated multiscale
+        Sinkhorn on CPU (:mod:`RobotSlicer.Logic.sparse_ot`), falling back to an exact backend when the plan is not
+        sparse. ``auto`` picks by size and availability (``sparse`` is opt-in for now).
     normalize : bool
         Balanced OT needs equal total masses. If True, ``alpha`` and ``beta`` are each rescaled to total mass 1;
         if False (default), unequal masses raise ``ValueError``.
@@ -296,6 +300,11 @@ class RobotMatching:
         """
         reduction, warm = self._backend_for(s)
         eps, rho, lam = self.eps, self.rho, _damping(self.eps, self.rho)
+        if reduction == "sparse":
+            pot = self._sparse_potentials(s, init)
+            if pot is not None:
+                return pot
+            reduction, warm = self._exact_backend(s)
         with torch.no_grad():
             if init is None:
                 f, g, warm = self._warm_start(s, reduction, warm)
@@ -318,12 +327,52 @@ class RobotMatching:
                 "RobOT Sinkhorn stopped after %d iterations with marginal residual %.3g > tol %.3g",
                 it, residual, self.tol,
             )
-        if any(t.requires_grad for t in (s.x, s.y, s.p, s.q, s.alpha, s.beta)):
-            f_new = -lam * eps * backends.logsumexp_cost(s.p, s.q, s.beta.log() + g / eps, eps, reduction)
-            g_new = -lam * eps * backends.logsumexp_cost(s.q, s.p, s.alpha.log() + f / eps, eps, reduction)
-            f, g = f_new, g_new
+        f, g = self._extrapolate(s, f, g, reduction, None)
         return Potentials(f=f, g=g, eps=eps, rho=rho, residual=residual, iterations=it, converged=converged,
                           backend=f"{reduction}+{warm}")
+
+    def _extrapolate(self, s: Shapes, f: torch.Tensor, g: torch.Tensor, reduction: str, support: Any
+                     ) -> tuple[torch.Tensor, torch.Tensor]:
+        """GeomLoss's "last extrapolation": one Sinkhorn update with autograd on, when an input needs gradients."""
+        if not any(t.requires_grad for t in (s.x, s.y, s.p, s.q, s.alpha, s.beta)):
+            return f, g
+        eps, lam = self.eps, _damping(self.eps, self.rho)
+        f_new = -lam * eps * _lse(s.p, s.q, s.beta.log() + g / eps, eps, reduction, support)
+        g_new = -lam * eps * _lse(s.q, s.p, s.alpha.log() + f / eps, eps, reduction,
+                                  None if support is None else support.transpose())
+        return f_new, g_new
+
+    def _exact_backend(self, s: Shapes) -> tuple[str, str]:
+        """The exact backend the sparse one falls back to: KeOps online when it works, else chunked torch."""
+        if backends.keops_available():
+            return MATCHING_BACKENDS["online"]
+        return "torch", "tensorized" if s.pairs <= TENSORIZED_MAX_PAIRS else "annealing"
+
+    def _sparse_potentials(self, s: Shapes, init: Potentials | None) -> Potentials | None:
+        """Potentials from :func:`sparse_ot.sparse_potentials`; None (logged) when the plan is not sparse."""
+        from . import sparse_ot
+
+        start = None if init is None else (init.f.detach().double().cpu().numpy(),
+                                           init.g.detach().double().cpu().numpy())
+        try:
+            sol = sparse_ot.sparse_potentials(
+                s.p.detach().double().cpu().numpy(), s.q.detach().double().cpu().numpy(),
+                s.alpha.detach().double().cpu().numpy(), s.beta.detach().double().cpu().numpy(),
+                blur=self.blur, reach=self.reach, tol=self.tol, max_iter=self.max_iter, init=start,
+            )
+        except sparse_ot.NotSparseError as exc:
+            log.info("RobOT sparse backend: the plan is not sparse (%s); using an exact backend", exc)
+            return None
+        converged = sol.residual <= self.tol
+        if not converged:
+            log.warning("RobOT sparse Sinkhorn stopped after %d iterations with marginal residual %.3g > tol %.3g",
+                        sol.iterations, sol.residual, self.tol)
+        support = sol.support.to(s.p.device)
+        f = torch.as_tensor(sol.f, dtype=s.p.dtype, device=s.p.device)
+        g = torch.as_tensor(sol.g, dtype=s.p.dtype, device=s.p.device)
+        f, g = self._extrapolate(s, f, g, "sparse", support)
+        return Potentials(f=f, g=g, eps=self.eps, rho=self.rho, residual=sol.residual, iterations=sol.iterations,
+                          converged=converged, backend="sparse+sparse", support=support)
 
     # ---------------------------------------------------------------- outputs
     def match(self, x: Any, y: Any, *, alpha: Any = None, beta: Any = None, p: Any = None, q: Any = None,
@@ -336,9 +385,14 @@ class RobotMatching:
         pot = self.potentials(s, init)
         reduction = pot.backend.split("+")[0]
         h = s.beta.log() + pot.g / pot.eps
-        lse = backends.logsumexp_cost(s.p, s.q, h, pot.eps, reduction)
+        lse = _lse(s.p, s.q, h, pot.eps, reduction, pot.support)
         w = s.alpha * torch.exp(pot.f / pot.eps + lse)
-        y_bar = backends.softmax_average(s.p, s.q, h, pot.eps, lse, s.y, reduction)
+        if reduction == "sparse":
+            from . import sparse_ot
+
+            y_bar = sparse_ot.softmax_average(pot.support, s.p, s.q, h, pot.eps, lse, s.y)
+        else:
+            y_bar = backends.softmax_average(s.p, s.q, h, pot.eps, lse, s.y, reduction)
         return MatchingResult(v=y_bar - s.x, w=w, potentials=pot)
 
     def hard_match(self, x: Any, y: Any, *, alpha: Any = None, beta: Any = None, p: Any = None, q: Any = None
@@ -347,7 +401,13 @@ class RobotMatching:
         s = self.shapes(x, y, alpha, beta, p, q)
         pot = self.potentials(s)
         reduction = pot.backend.split("+")[0]
-        idx = backends.argmax_cost(s.p, s.q, s.beta.log() + pot.g / pot.eps, pot.eps, reduction)
+        h = s.beta.log() + pot.g / pot.eps
+        if reduction == "sparse":
+            from . import sparse_ot
+
+            idx = sparse_ot.argmax_cost(pot.support, s.p, s.q, h, pot.eps)
+        else:
+            idx = backends.argmax_cost(s.p, s.q, h, pot.eps, reduction)
         return s.y[idx] - s.x, idx
 
     def plan(self, x: Any, y: Any, *, alpha: Any = None, beta: Any = None, p: Any = None, q: Any = None
@@ -363,6 +423,16 @@ class RobotMatching:
         cost = ((s.p[:, None, :] - s.q[None, :, :]) ** 2).sum(-1) / 2
         logits = s.alpha.log()[:, None] + s.beta.log()[None, :] + (pot.f[:, None] + pot.g[None, :] - cost) / pot.eps
         return logits.exp()
+
+
+def _lse(p: torch.Tensor, q: torch.Tensor, h: torch.Tensor, eps: float, reduction: str, support: Any
+         ) -> torch.Tensor:
+    """:func:`backends.logsumexp_cost`, or its restriction to the kept pairs for the sparse backend."""
+    if reduction == "sparse":
+        from . import sparse_ot
+
+        return sparse_ot.logsumexp_cost(support, p, q, h, eps)
+    return backends.logsumexp_cost(p, q, h, eps, reduction)
 
 
 def robot_matching(

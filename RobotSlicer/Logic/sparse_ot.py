@@ -1,0 +1,432 @@
+r"""Truncated multiscale Sinkhorn: the sparse CPU backend of the RobOT matching layer.
+
+At the blur scales that matter for lung vessels (about the sampling distance, 1 mm) the entropic plan of
+Eq. ``trans_plan``, ``pi_ij = alpha_i beta_j exp[(f_i + g_j - C_ij) / eps]`` with ``C_ij = |p_i - q_j|^2 / 2``, is
+extremely sparse. This module solves the unbalanced problem of Eq. ``unbalanced_Sinkhorn`` on the pairs that carry
+mass only, in the spirit of Schmitzer's stabilised sparse scaling (SIAM J. Sci. Comput. 2019):
+
+**Truncation.** With the log-masses folded into the potentials, ``f'_i = f_i + eps log(N alpha_i)`` and
+``g'_j = g_j + eps log(M beta_j)``, a pair is kept when::
+
+    C_ij - f'_i - g'_j <= truncation * eps                                         (support)
+
+so that every dropped term weighs less than ``exp(-truncation)`` times a typical one (``exp(-16) = 1e-7``). The
+support is found exactly with a KD-tree (scipy ``cKDTree``) in a lifted space: with ``a_i = sqrt(2 (F - f'_i))``,
+``b_j = sqrt(2 (G - g'_j))`` (``F``, ``G`` the maxima), ``|(p_i, a_i, 0) - (q_j, 0, b_j)|^2 / 2 =
+C_ij - f'_i - g'_j + F + G``: (support) is a fixed-radius query between two point sets.
+
+**Stabilised scaling.** The potentials ``(f^b, g^b)`` the support was built with are absorbed into the kernel
+``K_ij = exp[(f^b_i + g^b_j - C_ij) / eps]`` (a scipy CSR matrix), and the Sinkhorn updates act on scaling vectors,
+``f = f^b + eps log u``, ``g = g^b + eps log v``, with ``lambda = 1 / (1 + eps / rho)`` (1 when balanced)::
+
+    f_i <- lambda f^b_i - lambda eps log sum_j K_ij beta_j v_j
+    g_j <- lambda g^b_j - lambda eps log sum_i K_ij alpha_i u_i
+
+which is the log-domain update of :mod:`RobotSlicer.Logic.ot` restricted to the support. The support stays valid
+while every pair outside it still satisfies ``C - f - g > truncation * eps``; since those pairs had
+``C - f^b - g^b > (truncation + slack) eps^b`` when it was built, it is enough that
+``max(f - f^b) + max(g - g^b) <= (truncation + slack) eps^b - truncation * eps``, checked after every update;
+otherwise the support is rebuilt from the current potentials.
+
+**Multiscale epsilon-scaling.** ``eps`` decreases geometrically from the squared diameter to ``blur^2`` (as GeomLoss
+does). While ``sqrt(eps)`` is large, both clouds are replaced by the mass-weighted centroids of a regular grid of cell
+``~ sqrt(eps)`` (coarse levels: few points, few pairs); the potentials move to the next finer level through their
+first-order expansion ``f(x) ~ f(x_c) + <x - x_c, x_c - T(x_c)>`` (``T`` the barycentric map, ``grad f = x - T(x)``).
+At the target ``eps`` the full clouds iterate until the marginal residual of :func:`RobotSlicer.Logic.ot.
+marginal_residual` is below ``tol``.
+
+A problem whose support is not sparse (blur comparable to the clouds, see ``max_pairs_per_point``) raises
+:class:`NotSparseError`; the matching layer then falls back to an exact backend.
+
+Everything here runs in float64 numpy without autograd; the differentiable reductions on the final support are the
+torch functions at the end of the module.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse
+import torch
+from scipy.spatial import cKDTree
+
+log = logging.getLogger(__name__)
+
+#: Pairs with ``C - f' - g' > TRUNCATION * eps`` are dropped (relative weight below exp(-14) = 8e-7).
+TRUNCATION = 14.0
+#: Extra margin, in units of eps, with which a support is built so that it survives small potential updates.
+SLACK = 4.0
+#: Above this many kept pairs per point the plan is "not sparse": use an exact backend.
+MAX_PAIRS_PER_POINT = 500
+#: ... or more than this fraction of all N x M pairs.
+DENSE_FRACTION = 0.25
+#: Potentials are re-absorbed into the kernel when they moved by more than ABSORB * eps.
+ABSORB = 30.0
+#: Most (iterate, rebuild the support) rounds per level.
+ROUNDS = 4
+#: Default over-relaxation of the Sinkhorn updates.
+OMEGA = 1.0
+#: Most Sinkhorn iterations per coarse level.
+COARSE_ITER = 100
+
+
+class NotSparseError(RuntimeError):
+    """The truncated plan would hold too many pairs: the problem should run on an exact (dense) backend."""
+
+
+@dataclass
+class Support:
+    """The kept pairs ``(rows[k], cols[k])`` of an N x M plan, sorted by row (CSR order), as int64 torch tensors."""
+
+    rows: torch.Tensor
+    cols: torch.Tensor
+    n: int
+    m: int
+
+    def transpose(self) -> Support:
+        """The same pairs seen from the other cloud (sorted by column)."""
+        order = torch.argsort(self.cols, stable=True)
+        return Support(rows=self.cols[order], cols=self.rows[order], n=self.m, m=self.n)
+
+    def to(self, device: torch.device) -> Support:
+        return Support(rows=self.rows.to(device), cols=self.cols.to(device), n=self.n, m=self.m)
+
+
+# ----------------------------------------------------------------------------------------------------- support
+def truncated_pairs(p: np.ndarray, q: np.ndarray, fp: np.ndarray, gq: np.ndarray, bound: float
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    r"""The pairs with ``gap_ij = |p_i - q_j|^2 / 2 - fp_i - gq_j <= bound``, found exactly by a lifted KD-tree query.
+
+    A row (column) whose smallest gap ``gap_i^min`` is above 0 keeps ``gap_ij <= gap_i^min + bound`` instead, so that
+    no row or column is ever empty. Returns ``(i, j)`` int64 arrays, unsorted, without duplicates.
+
+    Before lifting, the linear trend of the potentials is moved into the positions (exact for the squared cost):
+    with ``w`` the least-squares slope of ``-fp`` over ``p``, ``gap_ij = |p_i + w - q_j|^2 / 2 - (fp_i + <w, p_i> +
+    |w|^2 / 2) - (gq_j - <w, q_j>)``; a translation between the clouds then costs nothing in the lifted coordinates.
+    """
+    n, m = len(p), len(q)
+    design = np.hstack([p - p.mean(0), np.ones((n, 1))])
+    w = -np.linalg.lstsq(design, fp, rcond=None)[0][:-1]
+    f_t = fp + p @ w + 0.5 * float(w @ w)
+    g_t = gq - q @ w
+    big_f, big_g = float(f_t.max()), float(g_t.max())
+    lifted_p = np.hstack([p + w, np.sqrt(2.0 * (big_f - f_t))[:, None], np.zeros((n, 1))])
+    lifted_q = np.hstack([q, np.zeros((m, 1)), np.sqrt(2.0 * (big_g - g_t))[:, None]])
+    tree_p, tree_q = cKDTree(lifted_p), cKDTree(lifted_q)
+    shift = big_f + big_g  # |lifted_p_i - lifted_q_j|^2 / 2 = gap_ij + shift
+    row_min = tree_q.query(lifted_p, k=1, workers=-1)[0] ** 2 / 2 - shift
+    col_min = tree_p.query(lifted_q, k=1, workers=-1)[0] ** 2 / 2 - shift
+    if bound + shift > 0:
+        found = tree_p.sparse_distance_matrix(tree_q, math.sqrt(2.0 * (bound + shift)), output_type="ndarray")
+        i, j = found["i"].astype(np.int64), found["j"].astype(np.int64)
+    else:
+        i = j = np.zeros(0, np.int64)
+    lone_rows, lone_cols = np.flatnonzero(row_min > 0), np.flatnonzero(col_min > 0)
+    if not (lone_rows.size or lone_cols.size):
+        return i, j
+    drop = np.isin(i, lone_rows) | np.isin(j, lone_cols)
+    rows, cols = [i[~drop]], [j[~drop]]
+    lone_row_mask = np.zeros(n, bool)
+    lone_row_mask[lone_rows] = True
+    for own, mins, tree, lifted, is_row in ((lone_rows, row_min, tree_q, lifted_p, True),
+                                            (lone_cols, col_min, tree_p, lifted_q, False)):
+        if not own.size:
+            continue
+        hits = tree.query_ball_point(lifted[own], np.sqrt(2.0 * (np.maximum(mins[own], 0) + bound + shift)),
+                                     workers=-1)
+        count = np.fromiter((len(h) for h in hits), np.int64, len(hits))
+        other = np.concatenate([np.asarray(h, np.int64) for h in hits])
+        mine = np.repeat(own, count)
+        if is_row:
+            rows.append(mine)
+            cols.append(other)
+        else:  # pairs of a lone column with lone rows came with those rows
+            keep = ~lone_row_mask[other]
+            rows.append(other[keep])
+            cols.append(mine[keep])
+    return np.concatenate(rows), np.concatenate(cols)
+
+
+@dataclass
+class Grid:
+    """One level of the multiscale hierarchy: mass-weighted centroids of the points in each grid cell.
+
+    ``points`` (L, D) centroids, ``mass`` (L,) summed masses, ``parent`` (N,) the cell of each finer point.
+    """
+
+    points: np.ndarray
+    mass: np.ndarray
+    parent: np.ndarray
+
+
+def grid_clusters(points: np.ndarray, mass: np.ndarray, cell: float, origin: np.ndarray) -> Grid:
+    """Cluster ``points`` (with masses) on the regular grid of spacing ``cell`` anchored at ``origin``.
+
+    Cells are nested when ``cell`` halves, so that every cell of a finer level has one parent. Centroids are
+    mass-weighted (plain means in cells of zero mass).
+    """
+    keys = np.floor((points - origin) / cell).astype(np.int64)
+    _, parent = np.unique(keys, axis=0, return_inverse=True)
+    parent = parent.reshape(-1)
+    total = np.bincount(parent, weights=mass)
+    w = np.where(total[parent] > 0, mass, 1.0)
+    norm = np.bincount(parent, weights=w)
+    centroids = np.stack([np.bincount(parent, weights=w * points[:, d]) for d in range(points.shape[1])], 1)
+    return Grid(points=centroids / norm[:, None], mass=total, parent=parent)
+
+
+# ------------------------------------------------------------------------------------------------------ solver
+class _Level:
+    """The truncated kernel of one (moving level, fixed level) pair and its Sinkhorn iterations (float64 numpy)."""
+
+    def __init__(self, p: np.ndarray, q: np.ndarray, a: np.ndarray, b: np.ndarray, rho: float | None,
+                 truncation: float, max_pairs: int) -> None:
+        self.p, self.q, self.a, self.b, self.rho = p, q, a, b, rho
+        self.truncation, self.max_pairs = truncation, max_pairs
+        # log-masses of the truncation test: pi_ij / alpha_i = exp(-gap_ij / eps) / alpha_i with
+        # gap = C - f - eps log alpha - g - eps log beta; log(max(N, M)) makes the test relative to a uniform share
+        self.log_a = np.log(np.maximum(a / a.sum(), 1e-300))
+        self.log_b = np.log(np.maximum(b / b.sum(), 1e-300))
+        self.log_size = math.log(max(len(a), len(b)))
+        self.rebuilds = 0
+
+    # ------------------------------------------------------------------ kernel
+    def build(self, f: np.ndarray, g: np.ndarray, eps: float) -> None:
+        """Build the support from ``(f, g)`` with margin ``(truncation + SLACK) eps`` and absorb ``(f, g)``."""
+        t0 = time.perf_counter()
+        n, m = len(self.p), len(self.q)
+        margin = (self.truncation + SLACK) * eps
+        i, j = truncated_pairs(self.p, self.q, f + eps * self.log_a, g + eps * self.log_b,
+                               margin + eps * self.log_size)
+        if i.size > self.max_pairs:
+            raise NotSparseError(f"{i.size} pairs at blur {math.sqrt(eps):.3g} (limit {self.max_pairs})")
+        order = np.argsort(i, kind="stable")
+        self.rows, self.cols = i[order], j[order]
+        diff = self.p[self.rows] - self.q[self.cols]
+        self.cost = 0.5 * np.einsum("kd,kd->k", diff, diff)
+        self.indptr = np.concatenate([[0], np.cumsum(np.bincount(self.rows, minlength=n))])
+        self.built_margin = margin
+        self.f_built, self.g_built = f.copy(), g.copy()
+        self.absorb(f, g, eps)
+        self.rebuilds += 1
+        log.debug("sparse: support %d x %d -> %d pairs at sigma %.3g in %.3f s", n, m, i.size, math.sqrt(eps),
+                  time.perf_counter() - t0)
+
+    def absorb(self, f: np.ndarray, g: np.ndarray, eps: float) -> None:
+        """Set the kernel ``K_ij = exp[(f_i + g_j - C_ij) / eps]`` on the support (scalings back to 1)."""
+        self.fb, self.gb, self.eps = f.copy(), g.copy(), eps
+        values = np.exp((f[self.rows] + g[self.cols] - self.cost) / eps)
+        self.kernel = scipy.sparse.csr_matrix((values, self.cols, self.indptr), shape=(len(self.p), len(self.q)))
+
+    def valid_for(self, f: np.ndarray, g: np.ndarray, eps: float) -> bool:
+        """Whether every pair outside the support has ``C - f - g > truncation * eps`` (see module docstring)."""
+        drift = float((f - self.f_built).max() + (g - self.g_built).max())
+        return drift <= self.built_margin - self.truncation * eps
+
+    # -------------------------------------------------------------- iterations
+    def row_sums(self, g: np.ndarray) -> np.ndarray:
+        """``sum_j K_ij beta_j exp((g_j - g^b_j) / eps)``: the row marginal up to the factor ``alpha_i u_i``."""
+        return self.kernel @ (self.b * np.exp((g - self.gb) / self.eps))
+
+    def col_sums(self, f: np.ndarray) -> np.ndarray:
+        return self.kernel.T @ (self.a * np.exp((f - self.fb) / self.eps))
+
+    def residual(self, f: np.ndarray, sums: np.ndarray) -> float:
+        """:func:`RobotSlicer.Logic.ot.marginal_residual` of the truncated plan."""
+        row = self.a * np.exp((f - self.fb) / self.eps) * sums
+        target = self.a if self.rho is None else self.a * np.exp(-f / self.rho)
+        return float(np.abs(row - target).sum() / self.a.sum())
+
+    def solve(self, f: np.ndarray, g: np.ndarray, eps: float, tol: float, max_iter: int, omega: float
+              ) -> tuple[np.ndarray, np.ndarray, float, int]:
+        """Sinkhorn iterations at ``eps`` from ``(f, g)`` until the residual is <= ``tol`` or ``max_iter``.
+
+        The support is built from the starting potentials; when the iterations end with potentials outside its
+        validity bound, it is rebuilt from them and the iterations go on (at most ``ROUNDS`` rounds). ``omega``
+        over-relaxes the updates.
+        """
+        self.build(f, g, eps)
+        lam = 1.0 if self.rho is None else 1.0 / (1.0 + eps / self.rho)
+        it = 0
+        for _ in range(ROUNDS):
+            while True:
+                if max(np.abs(f - self.fb).max(), np.abs(g - self.gb).max()) > ABSORB * eps:
+                    self.absorb(f, g, eps)
+                sums = self.row_sums(g)
+                residual = self.residual(f, sums)
+                if residual <= tol or it >= max_iter:
+                    break
+                f_new = lam * (self.fb - eps * np.log(sums))
+                f = f_new if omega == 1.0 else (1 - omega) * f + omega * f_new
+                g_new = lam * (self.gb - eps * np.log(self.col_sums(f)))
+                g = g_new if omega == 1.0 else (1 - omega) * g + omega * g_new
+                it += 1
+            if self.valid_for(f, g, eps):
+                break
+            self.build(f, g, eps)
+            residual = self.residual(f, self.row_sums(g))
+        return f, g, residual, it
+
+    def barycentres(self, f: np.ndarray, g: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``T(p_i) = sum_j pi_ij q_j / sum_j pi_ij`` and the same for the fixed side (feature units)."""
+        bv = self.b * np.exp((g - self.gb) / self.eps)
+        au = self.a * np.exp((f - self.fb) / self.eps)
+        rows = self.kernel @ np.hstack([self.q * bv[:, None], bv[:, None]])
+        cols = self.kernel.T @ np.hstack([self.p * au[:, None], au[:, None]])
+        return rows[:, :-1] / rows[:, -1:], cols[:, :-1] / cols[:, -1:]
+
+
+@dataclass
+class SparseSolution:
+    """Converged potentials (float64 numpy), the final support and diagnostics of :func:`sparse_potentials`."""
+
+    f: np.ndarray
+    g: np.ndarray
+    support: Support
+    residual: float
+    iterations: int
+    rebuilds: int
+    levels: int
+
+
+def sparse_potentials(
+    p: np.ndarray,
+    q: np.ndarray,
+    alpha: np.ndarray,
+    beta: np.ndarray,
+    *,
+    blur: float,
+    reach: float | None,
+    tol: float,
+    max_iter: int,
+    init: tuple[np.ndarray, np.ndarray] | None = None,
+    truncation: float = TRUNCATION,
+    max_pairs_per_point: int = MAX_PAIRS_PER_POINT,
+    omega: float = OMEGA,
+    coarse_iter: int = COARSE_ITER,
+) -> SparseSolution:
+    r"""Potentials of Eq. ``unbalanced_Sinkhorn`` at ``eps = blur^2`` by truncated multiscale Sinkhorn.
+
+    Parameters
+    ----------
+    p, q : (N, D), (M, D) float64
+        Features (mm), centred. ``alpha``, ``beta``: (N,), (M,) masses.
+    blur, reach : float, float or None
+        sigma and tau (mm); eps = blur^2, rho = reach^2.
+    tol, max_iter
+        Stop the iterations at the target eps when the marginal residual is <= ``tol`` or after ``max_iter``.
+    init : (f, g), optional
+        Potentials of a nearby problem: skip the coarse levels and start at the target eps.
+    truncation : float
+        Pairs with ``C - f' - g' > truncation * eps`` are dropped.
+    max_pairs_per_point : int
+        Raise :class:`NotSparseError` when a support exceeds this many pairs per point.
+    omega : float
+        Over-relaxation of the Sinkhorn updates, in [1, 2).
+    coarse_iter : int
+        Most Sinkhorn iterations on each coarse level (each stops earlier at ``tol``).
+
+    Levels: sigma_l = blur 2^l on grids of cell 2 sigma_l, coarsest first, each solved at eps_l = sigma_l^2 from
+    the potentials of the level above; then the full clouds at eps = blur^2.
+    """
+    rho = None if reach is None else reach * reach
+    n, m = len(p), len(q)
+    # not sparse: more pairs per point than allowed, or a good part of all pairs (a dense backend is then better)
+    fine = _Level(p, q, alpha, beta, rho, truncation, int(min(max_pairs_per_point * (n + m), DENSE_FRACTION * n * m)))
+    levels, rebuilds, it_coarse = 1, 0, 0
+    if init is not None:
+        f, g = (np.asarray(t, np.float64) for t in init)
+    else:
+        both = np.vstack([p, q])
+        lo = both.min(0)
+        diameter = max(float(np.linalg.norm(both.max(0) - lo)), blur)
+        level, grids = None, None
+        f = g = np.zeros(0)
+        for lv in range(max(1, math.ceil(math.log2(diameter / blur)) - 1), 0, -1):
+            sigma = blur * 2.0**lv
+            gp, gq = grid_clusters(p, alpha, 2 * sigma, lo), grid_clusters(q, beta, 2 * sigma, lo)
+            new = _Level(gp.points, gq.points, gp.mass, gq.mass, rho, truncation, len(gp.points) * len(gq.points))
+            if level is None:
+                f, g = np.zeros(len(gp.points)), np.zeros(len(gq.points))
+            else:
+                f, g = _refine(level, f, g, grids, (gp, gq), p, q)
+            f, g, res, its = new.solve(f, g, sigma * sigma, tol, coarse_iter, omega)
+            log.debug("sparse: level sigma %.3g: %d x %d points, %d iterations, residual %.3g", sigma,
+                      len(gp.points), len(gq.points), its, res)
+            it_coarse += its
+            rebuilds += new.rebuilds
+            levels += 1
+            level, grids = new, (gp, gq)
+        f, g = _refine(level, f, g, grids, (None, None), p, q)
+    eps = blur * blur
+    f, g, residual, it = fine.solve(f, g, eps, tol, max_iter, omega)
+    # Final support: the pairs within ``truncation`` of the final potentials (what the matching sums over).
+    gap = fine.cost - (f + eps * fine.log_a)[fine.rows] - (g + eps * fine.log_b)[fine.cols]
+    keep = gap <= (truncation + fine.log_size) * eps
+    support = Support(rows=torch.from_numpy(fine.rows[keep]), cols=torch.from_numpy(fine.cols[keep]), n=n, m=m)
+    log.debug("sparse: %d levels, %d coarse + %d fine iterations, residual %.3g", levels, it_coarse, it, residual)
+    return SparseSolution(f=f, g=g, support=support, residual=residual, iterations=it,
+                          rebuilds=rebuilds + fine.rebuilds, levels=levels)
+
+
+def _refine(level: _Level, f: np.ndarray, g: np.ndarray, coarse: tuple[Grid, Grid],
+            finer: tuple[Grid | None, Grid | None], p: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Potentials on the next finer level (grid, or the points for ``None``) by first-order expansion.
+
+    ``grad f(x) = x - T(x)`` for the entropic potentials (``T`` the barycentric map), so a finer point ``x`` in the
+    cell of centroid ``x_c`` gets ``f(x) = f(x_c) + <x - x_c, x_c - T(x_c)>``; the same for ``g``.
+    """
+    tp, tq = level.barycentres(f, g)
+    out = []
+    for pot, grid, centres, targets, fine_grid, pts in ((f, coarse[0], level.p, tp, finer[0], p),
+                                                         (g, coarse[1], level.q, tq, finer[1], q)):
+        new_points = pts if fine_grid is None else fine_grid.points
+        parent = grid.parent
+        if fine_grid is not None:  # the coarse cell of each finer centroid: that of any of its points
+            first = np.zeros(len(fine_grid.points), np.int64)
+            first[fine_grid.parent] = np.arange(len(fine_grid.parent))
+            parent = grid.parent[first]
+        out.append(pot[parent] - np.einsum("kd,kd->k", new_points - centres[parent], targets[parent] - centres[parent]))
+    return out[0], out[1]
+
+
+# ------------------------------------------------------------------------- differentiable reductions (torch)
+def _logits(support: Support, p: torch.Tensor, q: torch.Tensor, h: torch.Tensor, eps: float) -> torch.Tensor:
+    diff = p[support.rows] - q[support.cols]
+    return h[support.cols] - (diff * diff).sum(-1) / (2 * eps)
+
+
+def logsumexp_cost(support: Support, p: torch.Tensor, q: torch.Tensor, h: torch.Tensor, eps: float) -> torch.Tensor:
+    """``LSE_{j in support(i)} [h_j - |p_i - q_j|^2 / (2 eps)]``, shape (N,): :func:`backends.logsumexp_cost` on
+    the kept pairs (rows without pairs give -inf). Differentiable in ``p``, ``q`` and ``h``."""
+    t = _logits(support, p, q, h, eps)
+    shift = torch.full((support.n,), -math.inf, dtype=t.dtype, device=t.device)
+    shift = shift.scatter_reduce(0, support.rows, t.detach(), reduce="amax", include_self=True)
+    safe = torch.where(torch.isfinite(shift), shift, torch.zeros_like(shift))
+    sums = torch.zeros(support.n, dtype=t.dtype, device=t.device).index_add(0, support.rows,
+                                                                           torch.exp(t - safe[support.rows]))
+    return safe + torch.log(sums)
+
+
+def softmax_average(support: Support, p: torch.Tensor, q: torch.Tensor, h: torch.Tensor, eps: float,
+                    lse: torch.Tensor, values: torch.Tensor) -> torch.Tensor:
+    """``sum_{j in support(i)} exp(h_j - |p_i - q_j|^2 / (2 eps) - lse_i) values_j``, shape (N, K)."""
+    weight = torch.exp(_logits(support, p, q, h, eps) - lse[support.rows])
+    out = torch.zeros(support.n, values.shape[1], dtype=values.dtype, device=values.device)
+    return out.index_add(0, support.rows, weight[:, None] * values[support.cols])
+
+
+def argmax_cost(support: Support, p: torch.Tensor, q: torch.Tensor, h: torch.Tensor, eps: float) -> torch.Tensor:
+    """``argmax_{j in support(i)} [h_j - |p_i - q_j|^2 / (2 eps)]``, shape (N,), int64."""
+    with torch.no_grad():
+        t = _logits(support, p, q, h, eps)
+        best = torch.full((support.n,), -math.inf, dtype=t.dtype, device=t.device)
+        best = best.scatter_reduce(0, support.rows, t, reduce="amax", include_self=True)
+        hit = t >= best[support.rows]
+        idx = torch.zeros(support.n, dtype=torch.int64, device=t.device)
+        idx[support.rows[hit]] = support.cols[hit]
+        return idx

@@ -1,0 +1,82 @@
+"""The sparse (truncated multiscale) CPU backend against the exact dense backend, and its support structure."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from RobotSlicer.Logic import sparse_ot
+from RobotSlicer.Logic.ot import RobotMatching
+
+
+@pytest.fixture(scope="module")
+def vessel_patch(vessel_pair):
+    """1,000 moving points of one lung region (about 1 mm apart along the vessels) and the 1,000 fixed points
+    that correspond to them: a realistic deformation with blur-scale sampling."""
+    source, target = vessel_pair
+    centre = source.points.mean(0)
+    idx = np.sort(np.argsort(np.linalg.norm(source.points - centre, axis=1))[:1000])
+    src, tgt = source.subset(idx), target.subset(idx)
+    return src.points, tgt.points, src.masses(), tgt.masses()
+
+
+def test_truncated_pairs_are_exactly_the_pairs_below_the_bound():
+    rng = np.random.default_rng(0)
+    p, q = rng.normal(size=(300, 3)) * 10, rng.normal(size=(280, 3)) * 10 + 3
+    fp, gq = rng.normal(size=300) * 20 + p @ [1.0, -2.0, 0.5], rng.normal(size=280) * 20
+    gap = ((p[:, None] - q[None]) ** 2).sum(-1) / 2 - fp[:, None] - gq[None]
+    bound = float(np.quantile(gap, 0.05))
+    i, j = sparse_ot.truncated_pairs(p, q, fp, gq, bound)
+    got = set(zip(i.tolist(), j.tolist(), strict=True))
+    assert len(got) == len(i)  # no duplicates
+    want = set(zip(*np.nonzero(gap <= bound), strict=True))
+    # every pair below the bound is found; extra pairs only for rows/columns whose smallest gap is above 0
+    assert want <= got
+    extra = got - want
+    row_min, col_min = gap.min(1), gap.min(0)
+    assert all(row_min[a] > 0 or col_min[b] > 0 for a, b in extra)
+
+
+@pytest.mark.parametrize(("blur", "reach"), [(2.0, None), (2.0, 10.0), (1.0, 5.0)])
+def test_sparse_matching_equals_exact_backend(vessel_patch, blur, reach):
+    x, y, a, b = vessel_patch
+    a, b = a / a.sum(), b / b.sum()
+    exact = RobotMatching(blur=blur, reach=reach, backend="tensorized", tol=1e-5, max_iter=5000)
+    sparse = RobotMatching(blur=blur, reach=reach, backend="sparse", tol=1e-5, max_iter=5000)
+    ref = exact.match(torch.tensor(x), torch.tensor(y), alpha=torch.tensor(a), beta=torch.tensor(b))
+    got = sparse.match(torch.tensor(x), torch.tensor(y), alpha=torch.tensor(a), beta=torch.tensor(b))
+    assert ref.potentials.converged and got.potentials.converged
+    assert got.potentials.backend == "sparse+sparse"
+    dv = (got.v - ref.v).norm(dim=1).numpy()
+    assert np.quantile(dv, 0.99) <= 0.05, np.quantile(dv, 0.99)
+    assert float((got.w - ref.w).abs().max() / ref.w.abs().max()) <= 1e-3
+    # potentials: equal up to the constant shift of balanced OT, relative to their spread
+    f_ref, f = ref.potentials.f.numpy(), got.potentials.f.numpy()
+    shift = 0.0 if reach is not None else float(np.median(f - f_ref))
+    assert np.abs(f - shift - f_ref).max() <= 1e-3 * np.ptp(f_ref) + 1e-2 * blur**2
+    # at blur about the sampling distance the plan is sparse: tens of pairs per point, not N
+    if blur <= 2.0:
+        assert got.potentials.support.rows.numel() < 0.1 * len(x) * len(y)
+
+
+def test_sparse_backend_is_differentiable(vessel_patch):
+    x, y, a, b = (torch.tensor(t) for t in vessel_patch)
+    xt = x[:300].clone().requires_grad_(True)
+    layer = RobotMatching(blur=2.0, reach=None, backend="sparse", normalize=True, tol=1e-5, max_iter=5000)
+    result = layer.match(xt, y[:300], alpha=a[:300], beta=b[:300])
+    (result.v ** 2).sum().backward()
+    assert xt.grad is not None and bool(torch.isfinite(xt.grad).all()) and float(xt.grad.abs().max()) > 0
+
+
+def test_dense_plan_falls_back_to_exact_backend(vessel_patch, caplog):
+    x, y, a, b = vessel_patch
+    # blur comparable to the whole patch: every pair carries mass, the sparse backend must not be used
+    layer = RobotMatching(blur=200.0, reach=None, backend="sparse", normalize=True, tol=1e-6, max_iter=5000)
+    with caplog.at_level("INFO", logger="RobotSlicer.Logic.ot"):
+        result = layer.match(x[:200], y[:200], alpha=a[:200], beta=b[:200])
+    assert result.potentials.backend != "sparse+sparse"
+    assert "not sparse" in caplog.text
+    ref = RobotMatching(blur=200.0, backend="tensorized", normalize=True, tol=1e-6, max_iter=5000).match(
+        x[:200], y[:200], alpha=a[:200], beta=b[:200])
+    assert np.abs(result.v.numpy() - ref.v.numpy()).max() < 1e-3
