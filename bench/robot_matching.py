@@ -8,7 +8,8 @@ iterations at ``eps = blur^2`` and the matching ``(v, w)`` -- on float32 CPU tor
 
 - ``tensorized``: dense (row-chunked) torch; run only where N x M <= 1e8 pairs, else "skip (does not fit)";
 - ``online``: KeOps reductions, O(N + M) memory;
-- ``multiscale``: GeomLoss multiscale warm start, then KeOps.
+- ``multiscale``: GeomLoss multiscale warm start, then KeOps;
+- ``sparse``: the truncated multiscale Sinkhorn of :mod:`RobotSlicer.Logic.sparse_ot` (scipy, CPU).
 
 and two baselines at the same size:
 
@@ -74,7 +75,7 @@ if str(REPO_ROOT) not in sys.path:
     sys.path.insert(0, str(REPO_ROOT))
 
 #: RobOT backends, in table order.
-ROBOT_METHODS = ("tensorized", "online", "multiscale")
+ROBOT_METHODS = ("tensorized", "online", "multiscale", "sparse")
 #: Baselines, in table order.
 BASELINES = ("pot", "nn")
 #: The tensorized backend and POT are run only up to this many (i, j) pairs.
@@ -83,7 +84,8 @@ DENSE_MAX_PAIRS = 100_000_000
 POT_MAX_POINTS = 10_000
 #: Points per cloud of the warm-up call.
 WARMUP_POINTS = 256
-LABELS = {"tensorized": "tensorized", "online": "online", "multiscale": "multiscale", "pot": "POT", "nn": "NN"}
+LABELS = {"tensorized": "tensorized", "online": "online", "multiscale": "multiscale", "sparse": "sparse",
+          "pot": "POT", "nn": "NN"}
 
 
 # --------------------------------------------------------------------------------------------------------- data

@@ -24,18 +24,20 @@ def vessel_patch(vessel_pair):
 def test_truncated_pairs_are_exactly_the_pairs_below_the_bound():
     rng = np.random.default_rng(0)
     p, q = rng.normal(size=(300, 3)) * 10, rng.normal(size=(280, 3)) * 10 + 3
-    fp, gq = rng.normal(size=300) * 20 + p @ [1.0, -2.0, 0.5], rng.normal(size=280) * 20
-    gap = ((p[:, None] - q[None]) ** 2).sum(-1) / 2 - fp[:, None] - gq[None]
-    bound = float(np.quantile(gap, 0.05))
-    i, j = sparse_ot.truncated_pairs(p, q, fp, gq, bound)
+    # potentials with a strong quadratic trend (moved into the positions by the lifted query) and noise
+    fp = rng.normal(size=300) * 20 + p @ [1.0, -2.0, 0.5] + 0.2 * (p**2).sum(1)
+    gq = rng.normal(size=280) * 20 - 150.0
+    cost = ((p[:, None] - q[None]) ** 2).sum(-1) / 2
+    bound = float(np.quantile(cost - fp[:, None] - gq[None], 0.05))
+    i, j, fp2, gq2 = sparse_ot.truncated_pairs(p, q, fp, gq, bound)
     got = set(zip(i.tolist(), j.tolist(), strict=True))
     assert len(got) == len(i)  # no duplicates
-    want = set(zip(*np.nonzero(gap <= bound), strict=True))
-    # every pair below the bound is found; extra pairs only for rows/columns whose smallest gap is above 0
-    assert want <= got
-    extra = got - want
-    row_min, col_min = gap.min(1), gap.min(0)
-    assert all(row_min[a] > 0 or col_min[b] > 0 for a, b in extra)
+    gap = cost - fp2[:, None] - gq2[None]
+    assert got == set(zip(*np.nonzero(gap <= bound), strict=True))  # exactly the pairs below the bound
+    # potentials only ever raised, and only where a row or column would otherwise be empty (hard c-transform)
+    assert np.all(fp2 >= fp - 1e-9) and np.all(gq2 >= gq - 1e-9)
+    assert np.bincount(i, minlength=300).min() > 0 and np.bincount(j, minlength=280).min() > 0
+    assert np.all(gap.min(1)[fp2 > fp + 1e-9] <= 1e-6)  # a raised row reaches gap 0 at its best pair
 
 
 @pytest.mark.parametrize(("blur", "reach"), [(2.0, None), (2.0, 10.0), (1.0, 5.0)])

@@ -97,58 +97,81 @@ class Support:
 
 
 # ----------------------------------------------------------------------------------------------------- support
+def _affine_change_of_variables(p: np.ndarray, q: np.ndarray, fp: np.ndarray, gq: np.ndarray
+                                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    r"""Move the quadratic trend of ``fp`` into the positions, exactly: returns ``(p^, q^, f~, g~)`` with
+    ``|p_i - q_j|^2 / 2 - fp_i - gq_j = |p^_i - q^_j|^2 / 2 - f~_i - g~_j`` for all pairs.
+
+    With the least-squares fit ``fp ~ c + <w, p> + p^T S p / 2`` and ``A = I - S`` (symmetric, eigenvalues
+    floored at 0.05; ``x -> A x - w`` is the affine part of the barycentric map), ``L = A^{1/2}``:
+    ``p^ = L p``, ``q^ = L^{-1} (q + w)``, ``f~ = fp - <w, p> - p^T S p / 2`` and
+    ``g~ = gq + (q + w)^T A^{-1} (q + w) / 2 - |q|^2 / 2``. The lifted coordinates then only carry the non-affine
+    part of the potentials, which keeps the KD-tree query tight.
+    """
+    d = p.shape[1]
+    iu = np.triu_indices(d, 1)
+    design = np.hstack([np.ones((len(p), 1)), p, 0.5 * p**2, p[:, iu[0]] * p[:, iu[1]]])
+    coef = np.linalg.lstsq(design, fp, rcond=None)[0]
+    w = coef[1 : d + 1]
+    s_mat = np.diag(coef[d + 1 : 2 * d + 1])
+    s_mat[iu] = s_mat[iu[::-1]] = coef[2 * d + 1 :]
+    ev, vec = np.linalg.eigh(np.eye(d) - s_mat)
+    ev = np.maximum(ev, 0.05)
+    s_mat = np.eye(d) - (vec * ev) @ vec.T
+    root, root_inv, a_inv = (vec * np.sqrt(ev)) @ vec.T, (vec / np.sqrt(ev)) @ vec.T, (vec / ev) @ vec.T
+    qw = q + w
+    f_t = fp - p @ w - 0.5 * np.einsum("nd,de,ne->n", p, s_mat, p)
+    g_t = gq + 0.5 * np.einsum("nd,de,ne->n", qw, a_inv, qw) - 0.5 * np.einsum("nd,nd->n", q, q)
+    return p @ root, qw @ root_inv, f_t, g_t
+
+
+def _lift(p: np.ndarray, pot: np.ndarray, side: int) -> tuple[np.ndarray, float]:
+    """Points ``(p, sqrt(2 (max pot - pot)))``, the lifted coordinate in column ``D + side`` of ``D + 2``."""
+    top = float(pot.max())
+    lifted = np.zeros((len(p), p.shape[1] + 2))
+    lifted[:, : p.shape[1]] = p
+    lifted[:, p.shape[1] + side] = np.sqrt(2.0 * (top - pot))
+    return lifted, top
+
+
+def _raise_lone(tree: cKDTree, lifted: np.ndarray, pot: np.ndarray, lone: np.ndarray, top_other: float
+                ) -> np.ndarray:
+    """Hard c-transform on the rows ``lone``: raise their potential so that their smallest gap becomes 0."""
+    dist = tree.query(lifted[lone], k=1)[0]
+    out = pot.copy()
+    out[lone] += np.maximum(dist**2 / 2 - float(pot.max()) - top_other, 0.0)
+    return out
+
+
 def truncated_pairs(p: np.ndarray, q: np.ndarray, fp: np.ndarray, gq: np.ndarray, bound: float
-                    ) -> tuple[np.ndarray, np.ndarray]:
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     r"""The pairs with ``gap_ij = |p_i - q_j|^2 / 2 - fp_i - gq_j <= bound``, found exactly by a lifted KD-tree query.
 
-    A row (column) whose smallest gap ``gap_i^min`` is above 0 keeps ``gap_ij <= gap_i^min + bound`` instead, so that
-    no row or column is ever empty. Returns ``(i, j)`` int64 arrays, unsorted, without duplicates.
-
-    Before lifting, the linear trend of the potentials is moved into the positions (exact for the squared cost):
-    with ``w`` the least-squares slope of ``-fp`` over ``p``, ``gap_ij = |p_i + w - q_j|^2 / 2 - (fp_i + <w, p_i> +
-    |w|^2 / 2) - (gq_j - <w, q_j>)``; a translation between the clouds then costs nothing in the lifted coordinates.
+    Rows (then columns) left without any pair have their potential raised first -- the hard c-transform
+    ``fp_i = min_j (C_ij - gq_j)`` -- so that no row or column is ever empty. Returns ``(i, j, fp, gq)``: int64 pair
+    indices (unsorted, no duplicates) and the potentials the support was built for. The quadratic trend of the
+    potentials is moved into the positions first (:func:`_affine_change_of_variables`).
     """
-    n, m = len(p), len(q)
-    design = np.hstack([p - p.mean(0), np.ones((n, 1))])
-    w = -np.linalg.lstsq(design, fp, rcond=None)[0][:-1]
-    f_t = fp + p @ w + 0.5 * float(w @ w)
-    g_t = gq - q @ w
-    big_f, big_g = float(f_t.max()), float(g_t.max())
-    lifted_p = np.hstack([p + w, np.sqrt(2.0 * (big_f - f_t))[:, None], np.zeros((n, 1))])
-    lifted_q = np.hstack([q, np.zeros((m, 1)), np.sqrt(2.0 * (big_g - g_t))[:, None]])
-    tree_p, tree_q = cKDTree(lifted_p), cKDTree(lifted_q)
-    shift = big_f + big_g  # |lifted_p_i - lifted_q_j|^2 / 2 = gap_ij + shift
-    row_min = tree_q.query(lifted_p, k=1, workers=-1)[0] ** 2 / 2 - shift
-    col_min = tree_p.query(lifted_q, k=1, workers=-1)[0] ** 2 / 2 - shift
-    if bound + shift > 0:
-        found = tree_p.sparse_distance_matrix(tree_q, math.sqrt(2.0 * (bound + shift)), output_type="ndarray")
+    ph, qh, f_t, g_t = _affine_change_of_variables(p, q, fp, gq)
+    offset_f, offset_g = fp - f_t, gq - g_t
+    for _ in range(3):
+        lifted_p, top_f = _lift(ph, f_t, 0)
+        lifted_q, top_g = _lift(qh, g_t, 1)
+        tree_p, tree_q = cKDTree(lifted_p), cKDTree(lifted_q)
+        radius = math.sqrt(2.0 * max(bound + top_f + top_g, 0.0))
+        found = tree_p.sparse_distance_matrix(tree_q, radius, output_type="ndarray")
         i, j = found["i"].astype(np.int64), found["j"].astype(np.int64)
+        lone_rows = np.flatnonzero(np.bincount(i, minlength=len(p)) == 0)
+        lone_cols = np.flatnonzero(np.bincount(j, minlength=len(q)) == 0)
+        if not (lone_rows.size or lone_cols.size):
+            break
+        if lone_rows.size:
+            f_t = _raise_lone(tree_q, lifted_p, f_t, lone_rows, top_g)
+        if lone_cols.size:
+            g_t = _raise_lone(tree_p, lifted_q, g_t, lone_cols, top_f)
     else:
-        i = j = np.zeros(0, np.int64)
-    lone_rows, lone_cols = np.flatnonzero(row_min > 0), np.flatnonzero(col_min > 0)
-    if not (lone_rows.size or lone_cols.size):
-        return i, j
-    drop = np.isin(i, lone_rows) | np.isin(j, lone_cols)
-    rows, cols = [i[~drop]], [j[~drop]]
-    lone_row_mask = np.zeros(n, bool)
-    lone_row_mask[lone_rows] = True
-    for own, mins, tree, lifted, is_row in ((lone_rows, row_min, tree_q, lifted_p, True),
-                                            (lone_cols, col_min, tree_p, lifted_q, False)):
-        if not own.size:
-            continue
-        hits = tree.query_ball_point(lifted[own], np.sqrt(2.0 * (np.maximum(mins[own], 0) + bound + shift)),
-                                     workers=-1)
-        count = np.fromiter((len(h) for h in hits), np.int64, len(hits))
-        other = np.concatenate([np.asarray(h, np.int64) for h in hits])
-        mine = np.repeat(own, count)
-        if is_row:
-            rows.append(mine)
-            cols.append(other)
-        else:  # pairs of a lone column with lone rows came with those rows
-            keep = ~lone_row_mask[other]
-            rows.append(other[keep])
-            cols.append(mine[keep])
-    return np.concatenate(rows), np.concatenate(cols)
+        raise RuntimeError("sparse support: rows or columns without pairs after raising their potentials")
+    return i, j, f_t + offset_f, g_t + offset_g
 
 
 @dataclass
@@ -195,13 +218,17 @@ class _Level:
         self.rebuilds = 0
 
     # ------------------------------------------------------------------ kernel
-    def build(self, f: np.ndarray, g: np.ndarray, eps: float) -> None:
-        """Build the support from ``(f, g)`` with margin ``(truncation + SLACK) eps`` and absorb ``(f, g)``."""
+    def build(self, f: np.ndarray, g: np.ndarray, eps: float) -> tuple[np.ndarray, np.ndarray]:
+        """Build the support from ``(f, g)`` with margin ``(truncation + SLACK) eps`` and absorb the potentials.
+
+        Returns the potentials the support was built for (``(f, g)``, raised where a row or column was empty).
+        """
         t0 = time.perf_counter()
         n, m = len(self.p), len(self.q)
         margin = (self.truncation + SLACK) * eps
-        i, j = truncated_pairs(self.p, self.q, f + eps * self.log_a, g + eps * self.log_b,
-                               margin + eps * self.log_size)
+        i, j, fp, gq = truncated_pairs(self.p, self.q, f + eps * self.log_a, g + eps * self.log_b,
+                                       margin + eps * self.log_size)
+        f, g = fp - eps * self.log_a, gq - eps * self.log_b
         if i.size > self.max_pairs:
             raise NotSparseError(f"{i.size} pairs at blur {math.sqrt(eps):.3g} (limit {self.max_pairs})")
         order = np.argsort(i, kind="stable")
@@ -215,6 +242,7 @@ class _Level:
         self.rebuilds += 1
         log.debug("sparse: support %d x %d -> %d pairs at sigma %.3g in %.3f s", n, m, i.size, math.sqrt(eps),
                   time.perf_counter() - t0)
+        return f, g
 
     def absorb(self, f: np.ndarray, g: np.ndarray, eps: float) -> None:
         """Set the kernel ``K_ij = exp[(f_i + g_j - C_ij) / eps]`` on the support (scalings back to 1)."""
@@ -249,7 +277,7 @@ class _Level:
         validity bound, it is rebuilt from them and the iterations go on (at most ``ROUNDS`` rounds). ``omega``
         over-relaxes the updates.
         """
-        self.build(f, g, eps)
+        f, g = self.build(f, g, eps)
         lam = 1.0 if self.rho is None else 1.0 / (1.0 + eps / self.rho)
         it = 0
         for _ in range(ROUNDS):
@@ -267,7 +295,7 @@ class _Level:
                 it += 1
             if self.valid_for(f, g, eps):
                 break
-            self.build(f, g, eps)
+            f, g = self.build(f, g, eps)
             residual = self.residual(f, self.row_sums(g))
         return f, g, residual, it
 
@@ -382,15 +410,15 @@ def _refine(level: _Level, f: np.ndarray, g: np.ndarray, coarse: tuple[Grid, Gri
     """
     tp, tq = level.barycentres(f, g)
     out = []
-    for pot, grid, centres, targets, fine_grid, pts in ((f, coarse[0], level.p, tp, finer[0], p),
-                                                         (g, coarse[1], level.q, tq, finer[1], q)):
+    for pot, grid, centres, target, fine_grid, pts in ((f, coarse[0], level.p, tp, finer[0], p),
+                                                        (g, coarse[1], level.q, tq, finer[1], q)):
         new_points = pts if fine_grid is None else fine_grid.points
         parent = grid.parent
         if fine_grid is not None:  # the coarse cell of each finer centroid: that of any of its points
             first = np.zeros(len(fine_grid.points), np.int64)
             first[fine_grid.parent] = np.arange(len(fine_grid.parent))
             parent = grid.parent[first]
-        out.append(pot[parent] - np.einsum("kd,kd->k", new_points - centres[parent], targets[parent] - centres[parent]))
+        out.append(pot[parent] - np.einsum("kd,kd->k", new_points - centres[parent], target[parent] - centres[parent]))
     return out[0], out[1]
 
 
