@@ -10,7 +10,6 @@ entropy and KL(pi || a x b) differ by a constant). The matching is then ``v = P 
 
 from __future__ import annotations
 
-import logging
 
 import numpy as np
 import ot
@@ -198,7 +197,7 @@ def test_bad_input_names_the_argument(kwargs, argument):
         robot_matching(x, y, **base)
 
 
-def test_keops_availability_is_checked_once_and_auto_falls_back(monkeypatch, caplog):
+def test_keops_availability_is_checked_once_and_auto_falls_back(monkeypatch):
     assert backends_module.keops_available() is backends_module.keops_available()
     assert backends_module.keops_available.cache_info().currsize == 1
     monkeypatch.setattr(backends_module, "keops_available", lambda: False)
@@ -208,8 +207,7 @@ def test_keops_availability_is_checked_once_and_auto_falls_back(monkeypatch, cap
     x, y, a, b = _clouds(100, 100, seed=9)
     v, _ = robot_matching(x, y, alpha=a, beta=b, blur=5.0)  # small problem: tensorized, no KeOps needed
     assert np.isfinite(v).all()
-    with caplog.at_level(logging.WARNING):
-        layer = RobotMatching(blur=5.0)
-        s = layer.shapes(np.zeros((4000, 3)) + np.arange(4000)[:, None], np.zeros((4000, 3)))
-        assert layer._backend_for(s)[0] == "torch"
-    assert "KeOps unavailable" in caplog.text
+    layer = RobotMatching(blur=5.0)
+    s = layer.shapes(np.zeros((4000, 3)) + np.arange(4000)[:, None], np.zeros((4000, 3)))
+    assert layer._backend_for(s)[0] == "sparse"  # large CPU problems need no KeOps
+    assert layer._exact_backend(s) == ("torch", "annealing")  # ... nor does their dense fallback

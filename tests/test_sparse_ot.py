@@ -82,3 +82,12 @@ def test_dense_plan_falls_back_to_exact_backend(vessel_patch, caplog):
     ref = RobotMatching(blur=200.0, backend="tensorized", normalize=True, tol=1e-6, max_iter=5000).match(
         x[:200], y[:200], alpha=a[:200], beta=b[:200])
     assert np.abs(result.v.numpy() - ref.v.numpy()).max() < 1e-3
+
+
+def test_auto_uses_the_sparse_backend_for_large_cpu_problems():
+    rng = np.random.default_rng(0)
+    layer = RobotMatching(blur=1.0)
+    big = layer.shapes(rng.normal(size=(4000, 3)), rng.normal(size=(3000, 3)))
+    small = layer.shapes(rng.normal(size=(400, 3)), rng.normal(size=(300, 3)))
+    assert layer._backend_for(big) == ("sparse", "sparse")
+    assert layer._backend_for(small) == ("torch", "tensorized")

@@ -145,7 +145,8 @@ class RobotMatching:
         ``tensorized``: dense torch (small problems, no KeOps needed); ``online``: KeOps, O(N + M) memory;
         ``multiscale``: GeomLoss multiscale warm start, then KeOps (D <= 3); ``sparse``: truncated multiscale
         Sinkhorn on CPU (:mod:`RobotSlicer.Logic.sparse_ot`), falling back to an exact backend when the plan is not
-        sparse. ``auto`` picks by size and availability (``sparse`` is opt-in for now).
+        sparse. ``auto``: ``tensorized`` up to ``TENSORIZED_MAX_PAIRS`` pairs, then ``sparse`` on CPU and KeOps
+        (``multiscale`` or ``online``) on GPU.
     normalize : bool
         Balanced OT needs equal total masses. If True, ``alpha`` and ``beta`` are each rescaled to total mass 1;
         if False (default), unequal masses raise ``ValueError``.
@@ -233,6 +234,8 @@ class RobotMatching:
         if name == "auto":
             if s.pairs <= TENSORIZED_MAX_PAIRS:
                 name = "tensorized"
+            elif s.p.device.type == "cpu":
+                name = "sparse"
             elif backends.keops_available():
                 big = s.pairs >= MULTISCALE_MIN_PAIRS and s.p.shape[1] <= 3 and self.reach is None
                 name = "multiscale" if big else "online"
