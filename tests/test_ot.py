@@ -10,7 +10,6 @@ entropy and KL(pi || a x b) differ by a constant). The matching is then ``v = P 
 
 from __future__ import annotations
 
-
 import numpy as np
 import ot
 import pytest
