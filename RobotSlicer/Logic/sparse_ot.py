@@ -66,8 +66,11 @@ MAX_PAIRS_PER_POINT = 500
 DENSE_FRACTION = 0.25
 #: Potentials are re-absorbed into the kernel when they moved by more than ABSORB * eps.
 ABSORB = 30.0
-#: Most (iterate, rebuild the support) rounds per level.
-ROUNDS = 4
+#: Validity of the support is checked every CHECK_EVERY iterations; at most MAX_REBUILDS rebuilds per level, each
+#: followed by at least AFTER_REBUILD iterations.
+CHECK_EVERY = 25
+MAX_REBUILDS = 6
+AFTER_REBUILD = 25
 #: Default over-relaxation of the Sinkhorn updates.
 OMEGA = 1.0
 #: Most Sinkhorn iterations per coarse level.
@@ -273,30 +276,32 @@ class _Level:
               ) -> tuple[np.ndarray, np.ndarray, float, int]:
         """Sinkhorn iterations at ``eps`` from ``(f, g)`` until the residual is <= ``tol`` or ``max_iter``.
 
-        The support is built from the starting potentials; when the iterations end with potentials outside its
-        validity bound, it is rebuilt from them and the iterations go on (at most ``ROUNDS`` rounds). ``omega``
-        over-relaxes the updates.
+        The support is built from the starting potentials and checked every ``CHECK_EVERY`` iterations and at the
+        end; when the potentials have left its validity bound it is rebuilt from them (at most ``MAX_REBUILDS``
+        times) and at least ``AFTER_REBUILD`` more iterations run. ``omega`` over-relaxes the updates.
         """
         f, g = self.build(f, g, eps)
         lam = 1.0 if self.rho is None else 1.0 / (1.0 + eps / self.rho)
-        it = 0
-        for _ in range(ROUNDS):
-            while True:
-                if max(np.abs(f - self.fb).max(), np.abs(g - self.gb).max()) > ABSORB * eps:
-                    self.absorb(f, g, eps)
-                sums = self.row_sums(g)
-                residual = self.residual(f, sums)
-                if residual <= tol or it >= max_iter:
-                    break
-                f_new = lam * (self.fb - eps * np.log(sums))
-                f = f_new if omega == 1.0 else (1 - omega) * f + omega * f_new
-                g_new = lam * (self.gb - eps * np.log(self.col_sums(f)))
-                g = g_new if omega == 1.0 else (1 - omega) * g + omega * g_new
-                it += 1
-            if self.valid_for(f, g, eps):
+        it, budget, rebuilds = 0, max_iter, 0
+        while True:
+            if max(np.abs(f - self.fb).max(), np.abs(g - self.gb).max()) > ABSORB * eps:
+                self.absorb(f, g, eps)
+            sums = self.row_sums(g)
+            residual = self.residual(f, sums)
+            done = residual <= tol or it >= budget
+            if (done or it % CHECK_EVERY == 0) and not self.valid_for(f, g, eps) and rebuilds < MAX_REBUILDS:
+                # the potentials left the support's validity bound: rebuild it, and iterate on the new support
+                f, g = self.build(f, g, eps)
+                rebuilds += 1
+                budget = max(budget, it + AFTER_REBUILD)
+                continue
+            if done:
                 break
-            f, g = self.build(f, g, eps)
-            residual = self.residual(f, self.row_sums(g))
+            f_new = lam * (self.fb - eps * np.log(sums))
+            f = f_new if omega == 1.0 else (1 - omega) * f + omega * f_new
+            g_new = lam * (self.gb - eps * np.log(self.col_sums(f)))
+            g = g_new if omega == 1.0 else (1 - omega) * g + omega * g_new
+            it += 1
         return f, g, residual, it
 
     def barycentres(self, f: np.ndarray, g: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
