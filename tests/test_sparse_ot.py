@@ -78,7 +78,7 @@ def test_dense_plan_falls_back_to_exact_backend(vessel_patch, caplog):
     with caplog.at_level("INFO", logger="RobotSlicer.Logic.ot"):
         result = layer.match(x[:200], y[:200], alpha=a[:200], beta=b[:200])
     assert result.potentials.backend != "sparse+sparse"
-    assert "not sparse" in caplog.text
+    assert "sparse backend unavailable" in caplog.text
     ref = RobotMatching(blur=200.0, backend="tensorized", normalize=True, tol=1e-6, max_iter=5000).match(
         x[:200], y[:200], alpha=a[:200], beta=b[:200])
     assert np.abs(result.v.numpy() - ref.v.numpy()).max() < 1e-3

@@ -355,16 +355,17 @@ class RobotMatching:
         """Potentials from :func:`sparse_ot.sparse_potentials`; None (logged) when the plan is not sparse."""
         from . import sparse_ot
 
-        start = None if init is None else (init.f.detach().double().cpu().numpy(),
-                                           init.g.detach().double().cpu().numpy())
+        # ``init`` is not used: after the points moved, a restart from the previous potentials at blur ~ sampling
+        # distance converges far worse than the (cheap) coarse-to-fine schedule from scratch.
+        del init
         try:
             sol = sparse_ot.sparse_potentials(
                 s.p.detach().double().cpu().numpy(), s.q.detach().double().cpu().numpy(),
                 s.alpha.detach().double().cpu().numpy(), s.beta.detach().double().cpu().numpy(),
-                blur=self.blur, reach=self.reach, tol=self.tol, max_iter=self.max_iter, init=start,
+                blur=self.blur, reach=self.reach, tol=self.tol, max_iter=self.max_iter,
             )
-        except sparse_ot.NotSparseError as exc:
-            log.info("RobOT sparse backend: the plan is not sparse (%s); using an exact backend", exc)
+        except sparse_ot.SparseUnavailableError as exc:
+            log.info("RobOT sparse backend unavailable for this problem (%s); using an exact backend", exc)
             return None
         converged = sol.residual <= self.tol
         if not converged:

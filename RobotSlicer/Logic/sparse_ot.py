@@ -36,7 +36,7 @@ At the target ``eps`` the full clouds iterate until the marginal residual of :fu
 marginal_residual` is below ``tol``.
 
 A problem whose support is not sparse (blur comparable to the clouds, see ``max_pairs_per_point``) raises
-:class:`NotSparseError`; the matching layer then falls back to an exact backend.
+:class:`SparseUnavailableError`; the matching layer then falls back to an exact backend.
 
 Everything here runs in float64 numpy without autograd; the differentiable reductions on the final support are the
 torch functions at the end of the module.
@@ -64,6 +64,8 @@ SLACK = 4.0
 MAX_PAIRS_PER_POINT = 500
 #: ... or more than this fraction of all N x M pairs.
 DENSE_FRACTION = 0.25
+#: Rows or columns whose smallest gap is below -OVERSHOOT eps have their potential lowered (stale restarts).
+OVERSHOOT = 100.0
 #: Potentials are re-absorbed into the kernel when they moved by more than ABSORB * eps.
 ABSORB = 30.0
 #: Validity of the support is checked every CHECK_EVERY iterations; at most MAX_REBUILDS rebuilds per level, each
@@ -77,8 +79,9 @@ OMEGA = 1.0
 COARSE_ITER = 100
 
 
-class NotSparseError(RuntimeError):
-    """The truncated plan would hold too many pairs: the problem should run on an exact (dense) backend."""
+class SparseUnavailableError(RuntimeError):
+    """No trustworthy sparse answer: the truncated plan would hold too many pairs, or the iterations broke down
+    numerically. The matching layer then runs the problem on an exact (dense) backend."""
 
 
 @dataclass
@@ -224,7 +227,8 @@ class _Level:
     def build(self, f: np.ndarray, g: np.ndarray, eps: float) -> tuple[np.ndarray, np.ndarray]:
         """Build the support from ``(f, g)`` with margin ``(truncation + SLACK) eps`` and absorb the potentials.
 
-        Returns the potentials the support was built for (``(f, g)``, raised where a row or column was empty).
+        Returns the potentials the support was built for: ``(f, g)``, raised where a row or column was empty and
+        lowered where they overshoot (:meth:`_lower_overshoot`).
         """
         t0 = time.perf_counter()
         n, m = len(self.p), len(self.q)
@@ -233,18 +237,37 @@ class _Level:
                                        margin + eps * self.log_size)
         f, g = fp - eps * self.log_a, gq - eps * self.log_b
         if i.size > self.max_pairs:
-            raise NotSparseError(f"{i.size} pairs at blur {math.sqrt(eps):.3g} (limit {self.max_pairs})")
+            raise SparseUnavailableError(f"{i.size} pairs at blur {math.sqrt(eps):.3g} (limit {self.max_pairs})")
         order = np.argsort(i, kind="stable")
         self.rows, self.cols = i[order], j[order]
         diff = self.p[self.rows] - self.q[self.cols]
         self.cost = 0.5 * np.einsum("kd,kd->k", diff, diff)
         self.indptr = np.concatenate([[0], np.cumsum(np.bincount(self.rows, minlength=n))])
+        f, g = self._lower_overshoot(f, g, eps)
         self.built_margin = margin
         self.f_built, self.g_built = f.copy(), g.copy()
         self.absorb(f, g, eps)
         self.rebuilds += 1
         log.debug("sparse: support %d x %d -> %d pairs at sigma %.3g in %.3f s", n, m, i.size, math.sqrt(eps),
                   time.perf_counter() - t0)
+        return f, g
+
+    def _lower_overshoot(self, f: np.ndarray, g: np.ndarray, eps: float) -> tuple[np.ndarray, np.ndarray]:
+        """Lower the potential of rows (then columns) whose smallest gap is below ``-OVERSHOOT * eps`` to make it 0.
+
+        Stale potentials (a restart after the points moved) can put ``f_i + g_j`` far above ``C_ij``, which would
+        overflow the kernel. The pair of smallest gap is in the support, so the minimum is exact; lowering a potential
+        only raises gaps, so the support stays a valid superset.
+        """
+        shift_a, shift_b = eps * self.log_a, eps * self.log_b
+        gap = self.cost - (f + shift_a)[self.rows] - (g + shift_b)[self.cols]
+        row_min = np.minimum.reduceat(gap, self.indptr[:-1]) if gap.size else np.zeros(len(f))
+        row_drop = np.where(row_min < -OVERSHOOT * eps, row_min, 0.0)
+        f = f + row_drop
+        gap = gap - row_drop[self.rows]
+        col_min = np.full(len(g), np.inf)
+        np.minimum.at(col_min, self.cols, gap)
+        g = g + np.where(col_min < -OVERSHOOT * eps, col_min, 0.0)
         return f, g
 
     def absorb(self, f: np.ndarray, g: np.ndarray, eps: float) -> None:
@@ -288,6 +311,9 @@ class _Level:
                 self.absorb(f, g, eps)
             sums = self.row_sums(g)
             residual = self.residual(f, sums)
+            if not math.isfinite(residual):
+                raise SparseUnavailableError(f"non-finite marginal residual after {it} iterations at blur "
+                                             f"{math.sqrt(eps):.3g}")
             done = residual <= tol or it >= budget
             if (done or it % CHECK_EVERY == 0) and not self.valid_for(f, g, eps) and rebuilds < MAX_REBUILDS:
                 # the potentials left the support's validity bound: rebuild it, and iterate on the new support
@@ -336,7 +362,6 @@ def sparse_potentials(
     reach: float | None,
     tol: float,
     max_iter: int,
-    init: tuple[np.ndarray, np.ndarray] | None = None,
     truncation: float = TRUNCATION,
     max_pairs_per_point: int = MAX_PAIRS_PER_POINT,
     omega: float = OMEGA,
@@ -352,12 +377,10 @@ def sparse_potentials(
         sigma and tau (mm); eps = blur^2, rho = reach^2.
     tol, max_iter
         Stop the iterations at the target eps when the marginal residual is <= ``tol`` or after ``max_iter``.
-    init : (f, g), optional
-        Potentials of a nearby problem: skip the coarse levels and start at the target eps.
     truncation : float
         Pairs with ``C - f' - g' > truncation * eps`` are dropped.
     max_pairs_per_point : int
-        Raise :class:`NotSparseError` when a support exceeds this many pairs per point.
+        Raise :class:`SparseUnavailableError` when a support exceeds this many pairs per point.
     omega : float
         Over-relaxation of the Sinkhorn updates, in [1, 2).
     coarse_iter : int
@@ -371,30 +394,27 @@ def sparse_potentials(
     # not sparse: more pairs per point than allowed, or a good part of all pairs (a dense backend is then better)
     fine = _Level(p, q, alpha, beta, rho, truncation, int(min(max_pairs_per_point * (n + m), DENSE_FRACTION * n * m)))
     levels, rebuilds, it_coarse = 1, 0, 0
-    if init is not None:
-        f, g = (np.asarray(t, np.float64) for t in init)
-    else:
-        both = np.vstack([p, q])
-        lo = both.min(0)
-        diameter = max(float(np.linalg.norm(both.max(0) - lo)), blur)
-        level, grids = None, None
-        f = g = np.zeros(0)
-        for lv in range(max(1, math.ceil(math.log2(diameter / blur)) - 1), 0, -1):
-            sigma = blur * 2.0**lv
-            gp, gq = grid_clusters(p, alpha, 2 * sigma, lo), grid_clusters(q, beta, 2 * sigma, lo)
-            new = _Level(gp.points, gq.points, gp.mass, gq.mass, rho, truncation, len(gp.points) * len(gq.points))
-            if level is None:
-                f, g = np.zeros(len(gp.points)), np.zeros(len(gq.points))
-            else:
-                f, g = _refine(level, f, g, grids, (gp, gq), p, q)
-            f, g, res, its = new.solve(f, g, sigma * sigma, tol, coarse_iter, omega)
-            log.debug("sparse: level sigma %.3g: %d x %d points, %d iterations, residual %.3g", sigma,
-                      len(gp.points), len(gq.points), its, res)
-            it_coarse += its
-            rebuilds += new.rebuilds
-            levels += 1
-            level, grids = new, (gp, gq)
-        f, g = _refine(level, f, g, grids, (None, None), p, q)
+    both = np.vstack([p, q])
+    lo = both.min(0)
+    diameter = max(float(np.linalg.norm(both.max(0) - lo)), blur)
+    level, grids = None, None
+    f = g = np.zeros(0)
+    for lv in range(max(1, math.ceil(math.log2(diameter / blur)) - 1), 0, -1):
+        sigma = blur * 2.0**lv
+        gp, gq = grid_clusters(p, alpha, 2 * sigma, lo), grid_clusters(q, beta, 2 * sigma, lo)
+        new = _Level(gp.points, gq.points, gp.mass, gq.mass, rho, truncation, len(gp.points) * len(gq.points))
+        if level is None:
+            f, g = np.zeros(len(gp.points)), np.zeros(len(gq.points))
+        else:
+            f, g = _refine(level, f, g, grids, (gp, gq), p, q)
+        f, g, res, its = new.solve(f, g, sigma * sigma, tol, coarse_iter, omega)
+        log.debug("sparse: level sigma %.3g: %d x %d points, %d iterations, residual %.3g", sigma,
+                  len(gp.points), len(gq.points), its, res)
+        it_coarse += its
+        rebuilds += new.rebuilds
+        levels += 1
+        level, grids = new, (gp, gq)
+    f, g = _refine(level, f, g, grids, (None, None), p, q)
     eps = blur * blur
     f, g, residual, it = fine.solve(f, g, eps, tol, max_iter, omega)
     # Final support: the pairs within ``truncation`` of the final potentials (what the matching sums over).
