@@ -21,6 +21,8 @@ class VesselCloud:
         Point masses as given by the file (for example the ``weights`` array of the RobOT authors' clouds).
     arrays : dict
         Other per-point arrays, kept for round trips (names as in the file).
+
+    A cloud may be empty (N = 0: a CT without vessels); the registration and the file readers reject empty input.
     """
 
     points: np.ndarray
@@ -32,8 +34,6 @@ class VesselCloud:
         self.points = np.asarray(self.points, dtype=np.float64)
         if self.points.ndim != 2 or self.points.shape[1] != 3:
             raise ValueError(f"points: expected an (N, 3) array, got shape {self.points.shape}")
-        if self.points.shape[0] == 0:
-            raise ValueError("points: the cloud is empty")
         if not np.isfinite(self.points).all():
             raise ValueError("points: NaN or infinite coordinates")
         n = self.points.shape[0]

@@ -1,0 +1,163 @@
+r"""Multiscale Hessian vesselness for bright tubes (Frangi et al., MICCAI 1998) on anisotropic voxel grids.
+
+At scale :math:`\sigma` (mm) the image is filtered with Gaussian derivatives of standard deviation
+:math:`\sigma_a = \max(\sigma, \rho\, h_a)` along each array axis ``a`` of spacing :math:`h_a` (mm); the floor
+:math:`\rho h_a` (``min_voxels``) keeps the sampled derivative kernels meaningful on 2.5 mm slices. Derivatives are
+scale-normalised per axis (Lindeberg's :math:`\gamma = 1`, i.e. :math:`\sigma^2` for second derivatives):
+
+.. math::  \hat H_{ab} = \sigma_a \sigma_b\, \partial_a \partial_b (G_\sigma * I), \qquad
+           \hat g_a = \sigma_a\, \partial_a (G_\sigma * I)
+
+(HU). With the eigenvalues ordered :math:`|\lambda_1| \le |\lambda_2| \le |\lambda_3|`, a bright tube has
+:math:`\lambda_1 \approx 0`, :math:`\lambda_2, \lambda_3 \ll 0`, and Frangi's vesselness is
+
+.. math::  V = \big(1 - e^{-R_A^2 / 2\alpha^2}\big)\, e^{-R_B^2 / 2\beta^2}\, \big(1 - e^{-S^2 / 2c^2}\big),
+           \quad R_A = \frac{|\lambda_2|}{|\lambda_3|},\ R_B = \frac{|\lambda_1|}{\sqrt{|\lambda_2 \lambda_3|}},\
+           S = \|\hat H\|_F
+
+(0 unless :math:`\lambda_2, \lambda_3 < 0`). The scale of a voxel is chosen by the maximum of the normalised
+cross-section strength :math:`-(\lambda_2 + \lambda_3) / 2` over the scales where the voxel is tubular (``V >
+min_vesselness``): unlike ``V``, whose structure term saturates, it has a sharp maximum, whose position
+:mod:`.centerlines` turns into a radius. All filtering uses :func:`scipy.ndimage.gaussian_filter1d`; the volume is
+float32, and only the voxels of a candidate mask are decomposed.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.ndimage import gaussian_filter1d
+
+#: (a, b) array-axis pairs of the six Hessian components, in the order stored.
+HESSIAN_PAIRS = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
+
+
+def filter_sigmas(sigma: float | np.ndarray, spacing: np.ndarray, min_voxels: float) -> np.ndarray:
+    """Per-array-axis filter deviations (mm) :math:`\\max(\\sigma, \\rho h_a)`, shape ``(..., 3)`` for scales of
+    shape ``(...)``; ``spacing`` in array-axis order."""
+    floor = float(min_voxels) * np.asarray(spacing, dtype=np.float64)
+    return np.maximum(np.asarray(sigma, dtype=np.float64)[..., None], floor)
+
+
+def gaussian_derivatives(image: np.ndarray, sigmas_mm: np.ndarray, spacing: np.ndarray,
+                         truncate: float = 4.0) -> tuple[np.ndarray, np.ndarray]:
+    """Scale-normalised gradient (3, ...) and Hessian (6, ...) of ``image`` (module equation), float32.
+
+    The separable filters share their passes: three along axis 0, six along axis 1, nine along axis 2.
+    ``sigmas_mm`` and ``spacing`` are in array-axis order (k, j, i).
+    """
+    sv = np.asarray(sigmas_mm, dtype=np.float64) / np.asarray(spacing, dtype=np.float64)  # voxels
+
+    def d(a: np.ndarray, axis: int, order: int) -> np.ndarray:
+        out = gaussian_filter1d(a, sv[axis], axis=axis, order=order, truncate=truncate, mode="nearest")
+        return out * np.float32(sv[axis] ** order)  # sigma_a^n d^n/dx_a^n, in voxel units = mm units
+
+    first = {o: d(image, 0, o) for o in (0, 1, 2)}
+    second = {(o0, o1): d(first[o0], 1, o1) for o0 in (0, 1, 2) for o1 in (0, 1, 2) if o0 + o1 <= 2}
+    del first
+    orders = {pair: tuple(pair.count(axis) for axis in range(3)) for pair in HESSIAN_PAIRS}
+    hessian = np.stack([d(second[o[0], o[1]], 2, o[2]) for o in orders.values()])
+    gradient = np.stack([d(second[1, 0], 2, 0), d(second[0, 1], 2, 0), d(second[0, 0], 2, 1)])
+    return gradient, hessian
+
+
+def symmetric_matrices(components: np.ndarray) -> np.ndarray:
+    """(N, 3, 3) symmetric matrices from their six components (N, 6) in :data:`HESSIAN_PAIRS` order."""
+    m = np.empty((components.shape[0], 3, 3), dtype=components.dtype)
+    for c, (a, b) in enumerate(HESSIAN_PAIRS):
+        m[:, a, b] = m[:, b, a] = components[:, c]
+    return m
+
+
+def sorted_eigen(components: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Eigenvalues (N, 3) ordered by increasing magnitude and their unit eigenvectors (N, 3, 3), column k for
+    eigenvalue k (array-axis order)."""
+    values, vectors = np.linalg.eigh(symmetric_matrices(components))
+    order = np.argsort(np.abs(values), axis=1)
+    values = np.take_along_axis(values, order, axis=1)
+    vectors = np.take_along_axis(vectors, order[:, None, :], axis=2)
+    return values, vectors
+
+
+def frangi(values: np.ndarray, alpha: float, beta: float, c: float) -> np.ndarray:
+    """Frangi's bright-tube vesselness (module equation) of eigenvalues (N, 3) sorted by magnitude."""
+    l1, l2, l3 = np.abs(values[:, 0]), np.abs(values[:, 1]), np.abs(values[:, 2])
+    tiny = np.float32(1e-12)
+    ra = l2 / np.maximum(l3, tiny)
+    rb = l1 / np.sqrt(np.maximum(l2 * l3, tiny))
+    s2 = (values**2).sum(axis=1)
+    v = (1.0 - np.exp(-ra**2 / (2 * alpha**2))) * np.exp(-rb**2 / (2 * beta**2)) * (1.0 - np.exp(-s2 / (2 * c**2)))
+    return np.where((values[:, 1] < 0) & (values[:, 2] < 0), v, 0.0).astype(np.float32)
+
+
+@dataclass
+class ScaleResponses:
+    """Per-voxel responses at the selected scale, for the voxels that were tubular at some scale.
+
+    Attributes
+    ----------
+    index : (N,) int64
+        Flat index into the volume.
+    scale : (N,) int64
+        Index of the selected scale in ``sigmas``.
+    strength : (N, S) float32
+        Normalised cross-section strength :math:`-(\\lambda_2 + \\lambda_3)/2` (HU) at every scale (0 where not
+        tubular), for the interpolation of the maximum.
+    vesselness : (N,) float32
+        ``V`` at the selected scale.
+    gradient, hessian : (N, 3), (N, 6) float32
+        Normalised derivatives at the selected scale (array-axis order).
+    sigmas : (S,) float64
+        The scales (mm).
+    """
+
+    index: np.ndarray
+    scale: np.ndarray
+    strength: np.ndarray
+    vesselness: np.ndarray
+    gradient: np.ndarray
+    hessian: np.ndarray
+    sigmas: np.ndarray
+
+
+def multiscale_vesselness(image: np.ndarray, candidates: np.ndarray, spacing: np.ndarray, sigmas: np.ndarray, *,
+                          alpha: float = 0.5, beta: float = 0.5, c: float = 40.0, min_vesselness: float = 0.05,
+                          min_voxels: float = 0.8, progress=None) -> ScaleResponses:
+    """Frangi vesselness at ``sigmas`` (mm) on the ``candidates`` voxels of ``image`` (float32, background ~ 0).
+
+    ``spacing`` is in array-axis order. A voxel enters the result when ``V >= min_vesselness`` at some scale; its
+    scale is the maximum of the cross-section strength over those scales (module docstring).
+    """
+    flat = np.flatnonzero(candidates.ravel())
+    n_scales = len(sigmas)
+    strength = np.zeros((flat.size, n_scales), dtype=np.float32)
+    best = np.full(flat.size, -np.inf, dtype=np.float32)
+    scale = np.full(flat.size, -1, dtype=np.int64)
+    vessel = np.zeros(flat.size, dtype=np.float32)
+    grad = np.zeros((flat.size, 3), dtype=np.float32)
+    hess = np.zeros((flat.size, 6), dtype=np.float32)
+    for s, sigma in enumerate(sigmas):
+        g, h = gaussian_derivatives(image, filter_sigmas(sigma, spacing, min_voxels), spacing)
+        h_c = h.reshape(6, -1)[:, flat].T
+        # cheap pre-selection: a bright tube has a clearly negative normalised trace
+        trace = h_c[:, 0] + h_c[:, 3] + h_c[:, 5]
+        sel = np.flatnonzero(trace < -0.5 * c)
+        if sel.size:
+            values, _ = sorted_eigen(h_c[sel])
+            v = frangi(values, alpha, beta, c)
+            tube = v >= min_vesselness
+            sel, v, values = sel[tube], v[tube], values[tube]
+            r = -0.5 * (values[:, 1] + values[:, 2])
+            strength[sel, s] = r
+            better = r > best[sel]
+            up = sel[better]
+            best[up], scale[up], vessel[up] = r[better], s, v[better]
+            hess[up] = h_c[up]
+            grad[up] = g.reshape(3, -1)[:, flat[up]].T
+        del g, h, h_c
+        if progress is not None:
+            progress(f"vesselness scale {sigma:.2f} mm")
+    keep = scale >= 0
+    return ScaleResponses(flat[keep], scale[keep], strength[keep], vessel[keep], grad[keep], hess[keep],
+                          np.asarray(sigmas, dtype=np.float64))
