@@ -4,12 +4,15 @@
 
 ``robotslicer evaluate --moving-landmarks A --fixed-landmarks B [--dirlab-case copdN] [--snap-to-voxel]``
 
+``robotslicer extract CT [--mask M] --out particles.vtk [--spacing MM | --count N] [--cache-dir DIR | --no-cache]``
+
 Clouds in mm: ``.vtk``/``.vtp`` polydata (a ``radius`` or ``weights`` point array, or Chest Imaging Platform particles),
 ``.csv``, ``.npz``. Landmarks: ``.csv``, ``.fcsv``, ``.mrk.json`` or DIR-Lab ``.txt`` voxel indices, which need the
 image they index: ``--dirlab-case copdN`` or ``--moving-image`` / ``--fixed-image`` (any volume SimpleITK reads).
 ``register`` writes ``DIR/moving_points_warped.vtk``, the warped moving landmarks as
 ``DIR/moving_landmarks_warped.{csv,fcsv,mrk.json}`` (LPS) and ``DIR/report.json``; ``evaluate`` prints the TRE
-as JSON. Bad input: one line on stderr, exit code 2.
+as JSON; ``extract`` writes the vessel particles of a CT (LPS, mm; ``radius``, ``hevec0``, ``val``, ...). Bad input: one
+line on stderr, exit code 2.
 """
 
 from __future__ import annotations
@@ -73,7 +76,41 @@ def build_parser() -> argparse.ArgumentParser:
     _geometry_arguments(ev)
     ev.add_argument("--snap-to-voxel", action="store_true",
                     help="round the moving landmarks to the nearest voxel centre of the fixed image (DIR-Lab)")
+    _extract_arguments(sub.add_parser("extract", help="vessel particles of a chest CT (HU)"))
     return parser
+
+
+def _extract_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("ct", help="chest CT volume in HU (.nrrd, .nii, .mha, DICOM folder ...)")
+    parser.add_argument("--mask", help="lung mask on the CT grid (non-zero inside); segmented when absent")
+    parser.add_argument("--out", required=True, help="output cloud (.vtk, .vtp, .csv, .npz), LPS mm")
+    target = parser.add_mutually_exclusive_group()
+    target.add_argument("--spacing", type=float, default=None, help="particle spacing, mm (default 1)")
+    target.add_argument("--count", type=int, default=None, help="about this many particles instead")
+    cache = parser.add_mutually_exclusive_group()
+    cache.add_argument("--cache-dir", default=None, help="cache folder (default ~/.cache/robotslicer/particles)")
+    cache.add_argument("--no-cache", action="store_true", help="always extract, store nothing")
+
+
+def _extract(args: argparse.Namespace) -> int:
+    from .particles import DEFAULT_CACHE, ParticleParameters, extract_particles
+
+    if args.spacing is not None and not (math.isfinite(args.spacing) and args.spacing > 0):
+        return _fail(f"--spacing: must be a positive number, got {args.spacing}")
+    if args.count is not None and args.count < 1:
+        return _fail(f"--count: must be >= 1, got {args.count}")
+    if Path(args.out).suffix.lower() not in io.CLOUD_SUFFIXES:
+        return _fail(f"--out: expected one of {io.CLOUD_SUFFIXES}, got {args.out!r}")
+    ct = io.read_volume(args.ct, "ct")
+    mask = io.read_volume(args.mask, "--mask") if args.mask else None
+    parameters = ParticleParameters(spacing_mm=None if args.count else (args.spacing or 1.0), count=args.count)
+    cache = None if args.no_cache else (args.cache_dir or DEFAULT_CACHE)
+    cloud = extract_particles(ct, mask, parameters, cache_dir=cache, progress=logging.getLogger("robotslicer").info)
+    if len(cloud) == 0:
+        raise ValueError(f"ct: no vessel found in {args.ct}; nothing written")
+    io.write_cloud(args.out, cloud)
+    print(json.dumps({"particles": len(cloud), "out": str(args.out), "coordinate_system": "LPS", "units": "mm"}))
+    return 0
 
 
 def _geometry_arguments(parser: argparse.ArgumentParser) -> None:
@@ -168,7 +205,8 @@ def main(argv: list[str] | None = None) -> int:
         return int(exc.code or 0)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(name)s: %(message)s")
     try:
-        return _evaluate(args) if args.command == "evaluate" else _register(args)
+        commands = {"evaluate": _evaluate, "register": _register, "extract": _extract}
+        return commands[args.command](args)
     except (ValueError, FileNotFoundError, OSError) as exc:
         return _fail(str(exc).splitlines()[0] if str(exc) else type(exc).__name__)
 

@@ -29,10 +29,12 @@ The normalised response :math:`s\, |\partial_{xx}|` is largest where
            \quad\Longleftrightarrow\quad r = \sqrt{2\, \frac{s^{*2} - p^2}{s^*}} .
 
 Without blur (:math:`p = 0`) this is the classical :math:`r = \sqrt2\, \sigma^*`; the point-spread function makes
-the plain rule overestimate thin vessels (by 0.2 mm at r = 1 mm for p = 0.3 mm^2), which the formula removes. On an
-anisotropic grid :math:`s` and :math:`p` are taken along the cross-section direction :math:`e_k` (k = 2 or 3) that the filter floor widens least (smallest :math:`e_k^T \mathrm{diag}(\sigma_a^2)
-e_k`: on 2.5 mm slices the in-plane one, whose response alone varies with the scale below the floor), each
-variance taken along it, :math:`e_k^T \mathrm{diag}(\cdot) e_k`; the point-spread variance per axis is
+the plain rule overestimate thin vessels -- at r = 1 mm by 0.12 mm in-plane (p = 0.28 mm^2: 0.625 mm voxels, 0.5 mm
+blur) and by 0.46 mm across 2.5 mm slices (p = 0.77 mm^2) -- which the formula removes. On an anisotropic grid
+:math:`s` and :math:`p` are taken along the cross-section direction :math:`e_k` (k = 2 or 3) that the filter floor
+widens least (smallest :math:`e_k^T \mathrm{diag}(\sigma_a^2) e_k`: on 2.5 mm slices the in-plane one, whose
+response alone varies with the scale below the floor), each as :math:`e_k^T \mathrm{diag}(\cdot) e_k` of the
+per-axis variances; the point-spread variance per axis is
 :math:`h_a^2 / 12 + \text{psf}^2` (box slice profile plus in-plane blur, mm). :math:`s^*` is refined between the
 sampled scales by a parabola through the strengths of the neighbouring scales (in :math:`\log \sigma`).
 """

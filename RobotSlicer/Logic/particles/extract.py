@@ -59,9 +59,9 @@ class ParticleParameters:
     ``sigmas_mm``: the scales, geometric (vessel radii about 0.7 to 8 mm). ``alpha``, ``beta``, ``c_hu``: Frangi's
     constants. ``threshold``: least vesselness of a centerline voxel; ``min_vesselness``: least vesselness for a
     scale to count. ``min_voxels``: floor of the filter deviation in voxels. ``psf_mm``: in-plane blur of the
-    scanner (radius correction). ``boundary_mm``, ``airway_hu``, ``airway_wall_mm``: step 4. ``step_mm``: particles along
-    the vessel across each centerline voxel (a z-oriented vessel crosses one 2.5 mm voxel per slice). ``spacing_mm`` or
-    ``count``: step 5 (both None: one particle per centerline voxel).
+    scanner (radius correction). ``boundary_mm``, ``airway_hu``, ``airway_wall_mm``: step 4. ``step_mm``: largest
+    distance between particles along the chord of a centerline voxel. ``spacing_mm`` or ``count``: step 5 (both
+    None: the particles of the chords, unmerged).
     """
 
     sigmas_mm: tuple[float, ...] = (0.6, 0.85, 1.2, 1.7, 2.4, 3.4, 4.8)

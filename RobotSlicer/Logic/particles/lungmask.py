@@ -14,7 +14,9 @@ r"""Lung masks from chest CT (HU): air threshold, body exterior, trachea and mai
 4. **lungs**: the largest remaining components, kept while larger than ``min_lung_fraction`` of the largest (at
    most two); **hole filling** of vessels slice by slice (axial) and in 3D;
 5. **left / right**: label 1 is the right lung (world LPS x < the other's), 2 the left lung. When the lungs touch
-   (one component), they are cut at the thinnest sagittal plane of the central part.
+   (one component), they are cut at the thinnest sagittal plane of the central part when it is narrower than
+   ``junction_fraction`` of the median section; otherwise the component is one lung, right when it lies at
+   x below the centre of the field of view.
 
 Cranial means larger world z (LPS S); the direction matrix is honoured.
 """
@@ -75,7 +77,8 @@ def _airways(hu: np.ndarray, inside: np.ndarray, geometry: ImageGeometry, airway
     return ndi.binary_dilation(airway, structure=_FULL) if airway.any() else airway
 
 
-def left_right_labels(mask: np.ndarray, geometry: ImageGeometry, min_lung_fraction: float = 0.1) -> np.ndarray:
+def left_right_labels(mask: np.ndarray, geometry: ImageGeometry, min_lung_fraction: float = 0.1,
+                      junction_fraction: float = 0.25) -> np.ndarray:
     """uint8 labels of a binary lung ``mask``: 1 right lung, 2 left lung (module docstring, steps 4-5)."""
     components, n = ndi.label(mask, structure=_FULL)
     if n == 0:
@@ -95,8 +98,12 @@ def left_right_labels(mask: np.ndarray, geometry: ImageGeometry, min_lung_fracti
     x = voxel_world_coordinate(mask.shape, geometry, 0, flat)
     lo, hi = np.percentile(x, [30.0, 70.0])
     counts, edges = np.histogram(x, bins=max(int((hi - lo) / 1.0), 1), range=(lo, hi))
-    cut = edges[np.argmin(counts)] + 0.5 * (edges[1] - edges[0])
-    out.ravel()[flat] = np.where(x < cut, RIGHT_LUNG, LEFT_LUNG)
+    if counts.min() < junction_fraction * np.median(counts):  # two lungs joined by a narrow junction
+        cut = edges[np.argmin(counts)] + 0.5 * (edges[1] - edges[0])
+        out.ravel()[flat] = np.where(x < cut, RIGHT_LUNG, LEFT_LUNG)
+    else:  # one lung: its side from the centre of the field of view
+        centre = geometry.index_to_world((np.asarray(geometry.size) - 1.0)[None] / 2.0)[0, 0]
+        out.ravel()[flat] = RIGHT_LUNG if x.mean() < centre else LEFT_LUNG
     return out
 
 
