@@ -243,13 +243,13 @@ def test_lung_segmentation_left_right_exterior_and_trachea():
 
 def test_radius_from_scale_inverts_the_disk_response():
     """Numerical maximum of the normalised disk response s |d_xx (G_{s+p} * D_r)(0)| over s gives back r."""
-    for r, p in ((0.8, 0.28), (1.0, 0.77), (2.5, 0.28), (6.0, 0.5)):
-        def negative_response(log_s):
-            s = np.exp(log_s)
-            e = s + p
-            return -s * r**2 / (2 * e**2) * np.exp(-(r**2) / (2 * e))
+    def negative_response(log_s, r, p):
+        s = np.exp(log_s)
+        e = s + p
+        return -s * r**2 / (2 * e**2) * np.exp(-(r**2) / (2 * e))
 
-        best = minimize_scalar(negative_response, bounds=(np.log(1e-3), np.log(100.0)), method="bounded",
+    for r, p in ((0.8, 0.28), (1.0, 0.77), (2.5, 0.28), (6.0, 0.5)):
+        best = minimize_scalar(negative_response, bounds=(np.log(1e-3), np.log(100.0)), args=(r, p), method="bounded",
                                options={"xatol": 1e-10})
         assert radius_from_scale(np.exp(best.x), p) == pytest.approx(r, rel=1e-4)
     # without blur the classical r = sqrt(2) sigma
