@@ -21,6 +21,7 @@ from RobotSlicer.Logic.particles import (
     segment_lungs,
 )
 from RobotSlicer.Logic.particles import extract as extract_module
+from RobotSlicer.Logic.particles.scores import centerline_scores
 from RobotSlicer.Logic.synthetic import LungPair, VolumeGrid, grow_tree, render_ct
 from RobotSlicer.Logic.synthetic.phantom import add_noise
 
@@ -51,37 +52,16 @@ def extracted(request, cache):
     return request.param, ct, mask, extract_particles(ct, mask, cache_dir=cache)
 
 
-def mask_depth(mask: np.ndarray, geometry: io.ImageGeometry, points: np.ndarray) -> np.ndarray:
-    """Distance (mm) from ``points`` to the outside of ``mask``, at their nearest voxel (0 outside the grid)."""
-    depth = ndi.distance_transform_edt(mask, sampling=geometry.spacing[::-1])
-    index = np.rint(geometry.world_to_index(points)).astype(np.int64)[:, ::-1]
-    inside = np.all((index >= 0) & (index < depth.shape), axis=1)
-    out = np.zeros(len(points))
-    out[inside] = depth[tuple(index[inside].T)]
-    return out
-
-
 def test_centerlines_and_radii_match_the_phantom(extracted):
     """Precision / recall within 1 mm and radius error for vessels of radius >= 1 mm, both spacings."""
     name, ct, mask, cloud = extracted
     truth, branch = TREE.sample(0.2)
-    radius = TREE.radius[branch]
-    dist, nearest = cKDTree(truth).query(cloud.points)
-    thick = cloud.radius >= 1.0
-    precision = np.mean(dist[thick] <= 1.0)
-    # truth in reach: inside the lung farther from its surface than the filters reach (lung-boundary responses are
-    # removed by design)
-    depth = mask_depth(mask, ct.geometry, truth)
-    reachable = (radius >= 1.0) & (depth >= 2.0 + np.sqrt(2.0) * radius)
-    recall = np.mean(cKDTree(cloud.points).query(truth[reachable])[0] <= 1.0)
-    matched = (dist <= 1.0) & (radius[nearest] >= 1.0)
-    radius_error = np.median(np.abs(cloud.radius[matched] - radius[nearest[matched]]))
-    print(f"{name}: precision {precision:.3f}, recall {recall:.3f}, median |radius error| {radius_error:.3f} mm, "
-          f"{len(cloud)} particles")
-    assert thick.sum() > 300 and reachable.sum() > 1000
-    assert precision >= 0.9
-    assert recall >= 0.8
-    assert radius_error <= 0.3
+    scores = centerline_scores(cloud, truth, TREE.radius[branch], mask, ct.geometry)
+    print(f"{name}: {scores}")
+    assert scores.particles > 300 and scores.centerline_points > 1000
+    assert scores.precision >= 0.9
+    assert scores.recall >= 0.8
+    assert scores.radius_error <= 0.3
 
 
 def test_particles_lie_inside_the_lung_mask_with_cip_arrays(extracted):
