@@ -49,7 +49,8 @@ def main(argv: list[str] | None = None) -> int:
     clock = time.perf_counter()
     pair = make_breathing_pair(args.seed, lungs=lungs, grid=grid, mean_displacement_mm=args.displacement,
                                n_landmarks=100, tree_options={"hilum_radius": 7.0 * args.scale})
-    print(f"pair: grid {grid.size}, {len(pair.exhale_centerline)} centerline points, {time.perf_counter() - clock:.1f} s")
+    print(f"pair: grid {grid.size}, {len(pair.exhale_centerline)} centerline points, "
+          f"{time.perf_counter() - clock:.1f} s")
     geometry = io.ImageGeometry(grid.size, grid.spacing, grid.origin)
     clouds = {}
     for side in ("exhale", "inhale"):

@@ -8,9 +8,11 @@ reads the CT and runs :func:`RobotSlicer.Logic.particles.extract_particles` (def
 spacing, no cache), once with the lung mask segmented from the CT (``segmented``) and once with the phantom's mask
 (``given``). Per run:
 
-- ``time``: wall time of ``extract_particles`` (s). Target for 512 x 512 x 121: <= 30 s.
-- ``peak RSS``: the process's peak resident memory minus its resident memory after reading the CT (GB), from
-  ``resource.getrusage``. Target for 512 x 512 x 121: <= 4 GB.
+- ``wall s``, ``cpu s``: wall and process CPU time of ``extract_particles`` (s); with one thread the CPU time is
+  what the wall time would be on an idle machine (this one is shared). Target for 512 x 512 x 121: <= 30 s.
+- ``peak GB``: the peak of the memory numpy and Python allocate during the extraction (``tracemalloc``: every
+  array of the extraction, input volume not included). ``RSS GB``: the process's peak resident memory, reading
+  the CT included (``resource.getrusage``). Target for 512 x 512 x 121: <= 4 GB.
 - ``precision``, ``recall``, ``|dr|``: :func:`RobotSlicer.Logic.particles.scores.centerline_scores` against the
   true centerlines (particles of radius >= 1 mm within 1 mm of a centerline; centerline of radius >= 1 mm farther
   than 2 mm + sqrt(2) r inside the lung with a particle within 1 mm; median radius error of the matched particles).
@@ -37,6 +39,7 @@ import subprocess
 import sys
 import tempfile
 import time
+import tracemalloc
 from pathlib import Path
 
 SIZES = {"121": ((512, 512, 121), (0.625, 0.625, 2.5)), "480": ((512, 512, 480), (0.625, 0.625, 0.625))}
@@ -49,13 +52,16 @@ def child(ct_path: str, mask_path: str | None, out: str) -> None:
 
     ct = io.read_volume(ct_path, "ct")
     mask = io.read_volume(mask_path, "mask") if mask_path else None
-    base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    clock = time.perf_counter()
+    clock, cpu = time.perf_counter(), time.process_time()
+    tracemalloc.start()
     cloud = extract_particles(ct, mask, cache_dir=None)
-    seconds = time.perf_counter() - clock
+    traced = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    seconds, cpu = time.perf_counter() - clock, time.process_time() - cpu
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     io.write_cloud(out, cloud)
-    print(json.dumps({"time_s": seconds, "peak_gb": (peak - base) / 2**20, "particles": len(cloud)}))
+    print(json.dumps({"time_s": seconds, "cpu_s": cpu, "traced_gb": traced / 2**30, "rss_gb": peak / 2**20,
+                      "particles": len(cloud)}))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -78,10 +84,13 @@ def main(argv: list[str] | None = None) -> int:
 
     lungs = LungPair.default()
     tree = grow_tree(lungs, seed=0)
-    print(f"CPU: {platform.processor() or platform.machine()}, {os.cpu_count()} cores visible, "
+    info = Path("/proc/cpuinfo").read_text() if Path("/proc/cpuinfo").is_file() else ""
+    model = next((ln.split(":", 1)[1].strip() for ln in info.splitlines() if ln.startswith("model name")),
+                 platform.machine())
+    print(f"CPU: {model}, {os.cpu_count()} cores visible, "
           f"OMP_NUM_THREADS={args.threads}; python {platform.python_version()}")
-    header = f"{'volume':>26} {'mask':>10} {'time s':>8} {'peak RSS GB':>12} {'particles':>10} " \
-             f"{'precision':>10} {'recall':>7} {'|dr| mm':>8}"
+    header = f"{'volume':>26} {'mask':>10} {'wall s':>7} {'cpu s':>7} {'peak GB':>8} {'RSS GB':>7} " \
+             f"{'particles':>10} {'precision':>10} {'recall':>7} {'|dr| mm':>8}"
     print(header)
     rows = []
     truth, branch = tree.sample(0.2)
@@ -104,7 +113,8 @@ def main(argv: list[str] | None = None) -> int:
                 mask = io.read_volume(mask_path).array
                 sc = centerline_scores(io.read_cloud(out), truth, tree.radius[branch], mask, geometry)
                 name = f"{size[0]}x{size[1]}x{size[2]} ({spacing[2]} mm)"
-                rows.append(f"{name:>26} {mode:>10} {stats['time_s']:8.1f} {stats['peak_gb']:12.2f} "
+                rows.append(f"{name:>26} {mode:>10} {stats['time_s']:7.1f} {stats['cpu_s']:7.1f} "
+                            f"{stats['traced_gb']:8.2f} {stats['rss_gb']:7.2f} "
                             f"{stats['particles']:10d} {sc.precision:10.3f} {sc.recall:7.3f} {sc.radius_error:8.3f}")
                 print(rows[-1], flush=True)
     return 0

@@ -64,7 +64,7 @@ def _airways(hu: np.ndarray, inside: np.ndarray, geometry: ImageGeometry, airway
     blobs, n = ndi.label(dark[top])
     if n == 0:
         return np.zeros_like(dark)
-    area = ndi.sum_labels(np.ones_like(blobs), blobs, index=np.arange(1, n + 1)) * spacing[1] * spacing[2]
+    area = np.bincount(blobs.ravel(), minlength=n + 1)[1:] * spacing[1] * spacing[2]
     seeds = np.zeros_like(dark)
     seeds[top] = np.isin(blobs, 1 + np.flatnonzero(area <= trachea_area_mm2))
     components, _ = ndi.label(dark, structure=_FULL)
@@ -83,13 +83,15 @@ def left_right_labels(mask: np.ndarray, geometry: ImageGeometry, min_lung_fracti
     components, n = ndi.label(mask, structure=_FULL)
     if n == 0:
         return np.zeros(mask.shape, dtype=np.uint8)
-    sizes = ndi.sum_labels(np.ones_like(components), components, index=np.arange(1, n + 1))
+    sizes = np.bincount(components.ravel(), minlength=n + 1)[1:]
     order = np.argsort(-sizes)
     kept = [int(c) + 1 for c in order[:2] if sizes[c] >= min_lung_fraction * sizes[order[0]]]
     out = np.zeros(mask.shape, dtype=np.uint8)
     if len(kept) == 2:
-        x = [voxel_world_coordinate(mask.shape, geometry, 0, np.flatnonzero(components.ravel() == c)).mean()
-             for c in kept]
+        k, j, i = np.indices(mask.shape, sparse=True)
+        mean_index = [np.bincount(components.ravel(), weights=np.broadcast_to(a, mask.shape).ravel(),
+                                  minlength=n + 1)[kept] / sizes[np.asarray(kept) - 1] for a in (i, j, k)]
+        x = geometry.index_to_world(np.stack(mean_index, axis=1))[:, 0]
         right, left = (kept[0], kept[1]) if x[0] < x[1] else (kept[1], kept[0])
         out[components == right] = RIGHT_LUNG
         out[components == left] = LEFT_LUNG

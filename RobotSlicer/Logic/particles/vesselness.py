@@ -41,8 +41,9 @@ def filter_sigmas(sigma: float | np.ndarray, spacing: np.ndarray, min_voxels: fl
 
 
 def gaussian_derivatives(image: np.ndarray, sigmas_mm: np.ndarray, spacing: np.ndarray,
-                         truncate: float = 4.0) -> tuple[np.ndarray, np.ndarray]:
-    """Scale-normalised gradient (3, ...) and Hessian (6, ...) of ``image`` (module equation), float32.
+                         truncate: float = 4.0) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """Scale-normalised gradient (3 arrays) and Hessian (6 arrays, :data:`HESSIAN_PAIRS` order) of ``image``
+    (module equation), float32.
 
     The separable filters share their passes: three along axis 0, six along axis 1, nine along axis 2.
     ``sigmas_mm`` and ``spacing`` are in array-axis order (k, j, i).
@@ -51,15 +52,25 @@ def gaussian_derivatives(image: np.ndarray, sigmas_mm: np.ndarray, spacing: np.n
 
     def d(a: np.ndarray, axis: int, order: int) -> np.ndarray:
         out = gaussian_filter1d(a, sv[axis], axis=axis, order=order, truncate=truncate, mode="nearest")
-        return out * np.float32(sv[axis] ** order)  # sigma_a^n d^n/dx_a^n, in voxel units = mm units
+        if order:
+            out *= np.float32(sv[axis] ** order)  # sigma_a^n d^n/dx_a^n, in voxel units = mm units
+        return out
 
     first = {o: d(image, 0, o) for o in (0, 1, 2)}
     second = {(o0, o1): d(first[o0], 1, o1) for o0 in (0, 1, 2) for o1 in (0, 1, 2) if o0 + o1 <= 2}
     del first
-    orders = {pair: tuple(pair.count(axis) for axis in range(3)) for pair in HESSIAN_PAIRS}
-    hessian = np.stack([d(second[o[0], o[1]], 2, o[2]) for o in orders.values()])
-    gradient = np.stack([d(second[1, 0], 2, 0), d(second[0, 1], 2, 0), d(second[0, 0], 2, 1)])
+    orders = [tuple(pair.count(axis) for axis in range(3)) for pair in HESSIAN_PAIRS]
+    hessian = [d(second[o[0], o[1]], 2, o[2]) for o in orders]
+    gradient = [d(second[1, 0], 2, 0), d(second[0, 1], 2, 0), d(second[0, 0], 2, 1)]
     return gradient, hessian
+
+
+def gather(components: list[np.ndarray], flat: np.ndarray) -> np.ndarray:
+    """The values (N, C) of C component volumes at the flat voxel indices ``flat`` (N,)."""
+    out = np.empty((flat.size, len(components)), dtype=components[0].dtype)
+    for c, volume in enumerate(components):
+        out[:, c] = volume.ravel()[flat]
+    return out
 
 
 def symmetric_matrices(components: np.ndarray) -> np.ndarray:
@@ -139,12 +150,13 @@ def multiscale_vesselness(image: np.ndarray, candidates: np.ndarray, spacing: np
     hess = np.zeros((flat.size, 6), dtype=np.float32)
     for s, sigma in enumerate(sigmas):
         g, h = gaussian_derivatives(image, filter_sigmas(sigma, spacing, min_voxels), spacing)
-        h_c = h.reshape(6, -1)[:, flat].T
+        h_c = gather(h, flat)
         # cheap pre-selection: a bright tube has a clearly negative normalised trace
         trace = h_c[:, 0] + h_c[:, 3] + h_c[:, 5]
         sel = np.flatnonzero(trace < -0.5 * c)
         if sel.size:
-            values, _ = sorted_eigen(h_c[sel])
+            values = np.linalg.eigvalsh(symmetric_matrices(h_c[sel]))
+            values = np.take_along_axis(values, np.argsort(np.abs(values), axis=1), axis=1)
             v = frangi(values, alpha, beta, c)
             tube = v >= min_vesselness
             sel, v, values = sel[tube], v[tube], values[tube]
@@ -154,7 +166,7 @@ def multiscale_vesselness(image: np.ndarray, candidates: np.ndarray, spacing: np
             up = sel[better]
             best[up], scale[up], vessel[up] = r[better], s, v[better]
             hess[up] = h_c[up]
-            grad[up] = g.reshape(3, -1)[:, flat[up]].T
+            grad[up] = gather(g, flat[up])
         del g, h, h_c
         if progress is not None:
             progress(f"vesselness scale {sigma:.2f} mm")
