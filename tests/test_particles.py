@@ -234,3 +234,18 @@ def test_radius_from_scale_inverts_the_disk_response():
         assert radius_from_scale(np.exp(best.x), p) == pytest.approx(r, rel=1e-4)
     # without blur the classical r = sqrt(2) sigma
     assert radius_from_scale(2.0**2, 0.0) == pytest.approx(2.0 * np.sqrt(2.0))
+
+
+def test_shared_pass_derivatives_equal_scipy_gaussian_derivatives():
+    """The shared separable passes give scipy's n-D Gaussian derivatives, scale-normalised per axis (sigma_a^n)."""
+    from RobotSlicer.Logic.particles.vesselness import HESSIAN_PAIRS, gaussian_derivatives
+
+    image = ndi.gaussian_filter(np.random.default_rng(0).standard_normal((20, 30, 40)).astype(np.float32), 2.0)
+    spacing, sigma = np.array([2.5, 0.625, 0.625]), np.array([2.0, 1.0, 1.0])
+    voxels = sigma / spacing
+    gradient, hessian = gaussian_derivatives(image, sigma, spacing)
+    orders = [np.bincount([a], minlength=3) for a in range(3)] + [np.bincount(pair, minlength=3)
+                                                                  for pair in HESSIAN_PAIRS]
+    for mine, order in zip(gradient + hessian, orders, strict=True):
+        reference = ndi.gaussian_filter(image, voxels, order=list(order), truncate=4.0, mode="nearest")
+        np.testing.assert_allclose(mine, reference * np.prod(voxels**order), atol=1e-5 * np.abs(reference).max())

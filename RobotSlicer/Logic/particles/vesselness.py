@@ -59,10 +59,16 @@ def gaussian_derivatives(image: np.ndarray, sigmas_mm: np.ndarray, spacing: np.n
     first = {o: d(image, 0, o) for o in (0, 1, 2)}
     second = {(o0, o1): d(first[o0], 1, o1) for o0 in (0, 1, 2) for o1 in (0, 1, 2) if o0 + o1 <= 2}
     del first
-    orders = [tuple(pair.count(axis) for axis in range(3)) for pair in HESSIAN_PAIRS]
-    hessian = [d(second[o[0], o[1]], 2, o[2]) for o in orders]
-    gradient = [d(second[1, 0], 2, 0), d(second[0, 1], 2, 0), d(second[0, 0], 2, 1)]
-    return gradient, hessian
+    # (output, axis-0 order, axis-1 order, axis-2 order); each intermediate is freed after its last use
+    plan = [(("g", 0), 1, 0, 0), (("h", 2), 1, 0, 1), (("g", 1), 0, 1, 0), (("h", 4), 0, 1, 1), (("g", 2), 0, 0, 1),
+            (("h", 5), 0, 0, 2), (("h", 0), 2, 0, 0), (("h", 1), 1, 1, 0), (("h", 3), 0, 2, 0)]
+    last = {(o0, o1): step for step, (_, o0, o1, _) in enumerate(plan)}
+    out: dict[tuple[str, int], np.ndarray] = {}
+    for step, (key, o0, o1, o2) in enumerate(plan):
+        out[key] = d(second[o0, o1], 2, o2)
+        if last[o0, o1] == step:
+            del second[o0, o1]
+    return [out["g", a] for a in range(3)], [out["h", c] for c in range(6)]
 
 
 def gather(components: list[np.ndarray], flat: np.ndarray) -> np.ndarray:
