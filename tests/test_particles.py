@@ -249,3 +249,18 @@ def test_shared_pass_derivatives_equal_scipy_gaussian_derivatives():
     for mine, order in zip(gradient + hessian, orders, strict=True):
         reference = ndi.gaussian_filter(image, voxels, order=list(order), truncate=4.0, mode="nearest")
         np.testing.assert_allclose(mine, reference * np.prod(voxels**order), atol=1e-5 * np.abs(reference).max())
+
+
+def test_a_given_mask_keeps_its_small_pieces():
+    """Every voxel of a given mask keeps a lung label (the nearest lung's); segmentation drops small pockets."""
+    from RobotSlicer.Logic.particles.lungmask import left_right_labels
+
+    mask = np.zeros((20, 30, 40), dtype=bool)
+    mask[5:15, 5:25, 3:15] = True  # right lung (low x)
+    mask[5:15, 5:25, 25:37] = True  # left lung
+    mask[1:3, 1:3, 35:38] = True  # a small separate piece next to the left lung
+    geometry = io.ImageGeometry((40, 30, 20), (1.0, 1.0, 1.0), (0.0, 0.0, 0.0))
+    labels = left_right_labels(mask, geometry, keep_all=True)
+    assert np.all(labels[mask] > 0) and np.all(labels[1:3, 1:3, 35:38] == LEFT_LUNG)
+    assert np.all(labels[5:15, 5:25, 3:15] == RIGHT_LUNG)
+    assert not left_right_labels(mask, geometry)[1:3, 1:3, 35:38].any()

@@ -151,10 +151,11 @@ def cache_key(hu: np.ndarray, geometry: ImageGeometry, mask: np.ndarray | None, 
 # ------------------------------------------------------------------------------------------------- steps
 def _lung_box(labels: np.ndarray, margin: np.ndarray) -> tuple[slice, ...]:
     """Array slices of the bounding box of ``labels > 0`` grown by ``margin`` voxels per axis."""
-    nz = np.nonzero(np.any(labels, axis=(1, 2))), np.nonzero(np.any(labels, axis=(0, 2))), \
-        np.nonzero(np.any(labels, axis=(0, 1)))
-    return tuple(slice(max(int(a[0][0]) - m, 0), min(int(a[0][-1]) + 1 + m, n))
-                 for a, m, n in zip(nz, margin, labels.shape, strict=True))
+    box = []
+    for axis, m in enumerate(margin):
+        used = np.flatnonzero(np.any(labels, axis=tuple(a for a in range(3) if a != axis)))
+        box.append(slice(max(int(used[0]) - int(m), 0), min(int(used[-1]) + 1 + int(m), labels.shape[axis])))
+    return tuple(box)
 
 
 def _off_wall(line: Centerline, smoothed: np.ndarray, spacing: np.ndarray, airway_hu: float,
@@ -184,7 +185,7 @@ def _along_vessel(line: Centerline, spacing: np.ndarray, step: float) -> tuple[n
 
 def _extract(hu: np.ndarray, geometry: ImageGeometry, lung: np.ndarray | None, p: ParticleParameters,
              progress: Progress) -> VesselCloud:
-    labels = segment_lungs(hu, geometry) if lung is None else left_right_labels(lung, geometry)
+    labels = segment_lungs(hu, geometry) if lung is None else left_right_labels(lung, geometry, keep_all=True)
     progress("lung mask")
     if not labels.any():
         raise ValueError("ct: no lung found (no air region inside the body below -400 HU)")

@@ -78,15 +78,19 @@ def _airways(hu: np.ndarray, inside: np.ndarray, geometry: ImageGeometry, airway
 
 
 def left_right_labels(mask: np.ndarray, geometry: ImageGeometry, min_lung_fraction: float = 0.1,
-                      junction_fraction: float = 0.25) -> np.ndarray:
-    """uint8 labels of a binary lung ``mask``: 1 right lung, 2 left lung (module docstring, steps 4-5)."""
+                      junction_fraction: float = 0.25, keep_all: bool = False) -> np.ndarray:
+    """uint8 labels of a binary lung ``mask``: 1 right lung, 2 left lung (module docstring, steps 4-5).
+
+    With ``keep_all`` (a mask given by the user) every voxel of ``mask`` is kept: the voxels outside the two lungs
+    take the label of the nearest lung voxel; otherwise they are dropped (small air pockets, bowel gas).
+    """
     components, n = ndi.label(mask, structure=_FULL)
+    out = np.zeros(mask.shape, dtype=np.uint8)
     if n == 0:
-        return np.zeros(mask.shape, dtype=np.uint8)
+        return out
     sizes = np.bincount(components.ravel(), minlength=n + 1)[1:]
     order = np.argsort(-sizes)
     kept = [int(c) + 1 for c in order[:2] if sizes[c] >= min_lung_fraction * sizes[order[0]]]
-    out = np.zeros(mask.shape, dtype=np.uint8)
     if len(kept) == 2:
         k, j, i = np.indices(mask.shape, sparse=True)
         mean_index = [np.bincount(components.ravel(), weights=np.broadcast_to(a, mask.shape).ravel(),
@@ -95,17 +99,22 @@ def left_right_labels(mask: np.ndarray, geometry: ImageGeometry, min_lung_fracti
         right, left = (kept[0], kept[1]) if x[0] < x[1] else (kept[1], kept[0])
         out[components == right] = RIGHT_LUNG
         out[components == left] = LEFT_LUNG
-        return out
-    flat = np.flatnonzero(components.ravel() == kept[0])
-    x = voxel_world_coordinate(mask.shape, geometry, 0, flat)
-    lo, hi = np.percentile(x, [30.0, 70.0])
-    counts, edges = np.histogram(x, bins=max(int((hi - lo) / 1.0), 1), range=(lo, hi))
-    if counts.min() < junction_fraction * np.median(counts):  # two lungs joined by a narrow junction
-        cut = edges[np.argmin(counts)] + 0.5 * (edges[1] - edges[0])
-        out.ravel()[flat] = np.where(x < cut, RIGHT_LUNG, LEFT_LUNG)
-    else:  # one lung: its side from the centre of the field of view
-        centre = geometry.index_to_world((np.asarray(geometry.size) - 1.0)[None] / 2.0)[0, 0]
-        out.ravel()[flat] = RIGHT_LUNG if x.mean() < centre else LEFT_LUNG
+    else:
+        flat = np.flatnonzero(components.ravel() == kept[0])
+        x = voxel_world_coordinate(mask.shape, geometry, 0, flat)
+        lo, hi = np.percentile(x, [30.0, 70.0])
+        counts, edges = np.histogram(x, bins=max(int((hi - lo) / 1.0), 1), range=(lo, hi))
+        if counts.min() < junction_fraction * np.median(counts):  # two lungs joined by a narrow junction
+            cut = edges[np.argmin(counts)] + 0.5 * (edges[1] - edges[0])
+            out.ravel()[flat] = np.where(x < cut, RIGHT_LUNG, LEFT_LUNG)
+        else:  # one lung: its side from the centre of the field of view
+            centre = geometry.index_to_world((np.asarray(geometry.size) - 1.0)[None] / 2.0)[0, 0]
+            out.ravel()[flat] = RIGHT_LUNG if x.mean() < centre else LEFT_LUNG
+    rest = mask & (out == 0)
+    if keep_all and rest.any():
+        nearest = ndi.distance_transform_edt(out == 0, sampling=geometry.spacing[::-1], return_distances=False,
+                                             return_indices=True)
+        out[rest] = out[tuple(axis[rest] for axis in nearest)]
     return out
 
 
