@@ -264,3 +264,28 @@ def test_a_given_mask_keeps_its_small_pieces():
     assert np.all(labels[mask] > 0) and np.all(labels[1:3, 1:3, 35:38] == LEFT_LUNG)
     assert np.all(labels[5:15, 5:25, 3:15] == RIGHT_LUNG)
     assert not left_right_labels(mask, geometry)[1:3, 1:3, 35:38].any()
+
+
+def test_airway_walls_give_no_particles_vessels_do():
+    """A lung block with a vessel (r 1.5 mm) and an airway (lumen 2.5 mm, wall 1 mm), both along x."""
+    spacing = 0.6
+    n = 64
+    axis = (np.arange(n) - (n - 1) / 2) * spacing
+    z, y = axis[:, None, None], axis[None, :, None]
+    hu = np.full((n, n, n), -850.0, dtype=np.float32)
+    hu[np.broadcast_to(np.hypot(y + 7.0, z) <= 1.5, hu.shape)] = 40.0  # vessel at y = -7 mm
+    ring = np.hypot(y - 7.0, z)
+    hu[np.broadcast_to(ring <= 3.5, hu.shape)] = 40.0  # airway at y = +7 mm: wall
+    hu[np.broadcast_to(ring <= 2.5, hu.shape)] = -1000.0  # lumen
+    hu = ndi.gaussian_filter(hu, 0.5 / spacing) + 20.0 * np.random.default_rng(0).standard_normal(hu.shape)
+    geometry = io.ImageGeometry((n, n, n), (spacing,) * 3, (0.0, 0.0, 0.0))
+    mask = np.zeros(hu.shape, dtype=np.uint8)
+    mask[:, 3:-3, 3:-3] = 1  # the block's lung: vessel and airway run through it along x
+    cloud = extract_particles(io.Volume(hu.astype(np.int16), geometry), mask, cache_dir=None)
+    centre = (n - 1) / 2 * spacing
+    off_vessel = np.hypot(cloud.points[:, 1] - (centre - 7.0), cloud.points[:, 2] - centre)
+    off_airway = np.hypot(cloud.points[:, 1] - (centre + 7.0), cloud.points[:, 2] - centre)
+    on_vessel = off_vessel <= 1.0
+    assert on_vessel.sum() >= 0.8 * (n * spacing - 10.0)  # about one particle per mm along the vessel
+    assert np.median(np.abs(cloud.radius[on_vessel] - 1.5)) <= 0.3
+    assert not np.any(off_airway <= 5.0)

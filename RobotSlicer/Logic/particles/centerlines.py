@@ -12,7 +12,9 @@ centerline, the line :math:`\delta + t e_1`, runs through the voxel (its box :ma
 vessel keeps exactly the voxels its centerline crosses, each with the chord :math:`t \in [t_0, t_1]` (mm) of that
 line inside it, so that particles placed along the chords cover the centerline once, without gaps, on any grid
 (a z-oriented vessel crosses one 2.5 mm voxel per slice; testing only whether the ridge point lies in the voxel
-leaves gaps along oblique vessels).
+leaves gaps along oblique vessels). The boxes are grown by :data:`CHORD_SLACK` for this test, so that the
+Newton step's overshoot leaves no gap where a centerline runs along a voxel face (the chords then overlap a little
+there, and the voxel-grid resampling merges the particles).
 
 **Radius from the scale (bias-corrected).** Model the vessel as a cylinder of radius :math:`r` (a uniform disk in
 cross-section) seen through a Gaussian point-spread function of variance :math:`p` (mm^2), and filtered at
@@ -46,6 +48,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from .vesselness import HESSIAN_PAIRS, ScaleResponses, filter_sigmas, sorted_eigen
+
+#: Each voxel's box is grown by this fraction of its side on every face for the chord test: the Newton step
+#: overshoots the ridge of a Gaussian-like profile of width s by the factor s^2 / (s^2 - x^2) (5 % at x = 0.3 mm,
+#: s = 1.3 mm), so a centerline running along a voxel face would otherwise be rejected by both voxels.
+CHORD_SLACK = 0.1
 
 
 def psf_variances(spacing: np.ndarray, psf_mm: float) -> np.ndarray:
@@ -127,7 +134,7 @@ def ridge_centerline(responses: ScaleResponses, shape: tuple[int, int, int], spa
     for k in (1, 2):
         e = vectors[:, :, k]
         delta -= ((e * grad).sum(1) / np.minimum(values[:, k], -1e-12))[:, None] * e
-    chord = box_chord(delta, vectors[:, :, 0], h)
+    chord = box_chord(delta, vectors[:, :, 0], (1.0 + 2.0 * CHORD_SLACK) * h)
     inside = (chord[:, 1] > chord[:, 0]) & (values[:, 1] < 0)
     voxel = np.stack(np.unravel_index(sub.index[inside], shape), axis=1).astype(np.float64)
     vectors, delta = vectors[inside], delta[inside]

@@ -7,9 +7,10 @@ r"""CT -> vessel particles: the whole extraction, its parameters, input checks a
    wall, mediastinum and lung surface give no Hessian response (vessels then end at the lung boundary);
 3. multiscale Frangi vesselness (:mod:`.vesselness`), ridge non-maximum suppression, direction and bias-corrected
    radius (:mod:`.centerlines`);
-4. removal of particles closer than ``boundary_mm`` to the outside of the mask and of airway-wall responses: a
-   particle with pure air (below ``airway_hu`` after a 1 mm Gaussian) within ``radius + airway_wall_mm`` across
-   the vessel sits on the wall of an airway (vessels lie in parenchyma);
+4. removal of particles closer than ``boundary_mm`` plus three times their scale to the outside of the mask (lung-boundary
+   responses) and of airway responses: a particle on pure air (below ``airway_hu`` after a 0.5 mm Gaussian) or with
+   pure air within ``radius + airway_wall_mm`` across the vessel sits in or on the wall of an airway (vessels lie
+   in parenchyma);
 5. radius-weighted voxel-grid resampling to ``spacing_mm`` or ``count`` (:mod:`.resample`).
 
 The result is a :class:`~RobotSlicer.Logic.cloud.VesselCloud` in world LPS mm with ``radius`` (mm), ``weights``
@@ -73,7 +74,7 @@ class ParticleParameters:
     min_voxels: float = 0.8
     psf_mm: float = 0.5
     boundary_mm: float = 1.0
-    airway_hu: float = -980.0
+    airway_hu: float = -960.0
     airway_wall_mm: float = 1.5
     step_mm: float = 0.5
     spacing_mm: float | None = 1.0
@@ -160,9 +161,10 @@ def _lung_box(labels: np.ndarray, margin: np.ndarray) -> tuple[slice, ...]:
 
 def _off_wall(line: Centerline, smoothed: np.ndarray, spacing: np.ndarray, airway_hu: float,
               wall_mm: float) -> np.ndarray:
-    """False for the particles with pure air across the vessel within ``radius + wall_mm`` (airway walls)."""
+    """False for the particles on pure air or with pure air across the vessel within ``radius + wall_mm``: airway
+    walls, and airway axes (a ring of wall seen at a large scale looks like a tube)."""
     reach = line.radius + wall_mm
-    clean = np.ones(len(reach), dtype=bool)
+    clean = ndi.map_coordinates(smoothed, line.index.T, order=1, mode="nearest") >= airway_hu
     for angle in np.linspace(0.0, 2.0 * np.pi, 8, endpoint=False):
         offset = np.cos(angle) * line.vectors[:, :, 1] + np.sin(angle) * line.vectors[:, :, 2]  # mm, unit
         where = line.index + reach[:, None] * offset / spacing
@@ -206,8 +208,8 @@ def _extract(hu: np.ndarray, geometry: ImageGeometry, lung: np.ndarray | None, p
     del responses
     depth = ndi.distance_transform_edt(inside, sampling=spacing)
     nearest = np.clip(np.rint(line.index).astype(np.int64), 0, np.asarray(sub.shape) - 1)
-    keep = depth[tuple(nearest.T)] >= p.boundary_mm + 2.0 * line.sigma  # the filters' reach stays in the lung
-    smoothed = ndi.gaussian_filter(sub.astype(np.float32), 1.0 / spacing)
+    keep = depth[tuple(nearest.T)] >= p.boundary_mm + 3.0 * line.sigma  # the filters reach stays in the lung
+    smoothed = ndi.gaussian_filter(sub.astype(np.float32), 0.5 / spacing)  # noise down, lumen of 2 mm airways kept
     keep &= _off_wall(line, smoothed, spacing, p.airway_hu, p.airway_wall_mm)
     progress("centerlines")
     if not keep.any():
