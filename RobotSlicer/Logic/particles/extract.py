@@ -7,10 +7,10 @@ r"""CT -> vessel particles: the whole extraction, its parameters, input checks a
    wall, mediastinum and lung surface give no Hessian response (vessels then end at the lung boundary);
 3. multiscale Frangi vesselness (:mod:`.vesselness`), ridge non-maximum suppression, direction and bias-corrected
    radius (:mod:`.centerlines`);
-4. removal of particles closer than ``boundary_mm`` plus three times their scale to the outside of the mask (lung-boundary
-   responses) and of airway responses: a particle on pure air (below ``airway_hu`` after a 0.5 mm Gaussian) or with
-   pure air within ``radius + airway_wall_mm`` across the vessel sits in or on the wall of an airway (vessels lie
-   in parenchyma);
+4. removal of particles closer than ``boundary_mm`` plus three times their scale to the outside of the mask
+   (lung-boundary responses: the filters' reach must stay in the lung) and of airway responses: a particle on pure
+   air (below ``airway_hu`` after a 0.5 mm Gaussian) or with pure air within ``radius + airway_wall_mm`` across the
+   vessel sits in or on the wall of an airway (vessels lie in parenchyma);
 5. radius-weighted voxel-grid resampling to ``spacing_mm`` or ``count`` (:mod:`.resample`).
 
 The result is a :class:`~RobotSlicer.Logic.cloud.VesselCloud` in world LPS mm with ``radius`` (mm), ``weights``
@@ -208,7 +208,7 @@ def _extract(hu: np.ndarray, geometry: ImageGeometry, lung: np.ndarray | None, p
     del responses
     depth = ndi.distance_transform_edt(inside, sampling=spacing)
     nearest = np.clip(np.rint(line.index).astype(np.int64), 0, np.asarray(sub.shape) - 1)
-    keep = depth[tuple(nearest.T)] >= p.boundary_mm + 3.0 * line.sigma  # the filters reach stays in the lung
+    keep = depth[tuple(nearest.T)] >= p.boundary_mm + 3.0 * line.sigma
     smoothed = ndi.gaussian_filter(sub.astype(np.float32), 0.5 / spacing)  # noise down, lumen of 2 mm airways kept
     keep &= _off_wall(line, smoothed, spacing, p.airway_hu, p.airway_wall_mm)
     progress("centerlines")

@@ -92,10 +92,8 @@ def left_right_labels(mask: np.ndarray, geometry: ImageGeometry, min_lung_fracti
     order = np.argsort(-sizes)
     kept = [int(c) + 1 for c in order[:2] if sizes[c] >= min_lung_fraction * sizes[order[0]]]
     if len(kept) == 2:
-        k, j, i = np.indices(mask.shape, sparse=True)
-        mean_index = [np.bincount(components.ravel(), weights=np.broadcast_to(a, mask.shape).ravel(),
-                                  minlength=n + 1)[kept] / sizes[np.asarray(kept) - 1] for a in (i, j, k)]
-        x = geometry.index_to_world(np.stack(mean_index, axis=1))[:, 0]
+        centroids = np.asarray(ndi.center_of_mass(mask, components, kept))  # (2, 3) array index (k, j, i)
+        x = geometry.index_to_world(centroids[:, ::-1])[:, 0]
         right, left = (kept[0], kept[1]) if x[0] < x[1] else (kept[1], kept[0])
         out[components == right] = RIGHT_LUNG
         out[components == left] = LEFT_LUNG
@@ -127,14 +125,33 @@ def segment_lungs(hu: np.ndarray, geometry: ImageGeometry, *, air_hu: float = -4
     """
     hu = np.asarray(hu, dtype=np.float32)
     inside = _remove_exterior(hu < air_hu)
-    if inside.any():
-        inside &= ~_airways(hu, inside, geometry, airway_hu, trachea_area_mm2, airway_max_ml)
-    labels = left_right_labels(inside, geometry, min_lung_fraction)
+    labels = np.zeros(hu.shape, dtype=np.uint8)
+    if not inside.any():
+        return labels
+    box = tuple(slice(int(a.min()), int(a.max()) + 1) for a in np.nonzero(inside))  # the rest runs on this box
+    start = np.array([b.start for b in box], dtype=np.float64)
+    sub_geometry = ImageGeometry(tuple(b.stop - b.start for b in box)[::-1], geometry.spacing,
+                                 tuple(geometry.index_to_world(start[None, ::-1])[0]), geometry.direction)
+    inside = inside[box]
+    inside &= ~_airways(hu[box], inside, sub_geometry, airway_hu, trachea_area_mm2, airway_max_ml)
+    sub = left_right_labels(inside, sub_geometry, min_lung_fraction)
     for lung in (RIGHT_LUNG, LEFT_LUNG):
-        part = labels == lung
-        if not part.any():
-            continue
-        filled = np.stack([ndi.binary_fill_holes(s) for s in part])  # vessels, slice by slice
-        filled = ndi.binary_fill_holes(filled)
-        labels[filled & (labels == 0)] = lung
+        part = sub == lung
+        if part.any():  # vessels: holes slice by slice, then in 3D
+            sub[_fill_holes(_fill_holes(part, in_plane=True), in_plane=False) & (sub == 0)] = lung
+    labels[box] = sub
     return labels
+
+
+def _fill_holes(mask: np.ndarray, in_plane: bool) -> np.ndarray:
+    """``mask`` with its holes filled: components of the background (4-connected within each axial slice when
+    ``in_plane``, else 6-connected in 3D) that do not touch the border of the array (of the slice)."""
+    structure = ndi.generate_binary_structure(3, 1)
+    if in_plane:
+        structure[0] = structure[2] = False
+    background, _ = ndi.label(~mask, structure=structure)
+    faces = [background[:, 0], background[:, -1], background[:, :, 0], background[:, :, -1]]
+    if not in_plane:
+        faces += [background[0], background[-1]]
+    border = np.unique(np.concatenate([f.ravel() for f in faces]))
+    return mask | ((background > 0) & ~np.isin(background, border))

@@ -19,7 +19,10 @@ scale-normalised per axis (Lindeberg's :math:`\gamma = 1`, i.e. :math:`\sigma^2`
 cross-section strength :math:`-(\lambda_2 + \lambda_3) / 2` over the scales where the voxel is tubular (``V >
 min_vesselness``): unlike ``V``, whose structure term saturates, it has a sharp maximum, whose position
 :mod:`.centerlines` turns into a radius. All filtering uses :func:`scipy.ndimage.gaussian_filter1d`; the volume is
-float32, and only the voxels of a candidate mask are decomposed.
+float32, and only the voxels of a candidate mask are decomposed. The large scales are filtered on the image
+pooled over 2 x 2 voxels along the axes where their deviation spans at least :data:`POOL_SIGMA_VOXELS` pooled voxels
+(the pooling is a blur of variance :math:`h_a^2 / 4` that the filter completes to :math:`\sigma_a^2`), and their
+derivatives are interpolated (trilinear) back at the fine voxels.
 """
 
 from __future__ import annotations
@@ -27,8 +30,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.ndimage import gaussian_filter1d
+from scipy.ndimage import gaussian_filter1d, map_coordinates
 
+#: A scale is computed on the image pooled 2 x 2 along the axes where its filter deviation is at least this many
+#: coarse voxels (at 0.625 mm in-plane: the scales from 1.9 mm on), which cuts their cost by about 8.
+POOL_SIGMA_VOXELS = 1.5
 #: (a, b) array-axis pairs of the six Hessian components, in the order stored.
 HESSIAN_PAIRS = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
 
@@ -40,20 +46,22 @@ def filter_sigmas(sigma: float | np.ndarray, spacing: np.ndarray, min_voxels: fl
     return np.maximum(np.asarray(sigma, dtype=np.float64)[..., None], floor)
 
 
-def gaussian_derivatives(image: np.ndarray, sigmas_mm: np.ndarray, spacing: np.ndarray,
-                         truncate: float = 4.0) -> tuple[list[np.ndarray], list[np.ndarray]]:
+def gaussian_derivatives(image: np.ndarray, sigmas_mm: np.ndarray, spacing: np.ndarray, truncate: float = 4.0,
+                         normalise_mm: np.ndarray | None = None) -> tuple[list[np.ndarray], list[np.ndarray]]:
     """Scale-normalised gradient (3 arrays) and Hessian (6 arrays, :data:`HESSIAN_PAIRS` order) of ``image``
     (module equation), float32.
 
     The separable filters share their passes: three along axis 0, six along axis 1, nine along axis 2.
-    ``sigmas_mm`` and ``spacing`` are in array-axis order (k, j, i).
+    ``sigmas_mm`` and ``spacing`` are in array-axis order (k, j, i); ``normalise_mm`` (default ``sigmas_mm``) are
+    the :math:`\\sigma_a` of the normalisation, the total scale when the image was blurred before.
     """
     sv = np.asarray(sigmas_mm, dtype=np.float64) / np.asarray(spacing, dtype=np.float64)  # voxels
+    norm = sv if normalise_mm is None else np.asarray(normalise_mm, dtype=np.float64) / np.asarray(spacing)
 
     def d(a: np.ndarray, axis: int, order: int) -> np.ndarray:
         out = gaussian_filter1d(a, sv[axis], axis=axis, order=order, truncate=truncate, mode="nearest")
         if order:
-            out *= np.float32(sv[axis] ** order)  # sigma_a^n d^n/dx_a^n, in voxel units = mm units
+            out *= np.float32(norm[axis] ** order)  # sigma_a^n d^n/dx_a^n, in voxel units = mm units
         return out
 
     first = {o: d(image, 0, o) for o in (0, 1, 2)}
@@ -76,6 +84,22 @@ def gather(components: list[np.ndarray], flat: np.ndarray) -> np.ndarray:
     out = np.empty((flat.size, len(components)), dtype=components[0].dtype)
     for c, volume in enumerate(components):
         out[:, c] = volume.ravel()[flat]
+    return out
+
+
+def pooled(image: np.ndarray, factors: np.ndarray) -> np.ndarray:
+    """Means of blocks of ``factors`` (1 or 2 per axis) voxels, float32; the image is padded with its edge values to
+    a multiple of the block. Block ``m`` is centred on fine index ``f m + (f - 1) / 2``."""
+    padded = np.pad(image, [(0, (-n) % int(f)) for n, f in zip(image.shape, factors, strict=True)], mode="edge")
+    shape = [d for n, f in zip(padded.shape, factors, strict=True) for d in (n // int(f), int(f))]
+    return padded.reshape(shape).mean(axis=(1, 3, 5), dtype=np.float32)
+
+
+def interpolate(components: list[np.ndarray], where: np.ndarray) -> np.ndarray:
+    """Trilinear values (N, C) of C component volumes at the continuous array indices ``where`` (3, N)."""
+    out = np.empty((where.shape[1], len(components)), dtype=np.float32)
+    for c, volume in enumerate(components):
+        out[:, c] = map_coordinates(volume, where, order=1, mode="nearest")
     return out
 
 
@@ -147,6 +171,7 @@ def multiscale_vesselness(image: np.ndarray, candidates: np.ndarray, spacing: np
     scale is the maximum of the cross-section strength over those scales (module docstring).
     """
     flat = np.flatnonzero(candidates.ravel())
+    fine_index = np.stack(np.unravel_index(flat, image.shape))  # (3, N)
     n_scales = len(sigmas)
     strength = np.zeros((flat.size, n_scales), dtype=np.float32)
     best = np.full(flat.size, -np.inf, dtype=np.float32)
@@ -154,25 +179,37 @@ def multiscale_vesselness(image: np.ndarray, candidates: np.ndarray, spacing: np
     vessel = np.zeros(flat.size, dtype=np.float32)
     grad = np.zeros((flat.size, 3), dtype=np.float32)
     hess = np.zeros((flat.size, 6), dtype=np.float32)
+    spacing = np.asarray(spacing, dtype=np.float64)
     for s, sigma in enumerate(sigmas):
-        g, h = gaussian_derivatives(image, filter_sigmas(sigma, spacing, min_voxels), spacing)
-        h_c = gather(h, flat)
+        total = filter_sigmas(sigma, spacing, min_voxels)
+        factors = np.where(total >= POOL_SIGMA_VOXELS * 2.0 * spacing, 2, 1)
+        if factors.max() > 1:  # a coarse scale: filter the 2 x 2 pooled image (module docstring)
+            # pooling two samples is a [1/2, 1/2] blur of variance h^2 / 4: the filter adds the rest
+            g, h = gaussian_derivatives(pooled(image, factors), np.sqrt(total**2 - (factors > 1) * spacing**2 / 4),
+                                        spacing * factors, normalise_mm=total)
+            near = np.ravel_multi_index(tuple(fine_index // factors[:, None]), h[0].shape)
+            where = (fine_index - (factors[:, None] - 1) / 2.0) / factors[:, None]
+        else:
+            g, h = gaussian_derivatives(image, total, spacing)
+            near, where = flat, None
+        h_c = gather(h, near)  # nearest coarse voxel for the pre-selection; exact on the fine grid
         # cheap pre-selection: a bright tube has a clearly negative normalised trace
         trace = h_c[:, 0] + h_c[:, 3] + h_c[:, 5]
         sel = np.flatnonzero(trace < -0.5 * c)
         if sel.size:
-            values = np.linalg.eigvalsh(symmetric_matrices(h_c[sel]))
+            h_sel = h_c[sel] if where is None else interpolate(h, where[:, sel])
+            values = np.linalg.eigvalsh(symmetric_matrices(h_sel))
             values = np.take_along_axis(values, np.argsort(np.abs(values), axis=1), axis=1)
             v = frangi(values, alpha, beta, c)
             tube = v >= min_vesselness
-            sel, v, values = sel[tube], v[tube], values[tube]
+            sel, v, values, h_sel = sel[tube], v[tube], values[tube], h_sel[tube]
             r = -0.5 * (values[:, 1] + values[:, 2])
             strength[sel, s] = r
             better = r > best[sel]
             up = sel[better]
             best[up], scale[up], vessel[up] = r[better], s, v[better]
-            hess[up] = h_c[up]
-            grad[up] = gather(g, flat[up])
+            hess[up] = h_sel[better]
+            grad[up] = gather(g, flat[up]) if where is None else interpolate(g, where[:, up])
         del g, h, h_c
         if progress is not None:
             progress(f"vesselness scale {sigma:.2f} mm")
