@@ -67,7 +67,7 @@ def build_parser() -> argparse.ArgumentParser:
     reg.add_argument("--blur", type=float, default=None,
                      help="RobOT blur sigma, mm (default: the mean sampling distance of the moving cloud, >= 1 mm)")
     reg.add_argument("--reach", type=_reach, default=None, help="RobOT reach tau, mm, or 'inf' (default: balanced)")
-    reg.add_argument("--backend", default="auto", choices=("auto", "tensorized", "online", "multiscale"))
+    reg.add_argument("--backend", default="auto", choices=("auto", "tensorized", "online", "multiscale", "sparse"))
     reg.add_argument("--max-points", type=int, default=None, help="match on at most this many points per cloud")
     reg.add_argument("--seed", type=int, default=0, help="seed of the point subsampling")
     ev = sub.add_parser("evaluate", help="target registration error between two landmark files")
