@@ -8,8 +8,11 @@ Clouds in mm: ``.vtk``/``.vtp`` polydata (a ``radius`` or ``weights`` point arra
 ``.csv``, ``.npz``. Landmarks: ``.csv``, ``.fcsv``, ``.mrk.json`` or DIR-Lab ``.txt`` voxel indices, which need the
 image they index: ``--dirlab-case copdN`` or ``--moving-image`` / ``--fixed-image`` (any volume SimpleITK reads).
 ``register`` writes ``DIR/moving_points_warped.vtk``, the warped moving landmarks as
-``DIR/moving_landmarks_warped.{csv,fcsv,mrk.json}`` (LPS) and ``DIR/report.json``; ``evaluate`` prints the TRE
-as JSON. Bad input: one line on stderr, exit code 2.
+``DIR/moving_landmarks_warped.{csv,fcsv,mrk.json}`` (LPS), ``DIR/transform.h5`` (ITK displacement field,
+resampling convention, on the ``--fixed-image`` grid or, without one, on the clouds' bounding box, at
+``--field-spacing`` mm), ``DIR/moving_image_warped.nrrd`` when ``--warp-image`` is given, and ``DIR/report.json``
+(with a ``quality`` object for the spline and LDDMM methods); ``evaluate`` prints the TRE as JSON. Bad input: one
+line on stderr, exit code 2.
 """
 
 from __future__ import annotations
@@ -26,8 +29,11 @@ import numpy as np
 from . import io
 from .evaluation import snap_to_voxel, tre_stats
 from .pipeline import METHODS, RegistrationOptions, register, warp_cloud
+from .transfer import bounding_geometry, displacement_field, quality, resampled_geometry, warp_volume
 
 WARPED_LANDMARK_SUFFIXES = (".csv", ".fcsv", ".mrk.json")
+#: Methods whose report carries the ``quality`` object (Jacobian, folds, inverse consistency).
+SMOOTH_METHODS = ("srobot-spline", "srobot-lddmm")
 
 
 class _Parser(argparse.ArgumentParser):
@@ -67,6 +73,11 @@ def build_parser() -> argparse.ArgumentParser:
     reg.add_argument("--backend", default="auto", choices=("auto", "tensorized", "online", "multiscale"))
     reg.add_argument("--max-points", type=int, default=None, help="match on at most this many points per cloud")
     reg.add_argument("--seed", type=int, default=0, help="seed of the point subsampling")
+    reg.add_argument("--field-spacing", type=float, default=4.0,
+                     help="spacing (mm) of the displacement field written as transform.h5 (default 4)")
+    reg.add_argument("--smoothing-passes", type=int, default=0,
+                     help="vessel-preserving RobOT + anisotropic spline post-processing passes (paper: 2)")
+    reg.add_argument("--warp-image", help="moving (exhale) CT to resample onto the fixed grid through the transform")
     ev = sub.add_parser("evaluate", help="target registration error between two landmark files")
     ev.add_argument("--moving-landmarks", required=True, help="moving (for example warped exhale) landmarks")
     ev.add_argument("--fixed-landmarks", required=True, help="fixed landmarks, row i corresponding to moving row i")
@@ -115,15 +126,21 @@ def _register(args: argparse.Namespace) -> int:
         return _fail(f"--blur: must be a positive number, got {args.blur}")
     if args.max_points is not None and args.max_points < 1:
         return _fail(f"--max-points: must be >= 1, got {args.max_points}")
+    if not (math.isfinite(args.field_spacing) and args.field_spacing > 0):
+        return _fail(f"--field-spacing: must be a positive number of mm, got {args.field_spacing}")
+    if args.smoothing_passes < 0:
+        return _fail(f"--smoothing-passes: must be >= 0, got {args.smoothing_passes}")
     moving = io.read_cloud(args.moving, "--moving")
     fixed = io.read_cloud(args.fixed, "--fixed")
-    _, lm_moving, lm_fixed = _landmark_pair(args, required=False)
+    fixed_grid, lm_moving, lm_fixed = _landmark_pair(args, required=False)
+    moving_image = io.read_volume(args.warp_image, "--warp-image") if args.warp_image else None
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         return _fail(f"--out: {out} exists and is not a folder")
 
     options = RegistrationOptions(blur=args.blur, reach=args.reach, backend=args.backend,
-                                  max_points=args.max_points, seed=args.seed)
+                                  max_points=args.max_points, seed=args.seed,
+                                  smoothing_passes=args.smoothing_passes)
     result = register(moving, fixed, args.method, options, progress=logging.getLogger("robotslicer").info)
 
     report: dict = {
@@ -132,7 +149,8 @@ def _register(args: argparse.Namespace) -> int:
         "parameters": result.options.describe(), "transform": result.transform.parameters(),
         "matchings": result.matchings, "timings_s": result.timings_s,
     }
-    io.write_cloud(out / "moving_points_warped.vtk", warp_cloud(result.transform, moving))
+    warped_cloud = warp_cloud(result.transform, moving)
+    io.write_cloud(out / "moving_points_warped.vtk", warped_cloud)
     if lm_moving is not None:
         warped = np.asarray(result.transform.transform_points(lm_moving[1]))
         for suffix in WARPED_LANDMARK_SUFFIXES:
@@ -140,11 +158,37 @@ def _register(args: argparse.Namespace) -> int:
         if lm_fixed is not None:
             report["initial_tre_mm"] = tre_stats(lm_moving[1], lm_fixed[1])
             report["tre_mm"] = tre_stats(warped, lm_fixed[1])
+    report.update(_transfer(args, result.transform, moving.points, np.concatenate([fixed.points, warped_cloud.points]),
+                            fixed_grid, moving_image, out))
     with io.atomic_output(out / "report.json") as tmp:
         tmp.write_text(json.dumps(report, indent=2))
     print(json.dumps({k: report[k] for k in ("method", "n_moving", "n_fixed", "timings_s")
                       + (("initial_tre_mm", "tre_mm") if "tre_mm" in report else ())}, indent=2))
     return 0
+
+
+def _transfer(args: argparse.Namespace, transform, moving: np.ndarray, fixed_space: np.ndarray,
+              fixed_grid: io.ImageGeometry | None, moving_image: io.Volume | None, out: Path) -> dict:
+    """Write transform.h5 (and the warped moving CT); return the report's field, image and quality entries.
+
+    ``moving``: the moving cloud (mm); ``fixed_space``: the fixed and warped moving points, bounding the field grid
+    when there is no fixed image."""
+    if fixed_grid is not None:
+        grid = resampled_geometry(fixed_grid, args.field_spacing)
+        where = "fixed image extent"
+    else:
+        grid = bounding_geometry(fixed_space, args.field_spacing)
+        where = "bounding box of the fixed and warped moving clouds + 10 mm"
+    field = displacement_field(transform, grid)
+    io.write_transform(out / "transform.h5", field)
+    entries: dict = {"displacement_field": {"file": "transform.h5", "grid": where, **field.parameters()}}
+    if moving_image is not None:
+        warped = warp_volume(moving_image, field, fixed_grid or grid)
+        io.write_volume(out / "moving_image_warped.nrrd", warped)
+        entries["moving_image_warped"] = "moving_image_warped.nrrd"
+    if args.method in SMOOTH_METHODS:
+        entries["quality"] = {"region": "bounding box of the moving cloud", **quality(transform, moving)}
+    return entries
 
 
 def _evaluate(args: argparse.Namespace) -> int:

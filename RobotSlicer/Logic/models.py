@@ -13,6 +13,7 @@ the linear models (column-vector matrix ``A``, as ITK).
 
 from __future__ import annotations
 
+import logging
 import math
 from typing import Any
 
@@ -20,7 +21,13 @@ import numpy as np
 import torch
 
 from .arrays import as_tensor, check_points, check_weights, like_input, reference_tensor
-from .kernels import LUNG_KERNEL, MultiGaussianKernel
+from .kernels import LUNG_KERNEL, MultiGaussianKernel, nadaraya_watson, vessel_covariances
+
+log = logging.getLogger(__name__)
+
+#: Fixed-point inverse (:meth:`Transform._invert`): residual |phi(x) - y| to reach (mm) and most iterations.
+INVERSE_TOL_MM = 1e-4
+INVERSE_MAX_ITER = 100
 
 
 class Transform:
@@ -39,6 +46,47 @@ class Transform:
 
     def _apply(self, points: torch.Tensor) -> torch.Tensor:
         raise NotImplementedError
+
+    def inverse_points(self, points: Any) -> Any:
+        """phi^{-1}(points): fixed -> moving for an (N, 3) array or tensor (mm, LPS); see :meth:`_invert`."""
+        device, dtype = self._device_dtype(points)
+        pts = check_points(as_tensor(points, "points", device, dtype), "points", dim=3)
+        return like_input(self._invert(pts), points)
+
+    def inverse_with_residual(self, points: Any) -> tuple[Any, np.ndarray]:
+        """``(phi^{-1}(y), |phi(phi^{-1}(y)) - y|)``: the inverse and its residual per point (mm, float64)."""
+        device, dtype = self._device_dtype(points)
+        y = check_points(as_tensor(points, "points", device, dtype), "points", dim=3)
+        with torch.no_grad():
+            x = self._invert(y)
+            residual = (self._apply(x) - y).norm(dim=1)
+        return like_input(x, points), residual.double().cpu().numpy()
+
+    def _invert(self, points: torch.Tensor) -> torch.Tensor:
+        r"""Fixed-point iteration ``x_{k+1} = x_k - (phi(x_k) - y)`` for ``phi(x) = y``, i.e. ``x = y - u(x)``.
+
+        It converges where the displacement ``u = phi - id`` is a contraction (``|Du| < 1``: no folds). Each point
+        keeps its iterate of smallest residual ``|phi(x) - y|``; iterations stop when every residual is below
+        :data:`INVERSE_TOL_MM` or after :data:`INVERSE_MAX_ITER` rounds, and a warning counts the points left
+        above it. Transforms with an exact inverse override this.
+        """
+        y = points
+        x = y.clone()
+        best = y.clone()
+        best_residual = torch.full((y.shape[0],), math.inf, dtype=y.dtype, device=y.device)
+        for _ in range(INVERSE_MAX_ITER):
+            r = self._apply(x) - y
+            norm = r.norm(dim=1)
+            better = norm < best_residual
+            best[better], best_residual[better] = x[better], norm[better]
+            if float(best_residual.max()) <= INVERSE_TOL_MM:
+                break
+            x = x - r
+        bad = int((best_residual > INVERSE_TOL_MM).sum())
+        if bad:
+            log.warning("%s inverse: %d of %d points did not converge (largest residual %.3g mm)",
+                        type(self).__name__, bad, y.shape[0], float(best_residual.max()))
+        return best
 
     def then(self, other: Transform) -> ComposedTransform:
         """The composition ``other o self``: apply this transform first."""
@@ -65,22 +113,36 @@ class ComposedTransform(Transform):
             points = t._apply(points)
         return points
 
+    def _invert(self, points: torch.Tensor) -> torch.Tensor:
+        """``phi_1^{-1} o ... o phi_K^{-1}``: each factor's own inverse, in reverse order."""
+        for t in reversed(self.transforms):
+            points = t._invert(points)
+        return points
+
     def parameters(self) -> dict:
         return {"type": "composition", "transforms": [t.parameters() for t in self.transforms]}
 
 
 class AffineTransform(Transform):
-    """``phi(x) = A x + t`` (column vectors), stored in float64."""
+    """``phi(x) = A x + t`` (column vectors), stored in float64. ``A`` must be invertible (condition < 1e12)."""
 
     def __init__(self, matrix: Any, translation: Any) -> None:
         self.matrix = torch.as_tensor(np.asarray(matrix, dtype=np.float64))
         self.translation = torch.as_tensor(np.asarray(translation, dtype=np.float64))
         if self.matrix.shape != (3, 3) or self.translation.shape != (3,):
             raise ValueError("matrix, translation: expected shapes (3, 3) and (3,)")
+        if not bool(torch.isfinite(self.matrix).all()) or float(torch.linalg.cond(self.matrix)) > 1e12:
+            raise ValueError(f"matrix: the affine matrix is singular or not finite (det = "
+                             f"{float(torch.linalg.det(self.matrix)):.3g}); a transform must be invertible")
 
     def _apply(self, points: torch.Tensor) -> torch.Tensor:
         a = self.matrix.to(points.device, points.dtype)
         return points @ a.T + self.translation.to(points.device, points.dtype)
+
+    def _invert(self, points: torch.Tensor) -> torch.Tensor:
+        """``A^{-1} (y - t)``, exact (float64)."""
+        y = points.double() - self.translation.to(points.device)
+        return torch.linalg.solve(self.matrix.to(points.device), y.T).T.to(points.dtype)
 
     def parameters(self) -> dict:
         return {"type": "affine", "matrix": self.matrix.tolist(), "translation_mm": self.translation.tolist()}
@@ -208,6 +270,60 @@ def fit_spline(x: Any, v: Any, w: Any = None, *, kernel: MultiGaussianKernel = L
         as_tensor(w, "w", device, dtype), "w", xt.shape[0]
     )
     return SplineTransform(xt, vt, wt / wt.max(), kernel, backend)
+
+
+class AnisotropicSplineTransform(Transform):
+    r"""Nadaraya--Watson spline with the vessel-preserving anisotropic kernel (Suppl. A.2 step 2.7)::
+
+        phi(x) = x + sum_i w_i k_{Sigma_i}(x_i, x) v_i / sum_i w_i k_{Sigma_i}(x_i, x),
+        k_{Sigma}(x_i, x) = exp(-(x - x_i)^T Sigma^{-1} (x - x_i) / 2)
+
+    ``covariances`` Sigma_i (N, 3, 3) mm^2: elongated along the vessel through x_i, so that points of one vessel
+    move together. Sums are pruned and normalised as in :func:`~RobotSlicer.Logic.kernels.nadaraya_watson` (far
+    from every centre, a point takes the displacement of its closest centre in the Mahalanobis sense).
+    """
+
+    def __init__(self, centers: np.ndarray, displacements: np.ndarray, weights: np.ndarray,
+                 covariances: np.ndarray, s_local: float) -> None:
+        self.centers = np.asarray(centers, dtype=np.float64)
+        self.values = np.concatenate([weights[:, None] * displacements, weights[:, None]], axis=1)
+        self.covariances = np.asarray(covariances, dtype=np.float64)
+        self.s_local = float(s_local)
+
+    def _apply(self, points: torch.Tensor) -> torch.Tensor:
+        sums = nadaraya_watson(points.detach().cpu().double().numpy(), self.centers, self.values, self.covariances)
+        disp = sums[:, :3] / np.maximum(sums[:, 3:], np.finfo(np.float64).tiny)
+        return points + torch.as_tensor(disp, dtype=points.dtype, device=points.device)
+
+    def parameters(self) -> dict:
+        return {"type": "anisotropic spline", "kernel": "vessel-preserving (Suppl. A.2 step 2)",
+                "s_local_mm": self.s_local, "n_control_points": int(self.centers.shape[0])}
+
+
+def fit_anisotropic_spline(x: Any, v: Any, w: Any = None, *, s_local: float = 8.0, n_windows: int = 2000,
+                           window_sigma: float = 2.0, eigenvalue_min: float = 0.2,
+                           seed: int = 0) -> AnisotropicSplineTransform:
+    """Vessel-preserving smoothing of a matching ``(x_i, v_i, w_i)`` (D-RobOT post-processing, ``s_local = 8`` mm).
+
+    The kernel covariances (two passes of local covariance windows, eigenvalue floor, scale ``s_local``; see
+    :func:`~RobotSlicer.Logic.kernels.vessel_covariances`) are estimated at ``n_windows`` seeded moving points;
+    every matched point takes the covariance of its nearest window centre (cKDTree).
+    """
+    from scipy.spatial import cKDTree
+
+    xt = check_points(as_tensor(x, "x", torch.device("cpu"), torch.float64), "x", dim=3).numpy()
+    vt = check_points(as_tensor(v, "v", torch.device("cpu"), torch.float64), "v", dim=3).numpy()
+    if vt.shape != xt.shape:
+        raise ValueError(f"v: expected {xt.shape[0]} displacements (one per point), got {vt.shape[0]}")
+    wt = np.ones(len(xt)) if w is None else check_weights(
+        as_tensor(w, "w", torch.device("cpu"), torch.float64), "w", len(xt)).numpy()
+    if int(n_windows) < 1:
+        raise ValueError(f"n_windows: must be >= 1, got {n_windows}")
+    pick = np.random.default_rng(seed).choice(len(xt), size=min(int(n_windows), len(xt)), replace=False)
+    sigma = vessel_covariances(xt, xt[pick], wt, s_local=s_local, eigenvalue_min=eigenvalue_min,
+                               window_sigma=window_sigma)
+    nearest = cKDTree(xt[pick]).query(xt)[1]
+    return AnisotropicSplineTransform(xt, vt, wt / wt.max(), sigma[nearest], s_local)
 
 
 class NearestNeighbourTransform(Transform):

@@ -12,6 +12,14 @@ Methods (paper's lung hyperparameters, mm):
   (blur 1 mm, balanced OT, radius-proportional masses).
 - ``srobot-spline``: affine pre-alignment, then RobOT + Nadaraya--Watson spline (Eq. ``spline``) with the lung
   multi-Gaussian kernel (3, 6, 9 mm; 0.2, 0.3, 0.5).
+- ``srobot-lddmm``: affine pre-alignment, then LDDMM (Eq. ``shooting``, same kernel) fitted coarse to fine: one
+  RobOT matching and one momentum fit per blur of ``blur_schedule`` (multiples of ``blur``, largest first), each
+  fit warm-started from the previous one. For CPU budgets the data term uses a seeded subsample of
+  ``lddmm_fit_points`` matched points and the momentum lives on ``lddmm_control`` of them.
+
+``smoothing_passes`` > 0 appends the D-RobOT post-processing to ``srobot-spline`` and ``srobot-lddmm``: a RobOT
+matching of the warped moving points smoothed by the vessel-preserving anisotropic spline (``s_local`` mm), composed
+with the transform; the paper applies it twice.
 """
 
 from __future__ import annotations
@@ -24,21 +32,23 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from .arrays import default_device
+from .arrays import check_positive, default_device
 from .cloud import VesselCloud
 from .kernels import LUNG_KERNEL, MultiGaussianKernel
+from .lddmm import LddmmFitOptions, LddmmTransform, fit_lddmm
 from .models import (
     AffineTransform,
     NearestNeighbourTransform,
     Transform,
     fit_affine,
+    fit_anisotropic_spline,
     fit_rigid,
     fit_spline,
 )
 from .ot import Potentials, RobotMatching
 from .projection import nearest_neighbour_matching
 
-METHODS = ("nn", "robot-raw", "robot-rigid", "robot-affine", "srobot-spline")
+METHODS = ("nn", "robot-raw", "robot-rigid", "robot-affine", "srobot-spline", "srobot-lddmm")
 
 Progress = Callable[[str], None]
 
@@ -52,7 +62,9 @@ class RegistrationOptions:
     1 mm (about 1 mm for 60k-point lungs, the paper's value). ``iterations``: most re-matchings of the rigid and
     affine models; they stop earlier when no moving point moves by more than ``settle_mm`` between two rounds.
     ``max_points``: the matching uses a seeded random subset of at most this many points of each cloud (None: all);
-    the transform is applied to every point. ``kernel``: the spline kernel.
+    the transform is applied to every point. ``kernel``: the spline and LDDMM kernel. ``lddmm``: the momentum
+    solver; ``lddmm_control`` control points and ``lddmm_fit_points`` data points (None: all) for the LDDMM fit;
+    ``blur_schedule``: factors of ``blur`` for its coarse-to-fine matchings.
     """
 
     blur: float | None = None
@@ -65,12 +77,23 @@ class RegistrationOptions:
     max_points: int | None = None
     seed: int = 0
     kernel: MultiGaussianKernel = LUNG_KERNEL
+    lddmm: LddmmFitOptions = field(default_factory=LddmmFitOptions)
+    lddmm_control: int = 1000
+    lddmm_fit_points: int | None = 5000
+    blur_schedule: tuple[float, ...] = (4.0, 2.0, 1.0)
+    smoothing_passes: int = 0
+    s_local: float = 8.0
 
     def describe(self) -> dict:
         return {
             "blur_mm": self.blur, "reach_mm": self.reach, "backend": self.backend, "sinkhorn_tol": self.tol,
             "sinkhorn_max_iter": self.max_iter, "model_iterations": self.iterations, "settle_mm": self.settle_mm,
             "max_points": self.max_points, "seed": self.seed, "spline_kernel": self.kernel.describe(),
+            "lddmm": {"regularization": self.lddmm.regularization, "optimizer": self.lddmm.optimizer,
+                      "iterations": self.lddmm.iterations, "integrator": self.lddmm.integrator.describe(),
+                      "control_points": self.lddmm_control, "fit_points": self.lddmm_fit_points,
+                      "blur_schedule": list(self.blur_schedule)},
+            "smoothing_passes": self.smoothing_passes, "s_local_mm": self.s_local,
         }
 
 
@@ -141,6 +164,56 @@ class _Run:
         assert transform is not None
         return transform
 
+    def lddmm(self, x: torch.Tensor) -> LddmmTransform:
+        """Coarse-to-fine LDDMM S-RobOT from the (pre-aligned) moving points ``x``: for each blur of the schedule,
+        match ``phi(x)`` and refit the momentum to ``x -> phi(x) + v`` from the previous fit."""
+        opts = self.options
+        if not opts.blur_schedule:
+            raise ValueError("blur_schedule: at least one blur factor is needed")
+        fit_idx = _subsample(x.shape[0], opts.lddmm_fit_points, opts.seed, x.device)
+        transform: LddmmTransform | None = None
+        x_cur = x
+        for factor in opts.blur_schedule:
+            blur = check_positive(factor, "blur_schedule") * float(opts.blur)
+            self.progress(f"lddmm: matching at blur {blur:.3g} mm")
+            self.layer = RobotMatching(blur=blur, reach=opts.reach, backend=opts.backend, normalize=True,
+                                       tol=opts.tol, max_iter=opts.max_iter)
+            self.previous = None  # potentials of another blur are no warm start
+            v, w = self.match(f"lddmm blur {blur:.3g}", x_cur)
+            start = time.perf_counter()
+            transform = fit_lddmm(x[fit_idx], (x_cur + v - x)[fit_idx], w[fit_idx], n_control=opts.lddmm_control,
+                                  seed=opts.seed, kernel=opts.kernel, options=opts.lddmm, init=transform)
+            with torch.no_grad():
+                x_cur = transform._apply(x)
+            self.timed("fit", start)
+        assert transform is not None
+        return transform
+
+
+    def smooth(self, transform: Transform) -> Transform:
+        """``smoothing_passes`` rounds of RobOT matching + vessel-preserving anisotropic spline after ``transform``."""
+        if int(self.options.smoothing_passes) < 0:
+            raise ValueError(f"smoothing_passes: must be >= 0, got {self.options.smoothing_passes}")
+        for k in range(int(self.options.smoothing_passes)):
+            self.progress(f"smoothing: pass {k + 1}")
+            with torch.no_grad():
+                x_cur = transform._apply(self.x)
+            v, w = self.match(f"smoothing {k + 1}", x_cur)
+            start = time.perf_counter()
+            transform = transform.then(fit_anisotropic_spline(x_cur, v, w, s_local=self.options.s_local,
+                                                              seed=self.options.seed))
+            self.timed("fit", start)
+        return transform
+
+
+def _subsample(n: int, size: int | None, seed: int, device: torch.device) -> torch.Tensor:
+    """Sorted seeded indices of ``min(size, n)`` of ``n`` items (all when ``size`` is None)."""
+    if size is None or size >= n:
+        return torch.arange(n, device=device)
+    if size < 1:
+        raise ValueError(f"lddmm_fit_points: must be >= 1 or None, got {size}")
+    return torch.as_tensor(np.sort(np.random.default_rng(seed).choice(n, size=size, replace=False)), device=device)
+
 
 def sampling_distance(points: np.ndarray) -> float:
     """Mean distance from each point to its nearest other point (mm), from scipy's cKDTree."""
@@ -173,6 +246,9 @@ def register(moving: VesselCloud, fixed: VesselCloud, method: str = "srobot-spli
         transform = run.linear("rigid", fit_rigid)
     elif method == "robot-affine":
         transform = run.linear("affine", fit_affine)
+    elif method == "srobot-lddmm":
+        prealign = run.linear("affine", fit_affine)
+        transform = run.smooth(prealign.then(run.lddmm(prealign._apply(run.x))))
     else:
         prealign = run.linear("affine", fit_affine)
         x1 = prealign._apply(run.x)
@@ -181,6 +257,7 @@ def register(moving: VesselCloud, fixed: VesselCloud, method: str = "srobot-spli
         start = time.perf_counter()
         transform = prealign.then(fit_spline(x1, v, w, kernel=options.kernel))
         run.timed("fit", start)
+        transform = run.smooth(transform)
     run.timings["total"] = time.perf_counter() - t0
     return RegistrationResult(method, transform, options, run.timings, run.matchings)
 

@@ -78,10 +78,10 @@ class DisplacementField(Transform):
             out[inside, c] = map_coordinates(self.vectors[..., c], coords, order=1, mode="nearest")
         return out
 
-    def inverse_points(self, points: np.ndarray) -> np.ndarray:
-        r""":math:`\varphi^{-1}(y) = y + u(y)`: fixed -> moving, what ITK's ``TransformPoint`` computes."""
-        y = np.asarray(points, dtype=np.float64)
-        return y + self.displacement(y)
+    def _invert(self, points: torch.Tensor) -> torch.Tensor:
+        r""":math:`\varphi^{-1}(y) = y + u(y)`: fixed -> moving, what ITK's ``TransformPoint`` computes (exact)."""
+        y = points.detach().cpu().double().numpy()
+        return torch.as_tensor(y + self.displacement(y), dtype=points.dtype, device=points.device)
 
     def forward_points(self, points: np.ndarray, iterations: int = 100, tol: float = 1e-6) -> np.ndarray:
         r""":math:`\varphi(x)`: the fixed point :math:`y = x - u(y)` of the stored field (moving -> fixed, mm).

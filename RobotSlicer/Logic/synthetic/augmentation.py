@@ -33,11 +33,10 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 
 import numpy as np
-import torch
-from scipy.spatial import cKDTree
 
 from ..arrays import check_non_negative, check_positive
 from ..cloud import VesselCloud
+from ..kernels import nadaraya_watson, vessel_covariances
 
 
 @dataclass(frozen=True)
@@ -115,122 +114,6 @@ def uniform_ball(n: int, radius: float, rng: np.random.Generator) -> np.ndarray:
     direction = rng.standard_normal((n, 3))
     direction /= np.maximum(np.linalg.norm(direction, axis=1, keepdims=True), 1e-12)
     return direction * (radius * np.cbrt(rng.uniform(size=(n, 1))))
-
-
-def _neighbour_pairs(points: np.ndarray, centers: np.ndarray, reach: float,
-                     tree: cKDTree | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """All pairs ``(c, i)`` with ``|points_i - centers_c| <= reach``, as two index arrays."""
-    tree = cKDTree(points) if tree is None else tree
-    lists = tree.query_ball_point(centers, r=reach, return_sorted=False)
-    counts = np.fromiter((len(a) for a in lists), dtype=np.int64, count=len(lists))
-    c = np.repeat(np.arange(len(centers)), counts)
-    i = np.concatenate([np.asarray(a, dtype=np.int64) for a in lists]) if counts.sum() else np.zeros(0, np.int64)
-    return c, i
-
-
-def _weighted_covariances(points: np.ndarray, c: np.ndarray, i: np.ndarray, w: np.ndarray,
-                          n_centers: int) -> np.ndarray:
-    """Per-center weighted covariance of ``points[i]`` with pair weights ``w``, (C, 3, 3) mm^2."""
-    mass = np.bincount(c, weights=w, minlength=n_centers)
-    mass = np.where(mass > 0, mass, 1.0)
-    mean = np.stack([np.bincount(c, weights=w * points[i, k], minlength=n_centers) for k in range(3)], 1)
-    mean /= mass[:, None]
-    d = points[i] - mean[c]
-    cov = np.empty((n_centers, 3, 3))
-    for a in range(3):
-        for b in range(a, 3):
-            cov[:, a, b] = cov[:, b, a] = np.bincount(c, weights=w * d[:, a] * d[:, b], minlength=n_centers)
-    return cov / mass[:, None, None]
-
-
-def _anisotropic_covariances(cov: np.ndarray, s_local: float, eigenvalue_min: float) -> np.ndarray:
-    """``Sigma_c = sum_k (s_local e_k)^2 v_k v_k^T`` from local covariances (steps 2.3-2.4)."""
-    values, vectors = np.linalg.eigh(cov)
-    values = np.maximum(values, 0.0)
-    values = values / np.maximum(np.linalg.norm(values, axis=1, keepdims=True), 1e-300)
-    values = np.maximum(values, eigenvalue_min)
-    values = values / np.linalg.norm(values, axis=1, keepdims=True)
-    return np.einsum("cak,ck,cbk->cab", vectors, (s_local * values) ** 2, vectors)
-
-
-def vessel_covariances(points: np.ndarray, centers: np.ndarray, weights: np.ndarray | None = None, *,
-                       s_local: float = 4.0, eigenvalue_min: float = 0.2, window_sigma: float = 2.0,
-                       second_pass: bool = True) -> np.ndarray:
-    """The vessel-preserving kernel covariances ``Sigma_c`` at ``centers`` (steps 2.2-2.5), (C, 3, 3) mm^2.
-
-    Pass 1 weighs the points by ``weights_i exp(-|x_i - x_c|^2 / (2 window_sigma^2))``; pass 2 (``second_pass``)
-    by ``weights_i k_{Sigma_c}(x_c, x_i)`` with the pass-1 ``Sigma_c``. Windows are truncated at 3 deviations.
-    """
-    s = check_positive(s_local, "s_local")
-    win = check_positive(window_sigma, "window_sigma")
-    if not 0.0 < eigenvalue_min <= 1.0:
-        raise ValueError(f"eigenvalue_min: must lie in (0, 1], got {eigenvalue_min}")
-    pts = np.asarray(points, dtype=np.float64)
-    ctr = np.asarray(centers, dtype=np.float64)
-    w_pt = np.ones(len(pts)) if weights is None else np.asarray(weights, dtype=np.float64)
-    tree = cKDTree(pts)
-    c, i = _neighbour_pairs(pts, ctr, 3.0 * win, tree)
-    d2 = ((pts[i] - ctr[c]) ** 2).sum(1)
-    sigma = _anisotropic_covariances(
-        _weighted_covariances(pts, c, i, w_pt[i] * np.exp(-d2 / (2 * win * win)), len(ctr)), s, eigenvalue_min)
-    if second_pass:
-        c, i = _neighbour_pairs(pts, ctr, 3.0 * s, tree)  # the largest deviation of Sigma_c is <= s_local
-        d = pts[i] - ctr[c]
-        m2 = np.einsum("na,nab,nb->n", d, np.linalg.inv(sigma)[c], d)
-        sigma = _anisotropic_covariances(
-            _weighted_covariances(pts, c, i, w_pt[i] * np.exp(-0.5 * m2), len(ctr)), s, eigenvalue_min)
-    return sigma
-
-
-def _quadratic_form_coefficients(centers: np.ndarray, precisions: np.ndarray) -> np.ndarray:
-    """``theta_c`` such that ``(x - x_c)^T P_c (x - x_c) = F(x) . theta_c`` with ``F(x) = (x_a^2, 2 x_a x_b, x, 1)``."""
-    pc = np.einsum("cab,cb->ca", precisions, centers)
-    return np.concatenate([precisions[:, [0, 1, 2], [0, 1, 2]], precisions[:, [0, 0, 1], [1, 2, 2]], -2 * pc,
-                           np.einsum("ca,ca->c", centers, pc)[:, None]], axis=1)
-
-
-def nadaraya_watson(points: np.ndarray, centers: np.ndarray, values: np.ndarray, covariances: np.ndarray,
-                    chunk: int = 1024, tail: float = 30.0) -> np.ndarray:
-    r"""``sum_c k_c(x_c, x_i) v_c / sum_c k_c(x_c, x_i)`` with ``k_c = exp(-(x - x_c)^T Sigma_c^-1 (x - x_c) / 2)``.
-
-    The sum runs over all ``C`` centers, normalised in the log domain (a point far from every center takes the
-    value of its closest center in the Mahalanobis sense rather than 0 / 0), up to centers whose weight relative
-    to the best one is provably below ``exp(-tail)``: points are processed in spatially coherent chunks (k-d tree
-    order) of centre ``o`` and radius ``rho``; a center has ``m^2 >= (|x_c - o| - rho)_+^2 / lambda_max(Sigma_c)``
-    on the whole chunk, and is dropped when this bound exceeds ``U + 2 tail``, ``U`` an upper bound of every
-    point's smallest ``m^2`` (from its 32 most promising centers).
-
-    In each chunk the quadratic forms are one float32 matrix product ``m^2_ic = F(x_i - o) . theta_c`` with
-    coordinates relative to ``o``, so that the terms that matter (small ``m^2``) carry no cancellation.
-    ``points`` (N, 3), ``centers`` (C, 3), ``values`` (C, K), ``covariances`` (C, 3, 3) mm^2; returns (N, K).
-    """
-    pts = np.asarray(points, dtype=np.float64)
-    ctr = np.asarray(centers, dtype=np.float64)
-    cov = np.asarray(covariances, dtype=np.float64)
-    prec = np.linalg.inv(cov)
-    lam_max = np.linalg.eigvalsh(cov)[:, -1]
-    vals = torch.from_numpy(np.asarray(values, dtype=np.float32))
-    order = cKDTree(pts, leafsize=64).indices
-    out = np.empty((len(pts), vals.shape[1]))
-    n_first = min(32, len(ctr))
-    for k0 in range(0, len(pts), chunk):
-        idx = order[k0:k0 + chunk]
-        o = pts[idx].mean(axis=0)
-        rho = np.sqrt(((pts[idx] - o) ** 2).sum(1).max())
-        lower = np.maximum(np.linalg.norm(ctr - o, axis=1) - rho, 0.0) ** 2 / lam_max
-        x = torch.from_numpy((pts[idx] - o).astype(np.float32))
-        feats = torch.cat([x * x, 2 * x[:, [0, 0, 1]] * x[:, [1, 2, 2]], x, torch.ones(len(x), 1)], dim=1)
-
-        def forms(active: np.ndarray, feats: torch.Tensor = feats, o: np.ndarray = o) -> torch.Tensor:
-            theta = _quadratic_form_coefficients(ctr[active] - o, prec[active])
-            return feats @ torch.from_numpy(theta.T.astype(np.float32))
-
-        first = np.argpartition(lower, n_first - 1)[:n_first]
-        bound = float(forms(first).min(dim=1).values.max())
-        active = np.flatnonzero(lower <= bound + 2.0 * tail)
-        weights = torch.softmax(-0.5 * forms(active), dim=1)
-        out[idx] = (weights @ vals[torch.from_numpy(active)]).numpy()
-    return out
 
 
 def local_deformation(cloud: VesselCloud, rng: np.random.Generator, *, n_control: int = 1000, s_local: float = 4.0,

@@ -220,6 +220,11 @@ class BreathingTransform(Transform):
         moved = self.motion.apply(points.detach().cpu().to(torch.float64).numpy())
         return torch.from_numpy(moved).to(device=points.device, dtype=points.dtype)
 
+    def _invert(self, points: torch.Tensor) -> torch.Tensor:
+        """The analytic inverse ``BreathingMotion.inverse`` (inhale -> exhale)."""
+        moved = self.motion.inverse(points.detach().cpu().to(torch.float64).numpy())
+        return torch.from_numpy(moved).to(device=points.device, dtype=points.dtype)
+
     def parameters(self) -> dict:
         return self.motion.parameters()
 
