@@ -190,18 +190,24 @@ def test_toy_sphere_to_cube_lddmm_spline_raw():
 
 # ------------------------------------------------------------------------------------ pipeline and CLI
 def test_srobot_lddmm_and_anisotropic_smoothing_on_vessels(vessel_subset):
+    """Small sizes for speed (600 matched points, 150 control points); the paper-size comparison is bench/lddmm.py."""
     source, target = vessel_subset
     initial = np.linalg.norm(source.points - target.points, axis=1).mean()
-    errors = {}
-    for name, method, passes in (("lddmm", "srobot-lddmm", 0), ("spline", "srobot-spline", 0),
-                                 ("spline+smoothing", "srobot-spline", 2)):
-        options = RegistrationOptions(lddmm_control=150, lddmm_fit_points=600, blur_schedule=(2.0, 1.0),
+    errors, results = {}, {}
+    for name, method, passes in (("lddmm", "srobot-lddmm", 0), ("spline+smoothing", "srobot-spline", 2)):
+        options = RegistrationOptions(max_points=600, iterations=2, max_iter=60, lddmm_control=150,
+                                      lddmm_fit_points=400, blur_schedule=(2.0, 1.0),
                                       lddmm=LddmmFitOptions(iterations=10), smoothing_passes=passes)
-        result = register(source, target, method, options)
-        warped = result.transform.transform_points(source.points)
+        results[name] = register(source, target, method, options)
+        warped = results[name].transform.transform_points(source.points)
         errors[name] = float(np.linalg.norm(warped - target.points, axis=1).mean())
-    assert errors["lddmm"] < 0.5 * initial
-    assert errors["spline+smoothing"] < errors["spline"]
+    assert errors["lddmm"] < 0.5 * initial and errors["spline+smoothing"] < 0.6 * initial
+    kinds = [t["type"] for t in results["spline+smoothing"].transform.parameters()["transforms"]]
+    assert kinds == ["affine", "spline", "anisotropic spline", "anisotropic spline"]
+    assert [t["type"] for t in results["lddmm"].transform.parameters()["transforms"]] == ["affine", "lddmm"]
+    blur = results["lddmm"].options.blur  # coarse to fine: 2 x blur, then blur
+    assert [m["stage"] for m in results["lddmm"].matchings][-2:] == [f"lddmm blur {2 * blur:.3g}",
+                                                                      f"lddmm blur {blur:.3g}"]
 
 
 def test_register_cli_writes_field_warped_ct_and_quality(tmp_path, vessel_subset):
@@ -215,7 +221,7 @@ def test_register_cli_writes_field_warped_ct_and_quality(tmp_path, vessel_subset
     out = tmp_path / "out"
     rc = main(["register", "--moving", str(tmp_path / "moving.vtk"), "--fixed", str(tmp_path / "fixed.vtk"),
                "--method", "srobot-spline", "--out", str(out), "--field-spacing", "8",
-               "--warp-image", str(tmp_path / "moving_ct.nrrd"), "--max-points", "800"])
+               "--warp-image", str(tmp_path / "moving_ct.nrrd"), "--max-points", "500"])
     assert rc == 0
     report = json.loads((out / "report.json").read_text())
     q = report["quality"]

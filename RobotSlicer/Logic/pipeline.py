@@ -18,8 +18,8 @@ Methods (paper's lung hyperparameters, mm):
   ``lddmm_fit_points`` matched points and the momentum lives on ``lddmm_control`` of them.
 
 ``smoothing_passes`` > 0 appends the D-RobOT post-processing to ``srobot-spline`` and ``srobot-lddmm``: a RobOT
-matching of the warped moving points smoothed by the vessel-preserving anisotropic spline (``s_local`` mm), composed
-with the transform; the paper applies it twice.
+matching of the warped moving points (unbalanced, ``smoothing_reach`` = 10 mm as the paper) smoothed by the
+vessel-preserving anisotropic spline (``s_local`` mm), composed with the transform; the paper applies it twice.
 """
 
 from __future__ import annotations
@@ -83,6 +83,7 @@ class RegistrationOptions:
     blur_schedule: tuple[float, ...] = (4.0, 2.0, 1.0)
     smoothing_passes: int = 0
     s_local: float = 8.0
+    smoothing_reach: float | None = 10.0
 
     def describe(self) -> dict:
         return {
@@ -94,6 +95,7 @@ class RegistrationOptions:
                       "control_points": self.lddmm_control, "fit_points": self.lddmm_fit_points,
                       "blur_schedule": list(self.blur_schedule)},
             "smoothing_passes": self.smoothing_passes, "s_local_mm": self.s_local,
+            "smoothing_reach_mm": self.smoothing_reach,
         }
 
 
@@ -192,16 +194,20 @@ class _Run:
 
     def smooth(self, transform: Transform) -> Transform:
         """``smoothing_passes`` rounds of RobOT matching + vessel-preserving anisotropic spline after ``transform``."""
-        if int(self.options.smoothing_passes) < 0:
-            raise ValueError(f"smoothing_passes: must be >= 0, got {self.options.smoothing_passes}")
-        for k in range(int(self.options.smoothing_passes)):
+        opts = self.options
+        if int(opts.smoothing_passes) < 0:
+            raise ValueError(f"smoothing_passes: must be >= 0, got {opts.smoothing_passes}")
+        if opts.smoothing_passes:
+            self.layer = RobotMatching(blur=float(opts.blur), reach=opts.smoothing_reach, backend=opts.backend,
+                                       normalize=True, tol=opts.tol, max_iter=opts.max_iter)
+            self.previous = None
+        for k in range(int(opts.smoothing_passes)):
             self.progress(f"smoothing: pass {k + 1}")
             with torch.no_grad():
                 x_cur = transform._apply(self.x)
             v, w = self.match(f"smoothing {k + 1}", x_cur)
             start = time.perf_counter()
-            transform = transform.then(fit_anisotropic_spline(x_cur, v, w, s_local=self.options.s_local,
-                                                              seed=self.options.seed))
+            transform = transform.then(fit_anisotropic_spline(x_cur, v, w, s_local=opts.s_local, seed=opts.seed))
             self.timed("fit", start)
         return transform
 
