@@ -75,6 +75,8 @@ def build_parser() -> argparse.ArgumentParser:
     reg.add_argument("--seed", type=int, default=0, help="seed of the point subsampling")
     reg.add_argument("--field-spacing", type=float, default=4.0,
                      help="spacing (mm) of the displacement field written as transform.h5 (default 4)")
+    reg.add_argument("--quality-spacing", type=float, default=8.0,
+                     help="spacing (mm) of the moving-space grid of the quality report (default 8)")
     reg.add_argument("--smoothing-passes", type=int, default=0,
                      help="vessel-preserving RobOT + anisotropic spline post-processing passes (paper: 2)")
     reg.add_argument("--warp-image", help="moving (exhale) CT to resample onto the fixed grid through the transform")
@@ -128,6 +130,8 @@ def _register(args: argparse.Namespace) -> int:
         return _fail(f"--max-points: must be >= 1, got {args.max_points}")
     if not (math.isfinite(args.field_spacing) and args.field_spacing > 0):
         return _fail(f"--field-spacing: must be a positive number of mm, got {args.field_spacing}")
+    if not (math.isfinite(args.quality_spacing) and args.quality_spacing > 0):
+        return _fail(f"--quality-spacing: must be a positive number of mm, got {args.quality_spacing}")
     if args.smoothing_passes < 0:
         return _fail(f"--smoothing-passes: must be >= 0, got {args.smoothing_passes}")
     moving = io.read_cloud(args.moving, "--moving")
@@ -187,7 +191,8 @@ def _transfer(args: argparse.Namespace, transform, moving: np.ndarray, fixed_spa
         io.write_volume(out / "moving_image_warped.nrrd", warped)
         entries["moving_image_warped"] = "moving_image_warped.nrrd"
     if args.method in SMOOTH_METHODS:
-        entries["quality"] = {"region": "bounding box of the moving cloud", **quality(transform, moving)}
+        entries["quality"] = {"region": "bounding box of the moving cloud",
+                              **quality(transform, moving, args.quality_spacing)}
     return entries
 
 

@@ -74,14 +74,16 @@ class Transform:
         x = y.clone()
         best = y.clone()
         best_residual = torch.full((y.shape[0],), math.inf, dtype=y.dtype, device=y.device)
+        todo = torch.arange(y.shape[0], device=y.device)  # points still above the tolerance
         for _ in range(INVERSE_MAX_ITER):
-            r = self._apply(x) - y
+            r = self._apply(x[todo]) - y[todo]
             norm = r.norm(dim=1)
-            better = norm < best_residual
-            best[better], best_residual[better] = x[better], norm[better]
-            if float(best_residual.max()) <= INVERSE_TOL_MM:
+            better = norm < best_residual[todo]
+            best[todo[better]], best_residual[todo[better]] = x[todo[better]], norm[better]
+            x[todo] = x[todo] - r
+            todo = todo[best_residual[todo] > INVERSE_TOL_MM]
+            if todo.numel() == 0:
                 break
-            x = x - r
         bad = int((best_residual > INVERSE_TOL_MM).sum())
         if bad:
             log.warning("%s inverse: %d of %d points did not converge (largest residual %.3g mm)",
