@@ -211,7 +211,7 @@ def test_srobot_lddmm_and_anisotropic_smoothing_on_vessels(vessel_subset):
 
 
 def test_register_cli_writes_field_warped_ct_and_quality(tmp_path, vessel_subset):
-    source, target = vessel_subset
+    source, target = (cloud.subset(np.arange(600)) for cloud in vessel_subset)
     io.write_cloud(tmp_path / "moving.vtk", source)
     io.write_cloud(tmp_path / "fixed.vtk", target)
     lo, hi = source.points.min(0) - 5, source.points.max(0) + 5
@@ -221,12 +221,12 @@ def test_register_cli_writes_field_warped_ct_and_quality(tmp_path, vessel_subset
     out = tmp_path / "out"
     rc = main(["register", "--moving", str(tmp_path / "moving.vtk"), "--fixed", str(tmp_path / "fixed.vtk"),
                "--method", "srobot-spline", "--out", str(out), "--field-spacing", "15", "--quality-spacing", "20",
-               "--warp-image", str(tmp_path / "moving_ct.nrrd"), "--max-points", "500"])
+               "--warp-image", str(tmp_path / "moving_ct.nrrd")])
     assert rc == 0
     report = json.loads((out / "report.json").read_text())
     q = report["quality"]
     assert set(q) >= {"jacobian_min", "folded_fraction", "inverse_consistency_p95_mm"}
-    # a 3 mm spline on 500 sparse matched points (15 mm apart) folds between them: the report must say so,
+    # a 3 mm spline on 600 sparse matched points (about 15 mm apart) folds between them: the report must say so,
     # consistently (the fold-free case is test_fixed_point_inverse_of_spline_and_chains)
     assert 0.0 <= q["folded_fraction"] < 1.0 and (q["jacobian_min"] <= 0) == (q["folded_fraction"] > 0)
     assert np.isfinite(q["inverse_consistency_p95_mm"]) and q["inverse_consistency_max_mm"] >= \
