@@ -82,7 +82,8 @@ def figure(path: Path) -> None:
     for k, (title, pts) in enumerate(panels):
         ax = fig.add_subplot(1, 5, k + 1, projection="3d")
         p = np.asarray(pts, dtype=np.float64)
-        ax.scatter(p[:, 0], p[:, 1], p[:, 2], s=2, c=x[:, 2].numpy() if len(p) == len(x) else "k", cmap="viridis")
+        colour = {"c": x[:, 2].numpy(), "cmap": "viridis"} if len(p) == len(x) else {"color": "k"}
+        ax.scatter(p[:, 0], p[:, 1], p[:, 2], s=2, **colour)
         ax.set_title(title)
         ax.set_box_aspect((1, 1, 1))
         ax.set_axis_off()
