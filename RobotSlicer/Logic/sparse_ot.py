@@ -68,10 +68,9 @@ DENSE_FRACTION = 0.25
 OVERSHOOT = 100.0
 #: Potentials are re-absorbed into the kernel when they moved by more than ABSORB * eps.
 ABSORB = 30.0
-#: Validity of the support is checked every CHECK_EVERY iterations; at most MAX_REBUILDS rebuilds per level, each
-#: followed by at least AFTER_REBUILD iterations.
-CHECK_EVERY = 25
-MAX_REBUILDS = 6
+#: When the iterations end outside the support's validity bound, it is rebuilt (at most MAX_REBUILDS times per
+#: level), each rebuild followed by at least AFTER_REBUILD iterations.
+MAX_REBUILDS = 2
 AFTER_REBUILD = 25
 #: Default over-relaxation of the Sinkhorn updates.
 OMEGA = 1.0
@@ -299,9 +298,9 @@ class _Level:
               ) -> tuple[np.ndarray, np.ndarray, float, int]:
         """Sinkhorn iterations at ``eps`` from ``(f, g)`` until the residual is <= ``tol`` or ``max_iter``.
 
-        The support is built from the starting potentials and checked every ``CHECK_EVERY`` iterations and at the
-        end; when the potentials have left its validity bound it is rebuilt from them (at most ``MAX_REBUILDS``
-        times) and at least ``AFTER_REBUILD`` more iterations run. ``omega`` over-relaxes the updates.
+        The support is built from the starting potentials and checked when the iterations end; if the potentials
+        have left its validity bound it is rebuilt from them (at most ``MAX_REBUILDS`` times) and at least
+        ``AFTER_REBUILD`` more iterations run on the new support. ``omega`` over-relaxes the updates.
         """
         f, g = self.build(f, g, eps)
         lam = 1.0 if self.rho is None else 1.0 / (1.0 + eps / self.rho)
@@ -315,7 +314,7 @@ class _Level:
                 raise SparseUnavailableError(f"non-finite marginal residual after {it} iterations at blur "
                                              f"{math.sqrt(eps):.3g}")
             done = residual <= tol or it >= budget
-            if (done or it % CHECK_EVERY == 0) and not self.valid_for(f, g, eps) and rebuilds < MAX_REBUILDS:
+            if done and not self.valid_for(f, g, eps) and rebuilds < MAX_REBUILDS:
                 # the potentials left the support's validity bound: rebuild it, and iterate on the new support
                 f, g = self.build(f, g, eps)
                 rebuilds += 1
