@@ -272,7 +272,8 @@ def test_command_writes_a_picture_and_rejects_bad_arguments(tmp_path, capsys):
     (lambda: aug.AugmentationParameters(d_global=-1.0), "d_global"),
     (lambda: aug.AugmentationParameters(voxel_spacing=0.0), "voxel_spacing"),
     (lambda: aug.voxel_grid_resample(VesselCloud(np.zeros((3, 3))), -1.0), "spacing"),
-    (lambda: VesselCloud(np.zeros((0, 3))), "points"),
+    (lambda: aug.voxel_grid_resample(VesselCloud(np.zeros((0, 3))), 1.0), "cloud"),
+    (lambda: aug.augment_pair(VesselCloud(np.zeros((0, 3)))), "cloud"),
 ])
 def test_bad_parameters_raise_errors_naming_the_argument(make, argument):
     with pytest.raises(ValueError, match=argument):

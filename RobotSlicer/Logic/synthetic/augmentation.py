@@ -91,6 +91,8 @@ def voxel_grid_resample(cloud: VesselCloud, spacing: float) -> VesselCloud:
     arrays are dropped (they have no meaning for a merged point).
     """
     h = check_positive(spacing, "spacing")
+    if len(cloud) == 0:
+        raise ValueError("cloud: the vessel cloud is empty")
     w = _base_weights(cloud)
     cells = np.floor((cloud.points - cloud.points.min(axis=0)) / h).astype(np.int64)
     extent = cells.max(axis=0) + 1
