@@ -5,15 +5,17 @@ Eq. ``trans_plan``, ``pi_ij = alpha_i beta_j exp[(f_i + g_j - C_ij) / eps]`` wit
 extremely sparse. This module solves the unbalanced problem of Eq. ``unbalanced_Sinkhorn`` on the pairs that carry
 mass only, in the spirit of Schmitzer's stabilised sparse scaling (SIAM J. Sci. Comput. 2019):
 
-**Truncation.** With the log-masses folded into the potentials, ``f'_i = f_i + eps log(N alpha_i)`` and
-``g'_j = g_j + eps log(M beta_j)``, a pair is kept when::
+**Truncation.** With the log-masses folded into the potentials, ``f'_i = f_i + eps log alpha_i`` and
+``g'_j = g_j + eps log beta_j`` (masses normalised to 1), a pair is kept when::
 
-    C_ij - f'_i - g'_j <= truncation * eps                                         (support)
+    C_ij - f'_i - g'_j <= (truncation + slack + log max(N, M)) * eps                    (support)
 
-so that every dropped term weighs less than ``exp(-truncation)`` times a typical one (``exp(-16) = 1e-7``). The
-support is found exactly with a KD-tree (scipy ``cKDTree``) in a lifted space: with ``a_i = sqrt(2 (F - f'_i))``,
-``b_j = sqrt(2 (G - g'_j))`` (``F``, ``G`` the maxima), ``|(p_i, a_i, 0) - (q_j, 0, b_j)|^2 / 2 =
-C_ij - f'_i - g'_j + F + G``: (support) is a fixed-radius query between two point sets.
+so that every dropped term weighs less than ``exp(-(truncation + slack))`` times a uniform share of its row
+(``exp(-18) = 1.5e-8``). The support is found exactly with a KD-tree (scipy ``cKDTree``) in a lifted space: with
+``a_i = sqrt(2 (F - f'_i))``, ``b_j = sqrt(2 (G - g'_j))`` (``F``, ``G`` the maxima),
+``|(p_i, a_i, 0) - (q_j, 0, b_j)|^2 / 2 = C_ij - f'_i - g'_j + F + G``: (support) is a fixed-radius query between two
+point sets. The quadratic trend of the potentials is first moved into the positions by an exact affine change of
+variables (:func:`_affine_change_of_variables`), which keeps the lifted coordinates small.
 
 **Stabilised scaling.** The potentials ``(f^b, g^b)`` the support was built with are absorbed into the kernel
 ``K_ij = exp[(f^b_i + g^b_j - C_ij) / eps]`` (a scipy CSR matrix), and the Sinkhorn updates act on scaling vectors,
@@ -25,15 +27,15 @@ C_ij - f'_i - g'_j + F + G``: (support) is a fixed-radius query between two poin
 which is the log-domain update of :mod:`RobotSlicer.Logic.ot` restricted to the support. The support stays valid
 while every pair outside it still satisfies ``C - f - g > truncation * eps``; since those pairs had
 ``C - f^b - g^b > (truncation + slack) eps^b`` when it was built, it is enough that
-``max(f - f^b) + max(g - g^b) <= (truncation + slack) eps^b - truncation * eps``, checked after every update;
-otherwise the support is rebuilt from the current potentials.
+``max(f - f^b) + max(g - g^b) <= (truncation + slack) eps^b - truncation * eps``, checked when the iterations of a
+level end; otherwise the support is rebuilt from the current potentials and the iterations go on.
 
-**Multiscale epsilon-scaling.** ``eps`` decreases geometrically from the squared diameter to ``blur^2`` (as GeomLoss
-does). While ``sqrt(eps)`` is large, both clouds are replaced by the mass-weighted centroids of a regular grid of cell
-``~ sqrt(eps)`` (coarse levels: few points, few pairs); the potentials move to the next finer level through their
-first-order expansion ``f(x) ~ f(x_c) + <x - x_c, x_c - T(x_c)>`` (``T`` the barycentric map, ``grad f = x - T(x)``).
-At the target ``eps`` the full clouds iterate until the marginal residual of :func:`RobotSlicer.Logic.ot.
-marginal_residual` is below ``tol``.
+**Multiscale epsilon-scaling.** Levels ``sigma_l = blur 2^l`` from about the diameter down: on each, both clouds are
+replaced by the mass-weighted centroids of a regular grid of cell ``2 sigma_l`` (few points, few pairs) and solved at
+``eps = sigma_l^2``; the potentials move to the next finer level through their first-order expansion
+``f(x) ~ f(x_c) + <x - x_c, x_c - T(x_c)>`` (``T`` the barycentric map, ``grad f = x - T(x)``). At ``eps = blur^2``
+the full clouds iterate until the marginal residual of :func:`RobotSlicer.Logic.ot.marginal_residual` is below
+``tol``.
 
 A problem whose support is not sparse (blur comparable to the clouds, see ``max_pairs_per_point``) raises
 :class:`SparseUnavailableError`; the matching layer then falls back to an exact backend.
