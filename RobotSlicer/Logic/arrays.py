@@ -19,6 +19,22 @@ def default_device() -> torch.device:
     return torch.device("cuda") if torch.cuda.is_available() else torch.device("cpu")
 
 
+def resolve_device(name: str = "auto") -> torch.device:
+    """The torch device of a ``device`` option: ``"auto"`` (:func:`default_device`), ``"cpu"``, ``"cuda"`` or
+    ``"cuda:N"`` (refused when torch sees no such GPU)."""
+    if name == "auto":
+        return default_device()
+    try:
+        device = torch.device(name)
+    except (RuntimeError, TypeError):
+        raise ValueError(f"device: expected 'auto', 'cpu' or 'cuda[:N]', got {name!r}") from None
+    if device.type == "cuda" and not (torch.cuda.is_available() and (device.index or 0) < torch.cuda.device_count()):
+        raise ValueError(f"device: {name} requested but torch sees no such GPU; use 'cpu' or 'auto'")
+    if device.type not in ("cpu", "cuda"):
+        raise ValueError(f"device: expected 'auto', 'cpu' or 'cuda[:N]', got {name!r}")
+    return device
+
+
 def reference_tensor(x: Any, device: str | torch.device | None = None) -> tuple[torch.device, torch.dtype]:
     """The device and floating dtype that a computation led by ``x`` runs in.
 

@@ -50,6 +50,9 @@ MATCHING_BACKENDS = {
 }
 #: Largest N x M for which the tensorized GeomLoss warm start and "auto" -> "tensorized" are used.
 TENSORIZED_MAX_PAIRS = 10_000_000
+#: On CPU, "auto" -> "sparse" above this N x M: 2,000 x 2,000 vessel points at blur 4.7 mm converge in 0.35 s
+#: there against 89 s for 200 tensorized iterations (2-core CPU, shared).
+CPU_TENSORIZED_MAX_PAIRS = 250_000
 #: Above this N x M, "auto" prefers the multiscale warm start (balanced, D <= 3) over the online one.
 MULTISCALE_MIN_PAIRS = 400_000_000
 #: Largest N x M for which :meth:`RobotMatching.plan` builds the explicit plan.
@@ -145,8 +148,8 @@ class RobotMatching:
         ``tensorized``: dense torch (small problems, no KeOps needed); ``online``: KeOps, O(N + M) memory;
         ``multiscale``: GeomLoss multiscale warm start, then KeOps (D <= 3); ``sparse``: truncated multiscale
         Sinkhorn on CPU (:mod:`RobotSlicer.Logic.sparse_ot`), falling back to an exact backend when the plan is not
-        sparse. ``auto``: ``tensorized`` up to ``TENSORIZED_MAX_PAIRS`` pairs, then ``sparse`` on CPU and KeOps
-        (``multiscale`` or ``online``) on GPU.
+        sparse. ``auto``: on CPU ``tensorized`` up to ``CPU_TENSORIZED_MAX_PAIRS`` pairs and ``sparse`` above; on GPU
+        ``tensorized`` up to ``TENSORIZED_MAX_PAIRS`` pairs, then KeOps (``multiscale`` or ``online``).
     normalize : bool
         Balanced OT needs equal total masses. If True, ``alpha`` and ``beta`` are each rescaled to total mass 1;
         if False (default), unequal masses raise ``ValueError``.
@@ -232,10 +235,10 @@ class RobotMatching:
         """(reduction backend, GeomLoss warm-start backend or "annealing") for this problem."""
         name = self.backend
         if name == "auto":
-            if s.pairs <= TENSORIZED_MAX_PAIRS:
-                name = "tensorized"
-            elif s.p.device.type == "cpu":
+            if s.p.device.type == "cpu" and s.pairs > CPU_TENSORIZED_MAX_PAIRS:
                 name = "sparse"
+            elif s.pairs <= TENSORIZED_MAX_PAIRS:
+                name = "tensorized"
             elif backends.keops_available():
                 big = s.pairs >= MULTISCALE_MIN_PAIRS and s.p.shape[1] <= 3 and self.reach is None
                 name = "multiscale" if big else "online"

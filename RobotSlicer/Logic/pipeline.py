@@ -32,7 +32,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from .arrays import check_positive, default_device
+from .arrays import check_positive, resolve_device
 from .cloud import VesselCloud
 from .kernels import LUNG_KERNEL, MultiGaussianKernel
 from .lddmm import LddmmFitOptions, LddmmTransform, fit_lddmm
@@ -45,9 +45,10 @@ from .models import (
     fit_rigid,
     fit_spline,
 )
-from .ot import Potentials, RobotMatching
+from .ot import MATCHING_BACKENDS, Potentials, RobotMatching
 from .projection import nearest_neighbour_matching
 
+BACKENDS = ("auto", *MATCHING_BACKENDS)
 METHODS = ("nn", "robot-raw", "robot-rigid", "robot-affine", "srobot-spline", "srobot-lddmm")
 
 Progress = Callable[[str], None]
@@ -84,6 +85,27 @@ class RegistrationOptions:
     smoothing_passes: int = 0
     s_local: float = 8.0
     smoothing_reach: float | None = 10.0
+    device: str = "auto"
+
+    def __post_init__(self) -> None:
+        for name in ("blur", "reach", "smoothing_reach"):
+            value = getattr(self, name)
+            if value is not None:
+                check_positive(value, name)
+        check_positive(self.tol, "tol")
+        check_positive(self.s_local, "s_local")
+        for name in ("max_iter", "iterations", "lddmm_control"):
+            if isinstance(getattr(self, name), bool) or int(getattr(self, name)) < 1:
+                raise ValueError(f"{name}: must be an integer >= 1, got {getattr(self, name)!r}")
+        for name in ("max_points", "lddmm_fit_points"):
+            value = getattr(self, name)
+            if value is not None and (isinstance(value, bool) or int(value) < 1):
+                raise ValueError(f"{name}: must be an integer >= 1 or None, got {value!r}")
+        if isinstance(self.smoothing_passes, bool) or int(self.smoothing_passes) < 0:
+            raise ValueError(f"smoothing_passes: must be an integer >= 0, got {self.smoothing_passes!r}")
+        if self.backend not in BACKENDS:
+            raise ValueError(f"backend: expected one of {BACKENDS}, got {self.backend!r}")
+        resolve_device(self.device)
 
     def describe(self) -> dict:
         return {
@@ -95,7 +117,7 @@ class RegistrationOptions:
                       "control_points": self.lddmm_control, "fit_points": self.lddmm_fit_points,
                       "blur_schedule": list(self.blur_schedule)},
             "smoothing_passes": self.smoothing_passes, "s_local_mm": self.s_local,
-            "smoothing_reach_mm": self.smoothing_reach,
+            "smoothing_reach_mm": self.smoothing_reach, "device": str(resolve_device(self.device)),
         }
 
 
@@ -119,7 +141,7 @@ class _Run:
         self.progress = progress or (lambda message: None)
         mov = moving.subsample(options.max_points, options.seed)
         fix = fixed.subsample(options.max_points, options.seed + 1)
-        device = default_device()
+        device = resolve_device(options.device)
         self.x = torch.as_tensor(mov.points, dtype=torch.float32, device=device)
         self.y = torch.as_tensor(fix.points, dtype=torch.float32, device=device)
         self.alpha = torch.as_tensor(mov.masses(), dtype=torch.float32, device=device)

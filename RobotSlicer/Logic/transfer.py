@@ -23,7 +23,7 @@ import torch
 from .arrays import check_non_negative, check_positive
 from .io.transforms import DisplacementField
 from .io.volumes import ImageGeometry, Volume
-from .models import Transform
+from .models import AffineTransform, ComposedTransform, Transform
 
 
 def bounding_geometry(points: np.ndarray, spacing: float, margin: float = 10.0) -> ImageGeometry:
@@ -60,9 +60,40 @@ def _map(transform: Transform, points: np.ndarray, inverse: bool = False) -> np.
     return np.asarray(out.detach().cpu(), dtype=np.float64).reshape(points.shape)
 
 
-def displacement_field(transform: Transform, geometry: ImageGeometry) -> DisplacementField:
-    r"""``u(y) = phi^{-1}(y) - y`` at the voxel centres of the fixed ``geometry`` (ITK resampling convention)."""
-    return DisplacementField.from_inverse(lambda y: _map(transform, y, inverse=True), geometry)
+def _is_linear(transform: Transform) -> bool:
+    parts = transform.transforms if isinstance(transform, ComposedTransform) else [transform]
+    return all(isinstance(t, AffineTransform | DisplacementField) for t in parts)
+
+
+def displacement_field(transform: Transform, geometry: ImageGeometry, *, exact: bool | None = None,
+                       iterations: int = 50, tolerance: float = 0.01, slab: int = 16) -> DisplacementField:
+    r"""``u(y) = phi^{-1}(y) - y`` at the voxel centres of the fixed ``geometry`` (ITK resampling convention).
+
+    ``exact=True``: ``phi^{-1}`` of every voxel centre by the transform's own inverse (closed form for rigid and
+    affine chains; otherwise the fixed-point iteration of :meth:`Transform._invert`, which evaluates ``phi`` a few
+    to a hundred times per voxel). ``exact=False``: ``phi`` is evaluated once per voxel, as the forward field
+    ``f(x) = phi(x) - x`` on the same grid, which ITK's ``InvertDisplacementFieldImageFilter`` inverts on the grid
+    (fixed point ``u(y) = -f(y + u(y))`` with trilinear ``f``, until the largest residual is below ``tolerance``
+    mm or after ``iterations`` rounds): the field then carries the trilinear interpolation error of ``f`` at the
+    grid spacing, as any sampled field does. Default (None): exact for rigid / affine chains, on the grid
+    otherwise (spline, LDDMM and raw matchings evaluate their kernel sums once instead of dozens of times).
+    """
+    if exact if exact is not None else _is_linear(transform):
+        return DisplacementField.from_inverse(lambda y: _map(transform, y, inverse=True), geometry)
+    check_positive(tolerance, "tolerance")
+    nz = geometry.size[2]
+    forward = np.empty((*reversed(geometry.size), 3))
+    for k0 in range(0, nz, slab):
+        x = _slab_points(geometry, k0, min(k0 + slab, nz))
+        forward[k0:k0 + slab] = _map(transform, x) - x
+    image = sitk.GetImageFromArray(forward, isVector=True)  # the forward field f, not an ITK transform
+    geometry.apply_to(image)
+    inverse = sitk.InvertDisplacementField(image, maximumNumberOfIterations=int(iterations),
+                                           maxErrorToleranceThreshold=float(tolerance),
+                                           meanErrorToleranceThreshold=float(tolerance) / 10.0,
+                                           enforceBoundaryCondition=False)
+    vectors = sitk.GetArrayFromImage(inverse).astype(np.float64)
+    return DisplacementField(geometry, vectors)
 
 
 def warp_volume(moving: Volume, field: DisplacementField, geometry: ImageGeometry | None = None,
