@@ -1,6 +1,6 @@
 # RobotSlicer set-up and entry points. Everything runs in a local virtual environment (.venv).
 #   make test    create .venv if needed, install, run the test suite
-#   make demo    create .venv if needed, install, register the shared synthetic vessel pair
+#   make demo    create .venv if needed, install, generate a synthetic CT pair and register it end to end
 # The torch requirement is installed first so that pip does not pull a multi-GB CUDA build on CPU machines;
 # override it for a GPU machine, e.g.  make test TORCH="torch==2.13.0 --index-url https://download.pytorch.org/whl/cu126"
 
@@ -27,7 +27,7 @@ test: $(STAMP)
 	ROBOTSLICER_SHARED=$(SHARED) $(PY) -m pytest -q
 
 demo: $(STAMP)
-	$(PY) -m RobotSlicer.Logic.demo --shared $(SHARED) --out demo_output
+	$(VENV)/bin/robotslicer demo --out demo_output
 
 bench: $(STAMP)
 	ROBOTSLICER_SHARED=$(SHARED) $(PY) bench/robot_matching.py

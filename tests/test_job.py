@@ -279,7 +279,8 @@ def test_batch_on_a_dask_cluster_resumes_after_an_interruption(manifest, tmp_pat
     from dask.distributed import LocalCluster
 
     flags = ["--no-figure", "--field-spacing", "10", "--max-points", "800"]
-    with LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None) as cluster:
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=False, protocol="tcp", host="127.0.0.1",
+                      dashboard_address=None) as cluster:
         address = cluster.scheduler_address
         interrupted = tmp_path / "interrupted"
         proc = subprocess.Popen([EXE, "batch", str(manifest), "--out", str(interrupted), "--scheduler", address,
@@ -293,8 +294,8 @@ def test_batch_on_a_dask_cluster_resumes_after_an_interruption(manifest, tmp_pat
         proc.communicate(timeout=60)
         assert proc.returncode != 0
         assert not (interrupted / "summary.csv").exists()
-        for pair in interrupted.iterdir():  # every pair folder that exists is complete
-            if pair.is_dir():
+        for pair in interrupted.iterdir():  # every pair folder is complete (hidden: a task still running)
+            if pair.is_dir() and not pair.name.startswith("."):
                 assert (pair / "report.json").is_file(), pair
         resumed = _run(["batch", str(manifest), "--out", str(interrupted), "--scheduler", address, *flags,
                         "--log-json"], timeout=400)

@@ -199,6 +199,7 @@ def build_config(preset: str = "lung", layers: list[dict[str, Any]] | tuple = ()
     config = merged(JobConfig(preset=preset), PRESETS[preset], "preset " + preset)
     for layer in layers:
         layer = dict(layer)
+        layer.pop("resolved_method", None)  # a record of what ``auto`` ran, in saved config.json files
         if layer.pop("preset", preset) != preset:
             raise ValueError("--config: its preset differs from --preset; give one of them")
         config = merged(config, layer)

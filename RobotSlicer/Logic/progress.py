@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import sys
 import time
 from collections.abc import Iterator
@@ -30,6 +31,8 @@ from dataclasses import dataclass, field
 from tqdm import tqdm
 
 LOGGER = logging.getLogger("robotslicer")
+#: The library's module loggers (``RobotSlicer.Logic.ot`` ...), routed like :data:`LOGGER`.
+LIBRARY_LOGGER = logging.getLogger("RobotSlicer")
 #: Extra fields a log record may carry into its JSON line.
 JSON_FIELDS = ("event", "stage", "status", "seconds", "fraction", "exit_code", "traceback")
 
@@ -51,12 +54,15 @@ def configure_logging(*, verbose: bool = False, quiet: bool = False, log_json: b
     INFO (``verbose``), WARNING (default) or ERROR (``quiet``)."""
     handler = logging.StreamHandler(sys.stderr)
     handler.setFormatter(JsonLinesFormatter() if log_json else logging.Formatter("%(name)s: %(message)s"))
-    for old in list(LOGGER.handlers):
-        LOGGER.removeHandler(old)
-    LOGGER.addHandler(handler)
-    LOGGER.propagate = False
     level = logging.INFO if (verbose or log_json) else logging.ERROR if quiet else logging.WARNING
-    LOGGER.setLevel(level)
+    for logger in (LOGGER, LIBRARY_LOGGER):
+        for old in list(logger.handlers):
+            logger.removeHandler(old)
+        logger.addHandler(handler)
+        logger.propagate = False
+        logger.setLevel(level)
+    if log_json or quiet:  # KeOps prints its own notices (read when pykeops is first imported)
+        os.environ.setdefault("KEOPS_VERBOSE", "0")
 
 
 @dataclass
