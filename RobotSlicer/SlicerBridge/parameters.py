@@ -1,0 +1,121 @@
+"""The parameter node's scalar fields and the ``robotslicer`` options they become.
+
+The module keeps its settings in a parameter node (``parameterNodeWrapper``) so that a saved scene remembers them;
+the ``.ui`` file binds each widget to a field through its ``SlicerParameterName`` property. Every scalar field that
+reaches the registration is one :class:`Parameter` here, with the ``robotslicer register`` / ``extract`` option it
+is passed as, so the GUI, the headless script and the command line share one set of arguments
+(:func:`RobotSlicer.Logic.cli.build_parser`). Units are those of the command line: mm for ``blur``, ``reach`` and
+spacings.
+
+This module needs only the standard library: the Slicer module declares its parameter node from these tables before
+the library's dependencies are installed.
+"""
+
+from __future__ import annotations
+
+import argparse
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class Parameter:
+    """One parameter-node field and its command-line option.
+
+    ``unset``: the field value meaning "leave the option out" (the command's own default: automatic blur, balanced
+    OT, all points), because a parameter node stores plain numbers and has no "None". ``choices`` (a combo box) or
+    ``minimum`` / ``maximum`` (a spin box) are the values the GUI offers; the parameter node wrapper sets them on the
+    bound widget.
+    """
+
+    name: str
+    type: type
+    default: int | float | str
+    option: str
+    unset: int | float | None = None
+    choices: tuple[str, ...] = ()
+    minimum: int | float | None = None
+    maximum: int | float | None = None
+    help: str = ""
+
+
+#: ``robotslicer register --method`` choices (:data:`RobotSlicer.Logic.pipeline.METHODS`, which needs torch to
+#: import; a test checks that the two agree).
+METHOD_CHOICES = ("nn", "robot-raw", "robot-rigid", "robot-affine", "srobot-spline", "srobot-lddmm")
+#: ``robotslicer register --backend`` choices.
+BACKEND_CHOICES = ("auto", "tensorized", "online", "multiscale", "sparse")
+
+
+#: Settings of ``robotslicer register`` (``--method``, RobOT scales in mm, backend, subsampling, field spacing ...).
+REGISTER_PARAMETERS: tuple[Parameter, ...] = (
+    Parameter("method", str, "srobot-spline", "--method", choices=METHOD_CHOICES, help="registration method"),
+    Parameter("blur", float, 0.0, "--blur", unset=0.0, minimum=0.0, maximum=50.0,
+              help="RobOT blur sigma, mm; 0: the mean sampling distance of the moving points"),
+    Parameter("reach", float, 0.0, "--reach", unset=0.0, minimum=0.0, maximum=1000.0,
+              help="RobOT reach tau, mm; 0: balanced (infinite reach)"),
+    Parameter("backend", str, "auto", "--backend", choices=BACKEND_CHOICES, help="OT backend"),
+    Parameter("maxPoints", int, 20000, "--max-points", unset=0, minimum=0, maximum=10_000_000,
+              help="match on at most this many points per cloud; 0: all"),
+    Parameter("seed", int, 0, "--seed", minimum=0, maximum=2**31 - 1, help="seed of the point subsampling"),
+    Parameter("fieldSpacing", float, 4.0, "--field-spacing", minimum=0.5, maximum=50.0,
+              help="spacing of the written displacement field, mm"),
+    Parameter("smoothingPasses", int, 0, "--smoothing-passes", minimum=0, maximum=5,
+              help="vessel-preserving post-processing passes (paper: 2)"),
+)
+
+#: Settings of ``robotslicer extract`` (vessel particles of a CT).
+EXTRACT_PARAMETERS: tuple[Parameter, ...] = (
+    Parameter("particleSpacing", float, 1.0, "--spacing", minimum=0.25, maximum=10.0, help="particle spacing, mm"),
+)
+
+
+def _option_values(parameters: Sequence[Parameter], values: Mapping[str, object]) -> list[str]:
+    """``[option, value, ...]`` for every parameter whose value (from ``values``, else its default) is not unset."""
+    out: list[str] = []
+    for p in parameters:
+        value = p.type(values.get(p.name, p.default))
+        if p.unset is not None and value == p.unset:
+            continue
+        out += [p.option, repr(value) if p.type is float else str(value)]
+    return out
+
+
+def register_arguments(values: Mapping[str, object], *, moving: str, fixed: str, out: str,
+                       moving_landmarks: str | None = None, fixed_landmarks: str | None = None,
+                       fixed_image: str | None = None) -> list[str]:
+    """The ``robotslicer register`` argument list for the parameter-node ``values`` and the input files.
+
+    ``moving`` / ``fixed``: vessel clouds (mm, LPS files); ``fixed_image``: the inhale CT, so the displacement field
+    covers its extent; ``out``: the output folder.
+    """
+    args = ["register", "--moving", moving, "--fixed", fixed, "--out", out]
+    for option, path in (("--moving-landmarks", moving_landmarks), ("--fixed-landmarks", fixed_landmarks),
+                         ("--fixed-image", fixed_image)):
+        if path:
+            args += [option, path]
+    return args + _option_values(REGISTER_PARAMETERS, values)
+
+
+def extract_arguments(values: Mapping[str, object], *, ct: str, out: str, mask: str | None = None) -> list[str]:
+    """The ``robotslicer extract`` argument list: particles of the CT file ``ct`` (HU) written to ``out``."""
+    args = ["extract", ct, "--out", out]
+    if mask:
+        args += ["--mask", mask]
+    return args + _option_values(EXTRACT_PARAMETERS, values)
+
+
+def headless_arguments(argv: Sequence[str]) -> tuple[str | None, list[str]]:
+    """Split the headless script's arguments into ``--mrb SCENE.mrb`` and the ``robotslicer register`` options.
+
+    Slicer passes what follows ``--python-script register.py``, with or without a ``--`` separator. The rest is
+    left to :func:`RobotSlicer.Logic.cli.build_parser`, so the script takes exactly the command's options.
+    """
+    argv = list(argv)
+    if argv[:1] == ["--"]:
+        argv = argv[1:]
+    parser = argparse.ArgumentParser(add_help=False, allow_abbrev=False)
+    parser.add_argument("--mrb", default=None)
+    known, rest = parser.parse_known_args(argv)
+    if known.mrb is not None and not known.mrb.lower().endswith(".mrb"):
+        raise ValueError(f"--mrb: expected a scene file name ending in .mrb, got {known.mrb!r}")
+    return known.mrb, rest
