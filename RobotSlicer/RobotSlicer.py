@@ -1,0 +1,568 @@
+"""RobotSlicer, the 3D Slicer module: lung CT registration through vessel trees with robust optimal transport.
+
+A thin layer over :mod:`RobotSlicer.Logic`: the Widget binds the GUI to a parameter node, the Logic adapter converts
+MRML nodes to library files (RAS <-> LPS at this boundary only, :mod:`RobotSlicer.SlicerBridge.mrml`) and runs the
+long work in a separate ``PythonSlicer`` process (``Scripts/worker.py``, protocol in
+:mod:`RobotSlicer.SlicerBridge.process`), and loads the results into the scene: vessel particles as model nodes
+coloured by radius, the registration as a displacement-field transform ("from parent", ITK resampling convention),
+the moving (exhale) volume and landmarks placed under it.
+
+**How the logic is imported.** Slicer executes this file as the top-level module ``RobotSlicer`` (with this folder
+on ``sys.path``), so ``sys.modules["RobotSlicer"]`` is this module, not the package ``RobotSlicer/__init__.py``.
+Giving the module the package's ``__path__`` (this folder) makes ``RobotSlicer.Logic`` and
+``RobotSlicer.SlicerBridge`` its submodules; the library is never imported as a bare ``Logic``. The library itself
+(torch, pykeops ...) is imported only after :meth:`RobotSlicerLogic.ensureDependencies`, never at import time.
+"""
+
+# ruff: noqa: N802 (Slicer's API and its module conventions are camelCase: setup, enter, onSceneStartClose, ...)
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import shutil
+import tempfile
+from pathlib import Path
+from typing import Annotated
+
+import qt
+import slicer
+import vtk
+from slicer.parameterNodeWrapper import Choice, WithinRange, parameterNodeWrapper
+from slicer.ScriptedLoadableModule import (
+    ScriptedLoadableModule,
+    ScriptedLoadableModuleLogic,
+    ScriptedLoadableModuleTest,
+    ScriptedLoadableModuleWidget,
+)
+from slicer.util import VTKObservationMixin
+
+__path__ = [os.path.dirname(os.path.abspath(__file__))]  # this module is also the package RobotSlicer (see above)
+
+from RobotSlicer.SlicerBridge import parameters as bridge  # noqa: E402 (needs __path__)
+from RobotSlicer.SlicerBridge.dependencies import missing_distributions, requirement_names  # noqa: E402
+from RobotSlicer.SlicerBridge.process import WorkerProgress, parse_summary, worker_command  # noqa: E402
+
+MODULE_FOLDER = Path(__path__[0])
+REQUIREMENTS = MODULE_FOLDER / "Resources" / "requirements.txt"
+PAPER = ("Z. Shen, J. Feydy, P. Liu, A. H. Curiale, R. San Jose Estepar, R. San Jose Estepar, M. Niethammer. "
+         "Accurate Point Cloud Registration with Robust Optimal Transport. NeurIPS 2021.")
+RADIUS_COLOR_NODE = "vtkMRMLColorTableNodeFileViridis.txt"
+#: Seconds Cancel waits for the worker to stop after SIGTERM (it removes its temporary files) before killing it.
+CANCEL_GRACE_MS = 3000
+
+
+# ---------------------------------------------------------------------------------------------------- module
+class RobotSlicer(ScriptedLoadableModule):
+    """Module description shown by Slicer."""
+
+    def __init__(self, parent):
+        ScriptedLoadableModule.__init__(self, parent)
+        self.parent.title = "RobotSlicer"
+        self.parent.categories = ["Registration"]
+        self.parent.dependencies = []
+        self.parent.contributors = ["RobotSlicer developers"]
+        self.parent.helpText = """
+Registers an exhale (moving) chest CT to an inhale (fixed) chest CT through their pulmonary vessel trees, with robust
+optimal transport (RobOT).
+<ol>
+<li>Select the fixed (inhale) and moving (exhale) CT volumes, optionally lung masks (segmented otherwise).</li>
+<li><b>Extract particles</b>: the vessel particles of both scans become model nodes coloured by vessel radius (or
+select existing particle models).</li>
+<li>Optionally select corresponding moving and fixed landmarks (point i matches point i); choose the method.</li>
+<li><b>Register</b>: progress is shown below; Cancel stops it. The result is a displacement-field transform.</li>
+<li><b>Apply to landmarks and volume</b> places the moving volume and landmarks under the transform (hardened when
+checked); <b>Export</b> writes the transformed landmarks (.mrk.json, .fcsv, .csv) and the transform.</li>
+</ol>
+Headless: <code>Slicer --no-main-window --python-script RobotSlicer/Scripts/register.py -- (robotslicer register
+options) --mrb scene.mrb</code>.
+"""
+        self.parent.acknowledgementText = f"The method is that of: {PAPER}"
+
+
+# ------------------------------------------------------------------------------------------- parameter node
+def _annotated(p: bridge.Parameter):
+    """The parameter node wrapper type of a bridge parameter: its choices or range as annotations."""
+    if p.choices:
+        return Annotated[p.type, Choice(list(p.choices))]
+    if p.minimum is not None:
+        return Annotated[p.type, WithinRange(p.minimum, p.maximum)]
+    return p.type
+
+
+#: The node fields of the parameter node: inputs, and the result transform.
+NODE_FIELDS = {
+    "fixedVolume": slicer.vtkMRMLScalarVolumeNode, "movingVolume": slicer.vtkMRMLScalarVolumeNode,
+    "fixedMask": slicer.vtkMRMLScalarVolumeNode, "movingMask": slicer.vtkMRMLScalarVolumeNode,
+    "fixedParticles": slicer.vtkMRMLModelNode, "movingParticles": slicer.vtkMRMLModelNode,
+    "fixedLandmarks": slicer.vtkMRMLMarkupsFiducialNode, "movingLandmarks": slicer.vtkMRMLMarkupsFiducialNode,
+    "outputTransform": slicer.vtkMRMLTransformNode, "warpedLandmarks": slicer.vtkMRMLMarkupsFiducialNode,
+}
+SETTINGS = bridge.REGISTER_PARAMETERS + bridge.EXTRACT_PARAMETERS
+RobotSlicerParameterNode = parameterNodeWrapper(type("RobotSlicerParameterNode", (), {
+    "__annotations__": {**NODE_FIELDS, **{p.name: _annotated(p) for p in SETTINGS}, "hardenTransform": bool},
+    **{p.name: p.default for p in SETTINGS}, "hardenTransform": False,
+    "__doc__": "Inputs, settings (the robotslicer options of SlicerBridge.parameters) and results of the module.",
+}))
+
+
+# ---------------------------------------------------------------------------------------------------- widget
+class RobotSlicerWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
+    """Binds Resources/UI/RobotSlicer.ui to the parameter node; runs the logic's worker without blocking the GUI."""
+
+    def __init__(self, parent=None) -> None:
+        ScriptedLoadableModuleWidget.__init__(self, parent)
+        VTKObservationMixin.__init__(self)
+        self.logic = None
+        self._parameterNode = None
+        self._parameterNodeGuiTag = None
+        self._job = None
+        self._progress = None
+
+    def setup(self) -> None:
+        ScriptedLoadableModuleWidget.setup(self)
+        uiWidget = slicer.util.loadUI(self.resourcePath("UI/RobotSlicer.ui"))
+        self.layout.addWidget(uiWidget)
+        self.ui = slicer.util.childWidgetVariables(uiWidget)
+        uiWidget.setMRMLScene(slicer.mrmlScene)
+        self.logic = RobotSlicerLogic()
+        self.addObserver(slicer.mrmlScene, slicer.mrmlScene.StartCloseEvent, self.onSceneStartClose)
+        self.addObserver(slicer.mrmlScene, slicer.mrmlScene.EndCloseEvent, self.onSceneEndClose)
+        self.ui.extractButton.connect("clicked(bool)", self.onExtractButton)
+        self.ui.registerButton.connect("clicked(bool)", self.onRegisterButton)
+        self.ui.applyButton.connect("clicked(bool)", self.onApplyButton)
+        self.ui.exportButton.connect("clicked(bool)", self.onExportButton)
+        self.ui.cancelButton.connect("clicked(bool)", self.onCancelButton)
+        self.initializeParameterNode()
+
+    def cleanup(self) -> None:
+        self.onCancelButton()
+        self.removeObservers()
+
+    def enter(self) -> None:
+        self.initializeParameterNode()
+
+    def exit(self) -> None:
+        if self._parameterNode:
+            self._parameterNode.disconnectGui(self._parameterNodeGuiTag)
+            self._parameterNodeGuiTag = None
+            self.removeObserver(self._parameterNode, vtk.vtkCommand.ModifiedEvent, self._updateButtons)
+
+    def onSceneStartClose(self, caller, event) -> None:
+        self.setParameterNode(None)
+
+    def onSceneEndClose(self, caller, event) -> None:
+        if self.parent.isEntered:
+            self.initializeParameterNode()
+
+    def initializeParameterNode(self) -> None:
+        self.setParameterNode(self.logic.getParameterNode())
+
+    def setParameterNode(self, parameterNode) -> None:
+        if self._parameterNode:
+            self._parameterNode.disconnectGui(self._parameterNodeGuiTag)
+            self.removeObserver(self._parameterNode, vtk.vtkCommand.ModifiedEvent, self._updateButtons)
+        self._parameterNode = parameterNode
+        if self._parameterNode:
+            self._parameterNodeGuiTag = self._parameterNode.connectGui(self.ui)
+            self.addObserver(self._parameterNode, vtk.vtkCommand.ModifiedEvent, self._updateButtons)
+        self._updateButtons()
+
+    def _updateButtons(self, caller=None, event=None) -> None:
+        p = self._parameterNode
+        idle = self._job is None
+        hasVolumes = bool(p and p.fixedVolume and p.movingVolume)
+        hasParticles = bool(p and p.fixedParticles and p.movingParticles)
+        self.ui.extractButton.enabled = idle and hasVolumes
+        self.ui.registerButton.enabled = idle and (hasParticles or hasVolumes)
+        self.ui.applyButton.enabled = idle and bool(p and p.outputTransform)
+        self.ui.exportButton.enabled = idle and bool(p and p.warpedLandmarks)
+        self.ui.cancelButton.enabled = not idle
+
+    # ------------------------------------------------------------------------------------- running the worker
+    def _start(self, job) -> None:
+        """Run ``job`` (a :class:`WorkerJob` of the logic) with the progress bar, status line, log and Cancel."""
+        if not self.logic.ensureDependencies(confirm=True):
+            return
+        self.ui.logTextEdit.clear()
+        self.ui.progressBar.value = 0
+        self._progress = WorkerProgress()
+        try:
+            self._job = self.logic.startJob(job, self._onWorkerOutput, self._onWorkerFinished)
+        except Exception as exc:  # a bad input node: show it, keep the GUI usable
+            slicer.util.errorDisplay(f"Could not start: {exc}")
+            self._job = None
+        self._updateButtons()
+
+    def _onWorkerOutput(self, progress: WorkerProgress, lines: list[str]) -> None:
+        for line in lines:
+            self.ui.logTextEdit.appendPlainText(line)
+        self.ui.statusLabel.text = progress.status
+        self.ui.progressBar.value = int(round(100 * progress.fraction))
+
+    def _onWorkerFinished(self, job, exitCode: int, summary: dict | None) -> None:
+        self._job = None
+        try:
+            if exitCode == 0:
+                message = self.logic.finishJob(job, self._parameterNode, summary)
+                self.ui.statusLabel.text = message
+                self.ui.progressBar.value = 100
+            elif job.cancelled:
+                self.ui.statusLabel.text = "Cancelled."
+            else:
+                self.ui.statusLabel.text = f"Failed (exit code {exitCode}): {job.progress.error or 'see the log'}"
+        finally:
+            job.cleanup()
+            self._updateButtons()
+
+    def onExtractButton(self) -> None:
+        self._start(self.logic.extractionJob(self._parameterNode))
+
+    def onRegisterButton(self) -> None:
+        self._start(self.logic.registrationJob(self._parameterNode))
+
+    def onCancelButton(self) -> None:
+        if self._job is not None:
+            self.logic.cancel(self._job)
+
+    def onApplyButton(self) -> None:
+        with slicer.util.tryWithErrorDisplay("Could not apply the transform.", waitCursor=True):
+            self.logic.applyTransform(self._parameterNode)
+
+    def onExportButton(self) -> None:
+        folder = qt.QFileDialog.getExistingDirectory(slicer.util.mainWindow(), "Export the transformed landmarks")
+        if folder:
+            with slicer.util.tryWithErrorDisplay("Could not export.", waitCursor=True):
+                written = self.logic.export(self._parameterNode, folder)
+                self.ui.statusLabel.text = f"Wrote {', '.join(Path(w).name for w in written)} to {folder}"
+
+
+# ----------------------------------------------------------------------------------------------------- logic
+class WorkerJob:
+    """One worker run: its arguments, its scratch folder (inputs and outputs; removed when the job ends), progress."""
+
+    def __init__(self, kind: str, arguments: list[str], folder: Path, context: dict) -> None:
+        self.kind = kind
+        self.arguments = arguments
+        self.folder = folder
+        self.context = context
+        self.progress = WorkerProgress()
+        self.cancelled = False
+
+    def cleanup(self) -> None:
+        shutil.rmtree(self.folder, ignore_errors=True)
+
+
+class RobotSlicerLogic(ScriptedLoadableModuleLogic):
+    """MRML nodes <-> library files, the worker process, and the results in the scene. Usable without the GUI."""
+
+    def getParameterNode(self):
+        return RobotSlicerParameterNode(super().getParameterNode())
+
+    # -------------------------------------------------------------------------------------- dependencies
+    @staticmethod
+    def missingDependencies() -> list[str]:
+        """Distributions the library needs (torch and ``Resources/requirements.txt``) missing from Slicer's Python."""
+        return missing_distributions(["torch", *requirement_names(REQUIREMENTS.read_text())])
+
+    def ensureDependencies(self, confirm: bool = True) -> bool:
+        """Install what is missing, on first use: torch through the SlicerPyTorch extension when it is installed,
+        the rest from ``Resources/requirements.txt`` with pip. Returns False when the user declines."""
+        missing = self.missingDependencies()
+        if not missing:
+            return True
+        if confirm and not slicer.util.confirmOkCancelDisplay(
+                f"RobotSlicer needs these Python packages: {', '.join(missing)}. Install them now (several minutes)?"):
+            return False
+        if "torch" in missing:
+            self._installTorch()
+        slicer.util.pip_install(["-r", str(REQUIREMENTS)])
+        still = self.missingDependencies()
+        if still:
+            raise RuntimeError(f"RobotSlicer: could not install {', '.join(still)}")
+        return True
+
+    @staticmethod
+    def _installTorch() -> None:
+        try:
+            import PyTorchUtils  # the SlicerPyTorch extension picks the CUDA / CPU build for this computer
+        except ImportError:
+            slicer.util.pip_install("torch")
+            return
+        if PyTorchUtils.PyTorchUtilsLogic().installTorch(askConfirmation=False) is None:
+            raise RuntimeError("RobotSlicer: SlicerPyTorch could not install torch")
+
+    # ------------------------------------------------------------------------------ MRML nodes -> files
+    @staticmethod
+    def writeVolume(node, path: Path) -> Path:
+        """A scalar volume node as an LPS NRRD file through the library (``[k, j, i]`` array, IJKToRAS -> LPS)."""
+        from RobotSlicer.Logic import io
+        from RobotSlicer.SlicerBridge.mrml import volume_from_mrml
+
+        matrix = vtk.vtkMatrix4x4()
+        node.GetIJKToRASMatrix(matrix)
+        volume = volume_from_mrml(slicer.util.arrayFromVolume(node), slicer.util.arrayFromVTKMatrix(matrix))
+        return io.write_volume(path, volume)
+
+    @staticmethod
+    def writeCloud(node, path: Path) -> Path:
+        """A particle model node (points RAS, point arrays such as ``radius``) as an LPS vessel cloud file."""
+        from RobotSlicer.Logic import io
+        from RobotSlicer.SlicerBridge.mrml import cloud_from_model
+
+        data = node.GetPolyData().GetPointData()
+        names = [data.GetArrayName(k) for k in range(data.GetNumberOfArrays()) if data.GetArrayName(k)]
+        arrays = {name: slicer.util.arrayFromModelPointData(node, name) for name in names}
+        return io.write_cloud(path, cloud_from_model(slicer.util.arrayFromModelPoints(node), arrays))
+
+    @staticmethod
+    def writeLandmarks(node, path: Path) -> Path:
+        """A markups point list (RAS, its own frame) as an LPS landmark file with its labels."""
+        from RobotSlicer.Logic import io
+
+        labels = [node.GetNthControlPointLabel(i) for i in range(node.GetNumberOfControlPoints())]
+        return io.write_landmarks(path, labels, io.ras_to_lps(slicer.util.arrayFromMarkupsControlPoints(node)))
+
+    # ------------------------------------------------------------------------------------------ jobs
+    @staticmethod
+    def _scratch() -> Path:
+        return Path(tempfile.mkdtemp(prefix="RobotSlicer-", dir=slicer.app.temporaryPath))
+
+    def extractionJob(self, p) -> WorkerJob:
+        """Particles of the fixed and moving CTs: one worker runs ``extract`` for each, in turn."""
+        folder = self._scratch()
+        steps = []
+        for side in ("fixed", "moving"):
+            ct = self.writeVolume(getattr(p, f"{side}Volume"), folder / f"{side}_ct.nrrd")
+            mask = getattr(p, f"{side}Mask")
+            maskPath = self.writeVolume(mask, folder / f"{side}_mask.nrrd") if mask else None
+            steps.append(bridge.extract_arguments(_values(p), ct=str(ct), out=str(folder / f"{side}_particles.vtk"),
+                                                  mask=str(maskPath) if maskPath else None))
+        return WorkerJob("extract", steps[0], folder, {"remaining": steps[1:], "sides": ["fixed", "moving"]})
+
+    def registrationJob(self, p) -> WorkerJob:
+        """``register`` of the moving particles onto the fixed particles (with landmarks when given)."""
+        if not (p.fixedParticles and p.movingParticles):
+            raise ValueError("Select or extract the fixed and moving particles first")
+        folder = self._scratch()
+        paths = {"moving": self.writeCloud(p.movingParticles, folder / "moving.vtk"),
+                 "fixed": self.writeCloud(p.fixedParticles, folder / "fixed.vtk")}
+        if p.movingLandmarks and p.fixedLandmarks:
+            paths["fixed_landmarks"] = self.writeLandmarks(p.fixedLandmarks, folder / "fixed_landmarks.csv")
+        if p.movingLandmarks:
+            paths["moving_landmarks"] = self.writeLandmarks(p.movingLandmarks, folder / "moving_landmarks.csv")
+        if p.fixedVolume:
+            paths["fixed_image"] = self.writeVolume(p.fixedVolume, folder / "fixed_ct.nrrd")
+        arguments = bridge.register_arguments(_values(p), out=str(folder / "result"),
+                                              **{k: str(v) for k, v in paths.items()})
+        return WorkerJob("register", arguments, folder, {})
+
+    @staticmethod
+    def pythonSlicer() -> str:
+        """The ``PythonSlicer`` executable (Slicer's Python without the application)."""
+        found = shutil.which("PythonSlicer")
+        if not found:
+            raise RuntimeError("PythonSlicer was not found on the PATH of this Slicer")
+        return found
+
+    def startJob(self, job: WorkerJob, onOutput, onFinished):
+        """Start the worker for ``job`` as a QProcess; ``onOutput(progress, new log lines)`` while it runs,
+        ``onFinished(job, exit code, summary or None)`` at the end (after the last step of a multi-step job)."""
+        process = qt.QProcess()
+        process.setProcessChannelMode(qt.QProcess.SeparateChannels)
+        command = worker_command(self.pythonSlicer(), job.arguments)
+        logging.info("RobotSlicer worker: %s", " ".join(command))
+
+        def readStderr():
+            text = bytes(process.readAllStandardError().data()).decode("utf-8", "replace")
+            before = len(job.progress.log)
+            job.progress.feed(text)
+            onOutput(job.progress, job.progress.log[before:])
+
+        def finished(exitCode, exitStatus):
+            readStderr()
+            job.progress.finish()
+            stdout = bytes(process.readAllStandardOutput().data())
+            summary = parse_summary(stdout) if exitCode == 0 and not job.cancelled else None
+            remaining = job.context.get("remaining", [])
+            if summary is not None and remaining:
+                job.context.setdefault("summaries", []).append(summary)
+                job.arguments = remaining.pop(0)
+                job.context["process"] = self.startJob(job, onOutput, onFinished)
+                return
+            onFinished(job, exitCode, summary)
+
+        process.connect("readyReadStandardError()", readStderr)
+        process.connect("finished(int,QProcess::ExitStatus)", finished)
+        job.context["process"] = process
+        process.start(command[0], command[1:])
+        return job
+
+    @staticmethod
+    def cancel(job: WorkerJob) -> None:
+        """Stop the worker: SIGTERM (it removes files it was writing), then kill it if it is still running."""
+        job.cancelled = True
+        job.context.get("remaining", []).clear()
+        process = job.context["process"]
+        process.terminate()
+        if not process.waitForFinished(CANCEL_GRACE_MS):
+            process.kill()
+
+    def runJob(self, job: WorkerJob) -> tuple[int, dict | None]:
+        """Run ``job`` to the end, blocking (self-test, headless script); worker log lines go to the Python log."""
+        result = {}
+        self.startJob(job, lambda progress, lines: [logging.info(line) for line in lines],
+                      lambda job, code, summary: result.update(code=code, summary=summary))
+        while "code" not in result:
+            job.context["process"].waitForFinished(200)
+            slicer.app.processEvents()
+        return result["code"], result["summary"]
+
+    # -------------------------------------------------------------------------------- files -> scene
+    def finishJob(self, job: WorkerJob, p, summary: dict | None) -> str:
+        """Load the results of a successful job into the scene; returns a status line."""
+        if job.kind == "extract":
+            for side in job.context["sides"]:
+                setattr(p, f"{side}Particles", self.loadParticles(job.folder / f"{side}_particles.vtk",
+                                                                  f"{side} particles"))
+            counts = [s["particles"] for s in job.context.get("summaries", []) + [summary]]
+            sides = job.context["sides"]
+            return "Particles: " + ", ".join(f"{n} {side}" for n, side in zip(counts, sides, strict=True))
+        return self.loadRegistration(job.folder / "result", p, summary)
+
+    @staticmethod
+    def loadParticles(path: Path, name: str):
+        """A vessel cloud file (LPS, ``SPACE`` in the header) as a model node shown as points coloured by radius."""
+        node = slicer.util.loadModel(str(path))
+        node.SetName(slicer.mrmlScene.GenerateUniqueName(name))
+        display = node.GetDisplayNode()
+        if node.GetPolyData().GetPointData().GetArray("radius") is not None:
+            display.SetActiveScalar("radius", vtk.vtkAssignAttribute.POINT_DATA)
+            display.SetAndObserveColorNodeID(RADIUS_COLOR_NODE)
+            display.SetScalarVisibility(True)
+        display.SetPointSize(3)
+        return node
+
+    def loadRegistration(self, folder: Path, p, summary: dict | None) -> str:
+        """The transform (ITK displacement field, loaded "from parent"), the warped particles and landmarks."""
+        from RobotSlicer.Logic import io
+
+        method = json.loads((folder / "report.json").read_text())["method"]
+        transform = slicer.util.loadTransform(str(folder / "transform.h5"))
+        transform.SetName(slicer.mrmlScene.GenerateUniqueName(f"RobotSlicer {method}"))
+        p.outputTransform = transform
+        warped = folder / "moving_landmarks_warped.csv"
+        if warped.exists():
+            p.warpedLandmarks = self.landmarksNode(*io.read_landmarks(warped, "warped landmarks"),
+                                                   "moving landmarks registered")
+        message = f"Registered ({method}, {summary['timings_s'].get('total', 0):.0f} s)" if summary else "Registered"
+        if summary and "tre_mm" in summary:
+            message += (f"; landmark error {summary['initial_tre_mm']['mean']:.2f} -> "
+                        f"{summary['tre_mm']['mean']:.2f} mm")
+        return message
+
+    @staticmethod
+    def landmarksNode(labels: list[str], points_lps, name: str):
+        """A new markups point list of landmarks given in LPS (shown in RAS), labels kept."""
+        from RobotSlicer.Logic import io
+
+        node = slicer.mrmlScene.AddNewNodeByClass("vtkMRMLMarkupsFiducialNode",
+                                                  slicer.mrmlScene.GenerateUniqueName(name))
+        slicer.util.updateMarkupsControlPointsFromArray(node, io.ras_to_lps(points_lps))
+        for i, label in enumerate(labels):
+            node.SetNthControlPointLabel(i, label)
+        return node
+
+    @staticmethod
+    def applyTransform(p) -> None:
+        """Place the moving volume, particles and landmarks under the result transform (it maps them onto the fixed
+        scan: a "from parent" resampling field); harden it into them if asked."""
+        if not p.outputTransform:
+            raise ValueError("Register first: there is no result transform")
+        for node in (p.movingVolume, p.movingParticles, p.movingLandmarks):
+            if node:
+                node.SetAndObserveTransformNodeID(p.outputTransform.GetID())
+                if p.hardenTransform:
+                    slicer.vtkSlicerTransformLogic().hardenTransform(node)
+
+    def export(self, p, folder: str) -> list[Path]:
+        """Write the transformed moving landmarks (.mrk.json, .fcsv, .csv; LPS, stated in each) and the transform."""
+        from RobotSlicer.Logic import io
+
+        node = p.warpedLandmarks
+        if not node:
+            raise ValueError("Register with moving landmarks first: there are no transformed landmarks")
+        labels = [node.GetNthControlPointLabel(i) for i in range(node.GetNumberOfControlPoints())]
+        points = io.ras_to_lps(slicer.util.arrayFromMarkupsControlPoints(node))
+        written = [io.write_landmarks(Path(folder) / f"moving_landmarks_registered{suffix}", labels, points)
+                   for suffix in (".mrk.json", ".fcsv", ".csv")]
+        if p.outputTransform:
+            target = Path(folder) / "transform.h5"
+            if not slicer.util.saveNode(p.outputTransform, str(target)):
+                raise RuntimeError(f"Slicer could not write {target}")
+            written.append(target)
+        return written
+
+
+def _values(p) -> dict:
+    """The settings of the parameter node by name (the fields of SlicerBridge.parameters)."""
+    return {s.name: getattr(p, s.name) for s in SETTINGS}
+
+
+# ------------------------------------------------------------------------------------------------------ test
+class RobotSlicerTest(ScriptedLoadableModuleTest):
+    """Self-test on a small synthetic pair: extract particles, register, the landmark error falls.
+
+    Runs headless: ``Slicer --no-main-window --python-code "slicer.util.selfTest('RobotSlicer')"`` or through the
+    generic tests (``WITH_GENERIC_TESTS``)."""
+
+    def setUp(self) -> None:
+        slicer.mrmlScene.Clear()
+
+    def runTest(self) -> None:
+        self.setUp()
+        self.test_extract_register_landmarks()
+
+    def test_extract_register_landmarks(self) -> None:
+        logic = RobotSlicerLogic()
+        self.assertTrue(logic.ensureDependencies(confirm=False))
+        from RobotSlicer.Logic import io
+        from RobotSlicer.Logic.synthetic.grid import VolumeGrid
+        from RobotSlicer.Logic.synthetic.pair import make_breathing_pair, write_breathing_pair
+
+        folder = Path(tempfile.mkdtemp(prefix="RobotSlicerTest-", dir=slicer.app.temporaryPath))
+        grid = VolumeGrid.centered((128, 128, 60), (2.5, 2.5, 5.0))
+        paths = write_breathing_pair(folder, make_breathing_pair(0, grid=grid, n_landmarks=30))
+        p = logic.getParameterNode()
+        p.fixedVolume = slicer.util.loadVolume(str(paths["inhale_ct"]))
+        p.movingVolume = slicer.util.loadVolume(str(paths["exhale_ct"]))
+        p.fixedMask = slicer.util.loadVolume(str(paths["inhale_lung_mask"]))
+        p.movingMask = slicer.util.loadVolume(str(paths["exhale_lung_mask"]))
+        for side, role in (("fixed", "inhale"), ("moving", "exhale")):
+            landmarks = io.read_landmarks(paths[f"{role}_landmarks"])
+            setattr(p, f"{side}Landmarks", logic.landmarksNode(*landmarks, f"{role} landmarks"))
+        p.particleSpacing = 2.0
+        p.method = "robot-affine"
+        p.maxPoints = 3000
+
+        job = logic.extractionJob(p)
+        code, summary = logic.runJob(job)
+        self.assertEqual(code, 0, job.progress.log)
+        logic.finishJob(job, p, summary)
+        job.cleanup()
+        self.assertGreater(p.fixedParticles.GetPolyData().GetNumberOfPoints(), 100)
+
+        job = logic.registrationJob(p)
+        code, summary = logic.runJob(job)
+        self.assertEqual(code, 0, job.progress.log)
+        logic.finishJob(job, p, summary)
+        job.cleanup()
+        self.assertLess(summary["tre_mm"]["mean"], 0.7 * summary["initial_tre_mm"]["mean"])
+        # the moving landmarks placed under the transform land where the worker put them
+        logic.applyTransform(p)
+        moved = slicer.util.arrayFromMarkupsControlPoints(p.movingLandmarks, world=True)
+        warped = slicer.util.arrayFromMarkupsControlPoints(p.warpedLandmarks)
+        self.assertLess(float(abs(moved - warped).max()), 0.5)
+        shutil.rmtree(folder, ignore_errors=True)
+        self.delayDisplay("RobotSlicer self-test passed")

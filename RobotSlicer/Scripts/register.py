@@ -1,0 +1,78 @@
+"""Headless registration inside 3D Slicer, the results saved as a scene.
+
+``Slicer --no-main-window --python-script RobotSlicer/Scripts/register.py -- OPTIONS [--mrb scene.mrb]``
+
+OPTIONS are exactly those of ``robotslicer register`` (parsed by :func:`RobotSlicer.Logic.cli.build_parser`):
+``--moving``, ``--fixed``, ``--out`` and the rest. The registration runs in the module's worker process, as from the
+GUI, and writes ``--out`` as the command does; then the fixed and moving clouds (model nodes coloured by radius),
+the landmarks, the transform (ITK displacement field, "from parent") with the moving cloud and landmarks under it,
+and the transformed moving landmarks are loaded into the scene, saved as a Medical Reality Bundle with ``--mrb``.
+Missing Python packages are installed first. Exit code: the command's (0 done, 2 bad input, 1 internal error).
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+import tempfile
+from pathlib import Path
+
+MODULE_FILE = Path(__file__).resolve().parents[1] / "RobotSlicer.py"
+
+
+def robotslicer_module():
+    """The scripted module: the one Slicer loaded, else ``RobotSlicer.py`` loaded as Slicer loads it."""
+    module = sys.modules.get("RobotSlicer")
+    if module is None or not hasattr(module, "RobotSlicerLogic"):
+        spec = importlib.util.spec_from_file_location("RobotSlicer", MODULE_FILE)
+        module = importlib.util.module_from_spec(spec)
+        sys.modules["RobotSlicer"] = module
+        spec.loader.exec_module(module)
+    return module
+
+
+def main(argv: list[str]) -> int:
+    """Register, load the results into the scene, save it; returns the exit code."""
+    import slicer
+
+    module = robotslicer_module()
+    from RobotSlicer.SlicerBridge.parameters import headless_arguments
+
+    try:
+        mrb, options = headless_arguments(argv)
+    except ValueError as exc:
+        print(f"register.py: error: {exc}", file=sys.stderr)
+        return 2
+    logic = module.RobotSlicerLogic()
+    logic.ensureDependencies(confirm=False)
+    from RobotSlicer.Logic import cli, io
+
+    try:
+        args = cli.build_parser().parse_args(["register", *options])
+    except SystemExit as exc:  # the command's own one-line error, exit code 2
+        return int(exc.code or 0)
+    out = Path(args.out)
+    code, summary = logic.runJob(module.WorkerJob("register", ["register", *options], out, {}))
+    if code != 0:
+        return code
+    p = logic.getParameterNode()
+    with tempfile.TemporaryDirectory(dir=slicer.app.temporaryPath) as scratch:
+        for side in ("fixed", "moving"):  # any cloud format the command reads, shown through an LPS .vtk copy
+            copy = io.write_cloud(Path(scratch) / f"{side}.vtk", io.read_cloud(getattr(args, side), f"--{side}"))
+            setattr(p, f"{side}Particles", logic.loadParticles(copy, f"{side} particles"))
+    _, moving_landmarks, fixed_landmarks = cli._landmark_pair(args, required=False)
+    for side, landmarks in (("moving", moving_landmarks), ("fixed", fixed_landmarks)):
+        if landmarks is not None:
+            setattr(p, f"{side}Landmarks", logic.landmarksNode(*landmarks, f"{side} landmarks"))
+    print(logic.loadRegistration(out, p, summary))
+    logic.applyTransform(p)
+    if mrb and not slicer.util.saveScene(mrb):
+        print(f"register.py: error: --mrb: Slicer could not save the scene as {mrb}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    import slicer
+
+    slicer.util.exit(main(sys.argv[1:]))
