@@ -1,0 +1,466 @@
+"""The 3D Slicer module outside Slicer: its .ui file, packaging, MRML conversions, worker protocol and imports.
+
+Slicer cannot be installed here. The .ui file is loaded with Qt's own QUiLoader (PySide6, offscreen); RobotSlicer.py is
+imported the way Slicer imports it, with minimal stand-ins for the ``slicer`` and ``qt`` modules; the worker script
+runs with this Python on a small pair of vessel clouds.
+"""
+
+from __future__ import annotations
+
+import ast
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import tomllib
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+import numpy as np
+import pytest
+import SimpleITK as sitk  # noqa: N813
+
+from RobotSlicer.Logic import io
+from RobotSlicer.Logic.cli import build_parser
+from RobotSlicer.Logic.pipeline import METHODS
+from RobotSlicer.SlicerBridge import parameters as bridge
+from RobotSlicer.SlicerBridge.dependencies import requirement_names
+from RobotSlicer.SlicerBridge.mrml import (
+    cloud_from_model,
+    geometry_from_ijk_to_ras,
+    ijk_to_ras_matrix,
+    mrml_from_volume,
+    volume_from_mrml,
+)
+from RobotSlicer.SlicerBridge.process import WorkerProgress, parse_summary, parse_worker_line, worker_command
+
+REPO = Path(__file__).resolve().parents[1]
+MODULE = REPO / "RobotSlicer"
+MODULE_FILE = MODULE / "RobotSlicer.py"
+UI_FILE = MODULE / "Resources" / "UI" / "RobotSlicer.ui"
+SLICER_CLASSES = {"qMRMLNodeComboBox", "qMRMLWidget", "ctkCollapsibleButton"}
+
+# Minimal stand-ins for what RobotSlicer.py needs from Slicer at import time (vtk is the real one).
+SLICER_STUBS = """
+import sys, types
+slicer = types.ModuleType("slicer")
+def _mrml_class(name):  # MRML node classes: vtkMRMLScalarVolumeNode, ...
+    if not name.startswith("vtkMRML"):
+        raise AttributeError(name)
+    return type(name, (), {})
+slicer.__getattr__ = _mrml_class
+slm = types.ModuleType("slicer.ScriptedLoadableModule")
+for name in ("ScriptedLoadableModule", "ScriptedLoadableModuleWidget", "ScriptedLoadableModuleLogic",
+             "ScriptedLoadableModuleTest"):
+    setattr(slm, name, type(name, (), {}))
+util = types.ModuleType("slicer.util")
+util.VTKObservationMixin = type("VTKObservationMixin", (), {})
+pnw = types.ModuleType("slicer.parameterNodeWrapper")
+pnw.parameterNodeWrapper = lambda cls: cls
+pnw.Choice = type("Choice", (), {"__init__": lambda self, choices: setattr(self, "choices", choices)})
+pnw.WithinRange = type("WithinRange", (), {"__init__": lambda self, lo, hi: setattr(self, "range", (lo, hi))})
+slicer.ScriptedLoadableModule, slicer.util, slicer.parameterNodeWrapper = slm, util, pnw
+sys.modules.update({"slicer": slicer, "slicer.ScriptedLoadableModule": slm, "slicer.util": util,
+                    "slicer.parameterNodeWrapper": pnw, "qt": types.ModuleType("qt")})
+"""
+
+# Slicer's loader: the module folder on sys.path, the file executed as the top-level module named after it.
+SLICER_IMPORT = """
+import importlib.util
+sys.path.insert(0, MODULE_FOLDER)
+spec = importlib.util.spec_from_file_location("RobotSlicer", MODULE_FOLDER + "/RobotSlicer.py")
+module = importlib.util.module_from_spec(spec)
+sys.modules["RobotSlicer"] = module
+spec.loader.exec_module(module)
+"""
+
+
+# ------------------------------------------------------------------------------------------------ helpers
+def _ui_widgets() -> dict[str, ET.Element]:
+    return {w.get("name"): w for w in ET.parse(UI_FILE).getroot().iter("widget")}
+
+
+def _ui_property(widget: ET.Element, name: str):
+    for prop in widget.findall("property"):
+        if prop.get("name") == name:
+            value = prop[0]
+            if value.tag == "stringlist":
+                return [s.text for s in value]
+            return {"number": int, "double": float, "bool": lambda t: t == "true"}.get(value.tag, str)(value.text)
+    return None
+
+
+def _ui_references(source: str) -> dict[str, set[str]]:
+    """``self.ui.NAME.ATTR`` in the module: widget name -> attributes used on it."""
+    used: dict[str, set[str]] = {}
+    for node in ast.walk(ast.parse(source)):
+        if (isinstance(node, ast.Attribute) and isinstance(node.value, ast.Attribute)
+                and isinstance(node.value.value, ast.Attribute) and node.value.value.attr == "ui"):
+            used.setdefault(node.value.attr, set()).add(node.attr)
+    return used
+
+
+@pytest.fixture()
+def slicer_module():
+    """RobotSlicer.py imported as Slicer imports it (stand-in slicer/qt modules); sys.modules restored after."""
+    saved = dict(sys.modules)
+    saved_path = list(sys.path)
+    namespace = {"MODULE_FOLDER": str(MODULE)}
+    exec(SLICER_STUBS + SLICER_IMPORT, namespace)  # noqa: S102 (the test's own code)
+    try:
+        yield namespace["module"]
+    finally:
+        sys.modules.clear()
+        sys.modules.update(saved)
+        sys.path[:] = saved_path
+
+
+@pytest.fixture(scope="module")
+def qt_app():
+    os.environ.setdefault("QT_QPA_PLATFORM", "offscreen")
+    from PySide6.QtWidgets import QApplication
+
+    return QApplication.instance() or QApplication([])
+
+
+def _load_ui(qt_app):
+    from PySide6.QtCore import QFile
+    from PySide6.QtUiTools import QUiLoader
+
+    loader = QUiLoader()
+    ui = QFile(str(UI_FILE))
+    assert ui.open(QFile.ReadOnly)
+    widget = loader.load(ui)
+    ui.close()
+    assert widget is not None, loader.errorString()
+    return widget
+
+
+# ------------------------------------------------------------------------------------------------ .ui file
+def test_ui_loads_and_has_every_widget_and_member_the_module_uses(qt_app):
+    """QUiLoader builds the .ui; every self.ui.NAME of RobotSlicer.py is there, of a class offering what is used."""
+    from PySide6 import QtWidgets
+    from PySide6.QtWidgets import QWidget
+
+    widget = _load_ui(qt_app)
+    declared = _ui_widgets()
+    references = _ui_references(MODULE_FILE.read_text())
+    assert {"registerButton", "cancelButton", "progressBar", "statusLabel", "logTextEdit"} <= set(references)
+    for name, attributes in references.items():
+        assert name in declared, f"RobotSlicer.py uses self.ui.{name}, not in the .ui file"
+        assert widget.findChild(QWidget, name) is not None, name
+        cls = declared[name].get("class")
+        assert cls not in SLICER_CLASSES, f"{name}: members of {cls} cannot be checked here; bind it by parameter"
+        qt_class = getattr(QtWidgets, cls)
+        meta = qt_class.staticMetaObject
+        for attribute in attributes - {"connect"}:  # PythonQt: properties are attributes, plus connect(signal, slot)
+            assert hasattr(qt_class, attribute) or meta.indexOfProperty(attribute) >= 0, f"{cls}.{attribute}"
+
+
+def test_every_slicer_parameter_name_is_a_connectable_parameter_node_field(qt_app, slicer_module):
+    """Each SlicerParameterName names a field whose type the parameterNodeWrapper binds to that widget class, with the
+    choices / range / default the bridge declares; every setting has its widget."""
+    from PySide6.QtWidgets import QWidget
+
+    fields = slicer_module.RobotSlicerParameterNode.__annotations__
+    settings = {p.name: p for p in bridge.REGISTER_PARAMETERS + bridge.EXTRACT_PARAMETERS}
+    loaded = _load_ui(qt_app)
+    bound = {}
+    for name, w in _ui_widgets().items():
+        parameter = _ui_property(w, "SlicerParameterName")
+        if parameter is None:
+            continue
+        assert loaded.findChild(QWidget, name).property("SlicerParameterName") == parameter
+        assert parameter in fields, f"{name}: SlicerParameterName {parameter!r} is not a parameter node field"
+        bound[parameter] = w
+        field, cls = fields[parameter], w.get("class")
+        base = getattr(field, "__origin__", field)
+        extras = getattr(field, "__metadata__", ())
+        if cls == "qMRMLNodeComboBox":
+            assert base.__name__ in _ui_property(w, "nodeTypes"), parameter
+        else:
+            assert {"QComboBox": str, "QDoubleSpinBox": float, "QSpinBox": int, "QCheckBox": bool}[cls] is base, name
+        if parameter in settings:
+            p = settings[parameter]
+            assert getattr(slicer_module.RobotSlicerParameterNode, parameter) == p.default
+            if cls == "QComboBox":
+                assert [e.choices for e in extras] == [list(p.choices)]
+                assert [i.find("property/string").text for i in w.findall("item")] == list(p.choices)
+            else:
+                assert [e.range for e in extras] == [(p.minimum, p.maximum)]
+                assert (_ui_property(w, "minimum"), _ui_property(w, "maximum")) == (p.minimum, p.maximum)
+                assert _ui_property(w, "value") == p.default
+    assert set(settings) <= set(bound), f"settings without a widget: {set(settings) - set(bound)}"
+
+
+# ------------------------------------------------------------------------------------------- packaging
+def _cmake_list(text: str, variable: str) -> list[str]:
+    start = text.index(f"set({variable}")
+    return text[start:text.index(")", start)].split()[1:]
+
+
+def test_cmakelists_lists_every_python_file_and_resource():
+    """RobotSlicer/CMakeLists.txt: every .py under RobotSlicer/ and every resource, none forgotten, none stale."""
+    text = (MODULE / "CMakeLists.txt").read_text()
+    scripts = _cmake_list(text, "MODULE_PYTHON_SCRIPTS")
+    resources = _cmake_list(text, "MODULE_PYTHON_RESOURCES")
+    on_disk = {p.relative_to(MODULE).as_posix() for p in MODULE.rglob("*.py") if "__pycache__" not in p.parts}
+    assert len(scripts) == len(set(scripts)) and set(scripts) == on_disk
+    files = {p.relative_to(MODULE).as_posix() for p in MODULE.rglob("*")
+             if p.is_file() and "__pycache__" not in p.parts}
+    assert {f for f in files if f.startswith("Resources/")} == set(resources)
+    assert files - on_disk - set(resources) == {"CMakeLists.txt"}, "a file the extension would not install"
+    assert "WITH_GENERIC_TESTS" in text and "slicerMacroBuildScriptedModule" in text
+    top = (REPO / "CMakeLists.txt").read_text()
+    for key in ("EXTENSION_HOMEPAGE", "EXTENSION_CATEGORY", "EXTENSION_CONTRIBUTORS", "EXTENSION_DESCRIPTION",
+                "EXTENSION_ICONURL", "EXTENSION_SCREENSHOTURLS", "find_package(Slicer REQUIRED)",
+                "add_subdirectory(RobotSlicer)"):
+        assert key in top
+
+
+def test_requirements_are_the_runtime_dependencies_but_torch():
+    dependencies = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]["dependencies"]
+    requirements = (MODULE / "Resources" / "requirements.txt").read_text()
+    assert [r for r in dependencies if requirement_names(r) != ["torch"]] == [
+        line for line in requirements.splitlines() if line and not line.startswith("#")]
+    png = (MODULE / "Resources" / "Icons" / "RobotSlicer.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+# ------------------------------------------------------------------------------- parameters -> command
+def _register_parser():
+    sub = next(a for a in build_parser()._actions if a.dest == "command")
+    return sub.choices["register"]
+
+
+def test_method_and_backend_choices_are_the_commands():
+    options = {a.option_strings[0]: a for a in _register_parser()._actions if a.option_strings}
+    assert bridge.METHOD_CHOICES == METHODS == tuple(options["--method"].choices)
+    assert bridge.BACKEND_CHOICES == tuple(options["--backend"].choices)
+    for p in bridge.REGISTER_PARAMETERS:
+        assert p.option in options, p.option
+
+
+def test_parameter_node_values_become_options_the_command_parses():
+    defaults = build_parser().parse_args(bridge.register_arguments({}, moving="m.vtk", fixed="f.vtk", out="o"))
+    assert (defaults.blur, defaults.reach, defaults.max_points, defaults.method) == (None, None, 20000, "srobot-spline")
+    values = {"method": "robot-affine", "blur": 2.5, "reach": 30.0, "backend": "sparse", "maxPoints": 0, "seed": 7,
+              "fieldSpacing": 2.0, "smoothingPasses": 2}
+    args = build_parser().parse_args(bridge.register_arguments(
+        values, moving="m.vtk", fixed="f.vtk", out="o", moving_landmarks="m.csv", fixed_landmarks="f.csv",
+        fixed_image="f.nrrd"))
+    assert (args.command, args.moving, args.fixed, args.out) == ("register", "m.vtk", "f.vtk", "o")
+    assert (args.moving_landmarks, args.fixed_landmarks, args.fixed_image) == ("m.csv", "f.csv", "f.nrrd")
+    assert (args.method, args.blur, args.reach, args.backend, args.max_points, args.seed, args.field_spacing,
+            args.smoothing_passes) == ("robot-affine", 2.5, 30.0, "sparse", None, 7, 2.0, 2)
+    ext = build_parser().parse_args(bridge.extract_arguments({"particleSpacing": 1.5}, ct="ct.nrrd", out="p.vtk",
+                                                             mask="m.nrrd"))
+    assert (ext.command, ext.ct, ext.out, ext.mask, ext.spacing) == ("extract", "ct.nrrd", "p.vtk", "m.nrrd", 1.5)
+
+
+def test_headless_script_takes_the_register_options_and_mrb():
+    argv = ["--", "--moving", "m.vtk", "--mrb", "scene.mrb", "--fixed", "f.vtk", "--out", "o", "--method", "nn"]
+    mrb, options = bridge.headless_arguments(argv)
+    assert mrb == "scene.mrb"
+    args = build_parser().parse_args(["register", *options])
+    assert (args.moving, args.fixed, args.out, args.method) == ("m.vtk", "f.vtk", "o", "nn")
+    assert bridge.headless_arguments(["--out", "o"]) == (None, ["--out", "o"])
+    with pytest.raises(ValueError, match="--mrb"):
+        bridge.headless_arguments(["--mrb", "scene.mrml"])
+    with pytest.raises(SystemExit) as exc:  # an option robotslicer register lacks: the command's exit code 2
+        build_parser().parse_args(["register", *bridge.headless_arguments(["--moving", "m", "--bogus", "1"])[1]])
+    assert exc.value.code == 2
+    assert "add_argument" not in (MODULE / "Scripts" / "register.py").read_text()
+
+
+# ---------------------------------------------------------------------------------- MRML <-> library
+def _oblique_image() -> sitk.Image:
+    image = sitk.Image(7, 5, 4, sitk.sitkInt16)
+    image.SetSpacing((0.7, 0.9, 2.5))
+    image.SetOrigin((-12.0, 30.5, -101.25))
+    c, s = np.cos(0.3), np.sin(0.3)
+    image.SetDirection(tuple((np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]) @ np.diag([1, -1, -1])).ravel()))
+    image[2, 3, 1] = 1000  # SimpleITK indexes images [i, j, k]
+    return image
+
+
+def test_ijk_to_ras_and_kji_arrays_agree_with_simpleitk():
+    """A voxel (i, j, k) of array[k, j, i] lies where SimpleITK puts it, with x, y negated for RAS (an oblique, flipped
+    grid); the matrix round-trips, and a Slicer default axial grid has IJKToRAS = diag(-sx, -sy, sz)."""
+    image = _oblique_image()
+    geometry = io.ImageGeometry.of(image)
+    m = ijk_to_ras_matrix(geometry)
+    lps = np.array(image.TransformIndexToPhysicalPoint((2, 3, 1)))
+    assert np.allclose(m @ [2, 3, 1, 1], [-lps[0], -lps[1], lps[2], 1.0])
+    volume = volume_from_mrml(sitk.GetArrayFromImage(image), m)
+    k, j, i = np.argwhere(volume.array == 1000)[0]
+    assert (i, j, k) == (2, 3, 1)
+    assert np.allclose(volume.geometry.index_to_world([[i, j, k]])[0], lps)
+    assert volume.geometry.size == image.GetSize()
+    assert np.allclose(volume.geometry.direction, image.GetDirection())
+    assert np.allclose(volume.geometry.spacing, image.GetSpacing()) and np.allclose(volume.geometry.origin,
+                                                                                    image.GetOrigin())
+    array, matrix = mrml_from_volume(volume)
+    assert array is volume.array and np.array_equal(matrix, m)
+    axial_ras = np.diag([-0.6, -0.6, 2.5, 1.0])
+    axial_ras[:3, 3] = (10.0, 20.0, -30.0)
+    axial = geometry_from_ijk_to_ras(axial_ras, (4, 4, 3))
+    assert np.allclose(np.reshape(axial.direction, (3, 3)), np.eye(3)) and np.allclose(axial.spacing, (0.6, 0.6, 2.5))
+    assert np.allclose(axial.origin, (-10.0, -20.0, -30.0))
+
+
+def test_mrml_conversions_refuse_bad_input():
+    with pytest.raises(ValueError, match="ijk_to_ras"):
+        geometry_from_ijk_to_ras(np.ones((4, 4)), (2, 2, 2))
+    with pytest.raises(ValueError, match="ijk_to_ras"):
+        geometry_from_ijk_to_ras(np.diag([1.0, 0.0, 1.0, 1.0]), (2, 2, 2))
+    with pytest.raises(ValueError, match="array"):
+        volume_from_mrml(np.zeros((3, 4)), np.eye(4))
+
+
+def test_model_points_and_arrays_become_an_lps_cloud():
+    """RAS model points -> LPS cloud (x, y negated); radius and weights become fields, other point arrays are kept."""
+    ras = np.array([[10.0, -20.0, 30.0], [-1.5, 2.5, -3.5]])
+    cloud = cloud_from_model(ras, {"radius": np.array([1.0, 2.0]), "weights": np.array([0.3, 0.7]),
+                                   "hevec0": np.eye(3)[:2]})
+    assert np.array_equal(cloud.points, ras * [-1, -1, 1])
+    assert np.array_equal(cloud.radius, [1.0, 2.0]) and np.array_equal(cloud.weights, [0.3, 0.7])
+    assert set(cloud.arrays) == {"hevec0"}
+    assert np.array_equal(io.ras_to_lps(cloud.points), ras)
+
+
+# ------------------------------------------------------------------------------------ worker protocol
+def test_progress_lines_are_parsed_into_gui_state():
+    progress = WorkerProgress()
+    lines = [{"time": 1.0, "level": "INFO", "logger": "robotslicer", "message": "start", "event": "stage",
+              "stage": "matching", "status": "start"},
+             {"event": "progress", "stage": "matching", "fraction": 0.25, "message": ""},
+             {"event": "progress", "stage": "matching", "fraction": 7, "message": ""},
+             {"event": "log", "level": "WARNING", "message": "slow backend"},
+             {"event": "stage", "stage": "matching", "status": "end", "seconds": 2.5, "message": ""}]
+    text = "".join(json.dumps(d) + "\n" for d in lines) + "not json\n"
+    cut = len(text) // 2
+    events = progress.feed(text[:cut]) + progress.feed(text[cut:].encode())
+    assert [e.event for e in events] == ["stage", "progress", "progress", "log", "stage", "text"]
+    assert events[1].fraction == 0.25 and events[2].fraction == 1.0
+    assert progress.stage == "matching" and progress.fraction == 1.0 and progress.stage_seconds == {"matching": 2.5}
+    assert progress.status == "matching: 100 %" and "slow backend" in progress.log and "not json" in progress.log
+    progress.feed('{"event": "error", "exit_code": 2, "message": "--moving: no such file: x"}')
+    assert progress.error is None and progress.finish()[0].exit_code == 2
+    assert progress.status == "Error: --moving: no such file: x"
+    assert parse_worker_line("   \n") is None
+    assert parse_summary('{"method": "nn"}') == {"method": "nn"}
+    with pytest.raises(ValueError, match="worker"):
+        parse_summary("Traceback ...")
+
+
+@pytest.fixture(scope="module")
+def worker_inputs(tmp_path_factory):
+    """A synthetic breathing pair (vessel centerlines, 30 corresponding bifurcation landmarks), no CT."""
+    from RobotSlicer.Logic.synthetic.pair import make_breathing_pair, write_breathing_pair
+
+    folder = tmp_path_factory.mktemp("worker_inputs")
+    write_breathing_pair(folder, make_breathing_pair(0, n_landmarks=30, centerline_spacing=4.0, volumes=False))
+    return folder
+
+
+def _worker(folder: Path, out: Path, method: str, moving: str = "exhale_centerlines.vtk") -> subprocess.Popen:
+    arguments = bridge.register_arguments({"method": method, "maxPoints": 200, "backend": "tensorized"},
+                                          moving=str(folder / moving), fixed=str(folder / "inhale_centerlines.vtk"),
+                                          out=str(out), moving_landmarks=str(folder / "exhale_landmarks.csv"),
+                                          fixed_landmarks=str(folder / "inhale_landmarks.csv"))
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    return subprocess.Popen(worker_command(sys.executable, arguments), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            cwd=out.parent, env={**env, "OMP_NUM_THREADS": "1"})
+
+
+def _events(stderr: bytes):
+    events = [parse_worker_line(line) for line in stderr.splitlines()]
+    return [e for e in events if e is not None]
+
+
+def test_worker_streams_progress_and_writes_the_results(worker_inputs, tmp_path):
+    out = tmp_path / "out"
+    process = _worker(worker_inputs, out, "robot-affine")
+    stdout, stderr = process.communicate(timeout=120)
+    assert process.returncode == 0, stderr.decode()[-2000:]
+    events = _events(stderr)
+    assert events and all(e.event != "text" for e in events), "every stderr line is a JSON event"
+    stages = [(e.stage, e.status) for e in events if e.event == "stage"]
+    assert stages and all(status in ("start", "end") for _, status in stages)
+    assert {s for s, status in stages if status == "start"} == {s for s, status in stages if status == "end"}
+    assert all(0.0 <= e.fraction <= 1.0 for e in events if e.event == "progress")
+    summary = parse_summary(stdout)
+    assert summary["method"] == "robot-affine" and summary["tre_mm"]["mean"] < summary["initial_tre_mm"]["mean"]
+    for name in ("transform.h5", "report.json", "moving_points_warped.vtk", "moving_landmarks_warped.csv"):
+        assert (out / name).is_file(), name
+    assert not [p for p in out.iterdir() if p.name.startswith(".")], "no temporary file left"
+
+
+def test_worker_reports_bad_input_as_an_error_event(worker_inputs, tmp_path):
+    out = tmp_path / "out"
+    process = _worker(worker_inputs, out, "nn", moving="missing.vtk")
+    _, stderr = process.communicate(timeout=60)
+    assert process.returncode == 2
+    errors = [e for e in _events(stderr) if e.event == "error"]
+    assert len(errors) == 1 and errors[0].exit_code == 2 and "--moving" in errors[0].message
+    assert not out.exists() or not any(out.iterdir())
+
+
+@pytest.mark.parametrize("stop", ["terminate", "kill"])
+def test_cancelled_worker_leaves_no_file(worker_inputs, tmp_path, stop):
+    """Cancel (SIGTERM, then SIGKILL if needed) as soon as the work starts: the process ends, nothing is written."""
+    out = tmp_path / "out"
+    process = _worker(worker_inputs, out, "srobot-spline")
+    for line in process.stderr:
+        event = parse_worker_line(line)
+        if event is not None and event.event in ("stage", "progress"):
+            break
+    else:
+        pytest.fail(f"the worker ended (code {process.wait()}) before reporting any stage")
+    getattr(process, stop)()
+    code = process.wait(timeout=20)
+    assert code == (-signal.SIGKILL if stop == "kill" else 128 + signal.SIGTERM)
+    assert not out.exists() or not list(out.rglob("*")), sorted(out.rglob("*"))
+
+
+# -------------------------------------------------------------------------------------------- imports
+def test_slicer_import_reaches_robotslicer_logic_without_a_bare_logic():
+    """In a fresh Python: load RobotSlicer.py as Slicer does; the library is not imported then (dependencies are
+    installed on first use); imported afterwards it is RobotSlicer.Logic from this folder, 'Logic' is never a
+    top-level module and the module put nothing on sys.path. The worker imports the package from its own folder."""
+    probe = SLICER_STUBS + textwrap.dedent("""
+        import json, os
+        MODULE_FOLDER = os.environ["MODULE_FOLDER"]
+        path_before = list(sys.path)
+        """) + SLICER_IMPORT + textwrap.dedent("""
+        after_import = {"torch": "torch" in sys.modules, "logic": "RobotSlicer.Logic" in sys.modules,
+                        "path_added": [p for p in sys.path if p not in path_before]}
+        import RobotSlicer.Logic.cli, RobotSlicer.SlicerBridge.mrml
+        mine = sorted(n for n, m in sys.modules.items()
+                      if (getattr(m, "__file__", None) or "").startswith(MODULE_FOLDER))
+        print(json.dumps({**after_import, "mine": mine, "bare": [n for n in sys.modules if n.split(".")[0] == "Logic"],
+                          "logic_file": RobotSlicer.Logic.__file__, "module": module is sys.modules["RobotSlicer"]}))
+        """)
+    run = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=120,
+                         env={**os.environ, "MODULE_FOLDER": str(MODULE)}, cwd="/")
+    assert run.returncode == 0, run.stderr
+    result = json.loads(run.stdout.splitlines()[-1])
+    assert result["torch"] is False and result["logic"] is False
+    assert result["path_added"] == [str(MODULE)]  # Slicer's own entry only
+    assert result["bare"] == [] and result["module"] is True
+    assert result["logic_file"] == str(MODULE / "Logic" / "__init__.py")
+    assert "RobotSlicer.Logic.cli" in result["mine"] and all(n.startswith("RobotSlicer") for n in result["mine"])
+
+    worker = subprocess.run([sys.executable, "-c", textwrap.dedent(f"""
+        import importlib.util, sys
+        spec = importlib.util.spec_from_file_location("worker", {str(MODULE / "Scripts" / "worker.py")!r})
+        worker = importlib.util.module_from_spec(spec); spec.loader.exec_module(worker)
+        worker.load_package()
+        import RobotSlicer.SlicerBridge.parameters as p
+        print(p.__file__)
+        """)], capture_output=True, text=True, timeout=60, cwd="/")
+    assert worker.returncode == 0, worker.stderr
+    assert worker.stdout.strip() == str(MODULE / "SlicerBridge" / "parameters.py")
