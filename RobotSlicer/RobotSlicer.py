@@ -118,7 +118,6 @@ class RobotSlicerWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
         self._parameterNode = None
         self._parameterNodeGuiTag = None
         self._job = None
-        self._progress = None
 
     def setup(self) -> None:
         ScriptedLoadableModuleWidget.setup(self)
@@ -181,16 +180,17 @@ class RobotSlicerWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
         self.ui.cancelButton.enabled = not idle
 
     # ------------------------------------------------------------------------------------- running the worker
-    def _start(self, job) -> None:
-        """Run ``job`` (a :class:`WorkerJob` of the logic) with the progress bar, status line, log and Cancel."""
+    def _start(self, makeJob) -> None:
+        """Run the job ``makeJob(parameterNode)`` builds (a :class:`WorkerJob`: it writes the input nodes with the
+        library, so the dependencies come first) with the progress bar, status line, log and Cancel."""
         if not self.logic.ensureDependencies(confirm=True):
             return
         self.ui.logTextEdit.clear()
         self.ui.progressBar.value = 0
-        self._progress = WorkerProgress()
         try:
-            self._job = self.logic.startJob(job, self._onWorkerOutput, self._onWorkerFinished)
-        except Exception as exc:  # a bad input node: show it, keep the GUI usable
+            self._job = self.logic.startJob(makeJob(self._parameterNode), self._onWorkerOutput,
+                                            self._onWorkerFinished)
+        except Exception as exc:  # a missing or unreadable input node: show it, keep the GUI usable
             slicer.util.errorDisplay(f"Could not start: {exc}")
             self._job = None
         self._updateButtons()
@@ -217,10 +217,10 @@ class RobotSlicerWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
             self._updateButtons()
 
     def onExtractButton(self) -> None:
-        self._start(self.logic.extractionJob(self._parameterNode))
+        self._start(self.logic.extractionJob)
 
     def onRegisterButton(self) -> None:
-        self._start(self.logic.registrationJob(self._parameterNode))
+        self._start(self.logic.registrationJob)
 
     def onCancelButton(self) -> None:
         if self._job is not None:
@@ -383,15 +383,20 @@ class RobotSlicerLogic(ScriptedLoadableModuleLogic):
         def finished(exitCode, exitStatus):
             readStderr()
             job.progress.finish()
-            stdout = bytes(process.readAllStandardOutput().data())
-            summary = parse_summary(stdout) if exitCode == 0 and not job.cancelled else None
+            code = exitCode if exitStatus == qt.QProcess.NormalExit else -1  # -1: killed or crashed
+            summary = None
+            if code == 0 and not job.cancelled:
+                try:
+                    summary = parse_summary(bytes(process.readAllStandardOutput().data()))
+                except ValueError as exc:
+                    code, job.progress.error = 1, str(exc)
             remaining = job.context.get("remaining", [])
-            if summary is not None and remaining:
+            if summary is not None and remaining:  # the next step of a multi-step job
                 job.context.setdefault("summaries", []).append(summary)
                 job.arguments = remaining.pop(0)
-                job.context["process"] = self.startJob(job, onOutput, onFinished)
+                self.startJob(job, onOutput, onFinished)
                 return
-            onFinished(job, exitCode, summary)
+            onFinished(job, code, summary)
 
         process.connect("readyReadStandardError()", readStderr)
         process.connect("finished(int,QProcess::ExitStatus)", finished)
@@ -514,8 +519,8 @@ def _values(p) -> dict:
 class RobotSlicerTest(ScriptedLoadableModuleTest):
     """Self-test on a small synthetic pair: extract particles, register, the landmark error falls.
 
-    Runs headless: ``Slicer --no-main-window --python-code "slicer.util.selfTest('RobotSlicer')"`` or through the
-    generic tests (``WITH_GENERIC_TESTS``)."""
+    Runs headless: ``Slicer --no-main-window --python-code "slicer.selfTests['RobotSlicer'](); slicer.util.exit()"``,
+    or as the extension's ctest (``slicer_add_python_unittest``)."""
 
     def setUp(self) -> None:
         slicer.mrmlScene.Clear()

@@ -464,3 +464,12 @@ def test_slicer_import_reaches_robotslicer_logic_without_a_bare_logic():
         """)], capture_output=True, text=True, timeout=60, cwd="/")
     assert worker.returncode == 0, worker.stderr
     assert worker.stdout.strip() == str(MODULE / "SlicerBridge" / "parameters.py")
+
+
+def test_readme_has_the_slicer_section():
+    readme = (REPO / "README.md").read_text()
+    section = readme[readme.index("## 3D Slicer"):]
+    section = section[:section.index("\n## ", 1)]
+    for needed in ("Additional module paths", "CMakeLists.txt", "Extract particles", "Register", "Apply to landmarks",
+                   "Export", "--no-main-window --python-script RobotSlicer/Scripts/register.py", "--mrb"):
+        assert needed in section, needed
