@@ -174,7 +174,7 @@ class RobotSlicerWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
         hasVolumes = bool(p and p.fixedVolume and p.movingVolume)
         hasParticles = bool(p and p.fixedParticles and p.movingParticles)
         self.ui.extractButton.enabled = idle and hasVolumes
-        self.ui.registerButton.enabled = idle and (hasParticles or hasVolumes)
+        self.ui.registerButton.enabled = idle and hasParticles
         self.ui.applyButton.enabled = idle and bool(p and p.outputTransform)
         self.ui.exportButton.enabled = idle and bool(p and p.warpedLandmarks)
         self.ui.cancelButton.enabled = not idle
@@ -549,7 +549,7 @@ class RobotSlicerTest(ScriptedLoadableModuleTest):
             setattr(p, f"{side}Landmarks", logic.landmarksNode(*landmarks, f"{role} landmarks"))
         p.particleSpacing = 2.0
         p.method = "robot-affine"
-        p.maxPoints = 3000
+        p.maxPoints = 1000
 
         job = logic.extractionJob(p)
         code, summary = logic.runJob(job)
