@@ -381,22 +381,39 @@ def _events(stderr: bytes):
     return [e for e in events if e is not None]
 
 
-def test_worker_streams_progress_and_writes_the_results(worker_inputs, tmp_path):
-    out = tmp_path / "out"
+@pytest.fixture(scope="module")
+def worker_run(worker_inputs, tmp_path_factory):
+    """One robot-affine run of the worker: (exit code, stdout, stderr, output folder)."""
+    out = tmp_path_factory.mktemp("worker_run") / "out"
     process = _worker(worker_inputs, out, "robot-affine")
     stdout, stderr = process.communicate(timeout=120)
-    assert process.returncode == 0, stderr.decode()[-2000:]
+    return process.returncode, stdout, stderr, out
+
+
+def test_worker_streams_progress_and_writes_the_results(worker_run):
+    """Exit 0; stage start/end and progress events on stderr; stdout is exactly the summary JSON; the outputs."""
+    code, stdout, stderr, out = worker_run
+    assert code == 0, stderr.decode()[-2000:]
     events = _events(stderr)
-    assert events and all(e.event != "text" for e in events), "every stderr line is a JSON event"
     stages = [(e.stage, e.status) for e in events if e.event == "stage"]
     assert stages and all(status in ("start", "end") for _, status in stages)
     assert {s for s, status in stages if status == "start"} == {s for s, status in stages if status == "end"}
     assert all(0.0 <= e.fraction <= 1.0 for e in events if e.event == "progress")
-    summary = parse_summary(stdout)
+    progress = WorkerProgress()
+    progress.feed(stderr)
+    assert progress.error is None and progress.stage_seconds and progress.fraction == 1.0
+    summary = json.loads(stdout)  # nothing else on stdout (KeOps messages included)
+    assert summary == parse_summary(stdout)
     assert summary["method"] == "robot-affine" and summary["tre_mm"]["mean"] < summary["initial_tre_mm"]["mean"]
     for name in ("transform.h5", "report.json", "moving_points_warped.vtk", "moving_landmarks_warped.csv"):
         assert (out / name).is_file(), name
     assert not [p for p in out.iterdir() if p.name.startswith(".")], "no temporary file left"
+
+
+def test_worker_stderr_is_only_json_lines(worker_run):
+    code, _, stderr, _ = worker_run
+    text = [e.message for e in _events(stderr) if e.event == "text"]
+    assert code == 0 and text == [], f"{len(text)} stderr lines are not JSON events, e.g. {text[:2]}"
 
 
 def test_worker_reports_bad_input_as_an_error_event(worker_inputs, tmp_path):

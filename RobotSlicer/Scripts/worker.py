@@ -5,12 +5,14 @@ summary JSON on stdout (protocol: :mod:`RobotSlicer.SlicerBridge.process`); the 
 2 bad input, 1 internal error). It imports the package from the module folder it lives in (``Scripts/..``), whether
 that folder is this repository's ``RobotSlicer/`` or an installed extension's ``qt-scripted-modules/``, so it never
 picks up another copy and needs nothing on ``sys.path``. SIGTERM (Cancel) unwinds the command, so files being written
-are removed before the process exits.
+are removed before the process exits. KeOps prints its messages on stdout, which carries the summary JSON: they are
+turned off (``KEOPS_VERBOSE=0``; KeOps failures still raise).
 """
 
 from __future__ import annotations
 
 import importlib.util
+import os
 import signal
 import sys
 from pathlib import Path
@@ -34,6 +36,7 @@ def _cancel(signum, frame):
 
 
 if __name__ == "__main__":
+    os.environ.setdefault("KEOPS_VERBOSE", "0")
     signal.signal(signal.SIGTERM, _cancel)
     load_package()
     from RobotSlicer.Logic.cli import main
