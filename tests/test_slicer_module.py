@@ -104,16 +104,18 @@ def _ui_references(source: str) -> dict[str, set[str]]:
 
 @pytest.fixture()
 def slicer_module():
-    """RobotSlicer.py imported as Slicer imports it (stand-in slicer/qt modules); sys.modules restored after."""
-    saved = dict(sys.modules)
+    """RobotSlicer.py imported as Slicer imports it (stand-in slicer/qt modules); the package and sys.path restored
+    after (modules imported meanwhile, such as vtk's, stay: extension modules cannot be imported twice)."""
+    package = sys.modules["RobotSlicer"]
     saved_path = list(sys.path)
     namespace = {"MODULE_FOLDER": str(MODULE)}
     exec(SLICER_STUBS + SLICER_IMPORT, namespace)  # noqa: S102 (the test's own code)
     try:
         yield namespace["module"]
     finally:
-        sys.modules.clear()
-        sys.modules.update(saved)
+        for name in [n for n in sys.modules if n.split(".")[0] in ("slicer", "qt")]:
+            del sys.modules[name]
+        sys.modules["RobotSlicer"] = package
         sys.path[:] = saved_path
 
 
@@ -181,13 +183,17 @@ def test_every_slicer_parameter_name_is_a_connectable_parameter_node_field(qt_ap
         if cls == "qMRMLNodeComboBox":
             assert base.__name__ in _ui_property(w, "nodeTypes"), parameter
         else:
-            assert {"QComboBox": str, "QDoubleSpinBox": float, "QSpinBox": int, "QCheckBox": bool}[cls] is base, name
+            connectable = {"QComboBox": str, "QLineEdit": str, "QDoubleSpinBox": float, "QSpinBox": int,
+                           "QCheckBox": bool}
+            assert connectable[cls] is base, name
         if parameter in settings:
             p = settings[parameter]
             assert getattr(slicer_module.RobotSlicerParameterNode, parameter) == p.default
             if cls == "QComboBox":
                 assert [e.choices for e in extras] == [list(p.choices)]
                 assert [i.find("property/string").text for i in w.findall("item")] == list(p.choices)
+            elif cls == "QLineEdit":
+                assert extras == () and _ui_property(w, "text") in (None, p.default)
             else:
                 assert [e.range for e in extras] == [(p.minimum, p.maximum)]
                 assert (_ui_property(w, "minimum"), _ui_property(w, "maximum")) == (p.minimum, p.maximum)
@@ -236,25 +242,44 @@ def _register_parser():
 
 
 def test_method_and_backend_choices_are_the_commands():
-    options = {a.option_strings[0]: a for a in _register_parser()._actions if a.option_strings}
-    assert bridge.METHOD_CHOICES == METHODS == tuple(options["--method"].choices)
+    from RobotSlicer.Logic.config import PRESETS
+
+    options = {a.option_strings[-1]: a for a in _register_parser()._actions if a.option_strings}
+    assert bridge.METHOD_CHOICES == ("auto", *METHODS) == tuple(options["--method"].choices)
+    assert bridge.PRESET_CHOICES == tuple(PRESETS) == tuple(options["--preset"].choices)
     assert bridge.BACKEND_CHOICES == tuple(options["--backend"].choices)
     for p in bridge.REGISTER_PARAMETERS:
         assert p.option in options, p.option
 
 
-def test_parameter_node_values_become_options_the_command_parses():
-    defaults = build_parser().parse_args(bridge.register_arguments({}, moving="m.vtk", fixed="f.vtk", out="o"))
-    assert (defaults.blur, defaults.reach, defaults.max_points, defaults.method) == (None, None, 20000, "srobot-spline")
-    values = {"method": "robot-affine", "blur": 2.5, "reach": 30.0, "backend": "sparse", "maxPoints": 0, "seed": 7,
-              "fieldSpacing": 2.0, "smoothingPasses": 2}
-    args = build_parser().parse_args(bridge.register_arguments(
-        values, moving="m.vtk", fixed="f.vtk", out="o", moving_landmarks="m.csv", fixed_landmarks="f.csv",
-        fixed_image="f.nrrd"))
+def test_parameter_node_values_become_the_commands_configuration():
+    """The arguments built from parameter-node values, parsed and resolved by the command itself, give back the
+    values (mm); unset fields (0, "", auto) leave the preset's values."""
+    from RobotSlicer.Logic.cli import job_config
+
+    def config(values, **paths):
+        args = build_parser().parse_args(bridge.register_arguments(values, moving="m.vtk", fixed="f.vtk", out="o",
+                                                                   **paths))
+        return args, job_config(args)
+
+    args, preset = config({})
+    assert (preset.preset, preset.method, preset.registration.blur, preset.registration.reach) == ("lung", "auto",
+                                                                                                  None, None)
+    assert getattr(args, "device", None) is None and getattr(args, "param", []) == []
+    values = {"method": "srobot-lddmm", "preset": "lung-fast", "blur": 2.5, "reach": 30.0, "backend": "sparse",
+              "maxPoints": 5000, "seed": 7, "fieldSpacing": 2.0, "smoothingPasses": 2, "kernelScales": "2, 4; 8",
+              "controlPoints": 500, "device": "cpu"}
+    args, c = config(values, moving_landmarks="m.csv", fixed_landmarks="f.csv", fixed_image="f.nrrd")
     assert (args.command, args.moving, args.fixed, args.out) == ("register", "m.vtk", "f.vtk", "o")
     assert (args.moving_landmarks, args.fixed_landmarks, args.fixed_image) == ("m.csv", "f.csv", "f.nrrd")
-    assert (args.method, args.blur, args.reach, args.backend, args.max_points, args.seed, args.field_spacing,
-            args.smoothing_passes) == ("robot-affine", 2.5, 30.0, "sparse", None, 7, 2.0, 2)
+    assert (args.device, args.seed) == ("cpu", 7)
+    r = c.registration
+    assert (c.preset, c.method, r.blur, r.reach, r.backend, r.max_points, r.seed, r.smoothing_passes) == (
+        "lung-fast", "srobot-lddmm", 2.5, 30.0, "sparse", 5000, 7, 2)
+    assert tuple(r.kernel.sigmas) == (2.0, 4.0, 8.0) and r.lddmm_control == 500
+    assert c.outputs.field_spacing == 2.0
+    with pytest.raises(ValueError, match="kernelScales"):
+        bridge.register_arguments({"kernelScales": "3, six"}, moving="m", fixed="f", out="o")
     ext = build_parser().parse_args(bridge.extract_arguments({"particleSpacing": 1.5}, ct="ct.nrrd", out="p.vtk",
                                                              mask="m.nrrd"))
     assert (ext.command, ext.ct, ext.out, ext.mask, ext.spacing) == ("extract", "ct.nrrd", "p.vtk", "m.nrrd", 1.5)
@@ -269,9 +294,9 @@ def test_headless_script_takes_the_register_options_and_mrb():
     assert bridge.headless_arguments(["--out", "o"]) == (None, ["--out", "o"])
     with pytest.raises(ValueError, match="--mrb"):
         bridge.headless_arguments(["--mrb", "scene.mrml"])
-    with pytest.raises(SystemExit) as exc:  # an option robotslicer register lacks: the command's exit code 2
-        build_parser().parse_args(["register", *bridge.headless_arguments(["--moving", "m", "--bogus", "1"])[1]])
-    assert exc.value.code == 2
+    with pytest.raises(ValueError, match="--bogus"):  # an option robotslicer register lacks: the command's error
+        build_parser().parse_args(["register", *bridge.headless_arguments(["--moving", "m", "--fixed", "f", "--out",
+                                                                           "o", "--bogus", "1"])[1]])
     assert "add_argument" not in (MODULE / "Scripts" / "register.py").read_text()
 
 

@@ -5,7 +5,8 @@
 OPTIONS are exactly those of ``robotslicer register`` (parsed by :func:`RobotSlicer.Logic.cli.build_parser`):
 ``--moving``, ``--fixed``, ``--out`` and the rest. The registration runs in the module's worker process, as from the
 GUI, and writes ``--out`` as the command does; then the fixed and moving clouds (model nodes coloured by radius),
-the landmarks, the transform (ITK displacement field, "from parent") with the moving cloud and landmarks under it,
+(or CT volumes), the landmarks, the transform (ITK displacement field, "from parent") with the moving cloud or CT
+and landmarks under it,
 and the transformed moving landmarks are loaded into the scene, saved as a Medical Reality Bundle with ``--mrb``.
 Missing Python packages are installed first. Exit code: the command's (0 done, 2 bad input, 1 internal error).
 """
@@ -31,6 +32,19 @@ def robotslicer_module():
     return module
 
 
+def _landmarks(args, side: str):
+    """``(labels, LPS points)`` of ``--{side}-landmarks``, DIR-Lab voxel indices on their grid; None without."""
+    from RobotSlicer.Logic import io
+
+    path = getattr(args, f"{side}_landmarks")
+    if not path:
+        return None
+    image = getattr(args, f"{side}_image")
+    grid = (io.dirlab_geometry(args.dirlab_case) if args.dirlab_case
+            else io.read_volume_geometry(image, f"--{side}-image") if image else None)
+    return io.read_landmarks(path, f"--{side}-landmarks", geometry=grid)
+
+
 def main(argv: list[str]) -> int:
     """Register, load the results into the scene, save it; returns the exit code."""
     import slicer
@@ -46,22 +60,30 @@ def main(argv: list[str]) -> int:
     logic = module.RobotSlicerLogic()
     logic.ensureDependencies(confirm=False)
     from RobotSlicer.Logic import cli, io
+    from RobotSlicer.Logic.io.files import full_suffix
 
     try:
         args = cli.build_parser().parse_args(["register", *options])
-    except SystemExit as exc:  # the command's own one-line error, exit code 2
+    except SystemExit as exc:  # --help
         return int(exc.code or 0)
+    except ValueError as exc:  # the command's own one-line error
+        print(f"register.py: error: {exc}", file=sys.stderr)
+        return 2
     out = Path(args.out)
     code, summary = logic.runJob(module.WorkerJob("register", ["register", *options], out, {}))
     if code != 0:
         return code
     p = logic.getParameterNode()
     with tempfile.TemporaryDirectory(dir=slicer.app.temporaryPath) as scratch:
-        for side in ("fixed", "moving"):  # any cloud format the command reads, shown through an LPS .vtk copy
-            copy = io.write_cloud(Path(scratch) / f"{side}.vtk", io.read_cloud(getattr(args, side), f"--{side}"))
-            setattr(p, f"{side}Particles", logic.loadParticles(copy, f"{side} particles"))
-    _, moving_landmarks, fixed_landmarks = cli._landmark_pair(args, required=False)
-    for side, landmarks in (("moving", moving_landmarks), ("fixed", fixed_landmarks)):
+        for side in ("fixed", "moving"):
+            path = getattr(args, side)
+            if full_suffix(path) in io.CLOUD_SUFFIXES:  # any cloud format, shown through an LPS .vtk copy
+                copy = io.write_cloud(Path(scratch) / f"{side}.vtk", io.read_cloud(path, f"--{side}"))
+                setattr(p, f"{side}Particles", logic.loadParticles(copy, f"{side} particles"))
+            else:  # a CT
+                setattr(p, f"{side}Volume", slicer.util.loadVolume(path))
+    for side in ("fixed", "moving"):
+        landmarks = _landmarks(args, side)
         if landmarks is not None:
             setattr(p, f"{side}Landmarks", logic.landmarksNode(*landmarks, f"{side} landmarks"))
     print(logic.loadRegistration(out, p, summary))

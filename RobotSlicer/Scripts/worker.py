@@ -4,8 +4,8 @@ The 3D Slicer module starts it (a ``QProcess``) for long work and reads its JSON
 summary JSON on stdout (protocol: :mod:`RobotSlicer.SlicerBridge.process`); the exit code is the command's (0 done,
 2 bad input, 1 internal error). It imports the package from the module folder it lives in (``Scripts/..``), whether
 that folder is this repository's ``RobotSlicer/`` or an installed extension's ``qt-scripted-modules/``, so it never
-picks up another copy and needs nothing on ``sys.path``. SIGTERM (Cancel) unwinds the command, so files being written
-are removed before the process exits. KeOps prints its messages on stdout, which carries the summary JSON: they are
+picks up another copy and needs nothing on ``sys.path``. SIGTERM (Cancel) makes the command unwind, remove the files
+it was writing and exit with 143. KeOps prints its messages on stdout, which carries the summary JSON: they are
 turned off (``KEOPS_VERBOSE=0``; KeOps failures still raise).
 """
 
@@ -13,12 +13,10 @@ from __future__ import annotations
 
 import importlib.util
 import os
-import signal
 import sys
 from pathlib import Path
 
 PACKAGE_FOLDER = Path(__file__).resolve().parents[1]
-CANCELLED_EXIT_CODE = 128 + signal.SIGTERM
 
 
 def load_package(folder: Path = PACKAGE_FOLDER):
@@ -31,13 +29,8 @@ def load_package(folder: Path = PACKAGE_FOLDER):
     return package
 
 
-def _cancel(signum, frame):
-    raise SystemExit(CANCELLED_EXIT_CODE)
-
-
 if __name__ == "__main__":
     os.environ.setdefault("KEOPS_VERBOSE", "0")
-    signal.signal(signal.SIGTERM, _cancel)
     load_package()
     from RobotSlicer.Logic.cli import main
 

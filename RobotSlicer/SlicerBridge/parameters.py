@@ -22,45 +22,57 @@ from dataclasses import dataclass
 class Parameter:
     """One parameter-node field and its command-line option.
 
-    ``unset``: the field value meaning "leave the option out" (the command's own default: automatic blur, balanced
-    OT, all points), because a parameter node stores plain numbers and has no "None". ``choices`` (a combo box) or
-    ``minimum`` / ``maximum`` (a spin box) are the values the GUI offers; the parameter node wrapper sets them on the
-    bound widget.
+    ``unset``: the field value meaning "leave the option out" (the command's own default or the preset's:
+    automatic blur, balanced OT, all points), because a parameter node stores plain values and has no "None".
+    ``choices`` (a combo box) or ``minimum`` / ``maximum`` (a spin box) are the values the GUI offers; the parameter
+    node wrapper sets them on the bound widget. ``key``: for ``--param``, the configuration name it sets
+    (``--param key=JSON value``); a ``str`` field then holds comma-separated numbers, passed as a JSON list.
     """
 
     name: str
     type: type
     default: int | float | str
     option: str
-    unset: int | float | None = None
+    unset: int | float | str | None = None
     choices: tuple[str, ...] = ()
     minimum: int | float | None = None
     maximum: int | float | None = None
+    key: str = ""
     help: str = ""
 
 
-#: ``robotslicer register --method`` choices (:data:`RobotSlicer.Logic.pipeline.METHODS`, which needs torch to
-#: import; a test checks that the two agree).
-METHOD_CHOICES = ("nn", "robot-raw", "robot-rigid", "robot-affine", "srobot-spline", "srobot-lddmm")
-#: ``robotslicer register --backend`` choices.
+#: ``robotslicer register --method`` / ``--preset`` / ``--backend`` choices (the library's tables need torch to
+#: import; a test checks that these agree with the command's).
+METHOD_CHOICES = ("auto", "nn", "robot-raw", "robot-rigid", "robot-affine", "srobot-spline", "srobot-lddmm")
+PRESET_CHOICES = ("lung", "lung-fast")
 BACKEND_CHOICES = ("auto", "tensorized", "online", "multiscale", "sparse")
+DEVICE_CHOICES = ("auto", "cpu", "cuda")
 
 
 #: Settings of ``robotslicer register`` (``--method``, RobOT scales in mm, backend, subsampling, field spacing ...).
 REGISTER_PARAMETERS: tuple[Parameter, ...] = (
-    Parameter("method", str, "srobot-spline", "--method", choices=METHOD_CHOICES, help="registration method"),
+    Parameter("method", str, "auto", "--method", choices=METHOD_CHOICES,
+              help="registration method; auto: the most accurate available (srobot-spline)"),
+    Parameter("preset", str, "lung", "--preset", choices=PRESET_CHOICES,
+              help="parameter preset: the paper's lung settings, or the same on fewer points"),
     Parameter("blur", float, 0.0, "--blur", unset=0.0, minimum=0.0, maximum=50.0,
               help="RobOT blur sigma, mm; 0: the mean sampling distance of the moving points"),
     Parameter("reach", float, 0.0, "--reach", unset=0.0, minimum=0.0, maximum=1000.0,
               help="RobOT reach tau, mm; 0: balanced (infinite reach)"),
     Parameter("backend", str, "auto", "--backend", choices=BACKEND_CHOICES, help="OT backend"),
-    Parameter("maxPoints", int, 20000, "--max-points", unset=0, minimum=0, maximum=10_000_000,
-              help="match on at most this many points per cloud; 0: all"),
+    Parameter("maxPoints", int, 0, "--max-points", unset=0, minimum=0, maximum=10_000_000,
+              help="match on at most this many points per cloud; 0: the preset's"),
     Parameter("seed", int, 0, "--seed", minimum=0, maximum=2**31 - 1, help="seed of the point subsampling"),
     Parameter("fieldSpacing", float, 4.0, "--field-spacing", minimum=0.5, maximum=50.0,
               help="spacing of the written displacement field, mm"),
     Parameter("smoothingPasses", int, 0, "--smoothing-passes", minimum=0, maximum=5,
               help="vessel-preserving post-processing passes (paper: 2)"),
+    Parameter("kernelScales", str, "", "--param", unset="", key="registration.kernel.sigmas",
+              help="scales of the multi-Gaussian spline / LDDMM kernel, mm, comma-separated; empty: the preset's"),
+    Parameter("controlPoints", int, 0, "--param", unset=0, minimum=0, maximum=100_000,
+              key="registration.lddmm_control", help="LDDMM control points; 0: the preset's"),
+    Parameter("device", str, "auto", "--device", unset="auto", choices=DEVICE_CHOICES,
+              help="where to compute: auto (CUDA when present), cpu or cuda"),
 )
 
 #: Settings of ``robotslicer extract`` (vessel particles of a CT).
@@ -76,8 +88,20 @@ def _option_values(parameters: Sequence[Parameter], values: Mapping[str, object]
         value = p.type(values.get(p.name, p.default))
         if p.unset is not None and value == p.unset:
             continue
-        out += [p.option, repr(value) if p.type is float else str(value)]
+        text = repr(value) if p.type is float else str(value)
+        if p.key:
+            text = f"{p.key}={_number_list(p.name, value) if p.type is str else text}"
+        out += [p.option, text]
     return out
+
+
+def _number_list(name: str, text: str) -> str:
+    """``"3, 6, 9"`` as the JSON list ``[3.0, 6.0, 9.0]`` (ValueError naming the field when it is not numbers)."""
+    try:
+        numbers = [float(v) for v in text.replace(";", ",").split(",") if v.strip()]
+    except ValueError:
+        raise ValueError(f"{name}: expected comma-separated numbers, got {text!r}") from None
+    return "[" + ", ".join(map(repr, numbers)) + "]"
 
 
 def register_arguments(values: Mapping[str, object], *, moving: str, fixed: str, out: str,
