@@ -9,8 +9,10 @@ set(MODULE_PYTHON_SCRIPTS
   Logic/__init__.py
   Logic/arrays.py
   Logic/backends.py
+  Logic/batch.py
   Logic/cli.py
   Logic/cloud.py
+  Logic/config.py
   Logic/demo.py
   Logic/evaluation.py
   Logic/io/__init__.py
@@ -19,6 +21,7 @@ set(MODULE_PYTHON_SCRIPTS
   Logic/io/landmarks.py
   Logic/io/transforms.py
   Logic/io/volumes.py
+  Logic/job.py
   Logic/kernels.py
   Logic/lddmm.py
   Logic/models.py
@@ -31,7 +34,9 @@ set(MODULE_PYTHON_SCRIPTS
   Logic/particles/scores.py
   Logic/particles/vesselness.py
   Logic/pipeline.py
+  Logic/progress.py
   Logic/projection.py
+  Logic/report_figure.py
   Logic/sparse_ot.py
   Logic/synthetic/__init__.py
   Logic/synthetic/__main__.py
