@@ -455,19 +455,28 @@ def test_worker_reports_bad_input_as_an_error_event(worker_inputs, tmp_path):
 
 @pytest.mark.parametrize("stop", ["terminate", "kill"])
 def test_cancelled_worker_leaves_no_file(worker_inputs, tmp_path, stop):
-    """Cancel (SIGTERM, then SIGKILL if needed) as soon as the work starts: the process ends, nothing is written."""
+    """Cancel once the job works in its staging folder (the first stage that starts after another one ended): the
+    process ends and no output exists. SIGTERM (the module's Cancel) unwinds the job, which removes its staging
+    folder; after SIGKILL (the module's fallback) the hidden staging folder ``.out.partial-*`` remains, inside the
+    module's scratch folder, which the module deletes."""
     out = tmp_path / "out"
     process = _worker(worker_inputs, out, "srobot-spline")
+    ended = False
     for line in process.stderr:
         event = parse_worker_line(line)
-        if event is not None and event.event in ("stage", "progress"):
-            break
+        if event is not None and event.event == "stage":
+            if event.status == "start" and ended:
+                break
+            ended = ended or event.status == "end"
     else:
-        pytest.fail(f"the worker ended (code {process.wait()}) before reporting any stage")
+        pytest.fail(f"the worker ended (code {process.wait()}) before a second stage")
     getattr(process, stop)()
     code = process.wait(timeout=20)
     assert code == (-signal.SIGKILL if stop == "kill" else 128 + signal.SIGTERM)
-    assert not out.exists() or not list(out.rglob("*")), sorted(out.rglob("*"))
+    assert not out.exists(), sorted(out.rglob("*"))
+    staging = list(tmp_path.glob(".out.partial-*"))
+    assert len(staging) == (1 if stop == "kill" else 0)
+    assert [p for p in tmp_path.iterdir() if p not in staging] == []
 
 
 # -------------------------------------------------------------------------------------------- imports
