@@ -226,10 +226,11 @@ def test_cmakelists_lists_every_python_file_and_resource():
         assert key in top
 
 
-def test_requirements_are_the_runtime_dependencies_but_torch():
+def test_requirements_are_the_runtime_dependencies_but_torch_and_slicers_own():
+    """requirements.txt = pyproject's dependencies but torch (SlicerPyTorch) and vtk, SimpleITK (built into Slicer)."""
     dependencies = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]["dependencies"]
     requirements = (MODULE / "Resources" / "requirements.txt").read_text()
-    assert [r for r in dependencies if requirement_names(r) != ["torch"]] == [
+    assert [r for r in dependencies if requirement_names(r)[0] not in ("torch", "vtk", "SimpleITK")] == [
         line for line in requirements.splitlines() if line and not line.startswith("#")]
     png = (MODULE / "Resources" / "Icons" / "RobotSlicer.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n"

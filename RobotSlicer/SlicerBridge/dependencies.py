@@ -2,7 +2,8 @@
 
 ``Resources/requirements.txt`` lists the runtime dependencies of ``pyproject.toml`` except torch, which the module
 installs through the SlicerPyTorch extension (it picks the CUDA or CPU build for the computer) when that extension is
-present. Both are installed on first use, never when Slicer imports the module.
+present, and vtk and SimpleITK, which Slicer ships built into itself. They are installed on first use, never when
+Slicer imports the module.
 """
 
 from __future__ import annotations
