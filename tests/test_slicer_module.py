@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import SimpleITK as sitk  # noqa: N813
+from scipy.spatial import cKDTree
 
 from RobotSlicer.Logic import io
 from RobotSlicer.Logic.cli import build_parser
@@ -452,6 +453,29 @@ def test_worker_reports_bad_input_as_an_error_event(worker_inputs, tmp_path):
     errors = [e for e in _events(stderr) if e.event == "error"]
     assert len(errors) == 1 and errors[0].exit_code == 2 and "--moving" in errors[0].message
     assert not out.exists() or not any(out.iterdir())
+
+
+def test_worker_extracts_the_particles_of_a_ct(tmp_path):
+    """The Extract button's command: particles of a small synthetic inhale CT (HU) with its lung mask, as an LPS cloud
+    with radii that the module loads as a model; the summary gives the count the status line shows."""
+    from RobotSlicer.Logic.synthetic.grid import VolumeGrid
+    from RobotSlicer.Logic.synthetic.pair import make_breathing_pair, write_breathing_pair
+
+    grid = VolumeGrid.centered((96, 96, 48), (3.4, 3.4, 6.4))
+    paths = write_breathing_pair(tmp_path, make_breathing_pair(0, grid=grid, n_landmarks=10, centerline_spacing=4.0))
+    out = tmp_path / "fixed_particles.vtk"
+    arguments = bridge.extract_arguments({"particleSpacing": 2.0}, ct=str(paths["inhale_ct"]), out=str(out),
+                                         mask=str(paths["inhale_lung_mask"]))
+    run = subprocess.run(worker_command(sys.executable, [*arguments, "--no-cache"]), capture_output=True,
+                         timeout=120, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert run.returncode == 0, run.stderr.decode()[-2000:]
+    summary = parse_summary(run.stdout)
+    cloud = io.read_cloud(out)
+    assert summary["particles"] == len(cloud) > 100 and cloud.radius is not None
+    assert b"SPACE=LPS" in out.read_bytes()[:200]
+    truth = cKDTree(io.read_cloud(paths["inhale_centerlines"]).points)  # the true centerlines, LPS
+    near, flipped = (np.median(truth.query(points)[0]) for points in (cloud.points, io.ras_to_lps(cloud.points)))
+    assert near < 3.0 < 2 * near < flipped, (near, flipped)  # on the vessels, and not in the other frame
 
 
 @pytest.mark.parametrize("stop", ["terminate", "kill"])
