@@ -22,6 +22,7 @@ import json
 import logging
 import os
 import shutil
+import sys
 import tempfile
 from pathlib import Path
 from typing import Annotated
@@ -138,6 +139,12 @@ class RobotSlicerWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
     def cleanup(self) -> None:
         self.onCancelButton()
         self.removeObservers()
+
+    def onReload(self) -> None:
+        """Developer reload: Slicer re-executes only this file, so drop the cached bridge and library modules too."""
+        for name in [n for n in sys.modules if n.startswith("RobotSlicer.")]:
+            del sys.modules[name]
+        ScriptedLoadableModuleWidget.onReload(self)
 
     def enter(self) -> None:
         self.initializeParameterNode()
