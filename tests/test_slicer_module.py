@@ -437,8 +437,6 @@ def test_worker_streams_progress_and_writes_the_results(worker_run):
     assert not [p for p in out.iterdir() if p.name.startswith(".")], "no temporary file left"
 
 
-@pytest.mark.xfail(strict=True, reason="--log-json routes the 'robotslicer' logger only: warnings of the library's "
-                   "own loggers (RobotSlicer.Logic.*, e.g. 'RobOT Sinkhorn stopped ...') reach stderr as plain text")
 def test_worker_stderr_is_only_json_lines(worker_run):
     code, _, stderr, _ = worker_run
     text = [e.message for e in _events(stderr) if e.event == "text"]

@@ -35,7 +35,7 @@ from pathlib import Path
 from . import io
 from .config import JOB_METHODS, PRESETS, build_config, parse_assignment, read_config_file
 from .evaluation import dirlab_table, snap_to_voxel, tre_stats
-from .progress import LOGGER, configure_logging
+from .progress import LOGGER, logging_to_stderr
 
 #: Register flags that are shortcuts of nested configuration names.
 SHORTCUTS = {
@@ -345,11 +345,16 @@ def _fail(message: str, code: int, log_json: bool, trace: str | None = None) -> 
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``robotslicer`` console script; returns the exit code (module docstring)."""
-    log_json = "--log-json" in (sys.argv[1:] if argv is None else argv)
-    configure_logging(log_json=log_json)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    log_json = "--log-json" in argv
+    with logging_to_stderr(verbose="-v" in argv or "--verbose" in argv, quiet="-q" in argv or "--quiet" in argv,
+                           log_json=log_json):
+        return _run(argv, log_json)
+
+
+def _run(argv: list[str], log_json: bool) -> int:
     try:
         args = build_parser().parse_args(argv)
-        configure_logging(verbose=args.verbose, quiet=args.quiet, log_json=args.log_json)
         _check_numbers(args)
         if args.threads:
             import torch

@@ -49,20 +49,28 @@ class JsonLinesFormatter(logging.Formatter):
         return json.dumps(entry)
 
 
-def configure_logging(*, verbose: bool = False, quiet: bool = False, log_json: bool = False) -> None:
-    """Route the ``robotslicer`` loggers to stderr: JSON lines (level INFO) with ``log_json``, else plain text at
-    INFO (``verbose``), WARNING (default) or ERROR (``quiet``)."""
+@contextmanager
+def logging_to_stderr(*, verbose: bool = False, quiet: bool = False, log_json: bool = False) -> Iterator[None]:
+    """While the block runs, route the ``robotslicer`` and library loggers to stderr: JSON lines (level INFO) with
+    ``log_json``, else plain text at INFO (``verbose``), WARNING (default) or ERROR (``quiet``). The loggers'
+    previous handlers and levels come back afterwards (the command can run inside another program)."""
     handler = logging.StreamHandler(sys.stderr)
     handler.setFormatter(JsonLinesFormatter() if log_json else logging.Formatter("%(name)s: %(message)s"))
     level = logging.INFO if (verbose or log_json) else logging.ERROR if quiet else logging.WARNING
-    for logger in (LOGGER, LIBRARY_LOGGER):
-        for old in list(logger.handlers):
-            logger.removeHandler(old)
-        logger.addHandler(handler)
-        logger.propagate = False
-        logger.setLevel(level)
+    saved = [(logger, logger.level, logger.propagate) for logger in (LOGGER, LIBRARY_LOGGER)]
     if log_json or quiet:  # KeOps prints its own notices (read when pykeops is first imported)
         os.environ.setdefault("KEOPS_VERBOSE", "0")
+    for logger, _, _ in saved:
+        logger.addHandler(handler)
+        logger.setLevel(level)
+        logger.propagate = False
+    try:
+        yield
+    finally:
+        for logger, old_level, old_propagate in saved:
+            logger.removeHandler(handler)
+            logger.setLevel(old_level)
+            logger.propagate = old_propagate
 
 
 @dataclass
