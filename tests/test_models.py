@@ -86,6 +86,22 @@ def test_spline_equals_nadaraya_watson_formula_on_new_points(cloud):
         np.testing.assert_allclose(phi(query), expected, rtol=1e-9, atol=1e-9)
 
 
+def test_sampled_spline_is_close_to_the_exact_one_near_the_controls(cloud):
+    """The grid-convolution version of Eq. spline used for dense fields: within 2 % of the displacement's spread at
+    points near the control points, and a constant field is reproduced."""
+    rng = np.random.default_rng(4)
+    v = 8.0 * np.sin(cloud / 20.0)
+    w = rng.uniform(0.2, 1.0, len(cloud))
+    phi = fit_spline(cloud, v, w, kernel=LUNG_KERNEL)
+    query = cloud[::7] + rng.normal(size=(len(cloud[::7]), 3))
+    exact, sampled = phi(query), phi.sampled()(query)
+    error = np.linalg.norm(sampled - exact, axis=1)
+    spread = np.linalg.norm(exact - query - (exact - query).mean(0), axis=1).mean()
+    assert np.median(error) < 0.02 * spread and np.percentile(error, 95) < 0.05 * spread, (error, spread)
+    constant = fit_spline(cloud, np.tile([[2.0, -1.0, 0.5]], (len(cloud), 1)), w, kernel=LUNG_KERNEL).sampled()
+    np.testing.assert_allclose(constant(query) - query, np.tile([[2.0, -1.0, 0.5]], (len(query), 1)), atol=1e-6)
+
+
 def test_spline_reproduces_constant_field_and_leaves_far_points_in_place(cloud):
     v = np.tile([[2.0, -1.0, 0.5]], (len(cloud), 1))
     phi = fit_spline(torch.tensor(cloud, dtype=torch.float32), torch.tensor(v, dtype=torch.float32),

@@ -48,6 +48,7 @@ from .pipeline import register, warp_cloud
 from .progress import Reporter
 from .transfer import (
     bounding_geometry,
+    dense_view,
     displacement_field,
     jacobian_determinant,
     quality,
@@ -303,11 +304,13 @@ def _field(transform, loaded: _Loaded, fixed_space: np.ndarray, config: JobConfi
 def _quality(transform, moving_points: np.ndarray, config: JobConfig, stage_dir: Path) -> dict:
     """The ``quality`` report over the moving cloud's box and ``jacobian.nrrd`` (det D phi, moving space)."""
     spacing = config.outputs.quality_spacing
+    transform = dense_view(transform)
     summary = quality(transform, moving_points, spacing)
     grid = bounding_geometry(moving_points, spacing, margin=0.0)
     det = jacobian_determinant(transform, grid).astype(np.float32)
     io.write_volume(stage_dir / "jacobian.nrrd", io.Volume(det, grid))
-    return {"quality": {"region": "bounding box of the moving cloud", **summary},
+    return {"quality": {"region": "bounding box of the moving cloud", "splines": "sampled (transfer.dense_view)",
+                        **summary},
             "jacobian": {"file": "jacobian.nrrd", "space": "moving (exhale)", "folded_fraction":
                          float((det <= 0).mean()), "spacing_mm": spacing}}
 

@@ -259,6 +259,79 @@ class SplineTransform(Transform):
     def parameters(self) -> dict:
         return {"type": "spline", "kernel": self.kernel.describe(), "n_control_points": int(self.weights.shape[0])}
 
+    def sampled(self, resolution: float = 0.5, margin: float = 2.0) -> SampledTransform:
+        r"""This spline as a :class:`SampledTransform`, for dense grids (fields, Jacobians).
+
+        The numerator and denominator of Eq. ``spline`` are Gaussian convolutions of the control points' masses
+        ``(w_i v_i, w_i)``: for each kernel scale ``sigma_s`` they are splatted (trilinear) on a grid of spacing
+        ``resolution * sigma_s`` over the control points' box plus ``margin * max(sigma)`` mm, filtered by scipy's
+        separable Gaussian filter (zero beyond the box, which holds every control point: the sums are complete),
+        and interpolated (trilinear) back; points outside the box take the value at the nearest box point. Splat and
+        interpolation blur each scale by about ``resolution^2 / 3`` of its variance: on the shared 30k-point vessel
+        pair (27 mm mean displacement) the sampled displacement is within 0.13 mm (median) and 0.28 mm (95 %) of
+        the exact one near the tree at ``resolution = 0.5``. Cost O(box volume / sigma^3) instead of
+        O(N_points x N_controls).
+        """
+        from scipy.ndimage import gaussian_filter
+
+        c = self.control_points.detach().cpu().double().numpy()
+        values = torch.cat([self.weights[:, None] * self.displacements, self.weights[:, None]], dim=1)
+        values = values.detach().cpu().double().numpy()
+        pad = margin * max(self.kernel.sigmas)
+        low, high = c.min(0) - pad, c.max(0) + pad
+        grids = []
+        for sigma, a in zip(self.kernel.sigmas, self.kernel.weights, strict=True):
+            h = resolution * sigma
+            size = np.ceil((high - low) / h).astype(int) + 2
+            sums = _splat(c, values, low, h, size)
+            scale = a * (2.0 * math.pi * sigma * sigma) ** 1.5 / h**3  # gaussian_filter's kernels sum to 1
+            for k in range(sums.shape[-1]):
+                sums[..., k] = scale * gaussian_filter(sums[..., k], sigma / h, mode="constant", truncate=10.0)
+            grids.append((low, h, sums))
+        return SampledTransform(grids, low, high)
+
+
+def _splat(points: np.ndarray, values: np.ndarray, origin: np.ndarray, h: float, size: np.ndarray) -> np.ndarray:
+    """Trilinear splat of ``values`` (N, K) at ``points`` (N, 3) on the grid ``origin + h (i, j, k)``; (nx, ny, nz, K)."""
+    grid = np.zeros((*size, values.shape[1]))
+    t = (points - origin) / h
+    base = np.floor(t).astype(int)
+    frac = t - base
+    inside = np.all((base >= 0) & (base < size - 1), axis=1)
+    base, frac, vals = base[inside], frac[inside], values[inside]
+    for corner in np.ndindex(2, 2, 2):
+        off = np.asarray(corner)
+        weight = np.prod(np.where(off == 1, frac, 1.0 - frac), axis=1)
+        idx = base + off
+        np.add.at(grid, (idx[:, 0], idx[:, 1], idx[:, 2]), weight[:, None] * vals)
+    return grid
+
+
+class SampledTransform(Transform):
+    """``phi(x) = x + num(x) / den(x)`` from the sampled kernel sums of :meth:`SplineTransform.sampled` (trilinear
+    between grid nodes; zero displacement where the kernel mass is zero). Defined on the box it was sampled for;
+    points outside it take the value at the nearest box point."""
+
+    def __init__(self, grids: list[tuple[np.ndarray, float, np.ndarray]], low: np.ndarray, high: np.ndarray) -> None:
+        self.grids, self.low, self.high = grids, low, high
+
+    def _apply(self, points: torch.Tensor) -> torch.Tensor:
+        from scipy.ndimage import map_coordinates
+
+        x = np.clip(points.detach().cpu().double().numpy(), self.low, self.high)
+        sums = np.zeros((len(x), self.grids[0][2].shape[-1]))
+        for origin, h, grid in self.grids:
+            coords = ((x - origin) / h).T
+            for k in range(grid.shape[-1]):
+                sums[:, k] += map_coordinates(grid[..., k], coords, order=1, mode="nearest")
+        mass = sums[:, 3:]
+        disp = np.where(mass > 1e-300, sums[:, :3] / np.maximum(mass, 1e-300), 0.0)
+        return points + torch.as_tensor(disp, dtype=points.dtype, device=points.device)
+
+    def parameters(self) -> dict:
+        return {"type": "sampled spline", "grids": [{"spacing_mm": h, "size": list(g.shape[:3])}
+                                                    for _, h, g in self.grids]}
+
 
 def fit_spline(x: Any, v: Any, w: Any = None, *, kernel: MultiGaussianKernel = LUNG_KERNEL,
                backend: str = "auto") -> SplineTransform:

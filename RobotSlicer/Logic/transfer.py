@@ -23,7 +23,7 @@ import torch
 from .arrays import check_non_negative, check_positive
 from .io.transforms import DisplacementField
 from .io.volumes import ImageGeometry, Volume
-from .models import AffineTransform, ComposedTransform, Transform
+from .models import AffineTransform, ComposedTransform, SplineTransform, Transform
 
 
 def bounding_geometry(points: np.ndarray, spacing: float, margin: float = 10.0) -> ImageGeometry:
@@ -60,6 +60,15 @@ def _map(transform: Transform, points: np.ndarray, inverse: bool = False) -> np.
     return np.asarray(out.detach().cpu(), dtype=np.float64).reshape(points.shape)
 
 
+def dense_view(transform: Transform) -> Transform:
+    """``transform`` with each spline factor replaced by its sampled version (:meth:`SplineTransform.sampled`):
+    what dense grids (fields, Jacobian maps) evaluate, at the cost of a grid convolution instead of a kernel sum
+    over every control point for every voxel."""
+    parts = transform.transforms if isinstance(transform, ComposedTransform) else [transform]
+    dense = [t.sampled() if isinstance(t, SplineTransform) else t for t in parts]
+    return dense[0] if len(dense) == 1 else ComposedTransform(dense)
+
+
 def _is_linear(transform: Transform) -> bool:
     parts = transform.transforms if isinstance(transform, ComposedTransform) else [transform]
     return all(isinstance(t, AffineTransform | DisplacementField) for t in parts)
@@ -74,13 +83,14 @@ def displacement_field(transform: Transform, geometry: ImageGeometry, *, exact: 
     to a hundred times per voxel). ``exact=False``: ``phi`` is evaluated once per voxel, as the forward field
     ``f(x) = phi(x) - x`` on the same grid, which ITK's ``InvertDisplacementFieldImageFilter`` inverts on the grid
     (fixed point ``u(y) = -f(y + u(y))`` with trilinear ``f``, until the largest residual is below ``tolerance``
-    mm or after ``iterations`` rounds): the field then carries the trilinear interpolation error of ``f`` at the
-    grid spacing, as any sampled field does. Default (None): exact for rigid / affine chains, on the grid
-    otherwise (spline, LDDMM and raw matchings evaluate their kernel sums once instead of dozens of times).
+    mm or after ``iterations`` rounds), with the splines of the chain sampled (:func:`dense_view`): the field
+    then carries the trilinear interpolation error of ``f`` at the grid spacing, as any sampled field does.
+    Default (None): exact for rigid / affine chains, on the grid otherwise.
     """
     if exact if exact is not None else _is_linear(transform):
         return DisplacementField.from_inverse(lambda y: _map(transform, y, inverse=True), geometry)
     check_positive(tolerance, "tolerance")
+    transform = dense_view(transform)
     nz = geometry.size[2]
     forward = np.empty((*reversed(geometry.size), 3))
     for k0 in range(0, nz, slab):

@@ -1,0 +1,98 @@
+"""The whole ``robotslicer register`` job, timed per stage, on the demo CT pair and on the shared vessel pair.
+
+Cases (same run, same machine):
+
+- ``demo CT``: the ``robotslicer demo`` pair (synthetic exhale / inhale CT, 512 x 512 x 121 at 0.625 x 0.625 x 2.5 mm,
+  300 landmarks, 20 mm mean motion): particle extraction of both CTs (cache off), registration, transfer
+  (transform.h5 on the fixed CT extent at 4 mm, warped landmarks), the moving CT warped at full resolution, quality,
+  report figure.
+- ``demo centerlines``: the same pair registered through its *true* centerlines instead of the extracted particles,
+  with the same method: the landmark error difference is what particle extraction costs (issue: within 0.5 mm).
+- ``shared pair``: the shared synthetic vessel pair (30k points, 300 landmarks picked as in the tests).
+
+    ROBOTSLICER_SHARED=../shared .venv/bin/python bench/job.py [--preset lung] [--method srobot-spline]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from RobotSlicer.Logic import io
+from RobotSlicer.Logic.config import PRESETS, build_config
+from RobotSlicer.Logic.demo import load_synthetic_pair
+from RobotSlicer.Logic.job import JobInputs, run_job
+from RobotSlicer.Logic.progress import Reporter
+
+
+def _demo_pair(folder: Path) -> dict[str, Path]:
+    from RobotSlicer.Logic.synthetic import make_breathing_pair, write_breathing_pair
+
+    start = time.perf_counter()
+    paths = write_breathing_pair(folder, make_breathing_pair(0))
+    print(f"demo pair generated in {time.perf_counter() - start:.1f} s", file=sys.stderr)
+    return paths
+
+
+def _shared_pair(shared: Path, folder: Path) -> dict[str, Path]:
+    source, target = load_synthetic_pair(shared / "data" / "synthetic_vessel_pair")
+    idx = np.sort(np.random.default_rng(0).choice(len(source), size=300, replace=False))
+    labels = [f"P{i}" for i in idx]
+    paths = {"moving": folder / "moving.vtk", "fixed": folder / "fixed.vtk",
+             "moving_landmarks": folder / "moving.csv", "fixed_landmarks": folder / "fixed.csv"}
+    io.write_cloud(paths["moving"], source)
+    io.write_cloud(paths["fixed"], target)
+    io.write_landmarks(paths["moving_landmarks"], labels, source.points[idx])
+    io.write_landmarks(paths["fixed_landmarks"], labels, target.points[idx])
+    return paths
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--preset", default="lung", choices=tuple(PRESETS))
+    parser.add_argument("--method", default="srobot-spline")
+    parser.add_argument("--shared", type=Path, default=Path(os.environ.get("ROBOTSLICER_SHARED", "../shared")))
+    args = parser.parse_args()
+    config = build_config(args.preset, [{"method": args.method}])
+    work = Path(tempfile.mkdtemp(prefix="robotslicer-bench-job-"))
+    os.environ["ROBOTSLICER_CACHE"] = str(work / "cache")  # extraction timed from scratch
+    demo = _demo_pair(work / "demo")
+    shared = _shared_pair(args.shared, work / "shared")
+    cases = {
+        "demo CT": JobInputs(moving=demo["exhale_ct"], fixed=demo["inhale_ct"],
+                             moving_landmarks=demo["exhale_landmarks"], fixed_landmarks=demo["inhale_landmarks"]),
+        "demo centerlines": JobInputs(moving=demo["exhale_centerlines"], fixed=demo["inhale_centerlines"],
+                                      moving_landmarks=demo["exhale_landmarks"],
+                                      fixed_landmarks=demo["inhale_landmarks"], fixed_image=demo["inhale_ct"],
+                                      warp_image=demo["exhale_ct"]),
+        "shared pair": JobInputs(**shared),
+    }
+    reports = {}
+    for name, inputs in cases.items():
+        reports[name] = run_job(inputs, config, work / name.replace(" ", "_"), Reporter(bars=False))
+        print(f"{name}: done in {reports[name]['timings_s']['total']:.1f} s", file=sys.stderr)
+    stages = list(dict.fromkeys(k for r in reports.values() for k in r["timings_s"] if k != "total"))
+    width = max(len(s) for s in stages) + 2
+    print(f"\nFull job per stage, method {args.method}, preset {args.preset}; {os.cpu_count()} CPUs; seconds")
+    print(f"{'stage':<{width}}" + "".join(f"{n:>18}" for n in cases))
+    for stage in [*stages, "total"]:
+        cells = [r["timings_s"].get(stage) for r in reports.values()]
+        print(f"{stage:<{width}}" + "".join(f"{'' if c is None else f'{c:.1f}':>18}" for c in cells))
+    print(f"{'points moving/fixed':<{width}}" + "".join(f"{r['n_moving']:>9}/{r['n_fixed']:<8}"
+                                                         for r in reports.values()))
+    for key in ("initial_tre_mm", "tre_mm"):
+        print(f"{key + ' mean':<{width}}" + "".join(f"{r[key]['mean']:>18.2f}" for r in reports.values()))
+    cost = reports["demo CT"]["tre_mm"]["mean"] - reports["demo centerlines"]["tre_mm"]["mean"]
+    print(f"\nlandmark error of extracted particles minus true centerlines: {cost:+.2f} mm (target <= 0.5 mm)")
+    print(f"outputs under {work}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
