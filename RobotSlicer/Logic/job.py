@@ -40,6 +40,7 @@ import numpy as np
 import torch
 
 from . import io
+from .arrays import resolve_device
 from .cloud import VesselCloud
 from .config import JobConfig, to_dict
 from .evaluation import snap_to_voxel, tre_stats
@@ -259,6 +260,7 @@ def run_job(inputs: JobInputs, config: JobConfig, out: str | os.PathLike, report
                 report["figure"] = "report.png"
         report.pop("_landmark_points", None)
         report["versions"] = versions()
+        report["device"] = describe_device(resolve_device(config.registration.device))
         report["timings_s"] = {**reporter.timings_s, "total": round(sum(reporter.timings_s.values()), 3)}
         config_record = {**to_dict(config), "resolved_method": method}
         with io.atomic_output(stage_dir / "config.json") as tmp:

@@ -292,7 +292,7 @@ class SplineTransform(Transform):
 
 
 def _splat(points: np.ndarray, values: np.ndarray, origin: np.ndarray, h: float, size: np.ndarray) -> np.ndarray:
-    """Trilinear splat of ``values`` (N, K) at ``points`` (N, 3) on the grid ``origin + h (i, j, k)``; (nx, ny, nz, K)."""
+    """Trilinear splat of ``values`` (N, K) at ``points`` (N, 3) on the grid ``origin + h (i, j, k)``."""
     grid = np.zeros((*size, values.shape[1]))
     t = (points - origin) / h
     base = np.floor(t).astype(int)
