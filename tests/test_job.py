@@ -215,10 +215,13 @@ def test_yaml_config_and_command_line_layers(cloud_pair, tmp_path):
         ({"--config": "bad.yaml"}, "--config"),
         ({"--param": "registration.blurr=1"}, "registration.blurr: unknown parameter"),
         ({"--field-spacing": "0"}, "--field-spacing"),
+        ({"--blur": "-1"}, "--blur"),
+        ({"--moving-landmarks": "nan.csv"}, "--moving-landmarks"),
     ],
 )
 def test_bad_input_exits_2_with_one_line_and_writes_nothing(cloud_pair, tmp_path, change, message, capsys):
     (tmp_path / "short.csv").write_text("label,l,p,s\nA,1,2,3\n")
+    (tmp_path / "nan.csv").write_text("label,l,p,s\nA,1,nan,3\n")
     (tmp_path / "fixed.xyz").write_text("1 2 3\n")
     (tmp_path / "broken.vtk").write_text("# vtk DataFile Version 3.0\ngarbage\n")
     (tmp_path / "bad.yaml").write_text("registration: [unclosed\n")
@@ -226,7 +229,7 @@ def test_bad_input_exits_2_with_one_line_and_writes_nothing(cloud_pair, tmp_path
     sitk.WriteImage(image, str(tmp_path / "ct.nrrd"))
     args = _cloud_args(cloud_pair, tmp_path / "out")
     for flag, value in change.items():
-        path_like = flag not in ("--method", "--param", "--field-spacing")
+        path_like = flag not in ("--method", "--param", "--field-spacing", "--blur")
         if flag in args:
             args[args.index(flag) + 1] = str(tmp_path / value) if path_like else value
         else:

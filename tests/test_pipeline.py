@@ -87,32 +87,6 @@ def test_register_command_writes_outputs_and_report(cli_inputs, tmp_path, method
         assert report["tre_mm"]["mean"] < report["initial_tre_mm"]["mean"]
 
 
-@pytest.mark.parametrize(
-    ("change", "message"),
-    [
-        ({"--moving": "missing.vtk"}, "--moving: no such file"),
-        ({"--method": "bogus"}, "--method"),
-        ({"--blur": "-1"}, "--blur"),
-        ({"--fixed-landmarks": "short.csv"}, "--fixed-landmarks"),
-        ({"--moving-landmarks": "nan.csv"}, "--moving-landmarks"),
-    ],
-)
-def test_register_bad_input_exits_2_with_one_line_and_no_output(cli_inputs, tmp_path, change, message, capsys):
-    (cli_inputs / "short.csv").write_text("label,l,p,s\nA,1,2,3\n")
-    (cli_inputs / "nan.csv").write_text("label,l,p,s\nA,1,nan,3\n")
-    args = _args(cli_inputs, tmp_path / "out", "nn")
-    for flag, value in change.items():
-        if flag in args:
-            i = args.index(flag)
-            args[i + 1] = value if "/" in value or flag in ("--method",) else str(cli_inputs / value)
-        else:
-            args += [flag, value]
-    assert main(args) == 2
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and message in err[0], err
-    assert not (tmp_path / "out").exists() or not any((tmp_path / "out").iterdir())
-
-
 def test_console_script_is_installed_and_reports_usage_errors():
     result = subprocess.run([sys.executable, "-m", "RobotSlicer.Logic.cli", "register"], capture_output=True,
                             text=True)
