@@ -24,11 +24,14 @@ from pathlib import Path
 
 import numpy as np
 
-from RobotSlicer.Logic import io
-from RobotSlicer.Logic.config import PRESETS, build_config
-from RobotSlicer.Logic.demo import load_synthetic_pair
-from RobotSlicer.Logic.job import JobInputs, run_job
-from RobotSlicer.Logic.progress import Reporter
+# extraction timed from scratch: a fresh particle cache (read when the library is imported)
+os.environ["ROBOTSLICER_CACHE"] = tempfile.mkdtemp(prefix="robotslicer-bench-cache-")
+
+from RobotSlicer.Logic import io  # noqa: E402
+from RobotSlicer.Logic.config import PRESETS, build_config  # noqa: E402
+from RobotSlicer.Logic.demo import load_synthetic_pair  # noqa: E402
+from RobotSlicer.Logic.job import JobInputs, run_job  # noqa: E402
+from RobotSlicer.Logic.progress import Reporter  # noqa: E402
 
 
 def _demo_pair(folder: Path) -> dict[str, Path]:
@@ -61,7 +64,6 @@ def main() -> int:
     args = parser.parse_args()
     config = build_config(args.preset, [{"method": args.method}])
     work = Path(tempfile.mkdtemp(prefix="robotslicer-bench-job-"))
-    os.environ["ROBOTSLICER_CACHE"] = str(work / "cache")  # extraction timed from scratch
     demo = _demo_pair(work / "demo")
     shared = _shared_pair(args.shared, work / "shared")
     cases = {

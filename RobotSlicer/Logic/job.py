@@ -7,7 +7,8 @@ format of :mod:`RobotSlicer.Logic.io`, with optional lung masks and landmarks. T
 ``transform.h5``                                 ITK displacement field, resampling convention (u(y) = phi^-1(y) - y,
                                                  LPS mm) over the fixed CT's extent, else over the clouds' bounding
                                                  box, at ``outputs.field_spacing`` mm
-``moving_points_warped.vtk``                     the moving cloud mapped by phi (LPS)
+``moving_points_warped.vtk``                     the moving cloud mapped by phi (LPS; splines sampled,
+                                                 :func:`~RobotSlicer.Logic.transfer.dense_view`)
 ``moving_particles.vtk``, ``fixed_particles.vtk``  the extracted particles (CT inputs only)
 ``moving_landmarks_warped.{fcsv,mrk.json,csv}``  phi(moving landmarks), LPS
 ``moving_warped.nrrd``                           the moving CT resampled on the fixed CT grid (moving CT or
@@ -234,11 +235,12 @@ def run_job(inputs: JobInputs, config: JobConfig, out: str | os.PathLike, report
             "matchings": result.matchings, "registration_timings_s": result.timings_s,
         }
         with reporter.stage("transfer"):
-            warped_cloud = warp_cloud(result.transform, moving)
+            dense = dense_view(result.transform)  # splines sampled once for the dense outputs
+            warped_cloud = warp_cloud(dense, moving)
             io.write_cloud(stage_dir / "moving_points_warped.vtk", warped_cloud)
             report.update(_landmarks(result.transform, loaded, config, stage_dir))
-            report.update(_field(result.transform, loaded, np.concatenate([fixed.points, warped_cloud.points]),
-                                 config, stage_dir))
+            report.update(_field(dense, loaded, np.concatenate([fixed.points, warped_cloud.points]), config,
+                                 stage_dir))
         moving_image = loaded.moving_ct if loaded.moving_ct is not None else loaded.warp_image
         if moving_image is not None:
             with reporter.stage("warp moving CT"):
@@ -249,7 +251,7 @@ def run_job(inputs: JobInputs, config: JobConfig, out: str | os.PathLike, report
                                            else "displacement field grid"}
         if method in SMOOTH_METHODS:
             with reporter.stage("quality"):
-                report.update(_quality(result.transform, moving.points, config, stage_dir))
+                report.update(_quality(dense, moving.points, config, stage_dir))
         if config.outputs.figure:
             with reporter.stage("report figure"):
                 from .report_figure import write_report_figure
@@ -306,7 +308,6 @@ def _field(transform, loaded: _Loaded, fixed_space: np.ndarray, config: JobConfi
 def _quality(transform, moving_points: np.ndarray, config: JobConfig, stage_dir: Path) -> dict:
     """The ``quality`` report over the moving cloud's box and ``jacobian.nrrd`` (det D phi, moving space)."""
     spacing = config.outputs.quality_spacing
-    transform = dense_view(transform)
     summary = quality(transform, moving_points, spacing)
     grid = bounding_geometry(moving_points, spacing, margin=0.0)
     det = jacobian_determinant(transform, grid).astype(np.float32)
