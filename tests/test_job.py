@@ -323,3 +323,25 @@ def test_batch_refuses_a_bad_manifest_before_running(manifest, tmp_path, capsys)
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "line 4 (pair2): moving" in err[0], err
     assert not (tmp_path / "out").exists()
+
+
+def test_batch_on_local_processes_writes_the_summary(manifest, tmp_path, capsys):
+    out = tmp_path / "local"
+    assert main(["batch", str(manifest), "--out", str(out), "--workers", "1", "--no-figure", "--field-spacing", "10",
+                 "--max-points", "800", "-q"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert [row["status"] for row in summary["pairs"]] == ["done"] * 3
+    rows = _summary(out)
+    assert [r["id"] for r in rows] == ["pair0", "pair1", "pair2"]
+    assert all(float(r["tre_mean_mm"]) < float(r["initial_tre_mean_mm"]) for r in rows)
+    assert all((out / r["id"] / "transform.h5").is_file() for r in rows)
+    _no_partial(tmp_path)
+
+
+def test_evaluate_reproduces_the_published_dirlab_table(shared, capsys):
+    assert main(["evaluate", "--dirlab-folder", str(shared / "data" / "dirlab_copd")]) == 0
+    table = json.loads(capsys.readouterr().out)
+    assert len(table["cases"]) == 10
+    for case in table["cases"]:
+        assert case["initial"]["mean"] == pytest.approx(case["published_initial"]["mean"], abs=0.01), case["case"]
+        assert case["initial"]["std"] == pytest.approx(case["published_initial"]["std"], abs=0.01), case["case"]
