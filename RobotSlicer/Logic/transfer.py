@@ -7,7 +7,8 @@ LDDMM, compositions) maps landmarks with ``phi`` and images with ``phi^{-1}``:
   what :func:`~RobotSlicer.Logic.io.write_transform` stores and 3D Slicer loads);
 - :func:`warp_volume` resamples the moving CT onto the fixed grid with SimpleITK through that field;
 - :func:`jacobian_determinant` is ``det D phi`` on a moving-space grid (central differences of ``phi``); a voxel
-  with ``det <= 0`` is folded;
+  with ``det <= 0`` is folded; :func:`jacobian_volume` is the same map as a float32 volume to write and display,
+  :func:`folded_fraction` its share of folded voxels;
 - :func:`quality` summarises a transform over a moving region: the smallest Jacobian determinant, the folded
   fraction and the 95th percentile of the inverse-consistency error ``|phi^{-1}(phi(x)) - x|``.
 
@@ -99,6 +100,8 @@ def jacobian_determinant(transform: Transform, geometry: ImageGeometry, slab: in
     with one slice of overlap on each side.
     """
     _check_jacobian_grid(geometry)
+    if int(slab) < 1:
+        raise ValueError(f"slab: must be >= 1 slice, got {slab}")
     nz = geometry.size[2]
     out = np.empty(tuple(reversed(geometry.size)))
     for k0 in range(0, nz, slab):
@@ -107,6 +110,32 @@ def jacobian_determinant(transform: Transform, geometry: ImageGeometry, slab: in
         det = _jacobian_of_map(_map(transform, _slab_points(geometry, lo, hi)), geometry)
         out[k0:k1] = det[k0 - lo:k1 - lo]
     return out
+
+
+def jacobian_volume(transform: Transform, geometry: ImageGeometry, slab: int = 16) -> Volume:
+    r"""The Jacobian-determinant map ``det D phi`` as a float32 :class:`~RobotSlicer.Logic.io.Volume` on ``geometry``.
+
+    ``geometry`` is a moving-space (exhale) grid -- the moving CT's, or a coarser :func:`resampled_geometry` of it:
+    voxel ``x`` holds the local volume change of the moving tissue under ``phi`` (> 1: it expands from exhale to
+    inhale; ``<= 0``: folded, see :func:`folded_fraction`). Values as :func:`jacobian_determinant` (central
+    differences of ``phi`` by slabs of ``slab`` slices); write it with :func:`~RobotSlicer.Logic.io.write_volume`
+    (NRRD, ``space: left-posterior-superior``) to overlay it on the moving image.
+    """
+    return Volume(jacobian_determinant(transform, geometry, slab).astype(np.float32), geometry)
+
+
+def folded_fraction(jacobian: Volume | np.ndarray, mask: np.ndarray | None = None) -> float:
+    """Share of the voxels of a Jacobian-determinant map (``[k, j, i]``) with ``det D phi <= 0``: folded voxels.
+
+    ``mask``: an optional boolean array of the same shape (a lung mask) restricting the count.
+    """
+    det = np.asarray(jacobian.array if isinstance(jacobian, Volume) else jacobian)
+    keep = np.ones(det.shape, bool) if mask is None else np.asarray(mask, bool)
+    if keep.shape != det.shape:
+        raise ValueError(f"mask: expected shape {det.shape} (the Jacobian grid, [k, j, i]), got {keep.shape}")
+    if not keep.any():
+        raise ValueError("mask: selects no voxel")
+    return float((det[keep] <= 0).mean())
 
 
 def quality(transform: Transform, region: np.ndarray, spacing: float = 8.0, margin: float = 0.0,
@@ -130,7 +159,7 @@ def quality(transform: Transform, region: np.ndarray, spacing: float = 8.0, marg
     error = np.linalg.norm(_map(transform, phi[keep], inverse=True) - x[keep], axis=1)
     values = det[keep]
     return {"jacobian_min": float(values.min()), "jacobian_max": float(values.max()),
-            "folded_fraction": float((values <= 0).mean()),
+            "folded_fraction": folded_fraction(values),
             "inverse_consistency_p95_mm": float(np.percentile(error, 95)),
             "inverse_consistency_max_mm": float(error.max()),
             "grid": {"size": list(grid.size), "spacing_mm": list(grid.spacing), "origin_mm": list(grid.origin),
