@@ -37,7 +37,7 @@ import torch
 from . import backends
 from .arrays import as_tensor, check_points, check_positive, check_weights, reference_tensor
 from .kernels import LUNG_KERNEL, MultiGaussianKernel
-from .models import SplineTransform, Transform
+from .models import Transform
 
 log = logging.getLogger(__name__)
 
@@ -217,7 +217,7 @@ class LddmmFitOptions:
 
     regularization: float = 0.1
     optimizer: str = "lbfgs"
-    iterations: int = 30
+    iterations: int = 10
     lr: float = 0.5
     integrator: Integrator = Integrator("rk4", 5)
 
@@ -238,6 +238,33 @@ def initial_momentum(q: torch.Tensor, v: torch.Tensor, kernel: MultiGaussianKern
     return v / density
 
 
+def linearized_momentum(x: torch.Tensor, v: torch.Tensor, w: torch.Tensor, q: torch.Tensor,
+                        kernel: MultiGaussianKernel, regularization: float, block: int = 4096) -> torch.Tensor:
+    r"""The momentum that solves Eq. ``shooting`` to first order in time: the starting point of :func:`fit_lddmm`.
+
+    For a short geodesic ``Morph(p, x) ~ x + sum_j k(x, q_j) p_j`` (one Euler step), the objective of
+    :func:`fit_lddmm` becomes the kernel ridge regression::
+
+        p = argmin_p  sum_i w_i |v_i - (K_xq p)_i|^2 + (lambda / C) p^T K_qq p
+          = (K_xq^T W K_xq + (lambda / C) K_qq)^{-1} K_xq^T W v
+
+    with ``W = diag(w)`` (``sum_i w_i = 1``), solved in float64 (normal equations accumulated over blocks of
+    ``block`` points; a 1e-9 relative jitter on the diagonal). ``x``, ``v`` (N, 3) mm, ``q`` (C, 3) mm.
+    """
+    c = q.shape[0]
+    qd = q.double()
+    normal = qd.new_zeros((c, c))
+    rhs = qd.new_zeros((c, 3))
+    for s in range(0, x.shape[0], block):
+        k = kernel(x[s:s + block].double(), qd)
+        kw = k * w[s:s + block].double()[:, None]
+        normal += kw.T @ k
+        rhs += kw.T @ v[s:s + block].double()
+    normal += regularization / c * kernel(qd, qd)
+    normal += 1e-9 * float(normal.diagonal().mean()) * torch.eye(c, dtype=normal.dtype, device=normal.device)
+    return torch.linalg.solve(normal, rhs).to(q.dtype).contiguous()
+
+
 def fit_lddmm(x: Any, v: Any, w: Any = None, *, control: Any = None, n_control: int = 1000, seed: int = 0,
               kernel: MultiGaussianKernel = LUNG_KERNEL, options: LddmmFitOptions | None = None,
               backend: str = "auto", init: LddmmTransform | None = None) -> LddmmTransform:
@@ -246,8 +273,9 @@ def fit_lddmm(x: Any, v: Any, w: Any = None, *, control: Any = None, n_control: 
         p* = argmin_p  lambda_reg <p, K_q p> / C + sum_i w_i |x_i + v_i - Morph(p, x_i)|^2   (sum_i w_i = 1)
 
     Control points ``q``: ``control`` (C, 3) if given, else a seeded subsample of ``n_control`` moving points.
-    ``init``: a previous fit with the same control points to warm-start from (coarse-to-fine annealing);
-    otherwise :func:`initial_momentum` of the matched displacements at the control points.
+    Starting momentum: the first-order solution :func:`linearized_momentum`; with ``init`` (a previous fit, whose
+    control points are kept: coarse-to-fine annealing), its momentum plus the first-order correction of its residual
+    ``x_i + v_i - init(x_i)`` when that lowers the objective.
     """
     opts = options or LddmmFitOptions()
     device, dtype = reference_tensor(x)
@@ -258,29 +286,33 @@ def fit_lddmm(x: Any, v: Any, w: Any = None, *, control: Any = None, n_control: 
     wt = torch.ones(xt.shape[0], dtype=dtype, device=device) if w is None else check_weights(
         as_tensor(w, "w", device, dtype).detach(), "w", xt.shape[0])
     wt = wt / wt.sum()
+    target = xt + vt
+
+    def objective(mom: torch.Tensor) -> torch.Tensor:
+        _, _, x1 = shoot(q, mom, xt, kernel=kernel, integrator=opts.integrator, backend=backend)
+        fidelity = (wt * ((target - x1) ** 2).sum(1)).sum()
+        return opts.regularization * 2.0 * hamiltonian(q, mom, kernel, backend) / n_c + fidelity
+
     if init is not None:
         q = init.control_points.to(device, dtype)
+        n_c = q.shape[0]
         p0 = init.momentum.to(device, dtype)
+        with torch.no_grad():  # add the first-order correction of the residual, if it lowers the objective
+            corrected = p0 + linearized_momentum(xt, target - init._apply(xt), wt, q, kernel, opts.regularization)
+            if float(objective(corrected)) < float(objective(p0)):
+                p0 = corrected
     else:
         if control is not None:
             q = check_points(as_tensor(control, "control", device, dtype), "control", dim=3).detach()
-            vq = SplineTransform(xt, vt, wt, kernel, backend).displacement(q)
         else:
             if int(n_control) < 1:
                 raise ValueError(f"n_control: must be >= 1, got {n_control}")
             pick = np.sort(np.random.default_rng(seed).choice(xt.shape[0], size=min(int(n_control), xt.shape[0]),
                                                               replace=False))
-            idx = torch.as_tensor(pick, device=device)
-            q, vq = xt[idx], vt[idx]
-        p0 = initial_momentum(q, vq, kernel, backend)
-    target = xt + vt
+            q = xt[torch.as_tensor(pick, device=device)]
+        n_c = q.shape[0]
+        p0 = linearized_momentum(xt, vt, wt, q, kernel, opts.regularization)
     momentum = p0.clone().requires_grad_(True)
-    n_c = q.shape[0]
-
-    def objective() -> torch.Tensor:
-        _, _, x1 = shoot(q, momentum, xt, kernel=kernel, integrator=opts.integrator, backend=backend)
-        fidelity = (wt * ((target - x1) ** 2).sum(1)).sum()
-        return opts.regularization * 2.0 * hamiltonian(q, momentum, kernel, backend) / n_c + fidelity
 
     if opts.optimizer == "lbfgs":
         solver = torch.optim.LBFGS([momentum], lr=1.0, max_iter=int(opts.iterations),
@@ -288,7 +320,7 @@ def fit_lddmm(x: Any, v: Any, w: Any = None, *, control: Any = None, n_control: 
 
         def closure() -> torch.Tensor:
             solver.zero_grad()
-            loss = objective()
+            loss = objective(momentum)
             loss.backward()
             return loss
 
@@ -297,7 +329,7 @@ def fit_lddmm(x: Any, v: Any, w: Any = None, *, control: Any = None, n_control: 
         solver = torch.optim.Adam([momentum], lr=opts.lr)
         for _ in range(int(opts.iterations)):
             solver.zero_grad()
-            objective().backward()
+            objective(momentum).backward()
             solver.step()
     return LddmmTransform(q, momentum.detach(), kernel=kernel, integrator=opts.integrator, backend=backend)
 
