@@ -25,6 +25,7 @@ vessel-preserving anisotropic spline (``s_local`` mm), composed with the transfo
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -78,9 +79,9 @@ class RegistrationOptions:
     seed: int = 0
     kernel: MultiGaussianKernel = LUNG_KERNEL
     lddmm: LddmmFitOptions = field(default_factory=LddmmFitOptions)
-    lddmm_control: int = 1000
-    lddmm_fit_points: int | None = 5000
-    blur_schedule: tuple[float, ...] = (4.0, 2.0, 1.0)
+    lddmm_control: int = 500
+    lddmm_fit_points: int | None = 2000
+    blur_schedule: tuple[float, ...] = (1.0,)
     smoothing_passes: int = 0
     s_local: float = 8.0
     smoothing_reach: float | None = 10.0
@@ -135,13 +136,18 @@ class _Run:
     def timed(self, stage: str, start: float) -> None:
         self.timings[stage] = self.timings.get(stage, 0.0) + time.perf_counter() - start
 
-    def match(self, stage: str, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def match(self, stage: str, x: torch.Tensor, alpha: torch.Tensor | None = None,
+              fixed: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """RobOT matching of the (already transformed) moving points ``x`` onto the fixed cloud.
 
         Each matching starts from the potentials of the previous one: the moving points only moved a little.
+        ``alpha``: the masses of ``x`` when it is a subset of the moving points; ``fixed``: indices of a subset of
+        the fixed points to match onto (default: all).
         """
         start = time.perf_counter()
-        result = self.layer.match(x, self.y, alpha=self.alpha, beta=self.beta, init=self.previous)
+        y, beta = (self.y, self.beta) if fixed is None else (self.y[fixed], self.beta[fixed])
+        result = self.layer.match(x, y, alpha=self.alpha if alpha is None else alpha, beta=beta,
+                                  init=self.previous)
         pot = self.previous = result.potentials
         self.matchings.append({"stage": stage, "backend": pot.backend, "sinkhorn_iterations": pot.iterations,
                                "marginal_residual": pot.residual, "converged": pot.converged})
@@ -168,25 +174,39 @@ class _Run:
 
     def lddmm(self, x: torch.Tensor) -> LddmmTransform:
         """Coarse-to-fine LDDMM S-RobOT from the (pre-aligned) moving points ``x``: for each blur of the schedule,
-        match ``phi(x)`` and refit the momentum to ``x -> phi(x) + v`` from the previous fit."""
+        match ``phi(x)`` and refit the momentum to ``x -> phi(x) + v`` from the previous fit.
+
+        The data term holds the ``lddmm_fit_points`` first points of a seeded order of the moving points. At blur
+        ``factor * blur`` the matching uses the first ``max(fit points, N / factor^3)`` of them and the same share
+        of a seeded order of the fixed points: the sampling follows the blur (the paper's blur = sampling
+        distance), and a coarse blur does not meet a dense plan on the full clouds.
+        """
         opts = self.options
         if not opts.blur_schedule:
             raise ValueError("blur_schedule: at least one blur factor is needed")
-        fit_idx = _subsample(x.shape[0], opts.lddmm_fit_points, opts.seed, x.device)
+        n, m = x.shape[0], self.y.shape[0]
+        if opts.lddmm_fit_points is not None and int(opts.lddmm_fit_points) < 1:
+            raise ValueError(f"lddmm_fit_points: must be >= 1 or None, got {opts.lddmm_fit_points}")
+        n_fit = n if opts.lddmm_fit_points is None else min(n, int(opts.lddmm_fit_points))
+        moving_order = torch.as_tensor(np.random.default_rng(opts.seed).permutation(n), device=x.device)
+        fixed_order = torch.as_tensor(np.random.default_rng(opts.seed + 1).permutation(m), device=x.device)
+        x_fit = x[moving_order[:n_fit]]
         transform: LddmmTransform | None = None
-        x_cur = x
         for factor in opts.blur_schedule:
             blur = check_positive(factor, "blur_schedule") * float(opts.blur)
+            share = max(n_fit, math.ceil(n / factor**3)) / n
+            level = moving_order[:math.ceil(share * n)]
             self.progress(f"lddmm: matching at blur {blur:.3g} mm")
             self.layer = RobotMatching(blur=blur, reach=opts.reach, backend=opts.backend, normalize=True,
                                        tol=opts.tol, max_iter=opts.max_iter)
             self.previous = None  # potentials of another blur are no warm start
-            v, w = self.match(f"lddmm blur {blur:.3g}", x_cur)
-            start = time.perf_counter()
-            transform = fit_lddmm(x[fit_idx], (x_cur + v - x)[fit_idx], w[fit_idx], n_control=opts.lddmm_control,
-                                  seed=opts.seed, kernel=opts.kernel, options=opts.lddmm, init=transform)
             with torch.no_grad():
-                x_cur = transform._apply(x)
+                x_cur = x[level] if transform is None else transform._apply(x[level])
+            v, w = self.match(f"lddmm blur {blur:.3g}", x_cur, self.alpha[level],
+                              fixed_order[:math.ceil(share * m)])
+            start = time.perf_counter()
+            transform = fit_lddmm(x_fit, (x_cur + v)[:n_fit] - x_fit, w[:n_fit], n_control=opts.lddmm_control,
+                                  seed=opts.seed, kernel=opts.kernel, options=opts.lddmm, init=transform)
             self.timed("fit", start)
         assert transform is not None
         return transform
@@ -210,15 +230,6 @@ class _Run:
             transform = transform.then(fit_anisotropic_spline(x_cur, v, w, s_local=opts.s_local, seed=opts.seed))
             self.timed("fit", start)
         return transform
-
-
-def _subsample(n: int, size: int | None, seed: int, device: torch.device) -> torch.Tensor:
-    """Sorted seeded indices of ``min(size, n)`` of ``n`` items (all when ``size`` is None)."""
-    if size is None or size >= n:
-        return torch.arange(n, device=device)
-    if size < 1:
-        raise ValueError(f"lddmm_fit_points: must be >= 1 or None, got {size}")
-    return torch.as_tensor(np.sort(np.random.default_rng(seed).choice(n, size=size, replace=False)), device=device)
 
 
 def sampling_distance(points: np.ndarray) -> float:
