@@ -23,7 +23,7 @@ from RobotSlicer.Logic.lddmm import (
     shoot,
 )
 from RobotSlicer.Logic.lddmm import _momentum_force as momentum_force
-from RobotSlicer.Logic.models import AffineTransform, fit_spline
+from RobotSlicer.Logic.models import AffineTransform, Transform, fit_spline
 from RobotSlicer.Logic.ot import RobotMatching
 from RobotSlicer.Logic.pipeline import RegistrationOptions, register
 from RobotSlicer.Logic.synthetic.breathing import BreathingMotion, BreathingTransform
@@ -31,7 +31,9 @@ from RobotSlicer.Logic.synthetic.toy import cube_points, sphere_points
 from RobotSlicer.Logic.transfer import (
     bounding_geometry,
     displacement_field,
+    folded_fraction,
     jacobian_determinant,
+    jacobian_volume,
     quality,
     warp_volume,
 )
@@ -125,6 +127,46 @@ def test_fixed_point_inverse_of_spline_and_chains(lung_lddmm):
         assert np.percentile(np.linalg.norm(back - x[:500], axis=1), 95) <= 0.1
     q = quality(chain, x, spacing=15.0)
     assert q["folded_fraction"] == 0.0 and q["jacobian_min"] > 0 and q["inverse_consistency_p95_mm"] <= 0.1
+
+
+class _Folding(Transform):
+    """``phi(x) = x + (a sin(b x_0), 0, 0)``: ``det D phi = 1 + ab cos(b x_0)``, folded where ``cos <= -1/(ab)``."""
+
+    def __init__(self, a: float, b: float) -> None:
+        self.a, self.b = a, b
+
+    def _apply(self, points: torch.Tensor) -> torch.Tensor:
+        out = points.clone()
+        out[:, 0] += self.a * torch.sin(self.b * points[:, 0])
+        return out
+
+
+def test_jacobian_volume_file_matches_simpleitk_and_counts_folds(tmp_path):
+    grid = io.ImageGeometry((22, 20, 19), (3.0, 3.5, 4.0), (-33.0, -35.0, -38.0))  # 19 slices: two slabs of 16
+    phi = AffineTransform(np.diag([1.05, 0.97, 1.1]) + 0.02, [3.0, -2.0, 5.0]).then(BreathingTransform(MOTION))
+    path = io.write_volume(tmp_path / "jacobian.nrrd", jacobian_volume(phi, grid))
+    image = sitk.ReadImage(str(path))
+    assert image.GetPixelID() == sitk.sitkFloat32 and image.GetSize() == grid.size
+    np.testing.assert_allclose(image.GetSpacing(), grid.spacing)
+    np.testing.assert_allclose(image.GetOrigin(), grid.origin)
+    det = sitk.GetArrayFromImage(image)
+    # independent reference: SimpleITK's Jacobian determinant of the forward displacement phi(x) - x on the grid
+    nx, ny, nz = grid.size
+    k, j, i = np.meshgrid(np.arange(nz), np.arange(ny), np.arange(nx), indexing="ij")
+    centres = grid.index_to_world(np.stack([i, j, k], -1).reshape(-1, 3))
+    field = sitk.GetImageFromArray((phi.transform_points(centres) - centres).reshape(nz, ny, nx, 3), isVector=True)
+    grid.apply_to(field)
+    reference = sitk.GetArrayFromImage(sitk.DisplacementFieldJacobianDeterminant(field))
+    assert det.min() > 1.0 and det.max() > 1.3  # the motion expands the lung
+    np.testing.assert_allclose(det[1:-1, 1:-1, 1:-1], reference[1:-1, 1:-1, 1:-1], rtol=1e-4)
+    assert folded_fraction(io.read_volume(path)) == 0.0
+    # a map folded on a third of every period (ab = 2: cos(b x) <= -1/2), sampled over whole periods
+    grid = io.ImageGeometry((120, 3, 3), (0.5, 1.0, 1.0), (0.25, 0.0, 0.0))
+    b = 2 * np.pi / 20.0  # a 20 mm period, 6 periods on the grid
+    folds = jacobian_volume(_Folding(a=2.0 / b, b=b), grid)
+    assert folds.array.dtype == np.float32 and folded_fraction(folds) == pytest.approx(1 / 3, abs=0.02)
+    with pytest.raises(ValueError, match="mask"):
+        folded_fraction(folds, mask=np.ones((2, 2, 2), bool))
 
 
 # -------------------------------------------------------------------------------- field and warped volume
@@ -221,6 +263,7 @@ def test_register_cli_writes_field_warped_ct_and_quality(tmp_path, vessel_subset
     out = tmp_path / "out"
     rc = main(["register", "--moving", str(tmp_path / "moving.vtk"), "--fixed", str(tmp_path / "fixed.vtk"),
                "--method", "srobot-spline", "--out", str(out), "--field-spacing", "15", "--quality-spacing", "20",
+               "--blur", "20",  # about 2x the sampling of 600 points: the matchings converge in a few iterations
                "--warp-image", str(tmp_path / "moving_ct.nrrd")])
     assert rc == 0
     report = json.loads((out / "report.json").read_text())
