@@ -238,6 +238,21 @@ def initial_momentum(q: torch.Tensor, v: torch.Tensor, kernel: MultiGaussianKern
     return v / density
 
 
+def farthest_point_sampling(points: torch.Tensor, k: int, seed: int = 0) -> np.ndarray:
+    """Sorted indices of ``k`` of the (N, 3) ``points`` by farthest point sampling: a seeded first point, then each
+    next one the farthest from those already picked (the paper's control points of the spline and LDDMM models).
+    O(N k) time, O(N) memory."""
+    pts = points.detach().cpu().double().numpy()
+    k = min(int(k), len(pts))
+    picked = np.empty(k, dtype=np.int64)
+    picked[0] = np.random.default_rng(seed).integers(len(pts))
+    d2 = ((pts - pts[picked[0]]) ** 2).sum(1)
+    for n in range(1, k):
+        picked[n] = int(d2.argmax())
+        np.minimum(d2, ((pts - pts[picked[n]]) ** 2).sum(1), out=d2)
+    return np.sort(picked)
+
+
 def linearized_momentum(x: torch.Tensor, v: torch.Tensor, w: torch.Tensor, q: torch.Tensor,
                         kernel: MultiGaussianKernel, regularization: float, block: int = 4096) -> torch.Tensor:
     r"""The momentum that solves Eq. ``shooting`` to first order in time: the starting point of :func:`fit_lddmm`.
@@ -272,7 +287,8 @@ def fit_lddmm(x: Any, v: Any, w: Any = None, *, control: Any = None, n_control: 
 
         p* = argmin_p  lambda_reg <p, K_q p> / C + sum_i w_i |x_i + v_i - Morph(p, x_i)|^2   (sum_i w_i = 1)
 
-    Control points ``q``: ``control`` (C, 3) if given, else a seeded subsample of ``n_control`` moving points.
+    Control points ``q``: ``control`` (C, 3) if given, else ``n_control`` of the moving points by
+    :func:`farthest_point_sampling` (seeded): an even cover of the cloud.
     Starting momentum: the first-order solution :func:`linearized_momentum`; with ``init`` (a previous fit, whose
     control points are kept: coarse-to-fine annealing), its momentum plus the first-order correction of its residual
     ``x_i + v_i - init(x_i)`` when that lowers the objective.
@@ -307,9 +323,7 @@ def fit_lddmm(x: Any, v: Any, w: Any = None, *, control: Any = None, n_control: 
         else:
             if int(n_control) < 1:
                 raise ValueError(f"n_control: must be >= 1, got {n_control}")
-            pick = np.sort(np.random.default_rng(seed).choice(xt.shape[0], size=min(int(n_control), xt.shape[0]),
-                                                              replace=False))
-            q = xt[torch.as_tensor(pick, device=device)]
+            q = xt[torch.as_tensor(farthest_point_sampling(xt, n_control, seed), device=device)]
         n_c = q.shape[0]
         p0 = linearized_momentum(xt, vt, wt, q, kernel, opts.regularization)
     momentum = p0.clone().requires_grad_(True)
