@@ -12,10 +12,12 @@ Methods (paper's lung hyperparameters, mm):
   (blur 1 mm, balanced OT, radius-proportional masses).
 - ``srobot-spline``: affine pre-alignment, then RobOT + Nadaraya--Watson spline (Eq. ``spline``) with the lung
   multi-Gaussian kernel (3, 6, 9 mm; 0.2, 0.3, 0.5).
-- ``srobot-lddmm``: affine pre-alignment, then LDDMM (Eq. ``shooting``, same kernel) fitted coarse to fine: one
-  RobOT matching and one momentum fit per blur of ``blur_schedule`` (multiples of ``blur``, largest first), each
-  fit warm-started from the previous one. For CPU budgets the data term uses a seeded subsample of
-  ``lddmm_fit_points`` matched points and the momentum lives on ``lddmm_control`` of them.
+- ``srobot-lddmm``: affine pre-alignment, then LDDMM (Eq. ``shooting``, same kernel): one RobOT matching and one
+  momentum fit per blur of ``blur_schedule`` (multiples of ``blur``, largest first: coarse to fine, each fit
+  warm-started from the previous one; default one blur). For CPU budgets the data term uses a seeded subsample of
+  ``lddmm_fit_points`` matched points and the momentum lives on ``lddmm_control`` of them (farthest point
+  sampling). On 10,000 points of the shared vessel pair a 4/2/1 schedule took 7x the time of one blur and fitted
+  worse (mean error 7.9 vs 7.5 mm, random control points).
 
 ``smoothing_passes`` > 0 appends the D-RobOT post-processing to ``srobot-spline`` and ``srobot-lddmm``: a RobOT
 matching of the warped moving points (unbalanced, ``smoothing_reach`` = 10 mm as the paper) smoothed by the
