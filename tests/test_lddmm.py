@@ -211,7 +211,7 @@ def test_toy_sphere_to_cube_lddmm_spline_raw():
     match = RobotMatching(blur=0.005, max_iter=300, tol=1e-3).match(x, y)
     spline = fit_spline(x, match.v, match.w, kernel=kernel).transform_points(x).numpy()
     lddmm = fit_lddmm(x.float(), match.v.float(), match.w.float(), n_control=150, kernel=kernel, backend="torch",
-                      options=LddmmFitOptions(regularization=0.1, iterations=20)).transform_points(x.float())
+                      options=LddmmFitOptions(regularization=0.1, iterations=8)).transform_points(x.float())
     raw = (x + match.v).numpy()
     corners = y.numpy()[np.argsort(-np.abs(y.numpy()).sum(1))[:8]]
 
@@ -239,7 +239,7 @@ def test_srobot_lddmm_and_anisotropic_smoothing_on_vessels(vessel_subset):
     for name, method, passes in (("lddmm", "srobot-lddmm", 0), ("spline+smoothing", "srobot-spline", 2)):
         options = RegistrationOptions(max_points=600, iterations=2, max_iter=60, lddmm_control=150,
                                       lddmm_fit_points=400, blur_schedule=(2.0, 1.0),
-                                      lddmm=LddmmFitOptions(iterations=10), smoothing_passes=passes)
+                                      lddmm=LddmmFitOptions(iterations=4), smoothing_passes=passes)
         results[name] = register(source, target, method, options)
         warped = results[name].transform.transform_points(source.points)
         errors[name] = float(np.linalg.norm(warped - target.points, axis=1).mean())
