@@ -3,25 +3,37 @@
 What is measured
 ----------------
 :func:`RobotSlicer.Logic.pipeline.register` with ``srobot-spline`` and ``srobot-lddmm`` (affine pre-alignment
-included in both, default options unless given: lung kernel 3/6/9 mm, LDDMM with 1,000 control points, a 5,000-point
-data term, RK4 with 5 steps, L-BFGS 30 evaluations per blur of the schedule 4/2/1 x blur), optionally followed by
-the vessel-preserving smoothing (``--smoothing-passes``, paper: 2), on N = M points of the shared synthetic vessel
-pair (30,000 points; 60,000 by jittered copies, as ``bench/robot_matching.py`` builds them). Reported: wall time,
-the mean and 95th-percentile error of the warped moving points against their ground-truth partners (point i <-> i),
-and the paper's figures (Tab. ``lung``, 60k points on a GPU: spline 2.77 s, LDDMM 42.3 s).
+included in both; the pipeline's default options unless given: lung kernel 3/6/9 mm; LDDMM on 500 farthest-point
+control points, a 2,000-point data term, RK4 with 5 steps, 10 L-BFGS evaluations from the first-order momentum),
+followed by ``--smoothing-passes`` (default 2, as the paper) vessel-preserving post-processing passes (unbalanced
+RobOT, reach 10 mm, then the anisotropic spline with s_local = 8 mm). One row per stage of the same run: the model
+alone, after pass 1, after pass 2; ``time s`` is the registration time until that stage ended.
+
+Two tables in one:
+
+- **Accuracy** (``--pair-points``): the shared synthetic vessel pair (30,000 points per cloud, point i of the source
+  corresponds to point i of the target: dense ground truth). The registration matches ``max_points`` = N points of
+  each cloud (independent seeded subsets, as two scans sample a tree differently; N = 30,000 uses all points); the
+  errors are those of the fitted transform on all 30,000 source points against their partners (mean, median, p95).
+- **Scale** (``--sizes``): 60,000-point clouds (the pair plus jittered copies, 0.5 mm, as
+  ``bench/robot_matching.py`` builds them) registered in full, beside the paper's Tab. ``fig:dirlab`` timings for
+  60k points on a GPU (S-RobOT spline 2.77 s, S-RobOT LDDMM 42.30 s). Errors are against the jittered partners.
 
 ``--figure PATH`` also writes the PNG of paper Fig. ``fig:reg_regress`` (sphere onto cube: source, spline, LDDMM,
 raw RobOT, target) at the paper's sizes (N = 1,922, M = 1,538, blur 0.005, balanced, kernel 0.05/0.2/0.3;
 LDDMM on 300 control points, 20 L-BFGS evaluations, for CPU time).
 
-Run from the repository root::
+Run from the repository root (one thread: the machine is shared)::
 
-    OMP_NUM_THREADS=1 .venv/bin/python bench/lddmm.py --sizes 10000 --figure bench/fig_reg_regress.png
+    OMP_NUM_THREADS=1 .venv/bin/python bench/lddmm.py --pair-points 10000 30000 --sizes 60000
+    OMP_NUM_THREADS=1 .venv/bin/python bench/lddmm.py --pair-points --sizes --figure bench/fig_reg_regress.png
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import json
 import os
 import platform
 import sys
@@ -34,9 +46,11 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from robot_matching import default_shared, make_pair  # noqa: E402 (the bench folder is not a package)
 
+from RobotSlicer.Logic.cloud import VesselCloud  # noqa: E402
+from RobotSlicer.Logic.demo import load_synthetic_pair  # noqa: E402
 from RobotSlicer.Logic.kernels import MultiGaussianKernel  # noqa: E402
 from RobotSlicer.Logic.lddmm import LddmmFitOptions, fit_lddmm  # noqa: E402
-from RobotSlicer.Logic.models import fit_spline  # noqa: E402
+from RobotSlicer.Logic.models import ComposedTransform, fit_spline  # noqa: E402
 from RobotSlicer.Logic.ot import RobotMatching  # noqa: E402
 from RobotSlicer.Logic.pipeline import RegistrationOptions, register  # noqa: E402
 from RobotSlicer.Logic.synthetic.toy import cube_points, sphere_points  # noqa: E402
@@ -44,21 +58,50 @@ from RobotSlicer.Logic.synthetic.toy import cube_points, sphere_points  # noqa: 
 PAPER_GPU_S = {"srobot-spline": 2.77, "srobot-lddmm": 42.3}
 
 
-def run(size: int, method: str, args: argparse.Namespace) -> dict:
-    source, target = make_pair(args.shared, size, args.seed, 0.5)
+def register_in_stages(source: VesselCloud, target: VesselCloud, method: str, options: RegistrationOptions,
+                       truth: tuple[VesselCloud, VesselCloud]) -> list[dict]:
+    """Register ``source`` onto ``target``; one row per stage of the fitted chain: the model alone, then after each
+    smoothing pass. ``time s`` is the registration time until that stage ended (same run); the errors are those of
+    the chain up to that stage on the ground-truth pair ``truth`` (moving point i -> fixed point i)."""
     start = time.perf_counter()
-    options = RegistrationOptions(seed=args.seed, smoothing_passes=args.smoothing_passes,
-                                  lddmm_control=args.lddmm_control, lddmm_fit_points=args.lddmm_fit_points,
-                                  lddmm=LddmmFitOptions(iterations=args.lddmm_iterations),
-                                  blur_schedule=tuple(args.blur_schedule), max_points=args.max_points)
-    result = register(source, target, method, options)
-    seconds = time.perf_counter() - start
-    warped = np.asarray(result.transform.transform_points(torch.as_tensor(source.points)))
-    error = np.linalg.norm(warped - target.points, axis=1)
-    return {"size": size, "method": method, "seconds": seconds, "mean_mm": float(error.mean()),
-            "p95_mm": float(np.percentile(error, 95)),
-            "initial_mm": float(np.linalg.norm(source.points - target.points, axis=1).mean()),
-            "stages": result.timings_s}
+    stamps: list[float] = []
+
+    def progress(message: str) -> None:
+        if message.startswith("smoothing: pass"):
+            stamps.append(time.perf_counter() - start)
+
+    result = register(source, target, method, options, progress=progress)
+    stamps.append(time.perf_counter() - start)
+    chain = result.transform.transforms
+    n_model = len(chain) - options.smoothing_passes
+    moving, fixed = truth
+    rows = []
+    for k, seconds in enumerate(stamps):
+        warped = np.asarray(ComposedTransform(chain[:n_model + k]).transform_points(torch.as_tensor(moving.points)))
+        error = np.linalg.norm(warped - fixed.points, axis=1)
+        rows.append({"method": method + (f" + smoothing x{k}" if k else ""), "seconds": seconds,
+                     "mean_mm": float(error.mean()), "p50_mm": float(np.median(error)),
+                     "p95_mm": float(np.percentile(error, 95))})
+    return rows
+
+
+def bench_options(args: argparse.Namespace, **changes: object) -> RegistrationOptions:
+    """The registration options of the bench: the pipeline's defaults unless given on the command line."""
+    defaults = RegistrationOptions()
+    lddmm = dataclasses.replace(defaults.lddmm, **({} if args.lddmm_iterations is None
+                                                   else {"iterations": args.lddmm_iterations}))
+    return dataclasses.replace(
+        defaults, seed=args.seed, smoothing_passes=args.smoothing_passes, lddmm=lddmm,
+        lddmm_control=args.lddmm_control or defaults.lddmm_control,
+        lddmm_fit_points=args.lddmm_fit_points or defaults.lddmm_fit_points,
+        blur_schedule=tuple(args.blur_schedule or defaults.blur_schedule), **changes)
+
+
+def print_rows(points: str, rows: list[dict], paper: bool) -> None:
+    for r in rows:
+        gpu = PAPER_GPU_S.get(r["method"], float("nan")) if paper else float("nan")
+        print(f"| {points} | {r['method']} | {r['mean_mm']:.2f} | {r['p50_mm']:.2f} | {r['p95_mm']:.2f} | "
+              f"{r['seconds']:.1f} | " + (f"{gpu:.2f} |" if gpu == gpu else "- |"), flush=True)
 
 
 def figure(path: Path) -> None:
@@ -94,28 +137,38 @@ def figure(path: Path) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--sizes", type=int, nargs="+", default=[10000, 60000])
+    parser.add_argument("--pair-points", type=int, nargs="*", default=[10000],
+                        help="matched points per cloud on the shared pair (independent seeded subsets; default 10000)")
+    parser.add_argument("--sizes", type=int, nargs="*", default=[60000], help="timing sizes (jittered copies)")
     parser.add_argument("--methods", nargs="+", default=list(PAPER_GPU_S))
-    parser.add_argument("--smoothing-passes", type=int, default=0)
+    parser.add_argument("--smoothing-passes", type=int, default=2, help="vessel-preserving passes (paper: 2)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--shared", type=Path, default=default_shared())
     parser.add_argument("--figure", type=Path, default=None)
-    parser.add_argument("--lddmm-control", type=int, default=1000, help="LDDMM control points (default 1000)")
-    parser.add_argument("--lddmm-fit-points", type=int, default=5000, help="LDDMM data-term points (default 5000)")
-    parser.add_argument("--lddmm-iterations", type=int, default=30, help="L-BFGS evaluations per blur (default 30)")
-    parser.add_argument("--blur-schedule", type=float, nargs="+", default=[4.0, 2.0, 1.0])
-    parser.add_argument("--max-points", type=int, default=None, help="matching subsample (default: all)")
-    parser.add_argument("--no-table", action="store_true", help="only write --figure")
+    parser.add_argument("--lddmm-control", type=int, default=None, help="LDDMM control points")
+    parser.add_argument("--lddmm-fit-points", type=int, default=None, help="LDDMM data-term points")
+    parser.add_argument("--lddmm-iterations", type=int, default=None, help="L-BFGS evaluations per blur")
+    parser.add_argument("--blur-schedule", type=float, nargs="+", default=None)
+    parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1: the machine is shared)")
     args = parser.parse_args(argv)
+    torch.set_num_threads(args.threads)
     print(f"# {platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}, "
-          f"{torch.get_num_threads()} threads, OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS')}")
-    print("| points | method | time s (this CPU) | paper GPU s (60k) | mean error mm | p95 mm | initial mm |")
+          f"{torch.get_num_threads()} threads, OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS')}, "
+          f"load average {os.getloadavg()[0]:.2f} at start")
+    print(f"# options: {json.dumps(bench_options(args).describe())}")
+    print("| points | method | mean error mm | p50 mm | p95 mm | time s (this CPU) | paper GPU s (60k) |")
     print("|---|---|---|---|---|---|---|")
-    for size in [] if args.no_table else args.sizes:
+    pair = load_synthetic_pair(args.shared / "data" / "synthetic_vessel_pair")
+    for n in args.pair_points:
         for method in args.methods:
-            r = run(size, method, args)
-            print(f"| {size} | {method} | {r['seconds']:.1f} | {PAPER_GPU_S.get(method, float('nan')):.2f} | "
-                  f"{r['mean_mm']:.2f} | {r['p95_mm']:.2f} | {r['initial_mm']:.2f} |", flush=True)
+            rows = register_in_stages(*pair, method, bench_options(args, max_points=n), pair)
+            print_rows(f"{n} of {len(pair[0])} (pair)", rows, paper=False)
+    for size in args.sizes:
+        clouds = make_pair(args.shared, size, args.seed, 0.5)
+        for method in args.methods:
+            print_rows(f"{size} (jittered copies)", register_in_stages(*clouds, method, bench_options(args), clouds),
+                       paper=True)
+    print(f"# load average {os.getloadavg()[0]:.2f} at the end")
     if args.figure is not None:
         figure(args.figure)
     return 0
