@@ -278,7 +278,7 @@ def test_register_cli_writes_field_warped_ct_and_quality(tmp_path, vessel_subset
     assert q["grid"]["spacing_mm"] == [20.0, 20.0, 20.0]
     field = io.read_transform(out / "transform.h5")
     assert isinstance(field, io.DisplacementField)
-    warped = io.read_volume(out / "moving_image_warped.nrrd")
+    warped = io.read_volume(out / "moving_warped.nrrd")
     assert warped.geometry.size == field.geometry.size and warped.array.dtype == np.int16
     assert main(["register", "--moving", str(tmp_path / "moving.vtk"), "--fixed", str(tmp_path / "fixed.vtk"),
                  "--out", str(tmp_path / "bad"), "--field-spacing", "0"]) == 2

@@ -13,7 +13,8 @@ format of :mod:`RobotSlicer.Logic.io`, with optional lung masks and landmarks. T
 ``moving_landmarks_warped.{fcsv,mrk.json,csv}``  phi(moving landmarks), LPS
 ``moving_warped.nrrd``                           the moving CT resampled on the fixed CT grid (moving CT or
                                                  ``warp_image`` given)
-``jacobian.nrrd``                                det D phi over the moving lung region (spline and LDDMM methods)
+``jacobian.nrrd``                                det D phi over the moving CT's extent or cloud's box (spline
+                                                 and LDDMM methods), moving space
 ``config.json``                                  the effective configuration (give it back with ``--config``)
 ``report.json``                                  method, parameters, timings per stage, point counts, versions,
                                                  TRE before / after (and snapped to voxels), quality
@@ -52,7 +53,8 @@ from .transfer import (
     bounding_geometry,
     dense_view,
     displacement_field,
-    jacobian_determinant,
+    folded_fraction,
+    jacobian_volume,
     quality,
     resampled_geometry,
     warp_volume,
@@ -251,7 +253,7 @@ def run_job(inputs: JobInputs, config: JobConfig, out: str | os.PathLike, report
                                            else "displacement field grid"}
         if method in SMOOTH_METHODS:
             with reporter.stage("quality"):
-                report.update(_quality(dense, moving.points, config, stage_dir))
+                report.update(_quality(dense, moving.points, loaded.moving_ct, config, stage_dir))
         if config.outputs.figure:
             with reporter.stage("report figure"):
                 from .report_figure import write_report_figure
@@ -305,17 +307,21 @@ def _field(transform, loaded: _Loaded, fixed_space: np.ndarray, config: JobConfi
                                    "grid": where, **field.parameters()}}
 
 
-def _quality(transform, moving_points: np.ndarray, config: JobConfig, stage_dir: Path) -> dict:
-    """The ``quality`` report over the moving cloud's box and ``jacobian.nrrd`` (det D phi, moving space)."""
+def _quality(transform, moving_points: np.ndarray, moving_ct: io.Volume | None, config: JobConfig,
+             stage_dir: Path) -> dict:
+    """The ``quality`` report over the moving cloud's box and ``jacobian.nrrd``: det D phi on the moving CT's
+    extent (else the moving cloud's box) at ``outputs.quality_spacing`` mm, moving (exhale) space."""
     spacing = config.outputs.quality_spacing
     summary = quality(transform, moving_points, spacing)
-    grid = bounding_geometry(moving_points, spacing, margin=0.0)
-    det = jacobian_determinant(transform, grid).astype(np.float32)
-    io.write_volume(stage_dir / "jacobian.nrrd", io.Volume(det, grid))
+    grid = (resampled_geometry(moving_ct.geometry, spacing) if moving_ct is not None
+            else bounding_geometry(moving_points, spacing, margin=0.0))
+    jacobian = jacobian_volume(transform, grid)
+    io.write_volume(stage_dir / "jacobian.nrrd", jacobian)
     return {"quality": {"region": "bounding box of the moving cloud", "splines": "sampled (transfer.dense_view)",
                         **summary},
-            "jacobian": {"file": "jacobian.nrrd", "space": "moving (exhale)", "folded_fraction":
-                         float((det <= 0).mean()), "spacing_mm": spacing}}
+            "jacobian": {"file": "jacobian.nrrd", "space": "moving (exhale)",
+                         "grid": "moving CT extent" if moving_ct is not None else "moving cloud's box",
+                         "folded_fraction": folded_fraction(jacobian), "spacing_mm": spacing}}
 
 
 def describe_device(device: torch.device) -> str:

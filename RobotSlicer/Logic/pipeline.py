@@ -209,8 +209,6 @@ class _Run:
         if not opts.blur_schedule:
             raise ValueError("blur_schedule: at least one blur factor is needed")
         n, m = x.shape[0], self.y.shape[0]
-        if opts.lddmm_fit_points is not None and int(opts.lddmm_fit_points) < 1:
-            raise ValueError(f"lddmm_fit_points: must be >= 1 or None, got {opts.lddmm_fit_points}")
         n_fit = n if opts.lddmm_fit_points is None else min(n, int(opts.lddmm_fit_points))
         moving_order = torch.as_tensor(np.random.default_rng(opts.seed).permutation(n), device=x.device)
         fixed_order = torch.as_tensor(np.random.default_rng(opts.seed + 1).permutation(m), device=x.device)
