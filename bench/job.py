@@ -8,6 +8,9 @@ Cases (same run, same machine):
   report figure.
 - ``demo centerlines``: the same pair registered through its *true* centerlines instead of the extracted particles,
   with the same method: the landmark error difference is what particle extraction costs (issue: within 0.5 mm).
+  The inhale centerline is phi of the exhale samples (point-to-point correspondence, an optimistic reference).
+- ``demo resampled``: the true centerlines, each side resampled on its own 1 mm voxel grid (inconsistent sampling,
+  as two extractions have) -- the fairer reference.
 - ``shared pair``: the shared synthetic vessel pair (30k points, 300 landmarks picked as in the tests).
 
     ROBOTSLICER_SHARED=../shared .venv/bin/python bench/job.py [--preset lung] [--method srobot-spline]
@@ -32,6 +35,7 @@ from RobotSlicer.Logic.config import PRESETS, build_config  # noqa: E402
 from RobotSlicer.Logic.demo import load_synthetic_pair  # noqa: E402
 from RobotSlicer.Logic.job import JobInputs, run_job  # noqa: E402
 from RobotSlicer.Logic.progress import Reporter  # noqa: E402
+from RobotSlicer.Logic.synthetic import voxel_grid_resample  # noqa: E402
 
 
 def _demo_pair(folder: Path) -> dict[str, Path]:
@@ -66,6 +70,9 @@ def main() -> int:
     work = Path(tempfile.mkdtemp(prefix="robotslicer-bench-job-"))
     demo = _demo_pair(work / "demo")
     shared = _shared_pair(args.shared, work / "shared")
+    for side in ("exhale", "inhale"):
+        resampled = voxel_grid_resample(io.read_cloud(demo[f"{side}_centerlines"]), 1.0)
+        demo[f"{side}_resampled"] = io.write_cloud(work / "demo" / f"{side}_centerlines_1mm.vtk", resampled)
     cases = {
         "demo CT": JobInputs(moving=demo["exhale_ct"], fixed=demo["inhale_ct"],
                              moving_landmarks=demo["exhale_landmarks"], fixed_landmarks=demo["inhale_landmarks"]),
@@ -73,6 +80,9 @@ def main() -> int:
                                       moving_landmarks=demo["exhale_landmarks"],
                                       fixed_landmarks=demo["inhale_landmarks"], fixed_image=demo["inhale_ct"],
                                       warp_image=demo["exhale_ct"]),
+        "demo resampled": JobInputs(moving=demo["exhale_resampled"], fixed=demo["inhale_resampled"],
+                                    moving_landmarks=demo["exhale_landmarks"],
+                                    fixed_landmarks=demo["inhale_landmarks"], fixed_image=demo["inhale_ct"]),
         "shared pair": JobInputs(**shared),
     }
     reports = {}
@@ -90,8 +100,9 @@ def main() -> int:
                                                          for r in reports.values()))
     for key in ("initial_tre_mm", "tre_mm"):
         print(f"{key + ' mean':<{width}}" + "".join(f"{r[key]['mean']:>18.2f}" for r in reports.values()))
-    cost = reports["demo CT"]["tre_mm"]["mean"] - reports["demo centerlines"]["tre_mm"]["mean"]
-    print(f"\nlandmark error of extracted particles minus true centerlines: {cost:+.2f} mm (target <= 0.5 mm)")
+    for reference in ("demo centerlines", "demo resampled"):
+        cost = reports["demo CT"]["tre_mm"]["mean"] - reports[reference]["tre_mm"]["mean"]
+        print(f"landmark error of extracted particles minus {reference}: {cost:+.2f} mm (target <= 0.5 mm)")
     print(f"outputs under {work}")
     return 0
 
