@@ -35,6 +35,7 @@ from pathlib import Path
 from . import io
 from .config import JOB_METHODS, PRESETS, build_config, parse_assignment, read_config_file
 from .evaluation import dirlab_table, snap_to_voxel, tre_stats
+from .pipeline import BACKENDS
 from .progress import LOGGER, logging_to_stderr
 
 #: Register flags that are shortcuts of nested configuration names.
@@ -91,7 +92,7 @@ def _job_arguments(parser: argparse.ArgumentParser) -> None:
                         help="set any parameter, e.g. registration.lddmm.iterations=50 (repeatable)")
     parser.add_argument("--blur", type=float, default=s, help="RobOT blur sigma, mm (default: sampling distance)")
     parser.add_argument("--reach", type=_reach, default=s, help="RobOT reach tau, mm, or 'inf' (balanced)")
-    parser.add_argument("--backend", default=s, choices=("auto", "tensorized", "online", "multiscale", "sparse"))
+    parser.add_argument("--backend", default=s, choices=BACKENDS)
     parser.add_argument("--max-points", type=int, default=s, help="match on at most this many points per cloud")
     parser.add_argument("--smoothing-passes", type=int, default=s,
                         help="vessel-preserving RobOT + anisotropic spline post-processing passes (paper: 2)")
@@ -269,20 +270,12 @@ def _extract(args: argparse.Namespace) -> tuple[int, str]:
 
 def _landmark_pair(args: argparse.Namespace) -> tuple[io.ImageGeometry | None, tuple, tuple]:
     """Read --moving-landmarks / --fixed-landmarks (with their image grids) and check that their rows pair up."""
+    from .job import landmark_grids, read_landmark_pair
+
     if not (args.moving_landmarks and args.fixed_landmarks):
         raise BadInputError("--moving-landmarks, --fixed-landmarks: both are needed (or --dirlab-folder)")
-    if args.dirlab_case and (args.moving_image or args.fixed_image):
-        raise BadInputError("--dirlab-case: give either a DIR-Lab case or --moving-image/--fixed-image, not both")
-    if args.dirlab_case:
-        moving_grid = fixed_grid = io.dirlab_geometry(args.dirlab_case)
-    else:
-        moving_grid = io.read_volume_geometry(args.moving_image, "--moving-image") if args.moving_image else None
-        fixed_grid = io.read_volume_geometry(args.fixed_image, "--fixed-image") if args.fixed_image else None
-    lm_moving = io.read_landmarks(args.moving_landmarks, "--moving-landmarks", geometry=moving_grid)
-    lm_fixed = io.read_landmarks(args.fixed_landmarks, "--fixed-landmarks", geometry=fixed_grid)
-    if len(lm_moving[0]) != len(lm_fixed[0]):
-        raise ValueError(f"--fixed-landmarks: {len(lm_fixed[0])} landmarks, but --moving-landmarks has "
-                         f"{len(lm_moving[0])}; rows must correspond")
+    moving_grid, fixed_grid = landmark_grids(args.dirlab_case, args.moving_image, args.fixed_image)
+    lm_moving, lm_fixed = read_landmark_pair(args.moving_landmarks, args.fixed_landmarks, moving_grid, fixed_grid)
     return fixed_grid, lm_moving, lm_fixed
 
 

@@ -128,10 +128,8 @@ def _load(inputs: JobInputs, config: JobConfig) -> _Loaded:
         raise ValueError("--moving-mask/--fixed-mask: lung masks go with CT inputs, not vessel clouds")
     if kind == "ct" and inputs.warp_image:
         raise ValueError("--warp-image: the moving CT is warped already; give it only with cloud inputs")
-    if inputs.dirlab_case and (inputs.moving_image or inputs.fixed_image):
-        raise ValueError("--dirlab-case: give either a DIR-Lab case or --moving-image/--fixed-image, not both")
+    moving_grid, fixed_grid = landmark_grids(inputs.dirlab_case, inputs.moving_image, inputs.fixed_image)
     moving_ct = fixed_ct = moving_mask = fixed_mask = None
-    dirlab = io.dirlab_geometry(inputs.dirlab_case) if inputs.dirlab_case else None
     if kind == "ct":
         moving_ct, fixed_ct = io.read_volume(inputs.moving, "--moving"), io.read_volume(inputs.fixed, "--fixed")
         moving_mask = io.read_volume(inputs.moving_mask, "--moving-mask") if inputs.moving_mask else None
@@ -139,23 +137,38 @@ def _load(inputs: JobInputs, config: JobConfig) -> _Loaded:
         for mask, ct, name in ((moving_mask, moving_ct, "--moving-mask"), (fixed_mask, fixed_ct, "--fixed-mask")):
             if mask is not None:
                 check_mask(mask, ct.geometry, name)
-        moving_grid, fixed_grid = moving_ct.geometry, fixed_ct.geometry
-    else:
-        moving_grid = io.read_volume_geometry(inputs.moving_image, "--moving-image") if inputs.moving_image else dirlab
-        fixed_grid = io.read_volume_geometry(inputs.fixed_image, "--fixed-image") if inputs.fixed_image else dirlab
-    lm_moving = lm_fixed = None
-    if inputs.moving_landmarks:
-        lm_moving = io.read_landmarks(inputs.moving_landmarks, "--moving-landmarks", geometry=moving_grid)
-    if inputs.fixed_landmarks:
-        lm_fixed = io.read_landmarks(inputs.fixed_landmarks, "--fixed-landmarks", geometry=fixed_grid)
-    if lm_moving is not None and lm_fixed is not None and len(lm_moving[0]) != len(lm_fixed[0]):
-        raise ValueError(f"--fixed-landmarks: {len(lm_fixed[0])} landmarks, but --moving-landmarks has "
-                         f"{len(lm_moving[0])}; rows must correspond")
+        moving_grid, fixed_grid = moving_ct.geometry, fixed_ct.geometry  # a CT is the grid of its landmarks
+    lm_moving, lm_fixed = read_landmark_pair(inputs.moving_landmarks, inputs.fixed_landmarks, moving_grid, fixed_grid)
     if config.outputs.snap_to_voxel and fixed_grid is None:
         raise ValueError("--snap-to-voxel: needs the fixed image grid (CT inputs, --fixed-image or --dirlab-case)")
     warp = io.read_volume(inputs.warp_image, "--warp-image") if inputs.warp_image else None
     return _Loaded(kind, moving_ct, fixed_ct, moving_mask, fixed_mask, moving_grid, fixed_grid, lm_moving, lm_fixed,
                    warp)
+
+
+def landmark_grids(dirlab_case: str | None, moving_image: Path | None, fixed_image: Path | None
+                   ) -> tuple[io.ImageGeometry | None, io.ImageGeometry | None]:
+    """The voxel grids that DIR-Lab ``.txt`` landmarks index: a DIR-Lab case (both sides), else each image's header
+    (``--moving-image`` / ``--fixed-image``); None where neither is given."""
+    if dirlab_case and (moving_image or fixed_image):
+        raise ValueError("--dirlab-case: give either a DIR-Lab case or --moving-image/--fixed-image, not both")
+    if dirlab_case:
+        grid = io.dirlab_geometry(dirlab_case)
+        return grid, grid
+    return (io.read_volume_geometry(moving_image, "--moving-image") if moving_image else None,
+            io.read_volume_geometry(fixed_image, "--fixed-image") if fixed_image else None)
+
+
+def read_landmark_pair(moving: Path | None, fixed: Path | None, moving_grid: io.ImageGeometry | None,
+                       fixed_grid: io.ImageGeometry | None) -> tuple[tuple | None, tuple | None]:
+    """``(labels, LPS points)`` of the moving and fixed landmark files given (None for a missing one); refuses two
+    files whose rows cannot correspond."""
+    lm_moving = io.read_landmarks(moving, "--moving-landmarks", geometry=moving_grid) if moving else None
+    lm_fixed = io.read_landmarks(fixed, "--fixed-landmarks", geometry=fixed_grid) if fixed else None
+    if lm_moving is not None and lm_fixed is not None and len(lm_moving[0]) != len(lm_fixed[0]):
+        raise ValueError(f"--fixed-landmarks: {len(lm_fixed[0])} landmarks, but --moving-landmarks has "
+                         f"{len(lm_moving[0])}; rows must correspond")
+    return lm_moving, lm_fixed
 
 
 def versions() -> dict[str, str]:
@@ -240,13 +253,14 @@ def run_job(inputs: JobInputs, config: JobConfig, out: str | os.PathLike, report
             dense = dense_view(result.transform)  # splines sampled once for the dense outputs
             warped_cloud = warp_cloud(dense, moving)
             io.write_cloud(stage_dir / "moving_points_warped.vtk", warped_cloud)
-            report.update(_landmarks(result.transform, loaded, config, stage_dir))
-            report.update(_field(dense, loaded, np.concatenate([fixed.points, warped_cloud.points]), config,
-                                 stage_dir))
+            entries, landmark_points = _landmarks(result.transform, loaded, config, stage_dir)
+            report.update(entries)
+            field, entries = _field(dense, loaded, np.concatenate([fixed.points, warped_cloud.points]), config,
+                                    stage_dir)
+            report.update(entries)
         moving_image = loaded.moving_ct if loaded.moving_ct is not None else loaded.warp_image
         if moving_image is not None:
             with reporter.stage("warp moving CT"):
-                field = io.read_transform(stage_dir / "transform.h5")
                 warped = warp_volume(moving_image, field, loaded.fixed_grid or field.geometry)
                 io.write_volume(stage_dir / "moving_warped.nrrd", warped)
                 report["moving_warped"] = {"file": "moving_warped.nrrd", "grid": "fixed image" if loaded.fixed_grid
@@ -259,10 +273,9 @@ def run_job(inputs: JobInputs, config: JobConfig, out: str | os.PathLike, report
                 from .report_figure import write_report_figure
 
                 write_report_figure(stage_dir / "report.png", moving.points, fixed.points, warped_cloud.points,
-                                    report.get("_landmark_points"), title=f"{method}: {inputs.moving.name} -> "
+                                    landmark_points, title=f"{method}: {inputs.moving.name} -> "
                                     f"{inputs.fixed.name}")
                 report["figure"] = "report.png"
-        report.pop("_landmark_points", None)
         report["versions"] = versions()
         report["device"] = describe_device(resolve_device(config.registration.device))
         report["timings_s"] = {**reporter.timings_s, "total": round(sum(reporter.timings_s.values()), 3)}
@@ -274,10 +287,11 @@ def run_job(inputs: JobInputs, config: JobConfig, out: str | os.PathLike, report
     return report
 
 
-def _landmarks(transform, loaded: _Loaded, config: JobConfig, stage_dir: Path) -> dict:
-    """Write phi(moving landmarks) in three formats; the TRE entries when fixed landmarks are given."""
+def _landmarks(transform, loaded: _Loaded, config: JobConfig, stage_dir: Path) -> tuple[dict, tuple | None]:
+    """Write phi(moving landmarks) in three formats; the report entries (TRE when fixed landmarks are given) and
+    the ``(moving, warped, fixed)`` landmark points for the figure (None without fixed landmarks)."""
     if loaded.landmarks_moving is None:
-        return {}
+        return {}, None
     labels, points = loaded.landmarks_moving
     warped = np.asarray(transform.transform_points(points))
     for suffix in WARPED_LANDMARK_SUFFIXES:
@@ -290,12 +304,14 @@ def _landmarks(transform, loaded: _Loaded, config: JobConfig, stage_dir: Path) -
         entries["tre_mm"] = tre_stats(warped, target)
         if config.outputs.snap_to_voxel:
             entries["tre_snapped_to_voxel_mm"] = tre_stats(snap_to_voxel(warped, loaded.fixed_grid), target)
-        entries["_landmark_points"] = (points, warped, target)
-    return entries
+        return entries, (points, warped, target)
+    return entries, None
 
 
-def _field(transform, loaded: _Loaded, fixed_space: np.ndarray, config: JobConfig, stage_dir: Path) -> dict:
-    """Write ``transform.h5`` over the fixed image extent (or the bounding box of ``fixed_space`` + 10 mm)."""
+def _field(transform, loaded: _Loaded, fixed_space: np.ndarray, config: JobConfig, stage_dir: Path
+           ) -> tuple[io.DisplacementField, dict]:
+    """Write ``transform.h5`` over the fixed image extent (or the bounding box of ``fixed_space`` + 10 mm); the field
+    and its report entries."""
     spacing = config.outputs.field_spacing
     if loaded.fixed_grid is not None:
         grid, where = resampled_geometry(loaded.fixed_grid, spacing), "fixed image extent"
@@ -303,8 +319,8 @@ def _field(transform, loaded: _Loaded, fixed_space: np.ndarray, config: JobConfi
         grid, where = bounding_geometry(fixed_space, spacing), "bounding box of the fixed and warped clouds + 10 mm"
     field = displacement_field(transform, grid)
     io.write_transform(stage_dir / "transform.h5", field)
-    return {"displacement_field": {"file": "transform.h5", "convention": "ITK resampling (fixed -> moving)",
-                                   "grid": where, **field.parameters()}}
+    return field, {"displacement_field": {"file": "transform.h5", "convention": "ITK resampling (fixed -> moving)",
+                                          "grid": where, **field.parameters()}}
 
 
 def _quality(transform, moving_points: np.ndarray, moving_ct: io.Volume | None, config: JobConfig,
