@@ -245,7 +245,8 @@ def test_srobot_lddmm_and_anisotropic_smoothing_on_vessels(vessel_subset):
         errors[name] = float(np.linalg.norm(warped - target.points, axis=1).mean())
     assert errors["lddmm"] < 0.5 * initial and errors["spline+smoothing"] < 0.6 * initial
     kinds = [t["type"] for t in results["spline+smoothing"].transform.parameters()["transforms"]]
-    assert kinds == ["affine", "spline", "anisotropic spline", "anisotropic spline"]
+    passes = len(results["spline+smoothing"].options.spline_reaches)
+    assert kinds == ["affine", *["spline"] * passes, "anisotropic spline", "anisotropic spline"]
     assert [t["type"] for t in results["lddmm"].transform.parameters()["transforms"]] == ["affine", "lddmm"]
     blur = results["lddmm"].options.blur  # coarse to fine: 2 x blur, then blur
     assert [m["stage"] for m in results["lddmm"].matchings][-2:] == [f"lddmm blur {2 * blur:.3g}",

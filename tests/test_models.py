@@ -12,6 +12,7 @@ from RobotSlicer.Logic import (
     GaussianKernel,
     MultiGaussianKernel,
     NearestNeighbourTransform,
+    backends,
     fit_affine,
     fit_rigid,
     fit_spline,
@@ -84,6 +85,25 @@ def test_spline_equals_nadaraya_watson_formula_on_new_points(cloud):
     for backend in ("torch", "keops"):
         phi = fit_spline(cloud, v, w, kernel=kernel, backend=backend)
         np.testing.assert_allclose(phi(query), expected, rtol=1e-9, atol=1e-9)
+
+
+def test_truncated_gaussian_sum_equals_the_dense_one_and_auto_uses_it_without_gradients(vessel_subset):
+    """The CPU truncated kernel sum (pairs within 6 deviations, by spatial blocks) against dense torch on vessel
+    points in mm; "auto" picks it on CPU for large sums that need no gradient, never when one is needed."""
+    x = torch.as_tensor(vessel_subset[0].points, dtype=torch.float64)
+    c = torch.as_tensor(vessel_subset[1].points, dtype=torch.float64)
+    values = torch.cat([torch.sin(c / 17.0) * 10.0, torch.rand(len(c), 1, dtype=torch.float64)], dim=1)
+    args = (LUNG_KERNEL.sigmas, LUNG_KERNEL.weights)
+    dense = backends.gaussian_sum(x, c, values, *args, "torch")
+    truncated = backends.gaussian_sum(x, c, values, *args, "truncated")
+    np.testing.assert_allclose(truncated.numpy(), dense.numpy(), rtol=1e-6, atol=1e-8 * float(dense.abs().max()))
+    cpu = torch.device("cpu")
+    assert backends.choose(10**8, device=cpu) == "truncated"
+    assert backends.choose(10**8, device=cpu, grad=True) in ("keops", "torch")
+    assert backends.choose(10**4, device=cpu) == "torch"
+    phi = fit_spline(x, values[:, :3], values[:, 3], kernel=LUNG_KERNEL, backend="truncated")
+    np.testing.assert_allclose(phi(x[:200]), fit_spline(x, values[:, :3], values[:, 3], kernel=LUNG_KERNEL,
+                                                        backend="torch")(x[:200]), atol=1e-6)
 
 
 def test_sampled_spline_is_close_to_the_exact_one_near_the_controls(cloud):

@@ -15,6 +15,7 @@ from scipy.spatial.transform import Rotation
 from RobotSlicer.Logic import RegistrationOptions, VesselCloud, io, register
 from RobotSlicer.Logic.cli import main
 from RobotSlicer.Logic.evaluation import snap_to_voxel
+from RobotSlicer.Logic.synthetic import make_breathing_pair
 
 
 def _rotated_with_outliers(points: np.ndarray, seed: int = 0):
@@ -39,11 +40,39 @@ def test_rigid_robot_with_reach_rejects_outliers_and_balanced_does_worse(vessel_
     robust = register(VesselCloud(x), VesselCloud(y), "robot-rigid",
                       RegistrationOptions(reach=20.0, iterations=30, max_iter=300))
     balanced = register(VesselCloud(x), VesselCloud(y), "robot-rigid",
-                        RegistrationOptions(reach=None, iterations=10, max_iter=100))
-    err_robust = _rotation_error_deg(robust.transform.rotation.numpy(), rot)
-    err_balanced = _rotation_error_deg(balanced.transform.rotation.numpy(), rot)
-    assert err_robust < 1.0
-    assert err_balanced > 2 * err_robust and err_balanced > 1.0
+                        RegistrationOptions(reach=None, refine_reach=None, iterations=10, max_iter=100))
+    # the default: balanced until settled, then refined at refine_reach = 10 mm
+    refined = register(VesselCloud(x), VesselCloud(y), "robot-rigid", RegistrationOptions(iterations=10, max_iter=100))
+    err_robust, err_balanced, err_refined = (_rotation_error_deg(r.transform.rotation.numpy(), rot)
+                                             for r in (robust, balanced, refined))
+    assert err_robust < 1.0 and err_refined < 1.0
+    assert err_balanced > 2 * max(err_robust, err_refined) and err_balanced > 1.0
+    assert [m["stage"] for m in refined.matchings][-1] == "rigid refine"
+
+
+def test_unbalanced_refinements_remove_the_bias_of_an_inhale_mass_excess():
+    """Where the lung expands, an inhale CT shows longer, wider vessels: its particles weigh more (radius x length
+    ~ det(D phi)^(2/3)). Balanced OT turns that mass excess into displacement; the default schedule (balanced affine,
+    then refine_reach and the spline_reaches passes) does not. Synthetic breathing pair, true motion known;
+    independent 4,000-point samplings of the two centerlines."""
+    pair = make_breathing_pair(0, volumes=False)
+    rng = np.random.default_rng(0)
+    exhale, inhale = pair.exhale_centerline, pair.inhale_centerline
+    i = np.sort(rng.choice(len(exhale), 4000, replace=False))
+    j = np.sort(rng.choice(len(inhale), 4000, replace=False))
+    det = pair.motion.jacobian_determinant(exhale.points[j])  # inhale point j is phi(exhale point j)
+    moving = VesselCloud(exhale.points[i], radius=exhale.radius[i])
+    fixed = VesselCloud(inhale.points[j], radius=inhale.radius[j] * det ** (1 / 3),
+                        weights=inhale.radius[j] * det ** (2 / 3))
+    errors = {}
+    for name, options in (("balanced", RegistrationOptions(refine_reach=None, spline_reaches=(None,))),
+                          ("default", RegistrationOptions())):
+        result = register(moving, fixed, "srobot-spline", options)
+        errors[name] = result.transform(pair.exhale_landmarks) - pair.inhale_landmarks
+    mean = {k: float(np.linalg.norm(e, axis=1).mean()) for k, e in errors.items()}
+    bias = {k: float(np.linalg.norm(e.mean(axis=0))) for k, e in errors.items()}
+    assert mean["default"] < 0.7 * mean["balanced"], mean
+    assert bias["default"] < 0.5 < bias["balanced"], bias
 
 
 @pytest.fixture(scope="module")

@@ -1,4 +1,5 @@
-"""The two computational backends of the library: KeOps symbolic reductions and dense (row-chunked) torch.
+"""The computational backends of the library: KeOps symbolic reductions, dense (row-chunked) torch and, for
+Gaussian sums on CPU, truncated torch.
 
 Every N x M interaction in RobotSlicer -- the log-sum-exp of the Sinkhorn updates, the soft-max averages of the RobOT
 matching, the Gaussian sums of the spline models -- goes through the functions of this module, which have one
@@ -8,6 +9,11 @@ signature and two implementations:
 - ``"torch"``: dense torch, processed by blocks of rows so that at most ``block_elements`` pairs are held at once.
   Exact same formulas; used for small problems and on machines where KeOps cannot compile. When gradients are
   required, autograd keeps each block for the backward pass (O(N x M) memory): use it on small problems only.
+
+Gaussian sums have a third implementation, ``"truncated"`` (:func:`truncated_gaussian_sum`): only the pairs closer
+than ``TRUNCATION`` kernel deviations, found by spatial blocks. On a 2-core CPU, 44k x 44k vessel points with the
+lung kernel: 36-60 s with KeOps, a few seconds truncated. ``"auto"`` uses it on CPU for large sums that need no
+gradient (spline and LDDMM evaluation at points).
 
 :func:`keops_available` compiles one tiny kernel the first time it is called, logs the outcome, and remembers it.
 """
@@ -138,6 +144,8 @@ def gaussian_sum(
 
     Shapes: ``x`` (N, 3), ``c`` (M, 3), ``values`` (M, K); returns (N, K). ``sigmas`` in the units of ``x``.
     """
+    if backend == "truncated":
+        return truncated_gaussian_sum(x, c, values, sigmas, coefficients)
     if backend == "keops":
         from pykeops.torch import LazyTensor
 
@@ -155,9 +163,56 @@ def gaussian_sum(
 #: Up to this many (i, j) pairs, "auto" kernel sums use dense torch blocks (no KeOps compile needed).
 TORCH_MAX_PAIRS = 1_000_000
 
+#: Truncation radius of :func:`truncated_gaussian_sum`, in kernel deviations: a dropped term weighs at most
+#: ``exp(-TRUNCATION^2 / 2) = 1.5e-8`` of a term at distance 0.
+TRUNCATION = 6.0
 
-def choose(pairs: int, backend: str = "auto") -> str:
-    """Reduction backend for a kernel sum over ``pairs`` (i, j) pairs: small or KeOps-less problems use torch."""
+#: Points per spatial block of :func:`truncated_gaussian_sum`.
+TRUNCATED_BLOCK = 128
+
+
+def truncated_gaussian_sum(x: torch.Tensor, c: torch.Tensor, values: torch.Tensor, sigmas: Sequence[float],
+                           coefficients: Sequence[float]) -> torch.Tensor:
+    r""":func:`gaussian_sum` without the pairs farther than ``TRUNCATION * max(sigmas)``, shape (N, K).
+
+    The points ``x`` are cut into spatially coherent blocks of ``TRUNCATED_BLOCK`` (k-d tree leaf order, scipy's
+    ``cKDTree``) of centre ``o`` and radius ``r``; a block meets the centres within ``r + TRUNCATION max(sigma)``
+    of ``o`` (one ball query), the others all lie farther than ``TRUNCATION`` deviations from every point of the
+    block. Each block is dense torch on coordinates relative to ``o``. Exact up to those terms; points farther than
+    the radius from every centre get 0 (KeOps would return the float32 underflow of their terms, also ~0).
+    """
+    import numpy as np
+    from scipy.spatial import cKDTree
+
+    xs = x.detach().cpu().double().numpy()
+    cs = c.detach().cpu().double().numpy()
+    reach = TRUNCATION * max(sigmas)
+    order = cKDTree(xs, leafsize=64).indices
+    centres = cKDTree(cs)
+    out = torch.zeros(x.shape[0], values.shape[1], dtype=values.dtype, device=values.device)
+    for start in range(0, len(order), TRUNCATED_BLOCK):
+        rows = order[start:start + TRUNCATED_BLOCK]
+        o = xs[rows].mean(axis=0)
+        radius = float(np.sqrt(((xs[rows] - o) ** 2).sum(1).max()))
+        near = np.asarray(centres.query_ball_point(o, radius + reach), dtype=np.int64)
+        if near.size == 0:
+            continue
+        origin = torch.as_tensor(o, dtype=x.dtype, device=x.device)
+        rows_t = torch.as_tensor(rows, device=x.device)
+        near_t = torch.as_tensor(near, device=c.device)
+        d2 = _sqdist_block(x[rows_t] - origin, c[near_t] - origin.to(c.device))
+        k = sum(a * torch.exp(-d2 / (2.0 * s * s)) for s, a in zip(sigmas, coefficients, strict=True))
+        out[rows_t] = k.to(values.dtype) @ values[near_t]
+    return out
+
+
+def choose(pairs: int, backend: str = "auto", *, device: torch.device | None = None, grad: bool = False) -> str:
+    """Reduction backend for a kernel sum over ``pairs`` (i, j) pairs: small or KeOps-less problems use torch;
+    large Gaussian sums on CPU that need no gradient (``grad``) use ``"truncated"``."""
     if backend == "auto":
-        return "torch" if pairs <= TORCH_MAX_PAIRS or not keops_available() else "keops"
-    return resolve(backend)
+        if pairs <= TORCH_MAX_PAIRS:
+            return "torch"
+        if device is not None and device.type == "cpu" and not grad:
+            return "truncated"
+        return "keops" if keops_available() else "torch"
+    return backend if backend == "truncated" else resolve(backend)
