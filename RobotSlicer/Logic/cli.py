@@ -91,7 +91,9 @@ def _job_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
                         help="set any parameter, e.g. registration.lddmm.iterations=50 (repeatable)")
     parser.add_argument("--blur", type=float, default=s, help="RobOT blur sigma, mm (default: sampling distance)")
-    parser.add_argument("--reach", type=_reach, default=s, help="RobOT reach tau, mm, or 'inf' (balanced)")
+    parser.add_argument("--reach", type=_reach, default=s,
+                        help="RobOT reach tau of the pre-alignment, mm, or 'inf' (balanced, the default); the "
+                        "refinements use registration.refine_reach and registration.spline_reaches")
     parser.add_argument("--backend", default=s, choices=BACKENDS)
     parser.add_argument("--max-points", type=int, default=s, help="match on at most this many points per cloud")
     parser.add_argument("--smoothing-passes", type=int, default=s,

@@ -58,7 +58,8 @@ REGISTER_PARAMETERS: tuple[Parameter, ...] = (
     Parameter("blur", float, 0.0, "--blur", unset=0.0, minimum=0.0, maximum=50.0,
               help="RobOT blur sigma, mm; 0: the mean sampling distance of the moving points"),
     Parameter("reach", float, 0.0, "--reach", unset=0.0, minimum=0.0, maximum=1000.0,
-              help="RobOT reach tau, mm; 0: balanced (infinite reach)"),
+              help="RobOT reach tau of the pre-alignment, mm; 0: balanced (infinite reach); the refinements "
+                   "follow their own schedule (registration.refine_reach, registration.spline_reaches)"),
     Parameter("backend", str, "auto", "--backend", choices=BACKEND_CHOICES, help="OT backend"),
     Parameter("maxPoints", int, 0, "--max-points", unset=0, minimum=0, maximum=10_000_000,
               help="match on at most this many points per cloud; 0: the preset's"),
