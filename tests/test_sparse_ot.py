@@ -91,3 +91,38 @@ def test_auto_uses_the_sparse_backend_for_large_cpu_problems():
     small = layer.shapes(rng.normal(size=(400, 3)), rng.normal(size=(300, 3)))
     assert layer._backend_for(big) == ("sparse", "sparse")
     assert layer._backend_for(small) == ("torch", "tensorized")
+
+
+def test_anderson_solves_a_slow_linear_fixed_point():
+    # T(x) = A x + b with spectral radius 0.999: plain iteration needs thousands of steps, Anderson with a memory
+    # larger than the dimension is GMRES on (I - A) x = b and reaches the solution of np.linalg.solve in ~dim steps
+    rng = np.random.default_rng(0)
+    basis = np.linalg.qr(rng.normal(size=(6, 6)))[0]
+    a_mat = (basis * np.array([0.999, 0.99, 0.9, 0.5, -0.3, 0.0])) @ basis.T
+    b = rng.normal(size=6)
+    exact = np.linalg.solve(np.eye(6) - a_mat, b)
+    accel = sparse_ot.Anderson(np.ones(6), memory=8)
+    x = np.zeros(6)
+    for _ in range(12):
+        t = a_mat @ x + b
+        x = accel.step(x, t, float(np.abs(t - x).sum()))
+    assert np.abs(x - exact).max() <= 1e-6 * np.abs(exact).max()
+
+
+def test_accelerated_balanced_sinkhorn_converges_where_plain_stalls(vessel_pair):
+    # balanced OT at blur 1 mm on 1,000 vessel points: plain Sinkhorn stalls near 3e-3 (the exact backends too),
+    # the Anderson-accelerated iterations reach tol; the result is a fixed point checked by direct sums on the plan
+    source, target = vessel_pair
+    idx = np.sort(np.random.default_rng(1).choice(len(source), 1000, replace=False))
+    x, y = source.points[idx], target.points[idx]
+    x, y = x - y.mean(0), y - y.mean(0)
+    a, b = source.masses()[idx], target.masses()[idx]
+    a, b = a / a.sum(), b / b.sum()
+    kw = dict(blur=1.0, reach=None, tol=1e-4, max_iter=1000)
+    plain = sparse_ot.sparse_potentials(x, y, a, b, memory=0, **kw)
+    fast = sparse_ot.sparse_potentials(x, y, a, b, **kw)
+    assert plain.residual > 1e-3 and fast.residual <= 1e-4 and fast.iterations < 500
+    rows, cols = fast.support.rows.numpy(), fast.support.cols.numpy()
+    plan = a[rows] * b[cols] * np.exp(fast.f[rows] + fast.g[cols] - ((x[rows] - y[cols]) ** 2).sum(1) / 2)  # eps 1
+    assert np.abs(np.bincount(rows, plan, 1000) - a).sum() <= 1e-4
+    assert np.abs(np.bincount(cols, plan, 1000) - b).sum() <= 1e-4

@@ -37,6 +37,12 @@ replaced by the mass-weighted centroids of a regular grid of cell ``2 sigma_l`` 
 the full clouds iterate until the marginal residual of :func:`RobotSlicer.Logic.ot.marginal_residual` is below
 ``tol``.
 
+**Acceleration.** Balanced Sinkhorn at small eps converges slowly: on lung vessel clouds at blur 1 mm the residual
+decays from 7.5e-3 to only 4.7e-3 between iterations 200 and 2,000 (10k points; weakly coupled vessel pieces
+exchange mass through exponentially small kernel entries; over-relaxation with a fixed omega in (1, 2) barely
+helps). The iterations are therefore Anderson-accelerated (:class:`Anderson`): about 40-70 iterations per level
+reach 1e-3.
+
 A problem whose support is not sparse (blur comparable to the clouds, see ``max_pairs_per_point``) raises
 :class:`SparseUnavailableError`; the matching layer then falls back to an exact backend.
 
@@ -74,8 +80,10 @@ ABSORB = 30.0
 #: level), each rebuild followed by at least AFTER_REBUILD iterations.
 MAX_REBUILDS = 2
 AFTER_REBUILD = 25
-#: Default over-relaxation of the Sinkhorn updates.
-OMEGA = 1.0
+#: Iterates kept by the Anderson acceleration of the Sinkhorn iterations (0: plain Sinkhorn).
+MEMORY = 8
+#: The acceleration restarts when the marginal residual exceeds this factor times the best one reached.
+RESTART = 2.0
 #: Most Sinkhorn iterations per coarse level.
 COARSE_ITER = 100
 
@@ -296,17 +304,19 @@ class _Level:
         target = self.a if self.rho is None else self.a * np.exp(-f / self.rho)
         return float(np.abs(row - target).sum() / self.a.sum())
 
-    def solve(self, f: np.ndarray, g: np.ndarray, eps: float, tol: float, max_iter: int, omega: float
+    def solve(self, f: np.ndarray, g: np.ndarray, eps: float, tol: float, max_iter: int, memory: int
               ) -> tuple[np.ndarray, np.ndarray, float, int]:
         """Sinkhorn iterations at ``eps`` from ``(f, g)`` until the residual is <= ``tol`` or ``max_iter``.
 
         The support is built from the starting potentials and checked when the iterations end; if the potentials
         have left its validity bound it is rebuilt from them (at most ``MAX_REBUILDS`` times) and at least
-        ``AFTER_REBUILD`` more iterations run on the new support. ``omega`` over-relaxes the updates.
+        ``AFTER_REBUILD`` more iterations run on the new support. The iterations are accelerated by
+        :class:`Anderson` with ``memory`` past iterates (0: plain Sinkhorn).
         """
         f, g = self.build(f, g, eps)
         lam = 1.0 if self.rho is None else 1.0 / (1.0 + eps / self.rho)
         it, budget, rebuilds = 0, max_iter, 0
+        accel = Anderson(np.sqrt(self.a / self.a.sum()), memory)
         while True:
             if max(np.abs(f - self.fb).max(), np.abs(g - self.gb).max()) > ABSORB * eps:
                 self.absorb(f, g, eps)
@@ -319,15 +329,14 @@ class _Level:
             if done and not self.valid_for(f, g, eps) and rebuilds < MAX_REBUILDS:
                 # the potentials left the support's validity bound: rebuild it, and iterate on the new support
                 f, g = self.build(f, g, eps)
+                accel.reset()
                 rebuilds += 1
                 budget = max(budget, it + AFTER_REBUILD)
                 continue
             if done:
                 break
-            f_new = lam * (self.fb - eps * np.log(sums))
-            f = f_new if omega == 1.0 else (1 - omega) * f + omega * f_new
-            g_new = lam * (self.gb - eps * np.log(self.col_sums(f)))
-            g = g_new if omega == 1.0 else (1 - omega) * g + omega * g_new
+            f = accel.step(f, lam * (self.fb - eps * np.log(sums)), residual)
+            g = lam * (self.gb - eps * np.log(self.col_sums(f)))
             it += 1
         return f, g, residual, it
 
@@ -338,6 +347,50 @@ class _Level:
         rows = self.kernel @ np.hstack([self.q * bv[:, None], bv[:, None]])
         cols = self.kernel.T @ np.hstack([self.p * au[:, None], au[:, None]])
         return rows[:, :-1] / rows[:, -1:], cols[:, :-1] / cols[:, -1:]
+
+
+class Anderson:
+    r"""Safeguarded Anderson acceleration (type II, Walker and Ni 2011) of the Sinkhorn fixed point ``f = T(f)``.
+
+    ``T(f) = F(G(f))`` is one full Sinkhorn iteration (the g-update, then the f-update). With the last ``memory``
+    differences of the iterates and of their residuals ``r_k = T(f_k) - f_k``, the next iterate is::
+
+        f_{k+1} = T(f_k) - sum_l gamma_l (Delta T)_l,    gamma = argmin || r_k - Delta R gamma ||_w
+
+    (``w = sqrt(alpha)``: the residual in mm^2 weighted by the mass of each point). Safeguard: when the marginal
+    residual grows above ``RESTART`` times the best one reached since the last restart, the history is dropped and
+    the plain Sinkhorn step ``T(f_k)`` is taken, so that a bad extrapolation costs one iteration.
+    """
+
+    def __init__(self, weight: np.ndarray, memory: int) -> None:
+        self.weight, self.memory = weight, memory
+        self.reset()
+
+    def reset(self) -> None:
+        self.f_prev = self.t_prev = None
+        self.d_res: list[np.ndarray] = []
+        self.d_t: list[np.ndarray] = []
+        self.best = math.inf
+
+    def step(self, f: np.ndarray, t: np.ndarray, residual: float) -> np.ndarray:
+        """The next iterate from ``f_k``, ``T(f_k)`` and the marginal residual of ``f_k``."""
+        if self.memory == 0:
+            return t
+        if residual > RESTART * self.best:
+            self.reset()
+        self.best = min(self.best, residual)
+        res = (t - f) * self.weight
+        if self.f_prev is not None:
+            self.d_res.append(res - self.res_prev)
+            self.d_t.append(t - self.t_prev)
+            if len(self.d_res) > self.memory:
+                del self.d_res[0], self.d_t[0]
+        self.f_prev, self.t_prev, self.res_prev = f, t, res
+        if not self.d_res:
+            return t
+        d_res = np.stack(self.d_res, 1)
+        gamma = np.linalg.lstsq(d_res, res, rcond=1e-10)[0]
+        return t - np.stack(self.d_t, 1) @ gamma
 
 
 @dataclass
@@ -365,7 +418,7 @@ def sparse_potentials(
     max_iter: int,
     truncation: float = TRUNCATION,
     max_pairs_per_point: int = MAX_PAIRS_PER_POINT,
-    omega: float = OMEGA,
+    memory: int = MEMORY,
     coarse_iter: int = COARSE_ITER,
 ) -> SparseSolution:
     r"""Potentials of Eq. ``unbalanced_Sinkhorn`` at ``eps = blur^2`` by truncated multiscale Sinkhorn.
@@ -382,8 +435,9 @@ def sparse_potentials(
         Pairs with ``C - f' - g' > truncation * eps`` are dropped.
     max_pairs_per_point : int
         Raise :class:`SparseUnavailableError` when a support exceeds this many pairs per point.
-    omega : float
-        Over-relaxation of the Sinkhorn updates, in [1, 2).
+    memory : int
+        Iterates kept by the Anderson acceleration of the Sinkhorn iterations (:class:`Anderson`); 0 for plain
+        Sinkhorn.
     coarse_iter : int
         Most Sinkhorn iterations on each coarse level (each stops earlier at ``tol``).
 
@@ -408,7 +462,7 @@ def sparse_potentials(
             f, g = np.zeros(len(gp.points)), np.zeros(len(gq.points))
         else:
             f, g = _refine(level, f, g, grids, (gp, gq), p, q)
-        f, g, res, its = new.solve(f, g, sigma * sigma, tol, coarse_iter, omega)
+        f, g, res, its = new.solve(f, g, sigma * sigma, tol, coarse_iter, memory)
         log.debug("sparse: level sigma %.3g: %d x %d points, %d iterations, residual %.3g", sigma,
                   len(gp.points), len(gq.points), its, res)
         it_coarse += its
@@ -417,7 +471,7 @@ def sparse_potentials(
         level, grids = new, (gp, gq)
     f, g = _refine(level, f, g, grids, (None, None), p, q)
     eps = blur * blur
-    f, g, residual, it = fine.solve(f, g, eps, tol, max_iter, omega)
+    f, g, residual, it = fine.solve(f, g, eps, tol, max_iter, memory)
     # Final support: the pairs within ``truncation`` of the final potentials (what the matching sums over).
     gap = fine.cost - (f + eps * fine.log_a)[fine.rows] - (g + eps * fine.log_b)[fine.cols]
     keep = gap <= (truncation + fine.log_size) * eps
