@@ -21,7 +21,11 @@ def vessel_patch(vessel_pair):
     return src.points, tgt.points, src.masses(), tgt.masses()
 
 
-def test_truncated_pairs_are_exactly_the_pairs_below_the_bound():
+@pytest.mark.parametrize("block", [None, 8.0])
+def test_truncated_pairs_are_exactly_the_pairs_below_the_bound(block, monkeypatch):
+    # block None: one global query; 8.0: the moving points split into cubes of 8 mm, each queried on its own
+    if block is not None:
+        monkeypatch.setattr(sparse_ot, "BLOCK_MIN_POINTS", 0)
     rng = np.random.default_rng(0)
     p, q = rng.normal(size=(300, 3)) * 10, rng.normal(size=(280, 3)) * 10 + 3
     # potentials with a strong quadratic trend (moved into the positions by the lifted query) and noise
@@ -29,11 +33,12 @@ def test_truncated_pairs_are_exactly_the_pairs_below_the_bound():
     gq = rng.normal(size=280) * 20 - 150.0
     cost = ((p[:, None] - q[None]) ** 2).sum(-1) / 2
     bound = float(np.quantile(cost - fp[:, None] - gq[None], 0.05))
-    i, j, fp2, gq2 = sparse_ot.truncated_pairs(p, q, fp, gq, bound)
+    i, j, gap_ij, fp2, gq2 = sparse_ot.truncated_pairs(p, q, fp, gq, bound, *([] if block is None else [block]))
     got = set(zip(i.tolist(), j.tolist(), strict=True))
     assert len(got) == len(i)  # no duplicates
     gap = cost - fp2[:, None] - gq2[None]
     assert got == set(zip(*np.nonzero(gap <= bound), strict=True))  # exactly the pairs below the bound
+    assert np.allclose(gap_ij, gap[i, j], rtol=0, atol=1e-8)  # and their gaps
     # potentials only ever raised, and only where a row or column would otherwise be empty (hard c-transform)
     assert np.all(fp2 >= fp - 1e-9) and np.all(gq2 >= gq - 1e-9)
     assert np.bincount(i, minlength=300).min() > 0 and np.bincount(j, minlength=280).min() > 0

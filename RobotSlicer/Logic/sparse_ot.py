@@ -66,6 +66,10 @@ log = logging.getLogger(__name__)
 
 #: Pairs with ``C - f' - g' > TRUNCATION * eps`` are dropped (relative weight below exp(-14) = 8e-7).
 TRUNCATION = 14.0
+#: Edge (feature units, mm) of the cubes of moving points queried separately for the support, and the fewest points
+#: for which the moving cloud is split at all (see :func:`truncated_pairs`).
+BLOCK = 40.0
+BLOCK_MIN_POINTS = 5000
 #: Extra margin, in units of eps, with which a support is built so that it survives small potential updates.
 SLACK = 4.0
 #: Above this many kept pairs per point the plan is "not sparse": use an exact backend.
@@ -149,44 +153,82 @@ def _lift(p: np.ndarray, pot: np.ndarray, side: int) -> tuple[np.ndarray, float]
     return lifted, top
 
 
-def _raise_lone(tree: cKDTree, lifted: np.ndarray, pot: np.ndarray, lone: np.ndarray, top_other: float
-                ) -> np.ndarray:
-    """Hard c-transform on the rows ``lone``: raise their potential so that their smallest gap becomes 0."""
-    dist = tree.query(lifted[lone], k=1)[0]
-    out = pot.copy()
-    out[lone] += np.maximum(dist**2 / 2 - float(pot.max()) - top_other, 0.0)
-    return out
-
-
-def truncated_pairs(p: np.ndarray, q: np.ndarray, fp: np.ndarray, gq: np.ndarray, bound: float
-                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    r"""The pairs with ``gap_ij = |p_i - q_j|^2 / 2 - fp_i - gq_j <= bound``, found exactly by a lifted KD-tree query.
-
-    Rows (then columns) left without any pair have their potential raised first -- the hard c-transform
-    ``fp_i = min_j (C_ij - gq_j)`` -- so that no row or column is ever empty. Returns ``(i, j, fp, gq)``: int64 pair
-    indices (unsorted, no duplicates) and the potentials the support was built for. The quadratic trend of the
-    potentials is moved into the positions first (:func:`_affine_change_of_variables`).
-    """
+def _raise_lone(p: np.ndarray, q: np.ndarray, fp: np.ndarray, gq: np.ndarray, lone_rows: np.ndarray,
+                lone_cols: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Hard c-transform on the rows ``lone_rows``, then on the columns ``lone_cols``: raise their potentials so that
+    their smallest gap ``min_j |p_i - q_j|^2 / 2 - fp_i - gq_j`` becomes 0 (a lifted nearest-neighbour query)."""
     ph, qh, f_t, g_t = _affine_change_of_variables(p, q, fp, gq)
     offset_f, offset_g = fp - f_t, gq - g_t
-    for _ in range(3):
+    lifted_p, top_f = _lift(ph, f_t, 0)
+    lifted_q, top_g = _lift(qh, g_t, 1)
+    if lone_rows.size:
+        dist = cKDTree(lifted_q).query(lifted_p[lone_rows], k=1)[0]
+        f_t = f_t.copy()
+        f_t[lone_rows] += np.maximum(dist**2 / 2 - top_f - top_g, 0.0)
         lifted_p, top_f = _lift(ph, f_t, 0)
-        lifted_q, top_g = _lift(qh, g_t, 1)
-        tree_p, tree_q = cKDTree(lifted_p), cKDTree(lifted_q)
-        radius = math.sqrt(2.0 * max(bound + top_f + top_g, 0.0))
-        found = tree_p.sparse_distance_matrix(tree_q, radius, output_type="ndarray")
-        i, j = found["i"].astype(np.int64), found["j"].astype(np.int64)
+    if lone_cols.size:
+        dist = cKDTree(lifted_p).query(lifted_q[lone_cols], k=1)[0]
+        g_t = g_t.copy()
+        g_t[lone_cols] += np.maximum(dist**2 / 2 - top_f - top_g, 0.0)
+    return f_t + offset_f, g_t + offset_g
+
+
+def _block_pairs(p: np.ndarray, q: np.ndarray, fp: np.ndarray, gq: np.ndarray, bound: float
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The pairs of :func:`truncated_pairs` for the moving points ``p`` of one block: ``(i, j, gap)``.
+
+    The quadratic trend of ``fp`` on the block is moved into the positions (:func:`_affine_change_of_variables`).
+    Fixed points that cannot reach the block are dropped first: with ``F = max f~``,
+    ``gap_ij >= dist(q^_j, box(p^))^2 / 2 - F - g~_j``. The lifted query then runs on the rest, and the lifted
+    distance ``v_ij`` gives the gap exactly, ``gap_ij = v_ij^2 / 2 - F - G``.
+    """
+    ph, qh, f_t, g_t = _affine_change_of_variables(p, q, fp, gq)
+    near = qh - np.clip(qh, ph.min(0), ph.max(0))
+    cand = np.flatnonzero(0.5 * np.einsum("md,md->m", near, near) - g_t <= bound + float(f_t.max()))
+    empty = np.zeros(0, np.int64)
+    if cand.size == 0:
+        return empty, empty, np.zeros(0)
+    lifted_p, top_f = _lift(ph, f_t, 0)
+    lifted_q, top_g = _lift(qh[cand], g_t[cand], 1)
+    radius = math.sqrt(2.0 * max(bound + top_f + top_g, 0.0))
+    found = cKDTree(lifted_p).sparse_distance_matrix(cKDTree(lifted_q), radius, output_type="ndarray")
+    return found["i"].astype(np.int64), cand[found["j"]], 0.5 * found["v"] ** 2 - top_f - top_g
+
+
+def truncated_pairs(p: np.ndarray, q: np.ndarray, fp: np.ndarray, gq: np.ndarray, bound: float,
+                    block: float = BLOCK) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    r"""The pairs with ``gap_ij = |p_i - q_j|^2 / 2 - fp_i - gq_j <= bound``, found exactly by lifted KD-tree queries.
+
+    Rows (then columns) left without any pair have their potential raised first -- the hard c-transform
+    ``fp_i = min_j (C_ij - gq_j)`` -- so that no row or column is ever empty. Returns ``(i, j, gap, fp, gq)``: int64
+    pair indices (unsorted, no duplicates), their gaps and the potentials the support was built for.
+
+    The moving points are split into cubes of edge ``block`` (feature units; one cube when there are fewer than
+    ``BLOCK_MIN_POINTS``), each queried with its own affine change of variables (:func:`_block_pairs`): a global
+    quadratic fit leaves the lifted coordinates of a whole lung spread over tens of mm, which makes the KD-tree
+    visit far too many nodes; a local one keeps them tight.
+    """
+    if len(p) < BLOCK_MIN_POINTS:
+        label = np.zeros(len(p), np.int64)
+    else:
+        label = np.unique(np.floor((p - p.min(0)) / block).astype(np.int64), axis=0, return_inverse=True)[1]
+        label = label.reshape(-1)
+    order = np.argsort(label, kind="stable")
+    starts = np.searchsorted(label[order], np.arange(int(label.max()) + 2))
+    for _ in range(3):
+        parts = [_block_pairs(p[rows], q, fp[rows], gq, bound) + (rows,)
+                 for rows in (order[a:b] for a, b in zip(starts[:-1], starts[1:], strict=True))]
+        i = np.concatenate([rows[k] for k, _, _, rows in parts])
+        j = np.concatenate([k for _, k, _, _ in parts])
+        gap = np.concatenate([v for _, _, v, _ in parts])
         lone_rows = np.flatnonzero(np.bincount(i, minlength=len(p)) == 0)
         lone_cols = np.flatnonzero(np.bincount(j, minlength=len(q)) == 0)
         if not (lone_rows.size or lone_cols.size):
             break
-        if lone_rows.size:
-            f_t = _raise_lone(tree_q, lifted_p, f_t, lone_rows, top_g)
-        if lone_cols.size:
-            g_t = _raise_lone(tree_p, lifted_q, g_t, lone_cols, top_f)
+        fp, gq = _raise_lone(p, q, fp, gq, lone_rows, lone_cols)
     else:
         raise RuntimeError("sparse support: rows or columns without pairs after raising their potentials")
-    return i, j, f_t + offset_f, g_t + offset_g
+    return i, j, gap, fp, gq
 
 
 @dataclass
@@ -242,17 +284,18 @@ class _Level:
         t0 = time.perf_counter()
         n, m = len(self.p), len(self.q)
         margin = (self.truncation + SLACK) * eps
-        i, j, fp, gq = truncated_pairs(self.p, self.q, f + eps * self.log_a, g + eps * self.log_b,
-                                       margin + eps * self.log_size)
+        i, j, gap, fp, gq = truncated_pairs(self.p, self.q, f + eps * self.log_a, g + eps * self.log_b,
+                                            margin + eps * self.log_size)
         f, g = fp - eps * self.log_a, gq - eps * self.log_b
         if i.size > self.max_pairs:
             raise SparseUnavailableError(f"{i.size} pairs at blur {math.sqrt(eps):.3g} (limit {self.max_pairs})")
-        order = np.argsort(i, kind="stable")
-        self.rows, self.cols = i[order], j[order]
-        diff = self.p[self.rows] - self.q[self.cols]
-        self.cost = 0.5 * np.einsum("kd,kd->k", diff, diff)
-        self.indptr = np.concatenate([[0], np.cumsum(np.bincount(self.rows, minlength=n))])
-        f, g = self._lower_overshoot(f, g, eps)
+        # CSR order by a counting sort (no duplicates to sum); C_ij = gap_ij + fp_i + gq_j
+        pairs = scipy.sparse.coo_matrix((gap, (i, j)), shape=(n, m)).tocsr()
+        self.indptr = pairs.indptr.astype(np.int64)
+        self.rows = np.repeat(np.arange(n), np.diff(self.indptr))
+        self.cols = pairs.indices.astype(np.int64)
+        self.cost = pairs.data + fp[self.rows] + gq[self.cols]
+        f, g = self._lower_overshoot(f, g, pairs.data, eps)
         self.built_margin = margin
         self.f_built, self.g_built = f.copy(), g.copy()
         self.absorb(f, g, eps)
@@ -261,15 +304,15 @@ class _Level:
                   time.perf_counter() - t0)
         return f, g
 
-    def _lower_overshoot(self, f: np.ndarray, g: np.ndarray, eps: float) -> tuple[np.ndarray, np.ndarray]:
+    def _lower_overshoot(self, f: np.ndarray, g: np.ndarray, gap: np.ndarray, eps: float
+                         ) -> tuple[np.ndarray, np.ndarray]:
         """Lower the potential of rows (then columns) whose smallest gap is below ``-OVERSHOOT * eps`` to make it 0.
 
         Stale potentials (a restart after the points moved) can put ``f_i + g_j`` far above ``C_ij``, which would
         overflow the kernel. The pair of smallest gap is in the support, so the minimum is exact; lowering a potential
-        only raises gaps, so the support stays a valid superset.
+        only raises gaps, so the support stays a valid superset. ``gap``: ``C - f - eps log alpha - g - eps log beta``
+        on the support (CSR order).
         """
-        shift_a, shift_b = eps * self.log_a, eps * self.log_b
-        gap = self.cost - (f + shift_a)[self.rows] - (g + shift_b)[self.cols]
         row_min = np.minimum.reduceat(gap, self.indptr[:-1]) if gap.size else np.zeros(len(f))
         row_drop = np.where(row_min < -OVERSHOOT * eps, row_min, 0.0)
         f = f + row_drop
