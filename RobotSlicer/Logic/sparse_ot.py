@@ -11,7 +11,7 @@ mass only, in the spirit of Schmitzer's stabilised sparse scaling (SIAM J. Sci. 
     C_ij - f'_i - g'_j <= (truncation + slack + log max(N, M)) * eps                    (support)
 
 so that every dropped term weighs less than ``exp(-(truncation + slack))`` times a uniform share of its row
-(``exp(-18) = 1.5e-8``). The support is found exactly with a KD-tree (scipy ``cKDTree``) in a lifted space: with
+(``exp(-22) = 2.8e-10``). The support is found exactly with a KD-tree (scipy ``cKDTree``) in a lifted space: with
 ``a_i = sqrt(2 (F - f'_i))``, ``b_j = sqrt(2 (G - g'_j))`` (``F``, ``G`` the maxima),
 ``|(p_i, a_i, 0) - (q_j, 0, b_j)|^2 / 2 = C_ij - f'_i - g'_j + F + G``: (support) is a fixed-radius query between two
 point sets. The quadratic trend of the potentials is first moved into the positions by an exact affine change of
@@ -32,8 +32,8 @@ level end; otherwise the support is rebuilt from the current potentials and the 
 
 **Multiscale epsilon-scaling.** Levels ``sigma_l = blur 2^l`` from about the diameter down: on each, both clouds are
 replaced by the mass-weighted centroids of a regular grid of cell ``2 sigma_l`` (few points, few pairs) and solved at
-``eps = sigma_l^2``; the potentials move to the next finer level through their first-order expansion
-``f(x) ~ f(x_c) + <x - x_c, x_c - T(x_c)>`` (``T`` the barycentric map, ``grad f = x - T(x)``). At ``eps = blur^2``
+``eps = sigma_l^2``; the potentials move to the next finer level by one Sinkhorn update at the finer eps against
+the coarse measures, evaluated at the finer points (:func:`_refine`). At ``eps = blur^2``
 the full clouds iterate until the marginal residual of :func:`RobotSlicer.Logic.ot.marginal_residual` is below
 ``tol``.
 
@@ -70,8 +70,9 @@ TRUNCATION = 14.0
 #: for which the moving cloud is split at all (see :func:`truncated_pairs`).
 BLOCK = 40.0
 BLOCK_MIN_POINTS = 5000
-#: Extra margin, in units of eps, with which a support is built so that it survives small potential updates.
-SLACK = 4.0
+#: Extra margin, in units of eps, with which a support is built so that it survives small potential updates
+#: (60k vessel points, blur 1 mm: 2 4 6 8 12 -> 10.3 12.7 11.1 8.5 9.6 s, 3 or 2 fine supports of 2.9-4.9M pairs).
+SLACK = 8.0
 #: Above this many kept pairs per point the plan is "not sparse": use an exact backend.
 MAX_PAIRS_PER_POINT = 500
 #: ... or more than this fraction of all N x M pairs.
@@ -84,6 +85,8 @@ ABSORB = 30.0
 #: level), each rebuild followed by at least AFTER_REBUILD iterations.
 MAX_REBUILDS = 2
 AFTER_REBUILD = 25
+#: The extrapolation to a finer level sums over the coarse pairs with gap below EXTEND * eps (weight > 2e-9).
+EXTEND = 20.0
 #: Iterates kept by the Anderson acceleration of the Sinkhorn iterations (0: plain Sinkhorn).
 MEMORY = 8
 #: The acceleration restarts when the marginal residual exceeds this factor times the best one reached.
@@ -250,8 +253,9 @@ def grid_clusters(points: np.ndarray, mass: np.ndarray, cell: float, origin: np.
     mass-weighted (plain means in cells of zero mass).
     """
     keys = np.floor((points - origin) / cell).astype(np.int64)
-    _, parent = np.unique(keys, axis=0, return_inverse=True)
-    parent = parent.reshape(-1)
+    keys -= keys.min(0)
+    flat = np.ravel_multi_index(tuple(keys.T), tuple(keys.max(0) + 1))  # one integer per cell: a 1-D unique
+    _, parent = np.unique(flat, return_inverse=True)
     total = np.bincount(parent, weights=mass)
     w = np.where(total[parent] > 0, mass, 1.0)
     norm = np.bincount(parent, weights=w)
@@ -383,14 +387,6 @@ class _Level:
             it += 1
         return f, g, residual, it
 
-    def barycentres(self, f: np.ndarray, g: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """``T(p_i) = sum_j pi_ij q_j / sum_j pi_ij`` and the same for the fixed side (feature units)."""
-        bv = self.b * np.exp((g - self.gb) / self.eps)
-        au = self.a * np.exp((f - self.fb) / self.eps)
-        rows = self.kernel @ np.hstack([self.q * bv[:, None], bv[:, None]])
-        cols = self.kernel.T @ np.hstack([self.p * au[:, None], au[:, None]])
-        return rows[:, :-1] / rows[:, -1:], cols[:, :-1] / cols[:, -1:]
-
 
 class Anderson:
     r"""Safeguarded Anderson acceleration (type II, Walker and Ni 2011) of the Sinkhorn fixed point ``f = T(f)``.
@@ -504,7 +500,7 @@ def sparse_potentials(
         if level is None:
             f, g = np.zeros(len(gp.points)), np.zeros(len(gq.points))
         else:
-            f, g = _refine(level, f, g, grids, (gp, gq), p, q)
+            f, g = _refine(level, f, g, grids, (gp, gq), p, q, sigma * sigma)
         f, g, res, its = new.solve(f, g, sigma * sigma, tol, coarse_iter, memory)
         log.debug("sparse: level sigma %.3g: %d x %d points, %d iterations, residual %.3g", sigma,
                   len(gp.points), len(gq.points), its, res)
@@ -512,8 +508,8 @@ def sparse_potentials(
         rebuilds += new.rebuilds
         levels += 1
         level, grids = new, (gp, gq)
-    f, g = _refine(level, f, g, grids, (None, None), p, q)
     eps = blur * blur
+    f, g = _refine(level, f, g, grids, (None, None), p, q, eps)
     f, g, residual, it = fine.solve(f, g, eps, tol, max_iter, memory)
     # Final support: the pairs within ``truncation`` of the final potentials (what the matching sums over).
     gap = fine.cost - (f + eps * fine.log_a)[fine.rows] - (g + eps * fine.log_b)[fine.cols]
@@ -525,24 +521,54 @@ def sparse_potentials(
 
 
 def _refine(level: _Level, f: np.ndarray, g: np.ndarray, coarse: tuple[Grid, Grid],
-            finer: tuple[Grid | None, Grid | None], p: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Potentials on the next finer level (grid, or the points for ``None``) by first-order expansion.
+            finer: tuple[Grid | None, Grid | None], p: np.ndarray, q: np.ndarray, eps: float
+            ) -> tuple[np.ndarray, np.ndarray]:
+    r"""Potentials on the next finer level (grid, or the points for ``None``) at its ``eps``: one Sinkhorn
+    iteration at ``eps`` on the coarse measures, evaluated at the finer points::
 
-    ``grad f(x) = x - T(x)`` for the entropic potentials (``T`` the barycentric map), so a finer point ``x`` in the
-    cell of centroid ``x_c`` gets ``f(x) = f(x_c) + <x - x_c, x_c - T(x_c)>``; the same for ``g``.
+        f(x) = -lambda eps LSE_J [log beta_J + (g_J - |x - q_J|^2 / 2) / eps]
+        g(y) = -lambda eps LSE_I [log alpha_I + (f^*_I - |p_I - y|^2 / 2) / eps],  f^*_I = f(p_I)
+
+    over the coarse cells that carry mass for the coarse cell of ``x`` (or ``y``): gap below ``EXTEND`` times the
+    coarse eps. Taking the finer ``eps`` matters: the potentials carry terms of the order of
+    ``eps log(mass)``, and extrapolating at the coarse one leaves ``f + g`` about 24 eps too high on 60k-point
+    vessel clouds (plan masses of e^24 at the start, and a support 2.6 times larger than needed).
     """
-    tp, tq = level.barycentres(f, g)
+    lam = 1.0 if level.rho is None else 1.0 / (1.0 + eps / level.rho)
+    gap = level.cost - (f + level.eps * level.log_a)[level.rows] - (g + level.eps * level.log_b)[level.cols]
+    keep = gap <= EXTEND * level.eps
+    shape = (len(level.p), len(level.q))
+    rows_csr = scipy.sparse.coo_matrix((np.ones(int(keep.sum())), (level.rows[keep], level.cols[keep])), shape)
+    rows_csr = rows_csr.tocsr()
+    cols_csr = rows_csr.T.tocsr()
+    f_coarse = _softmin(level.p, np.arange(len(level.p)), rows_csr, level.q, level.b, g, eps, lam)
     out = []
-    for pot, grid, centres, target, fine_grid, pts in ((f, coarse[0], level.p, tp, finer[0], p),
-                                                        (g, coarse[1], level.q, tq, finer[1], q)):
-        new_points = pts if fine_grid is None else fine_grid.points
+    for grid, fine_grid, pts, pairs, other_pts, other_mass, other_pot in (
+            (coarse[0], finer[0], p, rows_csr, level.q, level.b, g),
+            (coarse[1], finer[1], q, cols_csr, level.p, level.a, f_coarse)):
         parent = grid.parent
         if fine_grid is not None:  # the coarse cell of each finer centroid: that of any of its points
             first = np.zeros(len(fine_grid.points), np.int64)
             first[fine_grid.parent] = np.arange(len(fine_grid.parent))
             parent = grid.parent[first]
-        out.append(pot[parent] - np.einsum("kd,kd->k", new_points - centres[parent], target[parent] - centres[parent]))
+        out.append(_softmin(pts if fine_grid is None else fine_grid.points, parent, pairs, other_pts, other_mass,
+                            other_pot, eps, lam))
     return out[0], out[1]
+
+
+def _softmin(points: np.ndarray, parent: np.ndarray, pairs: scipy.sparse.csr_matrix, other_pts: np.ndarray,
+             other_mass: np.ndarray, other_pot: np.ndarray, eps: float, lam: float) -> np.ndarray:
+    """``-lam eps LSE_J [log m_J + (h_J - |x_k - y_J|^2 / 2) / eps]`` for each point ``x_k``, over the ``J`` of row
+    ``parent[k]`` of ``pairs`` (``m``, ``h``, ``y``: ``other_mass``, ``other_pot``, ``other_pts``)."""
+    start, count = pairs.indptr[parent], np.diff(pairs.indptr)[parent]
+    seg = np.concatenate([[0], np.cumsum(count)])
+    k = np.repeat(np.arange(len(points)), count)
+    partner = pairs.indices[np.arange(seg[-1]) + np.repeat(start - seg[:-1], count)]
+    diff = points[k] - other_pts[partner]
+    logit = (np.log(np.maximum(other_mass[partner], 1e-300)) * eps + other_pot[partner]
+             - 0.5 * np.einsum("kd,kd->k", diff, diff)) / eps
+    top = np.maximum.reduceat(logit, seg[:-1])
+    return -lam * eps * (top + np.log(np.add.reduceat(np.exp(logit - top[k]), seg[:-1])))
 
 
 # ------------------------------------------------------------------------- differentiable reductions (torch)
