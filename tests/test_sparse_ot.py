@@ -131,3 +131,32 @@ def test_accelerated_balanced_sinkhorn_converges_where_plain_stalls(vessel_pair)
     plan = a[rows] * b[cols] * np.exp(fast.f[rows] + fast.g[cols] - ((x[rows] - y[cols]) ** 2).sum(1) / 2)  # eps 1
     assert np.abs(np.bincount(rows, plan, 1000) - a).sum() <= 1e-4
     assert np.abs(np.bincount(cols, plan, 1000) - b).sum() <= 1e-4
+
+
+def test_support_update_keeps_every_pair_above_the_truncation(monkeypatch):
+    # the support must hold every pair with C - f' - g' <= (truncation + log N) eps whenever valid_for says so:
+    # checked by brute force over a sequence of potential moves, each followed by an update when needed
+    monkeypatch.setattr(sparse_ot, "BLOCK_MIN_POINTS", 0)  # the re-queries also run per cube
+    rng = np.random.default_rng(3)
+    p, q = rng.normal(size=(300, 3)) * 10, rng.normal(size=(280, 3)) * 10 + 2
+    a, b = np.full(300, 1 / 300), np.full(280, 1 / 280)
+    eps = 4.0
+    level = sparse_ot._Level(p, q, a, b, None, sparse_ot.TRUNCATION, 10**9)
+    f, g = level.build(np.zeros(300), np.zeros(280), eps)
+    cost = ((p[:, None] - q[None]) ** 2).sum(-1) / 2
+    updates = 0
+    for step in range(6):
+        f = f + rng.uniform(0, 6 * eps, 300) * (rng.random(300) < 0.2) + 5 * eps  # rows up, in a shifted gauge
+        g = g + rng.uniform(0, 6 * eps, 280) * (rng.random(280) < 0.2) - 5 * eps - step * eps
+        if not level.valid_for(f, g, eps):
+            if level.update(f, g, eps):
+                updates += 1
+            else:  # a row or column left without pairs: what solve does then
+                f, g = level.build(f, g, eps)
+        assert level.valid_for(f, g, eps)
+        gap = cost - (f + eps * level.log_a)[:, None] - (g + eps * level.log_b)[None]
+        needed = set(zip(*np.nonzero(gap <= (level.truncation + level.log_size) * eps), strict=True))
+        have = set(zip(level.rows.tolist(), level.cols.tolist(), strict=True))
+        assert needed <= have and len(have) == level.rows.size
+        assert np.allclose(level.cost, cost[level.rows, level.cols])
+    assert updates >= 3

@@ -211,19 +211,8 @@ def truncated_pairs(p: np.ndarray, q: np.ndarray, fp: np.ndarray, gq: np.ndarray
     quadratic fit leaves the lifted coordinates of a whole lung spread over tens of mm, which makes the KD-tree
     visit far too many nodes; a local one keeps them tight.
     """
-    if len(p) < BLOCK_MIN_POINTS:
-        label = np.zeros(len(p), np.int64)
-    else:
-        label = np.unique(np.floor((p - p.min(0)) / block).astype(np.int64), axis=0, return_inverse=True)[1]
-        label = label.reshape(-1)
-    order = np.argsort(label, kind="stable")
-    starts = np.searchsorted(label[order], np.arange(int(label.max()) + 2))
     for _ in range(3):
-        parts = [_block_pairs(p[rows], q, fp[rows], gq, bound) + (rows,)
-                 for rows in (order[a:b] for a, b in zip(starts[:-1], starts[1:], strict=True))]
-        i = np.concatenate([rows[k] for k, _, _, rows in parts])
-        j = np.concatenate([k for _, k, _, _ in parts])
-        gap = np.concatenate([v for _, _, v, _ in parts])
+        i, j, gap = _pairs(p, q, fp, gq, bound, block)
         lone_rows = np.flatnonzero(np.bincount(i, minlength=len(p)) == 0)
         lone_cols = np.flatnonzero(np.bincount(j, minlength=len(q)) == 0)
         if not (lone_rows.size or lone_cols.size):
@@ -232,6 +221,30 @@ def truncated_pairs(p: np.ndarray, q: np.ndarray, fp: np.ndarray, gq: np.ndarray
     else:
         raise RuntimeError("sparse support: rows or columns without pairs after raising their potentials")
     return i, j, gap, fp, gq
+
+
+def _pairs(p: np.ndarray, q: np.ndarray, fp: np.ndarray, gq: np.ndarray, bound: float, block: float = BLOCK
+           ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(i, j, gap)`` of all pairs with ``gap_ij <= bound`` (:func:`truncated_pairs` without the raising), the
+    moving points queried per cube of edge ``block`` (:func:`_block_pairs`)."""
+    if len(p) == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0)
+    label = np.zeros(len(p), np.int64) if len(p) < BLOCK_MIN_POINTS else cell_index(p, p.min(0), block)
+    order = np.argsort(label, kind="stable")
+    starts = np.searchsorted(label[order], np.arange(int(label.max()) + 2))
+    parts = [_block_pairs(p[rows], q, fp[rows], gq, bound) + (rows,)
+             for rows in (order[a:b] for a, b in zip(starts[:-1], starts[1:], strict=True))]
+    return (np.concatenate([rows[k] for k, _, _, rows in parts]), np.concatenate([k for _, k, _, _ in parts]),
+            np.concatenate([v for _, _, v, _ in parts]))
+
+
+def cell_index(points: np.ndarray, origin: np.ndarray, cell: float) -> np.ndarray:
+    """Index (0, 1, ... in lexicographic order of the cells) of the grid cell of spacing ``cell`` anchored at
+    ``origin`` that holds each point."""
+    keys = np.floor((points - origin) / cell).astype(np.int64)
+    keys -= keys.min(0)
+    flat = np.ravel_multi_index(tuple(keys.T), tuple(keys.max(0) + 1))  # one integer per cell: a 1-D unique
+    return np.unique(flat, return_inverse=True)[1].reshape(-1)
 
 
 @dataclass
@@ -252,10 +265,7 @@ def grid_clusters(points: np.ndarray, mass: np.ndarray, cell: float, origin: np.
     Cells are nested when ``cell`` halves, so that every cell of a finer level has one parent. Centroids are
     mass-weighted (plain means in cells of zero mass).
     """
-    keys = np.floor((points - origin) / cell).astype(np.int64)
-    keys -= keys.min(0)
-    flat = np.ravel_multi_index(tuple(keys.T), tuple(keys.max(0) + 1))  # one integer per cell: a 1-D unique
-    _, parent = np.unique(flat, return_inverse=True)
+    parent = cell_index(points, origin, cell)
     total = np.bincount(parent, weights=mass)
     w = np.where(total[parent] > 0, mass, 1.0)
     norm = np.bincount(parent, weights=w)
@@ -293,13 +303,7 @@ class _Level:
         f, g = fp - eps * self.log_a, gq - eps * self.log_b
         if i.size > self.max_pairs:
             raise SparseUnavailableError(f"{i.size} pairs at blur {math.sqrt(eps):.3g} (limit {self.max_pairs})")
-        # CSR order by a counting sort (no duplicates to sum); C_ij = gap_ij + fp_i + gq_j
-        pairs = scipy.sparse.coo_matrix((gap, (i, j)), shape=(n, m)).tocsr()
-        self.indptr = pairs.indptr.astype(np.int64)
-        self.rows = np.repeat(np.arange(n), np.diff(self.indptr))
-        self.cols = pairs.indices.astype(np.int64)
-        self.cost = pairs.data + fp[self.rows] + gq[self.cols]
-        f, g = self._lower_overshoot(f, g, pairs.data, eps)
+        f, g = self._set_pairs(i, j, gap + fp[i] + gq[j], f, g, eps)
         self.built_margin = margin
         self.f_built, self.g_built = f.copy(), g.copy()
         self.absorb(f, g, eps)
@@ -307,6 +311,65 @@ class _Level:
         log.debug("sparse: support %d x %d -> %d pairs at sigma %.3g in %.3f s", n, m, i.size, math.sqrt(eps),
                   time.perf_counter() - t0)
         return f, g
+
+    def _set_pairs(self, i: np.ndarray, j: np.ndarray, cost: np.ndarray, f: np.ndarray, g: np.ndarray, eps: float
+                   ) -> tuple[np.ndarray, np.ndarray]:
+        """Store the pairs ``(i, j)`` (no duplicates) and their costs in CSR order (scipy's counting sort); returns
+        ``(f, g)`` lowered where they overshoot (:meth:`_lower_overshoot`)."""
+        pairs = scipy.sparse.coo_matrix((cost, (i, j)), shape=(len(self.p), len(self.q))).tocsr()
+        self.indptr = pairs.indptr.astype(np.int64)
+        self.rows = np.repeat(np.arange(len(self.p)), np.diff(self.indptr))
+        self.cols = pairs.indices.astype(np.int64)
+        self.cost = pairs.data
+        gap = self.cost - (f + eps * self.log_a)[self.rows] - (g + eps * self.log_b)[self.cols]
+        return self._lower_overshoot(f, g, gap, eps)
+
+    def update(self, f: np.ndarray, g: np.ndarray, eps: float) -> bool:
+        """Make the support valid for ``(f, g)`` again by re-querying only the rows and columns that moved.
+
+        With ``df = f - f^b``, ``dg = g - g^b`` and the budget ``b = margin - truncation * eps`` of
+        :meth:`valid_for`, a pair outside the support can only have fallen below the truncation if ``df_i > t_f``
+        or ``dg_j > t_g``, for any split ``t_f + t_g = b`` (the one, among 65, with the fewest such rows and columns;
+        it follows the gauge of balanced OT). Those rows (against all columns) and columns
+        (against the other rows) are queried again with the full margin at ``(f, g)``; their references become
+        ``f``, ``g``, the others ``min(f^b + s, f)``, ``min(g^b - s, g)`` with ``s = t_f - b / 2`` (only sums
+        ``f^b_i + g^b_j`` matter), so that :meth:`valid_for` holds and stays a sufficient test for every pair.
+        Returns False (nothing changed) when a row or column would be left without pairs or the support would exceed
+        its size limit: the caller then rebuilds it.
+        """
+        t0 = time.perf_counter()
+        df, dg = f - self.f_built, g - self.g_built
+        budget = self.built_margin - self.truncation * eps
+        split = np.linspace(budget - dg.max(), df.max(), 65)
+        moved = (len(df) - np.searchsorted(np.sort(df), split, side="right")
+                 + len(dg) - np.searchsorted(np.sort(dg), budget - split, side="right"))
+        t_f = split[int(np.argmin(moved))]
+        moved_rows, moved_cols = df > t_f, dg > budget - t_f
+        fp, gq = f + eps * self.log_a, g + eps * self.log_b
+        bound = self.built_margin + eps * self.log_size
+        rows_a = np.flatnonzero(moved_rows)
+        i_a, j_a, gap_a = _pairs(self.p[rows_a], self.q, fp[rows_a], gq, bound)
+        cols_b = np.flatnonzero(moved_cols)
+        j_b, i_b, gap_b = _pairs(self.q[cols_b], self.p, gq[cols_b], fp, bound)
+        i_a, j_b = rows_a[i_a], cols_b[j_b]
+        keep_b = ~moved_rows[i_b]
+        keep = ~(moved_rows[self.rows] | moved_cols[self.cols])
+        i = np.concatenate([self.rows[keep], i_a, i_b[keep_b]])
+        j = np.concatenate([self.cols[keep], j_a, j_b[keep_b]])
+        if (i.size > self.max_pairs or np.bincount(i, minlength=len(self.p)).min() == 0
+                or np.bincount(j, minlength=len(self.q)).min() == 0):
+            return False
+        cost = np.concatenate([self.cost[keep], gap_a + fp[i_a] + gq[j_a], (gap_b + gq[j_b] + fp[i_b])[keep_b]])
+        f_low, g_low = self._set_pairs(i, j, cost, f, g, eps)
+        if not (np.array_equal(f_low, f) and np.array_equal(g_low, g)):
+            raise RuntimeError("sparse support update: potentials overshoot on the updated support")
+        shift = t_f - 0.5 * budget
+        self.f_built = np.where(moved_rows, f, np.minimum(self.f_built + shift, f))
+        self.g_built = np.where(moved_cols, g, np.minimum(self.g_built - shift, g))
+        self.absorb(f, g, eps)
+        log.debug("sparse: support updated on %d rows and %d columns -> %d pairs at sigma %.3g in %.3f s",
+                  rows_a.size, cols_b.size, i.size, math.sqrt(eps), time.perf_counter() - t0)
+        return True
 
     def _lower_overshoot(self, f: np.ndarray, g: np.ndarray, gap: np.ndarray, eps: float
                          ) -> tuple[np.ndarray, np.ndarray]:
@@ -374,8 +437,9 @@ class _Level:
                                              f"{math.sqrt(eps):.3g}")
             done = residual <= tol or it >= budget
             if done and not self.valid_for(f, g, eps) and rebuilds < MAX_REBUILDS:
-                # the potentials left the support's validity bound: rebuild it, and iterate on the new support
-                f, g = self.build(f, g, eps)
+                # the potentials left the support's validity bound: update (or rebuild) it, iterate on the new one
+                if not self.update(f, g, eps):
+                    f, g = self.build(f, g, eps)
                 accel.reset()
                 rebuilds += 1
                 budget = max(budget, it + AFTER_REBUILD)
