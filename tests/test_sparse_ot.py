@@ -149,14 +149,13 @@ def test_support_update_keeps_every_pair_above_the_truncation(monkeypatch):
         f = f + rng.uniform(0, 6 * eps, 300) * (rng.random(300) < 0.2) + 5 * eps  # rows up, in a shifted gauge
         g = g + rng.uniform(0, 6 * eps, 280) * (rng.random(280) < 0.2) - 5 * eps - step * eps
         if not level.valid_for(f, g, eps):
-            if level.update(f, g, eps):
-                updates += 1
-            else:  # a row or column left without pairs: what solve does then
-                f, g = level.build(f, g, eps)
+            f, g = level.update(f, g, eps)
+            updates += 1
         assert level.valid_for(f, g, eps)
         gap = cost - (f + eps * level.log_a)[:, None] - (g + eps * level.log_b)[None]
         needed = set(zip(*np.nonzero(gap <= (level.truncation + level.log_size) * eps), strict=True))
         have = set(zip(level.rows.tolist(), level.cols.tolist(), strict=True))
         assert needed <= have and len(have) == level.rows.size
+        assert np.bincount(level.rows, minlength=300).min() > 0 and np.bincount(level.cols, minlength=280).min() > 0
         assert np.allclose(level.cost, cost[level.rows, level.cols])
     assert updates >= 3

@@ -324,7 +324,7 @@ class _Level:
         gap = self.cost - (f + eps * self.log_a)[self.rows] - (g + eps * self.log_b)[self.cols]
         return self._lower_overshoot(f, g, gap, eps)
 
-    def update(self, f: np.ndarray, g: np.ndarray, eps: float) -> bool:
+    def update(self, f: np.ndarray, g: np.ndarray, eps: float) -> tuple[np.ndarray, np.ndarray] | None:
         """Make the support valid for ``(f, g)`` again by re-querying only the rows and columns that moved.
 
         With ``df = f - f^b``, ``dg = g - g^b`` and the budget ``b = margin - truncation * eps`` of
@@ -334,8 +334,9 @@ class _Level:
         (against the other rows) are queried again with the full margin at ``(f, g)``; their references become
         ``f``, ``g``, the others ``min(f^b + s, f)``, ``min(g^b - s, g)`` with ``s = t_f - b / 2`` (only sums
         ``f^b_i + g^b_j`` matter), so that :meth:`valid_for` holds and stays a sufficient test for every pair.
-        Returns False (nothing changed) when a row or column would be left without pairs or the support would exceed
-        its size limit: the caller then rebuilds it.
+        Returns ``(f, g)``, lowered where they overshoot on the new pairs (:meth:`_lower_overshoot`, which keeps the
+        test sufficient), or None (nothing changed) when the support would exceed its size limit: the caller then
+        rebuilds it.
         """
         t0 = time.perf_counter()
         df, dg = f - self.f_built, g - self.g_built
@@ -356,20 +357,24 @@ class _Level:
         keep = ~(moved_rows[self.rows] | moved_cols[self.cols])
         i = np.concatenate([self.rows[keep], i_a, i_b[keep_b]])
         j = np.concatenate([self.cols[keep], j_a, j_b[keep_b]])
-        if (i.size > self.max_pairs or np.bincount(i, minlength=len(self.p)).min() == 0
-                or np.bincount(j, minlength=len(self.q)).min() == 0):
-            return False
-        cost = np.concatenate([self.cost[keep], gap_a + fp[i_a] + gq[j_a], (gap_b + gq[j_b] + fp[i_b])[keep_b]])
+        # a row or column left without pairs (a potential far below the others: mass that unbalanced OT destroys)
+        # keeps its old pairs, a harmless superset, so that no row or column of the kernel is empty
+        empty_row = np.bincount(i, minlength=len(self.p)) == 0
+        empty_col = np.bincount(j, minlength=len(self.q)) == 0
+        restore = ~keep & (empty_row[self.rows] | empty_col[self.cols])
+        i, j = np.concatenate([i, self.rows[restore]]), np.concatenate([j, self.cols[restore]])
+        if i.size > self.max_pairs:
+            return None
+        cost = np.concatenate([self.cost[keep], gap_a + fp[i_a] + gq[j_a], (gap_b + gq[j_b] + fp[i_b])[keep_b],
+                               self.cost[restore]])
         f_low, g_low = self._set_pairs(i, j, cost, f, g, eps)
-        if not (np.array_equal(f_low, f) and np.array_equal(g_low, g)):
-            raise RuntimeError("sparse support update: potentials overshoot on the updated support")
         shift = t_f - 0.5 * budget
         self.f_built = np.where(moved_rows, f, np.minimum(self.f_built + shift, f))
         self.g_built = np.where(moved_cols, g, np.minimum(self.g_built - shift, g))
-        self.absorb(f, g, eps)
+        self.absorb(f_low, g_low, eps)
         log.debug("sparse: support updated on %d rows and %d columns -> %d pairs at sigma %.3g in %.3f s",
                   rows_a.size, cols_b.size, i.size, math.sqrt(eps), time.perf_counter() - t0)
-        return True
+        return f_low, g_low
 
     def _lower_overshoot(self, f: np.ndarray, g: np.ndarray, gap: np.ndarray, eps: float
                          ) -> tuple[np.ndarray, np.ndarray]:
@@ -438,8 +443,8 @@ class _Level:
             done = residual <= tol or it >= budget
             if done and not self.valid_for(f, g, eps) and rebuilds < MAX_REBUILDS:
                 # the potentials left the support's validity bound: update (or rebuild) it, iterate on the new one
-                if not self.update(f, g, eps):
-                    f, g = self.build(f, g, eps)
+                updated = self.update(f, g, eps)
+                f, g = self.build(f, g, eps) if updated is None else updated
                 accel.reset()
                 rebuilds += 1
                 budget = max(budget, it + AFTER_REBUILD)
@@ -594,13 +599,17 @@ def _refine(level: _Level, f: np.ndarray, g: np.ndarray, coarse: tuple[Grid, Gri
         g(y) = -lambda eps LSE_I [log alpha_I + (f^*_I - |p_I - y|^2 / 2) / eps],  f^*_I = f(p_I)
 
     over the coarse cells that carry mass for the coarse cell of ``x`` (or ``y``): gap below ``EXTEND`` times the
-    coarse eps. Taking the finer ``eps`` matters: the potentials carry terms of the order of
-    ``eps log(mass)``, and extrapolating at the coarse one leaves ``f + g`` about 24 eps too high on 60k-point
-    vessel clouds (plan masses of e^24 at the start, and a support 2.6 times larger than needed).
+    coarse eps, and at least the pair of smallest gap. Taking the finer ``eps`` matters: the potentials carry terms
+    of the order of ``eps log(mass)``, and extrapolating at the coarse one leaves ``f + g`` about 24 eps too high on
+    60k-point vessel clouds (plan masses of e^24 at the start, and a support 2.6 times larger than needed).
     """
     lam = 1.0 if level.rho is None else 1.0 / (1.0 + eps / level.rho)
     gap = level.cost - (f + level.eps * level.log_a)[level.rows] - (g + level.eps * level.log_b)[level.cols]
-    keep = gap <= EXTEND * level.eps
+    col_min = np.full(len(level.q), np.inf)
+    np.minimum.at(col_min, level.cols, gap)
+    # every coarse cell keeps at least its best pair (unbalanced OT: a cell may carry hardly any mass)
+    keep = ((gap <= EXTEND * level.eps) | (gap <= np.minimum.reduceat(gap, level.indptr[:-1])[level.rows])
+            | (gap <= col_min[level.cols]))
     shape = (len(level.p), len(level.q))
     rows_csr = scipy.sparse.coo_matrix((np.ones(int(keep.sum())), (level.rows[keep], level.cols[keep])), shape)
     rows_csr = rows_csr.tocsr()
