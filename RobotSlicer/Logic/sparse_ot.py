@@ -178,24 +178,21 @@ def _raise_lone(p: np.ndarray, q: np.ndarray, fp: np.ndarray, gq: np.ndarray, lo
 
 def _block_pairs(p: np.ndarray, q: np.ndarray, fp: np.ndarray, gq: np.ndarray, bound: float
                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The pairs of :func:`truncated_pairs` for the moving points ``p`` of one block: ``(i, j, gap)``.
+    """The pairs of :func:`truncated_pairs` between the moving points ``p`` of one block and ``q``: ``(i, j, gap)``.
 
-    The quadratic trend of ``fp`` on the block is moved into the positions (:func:`_affine_change_of_variables`).
-    Fixed points that cannot reach the block are dropped first: with ``F = max f~``,
-    ``gap_ij >= dist(q^_j, box(p^))^2 / 2 - F - g~_j``. The lifted query then runs on the rest, and the lifted
-    distance ``v_ij`` gives the gap exactly, ``gap_ij = v_ij^2 / 2 - F - G``.
+    The quadratic trend of ``fp`` on the block is moved into the positions (:func:`_affine_change_of_variables`)
+    and the lifted query runs on that block; the lifted distance ``v_ij`` gives the gap exactly,
+    ``gap_ij = v_ij^2 / 2 - F - G``.
     """
-    ph, qh, f_t, g_t = _affine_change_of_variables(p, q, fp, gq)
-    near = qh - np.clip(qh, ph.min(0), ph.max(0))
-    cand = np.flatnonzero(0.5 * np.einsum("md,md->m", near, near) - g_t <= bound + float(f_t.max()))
     empty = np.zeros(0, np.int64)
-    if cand.size == 0:
+    if len(q) == 0:
         return empty, empty, np.zeros(0)
+    ph, qh, f_t, g_t = _affine_change_of_variables(p, q, fp, gq)
     lifted_p, top_f = _lift(ph, f_t, 0)
-    lifted_q, top_g = _lift(qh[cand], g_t[cand], 1)
+    lifted_q, top_g = _lift(qh, g_t, 1)
     radius = math.sqrt(2.0 * max(bound + top_f + top_g, 0.0))
     found = cKDTree(lifted_p).sparse_distance_matrix(cKDTree(lifted_q), radius, output_type="ndarray")
-    return found["i"].astype(np.int64), cand[found["j"]], 0.5 * found["v"] ** 2 - top_f - top_g
+    return found["i"].astype(np.int64), found["j"].astype(np.int64), 0.5 * found["v"] ** 2 - top_f - top_g
 
 
 def truncated_pairs(p: np.ndarray, q: np.ndarray, fp: np.ndarray, gq: np.ndarray, bound: float,
@@ -232,10 +229,16 @@ def _pairs(p: np.ndarray, q: np.ndarray, fp: np.ndarray, gq: np.ndarray, bound: 
     label = np.zeros(len(p), np.int64) if len(p) < BLOCK_MIN_POINTS else cell_index(p, p.min(0), block)
     order = np.argsort(label, kind="stable")
     starts = np.searchsorted(label[order], np.arange(int(label.max()) + 2))
-    parts = [_block_pairs(p[rows], q, fp[rows], gq, bound) + (rows,)
-             for rows in (order[a:b] for a, b in zip(starts[:-1], starts[1:], strict=True))]
-    return (np.concatenate([rows[k] for k, _, _, rows in parts]), np.concatenate([k for _, k, _, _ in parts]),
-            np.concatenate([v for _, _, v, _ in parts]))
+    # fixed points that cannot reach a block are dropped first, in global variables (exact for any affine change):
+    # gap_ij >= dist(q^_j, box of the block's p^)^2 / 2 - max_block f~ - g~_j
+    ph, qh, f_t, g_t = _affine_change_of_variables(p, q, fp, gq)
+    parts = []
+    for rows in (order[a:b] for a, b in zip(starts[:-1], starts[1:], strict=True)):
+        near = qh - np.clip(qh, ph[rows].min(0), ph[rows].max(0))
+        cand = np.flatnonzero(0.5 * np.einsum("md,md->m", near, near) - g_t <= bound + float(f_t[rows].max()))
+        i, j, gap = _block_pairs(p[rows], q[cand], fp[rows], gq[cand], bound)
+        parts.append((rows[i], cand[j], gap))
+    return tuple(np.concatenate(part) for part in zip(*parts, strict=True))
 
 
 def cell_index(points: np.ndarray, origin: np.ndarray, cell: float) -> np.ndarray:
