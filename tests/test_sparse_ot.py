@@ -21,7 +21,11 @@ def vessel_patch(vessel_pair):
     return src.points, tgt.points, src.masses(), tgt.masses()
 
 
-def test_truncated_pairs_are_exactly_the_pairs_below_the_bound():
+@pytest.mark.parametrize("block", [None, 8.0])
+def test_truncated_pairs_are_exactly_the_pairs_below_the_bound(block, monkeypatch):
+    # block None: one global query; 8.0: the moving points split into cubes of 8 mm, each queried on its own
+    if block is not None:
+        monkeypatch.setattr(sparse_ot, "BLOCK_MIN_POINTS", 0)
     rng = np.random.default_rng(0)
     p, q = rng.normal(size=(300, 3)) * 10, rng.normal(size=(280, 3)) * 10 + 3
     # potentials with a strong quadratic trend (moved into the positions by the lifted query) and noise
@@ -29,11 +33,12 @@ def test_truncated_pairs_are_exactly_the_pairs_below_the_bound():
     gq = rng.normal(size=280) * 20 - 150.0
     cost = ((p[:, None] - q[None]) ** 2).sum(-1) / 2
     bound = float(np.quantile(cost - fp[:, None] - gq[None], 0.05))
-    i, j, fp2, gq2 = sparse_ot.truncated_pairs(p, q, fp, gq, bound)
+    i, j, gap_ij, fp2, gq2 = sparse_ot.truncated_pairs(p, q, fp, gq, bound, *([] if block is None else [block]))
     got = set(zip(i.tolist(), j.tolist(), strict=True))
     assert len(got) == len(i)  # no duplicates
     gap = cost - fp2[:, None] - gq2[None]
     assert got == set(zip(*np.nonzero(gap <= bound), strict=True))  # exactly the pairs below the bound
+    assert np.allclose(gap_ij, gap[i, j], rtol=0, atol=1e-8)  # and their gaps
     # potentials only ever raised, and only where a row or column would otherwise be empty (hard c-transform)
     assert np.all(fp2 >= fp - 1e-9) and np.all(gq2 >= gq - 1e-9)
     assert np.bincount(i, minlength=300).min() > 0 and np.bincount(j, minlength=280).min() > 0
@@ -91,3 +96,66 @@ def test_auto_uses_the_sparse_backend_for_large_cpu_problems():
     small = layer.shapes(rng.normal(size=(400, 3)), rng.normal(size=(300, 3)))
     assert layer._backend_for(big) == ("sparse", "sparse")
     assert layer._backend_for(small) == ("torch", "tensorized")
+
+
+def test_anderson_solves_a_slow_linear_fixed_point():
+    # T(x) = A x + b with spectral radius 0.999: plain iteration needs thousands of steps, Anderson with a memory
+    # larger than the dimension is GMRES on (I - A) x = b and reaches the solution of np.linalg.solve in ~dim steps
+    rng = np.random.default_rng(0)
+    basis = np.linalg.qr(rng.normal(size=(6, 6)))[0]
+    a_mat = (basis * np.array([0.999, 0.99, 0.9, 0.5, -0.3, 0.0])) @ basis.T
+    b = rng.normal(size=6)
+    exact = np.linalg.solve(np.eye(6) - a_mat, b)
+    accel = sparse_ot.Anderson(np.ones(6), memory=8)
+    x = np.zeros(6)
+    for _ in range(12):
+        t = a_mat @ x + b
+        x = accel.step(x, t, float(np.abs(t - x).sum()))
+    assert np.abs(x - exact).max() <= 1e-6 * np.abs(exact).max()
+
+
+def test_accelerated_balanced_sinkhorn_converges_where_plain_stalls(vessel_pair):
+    # balanced OT at blur 1 mm on 1,000 vessel points: plain Sinkhorn stalls near 3e-3 (the exact backends too),
+    # the Anderson-accelerated iterations reach tol; the result is a fixed point checked by direct sums on the plan
+    source, target = vessel_pair
+    idx = np.sort(np.random.default_rng(1).choice(len(source), 1000, replace=False))
+    x, y = source.points[idx], target.points[idx]
+    x, y = x - y.mean(0), y - y.mean(0)
+    a, b = source.masses()[idx], target.masses()[idx]
+    a, b = a / a.sum(), b / b.sum()
+    kw = dict(blur=1.0, reach=None, tol=1e-4, max_iter=1000)
+    plain = sparse_ot.sparse_potentials(x, y, a, b, memory=0, **kw)
+    fast = sparse_ot.sparse_potentials(x, y, a, b, **kw)
+    assert plain.residual > 1e-3 and fast.residual <= 1e-4 and fast.iterations < 500
+    rows, cols = fast.support.rows.numpy(), fast.support.cols.numpy()
+    plan = a[rows] * b[cols] * np.exp(fast.f[rows] + fast.g[cols] - ((x[rows] - y[cols]) ** 2).sum(1) / 2)  # eps 1
+    assert np.abs(np.bincount(rows, plan, 1000) - a).sum() <= 1e-4
+    assert np.abs(np.bincount(cols, plan, 1000) - b).sum() <= 1e-4
+
+
+def test_support_update_keeps_every_pair_above_the_truncation(monkeypatch):
+    # the support must hold every pair with C - f' - g' <= (truncation + log N) eps whenever valid_for says so:
+    # checked by brute force over a sequence of potential moves, each followed by an update when needed
+    monkeypatch.setattr(sparse_ot, "BLOCK_MIN_POINTS", 0)  # the re-queries also run per cube
+    rng = np.random.default_rng(3)
+    p, q = rng.normal(size=(300, 3)) * 10, rng.normal(size=(280, 3)) * 10 + 2
+    a, b = np.full(300, 1 / 300), np.full(280, 1 / 280)
+    eps = 4.0
+    level = sparse_ot._Level(p, q, a, b, None, sparse_ot.TRUNCATION, 10**9)
+    f, g = level.build(np.zeros(300), np.zeros(280), eps)
+    cost = ((p[:, None] - q[None]) ** 2).sum(-1) / 2
+    updates = 0
+    for step in range(6):
+        f = f + rng.uniform(0, 6 * eps, 300) * (rng.random(300) < 0.2) + 5 * eps  # rows up, in a shifted gauge
+        g = g + rng.uniform(0, 6 * eps, 280) * (rng.random(280) < 0.2) - 5 * eps - step * eps
+        if not level.valid_for(f, g, eps):
+            f, g = level.update(f, g, eps)
+            updates += 1
+        assert level.valid_for(f, g, eps)
+        gap = cost - (f + eps * level.log_a)[:, None] - (g + eps * level.log_b)[None]
+        needed = set(zip(*np.nonzero(gap <= (level.truncation + level.log_size) * eps), strict=True))
+        have = set(zip(level.rows.tolist(), level.cols.tolist(), strict=True))
+        assert needed <= have and len(have) == level.rows.size
+        assert np.bincount(level.rows, minlength=300).min() > 0 and np.bincount(level.cols, minlength=280).min() > 0
+        assert np.allclose(level.cost, cost[level.rows, level.cols])
+    assert updates >= 3

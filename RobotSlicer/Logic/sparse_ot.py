@@ -11,7 +11,7 @@ mass only, in the spirit of Schmitzer's stabilised sparse scaling (SIAM J. Sci. 
     C_ij - f'_i - g'_j <= (truncation + slack + log max(N, M)) * eps                    (support)
 
 so that every dropped term weighs less than ``exp(-(truncation + slack))`` times a uniform share of its row
-(``exp(-18) = 1.5e-8``). The support is found exactly with a KD-tree (scipy ``cKDTree``) in a lifted space: with
+(``exp(-22) = 2.8e-10``). The support is found exactly with a KD-tree (scipy ``cKDTree``) in a lifted space: with
 ``a_i = sqrt(2 (F - f'_i))``, ``b_j = sqrt(2 (G - g'_j))`` (``F``, ``G`` the maxima),
 ``|(p_i, a_i, 0) - (q_j, 0, b_j)|^2 / 2 = C_ij - f'_i - g'_j + F + G``: (support) is a fixed-radius query between two
 point sets. The quadratic trend of the potentials is first moved into the positions by an exact affine change of
@@ -32,10 +32,16 @@ level end; otherwise the support is rebuilt from the current potentials and the 
 
 **Multiscale epsilon-scaling.** Levels ``sigma_l = blur 2^l`` from about the diameter down: on each, both clouds are
 replaced by the mass-weighted centroids of a regular grid of cell ``2 sigma_l`` (few points, few pairs) and solved at
-``eps = sigma_l^2``; the potentials move to the next finer level through their first-order expansion
-``f(x) ~ f(x_c) + <x - x_c, x_c - T(x_c)>`` (``T`` the barycentric map, ``grad f = x - T(x)``). At ``eps = blur^2``
+``eps = sigma_l^2``; the potentials move to the next finer level by one Sinkhorn update at the finer eps against
+the coarse measures, evaluated at the finer points (:func:`_refine`). At ``eps = blur^2``
 the full clouds iterate until the marginal residual of :func:`RobotSlicer.Logic.ot.marginal_residual` is below
 ``tol``.
+
+**Acceleration.** Balanced Sinkhorn at small eps converges slowly: on lung vessel clouds at blur 1 mm the residual
+decays from 7.5e-3 to only 4.7e-3 between iterations 200 and 2,000 (10k points; weakly coupled vessel pieces
+exchange mass through exponentially small kernel entries; over-relaxation with a fixed omega in (1, 2) barely
+helps). The iterations are therefore Anderson-accelerated (:class:`Anderson`): about 40-70 iterations per level
+reach 1e-3.
 
 A problem whose support is not sparse (blur comparable to the clouds, see ``max_pairs_per_point``) raises
 :class:`SparseUnavailableError`; the matching layer then falls back to an exact backend.
@@ -60,8 +66,13 @@ log = logging.getLogger(__name__)
 
 #: Pairs with ``C - f' - g' > TRUNCATION * eps`` are dropped (relative weight below exp(-14) = 8e-7).
 TRUNCATION = 14.0
-#: Extra margin, in units of eps, with which a support is built so that it survives small potential updates.
-SLACK = 4.0
+#: Edge (feature units, mm) of the cubes of moving points queried separately for the support, and the fewest points
+#: for which the moving cloud is split at all (see :func:`truncated_pairs`).
+BLOCK = 40.0
+BLOCK_MIN_POINTS = 5000
+#: Extra margin, in units of eps, with which a support is built so that it survives small potential updates
+#: (60k vessel points, blur 1 mm: 2 4 6 8 12 -> 10.3 12.7 11.1 8.5 9.6 s, 3 or 2 fine supports of 2.9-4.9M pairs).
+SLACK = 8.0
 #: Above this many kept pairs per point the plan is "not sparse": use an exact backend.
 MAX_PAIRS_PER_POINT = 500
 #: ... or more than this fraction of all N x M pairs.
@@ -74,8 +85,12 @@ ABSORB = 30.0
 #: level), each rebuild followed by at least AFTER_REBUILD iterations.
 MAX_REBUILDS = 2
 AFTER_REBUILD = 25
-#: Default over-relaxation of the Sinkhorn updates.
-OMEGA = 1.0
+#: The extrapolation to a finer level sums over the coarse pairs with gap below EXTEND * eps (weight > 2e-9).
+EXTEND = 20.0
+#: Iterates kept by the Anderson acceleration of the Sinkhorn iterations (0: plain Sinkhorn).
+MEMORY = 8
+#: The acceleration restarts when the marginal residual exceeds this factor times the best one reached.
+RESTART = 2.0
 #: Most Sinkhorn iterations per coarse level.
 COARSE_ITER = 100
 
@@ -141,44 +156,98 @@ def _lift(p: np.ndarray, pot: np.ndarray, side: int) -> tuple[np.ndarray, float]
     return lifted, top
 
 
-def _raise_lone(tree: cKDTree, lifted: np.ndarray, pot: np.ndarray, lone: np.ndarray, top_other: float
-                ) -> np.ndarray:
-    """Hard c-transform on the rows ``lone``: raise their potential so that their smallest gap becomes 0."""
-    dist = tree.query(lifted[lone], k=1)[0]
-    out = pot.copy()
-    out[lone] += np.maximum(dist**2 / 2 - float(pot.max()) - top_other, 0.0)
-    return out
-
-
-def truncated_pairs(p: np.ndarray, q: np.ndarray, fp: np.ndarray, gq: np.ndarray, bound: float
-                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    r"""The pairs with ``gap_ij = |p_i - q_j|^2 / 2 - fp_i - gq_j <= bound``, found exactly by a lifted KD-tree query.
-
-    Rows (then columns) left without any pair have their potential raised first -- the hard c-transform
-    ``fp_i = min_j (C_ij - gq_j)`` -- so that no row or column is ever empty. Returns ``(i, j, fp, gq)``: int64 pair
-    indices (unsorted, no duplicates) and the potentials the support was built for. The quadratic trend of the
-    potentials is moved into the positions first (:func:`_affine_change_of_variables`).
-    """
+def _raise_lone(p: np.ndarray, q: np.ndarray, fp: np.ndarray, gq: np.ndarray, lone_rows: np.ndarray,
+                lone_cols: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Hard c-transform on the rows ``lone_rows``, then on the columns ``lone_cols``: raise their potentials so that
+    their smallest gap ``min_j |p_i - q_j|^2 / 2 - fp_i - gq_j`` becomes 0 (a lifted nearest-neighbour query)."""
     ph, qh, f_t, g_t = _affine_change_of_variables(p, q, fp, gq)
     offset_f, offset_g = fp - f_t, gq - g_t
-    for _ in range(3):
+    lifted_p, top_f = _lift(ph, f_t, 0)
+    lifted_q, top_g = _lift(qh, g_t, 1)
+    if lone_rows.size:
+        dist = cKDTree(lifted_q).query(lifted_p[lone_rows], k=1)[0]
+        f_t = f_t.copy()
+        f_t[lone_rows] += np.maximum(dist**2 / 2 - top_f - top_g, 0.0)
         lifted_p, top_f = _lift(ph, f_t, 0)
-        lifted_q, top_g = _lift(qh, g_t, 1)
-        tree_p, tree_q = cKDTree(lifted_p), cKDTree(lifted_q)
-        radius = math.sqrt(2.0 * max(bound + top_f + top_g, 0.0))
-        found = tree_p.sparse_distance_matrix(tree_q, radius, output_type="ndarray")
-        i, j = found["i"].astype(np.int64), found["j"].astype(np.int64)
+    if lone_cols.size:
+        dist = cKDTree(lifted_p).query(lifted_q[lone_cols], k=1)[0]
+        g_t = g_t.copy()
+        g_t[lone_cols] += np.maximum(dist**2 / 2 - top_f - top_g, 0.0)
+    return f_t + offset_f, g_t + offset_g
+
+
+def _block_pairs(p: np.ndarray, q: np.ndarray, fp: np.ndarray, gq: np.ndarray, bound: float
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The pairs of :func:`truncated_pairs` between the moving points ``p`` of one block and ``q``: ``(i, j, gap)``.
+
+    The quadratic trend of ``fp`` on the block is moved into the positions (:func:`_affine_change_of_variables`)
+    and the lifted query runs on that block; the lifted distance ``v_ij`` gives the gap exactly,
+    ``gap_ij = v_ij^2 / 2 - F - G``.
+    """
+    empty = np.zeros(0, np.int64)
+    if len(q) == 0:
+        return empty, empty, np.zeros(0)
+    ph, qh, f_t, g_t = _affine_change_of_variables(p, q, fp, gq)
+    lifted_p, top_f = _lift(ph, f_t, 0)
+    lifted_q, top_g = _lift(qh, g_t, 1)
+    radius = math.sqrt(2.0 * max(bound + top_f + top_g, 0.0))
+    found = cKDTree(lifted_p).sparse_distance_matrix(cKDTree(lifted_q), radius, output_type="ndarray")
+    return found["i"].astype(np.int64), found["j"].astype(np.int64), 0.5 * found["v"] ** 2 - top_f - top_g
+
+
+def truncated_pairs(p: np.ndarray, q: np.ndarray, fp: np.ndarray, gq: np.ndarray, bound: float,
+                    block: float = BLOCK) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    r"""The pairs with ``gap_ij = |p_i - q_j|^2 / 2 - fp_i - gq_j <= bound``, found exactly by lifted KD-tree queries.
+
+    Rows (then columns) left without any pair have their potential raised first -- the hard c-transform
+    ``fp_i = min_j (C_ij - gq_j)`` -- so that no row or column is ever empty. Returns ``(i, j, gap, fp, gq)``: int64
+    pair indices (unsorted, no duplicates), their gaps and the potentials the support was built for.
+
+    The moving points are split into cubes of edge ``block`` (feature units; one cube when there are fewer than
+    ``BLOCK_MIN_POINTS``), each queried with its own affine change of variables (:func:`_block_pairs`): a global
+    quadratic fit leaves the lifted coordinates of a whole lung spread over tens of mm, which makes the KD-tree
+    visit far too many nodes; a local one keeps them tight.
+    """
+    for _ in range(3):
+        i, j, gap = _pairs(p, q, fp, gq, bound, block)
         lone_rows = np.flatnonzero(np.bincount(i, minlength=len(p)) == 0)
         lone_cols = np.flatnonzero(np.bincount(j, minlength=len(q)) == 0)
         if not (lone_rows.size or lone_cols.size):
             break
-        if lone_rows.size:
-            f_t = _raise_lone(tree_q, lifted_p, f_t, lone_rows, top_g)
-        if lone_cols.size:
-            g_t = _raise_lone(tree_p, lifted_q, g_t, lone_cols, top_f)
+        fp, gq = _raise_lone(p, q, fp, gq, lone_rows, lone_cols)
     else:
         raise RuntimeError("sparse support: rows or columns without pairs after raising their potentials")
-    return i, j, f_t + offset_f, g_t + offset_g
+    return i, j, gap, fp, gq
+
+
+def _pairs(p: np.ndarray, q: np.ndarray, fp: np.ndarray, gq: np.ndarray, bound: float, block: float = BLOCK
+           ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(i, j, gap)`` of all pairs with ``gap_ij <= bound`` (:func:`truncated_pairs` without the raising), the
+    moving points queried per cube of edge ``block`` (:func:`_block_pairs`)."""
+    if len(p) == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0)
+    label = np.zeros(len(p), np.int64) if len(p) < BLOCK_MIN_POINTS else cell_index(p, p.min(0), block)
+    order = np.argsort(label, kind="stable")
+    starts = np.searchsorted(label[order], np.arange(int(label.max()) + 2))
+    # fixed points that cannot reach a block are dropped first, in global variables (exact for any affine change):
+    # gap_ij >= dist(q^_j, box of the block's p^)^2 / 2 - max_block f~ - g~_j
+    ph, qh, f_t, g_t = _affine_change_of_variables(p, q, fp, gq)
+    parts = []
+    for rows in (order[a:b] for a, b in zip(starts[:-1], starts[1:], strict=True)):
+        near = qh - np.clip(qh, ph[rows].min(0), ph[rows].max(0))
+        cand = np.flatnonzero(0.5 * np.einsum("md,md->m", near, near) - g_t <= bound + float(f_t[rows].max()))
+        i, j, gap = _block_pairs(p[rows], q[cand], fp[rows], gq[cand], bound)
+        parts.append((rows[i], cand[j], gap))
+    return tuple(np.concatenate(part) for part in zip(*parts, strict=True))
+
+
+def cell_index(points: np.ndarray, origin: np.ndarray, cell: float) -> np.ndarray:
+    """Index (0, 1, ... in lexicographic order of the cells) of the grid cell of spacing ``cell`` anchored at
+    ``origin`` that holds each point."""
+    keys = np.floor((points - origin) / cell).astype(np.int64)
+    keys -= keys.min(0)
+    flat = np.ravel_multi_index(tuple(keys.T), tuple(keys.max(0) + 1))  # one integer per cell: a 1-D unique
+    return np.unique(flat, return_inverse=True)[1].reshape(-1)
 
 
 @dataclass
@@ -199,9 +268,7 @@ def grid_clusters(points: np.ndarray, mass: np.ndarray, cell: float, origin: np.
     Cells are nested when ``cell`` halves, so that every cell of a finer level has one parent. Centroids are
     mass-weighted (plain means in cells of zero mass).
     """
-    keys = np.floor((points - origin) / cell).astype(np.int64)
-    _, parent = np.unique(keys, axis=0, return_inverse=True)
-    parent = parent.reshape(-1)
+    parent = cell_index(points, origin, cell)
     total = np.bincount(parent, weights=mass)
     w = np.where(total[parent] > 0, mass, 1.0)
     norm = np.bincount(parent, weights=w)
@@ -234,17 +301,12 @@ class _Level:
         t0 = time.perf_counter()
         n, m = len(self.p), len(self.q)
         margin = (self.truncation + SLACK) * eps
-        i, j, fp, gq = truncated_pairs(self.p, self.q, f + eps * self.log_a, g + eps * self.log_b,
-                                       margin + eps * self.log_size)
+        i, j, gap, fp, gq = truncated_pairs(self.p, self.q, f + eps * self.log_a, g + eps * self.log_b,
+                                            margin + eps * self.log_size)
         f, g = fp - eps * self.log_a, gq - eps * self.log_b
         if i.size > self.max_pairs:
             raise SparseUnavailableError(f"{i.size} pairs at blur {math.sqrt(eps):.3g} (limit {self.max_pairs})")
-        order = np.argsort(i, kind="stable")
-        self.rows, self.cols = i[order], j[order]
-        diff = self.p[self.rows] - self.q[self.cols]
-        self.cost = 0.5 * np.einsum("kd,kd->k", diff, diff)
-        self.indptr = np.concatenate([[0], np.cumsum(np.bincount(self.rows, minlength=n))])
-        f, g = self._lower_overshoot(f, g, eps)
+        f, g = self._set_pairs(i, j, gap + fp[i] + gq[j], f, g, eps)
         self.built_margin = margin
         self.f_built, self.g_built = f.copy(), g.copy()
         self.absorb(f, g, eps)
@@ -253,15 +315,79 @@ class _Level:
                   time.perf_counter() - t0)
         return f, g
 
-    def _lower_overshoot(self, f: np.ndarray, g: np.ndarray, eps: float) -> tuple[np.ndarray, np.ndarray]:
+    def _set_pairs(self, i: np.ndarray, j: np.ndarray, cost: np.ndarray, f: np.ndarray, g: np.ndarray, eps: float
+                   ) -> tuple[np.ndarray, np.ndarray]:
+        """Store the pairs ``(i, j)`` (no duplicates) and their costs in CSR order (scipy's counting sort); returns
+        ``(f, g)`` lowered where they overshoot (:meth:`_lower_overshoot`)."""
+        pairs = scipy.sparse.coo_matrix((cost, (i, j)), shape=(len(self.p), len(self.q))).tocsr()
+        self.indptr = pairs.indptr.astype(np.int64)
+        self.rows = np.repeat(np.arange(len(self.p)), np.diff(self.indptr))
+        self.cols = pairs.indices.astype(np.int64)
+        self.cost = pairs.data
+        gap = self.cost - (f + eps * self.log_a)[self.rows] - (g + eps * self.log_b)[self.cols]
+        return self._lower_overshoot(f, g, gap, eps)
+
+    def update(self, f: np.ndarray, g: np.ndarray, eps: float) -> tuple[np.ndarray, np.ndarray] | None:
+        """Make the support valid for ``(f, g)`` again by re-querying only the rows and columns that moved.
+
+        With ``df = f - f^b``, ``dg = g - g^b`` and the budget ``b = margin - truncation * eps`` of
+        :meth:`valid_for`, a pair outside the support can only have fallen below the truncation if ``df_i > t_f``
+        or ``dg_j > t_g``, for any split ``t_f + t_g = b`` (the one, among 65, with the fewest such rows and columns;
+        it follows the gauge of balanced OT). Those rows (against all columns) and columns
+        (against the other rows) are queried again with the full margin at ``(f, g)``; their references become
+        ``f``, ``g``, the others ``min(f^b + s, f)``, ``min(g^b - s, g)`` with ``s = t_f - b / 2`` (only sums
+        ``f^b_i + g^b_j`` matter), so that :meth:`valid_for` holds and stays a sufficient test for every pair.
+        Returns ``(f, g)``, lowered where they overshoot on the new pairs (:meth:`_lower_overshoot`, which keeps the
+        test sufficient), or None (nothing changed) when the support would exceed its size limit: the caller then
+        rebuilds it.
+        """
+        t0 = time.perf_counter()
+        df, dg = f - self.f_built, g - self.g_built
+        budget = self.built_margin - self.truncation * eps
+        split = np.linspace(budget - dg.max(), df.max(), 65)
+        moved = (len(df) - np.searchsorted(np.sort(df), split, side="right")
+                 + len(dg) - np.searchsorted(np.sort(dg), budget - split, side="right"))
+        t_f = split[int(np.argmin(moved))]
+        moved_rows, moved_cols = df > t_f, dg > budget - t_f
+        fp, gq = f + eps * self.log_a, g + eps * self.log_b
+        bound = self.built_margin + eps * self.log_size
+        rows_a = np.flatnonzero(moved_rows)
+        i_a, j_a, gap_a = _pairs(self.p[rows_a], self.q, fp[rows_a], gq, bound)
+        cols_b = np.flatnonzero(moved_cols)
+        j_b, i_b, gap_b = _pairs(self.q[cols_b], self.p, gq[cols_b], fp, bound)
+        i_a, j_b = rows_a[i_a], cols_b[j_b]
+        keep_b = ~moved_rows[i_b]
+        keep = ~(moved_rows[self.rows] | moved_cols[self.cols])
+        i = np.concatenate([self.rows[keep], i_a, i_b[keep_b]])
+        j = np.concatenate([self.cols[keep], j_a, j_b[keep_b]])
+        # a row or column left without pairs (a potential far below the others: mass that unbalanced OT destroys)
+        # keeps its old pairs, a harmless superset, so that no row or column of the kernel is empty
+        empty_row = np.bincount(i, minlength=len(self.p)) == 0
+        empty_col = np.bincount(j, minlength=len(self.q)) == 0
+        restore = ~keep & (empty_row[self.rows] | empty_col[self.cols])
+        i, j = np.concatenate([i, self.rows[restore]]), np.concatenate([j, self.cols[restore]])
+        if i.size > self.max_pairs:
+            return None
+        cost = np.concatenate([self.cost[keep], gap_a + fp[i_a] + gq[j_a], (gap_b + gq[j_b] + fp[i_b])[keep_b],
+                               self.cost[restore]])
+        f_low, g_low = self._set_pairs(i, j, cost, f, g, eps)
+        shift = t_f - 0.5 * budget
+        self.f_built = np.where(moved_rows, f, np.minimum(self.f_built + shift, f))
+        self.g_built = np.where(moved_cols, g, np.minimum(self.g_built - shift, g))
+        self.absorb(f_low, g_low, eps)
+        log.debug("sparse: support updated on %d rows and %d columns -> %d pairs at sigma %.3g in %.3f s",
+                  rows_a.size, cols_b.size, i.size, math.sqrt(eps), time.perf_counter() - t0)
+        return f_low, g_low
+
+    def _lower_overshoot(self, f: np.ndarray, g: np.ndarray, gap: np.ndarray, eps: float
+                         ) -> tuple[np.ndarray, np.ndarray]:
         """Lower the potential of rows (then columns) whose smallest gap is below ``-OVERSHOOT * eps`` to make it 0.
 
         Stale potentials (a restart after the points moved) can put ``f_i + g_j`` far above ``C_ij``, which would
         overflow the kernel. The pair of smallest gap is in the support, so the minimum is exact; lowering a potential
-        only raises gaps, so the support stays a valid superset.
+        only raises gaps, so the support stays a valid superset. ``gap``: ``C - f - eps log alpha - g - eps log beta``
+        on the support (CSR order).
         """
-        shift_a, shift_b = eps * self.log_a, eps * self.log_b
-        gap = self.cost - (f + shift_a)[self.rows] - (g + shift_b)[self.cols]
         row_min = np.minimum.reduceat(gap, self.indptr[:-1]) if gap.size else np.zeros(len(f))
         row_drop = np.where(row_min < -OVERSHOOT * eps, row_min, 0.0)
         f = f + row_drop
@@ -296,17 +422,19 @@ class _Level:
         target = self.a if self.rho is None else self.a * np.exp(-f / self.rho)
         return float(np.abs(row - target).sum() / self.a.sum())
 
-    def solve(self, f: np.ndarray, g: np.ndarray, eps: float, tol: float, max_iter: int, omega: float
+    def solve(self, f: np.ndarray, g: np.ndarray, eps: float, tol: float, max_iter: int, memory: int
               ) -> tuple[np.ndarray, np.ndarray, float, int]:
         """Sinkhorn iterations at ``eps`` from ``(f, g)`` until the residual is <= ``tol`` or ``max_iter``.
 
         The support is built from the starting potentials and checked when the iterations end; if the potentials
         have left its validity bound it is rebuilt from them (at most ``MAX_REBUILDS`` times) and at least
-        ``AFTER_REBUILD`` more iterations run on the new support. ``omega`` over-relaxes the updates.
+        ``AFTER_REBUILD`` more iterations run on the new support. The iterations are accelerated by
+        :class:`Anderson` with ``memory`` past iterates (0: plain Sinkhorn).
         """
         f, g = self.build(f, g, eps)
         lam = 1.0 if self.rho is None else 1.0 / (1.0 + eps / self.rho)
         it, budget, rebuilds = 0, max_iter, 0
+        accel = Anderson(np.sqrt(self.a / self.a.sum()), memory)
         while True:
             if max(np.abs(f - self.fb).max(), np.abs(g - self.gb).max()) > ABSORB * eps:
                 self.absorb(f, g, eps)
@@ -317,27 +445,63 @@ class _Level:
                                              f"{math.sqrt(eps):.3g}")
             done = residual <= tol or it >= budget
             if done and not self.valid_for(f, g, eps) and rebuilds < MAX_REBUILDS:
-                # the potentials left the support's validity bound: rebuild it, and iterate on the new support
-                f, g = self.build(f, g, eps)
+                # the potentials left the support's validity bound: update (or rebuild) it, iterate on the new one
+                updated = self.update(f, g, eps)
+                f, g = self.build(f, g, eps) if updated is None else updated
+                accel.reset()
                 rebuilds += 1
                 budget = max(budget, it + AFTER_REBUILD)
                 continue
             if done:
                 break
-            f_new = lam * (self.fb - eps * np.log(sums))
-            f = f_new if omega == 1.0 else (1 - omega) * f + omega * f_new
-            g_new = lam * (self.gb - eps * np.log(self.col_sums(f)))
-            g = g_new if omega == 1.0 else (1 - omega) * g + omega * g_new
+            f = accel.step(f, lam * (self.fb - eps * np.log(sums)), residual)
+            g = lam * (self.gb - eps * np.log(self.col_sums(f)))
             it += 1
         return f, g, residual, it
 
-    def barycentres(self, f: np.ndarray, g: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """``T(p_i) = sum_j pi_ij q_j / sum_j pi_ij`` and the same for the fixed side (feature units)."""
-        bv = self.b * np.exp((g - self.gb) / self.eps)
-        au = self.a * np.exp((f - self.fb) / self.eps)
-        rows = self.kernel @ np.hstack([self.q * bv[:, None], bv[:, None]])
-        cols = self.kernel.T @ np.hstack([self.p * au[:, None], au[:, None]])
-        return rows[:, :-1] / rows[:, -1:], cols[:, :-1] / cols[:, -1:]
+
+class Anderson:
+    r"""Safeguarded Anderson acceleration (type II, Walker and Ni 2011) of the Sinkhorn fixed point ``f = T(f)``.
+
+    ``T(f) = F(G(f))`` is one full Sinkhorn iteration (the g-update, then the f-update). With the last ``memory``
+    differences of the iterates and of their residuals ``r_k = T(f_k) - f_k``, the next iterate is::
+
+        f_{k+1} = T(f_k) - sum_l gamma_l (Delta T)_l,    gamma = argmin || r_k - Delta R gamma ||_w
+
+    (``w = sqrt(alpha)``: the residual in mm^2 weighted by the mass of each point). Safeguard: when the marginal
+    residual grows above ``RESTART`` times the best one reached since the last restart, the history is dropped and
+    the plain Sinkhorn step ``T(f_k)`` is taken, so that a bad extrapolation costs one iteration.
+    """
+
+    def __init__(self, weight: np.ndarray, memory: int) -> None:
+        self.weight, self.memory = weight, memory
+        self.reset()
+
+    def reset(self) -> None:
+        self.f_prev = self.t_prev = None
+        self.d_res: list[np.ndarray] = []
+        self.d_t: list[np.ndarray] = []
+        self.best = math.inf
+
+    def step(self, f: np.ndarray, t: np.ndarray, residual: float) -> np.ndarray:
+        """The next iterate from ``f_k``, ``T(f_k)`` and the marginal residual of ``f_k``."""
+        if self.memory == 0:
+            return t
+        if residual > RESTART * self.best:
+            self.reset()
+        self.best = min(self.best, residual)
+        res = (t - f) * self.weight
+        if self.f_prev is not None:
+            self.d_res.append(res - self.res_prev)
+            self.d_t.append(t - self.t_prev)
+            if len(self.d_res) > self.memory:
+                del self.d_res[0], self.d_t[0]
+        self.f_prev, self.t_prev, self.res_prev = f, t, res
+        if not self.d_res:
+            return t
+        d_res = np.stack(self.d_res, 1)
+        gamma = np.linalg.lstsq(d_res, res, rcond=1e-10)[0]
+        return t - np.stack(self.d_t, 1) @ gamma
 
 
 @dataclass
@@ -365,7 +529,7 @@ def sparse_potentials(
     max_iter: int,
     truncation: float = TRUNCATION,
     max_pairs_per_point: int = MAX_PAIRS_PER_POINT,
-    omega: float = OMEGA,
+    memory: int = MEMORY,
     coarse_iter: int = COARSE_ITER,
 ) -> SparseSolution:
     r"""Potentials of Eq. ``unbalanced_Sinkhorn`` at ``eps = blur^2`` by truncated multiscale Sinkhorn.
@@ -382,8 +546,9 @@ def sparse_potentials(
         Pairs with ``C - f' - g' > truncation * eps`` are dropped.
     max_pairs_per_point : int
         Raise :class:`SparseUnavailableError` when a support exceeds this many pairs per point.
-    omega : float
-        Over-relaxation of the Sinkhorn updates, in [1, 2).
+    memory : int
+        Iterates kept by the Anderson acceleration of the Sinkhorn iterations (:class:`Anderson`); 0 for plain
+        Sinkhorn.
     coarse_iter : int
         Most Sinkhorn iterations on each coarse level (each stops earlier at ``tol``).
 
@@ -407,17 +572,17 @@ def sparse_potentials(
         if level is None:
             f, g = np.zeros(len(gp.points)), np.zeros(len(gq.points))
         else:
-            f, g = _refine(level, f, g, grids, (gp, gq), p, q)
-        f, g, res, its = new.solve(f, g, sigma * sigma, tol, coarse_iter, omega)
+            f, g = _refine(level, f, g, grids, (gp, gq), p, q, sigma * sigma)
+        f, g, res, its = new.solve(f, g, sigma * sigma, tol, coarse_iter, memory)
         log.debug("sparse: level sigma %.3g: %d x %d points, %d iterations, residual %.3g", sigma,
                   len(gp.points), len(gq.points), its, res)
         it_coarse += its
         rebuilds += new.rebuilds
         levels += 1
         level, grids = new, (gp, gq)
-    f, g = _refine(level, f, g, grids, (None, None), p, q)
     eps = blur * blur
-    f, g, residual, it = fine.solve(f, g, eps, tol, max_iter, omega)
+    f, g = _refine(level, f, g, grids, (None, None), p, q, eps)
+    f, g, residual, it = fine.solve(f, g, eps, tol, max_iter, memory)
     # Final support: the pairs within ``truncation`` of the final potentials (what the matching sums over).
     gap = fine.cost - (f + eps * fine.log_a)[fine.rows] - (g + eps * fine.log_b)[fine.cols]
     keep = gap <= (truncation + fine.log_size) * eps
@@ -428,24 +593,58 @@ def sparse_potentials(
 
 
 def _refine(level: _Level, f: np.ndarray, g: np.ndarray, coarse: tuple[Grid, Grid],
-            finer: tuple[Grid | None, Grid | None], p: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Potentials on the next finer level (grid, or the points for ``None``) by first-order expansion.
+            finer: tuple[Grid | None, Grid | None], p: np.ndarray, q: np.ndarray, eps: float
+            ) -> tuple[np.ndarray, np.ndarray]:
+    r"""Potentials on the next finer level (grid, or the points for ``None``) at its ``eps``: one Sinkhorn
+    iteration at ``eps`` on the coarse measures, evaluated at the finer points::
 
-    ``grad f(x) = x - T(x)`` for the entropic potentials (``T`` the barycentric map), so a finer point ``x`` in the
-    cell of centroid ``x_c`` gets ``f(x) = f(x_c) + <x - x_c, x_c - T(x_c)>``; the same for ``g``.
+        f(x) = -lambda eps LSE_J [log beta_J + (g_J - |x - q_J|^2 / 2) / eps]
+        g(y) = -lambda eps LSE_I [log alpha_I + (f^*_I - |p_I - y|^2 / 2) / eps],  f^*_I = f(p_I)
+
+    over the coarse cells that carry mass for the coarse cell of ``x`` (or ``y``): gap below ``EXTEND`` times the
+    coarse eps, and at least the pair of smallest gap. Taking the finer ``eps`` matters: the potentials carry terms
+    of the order of ``eps log(mass)``, and extrapolating at the coarse one leaves ``f + g`` about 24 eps too high on
+    60k-point vessel clouds (plan masses of e^24 at the start, and a support 2.6 times larger than needed).
     """
-    tp, tq = level.barycentres(f, g)
+    lam = 1.0 if level.rho is None else 1.0 / (1.0 + eps / level.rho)
+    gap = level.cost - (f + level.eps * level.log_a)[level.rows] - (g + level.eps * level.log_b)[level.cols]
+    col_min = np.full(len(level.q), np.inf)
+    np.minimum.at(col_min, level.cols, gap)
+    # every coarse cell keeps at least its best pair (unbalanced OT: a cell may carry hardly any mass)
+    keep = ((gap <= EXTEND * level.eps) | (gap <= np.minimum.reduceat(gap, level.indptr[:-1])[level.rows])
+            | (gap <= col_min[level.cols]))
+    shape = (len(level.p), len(level.q))
+    rows_csr = scipy.sparse.coo_matrix((np.ones(int(keep.sum())), (level.rows[keep], level.cols[keep])), shape)
+    rows_csr = rows_csr.tocsr()
+    cols_csr = rows_csr.T.tocsr()
+    f_coarse = _softmin(level.p, np.arange(len(level.p)), rows_csr, level.q, level.b, g, eps, lam)
     out = []
-    for pot, grid, centres, target, fine_grid, pts in ((f, coarse[0], level.p, tp, finer[0], p),
-                                                        (g, coarse[1], level.q, tq, finer[1], q)):
-        new_points = pts if fine_grid is None else fine_grid.points
+    for grid, fine_grid, pts, pairs, other_pts, other_mass, other_pot in (
+            (coarse[0], finer[0], p, rows_csr, level.q, level.b, g),
+            (coarse[1], finer[1], q, cols_csr, level.p, level.a, f_coarse)):
         parent = grid.parent
         if fine_grid is not None:  # the coarse cell of each finer centroid: that of any of its points
             first = np.zeros(len(fine_grid.points), np.int64)
             first[fine_grid.parent] = np.arange(len(fine_grid.parent))
             parent = grid.parent[first]
-        out.append(pot[parent] - np.einsum("kd,kd->k", new_points - centres[parent], target[parent] - centres[parent]))
+        out.append(_softmin(pts if fine_grid is None else fine_grid.points, parent, pairs, other_pts, other_mass,
+                            other_pot, eps, lam))
     return out[0], out[1]
+
+
+def _softmin(points: np.ndarray, parent: np.ndarray, pairs: scipy.sparse.csr_matrix, other_pts: np.ndarray,
+             other_mass: np.ndarray, other_pot: np.ndarray, eps: float, lam: float) -> np.ndarray:
+    """``-lam eps LSE_J [log m_J + (h_J - |x_k - y_J|^2 / 2) / eps]`` for each point ``x_k``, over the ``J`` of row
+    ``parent[k]`` of ``pairs`` (``m``, ``h``, ``y``: ``other_mass``, ``other_pot``, ``other_pts``)."""
+    start, count = pairs.indptr[parent], np.diff(pairs.indptr)[parent]
+    seg = np.concatenate([[0], np.cumsum(count)])
+    k = np.repeat(np.arange(len(points)), count)
+    partner = pairs.indices[np.arange(seg[-1]) + np.repeat(start - seg[:-1], count)]
+    diff = points[k] - other_pts[partner]
+    logit = (np.log(np.maximum(other_mass[partner], 1e-300)) * eps + other_pot[partner]
+             - 0.5 * np.einsum("kd,kd->k", diff, diff)) / eps
+    top = np.maximum.reduceat(logit, seg[:-1])
+    return -lam * eps * (top + np.log(np.add.reduceat(np.exp(logit - top[k]), seg[:-1])))
 
 
 # ------------------------------------------------------------------------- differentiable reductions (torch)
