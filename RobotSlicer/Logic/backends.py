@@ -173,20 +173,21 @@ TRUNCATED_BLOCK = 128
 
 def truncated_gaussian_sum(x: torch.Tensor, c: torch.Tensor, values: torch.Tensor, sigmas: Sequence[float],
                            coefficients: Sequence[float]) -> torch.Tensor:
-    r""":func:`gaussian_sum` without the pairs farther than ``TRUNCATION * max(sigmas)``, shape (N, K).
+    r""":func:`gaussian_sum` without the pairs farther than ``TRUNCATION`` deviations of each scale, shape (N, K).
 
     The points ``x`` are cut into spatially coherent blocks of ``TRUNCATED_BLOCK`` (k-d tree leaf order, scipy's
     ``cKDTree``) of centre ``o`` and radius ``r``; a block meets the centres within ``r + TRUNCATION max(sigma)``
-    of ``o`` (one ball query), the others all lie farther than ``TRUNCATION`` deviations from every point of the
-    block. Each block is dense torch on coordinates relative to ``o``. Exact up to those terms; points farther than
-    the radius from every centre get 0 (KeOps would return the float32 underflow of their terms, also ~0).
+    of ``o`` (one ball query), sorted by their distance to ``o``, and scale ``sigma_s`` only the prefix of them
+    within ``r + TRUNCATION sigma_s``: every other centre lies farther than ``TRUNCATION sigma_s`` from every point
+    of the block. Each block is dense torch on coordinates relative to ``o``. Exact up to those terms; points
+    farther than the radius from every centre get 0 (KeOps would return the float32 underflow of their terms).
     """
     import numpy as np
     from scipy.spatial import cKDTree
 
     xs = x.detach().cpu().double().numpy()
     cs = c.detach().cpu().double().numpy()
-    reach = TRUNCATION * max(sigmas)
+    reaches = TRUNCATION * np.asarray(sigmas, dtype=np.float64)
     order = cKDTree(xs, leafsize=64).indices
     centres = cKDTree(cs)
     out = torch.zeros(x.shape[0], values.shape[1], dtype=values.dtype, device=values.device)
@@ -194,15 +195,20 @@ def truncated_gaussian_sum(x: torch.Tensor, c: torch.Tensor, values: torch.Tenso
         rows = order[start:start + TRUNCATED_BLOCK]
         o = xs[rows].mean(axis=0)
         radius = float(np.sqrt(((xs[rows] - o) ** 2).sum(1).max()))
-        near = np.asarray(centres.query_ball_point(o, radius + reach), dtype=np.int64)
+        near = np.asarray(centres.query_ball_point(o, radius + reaches.max()), dtype=np.int64)
         if near.size == 0:
             continue
+        distance = np.linalg.norm(cs[near] - o, axis=1)
+        by_distance = np.argsort(distance)
+        near = near[by_distance]
+        counts = np.searchsorted(distance[by_distance], radius + reaches, side="right")
         origin = torch.as_tensor(o, dtype=x.dtype, device=x.device)
         rows_t = torch.as_tensor(rows, device=x.device)
         near_t = torch.as_tensor(near, device=c.device)
-        d2 = _sqdist_block(x[rows_t] - origin, c[near_t] - origin.to(c.device))
-        k = sum(a * torch.exp(-d2 / (2.0 * s * s)) for s, a in zip(sigmas, coefficients, strict=True))
-        out[rows_t] = k.to(values.dtype) @ values[near_t]
+        d2 = _sqdist_block(x[rows_t] - origin, c[near_t] - origin.to(c.device)).to(values.dtype)
+        block = values[near_t]
+        out[rows_t] = sum(a * torch.exp(-d2[:, :n] / (2.0 * s * s)) @ block[:n]
+                          for s, a, n in zip(sigmas, coefficients, counts, strict=True))
     return out
 
 
