@@ -23,9 +23,10 @@ left a mean error of 1.94 mm with a global bias of (0.0, 1.1, 0.7) mm, against 0
 The paper's robust answer is a finite reach tau (Eq. ``unbalanced_Sinkhorn``): mass may be created or destroyed at a
 cost ``rho = tau^2`` instead of being transported. A small reach cannot follow large residuals, so the reach
 shrinks as the registration closes in: the affine model settles balanced (``reach``), then goes on with
-``refine_reach`` = 10 mm; the spline passes use 20, 10 and 5 mm. Measured (same machine, same code): demo CT
-particles 1.94 -> 0.45 mm (the true centerlines: 0.13 -> 0.27 mm, as a reach of 5 mm leaves a little of the last
-millimetre), shared synthetic vessel pair 5.84 -> 5.14 mm.
+``refine_reach`` = 10 mm; the spline passes use 20, 10 and 5 mm. Measured by ``bench/job.py`` (idle 2-core CPU,
+one balanced spline before -> this schedule): demo CT particles 1.94 -> 0.44 mm, the same pair through its true
+centerlines 0.13 -> 0.11 mm, the shared synthetic vessel pair 5.84 -> 5.16 mm; registration of the demo CT's
+44k / 50k particles 22 -> 57 s (13 matchings instead of 6, and two more spline evaluations).
 - ``srobot-lddmm``: affine pre-alignment, then LDDMM (Eq. ``shooting``, same kernel): one RobOT matching and one
   momentum fit per blur of ``blur_schedule`` (multiples of ``blur``, largest first: coarse to fine, each fit
   warm-started from the previous one; default one blur). For CPU budgets the data term uses a seeded subsample of
