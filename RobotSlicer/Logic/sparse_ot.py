@@ -70,10 +70,6 @@ TRUNCATION = 14.0
 #: for which the moving cloud is split at all (see :func:`truncated_pairs`).
 BLOCK = 40.0
 BLOCK_MIN_POINTS = 5000
-#: Points per leaf of the KD-trees of the support queries: the dual-tree search of a fixed radius that holds tens of
-#: pairs per point is cheaper with larger leaves than scipy's 16 (60k vessel points, blur 1 mm, fine support of
-#: 4.1M pairs: 16 32 64 128 256 -> 2.2 1.7 1.5 1.4 1.5 s).
-LEAFSIZE = 64
 #: Extra margin, in units of eps, with which a support is built so that it survives small potential updates
 #: (60k vessel points, blur 1 mm: 2 4 6 8 12 -> 10.3 12.7 11.1 8.5 9.6 s, 3 or 2 fine supports of 2.9-4.9M pairs).
 SLACK = 8.0
@@ -195,8 +191,7 @@ def _block_pairs(p: np.ndarray, q: np.ndarray, fp: np.ndarray, gq: np.ndarray, b
     lifted_p, top_f = _lift(ph, f_t, 0)
     lifted_q, top_g = _lift(qh, g_t, 1)
     radius = math.sqrt(2.0 * max(bound + top_f + top_g, 0.0))
-    found = cKDTree(lifted_p, leafsize=LEAFSIZE).sparse_distance_matrix(cKDTree(lifted_q, leafsize=LEAFSIZE), radius,
-                                                                         output_type="ndarray")
+    found = cKDTree(lifted_p).sparse_distance_matrix(cKDTree(lifted_q), radius, output_type="ndarray")
     return found["i"].astype(np.int64), found["j"].astype(np.int64), 0.5 * found["v"] ** 2 - top_f - top_g
 
 
@@ -325,13 +320,10 @@ class _Level:
         """Store the pairs ``(i, j)`` (no duplicates) and their costs in CSR order (scipy's counting sort); returns
         ``(f, g)`` lowered where they overshoot (:meth:`_lower_overshoot`)."""
         pairs = scipy.sparse.coo_matrix((cost, (i, j)), shape=(len(self.p), len(self.q))).tocsr()
-        return self._set_csr(pairs.indptr.astype(np.int64), pairs.indices.astype(np.int64), pairs.data, f, g, eps)
-
-    def _set_csr(self, indptr: np.ndarray, cols: np.ndarray, cost: np.ndarray, f: np.ndarray, g: np.ndarray,
-                 eps: float) -> tuple[np.ndarray, np.ndarray]:
-        """:meth:`_set_pairs` for pairs already in CSR order (row ``r`` holds ``cols[indptr[r]:indptr[r + 1]]``)."""
-        self.indptr, self.cols, self.cost = indptr, cols, cost
-        self.rows = np.repeat(np.arange(len(self.p)), np.diff(indptr))
+        self.indptr = pairs.indptr.astype(np.int64)
+        self.rows = np.repeat(np.arange(len(self.p)), np.diff(self.indptr))
+        self.cols = pairs.indices.astype(np.int64)
+        self.cost = pairs.data
         gap = self.cost - (f + eps * self.log_a)[self.rows] - (g + eps * self.log_b)[self.cols]
         return self._lower_overshoot(f, g, gap, eps)
 
@@ -366,44 +358,26 @@ class _Level:
         i_a, j_b = rows_a[i_a], cols_b[j_b]
         keep_b = ~moved_rows[i_b]
         keep = ~(moved_rows[self.rows] | moved_cols[self.cols])
-        i_new, j_new = np.concatenate([i_a, i_b[keep_b]]), np.concatenate([j_a, j_b[keep_b]])
+        i = np.concatenate([self.rows[keep], i_a, i_b[keep_b]])
+        j = np.concatenate([self.cols[keep], j_a, j_b[keep_b]])
         # a row or column left without pairs (a potential far below the others: mass that unbalanced OT destroys)
         # keeps its old pairs, a harmless superset, so that no row or column of the kernel is empty
-        empty_row = (np.bincount(self.rows[keep], minlength=len(self.p))
-                     + np.bincount(i_new, minlength=len(self.p))) == 0
-        empty_col = (np.bincount(self.cols[keep], minlength=len(self.q))
-                     + np.bincount(j_new, minlength=len(self.q))) == 0
-        keep |= empty_row[self.rows] | empty_col[self.cols]
-        if int(keep.sum()) + i_new.size > self.max_pairs:
+        empty_row = np.bincount(i, minlength=len(self.p)) == 0
+        empty_col = np.bincount(j, minlength=len(self.q)) == 0
+        restore = ~keep & (empty_row[self.rows] | empty_col[self.cols])
+        i, j = np.concatenate([i, self.rows[restore]]), np.concatenate([j, self.cols[restore]])
+        if i.size > self.max_pairs:
             return None
-        cost_new = np.concatenate([gap_a + fp[i_a] + gq[j_a], (gap_b + gq[j_b] + fp[i_b])[keep_b]])
-        f_low, g_low = self._set_csr(*self._splice(keep, i_new, j_new, cost_new), f, g, eps)
+        cost = np.concatenate([self.cost[keep], gap_a + fp[i_a] + gq[j_a], (gap_b + gq[j_b] + fp[i_b])[keep_b],
+                               self.cost[restore]])
+        f_low, g_low = self._set_pairs(i, j, cost, f, g, eps)
         shift = t_f - 0.5 * budget
         self.f_built = np.where(moved_rows, f, np.minimum(self.f_built + shift, f))
         self.g_built = np.where(moved_cols, g, np.minimum(self.g_built - shift, g))
         self.absorb(f_low, g_low, eps)
         log.debug("sparse: support updated on %d rows and %d columns -> %d pairs at sigma %.3g in %.3f s",
-                  rows_a.size, cols_b.size, self.cols.size, math.sqrt(eps), time.perf_counter() - t0)
+                  rows_a.size, cols_b.size, i.size, math.sqrt(eps), time.perf_counter() - t0)
         return f_low, g_low
-
-    def _splice(self, keep: np.ndarray, i: np.ndarray, j: np.ndarray, cost: np.ndarray
-                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """``(indptr, cols, cost)`` in CSR order of the stored pairs where ``keep`` and the new pairs ``(i, j)`` with
-        their costs: each row holds its kept pairs (in their order), then its new ones. O(pairs), no sort of the
-        kept pairs."""
-        n = len(self.p)
-        order = np.argsort(i, kind="stable")
-        i, j, cost = i[order], j[order], cost[order]
-        kept_rows = self.rows[keep]
-        kept_ptr = np.concatenate([[0], np.cumsum(np.bincount(kept_rows, minlength=n))])
-        new_ptr = np.concatenate([[0], np.cumsum(np.bincount(i, minlength=n))])
-        at_kept = np.arange(kept_rows.size) + new_ptr[kept_rows]
-        at_new = np.arange(i.size) + kept_ptr[i + 1]
-        cols = np.empty(kept_rows.size + i.size, np.int64)
-        values = np.empty(cols.size)
-        cols[at_kept], cols[at_new] = self.cols[keep], j
-        values[at_kept], values[at_new] = self.cost[keep], cost
-        return kept_ptr + new_ptr, cols, values
 
     def _lower_overshoot(self, f: np.ndarray, g: np.ndarray, gap: np.ndarray, eps: float
                          ) -> tuple[np.ndarray, np.ndarray]:
