@@ -70,6 +70,10 @@ TRUNCATION = 14.0
 #: for which the moving cloud is split at all (see :func:`truncated_pairs`).
 BLOCK = 40.0
 BLOCK_MIN_POINTS = 5000
+#: Points per leaf of the KD-trees of the support queries: the dual-tree search of a fixed radius that holds tens of
+#: pairs per point is cheaper with larger leaves than scipy's 16 (60k vessel points, blur 1 mm, fine support of
+#: 4.1M pairs: 16 32 64 128 256 -> 2.2 1.7 1.5 1.4 1.5 s).
+LEAFSIZE = 64
 #: Extra margin, in units of eps, with which a support is built so that it survives small potential updates
 #: (60k vessel points, blur 1 mm: 2 4 6 8 12 -> 10.3 12.7 11.1 8.5 9.6 s, 3 or 2 fine supports of 2.9-4.9M pairs).
 SLACK = 8.0
@@ -191,7 +195,8 @@ def _block_pairs(p: np.ndarray, q: np.ndarray, fp: np.ndarray, gq: np.ndarray, b
     lifted_p, top_f = _lift(ph, f_t, 0)
     lifted_q, top_g = _lift(qh, g_t, 1)
     radius = math.sqrt(2.0 * max(bound + top_f + top_g, 0.0))
-    found = cKDTree(lifted_p).sparse_distance_matrix(cKDTree(lifted_q), radius, output_type="ndarray")
+    found = cKDTree(lifted_p, leafsize=LEAFSIZE).sparse_distance_matrix(cKDTree(lifted_q, leafsize=LEAFSIZE), radius,
+                                                                         output_type="ndarray")
     return found["i"].astype(np.int64), found["j"].astype(np.int64), 0.5 * found["v"] ** 2 - top_f - top_g
 
 
