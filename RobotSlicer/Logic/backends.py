@@ -22,8 +22,9 @@ from __future__ import annotations
 
 import functools
 import logging
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 
+import numpy as np
 import torch
 
 log = logging.getLogger(__name__)
@@ -171,30 +172,38 @@ TRUNCATION = 6.0
 TRUNCATED_BLOCK = 128
 
 
+def spatial_blocks(points: np.ndarray, size: int) -> Iterator[tuple[np.ndarray, np.ndarray, float]]:
+    """Spatially coherent blocks of at most ``size`` of the (N, 3) numpy ``points`` (k-d tree leaf order, scipy's
+    ``cKDTree``): yields ``(rows, centre, radius)`` with ``rows`` the indices of a block, ``centre`` their mean and
+    ``radius`` their largest distance to it (units of ``points``)."""
+    from scipy.spatial import cKDTree
+
+    order = cKDTree(points, leafsize=64).indices
+    for start in range(0, len(order), size):
+        rows = order[start:start + size]
+        centre = points[rows].mean(axis=0)
+        yield rows, centre, float(np.sqrt(((points[rows] - centre) ** 2).sum(1).max()))
+
+
 def truncated_gaussian_sum(x: torch.Tensor, c: torch.Tensor, values: torch.Tensor, sigmas: Sequence[float],
                            coefficients: Sequence[float]) -> torch.Tensor:
     r""":func:`gaussian_sum` without the pairs farther than ``TRUNCATION`` deviations of each scale, shape (N, K).
 
-    The points ``x`` are cut into spatially coherent blocks of ``TRUNCATED_BLOCK`` (k-d tree leaf order, scipy's
-    ``cKDTree``) of centre ``o`` and radius ``r``; a block meets the centres within ``r + TRUNCATION max(sigma)``
+    The points ``x`` are cut into :func:`spatial_blocks` of ``TRUNCATED_BLOCK`` of centre ``o`` and radius ``r``;
+    a block meets the centres within ``r + TRUNCATION max(sigma)``
     of ``o`` (one ball query), sorted by their distance to ``o``, and scale ``sigma_s`` only the prefix of them
     within ``r + TRUNCATION sigma_s``: every other centre lies farther than ``TRUNCATION sigma_s`` from every point
     of the block. Each block is dense torch on coordinates relative to ``o``. Exact up to those terms; points
     farther than the radius from every centre get 0 (KeOps would return the float32 underflow of their terms).
     """
-    import numpy as np
     from scipy.spatial import cKDTree
 
     xs = x.detach().cpu().double().numpy()
     cs = c.detach().cpu().double().numpy()
     reaches = TRUNCATION * np.asarray(sigmas, dtype=np.float64)
-    order = cKDTree(xs, leafsize=64).indices
     centres = cKDTree(cs)
     out = torch.zeros(x.shape[0], values.shape[1], dtype=values.dtype, device=values.device)
-    for start in range(0, len(order), TRUNCATED_BLOCK):
-        rows = order[start:start + TRUNCATED_BLOCK]
-        o = xs[rows].mean(axis=0)
-        radius = float(np.sqrt(((xs[rows] - o) ** 2).sum(1).max()))
+    for rows, o, radius in spatial_blocks(xs, TRUNCATED_BLOCK):
         near = np.asarray(centres.query_ball_point(o, radius + reaches.max()), dtype=np.int64)
         if near.size == 0:
             continue

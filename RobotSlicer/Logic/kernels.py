@@ -143,8 +143,9 @@ def nadaraya_watson(points: np.ndarray, centers: np.ndarray, values: np.ndarray,
 
     The sum runs over all ``C`` centers, normalised in the log domain (a point far from every center takes the
     value of its closest center in the Mahalanobis sense rather than 0 / 0), up to centers whose weight relative
-    to the best one is provably below ``exp(-tail)``: points are processed in spatially coherent chunks (k-d tree
-    order) of centre ``o`` and radius ``rho``; a center has ``m^2 >= (|x_c - o| - rho)_+^2 / lambda_max(Sigma_c)``
+    to the best one is provably below ``exp(-tail)``: points are processed in spatially coherent chunks
+    (:func:`~RobotSlicer.Logic.backends.spatial_blocks`) of centre ``o`` and radius ``rho``; a center has
+    ``m^2 >= (|x_c - o| - rho)_+^2 / lambda_max(Sigma_c)``
     on the whole chunk, and is dropped when this bound exceeds ``U + 2 tail``, ``U`` an upper bound of every
     point's smallest ``m^2`` (from its 32 most promising centers).
 
@@ -158,13 +159,9 @@ def nadaraya_watson(points: np.ndarray, centers: np.ndarray, values: np.ndarray,
     prec = np.linalg.inv(cov)
     lam_max = np.linalg.eigvalsh(cov)[:, -1]
     vals = torch.from_numpy(np.asarray(values, dtype=np.float32))
-    order = cKDTree(pts, leafsize=64).indices
     out = np.empty((len(pts), vals.shape[1]))
     n_first = min(32, len(ctr))
-    for k0 in range(0, len(pts), chunk):
-        idx = order[k0:k0 + chunk]
-        o = pts[idx].mean(axis=0)
-        rho = np.sqrt(((pts[idx] - o) ** 2).sum(1).max())
+    for idx, o, rho in backends.spatial_blocks(pts, chunk):
         lower = np.maximum(np.linalg.norm(ctr - o, axis=1) - rho, 0.0) ** 2 / lam_max
         x = torch.from_numpy((pts[idx] - o).astype(np.float32))
         feats = torch.cat([x * x, 2 * x[:, [0, 0, 1]] * x[:, [1, 2, 2]], x, torch.ones(len(x), 1)], dim=1)

@@ -13,6 +13,16 @@ Methods (paper's lung hyperparameters, mm):
 - ``srobot-spline``: affine pre-alignment, then passes of RobOT + Nadaraya--Watson spline (Eq. ``spline``) with the
   lung multi-Gaussian kernel (3, 6, 9 mm; 0.2, 0.3, 0.5), one pass per reach of ``spline_reaches``, each matching
   the points warped by the previous passes and composing its spline with them.
+- ``srobot-lddmm``: affine pre-alignment, then LDDMM (Eq. ``shooting``, same kernel): one RobOT matching and one
+  momentum fit per blur of ``blur_schedule`` (multiples of ``blur``, largest first: coarse to fine, each fit
+  warm-started from the previous one; default one blur). For CPU budgets the data term uses a seeded subsample of
+  ``lddmm_fit_points`` matched points and the momentum lives on ``lddmm_control`` of them (farthest point
+  sampling). On 10,000 points of the shared vessel pair a 4/2/1 schedule took 7x the time of one blur and fitted
+  worse (mean error 7.9 vs 7.5 mm, random control points).
+
+``smoothing_passes`` > 0 appends the D-RobOT post-processing to ``srobot-spline`` and ``srobot-lddmm``: a RobOT
+matching of the warped moving points (unbalanced, ``smoothing_reach`` = 10 mm as the paper) smoothed by the
+vessel-preserving anisotropic spline (``s_local`` mm), composed with the transform; the paper applies it twice.
 
 **Why unbalanced refinements.** Balanced OT moves all the mass of one cloud onto the other, so any difference in the
 clouds' mass *distribution* becomes displacement. Two CT extractions never carry the same mass where the lung
@@ -27,16 +37,6 @@ shrinks as the registration closes in: the affine model settles balanced (``reac
 one balanced spline before -> this schedule): demo CT particles 1.94 -> 0.44 mm, the same pair through its true
 centerlines 0.13 -> 0.11 mm, the shared synthetic vessel pair 5.84 -> 5.16 mm; registration of the demo CT's
 44k / 50k particles 22 -> 57 s (13 matchings instead of 6, and two more spline evaluations).
-- ``srobot-lddmm``: affine pre-alignment, then LDDMM (Eq. ``shooting``, same kernel): one RobOT matching and one
-  momentum fit per blur of ``blur_schedule`` (multiples of ``blur``, largest first: coarse to fine, each fit
-  warm-started from the previous one; default one blur). For CPU budgets the data term uses a seeded subsample of
-  ``lddmm_fit_points`` matched points and the momentum lives on ``lddmm_control`` of them (farthest point
-  sampling). On 10,000 points of the shared vessel pair a 4/2/1 schedule took 7x the time of one blur and fitted
-  worse (mean error 7.9 vs 7.5 mm, random control points).
-
-``smoothing_passes`` > 0 appends the D-RobOT post-processing to ``srobot-spline`` and ``srobot-lddmm``: a RobOT
-matching of the warped moving points (unbalanced, ``smoothing_reach`` = 10 mm as the paper) smoothed by the
-vessel-preserving anisotropic spline (``s_local`` mm), composed with the transform; the paper applies it twice.
 """
 
 from __future__ import annotations
