@@ -99,11 +99,33 @@ def test_truncated_gaussian_sum_equals_the_dense_one_and_auto_uses_it_without_gr
     np.testing.assert_allclose(truncated.numpy(), dense.numpy(), rtol=1e-6, atol=1e-8 * float(dense.abs().max()))
     cpu = torch.device("cpu")
     assert backends.choose(10**8, device=cpu) == "truncated"
-    assert backends.choose(10**8, device=cpu, grad=True) in ("keops", "torch")
+    assert backends.choose(10**8, device=cpu, grad=True) == "torch"
     assert backends.choose(10**4, device=cpu) == "torch"
     phi = fit_spline(x, values[:, :3], values[:, 3], kernel=LUNG_KERNEL, backend="truncated")
     np.testing.assert_allclose(phi(x[:200]), fit_spline(x, values[:, :3], values[:, 3], kernel=LUNG_KERNEL,
                                                         backend="torch")(x[:200]), atol=1e-6)
+
+
+def test_block_gaussian_sum_gradients_match_autograd_and_finite_differences(vessel_subset):
+    """The torch-block kernel sum recomputes its blocks in a hand-written backward: its gradients in the points, the
+    centres and the values equal autograd through the dense kernel matrix (vessel points in mm, far pairs included),
+    and torch's finite-difference gradcheck on a small problem."""
+    rng = np.random.default_rng(5)
+    x = torch.as_tensor(vessel_subset[0].points[:300], dtype=torch.float64)
+    c = torch.as_tensor(vessel_subset[1].points[:200], dtype=torch.float64)
+    values = torch.as_tensor(rng.normal(size=(200, 4)))
+    weights = torch.as_tensor(rng.normal(size=(300, 4)))
+    grads = []
+    for reduce in (lambda a, b, v: backends.gaussian_sum(a, b, v, LUNG_KERNEL.sigmas, LUNG_KERNEL.weights, "torch"),
+                   lambda a, b, v: LUNG_KERNEL(a, b) @ v):
+        inputs = [t.clone().requires_grad_(True) for t in (x, c, values)]
+        (reduce(*inputs) * weights).sum().backward()
+        grads.append([t.grad for t in inputs])
+    for block, dense in zip(*grads, strict=True):
+        np.testing.assert_allclose(block.numpy(), dense.numpy(), rtol=1e-9, atol=1e-12)
+    small = [t.clone().requires_grad_(True) for t in (x[:12] / 3.0, c[:9] / 3.0, values[:9])]
+    assert torch.autograd.gradcheck(lambda a, b, v: backends.gaussian_sum(a, b, v, (3.0, 6.0), (0.4, 0.6), "torch"),
+                                    small)
 
 
 def test_sampled_spline_is_close_to_the_exact_one_near_the_controls(cloud):

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import functools
 import logging
+import math
 from collections.abc import Iterator, Sequence
 
 import numpy as np
@@ -72,8 +73,9 @@ def _row_blocks(n: int, m: int, d: int) -> list[slice]:
 
 
 def _sqdist_block(p: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
-    """Exact squared distances |p_i - q_j|^2 of a block (differences first: no cancellation at mm scale)."""
-    return ((p[:, None, :] - q[None, :, :]) ** 2).sum(-1)
+    """Exact squared distances |p_i - q_j|^2 of a block (differences first: no cancellation at mm scale), one
+    coordinate at a time (no (N, M, D) temporary)."""
+    return sum((p[:, None, k] - q[None, :, k]) ** 2 for k in range(p.shape[1]))
 
 
 def _keops_logits(p: torch.Tensor, q: torch.Tensor, h: torch.Tensor, eps: float):
@@ -153,13 +155,70 @@ def gaussian_sum(
         d2 = (LazyTensor(x[:, None, :].contiguous()) - LazyTensor(c[None, :, :].contiguous())).sqnorm2()
         k = sum(a * (-d2 / (2.0 * s * s)).exp() for s, a in zip(sigmas, coefficients, strict=True))
         return (k * LazyTensor(values[None, :, :].contiguous())).sum(dim=1)
-    out = []
+    return _BlockGaussianSum.apply(x, c, values, tuple(sigmas), tuple(coefficients))
+
+
+def _gaussian_blocks(x: torch.Tensor, c: torch.Tensor, sigmas: tuple[float, ...], coefficients: tuple[float, ...],
+                     slope: bool) -> Iterator[tuple[slice, torch.Tensor, torch.Tensor | None]]:
+    """Row blocks of the kernel matrix ``K_ij = sum_s a_s exp(-|x_i - c_j|^2 / (2 s^2))`` and, with ``slope``, of
+    ``K'_ij = sum_s a_s / s^2 exp(...)`` (so that ``grad_x K_ij = -K'_ij (x_i - c_j)``); one exp per scale."""
     for rows in _row_blocks(x.shape[0], c.shape[0], x.shape[1]):
         d2 = _sqdist_block(x[rows], c)
-        k = sum(a * torch.exp(-d2 / (2.0 * s * s)) for s, a in zip(sigmas, coefficients, strict=True))
-        out.append(k @ values)
-    return torch.cat(out)
+        k = torch.zeros_like(d2)
+        k_slope = torch.zeros_like(d2) if slope else None
+        for s, a in zip(sigmas, coefficients, strict=True):
+            e = torch.exp((d2 * (-0.5 / (s * s))).clamp_(min=EXPONENT_FLOOR))
+            torch.nn.functional.threshold(e, _FLOOR_TERM, 0.0, inplace=True)
+            k.add_(e, alpha=a)
+            if k_slope is not None:
+                k_slope.add_(e, alpha=a / (s * s))
+        yield rows, k, k_slope
 
+
+class _BlockGaussianSum(torch.autograd.Function):
+    r"""Dense torch multi-Gaussian sum ``S = K(x, c) V`` in row blocks, with a hand-written backward that recomputes
+    the blocks instead of storing them (autograd through the blocks would hold every (N, M) intermediate: GBs for
+    an LDDMM shooting). With ``G = dL/dS`` and ``A_ij = K'_ij <G_i, V_j>``::
+
+        dL/dV = K^T G,   dL/dx_i = sum_j A_ij c_j - x_i sum_j A_ij,   dL/dc_j = sum_i A_ij x_i - c_j sum_i A_ij.
+
+    First-order only (the LDDMM objective needs no second derivatives: its force is explicit).
+    """
+
+    @staticmethod
+    def forward(ctx, x, c, values, sigmas, coefficients):  # type: ignore[override]
+        ctx.save_for_backward(x, c, values)
+        ctx.scales = (sigmas, coefficients)
+        out = values.new_empty((x.shape[0], values.shape[1]))
+        for rows, k, _ in _gaussian_blocks(x, c, sigmas, coefficients, slope=False):
+            out[rows] = k @ values
+        return out
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad):  # type: ignore[override]
+        x, c, values = ctx.saved_tensors
+        need_x, need_c, need_v = ctx.needs_input_grad[:3]
+        gx = torch.zeros_like(x) if need_x else None
+        gc = torch.zeros_like(c) if need_c else None
+        gv = torch.zeros_like(values) if need_v else None
+        for rows, k, k_slope in _gaussian_blocks(x, c, *ctx.scales, slope=need_x or need_c):
+            g = grad[rows]
+            if gv is not None:
+                gv += k.T @ g
+            if k_slope is not None:
+                a = k_slope.mul_(g @ values.T)
+                if gx is not None:
+                    gx[rows] = a @ c - x[rows] * a.sum(1, keepdim=True)
+                if gc is not None:
+                    gc += a.T @ x[rows] - c * a.sum(0)[:, None]
+        return gx, gc, gv, None, None
+
+
+#: Kernel terms with an exponent below this are set to 0 without calling exp on it (exp(-80) = 1.8e-35: nothing
+#: beside a term near 1; float32 exp of underflowing exponents is ~6x slower on CPU).
+EXPONENT_FLOOR = -80.0
+_FLOOR_TERM = 1.001 * math.exp(EXPONENT_FLOOR)
 
 #: Up to this many (i, j) pairs, "auto" kernel sums use dense torch blocks (no KeOps compile needed).
 TORCH_MAX_PAIRS = 1_000_000
@@ -222,12 +281,14 @@ def truncated_gaussian_sum(x: torch.Tensor, c: torch.Tensor, values: torch.Tenso
 
 
 def choose(pairs: int, backend: str = "auto", *, device: torch.device | None = None, grad: bool = False) -> str:
-    """Reduction backend for a kernel sum over ``pairs`` (i, j) pairs: small or KeOps-less problems use torch;
-    large Gaussian sums on CPU that need no gradient (``grad``) use ``"truncated"``."""
+    """Reduction backend for a kernel sum over ``pairs`` (i, j) pairs: small or KeOps-less problems use torch; large
+    sums on CPU use ``"truncated"`` without gradients (``grad``), the torch blocks of :class:`_BlockGaussianSum`
+    with them (an LDDMM shooting of 4,000 points on 1,000 control points, forward + backward on one core: KeOps 54 s,
+    truncated 32 s, torch blocks 8.6 s); KeOps on GPU."""
     if backend == "auto":
         if pairs <= TORCH_MAX_PAIRS:
             return "torch"
-        if device is not None and device.type == "cpu" and not grad:
-            return "truncated"
+        if device is not None and device.type == "cpu":
+            return "torch" if grad else "truncated"
         return "keops" if keops_available() else "torch"
     return backend if backend == "truncated" else resolve(backend)

@@ -15,7 +15,8 @@ Any other point ``x`` (a moving point, a landmark, a voxel centre) is carried by
 integrates the same system backwards in time, from ``(q(1), p(1), y)`` at t = 1 to t = 0 (Hamiltonian flows are
 reversible), up to the error of the integrator.
 
-Every kernel product is a :func:`~RobotSlicer.Logic.backends.gaussian_sum` (KeOps or row-chunked torch); the
+Every kernel product is a :meth:`~RobotSlicer.Logic.kernels.MultiGaussianKernel.weighted_sum` (KeOps on GPU; on
+CPU torch row blocks with a recomputing backward, or the truncated sum without gradients: ``backends.choose``); the
 integrators (Euler, RK4, torchdiffeq's Dormand--Prince ``dopri5``) are plain torch, so gradients flow from the
 shot points back to the momentum and the control points (D-RobOT trains through :func:`shoot`).
 
@@ -34,7 +35,6 @@ from typing import Any
 import numpy as np
 import torch
 
-from . import backends
 from .arrays import as_tensor, check_points, check_positive, check_weights, reference_tensor
 from .kernels import LUNG_KERNEL, MultiGaussianKernel
 from .models import Transform
@@ -86,9 +86,9 @@ def _momentum_force(q: torch.Tensor, p: torch.Tensor, kernel: MultiGaussianKerne
     """
     c = q.shape[0]
     values = torch.cat([p, (p[:, :, None] * q[:, None, :]).reshape(c, 9)], dim=1)
-    coefficients = [a / (s * s) for s, a in zip(kernel.sigmas, kernel.weights, strict=True)]
-    name = backends.choose(c * c, backend)
-    sums = backends.gaussian_sum(q, q, values, kernel.sigmas, coefficients, name)
+    slope = MultiGaussianKernel(kernel.sigmas,
+                                [a / (s * s) for s, a in zip(kernel.sigmas, kernel.weights, strict=True)])
+    sums = slope.weighted_sum(q, q, values, backend)
     a, b = sums[:, :3], sums[:, 3:].reshape(c, 3, 3)
     return q * (p * a).sum(1, keepdim=True) - torch.einsum("ic,icd->id", p, b)
 
