@@ -159,3 +159,28 @@ def test_support_update_keeps_every_pair_above_the_truncation(monkeypatch):
         assert np.bincount(level.rows, minlength=300).min() > 0 and np.bincount(level.cols, minlength=280).min() > 0
         assert np.allclose(level.cost, cost[level.rows, level.cols])
     assert updates >= 3
+
+
+def test_support_stays_valid_while_balanced_iterations_drift(vessel_pair):
+    # the first 3,000 points of the shared pair (also the first points of the 60k bench clouds), balanced, blur
+    # 1 mm: the potentials leave the first fine support's validity bound in the first iteration. Checked only when
+    # the iterations ended, the truncated problem drifted (f up, g down by thousands of eps over 200 iterations on
+    # the first 20,000 points, then a zero column sum and a non-finite residual; here: residual 1.4e-3 after 225
+    # iterations on a support that misses pairs). Now: converged, and the final support holds every pair of the plan
+    source, target = vessel_pair
+    # as the matching layer passes them: float32 points centred on the mean of y (the old failure needs these roundings)
+    x, y = (torch.tensor(c.points[:3000], dtype=torch.float32) for c in (source, target))
+    x, y = ((t - y.mean(0)).double().numpy() for t in (x, y))
+    a, b = source.masses()[:3000], target.masses()[:3000]
+    a, b = a / a.sum(), b / b.sum()
+    sol = sparse_ot.sparse_potentials(x, y, a, b, blur=1.0, reach=None, tol=1e-3, max_iter=200)
+    assert sol.residual <= 1e-3 and np.isfinite(sol.f).all() and np.isfinite(sol.g).all()
+    # brute force over all 9M pairs (eps = 1): the kept pairs are exactly those of C - f' - g' <= truncation + log N
+    cost = ((x[:, None] - y[None]) ** 2).sum(-1) / 2
+    gap = cost - (sol.f + np.log(a))[:, None] - (sol.g + np.log(b))[None]
+    needed = gap <= sparse_ot.TRUNCATION + np.log(3000)
+    rows, cols = sol.support.rows.numpy(), sol.support.cols.numpy()
+    assert needed.sum() == rows.size and needed[rows, cols].all()
+    # and the plan on all pairs has the marginals (what is dropped weighs nothing)
+    plan = a[:, None] * b[None] * np.exp(sol.f[:, None] + sol.g[None] - cost)
+    assert np.abs(plan.sum(1) - a).sum() <= 1e-3 and np.abs(plan.sum(0) - b).sum() <= 2e-3

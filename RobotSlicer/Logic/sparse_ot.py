@@ -27,8 +27,13 @@ variables (:func:`_affine_change_of_variables`), which keeps the lifted coordina
 which is the log-domain update of :mod:`RobotSlicer.Logic.ot` restricted to the support. The support stays valid
 while every pair outside it still satisfies ``C - f - g > truncation * eps``; since those pairs had
 ``C - f^b - g^b > (truncation + slack) eps^b`` when it was built, it is enough that
-``max(f - f^b) + max(g - g^b) <= (truncation + slack) eps^b - truncation * eps``, checked when the iterations of a
-level end; otherwise the support is rebuilt from the current potentials and the iterations go on.
+``max(f - f^b) + max(g - g^b) <= (truncation + slack) eps^b - truncation * eps``, checked after every iteration
+(O(N + M)); once it fails by more than ``LAG * eps`` (and when the iterations end, as soon as it fails) the rows and
+columns that moved are queried again and their new pairs added (:meth:`_Level.update`), so that the iterations never
+run on a support that misses heavy pairs of the plan. (Checking only when the iterations ended let the truncated
+problem drift: vessel pieces cut off from the mass they must exchange had f rise and g fall by thousands of eps
+over 200 iterations, 20k vessel points at blur 1 mm; the update then met gaps of -3,000 eps, lowering those rows
+left whole columns with kernel entries that underflow to 0, and the next g-update took log 0.)
 
 **Multiscale epsilon-scaling.** Levels ``sigma_l = blur 2^l`` from about the diameter down: on each, both clouds are
 replaced by the mass-weighted centroids of a regular grid of cell ``2 sigma_l`` (few points, few pairs) and solved at
@@ -81,14 +86,15 @@ SLACK = 8.0
 MAX_PAIRS_PER_POINT = 500
 #: ... or more than this fraction of all N x M pairs.
 DENSE_FRACTION = 0.25
+#: During the iterations the support is updated once the potentials exceed its validity bound by LAG * eps: the
+#: pairs it misses then still have C - f' - g' > (TRUNCATION - LAG) eps (at most a uniform share of their row);
+#: when the iterations end the bound itself must hold (60k vessel points, blur 1 mm: 0 4 8 14 30 -> 52 14 11 7 5
+#: fine updates, 53 fine iterations, 14.2 8.2 9.9 7.5 8.0 s; 20k: 64 13 8 6 3 updates, 64 66 63 69 91 iterations).
+LAG = 14.0
 #: Rows or columns whose smallest gap is below -OVERSHOOT eps have their potential lowered (stale restarts).
 OVERSHOOT = 100.0
 #: Potentials are re-absorbed into the kernel when they moved by more than ABSORB * eps.
 ABSORB = 30.0
-#: When the iterations end outside the support's validity bound, it is rebuilt (at most MAX_REBUILDS times per
-#: level), each rebuild followed by at least AFTER_REBUILD iterations.
-MAX_REBUILDS = 2
-AFTER_REBUILD = 25
 #: The extrapolation to a finer level sums over the coarse pairs with gap below EXTEND * eps (weight > 2e-9).
 EXTEND = 20.0
 #: Iterates kept by the Anderson acceleration of the Sinkhorn iterations (0: plain Sinkhorn).
@@ -294,7 +300,7 @@ class _Level:
         self.log_a = np.log(np.maximum(a / a.sum(), 1e-300))
         self.log_b = np.log(np.maximum(b / b.sum(), 1e-300))
         self.log_size = math.log(max(len(a), len(b)))
-        self.rebuilds = 0
+        self.rebuilds = self.updates = 0
 
     # ------------------------------------------------------------------ kernel
     def build(self, f: np.ndarray, g: np.ndarray, eps: float) -> tuple[np.ndarray, np.ndarray]:
@@ -322,13 +328,13 @@ class _Level:
 
     def _set_pairs(self, i: np.ndarray, j: np.ndarray, cost: np.ndarray, f: np.ndarray, g: np.ndarray, eps: float
                    ) -> tuple[np.ndarray, np.ndarray]:
-        """Store the pairs ``(i, j)`` (no duplicates) and their costs in CSR order (scipy's counting sort); returns
-        ``(f, g)`` lowered where they overshoot (:meth:`_lower_overshoot`)."""
+        """Store the pairs ``(i, j)`` (no duplicates) and their costs in canonical CSR order (by row, then column:
+        scipy's counting sort); returns ``(f, g)`` lowered where they overshoot (:meth:`_lower_overshoot`)."""
         pairs = scipy.sparse.coo_matrix((cost, (i, j)), shape=(len(self.p), len(self.q))).tocsr()
-        self.indptr = pairs.indptr.astype(np.int64)
-        self.rows = np.repeat(np.arange(len(self.p)), np.diff(self.indptr))
-        self.cols = pairs.indices.astype(np.int64)
-        self.cost = pairs.data
+        pairs.sort_indices()
+        self.indptr, self.cols, self.cost = pairs.indptr, pairs.indices, pairs.data
+        self.rows = np.repeat(np.arange(len(self.p), dtype=self.cols.dtype), np.diff(self.indptr))
+        self.keys = self.rows.astype(np.int64) * len(self.q) + self.cols  # increasing: the CSR order
         gap = self.cost - (f + eps * self.log_a)[self.rows] - (g + eps * self.log_b)[self.cols]
         return self._lower_overshoot(f, g, gap, eps)
 
@@ -339,12 +345,15 @@ class _Level:
         :meth:`valid_for`, a pair outside the support can only have fallen below the truncation if ``df_i > t_f``
         or ``dg_j > t_g``, for any split ``t_f + t_g = b`` (the one, among 65, with the fewest such rows and columns;
         it follows the gauge of balanced OT). Those rows (against all columns) and columns
-        (against the other rows) are queried again with the full margin at ``(f, g)``; their references become
-        ``f``, ``g``, the others ``min(f^b + s, f)``, ``min(g^b - s, g)`` with ``s = t_f - b / 2`` (only sums
-        ``f^b_i + g^b_j`` matter), so that :meth:`valid_for` holds and stays a sufficient test for every pair.
-        Returns ``(f, g)``, lowered where they overshoot on the new pairs (:meth:`_lower_overshoot`, which keeps the
-        test sufficient), or None (nothing changed) when the support would exceed its size limit: the caller then
-        rebuilds it.
+        (against the other rows) are queried again with the full margin at ``(f, g)`` and the pairs found that are
+        not stored yet are inserted (the pairs already stored stay: a superset is harmless, and no row or column
+        can become empty). Their references become ``f``, ``g``, the others ``min(f^b + s, f)``,
+        ``min(g^b - s, g)`` with ``s = t_f - b / 2`` (only sums ``f^b_i + g^b_j`` matter), so that :meth:`valid_for`
+        holds and stays a sufficient test for every pair. The kernel keeps its absorbed potentials: only the new
+        pairs are evaluated, so that an update costs the queries plus one pass of copies over the stored pairs.
+        Returns ``(f, g)``, lowered where they overshoot on the new pairs (:meth:`_lower_overshoot`, which keeps
+        the test sufficient), or None (nothing changed) when the support would exceed its size limit: the caller
+        then rebuilds it.
         """
         t0 = time.perf_counter()
         df, dg = f - self.f_built, g - self.g_built
@@ -360,45 +369,67 @@ class _Level:
         i_a, j_a, gap_a = _pairs(self.p[rows_a], self.q, fp[rows_a], gq, bound)
         cols_b = np.flatnonzero(moved_cols)
         j_b, i_b, gap_b = _pairs(self.q[cols_b], self.p, gq[cols_b], fp, bound)
-        i_a, j_b = rows_a[i_a], cols_b[j_b]
-        keep_b = ~moved_rows[i_b]
-        keep = ~(moved_rows[self.rows] | moved_cols[self.cols])
-        i = np.concatenate([self.rows[keep], i_a, i_b[keep_b]])
-        j = np.concatenate([self.cols[keep], j_a, j_b[keep_b]])
-        # a row or column left without pairs (a potential far below the others: mass that unbalanced OT destroys)
-        # keeps its old pairs, a harmless superset, so that no row or column of the kernel is empty
-        empty_row = np.bincount(i, minlength=len(self.p)) == 0
-        empty_col = np.bincount(j, minlength=len(self.q)) == 0
-        restore = ~keep & (empty_row[self.rows] | empty_col[self.cols])
-        i, j = np.concatenate([i, self.rows[restore]]), np.concatenate([j, self.cols[restore]])
-        if i.size > self.max_pairs:
+        keep_b = ~moved_rows[i_b]  # pairs of a moved row and a moved column: already found by the row query
+        i = np.concatenate([rows_a[i_a], i_b[keep_b]])
+        j = np.concatenate([j_a, cols_b[j_b][keep_b]])
+        gap = np.concatenate([gap_a, gap_b[keep_b]])
+        key = i * len(self.q) + j
+        order = np.argsort(key)
+        key, i, j, gap = key[order], i[order], j[order], gap[order]
+        at = np.searchsorted(self.keys, key)
+        new = self.keys[np.minimum(at, self.keys.size - 1)] != key
+        if self.keys.size + int(new.sum()) > self.max_pairs:
             return None
-        cost = np.concatenate([self.cost[keep], gap_a + fp[i_a] + gq[j_a], (gap_b + gq[j_b] + fp[i_b])[keep_b],
-                               self.cost[restore]])
-        f_low, g_low = self._set_pairs(i, j, cost, f, g, eps)
+        f_low, g_low = self._insert(at[new], i[new], j[new], gap[new], f, g, eps)
         shift = t_f - 0.5 * budget
         self.f_built = np.where(moved_rows, f, np.minimum(self.f_built + shift, f))
         self.g_built = np.where(moved_cols, g, np.minimum(self.g_built - shift, g))
-        self.absorb(f_low, g_low, eps)
-        log.debug("sparse: support updated on %d rows and %d columns -> %d pairs at sigma %.3g in %.3f s",
-                  rows_a.size, cols_b.size, i.size, math.sqrt(eps), time.perf_counter() - t0)
+        self.updates += 1
+        log.debug("sparse: support updated on %d rows and %d columns -> %d pairs (%d new) at sigma %.3g in %.3f s",
+                  rows_a.size, cols_b.size, self.keys.size, int(new.sum()), math.sqrt(eps), time.perf_counter() - t0)
         return f_low, g_low
 
-    def _lower_overshoot(self, f: np.ndarray, g: np.ndarray, gap: np.ndarray, eps: float
+    def _insert(self, at: np.ndarray, i: np.ndarray, j: np.ndarray, gap: np.ndarray, f: np.ndarray,
+                g: np.ndarray, eps: float) -> tuple[np.ndarray, np.ndarray]:
+        """Insert the pairs ``(i, j)`` (not stored yet, sorted by key ``i M + j``; ``at``: their positions in the
+        stored keys) with their gaps at ``(f, g)``; returns ``(f, g)`` lowered where they overshoot on the new pairs
+        (:meth:`_lower_overshoot`). The kernel of the new pairs is taken at the absorbed potentials ``(f^b, g^b)``
+        like the stored ones, so that the scalings ``exp((f - f^b) / eps)`` stay valid for all of them."""
+        fp, gq = f + eps * self.log_a, g + eps * self.log_b
+        cost = gap + fp[i] + gq[j]
+        n = len(self.p)
+        self.indptr = self.indptr + np.concatenate([[0], np.cumsum(np.bincount(i, minlength=n))]).astype(
+            self.indptr.dtype)
+        self.keys = np.insert(self.keys, at, i * len(self.q) + j)
+        self.rows = np.insert(self.rows, at, i.astype(self.rows.dtype))
+        self.cols = np.insert(self.cols, at, j.astype(self.cols.dtype))
+        self.cost = np.insert(self.cost, at, cost)
+        values = np.insert(self.kernel.data, at, np.exp((self.fb[i] + self.gb[j] - cost) / self.eps))
+        self.kernel = scipy.sparse.csr_matrix((values, self.cols, self.indptr), shape=(n, len(self.q)))
+        return self._lower_overshoot(f, g, gap, eps, i, j)
+
+    def _lower_overshoot(self, f: np.ndarray, g: np.ndarray, gap: np.ndarray, eps: float,
+                         rows: np.ndarray | None = None, cols: np.ndarray | None = None
                          ) -> tuple[np.ndarray, np.ndarray]:
         """Lower the potential of rows (then columns) whose smallest gap is below ``-OVERSHOOT * eps`` to make it 0.
 
         Stale potentials (a restart after the points moved) can put ``f_i + g_j`` far above ``C_ij``, which would
         overflow the kernel. The pair of smallest gap is in the support, so the minimum is exact; lowering a potential
         only raises gaps, so the support stays a valid superset. ``gap``: ``C - f - eps log alpha - g - eps log beta``
-        on the support (CSR order).
+        on the support (CSR order), or on the pairs ``(rows, cols)`` only (the new pairs of :meth:`update`; the
+        stored ones had their gaps brought back above 0 by the Sinkhorn updates).
         """
-        row_min = np.minimum.reduceat(gap, self.indptr[:-1]) if gap.size else np.zeros(len(f))
+        if rows is None:
+            rows, cols = self.rows, self.cols
+            row_min = np.minimum.reduceat(gap, self.indptr[:-1]) if gap.size else np.zeros(len(f))
+        else:
+            row_min = np.full(len(f), np.inf)
+            np.minimum.at(row_min, rows, gap)
         row_drop = np.where(row_min < -OVERSHOOT * eps, row_min, 0.0)
         f = f + row_drop
-        gap = gap - row_drop[self.rows]
+        gap = gap - row_drop[rows]
         col_min = np.full(len(g), np.inf)
-        np.minimum.at(col_min, self.cols, gap)
+        np.minimum.at(col_min, cols, gap)
         g = g + np.where(col_min < -OVERSHOOT * eps, col_min, 0.0)
         return f, g
 
@@ -408,10 +439,11 @@ class _Level:
         values = np.exp((f[self.rows] + g[self.cols] - self.cost) / eps)
         self.kernel = scipy.sparse.csr_matrix((values, self.cols, self.indptr), shape=(len(self.p), len(self.q)))
 
-    def valid_for(self, f: np.ndarray, g: np.ndarray, eps: float) -> bool:
-        """Whether every pair outside the support has ``C - f - g > truncation * eps`` (see module docstring)."""
+    def valid_for(self, f: np.ndarray, g: np.ndarray, eps: float, lag: float = 0.0) -> bool:
+        """Whether every pair outside the support has ``C - f - g > truncation * eps - lag`` (see module
+        docstring)."""
         drift = float((f - self.f_built).max() + (g - self.g_built).max())
-        return drift <= self.built_margin - self.truncation * eps
+        return drift <= self.built_margin - self.truncation * eps + lag
 
     # -------------------------------------------------------------- iterations
     def row_sums(self, g: np.ndarray) -> np.ndarray:
@@ -431,14 +463,17 @@ class _Level:
               ) -> tuple[np.ndarray, np.ndarray, float, int]:
         """Sinkhorn iterations at ``eps`` from ``(f, g)`` until the residual is <= ``tol`` or ``max_iter``.
 
-        The support is built from the starting potentials and checked when the iterations end; if the potentials
-        have left its validity bound it is rebuilt from them (at most ``MAX_REBUILDS`` times) and at least
-        ``AFTER_REBUILD`` more iterations run on the new support. The iterations are accelerated by
-        :class:`Anderson` with ``memory`` past iterates (0: plain Sinkhorn).
+        The support is built from the starting potentials and checked after every iteration; once the potentials
+        exceed its validity bound by ``LAG * eps`` -- when the iterations end, as soon as they exceed it -- it is
+        updated (:meth:`update`; rebuilt when that would exceed the size limit), at most once per iteration, so that
+        the potentials returned are always those of a valid support.
+        The iterations are accelerated by :class:`Anderson` with ``memory`` past iterates (0: plain Sinkhorn); an
+        update only adds pairs below the margin, which leaves the fixed-point map of the iterations unchanged up to
+        their tiny weights, so the history is kept (a rebuild resets it).
         """
         f, g = self.build(f, g, eps)
         lam = 1.0 if self.rho is None else 1.0 / (1.0 + eps / self.rho)
-        it, budget, rebuilds = 0, max_iter, 0
+        it = 0
         accel = Anderson(np.sqrt(self.a / self.a.sum()), memory)
         while True:
             if max(np.abs(f - self.fb).max(), np.abs(g - self.gb).max()) > ABSORB * eps:
@@ -448,14 +483,14 @@ class _Level:
             if not math.isfinite(residual):
                 raise SparseUnavailableError(f"non-finite marginal residual after {it} iterations at blur "
                                              f"{math.sqrt(eps):.3g}")
-            done = residual <= tol or it >= budget
-            if done and not self.valid_for(f, g, eps) and rebuilds < MAX_REBUILDS:
-                # the potentials left the support's validity bound: update (or rebuild) it, iterate on the new one
+            done = residual <= tol or it >= max_iter
+            if not self.valid_for(f, g, eps, 0.0 if done else LAG * eps):
+                # the potentials left the support's validity bound: update (or rebuild) it, go on with the new one
                 updated = self.update(f, g, eps)
-                f, g = self.build(f, g, eps) if updated is None else updated
-                accel.reset()
-                rebuilds += 1
-                budget = max(budget, it + AFTER_REBUILD)
+                if updated is None:
+                    updated = self.build(f, g, eps)
+                    accel.reset()
+                f, g = updated
                 continue
             if done:
                 break
@@ -511,7 +546,8 @@ class Anderson:
 
 @dataclass
 class SparseSolution:
-    """Converged potentials (float64 numpy), the final support and diagnostics of :func:`sparse_potentials`."""
+    """Converged potentials (float64 numpy), the final support and diagnostics of :func:`sparse_potentials`:
+    ``rebuilds`` full support builds and ``updates`` partial ones (:meth:`_Level.update`), all levels together."""
 
     f: np.ndarray
     g: np.ndarray
@@ -519,6 +555,7 @@ class SparseSolution:
     residual: float
     iterations: int
     rebuilds: int
+    updates: int
     levels: int
 
 
@@ -564,7 +601,7 @@ def sparse_potentials(
     n, m = len(p), len(q)
     # not sparse: more pairs per point than allowed, or a good part of all pairs (a dense backend is then better)
     fine = _Level(p, q, alpha, beta, rho, truncation, int(min(max_pairs_per_point * (n + m), DENSE_FRACTION * n * m)))
-    levels, rebuilds, it_coarse = 1, 0, 0
+    levels, rebuilds, updates, it_coarse = 1, 0, 0, 0
     both = np.vstack([p, q])
     lo = both.min(0)
     diameter = max(float(np.linalg.norm(both.max(0) - lo)), blur)
@@ -582,7 +619,7 @@ def sparse_potentials(
         log.debug("sparse: level sigma %.3g: %d x %d points, %d iterations, residual %.3g", sigma,
                   len(gp.points), len(gq.points), its, res)
         it_coarse += its
-        rebuilds += new.rebuilds
+        rebuilds, updates = rebuilds + new.rebuilds, updates + new.updates
         levels += 1
         level, grids = new, (gp, gq)
     eps = blur * blur
@@ -591,10 +628,12 @@ def sparse_potentials(
     # Final support: the pairs within ``truncation`` of the final potentials (what the matching sums over).
     gap = fine.cost - (f + eps * fine.log_a)[fine.rows] - (g + eps * fine.log_b)[fine.cols]
     keep = gap <= (truncation + fine.log_size) * eps
-    support = Support(rows=torch.from_numpy(fine.rows[keep]), cols=torch.from_numpy(fine.cols[keep]), n=n, m=m)
-    log.debug("sparse: %d levels, %d coarse + %d fine iterations, residual %.3g", levels, it_coarse, it, residual)
+    support = Support(rows=torch.from_numpy(fine.rows[keep].astype(np.int64)),
+                      cols=torch.from_numpy(fine.cols[keep].astype(np.int64)), n=n, m=m)
+    log.debug("sparse: %d levels, %d coarse + %d fine iterations, %d fine support updates, residual %.3g", levels,
+              it_coarse, it, fine.updates, residual)
     return SparseSolution(f=f, g=g, support=support, residual=residual, iterations=it,
-                          rebuilds=rebuilds + fine.rebuilds, levels=levels)
+                          rebuilds=rebuilds + fine.rebuilds, updates=updates + fine.updates, levels=levels)
 
 
 def _refine(level: _Level, f: np.ndarray, g: np.ndarray, coarse: tuple[Grid, Grid],
