@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 import torch
@@ -158,6 +160,11 @@ def test_support_update_keeps_every_pair_above_the_truncation(monkeypatch):
         assert needed <= have and len(have) == level.rows.size
         assert np.bincount(level.rows, minlength=300).min() > 0 and np.bincount(level.cols, minlength=280).min() > 0
         assert np.allclose(level.cost, cost[level.rows, level.cols])
+        # the pairs inserted by the updates sit in canonical CSR order, with the kernel of the absorbed potentials
+        assert np.array_equal(level.kernel.indices, level.cols) and np.array_equal(level.kernel.indptr, level.indptr)
+        assert np.all(np.diff(level.rows.astype(np.int64) * 280 + level.cols) > 0)
+        kernel = np.exp((level.fb[level.rows] + level.gb[level.cols] - cost[level.rows, level.cols]) / eps)
+        assert np.allclose(level.kernel.data, kernel, rtol=1e-9, atol=0)
     assert updates >= 3
 
 
@@ -184,3 +191,28 @@ def test_support_stays_valid_while_balanced_iterations_drift(vessel_pair):
     # and the plan on all pairs has the marginals (what is dropped weighs nothing)
     plan = a[:, None] * b[None] * np.exp(sol.f[:, None] + sol.g[None] - cost)
     assert np.abs(plan.sum(1) - a).sum() <= 1e-3 and np.abs(plan.sum(0) - b).sum() <= 2e-3
+
+
+def test_matching_sequence_of_moving_points_converges_on_the_sparse_backend(vessel_pair):
+    # the re-matching rounds of the affine model: the moving points move a little between matchings, each one
+    # started from the previous potentials. On the first 3,000 points of the shared pair the old support check
+    # (when the iterations end) left matchings 5 and 6 unconverged (residual 2.9e-3, 1.0e-2); on 5,000 points it
+    # ended in a zero column sum (log 0) and a fall back to KeOps -- the failure of the reverted CSR splice of the
+    # support updates on the demo CT particles, whose inputs make the COO version fail the same way
+    source, target = vessel_pair
+    x0, y = (torch.tensor(c.points[:3000], dtype=torch.float32) for c in (source, target))
+    a, b = (torch.tensor(c.masses()[:3000], dtype=torch.float32) for c in (source, target))
+    layer = RobotMatching(blur=1.0, reach=None, backend="sparse", normalize=True, tol=1e-3, max_iter=200)
+    centre, previous = x0.mean(0), None
+    for k in range(6):  # up to 0.6 degrees of rotation, 1 % of scaling and 0.6 mm of translation
+        t = k / 5
+        c, s = math.cos(0.01 * t), math.sin(0.01 * t)
+        rot = torch.tensor([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        x = (x0 - centre) @ rot.T * (1 + 0.01 * t) + centre + torch.tensor([0.5, -0.3, 0.2]) * t
+        result = layer.match(x, y, alpha=a, beta=b, init=previous)
+        previous = result.potentials
+        assert previous.backend == "sparse+sparse" and previous.converged, (k, previous.residual)
+        assert bool(torch.isfinite(previous.f).all() and torch.isfinite(previous.g).all())
+    # the warm start does not change the answer: a fresh matching of the last points gives the same v
+    fresh = layer.match(x, y, alpha=a, beta=b)
+    assert float((fresh.v - result.v).norm(dim=1).max()) <= 1e-4
