@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 import torch
@@ -158,4 +160,59 @@ def test_support_update_keeps_every_pair_above_the_truncation(monkeypatch):
         assert needed <= have and len(have) == level.rows.size
         assert np.bincount(level.rows, minlength=300).min() > 0 and np.bincount(level.cols, minlength=280).min() > 0
         assert np.allclose(level.cost, cost[level.rows, level.cols])
+        # the pairs inserted by the updates sit in canonical CSR order, with the kernel of the absorbed potentials
+        assert np.array_equal(level.kernel.indices, level.cols) and np.array_equal(level.kernel.indptr, level.indptr)
+        assert np.all(np.diff(level.rows.astype(np.int64) * 280 + level.cols) > 0)
+        kernel = np.exp((level.fb[level.rows] + level.gb[level.cols] - cost[level.rows, level.cols]) / eps)
+        assert np.allclose(level.kernel.data, kernel, rtol=1e-9, atol=0)
     assert updates >= 3
+
+
+def test_support_stays_valid_while_balanced_iterations_drift(vessel_pair):
+    # the first 3,000 points of the shared pair (also the first points of the 60k bench clouds), balanced, blur
+    # 1 mm: the potentials leave the first fine support's validity bound in the first iteration. Checked only when
+    # the iterations ended, the truncated problem drifted (f up, g down by thousands of eps over 200 iterations on
+    # the first 20,000 points, then a zero column sum and a non-finite residual; here: residual 1.4e-3 after 225
+    # iterations on a support that misses pairs). Now: converged, and the final support holds every pair of the plan
+    source, target = vessel_pair
+    # as the matching layer passes them: float32 points centred on the mean of y (the old failure needs these roundings)
+    x, y = (torch.tensor(c.points[:3000], dtype=torch.float32) for c in (source, target))
+    x, y = ((t - y.mean(0)).double().numpy() for t in (x, y))
+    a, b = source.masses()[:3000], target.masses()[:3000]
+    a, b = a / a.sum(), b / b.sum()
+    sol = sparse_ot.sparse_potentials(x, y, a, b, blur=1.0, reach=None, tol=1e-3, max_iter=200)
+    assert sol.residual <= 1e-3 and np.isfinite(sol.f).all() and np.isfinite(sol.g).all()
+    # brute force over all 9M pairs (eps = 1): the kept pairs are exactly those of C - f' - g' <= truncation + log N
+    cost = ((x[:, None] - y[None]) ** 2).sum(-1) / 2
+    gap = cost - (sol.f + np.log(a))[:, None] - (sol.g + np.log(b))[None]
+    needed = gap <= sparse_ot.TRUNCATION + np.log(3000)
+    rows, cols = sol.support.rows.numpy(), sol.support.cols.numpy()
+    assert needed.sum() == rows.size and needed[rows, cols].all()
+    # and the plan on all pairs has the marginals (what is dropped weighs nothing)
+    plan = a[:, None] * b[None] * np.exp(sol.f[:, None] + sol.g[None] - cost)
+    assert np.abs(plan.sum(1) - a).sum() <= 1e-3 and np.abs(plan.sum(0) - b).sum() <= 2e-3
+
+
+def test_matching_sequence_of_moving_points_converges_on_the_sparse_backend(vessel_pair):
+    # the re-matching rounds of the affine model: the moving points move a little between matchings, each one
+    # started from the previous potentials. On the first 3,000 points of the shared pair the old support check
+    # (when the iterations end) left matchings 5 and 6 unconverged (residual 2.9e-3, 1.0e-2); on 5,000 points it
+    # ended in a zero column sum (log 0) and a fall back to KeOps -- the failure of the reverted CSR splice of the
+    # support updates on the demo CT particles, whose inputs make the COO version fail the same way
+    source, target = vessel_pair
+    x0, y = (torch.tensor(c.points[:3000], dtype=torch.float32) for c in (source, target))
+    a, b = (torch.tensor(c.masses()[:3000], dtype=torch.float32) for c in (source, target))
+    layer = RobotMatching(blur=1.0, reach=None, backend="sparse", normalize=True, tol=1e-3, max_iter=200)
+    centre, previous = x0.mean(0), None
+    for k in range(6):  # up to 0.6 degrees of rotation, 1 % of scaling and 0.6 mm of translation
+        t = k / 5
+        c, s = math.cos(0.01 * t), math.sin(0.01 * t)
+        rot = torch.tensor([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        x = (x0 - centre) @ rot.T * (1 + 0.01 * t) + centre + torch.tensor([0.5, -0.3, 0.2]) * t
+        result = layer.match(x, y, alpha=a, beta=b, init=previous)
+        previous = result.potentials
+        assert previous.backend == "sparse+sparse" and previous.converged, (k, previous.residual)
+        assert bool(torch.isfinite(previous.f).all() and torch.isfinite(previous.g).all())
+    # the warm start does not change the answer: a fresh matching of the last points gives the same v
+    fresh = layer.match(x, y, alpha=a, beta=b)
+    assert float((fresh.v - result.v).norm(dim=1).max()) <= 1e-4
