@@ -248,9 +248,11 @@ def test_srobot_lddmm_and_anisotropic_smoothing_on_vessels(vessel_subset):
     passes = len(results["spline+smoothing"].options.spline_reaches)
     assert kinds == ["affine", *["spline"] * passes, "anisotropic spline", "anisotropic spline"]
     assert [t["type"] for t in results["lddmm"].transform.parameters()["transforms"]] == ["affine", "lddmm"]
-    blur = results["lddmm"].options.blur  # coarse to fine: 2 x blur, then blur
-    assert [m["stage"] for m in results["lddmm"].matchings][-2:] == [f"lddmm blur {2 * blur:.3g}",
-                                                                      f"lddmm blur {blur:.3g}"]
+    blur = results["lddmm"].options.blur  # coarse to fine: 2 x blur, then blur, then one refit per lddmm_reaches
+    reaches = results["lddmm"].options.lddmm_reaches
+    assert [m["stage"] for m in results["lddmm"].matchings if m["stage"].startswith("lddmm")] == [
+        f"lddmm blur {2 * blur:.3g}", f"lddmm blur {blur:.3g}",
+        *[f"lddmm blur {blur:.3g} reach {r:g}" for r in reaches]]
 
 
 def test_register_cli_writes_field_warped_ct_and_quality(tmp_path, vessel_subset):
@@ -302,3 +304,7 @@ def test_bad_input_raises_clear_errors():
         LddmmTransform(np.zeros((5, 3)), np.zeros((4, 3)))
     with pytest.raises(ValueError, match="optimizer"):
         LddmmFitOptions(optimizer="sgd")
+    with pytest.raises(ValueError, match="lddmm_reaches"):
+        RegistrationOptions(lddmm_reaches=(10.0, -5.0))
+    with pytest.raises(ValueError, match="spline_reaches: expected a non-empty"):
+        RegistrationOptions(spline_reaches=())

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import subprocess
 import sys
@@ -50,11 +51,12 @@ def test_rigid_robot_with_reach_rejects_outliers_and_balanced_does_worse(vessel_
     assert [m["stage"] for m in refined.matchings][-1] == "rigid refine"
 
 
-def test_unbalanced_refinements_remove_the_bias_of_an_inhale_mass_excess():
+@pytest.mark.parametrize("method", ["srobot-spline", "srobot-lddmm"])
+def test_unbalanced_refinements_remove_the_bias_of_an_inhale_mass_excess(method):
     """Where the lung expands, an inhale CT shows longer, wider vessels: its particles weigh more (radius x length
     ~ det(D phi)^(2/3)). Balanced OT turns that mass excess into displacement; the default schedule (balanced affine,
-    then refine_reach and the spline_reaches passes) does not. Synthetic breathing pair, true motion known;
-    independent 4,000-point samplings of the two centerlines."""
+    then refine_reach and the spline_reaches passes or the lddmm_reaches refits) does not. Synthetic breathing pair,
+    true motion known; independent 4,000-point samplings of the two centerlines (LDDMM on 200 control points)."""
     pair = make_breathing_pair(0, volumes=False)
     rng = np.random.default_rng(0)
     exhale, inhale = pair.exhale_centerline, pair.inhale_centerline
@@ -65,9 +67,11 @@ def test_unbalanced_refinements_remove_the_bias_of_an_inhale_mass_excess():
     fixed = VesselCloud(inhale.points[j], radius=inhale.radius[j] * det ** (1 / 3),
                         weights=inhale.radius[j] * det ** (2 / 3))
     errors = {}
-    for name, options in (("balanced", RegistrationOptions(refine_reach=None, spline_reaches=(None,))),
-                          ("default", RegistrationOptions())):
-        result = register(moving, fixed, "srobot-spline", options)
+    small = RegistrationOptions(lddmm_control=200, lddmm_fit_points=1000)
+    for name, options in (("balanced", dataclasses.replace(small, refine_reach=None, spline_reaches=(None,),
+                                                           lddmm_reaches=())),
+                          ("default", small)):
+        result = register(moving, fixed, method, options)
         errors[name] = result.transform(pair.exhale_landmarks) - pair.inhale_landmarks
     mean = {k: float(np.linalg.norm(e, axis=1).mean()) for k, e in errors.items()}
     bias = {k: float(np.linalg.norm(e.mean(axis=0))) for k, e in errors.items()}

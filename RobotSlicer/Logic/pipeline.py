@@ -15,7 +15,9 @@ Methods (paper's lung hyperparameters, mm):
   the points warped by the previous passes and composing its spline with them.
 - ``srobot-lddmm``: affine pre-alignment, then LDDMM (Eq. ``shooting``, same kernel): one RobOT matching and one
   momentum fit per blur of ``blur_schedule`` (multiples of ``blur``, largest first: coarse to fine, each fit
-  warm-started from the previous one; default one blur). For CPU budgets the data term uses a seeded subsample of
+  warm-started from the previous one; default one blur) at ``reach``, then one matching and one momentum refit per
+  reach of ``lddmm_reaches`` (the unbalanced refinements below; each refit starts from the previous momentum, so
+  the result stays one geodesic, not a composition). For CPU budgets the data term uses a seeded subsample of
   ``lddmm_fit_points`` matched points and the momentum lives on ``lddmm_control`` of them (farthest point
   sampling). On 10,000 points of the shared vessel pair a 4/2/1 schedule took 7x the time of one blur and fitted
   worse (mean error 7.9 vs 7.5 mm, random control points).
@@ -36,7 +38,9 @@ shrinks as the registration closes in: the affine model settles balanced (``reac
 ``refine_reach`` = 10 mm; the spline passes use 20, 10 and 5 mm. Measured by ``bench/job.py`` (idle 2-core CPU,
 one balanced spline before -> this schedule): demo CT particles 1.94 -> 0.44 mm, the same pair through its true
 centerlines 0.13 -> 0.11 mm, the shared synthetic vessel pair 5.84 -> 5.16 mm; registration of the demo CT's
-44k / 50k particles 22 -> 57 s (13 matchings instead of 6, and two more spline evaluations).
+44k / 50k particles 22 -> 57 s (13 matchings instead of 6, and two more spline evaluations). The LDDMM refits
+use the same 20, 10 and 5 mm after its balanced fit: on all 30k points of the shared pair (500 controls, 2,000 fit
+points, 1-core CPU under load) 6.00 -> 5.58 mm mean error, registration 102 -> 296 s.
 """
 
 from __future__ import annotations
@@ -82,7 +86,8 @@ class RegistrationOptions:
     lungs, the paper's value). ``iterations``: most re-matchings of the rigid and affine models; they stop earlier
     when no moving point moves by more than ``settle_mm`` between two rounds; ``refine_reach`` (None: none): once
     settled, the rigid and affine models go on matching at this reach, as many rounds again. ``spline_reaches``: one
-    ``srobot-spline`` pass per entry, each at that reach (None: balanced); see the module docstring for both.
+    ``srobot-spline`` pass per entry, each at that reach (None: balanced); ``lddmm_reaches``: likewise one LDDMM
+    momentum refit per entry (may be empty); see the module docstring for all three.
     ``max_points``: the matching uses a seeded random subset of at most this many points of each cloud (None: all);
     the transform is applied to every point. ``kernel``: the spline and LDDMM kernel. ``lddmm``: the momentum
     solver; ``lddmm_control`` control points and ``lddmm_fit_points`` data points (None: all) for the LDDMM fit;
@@ -105,6 +110,7 @@ class RegistrationOptions:
     lddmm_control: int = 500
     lddmm_fit_points: int | None = 2000
     blur_schedule: tuple[float, ...] = (1.0,)
+    lddmm_reaches: tuple[float | None, ...] = (20.0, 10.0, 5.0)
     smoothing_passes: int = 0
     s_local: float = 8.0
     smoothing_reach: float | None = 10.0
@@ -115,12 +121,14 @@ class RegistrationOptions:
             value = getattr(self, name)
             if value is not None:
                 check_positive(value, name)
-        if not isinstance(self.spline_reaches, tuple) or not self.spline_reaches:
-            raise ValueError(f"spline_reaches: expected a non-empty tuple of reaches (mm or None), "
-                             f"got {self.spline_reaches!r}")
-        for value in self.spline_reaches:
-            if value is not None:
-                check_positive(value, "spline_reaches")
+        for name in ("spline_reaches", "lddmm_reaches"):
+            reaches = getattr(self, name)
+            if not isinstance(reaches, tuple) or (name == "spline_reaches" and not reaches):
+                raise ValueError(f"{name}: expected a {'non-empty ' if name == 'spline_reaches' else ''}tuple of "
+                                 f"reaches (mm or None), got {reaches!r}")
+            for value in reaches:
+                if value is not None:
+                    check_positive(value, name)
         check_positive(self.tol, "tol")
         check_positive(self.s_local, "s_local")
         for name in ("max_iter", "iterations", "lddmm_control"):
@@ -145,7 +153,7 @@ class RegistrationOptions:
             "lddmm": {"regularization": self.lddmm.regularization, "optimizer": self.lddmm.optimizer,
                       "iterations": self.lddmm.iterations, "integrator": self.lddmm.integrator.describe(),
                       "control_points": self.lddmm_control, "fit_points": self.lddmm_fit_points,
-                      "blur_schedule": list(self.blur_schedule)},
+                      "blur_schedule": list(self.blur_schedule), "reaches_mm": list(self.lddmm_reaches)},
             "smoothing_passes": self.smoothing_passes, "s_local_mm": self.s_local,
             "smoothing_reach_mm": self.smoothing_reach, "device": str(resolve_device(self.device)),
         }
@@ -272,21 +280,24 @@ class _Run:
         opts = self.options
         if not opts.blur_schedule:
             raise ValueError("blur_schedule: at least one blur factor is needed")
+        stages = [(check_positive(f, "blur_schedule"), opts.reach) for f in opts.blur_schedule]
+        stages += [(1.0, r) for r in opts.lddmm_reaches]
         n, m = x.shape[0], self.y.shape[0]
         n_fit = n if opts.lddmm_fit_points is None else min(n, int(opts.lddmm_fit_points))
         moving_order = torch.as_tensor(np.random.default_rng(opts.seed).permutation(n), device=x.device)
         fixed_order = torch.as_tensor(np.random.default_rng(opts.seed + 1).permutation(m), device=x.device)
         x_fit = x[moving_order[:n_fit]]
         transform: LddmmTransform | None = None
-        for factor in opts.blur_schedule:
-            blur = check_positive(factor, "blur_schedule") * float(opts.blur)
+        for factor, reach in stages:
+            blur = factor * float(opts.blur)
             share = max(n_fit, math.ceil(n / factor**3)) / n
             level = moving_order[:math.ceil(share * n)]
-            self.progress(f"lddmm: matching at blur {blur:.3g} mm")
-            self.use(blur, opts.reach)
+            stage = f"lddmm blur {blur:.3g}" + ("" if reach is None else f" reach {reach:g}")
+            self.progress(f"{stage}: matching")
+            self.use(blur, reach)
             with torch.no_grad():
                 x_cur = x[level] if transform is None else transform._apply(x[level])
-            v, w = self.match(f"lddmm blur {blur:.3g}", x_cur, self.alpha[level],
+            v, w = self.match(stage, x_cur, self.alpha[level],
                               fixed_order[:math.ceil(share * m)])
             start = time.perf_counter()
             transform = fit_lddmm(x_fit, (x_cur + v)[:n_fit] - x_fit, w[:n_fit], n_control=opts.lddmm_control,
