@@ -4,7 +4,8 @@ What is measured
 ----------------
 :func:`RobotSlicer.Logic.pipeline.register` with ``srobot-spline`` and ``srobot-lddmm`` (affine pre-alignment
 included in both; the pipeline's default options unless given: lung kernel 3/6/9 mm; LDDMM on 500 farthest-point
-control points, a 2,000-point data term, RK4 with 5 steps, 10 L-BFGS evaluations from the first-order momentum),
+control points, a 2,000-point data term, RK4 with 5 steps, 10 L-BFGS evaluations from the first-order momentum,
+refitted at the reaches of ``lddmm_reaches``),
 followed by ``--smoothing-passes`` (default 2, as the paper) vessel-preserving post-processing passes (unbalanced
 RobOT, reach 10 mm, then the anisotropic spline with s_local = 8 mm). One row per stage of the same run: the model
 alone, after pass 1, after pass 2; ``time s`` is the registration time until that stage ended.
@@ -88,8 +89,9 @@ def register_in_stages(source: VesselCloud, target: VesselCloud, method: str, op
 def bench_options(args: argparse.Namespace, **changes: object) -> RegistrationOptions:
     """The registration options of the bench: the pipeline's defaults unless given on the command line."""
     defaults = RegistrationOptions()
-    lddmm = dataclasses.replace(defaults.lddmm, **({} if args.lddmm_iterations is None
-                                                   else {"iterations": args.lddmm_iterations}))
+    solver = {name: value for name, value in (("iterations", args.lddmm_iterations),
+                                              ("regularization", args.lddmm_regularization)) if value is not None}
+    lddmm = dataclasses.replace(defaults.lddmm, **solver)
     return dataclasses.replace(
         defaults, seed=args.seed, smoothing_passes=args.smoothing_passes, lddmm=lddmm,
         lddmm_control=args.lddmm_control or defaults.lddmm_control,
@@ -147,7 +149,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--figure", type=Path, default=None)
     parser.add_argument("--lddmm-control", type=int, default=None, help="LDDMM control points")
     parser.add_argument("--lddmm-fit-points", type=int, default=None, help="LDDMM data-term points")
-    parser.add_argument("--lddmm-iterations", type=int, default=None, help="L-BFGS evaluations per blur")
+    parser.add_argument("--lddmm-iterations", type=int, default=None, help="L-BFGS evaluations per fit")
+    parser.add_argument("--lddmm-regularization", type=float, default=None, help="lambda_reg of Eq. shooting")
     parser.add_argument("--blur-schedule", type=float, nargs="+", default=None)
     parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1: the machine is shared)")
     args = parser.parse_args(argv)
