@@ -3,8 +3,8 @@
 What is measured
 ----------------
 :func:`RobotSlicer.Logic.pipeline.register` with ``srobot-spline`` and ``srobot-lddmm`` (affine pre-alignment
-included in both; the pipeline's default options unless given: lung kernel 3/6/9 mm; LDDMM on 500 farthest-point
-control points, a 2,000-point data term, RK4 with 5 steps, 10 L-BFGS evaluations from the first-order momentum,
+included in both; the pipeline's default options unless given: lung kernel 3/6/9 mm; LDDMM on 1,000 farthest-point
+control points, a 4,000-point data term, RK4 with 5 steps, 10 L-BFGS evaluations from the first-order momentum,
 refitted at the reaches of ``lddmm_reaches``),
 followed by ``--smoothing-passes`` (default 2, as the paper) vessel-preserving post-processing passes (unbalanced
 RobOT, reach 10 mm, then the anisotropic spline with s_local = 8 mm). One row per stage of the same run: the model

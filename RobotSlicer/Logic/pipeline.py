@@ -39,8 +39,11 @@ shrinks as the registration closes in: the affine model settles balanced (``reac
 one balanced spline before -> this schedule): demo CT particles 1.94 -> 0.44 mm, the same pair through its true
 centerlines 0.13 -> 0.11 mm, the shared synthetic vessel pair 5.84 -> 5.16 mm; registration of the demo CT's
 44k / 50k particles 22 -> 57 s (13 matchings instead of 6, and two more spline evaluations). The LDDMM refits
-use the same 20, 10 and 5 mm after its balanced fit: on all 30k points of the shared pair (500 controls, 2,000 fit
-points, 1-core CPU under load) 6.00 -> 5.58 mm mean error, registration 102 -> 296 s.
+use the same 20, 10 and 5 mm after its balanced fit: on all 30k points of the shared pair (1-core CPU under load,
+then 500 control points and 2,000 fit points) 6.00 -> 5.58 mm mean error, registration 102 -> 296 s; with the
+default 1,000 control points and 4,000 fit points 5.16 mm in 326 s (srobot-spline: 5.12 mm in 74 s). The
+shared pair's true field varies fast (2.6 mm between points 4 mm apart): with 500 controls (~20 mm apart) even a
+fit to the true displacements is 6.2 mm off on average, 4.2 mm with 1,000.
 """
 
 from __future__ import annotations
@@ -107,8 +110,8 @@ class RegistrationOptions:
     seed: int = 0
     kernel: MultiGaussianKernel = LUNG_KERNEL
     lddmm: LddmmFitOptions = field(default_factory=LddmmFitOptions)
-    lddmm_control: int = 500
-    lddmm_fit_points: int | None = 2000
+    lddmm_control: int = 1000
+    lddmm_fit_points: int | None = 4000
     blur_schedule: tuple[float, ...] = (1.0,)
     lddmm_reaches: tuple[float | None, ...] = (20.0, 10.0, 5.0)
     smoothing_passes: int = 0
