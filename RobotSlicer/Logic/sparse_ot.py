@@ -515,12 +515,15 @@ class Anderson:
 
     def __init__(self, weight: np.ndarray, memory: int) -> None:
         self.weight, self.memory = weight, memory
+        # ring buffers of the last ``memory`` differences, one column each (Fortran order: a column is contiguous);
+        # the column order does not matter to the least-squares fit, so nothing is ever shifted or re-stacked
+        self.d_res = np.zeros((len(weight), memory), order="F")
+        self.d_t = np.zeros((len(weight), memory), order="F")
         self.reset()
 
     def reset(self) -> None:
         self.f_prev = self.t_prev = None
-        self.d_res: list[np.ndarray] = []
-        self.d_t: list[np.ndarray] = []
+        self.count = self.head = 0
         self.best = math.inf
 
     def step(self, f: np.ndarray, t: np.ndarray, residual: float) -> np.ndarray:
@@ -532,16 +535,15 @@ class Anderson:
         self.best = min(self.best, residual)
         res = (t - f) * self.weight
         if self.f_prev is not None:
-            self.d_res.append(res - self.res_prev)
-            self.d_t.append(t - self.t_prev)
-            if len(self.d_res) > self.memory:
-                del self.d_res[0], self.d_t[0]
+            np.subtract(res, self.res_prev, out=self.d_res[:, self.head])
+            np.subtract(t, self.t_prev, out=self.d_t[:, self.head])
+            self.head = (self.head + 1) % self.memory
+            self.count = min(self.count + 1, self.memory)
         self.f_prev, self.t_prev, self.res_prev = f, t, res
-        if not self.d_res:
+        if not self.count:
             return t
-        d_res = np.stack(self.d_res, 1)
-        gamma = np.linalg.lstsq(d_res, res, rcond=1e-10)[0]
-        return t - np.stack(self.d_t, 1) @ gamma
+        gamma = np.linalg.lstsq(self.d_res[:, : self.count], res, rcond=1e-10)[0]
+        return t - self.d_t[:, : self.count] @ gamma
 
 
 @dataclass
