@@ -82,6 +82,9 @@ LEAFSIZE = 64
 #: Extra margin, in units of eps, with which a support is built so that it survives small potential updates
 #: (60k vessel points, blur 1 mm: 2 4 6 8 12 -> 10.3 12.7 11.1 8.5 9.6 s, 3 or 2 fine supports of 2.9-4.9M pairs).
 SLACK = 8.0
+#: Extra margin, in units of eps, of the fixed points kept near each cube of moving points by the support's query
+#: index (:class:`_BlockIndex`), which serves the later updates until the potentials moved by more.
+INDEX_SLACK = 100.0
 #: Above this many kept pairs per point the plan is "not sparse": use an exact backend.
 MAX_PAIRS_PER_POINT = 500
 #: ... or more than this fraction of all N x M pairs.
@@ -159,7 +162,7 @@ def _affine_change_of_variables(p: np.ndarray, q: np.ndarray, fp: np.ndarray, gq
 
 def _lift(p: np.ndarray, pot: np.ndarray, side: int) -> tuple[np.ndarray, float]:
     """Points ``(p, sqrt(2 (max pot - pot)))``, the lifted coordinate in column ``D + side`` of ``D + 2``."""
-    top = float(pot.max())
+    top = float(pot.max()) if pot.size else 0.0
     lifted = np.zeros((len(p), p.shape[1] + 2))
     lifted[:, : p.shape[1]] = p
     lifted[:, p.shape[1] + side] = np.sqrt(2.0 * (top - pot))
@@ -186,70 +189,145 @@ def _raise_lone(p: np.ndarray, q: np.ndarray, fp: np.ndarray, gq: np.ndarray, lo
     return f_t + offset_f, g_t + offset_g
 
 
-def _block_pairs(p: np.ndarray, q: np.ndarray, fp: np.ndarray, gq: np.ndarray, bound: float
-                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The pairs of :func:`truncated_pairs` between the moving points ``p`` of one block and ``q``: ``(i, j, gap)``.
+class _BlockIndex:
+    r"""Lifted KD-trees of the support query (support), built once for reference potentials ``(fp0, gq0)``: they
+    give all its pairs (:meth:`pairs`), then those of any moving or fixed points at later potentials
+    (:meth:`query_rows`, :meth:`query_cols`: the support updates of :meth:`_Level.update`, which query a few hundred
+    scattered points; one query of them all had lifted radii of ~80 mm and built a tree of every point of the other
+    cloud each time).
 
-    The quadratic trend of ``fp`` on the block is moved into the positions (:func:`_affine_change_of_variables`)
-    and the lifted query runs on that block; the lifted distance ``v_ij`` gives the gap exactly,
-    ``gap_ij = v_ij^2 / 2 - F - G``.
+    The moving points are split into cubes of edge ``block`` (feature units; one cube when there are fewer than
+    ``BLOCK_MIN_POINTS``), each with its own affine change of variables (:func:`_affine_change_of_variables`): a
+    global quadratic fit leaves the lifted coordinates of a whole lung spread over tens of mm, which makes the
+    KD-tree visit far too many nodes; a local one keeps them tight. A cube keeps the fixed points with
+    ``|q^_j - box|^2 / 2 - g~0_j <= bound + max f~0 + slack`` in the global variables, then in its own (exact in
+    any variables, since ``gap_ij >= |q^_j - box|^2 / 2 - f~_i - g~_j``); it holds a tree of its moving points
+    lifted at ``f~0`` and one of its fixed points lifted at ``g~0``. At potentials ``(fp, gq)`` the gaps change by
+    ``-(dfp_i + dgq_j)``, so the points not kept stay above ``bound`` while ``dfp_i + dgq_j <= slack`` (else
+    the queries return None), and a point lifted at the new potentials is queried against the stored tree of the
+    other side with the radius widened by the largest change on that side: ``|l_i - l0_j|^2 / 2
+    = gap_ij + F + G0 + dgq_j`` (``F``: the largest new ``f~`` of the points queried, ``G0`` that of the tree).
     """
-    empty = np.zeros(0, np.int64)
-    if len(q) == 0:
-        return empty, empty, np.zeros(0)
-    ph, qh, f_t, g_t = _affine_change_of_variables(p, q, fp, gq)
-    lifted_p, top_f = _lift(ph, f_t, 0)
-    lifted_q, top_g = _lift(qh, g_t, 1)
-    radius = math.sqrt(2.0 * max(bound + top_f + top_g, 0.0))
-    found = cKDTree(lifted_p, leafsize=LEAFSIZE).sparse_distance_matrix(cKDTree(lifted_q, leafsize=LEAFSIZE), radius,
-                                                                         output_type="ndarray")
-    return found["i"].astype(np.int64), found["j"].astype(np.int64), 0.5 * found["v"] ** 2 - top_f - top_g
+
+    def __init__(self, p: np.ndarray, q: np.ndarray, fp: np.ndarray, gq: np.ndarray, bound: float,
+                 slack: float = 0.0, block: float = BLOCK) -> None:
+        self.p, self.q, self.fp0, self.gq0, self.bound, self.slack = p, q, fp.copy(), gq.copy(), bound, slack
+        self.label = np.zeros(len(p), np.int64) if len(p) < BLOCK_MIN_POINTS else cell_index(p, p.min(0), block)
+        order = np.argsort(self.label, kind="stable")
+        starts = np.searchsorted(self.label[order], np.arange(int(self.label.max()) + 2))
+        self.local = np.zeros(len(p), np.int64)  # position of each moving point in its cube
+        ph, qh, f_t, g_t = _affine_change_of_variables(p, q, fp, gq)
+        lifted, top_g = _lift(qh, g_t, 0)  # |q^_j - x|^2 / 2 - g~_j + G: a lifted distance to (x, 0)
+        near_tree = cKDTree(lifted, leafsize=LEAFSIZE)
+        self.blocks = []
+        for rows in (order[a:b] for a, b in zip(starts[:-1], starts[1:], strict=True)):
+            self.local[rows] = np.arange(len(rows))
+            lo, hi = ph[rows].min(0), ph[rows].max(0)
+            limit = bound + float(f_t[rows].max()) + slack
+            ball = np.asarray(near_tree.query_ball_point(
+                np.concatenate([(lo + hi) / 2, np.zeros(lifted.shape[1] - len(lo))]),
+                math.sqrt(2.0 * max(limit + top_g, 0.0)) + float(np.linalg.norm(hi - lo)) / 2), np.int64)
+            near = qh[ball] - np.clip(qh[ball], lo, hi)
+            cand = ball[0.5 * np.einsum("md,md->m", near, near) - g_t[ball] <= limit]
+            bp, bq, bf, bg = _affine_change_of_variables(p[rows], q[cand], fp[rows], gq[cand])
+            near = bq - np.clip(bq, bp.min(0), bp.max(0))
+            tight = 0.5 * np.einsum("md,md->m", near, near) - bg <= bound + float(bf.max()) + slack
+            cand, bq, bg = cand[tight], bq[tight], bg[tight]
+            lifted_p, top_p = _lift(bp, bf, 0)
+            lifted_q, top_q = _lift(bq, bg, 1)
+            self.blocks.append((rows, bp, fp[rows] - bf, top_p, cKDTree(lifted_p, leafsize=LEAFSIZE),
+                                cand, bq, gq[cand] - bg, top_q, cKDTree(lifted_q, leafsize=LEAFSIZE)))
+
+    def pairs(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(i, j, gap)`` of all pairs with ``gap_ij <= bound`` at the reference potentials (unsorted, no
+        duplicates); the lifted distance ``v_ij`` gives the gap exactly, ``gap_ij = v_ij^2 / 2 - F - G``."""
+        parts = [(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0))]
+        for rows, _, _, top_p, tree_p, cand, _, _, top_q, tree_q in self.blocks:
+            radius = math.sqrt(2.0 * max(self.bound + top_p + top_q, 0.0))
+            found = tree_p.sparse_distance_matrix(tree_q, radius, output_type="ndarray")
+            parts.append((rows[found["i"]], cand[found["j"]], 0.5 * found["v"] ** 2 - top_p - top_q))
+        return tuple(np.concatenate(part) for part in zip(*parts, strict=True))
+
+    def query_rows(self, rows: np.ndarray, fp: np.ndarray, gq: np.ndarray
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """``(i, j, gap)`` of the pairs of the moving points ``rows`` with ``gap <= bound`` at ``(fp, gq)``, or
+        None when the potentials moved by more than ``slack`` since the index was built."""
+        parts = [(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0))]
+        if not rows.size:
+            return tuple(parts[0])
+        drift = float((gq - self.gq0).max())
+        if float((fp - self.fp0)[rows].max()) + drift > self.slack:
+            return None
+        label = self.label[rows]
+        order = np.argsort(label, kind="stable")
+        for sel in np.split(rows[order], np.flatnonzero(np.diff(label[order])) + 1):
+            _, bp, offset, _, _, cand, _, _, top_q, tree_q = self.blocks[int(self.label[sel[0]])]
+            loc = self.local[sel]
+            lifted, top = _lift(bp[loc], fp[sel] - offset[loc], 0)
+            radius = math.sqrt(2.0 * max(self.bound + top + top_q + drift, 0.0))
+            found = cKDTree(lifted, leafsize=LEAFSIZE).sparse_distance_matrix(tree_q, radius, output_type="ndarray")
+            parts.append(self._exact(sel[found["i"]], cand[found["j"]], fp, gq))
+        return tuple(np.concatenate(part) for part in zip(*parts, strict=True))
+
+    def query_cols(self, cols: np.ndarray, fp: np.ndarray, gq: np.ndarray, allowed: np.ndarray
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """``(i, j, gap)`` of the pairs of the fixed points ``cols`` and the moving points where ``allowed`` with
+        ``gap <= bound`` at ``(fp, gq)``, or None as :meth:`query_rows`."""
+        parts = [(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0))]
+        if not (cols.size and allowed.any()):
+            return tuple(parts[0])
+        drift = float((fp - self.fp0)[allowed].max())
+        if float((gq - self.gq0)[cols].max()) + drift > self.slack:
+            return None
+        wanted = np.zeros(len(self.q), bool)
+        wanted[cols] = True
+        for rows, _, _, top_p, tree_p, cand, bq, offset, _, _ in self.blocks:
+            loc = np.flatnonzero(wanted[cand])
+            if not loc.size:
+                continue
+            lifted, top = _lift(bq[loc], gq[cand[loc]] - offset[loc], 1)
+            radius = math.sqrt(2.0 * max(self.bound + top_p + top + drift, 0.0))
+            found = tree_p.sparse_distance_matrix(cKDTree(lifted, leafsize=LEAFSIZE), radius, output_type="ndarray")
+            i, j, gap = self._exact(rows[found["i"]], cand[loc[found["j"]]], fp, gq)
+            keep = allowed[i]
+            parts.append((i[keep], j[keep], gap[keep]))
+        return tuple(np.concatenate(part) for part in zip(*parts, strict=True))
+
+    def _exact(self, i: np.ndarray, j: np.ndarray, fp: np.ndarray, gq: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The candidate pairs ``(i, j)`` with ``gap_ij = |p_i - q_j|^2 / 2 - fp_i - gq_j <= bound``, and their gaps."""
+        diff = self.p[i] - self.q[j]
+        gap = 0.5 * np.einsum("kd,kd->k", diff, diff) - fp[i] - gq[j]
+        keep = gap <= self.bound
+        return i[keep], j[keep], gap[keep]
+
+
+def _support_index(p: np.ndarray, q: np.ndarray, fp: np.ndarray, gq: np.ndarray, bound: float, slack: float = 0.0,
+                  block: float = BLOCK) -> tuple[_BlockIndex, np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`truncated_pairs`, returning the :class:`_BlockIndex` it was found with (at the potentials returned:
+    ``index.fp0``, ``index.gq0``) and ``(i, j, gap)``."""
+    for _ in range(3):
+        index = _BlockIndex(p, q, fp, gq, bound, slack, block)
+        i, j, gap = index.pairs()
+        lone_rows = np.flatnonzero(np.bincount(i, minlength=len(p)) == 0)
+        lone_cols = np.flatnonzero(np.bincount(j, minlength=len(q)) == 0)
+        if not (lone_rows.size or lone_cols.size):
+            return index, i, j, gap
+        fp, gq = _raise_lone(p, q, fp, gq, lone_rows, lone_cols)
+    raise RuntimeError("sparse support: rows or columns without pairs after raising their potentials")
 
 
 def truncated_pairs(p: np.ndarray, q: np.ndarray, fp: np.ndarray, gq: np.ndarray, bound: float,
                     block: float = BLOCK) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    r"""The pairs with ``gap_ij = |p_i - q_j|^2 / 2 - fp_i - gq_j <= bound``, found exactly by lifted KD-tree queries.
+    r"""The pairs with ``gap_ij = |p_i - q_j|^2 / 2 - fp_i - gq_j <= bound``, found exactly by lifted KD-tree queries
+    (:class:`_BlockIndex`, cubes of edge ``block``).
 
     Rows (then columns) left without any pair have their potential raised first -- the hard c-transform
     ``fp_i = min_j (C_ij - gq_j)`` -- so that no row or column is ever empty. Returns ``(i, j, gap, fp, gq)``: int64
     pair indices (unsorted, no duplicates), their gaps and the potentials the support was built for.
-
-    The moving points are split into cubes of edge ``block`` (feature units; one cube when there are fewer than
-    ``BLOCK_MIN_POINTS``), each queried with its own affine change of variables (:func:`_block_pairs`): a global
-    quadratic fit leaves the lifted coordinates of a whole lung spread over tens of mm, which makes the KD-tree
-    visit far too many nodes; a local one keeps them tight.
     """
-    for _ in range(3):
-        i, j, gap = _pairs(p, q, fp, gq, bound, block)
-        lone_rows = np.flatnonzero(np.bincount(i, minlength=len(p)) == 0)
-        lone_cols = np.flatnonzero(np.bincount(j, minlength=len(q)) == 0)
-        if not (lone_rows.size or lone_cols.size):
-            break
-        fp, gq = _raise_lone(p, q, fp, gq, lone_rows, lone_cols)
-    else:
-        raise RuntimeError("sparse support: rows or columns without pairs after raising their potentials")
-    return i, j, gap, fp, gq
-
-
-def _pairs(p: np.ndarray, q: np.ndarray, fp: np.ndarray, gq: np.ndarray, bound: float, block: float = BLOCK
-           ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``(i, j, gap)`` of all pairs with ``gap_ij <= bound`` (:func:`truncated_pairs` without the raising), the
-    moving points queried per cube of edge ``block`` (:func:`_block_pairs`)."""
-    if len(p) == 0:
-        return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0)
-    label = np.zeros(len(p), np.int64) if len(p) < BLOCK_MIN_POINTS else cell_index(p, p.min(0), block)
-    order = np.argsort(label, kind="stable")
-    starts = np.searchsorted(label[order], np.arange(int(label.max()) + 2))
-    # fixed points that cannot reach a block are dropped first, in global variables (exact for any affine change):
-    # gap_ij >= dist(q^_j, box of the block's p^)^2 / 2 - max_block f~ - g~_j
-    ph, qh, f_t, g_t = _affine_change_of_variables(p, q, fp, gq)
-    parts = []
-    for rows in (order[a:b] for a, b in zip(starts[:-1], starts[1:], strict=True)):
-        near = qh - np.clip(qh, ph[rows].min(0), ph[rows].max(0))
-        cand = np.flatnonzero(0.5 * np.einsum("md,md->m", near, near) - g_t <= bound + float(f_t[rows].max()))
-        i, j, gap = _block_pairs(p[rows], q[cand], fp[rows], gq[cand], bound)
-        parts.append((rows[i], cand[j], gap))
-    return tuple(np.concatenate(part) for part in zip(*parts, strict=True))
+    index, i, j, gap = _support_index(p, q, fp, gq, bound, block=block)
+    return i, j, gap, index.fp0, index.gq0
 
 
 def cell_index(points: np.ndarray, origin: np.ndarray, cell: float) -> np.ndarray:
@@ -300,7 +378,7 @@ class _Level:
         self.log_a = np.log(np.maximum(a / a.sum(), 1e-300))
         self.log_b = np.log(np.maximum(b / b.sum(), 1e-300))
         self.log_size = math.log(max(len(a), len(b)))
-        self.rebuilds = self.updates = 0
+        self.rebuilds = self.updates = self.index_builds = 0
 
     # ------------------------------------------------------------------ kernel
     def build(self, f: np.ndarray, g: np.ndarray, eps: float) -> tuple[np.ndarray, np.ndarray]:
@@ -312,8 +390,9 @@ class _Level:
         t0 = time.perf_counter()
         n, m = len(self.p), len(self.q)
         margin = (self.truncation + SLACK) * eps
-        i, j, gap, fp, gq = truncated_pairs(self.p, self.q, f + eps * self.log_a, g + eps * self.log_b,
-                                            margin + eps * self.log_size)
+        self.index, i, j, gap = _support_index(self.p, self.q, f + eps * self.log_a, g + eps * self.log_b,
+                                              margin + eps * self.log_size, INDEX_SLACK * eps)
+        fp, gq = self.index.fp0, self.index.gq0
         f, g = fp - eps * self.log_a, gq - eps * self.log_b
         if i.size > self.max_pairs:
             raise SparseUnavailableError(f"{i.size} pairs at blur {math.sqrt(eps):.3g} (limit {self.max_pairs})")
@@ -345,7 +424,8 @@ class _Level:
         :meth:`valid_for`, a pair outside the support can only have fallen below the truncation if ``df_i > t_f``
         or ``dg_j > t_g``, for any split ``t_f + t_g = b`` (the one, among 65, with the fewest such rows and columns;
         it follows the gauge of balanced OT). Those rows (against all columns) and columns
-        (against the other rows) are queried again with the full margin at ``(f, g)`` and the pairs found that are
+        (against the other rows) are queried again with the full margin at ``(f, g)``, on the KD-trees of the
+        support's :class:`_BlockIndex` (:meth:`_query_moved`), and the pairs found that are
         not stored yet are inserted (the pairs already stored stay: a superset is harmless, and no row or column
         can become empty). Their references become ``f``, ``g``, the others ``min(f^b + s, f)``,
         ``min(g^b - s, g)`` with ``s = t_f - b / 2`` (only sums ``f^b_i + g^b_j`` matter), so that :meth:`valid_for`
@@ -365,14 +445,8 @@ class _Level:
         moved_rows, moved_cols = df > t_f, dg > budget - t_f
         fp, gq = f + eps * self.log_a, g + eps * self.log_b
         bound = self.built_margin + eps * self.log_size
-        rows_a = np.flatnonzero(moved_rows)
-        i_a, j_a, gap_a = _pairs(self.p[rows_a], self.q, fp[rows_a], gq, bound)
-        cols_b = np.flatnonzero(moved_cols)
-        j_b, i_b, gap_b = _pairs(self.q[cols_b], self.p, gq[cols_b], fp, bound)
-        keep_b = ~moved_rows[i_b]  # pairs of a moved row and a moved column: already found by the row query
-        i = np.concatenate([rows_a[i_a], i_b[keep_b]])
-        j = np.concatenate([j_a, cols_b[j_b][keep_b]])
-        gap = np.concatenate([gap_a, gap_b[keep_b]])
+        rows_a, cols_b = np.flatnonzero(moved_rows), np.flatnonzero(moved_cols)
+        i, j, gap = self._query_moved(rows_a, cols_b, moved_rows, fp, gq, bound, eps)
         key = i * len(self.q) + j
         order = np.argsort(key)
         key, i, j, gap = key[order], i[order], j[order], gap[order]
@@ -388,6 +462,21 @@ class _Level:
         log.debug("sparse: support updated on %d rows and %d columns -> %d pairs (%d new) at sigma %.3g in %.3f s",
                   rows_a.size, cols_b.size, self.keys.size, int(new.sum()), math.sqrt(eps), time.perf_counter() - t0)
         return f_low, g_low
+
+    def _query_moved(self, rows: np.ndarray, cols: np.ndarray, moved_rows: np.ndarray, fp: np.ndarray,
+                     gq: np.ndarray, bound: float, eps: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(i, j, gap)`` of the pairs with ``gap <= bound`` of the moved ``rows`` (with all columns) and of the
+        moved ``cols`` with the rows that did not move, from the support's :class:`_BlockIndex` (rebuilt at the
+        current potentials once they moved by more than its slack)."""
+        for fresh in (False, True):
+            if fresh:
+                self.index = _BlockIndex(self.p, self.q, fp, gq, bound, INDEX_SLACK * eps)
+                self.index_builds += 1
+            by_rows = self.index.query_rows(rows, fp, gq)
+            by_cols = self.index.query_cols(cols, fp, gq, ~moved_rows)
+            if by_rows is not None and by_cols is not None:
+                return tuple(np.concatenate(part) for part in zip(by_rows, by_cols, strict=True))
+        raise RuntimeError("sparse support: a fresh query index exceeded its slack")
 
     def _insert(self, at: np.ndarray, i: np.ndarray, j: np.ndarray, gap: np.ndarray, f: np.ndarray,
                 g: np.ndarray, eps: float) -> tuple[np.ndarray, np.ndarray]:
