@@ -135,21 +135,57 @@ def test_accelerated_balanced_sinkhorn_converges_where_plain_stalls(vessel_pair)
     assert np.abs(np.bincount(cols, plan, 1000) - b).sum() <= 1e-4
 
 
-def test_support_update_keeps_every_pair_above_the_truncation(monkeypatch):
+def test_block_index_queries_at_moved_potentials_are_exact(monkeypatch):
+    # the stored KD-trees of a support's index (built at fp, gq) give exactly the pairs below the bound of any moving
+    # or fixed points at potentials that moved by less than its slack (brute force over all pairs), and refuse
+    # (None) once they moved by more
+    monkeypatch.setattr(sparse_ot, "BLOCK_MIN_POINTS", 0)
+    rng = np.random.default_rng(5)
+    p, q = rng.uniform(-100, 100, (1500, 3)), rng.uniform(-100, 100, (1400, 3))
+    fp, gq = rng.normal(size=1500) * 5 + p @ [0.5, 0.0, -0.3], rng.normal(size=1400) * 5
+    bound, slack = 150.0, 25.0
+    index = sparse_ot._BlockIndex(p, q, fp, gq, bound, slack, block=30.0)
+    assert len(index.blocks) > 100  # many cubes, each with the fixed points near it only
+    assert sum(len(blk[5]) for blk in index.blocks) < 0.2 * len(index.blocks) * len(q)
+    rows, cols = rng.choice(1500, 200, replace=False), rng.choice(1400, 150, replace=False)
+    moved_rows = np.zeros(1500, bool)
+    moved_rows[rows] = True
+    fp2, gq2 = fp + rng.uniform(-4, 4, 1500), gq + rng.uniform(-4, 4, 1400)  # every point drifts a little,
+    fp2[rows] += rng.uniform(0, 8, 200)  # the moved ones rise: max dfp + max dgq <= 24 < slack
+    gq2[cols] += rng.uniform(0, 8, 150)
+    cost = ((p[:, None] - q[None]) ** 2).sum(-1) / 2
+    below = cost - fp2[:, None] - gq2[None] <= bound
+    for (i, j, gap), want in ((index.query_rows(rows, fp2, gq2), below & moved_rows[:, None]),
+                              (index.query_cols(cols, fp2, gq2, ~moved_rows),
+                               below & ~moved_rows[:, None] & np.isin(np.arange(1400), cols)[None])):
+        assert want.sum() > 300 and len(i) == want.sum() and want[i, j].all()  # exactly the pairs, once each
+        assert np.allclose(gap, cost[i, j] - fp2[i] - gq2[j], rtol=0, atol=1e-8)
+    fp2[rows[0]] += 30.0
+    gq2[cols[0]] += 30.0
+    assert index.query_rows(rows, fp2, gq2) is None and index.query_cols(cols, fp2, gq2, ~moved_rows) is None
+
+
+@pytest.mark.parametrize(("index_slack", "scale", "gauge"), [(sparse_ot.INDEX_SLACK, 1.0, -1.0), (8.0, 1.0, -1.0),
+                                                          (8.0, 5.0, -1.0), (sparse_ot.INDEX_SLACK, 5.0, 1.0)])
+def test_support_update_keeps_every_pair_above_the_truncation(monkeypatch, index_slack, scale, gauge):
     # the support must hold every pair with C - f' - g' <= (truncation + log N) eps whenever valid_for says so:
-    # checked by brute force over a sequence of potential moves, each followed by an update when needed
+    # checked by brute force over a sequence of potential moves, each followed by an update when needed; the
+    # updates query the stored KD-trees of the support's index at moved potentials (default slack: never rebuilt
+    # here), or rebuild it once the potentials moved by more than its slack (8 eps: rebuilt several times); scale 5:
+    # clouds over many cubes of the index (each keeps only the fixed points near it); gauge: g drifts down or up
     monkeypatch.setattr(sparse_ot, "BLOCK_MIN_POINTS", 0)  # the re-queries also run per cube
+    monkeypatch.setattr(sparse_ot, "INDEX_SLACK", index_slack)
     rng = np.random.default_rng(3)
-    p, q = rng.normal(size=(300, 3)) * 10, rng.normal(size=(280, 3)) * 10 + 2
+    p, q = rng.normal(size=(300, 3)) * 10 * scale, rng.normal(size=(280, 3)) * 10 * scale + 2
     a, b = np.full(300, 1 / 300), np.full(280, 1 / 280)
-    eps = 4.0
+    eps = 4.0 * scale
     level = sparse_ot._Level(p, q, a, b, None, sparse_ot.TRUNCATION, 10**9)
     f, g = level.build(np.zeros(300), np.zeros(280), eps)
     cost = ((p[:, None] - q[None]) ** 2).sum(-1) / 2
     updates = 0
     for step in range(6):
-        f = f + rng.uniform(0, 6 * eps, 300) * (rng.random(300) < 0.2) + 5 * eps  # rows up, in a shifted gauge
-        g = g + rng.uniform(0, 6 * eps, 280) * (rng.random(280) < 0.2) - 5 * eps - step * eps
+        f = f + rng.uniform(0, 6 * eps, 300) * (rng.random(300) < 0.2) - gauge * 5 * eps  # rows up, gauge shifted
+        g = g + rng.uniform(0, 6 * eps, 280) * (rng.random(280) < 0.2) + gauge * (5 + step) * eps
         if not level.valid_for(f, g, eps):
             f, g = level.update(f, g, eps)
             updates += 1
@@ -166,6 +202,7 @@ def test_support_update_keeps_every_pair_above_the_truncation(monkeypatch):
         kernel = np.exp((level.fb[level.rows] + level.gb[level.cols] - cost[level.rows, level.cols]) / eps)
         assert np.allclose(level.kernel.data, kernel, rtol=1e-9, atol=0)
     assert updates >= 3
+    assert (level.index_builds >= 2) if index_slack < 10 else (level.index_builds == 0)
 
 
 def test_support_stays_valid_while_balanced_iterations_drift(vessel_pair):
