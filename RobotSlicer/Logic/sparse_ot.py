@@ -83,7 +83,8 @@ LEAFSIZE = 64
 #: (60k vessel points, blur 1 mm: 2 4 6 8 12 -> 10.3 12.7 11.1 8.5 9.6 s, 3 or 2 fine supports of 2.9-4.9M pairs).
 SLACK = 8.0
 #: Extra margin, in units of eps, of the fixed points kept near each cube of moving points by the support's query
-#: index (:class:`_BlockIndex`), which serves the later updates until the potentials moved by more.
+#: index (:class:`_BlockIndex`), which serves the later updates until the potentials moved by more (60k vessel
+#: points, blur 1 mm, 7 fine updates: 60 100 150 -> 2 0 0 index rebuilds, updates 1.5 0.9 0.8 s, with larger trees).
 INDEX_SLACK = 100.0
 #: Above this many kept pairs per point the plan is "not sparse": use an exact backend.
 MAX_PAIRS_PER_POINT = 500
