@@ -41,9 +41,10 @@ centerlines 0.13 -> 0.11 mm, the shared synthetic vessel pair 5.84 -> 5.16 mm; r
 44k / 50k particles 22 -> 57 s (13 matchings instead of 6, and two more spline evaluations). The LDDMM refits
 use the same 20, 10 and 5 mm after its balanced fit: on all 30k points of the shared pair (1-core CPU under load,
 then 500 control points and 2,000 fit points) 6.00 -> 5.58 mm mean error, registration 102 -> 296 s; with the
-default 1,000 control points and 4,000 fit points 5.16 mm in 326 s (srobot-spline: 5.12 mm in 74 s). The
-shared pair's true field varies fast (2.6 mm between points 4 mm apart): with 500 controls (~20 mm apart) even a
-fit to the true displacements is 6.2 mm off on average, 4.2 mm with 1,000.
+default 1,000 control points and 4,000 fit points 5.16 mm in 326 s (srobot-spline: 5.12 mm in 74 s); with 2,000
+and 8,000, 4.85 mm (p95 13.7 vs the spline's 14.8) in 1,264 s. The shared pair's true field varies fast (2.6 mm
+between points 4 mm apart): with 500 controls (~20 mm apart) even a fit to the true displacements is 6.2 mm off on
+average, 4.2 mm with 1,000. Where time allows (a GPU), raise ``lddmm_control`` (the paper: 4k-8k).
 """
 
 from __future__ import annotations
