@@ -7,8 +7,10 @@ signature and two implementations:
 
 - ``"keops"``: KeOps ``LazyTensor`` reductions. The N x M matrix is never stored: O(N + M) memory, on CPU and CUDA.
 - ``"torch"``: dense torch, processed by blocks of rows so that at most ``block_elements`` pairs are held at once.
-  Exact same formulas; used for small problems and on machines where KeOps cannot compile. When gradients are
-  required, autograd keeps each block for the backward pass (O(N x M) memory): use it on small problems only.
+  Exact same formulas; used for small problems, on machines where KeOps cannot compile, and for Gaussian sums with
+  gradients on CPU: :class:`_BlockGaussianSum` recomputes its blocks in a hand-written backward (O(block) memory;
+  6x faster than KeOps on CPU for an LDDMM shooting). The log-sum-exp and soft-max blocks are plain autograd,
+  which keeps each block for the backward pass (O(N x M) memory): small problems only.
 
 Gaussian sums have a third implementation, ``"truncated"`` (:func:`truncated_gaussian_sum`): only the pairs closer
 than ``TRUNCATION`` kernel deviations, found by spatial blocks. On a 2-core CPU, 44k x 44k vessel points with the

@@ -273,8 +273,9 @@ class _Run:
         return transform
 
     def lddmm(self, x: torch.Tensor) -> LddmmTransform:
-        """Coarse-to-fine LDDMM S-RobOT from the (pre-aligned) moving points ``x``: for each blur of the schedule,
-        match ``phi(x)`` and refit the momentum to ``x -> phi(x) + v`` from the previous fit.
+        """Coarse-to-fine LDDMM S-RobOT from the (pre-aligned) moving points ``x``: for each blur of the schedule (at
+        ``reach``), then for each reach of ``lddmm_reaches`` (at ``blur``), match ``phi(x)`` and refit the momentum
+        to ``x -> phi(x) + v`` from the previous fit.
 
         The data term holds the ``lddmm_fit_points`` first points of a seeded order of the moving points. At blur
         ``factor * blur`` the matching uses the first ``max(fit points, N / factor^3)`` of them and the same share
