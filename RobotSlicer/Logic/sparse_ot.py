@@ -242,20 +242,20 @@ class _BlockIndex:
     def pairs(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(i, j, gap)`` of all pairs with ``gap_ij <= bound`` at the reference potentials (unsorted, no
         duplicates); the lifted distance ``v_ij`` gives the gap exactly, ``gap_ij = v_ij^2 / 2 - F - G``."""
-        parts = [(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0))]
+        parts = []
         for rows, _, _, top_p, tree_p, cand, _, _, top_q, tree_q in self.blocks:
             radius = math.sqrt(2.0 * max(self.bound + top_p + top_q, 0.0))
             found = tree_p.sparse_distance_matrix(tree_q, radius, output_type="ndarray")
             parts.append((rows[found["i"]], cand[found["j"]], 0.5 * found["v"] ** 2 - top_p - top_q))
-        return tuple(np.concatenate(part) for part in zip(*parts, strict=True))
+        return _joined(parts)
 
     def query_rows(self, rows: np.ndarray, fp: np.ndarray, gq: np.ndarray
              ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
         """``(i, j, gap)`` of the pairs of the moving points ``rows`` with ``gap <= bound`` at ``(fp, gq)``, or
         None when the potentials moved by more than ``slack`` since the index was built."""
-        parts = [(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0))]
+        parts = []
         if not rows.size:
-            return tuple(parts[0])
+            return _joined(parts)
         drift = float((gq - self.gq0).max())
         if float((fp - self.fp0)[rows].max()) + drift > self.slack:
             return None
@@ -268,15 +268,15 @@ class _BlockIndex:
             radius = math.sqrt(2.0 * max(self.bound + top + top_q + drift, 0.0))
             found = cKDTree(lifted, leafsize=LEAFSIZE).sparse_distance_matrix(tree_q, radius, output_type="ndarray")
             parts.append(self._exact(sel[found["i"]], cand[found["j"]], fp, gq))
-        return tuple(np.concatenate(part) for part in zip(*parts, strict=True))
+        return _joined(parts)
 
     def query_cols(self, cols: np.ndarray, fp: np.ndarray, gq: np.ndarray, allowed: np.ndarray
              ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
         """``(i, j, gap)`` of the pairs of the fixed points ``cols`` and the moving points where ``allowed`` with
         ``gap <= bound`` at ``(fp, gq)``, or None as :meth:`query_rows`."""
-        parts = [(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0))]
+        parts = []
         if not (cols.size and allowed.any()):
-            return tuple(parts[0])
+            return _joined(parts)
         drift = float((fp - self.fp0)[allowed].max())
         if float((gq - self.gq0)[cols].max()) + drift > self.slack:
             return None
@@ -292,7 +292,7 @@ class _BlockIndex:
             i, j, gap = self._exact(rows[found["i"]], cand[loc[found["j"]]], fp, gq)
             keep = allowed[i]
             parts.append((i[keep], j[keep], gap[keep]))
-        return tuple(np.concatenate(part) for part in zip(*parts, strict=True))
+        return _joined(parts)
 
     def _exact(self, i: np.ndarray, j: np.ndarray, fp: np.ndarray, gq: np.ndarray
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -301,6 +301,12 @@ class _BlockIndex:
         gap = 0.5 * np.einsum("kd,kd->k", diff, diff) - fp[i] - gq[j]
         keep = gap <= self.bound
         return i[keep], j[keep], gap[keep]
+
+
+def _joined(parts: list[tuple[np.ndarray, np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The ``(i, j, gap)`` triples of ``parts`` concatenated (empty int64, int64, float arrays for none)."""
+    empty = (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0))
+    return tuple(np.concatenate(part) for part in zip(empty, *parts, strict=True))
 
 
 def _support_index(p: np.ndarray, q: np.ndarray, fp: np.ndarray, gq: np.ndarray, bound: float, slack: float = 0.0,
@@ -476,7 +482,7 @@ class _Level:
             by_rows = self.index.query_rows(rows, fp, gq)
             by_cols = self.index.query_cols(cols, fp, gq, ~moved_rows)
             if by_rows is not None and by_cols is not None:
-                return tuple(np.concatenate(part) for part in zip(by_rows, by_cols, strict=True))
+                return _joined([by_rows, by_cols])
         raise RuntimeError("sparse support: a fresh query index exceeded its slack")
 
     def _insert(self, at: np.ndarray, i: np.ndarray, j: np.ndarray, gap: np.ndarray, f: np.ndarray,
