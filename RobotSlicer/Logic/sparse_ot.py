@@ -57,10 +57,14 @@ torch functions at the end of the module.
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 import time
+from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
+from typing import TypeVar
 
 import numpy as np
 import scipy.sparse
@@ -68,6 +72,8 @@ import torch
 from scipy.spatial import cKDTree
 
 log = logging.getLogger(__name__)
+_Item = TypeVar("_Item")
+_Out = TypeVar("_Out")
 
 #: Pairs with ``C - f' - g' > TRUNCATION * eps`` are dropped (relative weight below exp(-14) = 8e-7).
 TRUNCATION = 14.0
@@ -107,6 +113,28 @@ MEMORY = 8
 RESTART = 2.0
 #: Most Sinkhorn iterations per coarse level.
 COARSE_ITER = 100
+#: Kernels with fewer pairs are multiplied on one thread (splitting them costs more than it saves).
+PARALLEL_MIN_PAIRS = 200_000
+
+
+# ----------------------------------------------------------------------------------------------------- threads
+@functools.cache
+def _executor(workers: int) -> ThreadPoolExecutor:
+    return ThreadPoolExecutor(workers, thread_name_prefix="sparse_ot")
+
+
+def _threads() -> int:
+    """Worker threads of this backend: torch's CPU thread count (``torch.set_num_threads``, the CLI's ``--threads``)."""
+    return max(1, torch.get_num_threads())
+
+
+def _parallel_map(fn: Callable[[_Item], _Out], items: Sequence[_Item]) -> list[_Out]:
+    """``[fn(x) for x in items]`` on :func:`_threads` threads. Worth it because the work inside releases the GIL:
+    scipy's KD-tree builds and queries and its sparse mat-vecs run in C++ without it, as do large numpy operations."""
+    workers = min(_threads(), len(items))
+    if workers <= 1:
+        return [fn(x) for x in items]
+    return list(_executor(workers).map(fn, items))
 
 
 class SparseUnavailableError(RuntimeError):
@@ -220,9 +248,8 @@ class _BlockIndex:
         ph, qh, f_t, g_t = _affine_change_of_variables(p, q, fp, gq)
         lifted, top_g = _lift(qh, g_t, 0)  # |q^_j - x|^2 / 2 - g~_j + G: a lifted distance to (x, 0)
         near_tree = cKDTree(lifted, leafsize=LEAFSIZE)
-        self.blocks = []
-        for rows in (order[a:b] for a, b in zip(starts[:-1], starts[1:], strict=True)):
-            self.local[rows] = np.arange(len(rows))
+
+        def cube(rows: np.ndarray) -> tuple:
             lo, hi = ph[rows].min(0), ph[rows].max(0)
             limit = bound + float(f_t[rows].max()) + slack
             ball = np.asarray(near_tree.query_ball_point(
@@ -236,63 +263,70 @@ class _BlockIndex:
             cand, bq, bg = cand[tight], bq[tight], bg[tight]
             lifted_p, top_p = _lift(bp, bf, 0)
             lifted_q, top_q = _lift(bq, bg, 1)
-            self.blocks.append((rows, bp, fp[rows] - bf, top_p, cKDTree(lifted_p, leafsize=LEAFSIZE),
-                                cand, bq, gq[cand] - bg, top_q, cKDTree(lifted_q, leafsize=LEAFSIZE)))
+            return (rows, bp, fp[rows] - bf, top_p, cKDTree(lifted_p, leafsize=LEAFSIZE),
+                    cand, bq, gq[cand] - bg, top_q, cKDTree(lifted_q, leafsize=LEAFSIZE))
+
+        self.blocks = _parallel_map(cube, [order[a:b] for a, b in zip(starts[:-1], starts[1:], strict=True)])
+        for block in self.blocks:
+            self.local[block[0]] = np.arange(len(block[0]))
 
     def pairs(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(i, j, gap)`` of all pairs with ``gap_ij <= bound`` at the reference potentials (unsorted, no
         duplicates); the lifted distance ``v_ij`` gives the gap exactly, ``gap_ij = v_ij^2 / 2 - F - G``."""
-        parts = []
-        for rows, _, _, top_p, tree_p, cand, _, _, top_q, tree_q in self.blocks:
+
+        def cube(block: tuple) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+            rows, _, _, top_p, tree_p, cand, _, _, top_q, tree_q = block
             radius = math.sqrt(2.0 * max(self.bound + top_p + top_q, 0.0))
             found = tree_p.sparse_distance_matrix(tree_q, radius, output_type="ndarray")
-            parts.append((rows[found["i"]], cand[found["j"]], 0.5 * found["v"] ** 2 - top_p - top_q))
-        return _joined(parts)
+            return rows[found["i"]], cand[found["j"]], 0.5 * found["v"] ** 2 - top_p - top_q
+
+        return _joined(_parallel_map(cube, self.blocks))
 
     def query_rows(self, rows: np.ndarray, fp: np.ndarray, gq: np.ndarray
              ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
         """``(i, j, gap)`` of the pairs of the moving points ``rows`` with ``gap <= bound`` at ``(fp, gq)``, or
         None when the potentials moved by more than ``slack`` since the index was built."""
-        parts = []
         if not rows.size:
-            return _joined(parts)
+            return _joined([])
         drift = float((gq - self.gq0).max())
         if float((fp - self.fp0)[rows].max()) + drift > self.slack:
             return None
         label = self.label[rows]
         order = np.argsort(label, kind="stable")
-        for sel in np.split(rows[order], np.flatnonzero(np.diff(label[order])) + 1):
+
+        def cube(sel: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
             _, bp, offset, _, _, cand, _, _, top_q, tree_q = self.blocks[int(self.label[sel[0]])]
             loc = self.local[sel]
             lifted, top = _lift(bp[loc], fp[sel] - offset[loc], 0)
             radius = math.sqrt(2.0 * max(self.bound + top + top_q + drift, 0.0))
             found = cKDTree(lifted, leafsize=LEAFSIZE).sparse_distance_matrix(tree_q, radius, output_type="ndarray")
-            parts.append(self._exact(sel[found["i"]], cand[found["j"]], fp, gq))
-        return _joined(parts)
+            return self._exact(sel[found["i"]], cand[found["j"]], fp, gq)
+
+        return _joined(_parallel_map(cube, np.split(rows[order], np.flatnonzero(np.diff(label[order])) + 1)))
 
     def query_cols(self, cols: np.ndarray, fp: np.ndarray, gq: np.ndarray, allowed: np.ndarray
              ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
         """``(i, j, gap)`` of the pairs of the fixed points ``cols`` and the moving points where ``allowed`` with
         ``gap <= bound`` at ``(fp, gq)``, or None as :meth:`query_rows`."""
-        parts = []
         if not (cols.size and allowed.any()):
-            return _joined(parts)
+            return _joined([])
         drift = float((fp - self.fp0)[allowed].max())
         if float((gq - self.gq0)[cols].max()) + drift > self.slack:
             return None
         wanted = np.zeros(len(self.q), bool)
         wanted[cols] = True
-        for rows, _, _, top_p, tree_p, cand, bq, offset, _, _ in self.blocks:
+
+        def cube(block: tuple) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+            rows, _, _, top_p, tree_p, cand, bq, offset, _, _ = block
             loc = np.flatnonzero(wanted[cand])
-            if not loc.size:
-                continue
             lifted, top = _lift(bq[loc], gq[cand[loc]] - offset[loc], 1)
             radius = math.sqrt(2.0 * max(self.bound + top_p + top + drift, 0.0))
             found = tree_p.sparse_distance_matrix(cKDTree(lifted, leafsize=LEAFSIZE), radius, output_type="ndarray")
             i, j, gap = self._exact(rows[found["i"]], cand[loc[found["j"]]], fp, gq)
             keep = allowed[i]
-            parts.append((i[keep], j[keep], gap[keep]))
-        return _joined(parts)
+            return i[keep], j[keep], gap[keep]
+
+        return _joined(_parallel_map(cube, [block for block in self.blocks if wanted[block[5]].any()]))
 
     def _exact(self, i: np.ndarray, j: np.ndarray, fp: np.ndarray, gq: np.ndarray
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -500,8 +534,7 @@ class _Level:
         self.rows = np.insert(self.rows, at, i.astype(self.rows.dtype))
         self.cols = np.insert(self.cols, at, j.astype(self.cols.dtype))
         self.cost = np.insert(self.cost, at, cost)
-        values = np.insert(self.kernel.data, at, np.exp((self.fb[i] + self.gb[j] - cost) / self.eps))
-        self.kernel = scipy.sparse.csr_matrix((values, self.cols, self.indptr), shape=(n, len(self.q)))
+        self._set_kernel(np.insert(self.kernel.data, at, np.exp((self.fb[i] + self.gb[j] - cost) / self.eps)))
         return self._lower_overshoot(f, g, gap, eps, i, j)
 
     def _lower_overshoot(self, f: np.ndarray, g: np.ndarray, gap: np.ndarray, eps: float,
@@ -532,8 +565,21 @@ class _Level:
     def absorb(self, f: np.ndarray, g: np.ndarray, eps: float) -> None:
         """Set the kernel ``K_ij = exp[(f_i + g_j - C_ij) / eps]`` on the support (scalings back to 1)."""
         self.fb, self.gb, self.eps = f.copy(), g.copy(), eps
-        values = np.exp((f[self.rows] + g[self.cols] - self.cost) / eps)
-        self.kernel = scipy.sparse.csr_matrix((values, self.cols, self.indptr), shape=(len(self.p), len(self.q)))
+        self._set_kernel(np.exp((f[self.rows] + g[self.cols] - self.cost) / eps))
+
+    def _set_kernel(self, values: np.ndarray) -> None:
+        """The kernel, CSR with the stored pairs' structure, and its row blocks of about equal numbers of pairs, one
+        per thread (views of the same arrays), for the mat-vecs of :meth:`row_sums` and :meth:`col_sums`."""
+        shape = (len(self.p), len(self.q))
+        self.kernel = scipy.sparse.csr_matrix((values, self.cols, self.indptr), shape=shape)
+        parts = min(_threads(), max(1, values.size // PARALLEL_MIN_PAIRS))
+        cuts = np.unique(np.searchsorted(self.indptr, np.linspace(0, values.size, parts + 1)))
+        cuts[0], cuts[-1] = 0, shape[0]
+        self.blocks = []
+        for a, b in zip(cuts[:-1], cuts[1:], strict=True):
+            start, stop = self.indptr[a], self.indptr[b]
+            block = (values[start:stop], self.cols[start:stop], self.indptr[a : b + 1] - start)
+            self.blocks.append((a, b, scipy.sparse.csr_matrix(block, shape=(b - a, shape[1]))))
 
     def valid_for(self, f: np.ndarray, g: np.ndarray, eps: float, lag: float = 0.0) -> bool:
         """Whether every pair outside the support has ``C - f - g > truncation * eps - lag`` (see module
@@ -544,10 +590,17 @@ class _Level:
     # -------------------------------------------------------------- iterations
     def row_sums(self, g: np.ndarray) -> np.ndarray:
         """``sum_j K_ij beta_j exp((g_j - g^b_j) / eps)``: the row marginal up to the factor ``alpha_i u_i``."""
-        return self.kernel @ (self.b * np.exp((g - self.gb) / self.eps))
+        scaled = self.b * np.exp((g - self.gb) / self.eps)
+        if len(self.blocks) == 1:
+            return self.kernel @ scaled
+        return np.concatenate(_parallel_map(lambda block: block[2] @ scaled, self.blocks))
 
     def col_sums(self, f: np.ndarray) -> np.ndarray:
-        return self.kernel.T @ (self.a * np.exp((f - self.fb) / self.eps))
+        """``sum_i K_ij alpha_i exp((f_i - f^b_i) / eps)``: the column marginal up to the factor ``beta_j v_j``."""
+        scaled = self.a * np.exp((f - self.fb) / self.eps)
+        if len(self.blocks) == 1:
+            return self.kernel.T @ scaled
+        return sum(_parallel_map(lambda block: block[2].T @ scaled[block[0]:block[1]], self.blocks))
 
     def residual(self, f: np.ndarray, sums: np.ndarray) -> float:
         """:func:`RobotSlicer.Logic.ot.marginal_residual` of the truncated plan."""
