@@ -145,8 +145,8 @@ def test_block_index_queries_at_moved_potentials_are_exact(monkeypatch):
     fp, gq = rng.normal(size=1500) * 5 + p @ [0.5, 0.0, -0.3], rng.normal(size=1400) * 5
     bound, slack = 150.0, 25.0
     index = sparse_ot._BlockIndex(p, q, fp, gq, bound, slack, block=30.0)
-    assert len(index.blocks) > 100  # many cubes, each with the fixed points near it only
-    assert sum(len(blk[5]) for blk in index.blocks) < 0.2 * len(index.blocks) * len(q)
+    assert len(index.cubes) > 100  # many cubes, each with the fixed points near it only
+    assert sum(len(c.cand) for c in index.cubes) < 0.2 * len(index.cubes) * len(q)
     rows, cols = rng.choice(1500, 200, replace=False), rng.choice(1400, 150, replace=False)
     moved_rows = np.zeros(1500, bool)
     moved_rows[rows] = True
@@ -182,13 +182,25 @@ def test_support_update_keeps_every_pair_above_the_truncation(monkeypatch, index
     level = sparse_ot._Level(p, q, a, b, None, sparse_ot.TRUNCATION, 10**9)
     f, g = level.build(np.zeros(300), np.zeros(280), eps)
     cost = ((p[:, None] - q[None]) ** 2).sum(-1) / 2
-    updates = 0
+    updates = added = 0
     for step in range(6):
         f = f + rng.uniform(0, 6 * eps, 300) * (rng.random(300) < 0.2) - gauge * 5 * eps  # rows up, gauge shifted
         g = g + rng.uniform(0, 6 * eps, 280) * (rng.random(280) < 0.2) + gauge * (5 + step) * eps
         if not level.valid_for(f, g, eps):
             f, g = level.update(f, g, eps)
             updates += 1
+            # the new pairs are pending: the kernel sums already include them, as direct sums over all pairs do
+            stored = set(zip(level.rows.tolist(), level.cols.tolist(), strict=True))
+            pending = list(zip(level.pending[1].tolist(), level.pending[2].tolist(), strict=True))
+            assert stored.isdisjoint(pending)
+            added += len(pending)
+            pair_rows = np.concatenate([level.rows, level.pending[1]])
+            pair_cols = np.concatenate([level.cols, level.pending[2]])
+            kernel = np.exp((level.fb[pair_rows] + level.gb[pair_cols] - cost[pair_rows, pair_cols]) / eps)
+            scaled = b * np.exp((g - level.gb) / eps)
+            direct = np.bincount(pair_rows, kernel * scaled[pair_cols], minlength=300)
+            assert np.allclose(level.row_sums(g), direct, rtol=1e-9, atol=0)
+            level.merge()
         assert level.valid_for(f, g, eps)
         gap = cost - (f + eps * level.log_a)[:, None] - (g + eps * level.log_b)[None]
         needed = set(zip(*np.nonzero(gap <= (level.truncation + level.log_size) * eps), strict=True))
@@ -201,7 +213,7 @@ def test_support_update_keeps_every_pair_above_the_truncation(monkeypatch, index
         assert np.all(np.diff(level.rows.astype(np.int64) * 280 + level.cols) > 0)
         kernel = np.exp((level.fb[level.rows] + level.gb[level.cols] - cost[level.rows, level.cols]) / eps)
         assert np.allclose(level.kernel.data, kernel, rtol=1e-9, atol=0)
-    assert updates >= 3
+    assert updates >= 3 and added > 0
     assert (level.index_builds >= 2) if index_slack < 10 else (level.index_builds == 0)
 
 
@@ -274,7 +286,7 @@ def test_threads_split_the_work_without_changing_the_solution(vessel_pair, monke
             torch.set_num_threads(count)
             level = sparse_ot._Level(x, y, a, b, None, sparse_ot.TRUNCATION, 10**9)
             level.build(np.zeros(2000), np.zeros(2000), 1.0)
-            assert len(level.blocks) == count  # the kernel is split into one row block per thread
+            assert len(level.row_blocks) == count  # the kernel is split into one row block per thread
             solutions.append(sparse_ot.sparse_potentials(x, y, a / a.sum(), b / b.sum(), **kw))
     finally:
         torch.set_num_threads(threads)

@@ -81,6 +81,12 @@ TRUNCATION = 14.0
 #: for which the moving cloud is split at all (see :func:`truncated_pairs`).
 BLOCK = 40.0
 BLOCK_MIN_POINTS = 5000
+#: A cube of the support query whose potential, after its own quadratic fit, still spreads over more than
+#: SPLIT_SPREAD times the bound is halved along every axis (when it holds at least SPLIT_MIN_POINTS moving points):
+#: lifted coordinates spread that widely make the KD-trees visit tens of times more pairs than they return (60k
+#: vessel points, blur 1 mm, 40 mm cubes: spreads of 108 mm^2 (median) to 328 (p90) for a bound of 33).
+SPLIT_SPREAD = 2.0
+SPLIT_MIN_POINTS = 256
 #: Points per leaf of the KD-trees of the support queries: the dual-tree search of a fixed radius that holds tens of
 #: pairs per point is cheaper with larger leaves than scipy's 16 (60k vessel points, blur 1 mm, fine support of
 #: 4.1M pairs: 16 32 64 128 256 -> 2.2 1.7 1.5 1.4 1.5 s).
@@ -218,6 +224,38 @@ def _raise_lone(p: np.ndarray, q: np.ndarray, fp: np.ndarray, gq: np.ndarray, lo
     return f_t + offset_f, g_t + offset_g
 
 
+@dataclass
+class _Cube:
+    """The moving points ``rows`` of one cube of a :class:`_BlockIndex` and the fixed points ``cand`` that can reach
+    them, in the cube's own affine change of variables: positions ``p``, ``q`` (p^, q^), ``offset_p = fp - f~``,
+    ``offset_q = gq - g~``, the reference ``g~0`` of ``cand`` (``g0``), and lifted trees: ``tree_p`` (the moving points
+    at ``f~0``, top ``top_p``), ``tree_tight`` (the fixed points ``cand[tight]`` that reach the cube within the bound
+    itself, at ``g~0``, top ``top_tight``) and, built on first use, ``tree_q`` (all of ``cand``, top ``top_q``)."""
+
+    rows: np.ndarray
+    p: np.ndarray
+    offset_p: np.ndarray
+    top_p: float
+    tree_p: cKDTree
+    cand: np.ndarray
+    q: np.ndarray
+    offset_q: np.ndarray
+    g0: np.ndarray
+    tight: np.ndarray
+    top_tight: float
+    tree_tight: cKDTree
+    top_q: float = 0.0
+    tree_q: cKDTree | None = None
+
+    def fixed_tree(self) -> tuple[cKDTree, float]:
+        """The tree of all of ``cand`` lifted at ``g~0`` and its top (built the first time a row query needs it:
+        the updates re-query a few hundred rows, in a few cubes)."""
+        if self.tree_q is None:
+            lifted, self.top_q = _lift(self.q, self.g0, 1)
+            self.tree_q = cKDTree(lifted, leafsize=LEAFSIZE)
+        return self.tree_q, self.top_q
+
+
 class _BlockIndex:
     r"""Lifted KD-trees of the support query (support), built once for reference potentials ``(fp0, gq0)``: they
     give all its pairs (:meth:`pairs`), then those of any moving or fixed points at later potentials
@@ -228,14 +266,16 @@ class _BlockIndex:
     The moving points are split into cubes of edge ``block`` (feature units; one cube when there are fewer than
     ``BLOCK_MIN_POINTS``), each with its own affine change of variables (:func:`_affine_change_of_variables`): a
     global quadratic fit leaves the lifted coordinates of a whole lung spread over tens of mm, which makes the
-    KD-tree visit far too many nodes; a local one keeps them tight. A cube keeps the fixed points with
-    ``|q^_j - box|^2 / 2 - g~0_j <= bound + max f~0 + slack`` in the global variables, then in its own (exact in
+    KD-tree visit far too many nodes; a local one keeps them tight. A cube (:class:`_Cube`) keeps the fixed points
+    with ``|q^_j - box|^2 / 2 - g~0_j <= bound + max f~0 + slack`` in the global variables, then in its own (exact in
     any variables, since ``gap_ij >= |q^_j - box|^2 / 2 - f~_i - g~_j``); it holds a tree of its moving points
-    lifted at ``f~0`` and one of its fixed points lifted at ``g~0``. At potentials ``(fp, gq)`` the gaps change by
-    ``-(dfp_i + dgq_j)``, so the points not kept stay above ``bound`` while ``dfp_i + dgq_j <= slack`` (else
-    the queries return None), and a point lifted at the new potentials is queried against the stored tree of the
-    other side with the radius widened by the largest change on that side: ``|l_i - l0_j|^2 / 2
-    = gap_ij + F + G0 + dgq_j`` (``F``: the largest new ``f~`` of the points queried, ``G0`` that of the tree).
+    lifted at ``f~0`` and trees of its fixed points lifted at ``g~0``: of those within ``bound`` for :meth:`pairs`
+    (the slack's extra points made the full query ~0.5 s slower on 60k vessel points), of all for the row queries.
+    At potentials ``(fp, gq)`` the gaps change by ``-(dfp_i + dgq_j)``, so the points not kept stay above ``bound``
+    while ``dfp_i + dgq_j <= slack`` (else the queries return None), and a point lifted at the new potentials is
+    queried against the stored tree of the other side with the radius widened by the largest change on that side:
+    ``|l_i - l0_j|^2 / 2 = gap_ij + F + G0 + dgq_j`` (``F``: the largest new ``f~`` of the points queried, ``G0``
+    that of the tree).
     """
 
     def __init__(self, p: np.ndarray, q: np.ndarray, fp: np.ndarray, gq: np.ndarray, bound: float,
@@ -249,38 +289,55 @@ class _BlockIndex:
         lifted, top_g = _lift(qh, g_t, 0)  # |q^_j - x|^2 / 2 - g~_j + G: a lifted distance to (x, 0)
         near_tree = cKDTree(lifted, leafsize=LEAFSIZE)
 
-        def cube(rows: np.ndarray) -> tuple:
+        def cube(rows: np.ndarray) -> list[_Cube]:
             lo, hi = ph[rows].min(0), ph[rows].max(0)
             limit = bound + float(f_t[rows].max()) + slack
             ball = np.asarray(near_tree.query_ball_point(
                 np.concatenate([(lo + hi) / 2, np.zeros(lifted.shape[1] - len(lo))]),
                 math.sqrt(2.0 * max(limit + top_g, 0.0)) + float(np.linalg.norm(hi - lo)) / 2), np.int64)
             near = qh[ball] - np.clip(qh[ball], lo, hi)
-            cand = ball[0.5 * np.einsum("md,md->m", near, near) - g_t[ball] <= limit]
+            return local(rows, ball[0.5 * np.einsum("md,md->m", near, near) - g_t[ball] <= limit])
+
+        def local(rows: np.ndarray, cand: np.ndarray) -> list[_Cube]:
             bp, bq, bf, bg = _affine_change_of_variables(p[rows], q[cand], fp[rows], gq[cand])
             near = bq - np.clip(bq, bp.min(0), bp.max(0))
-            tight = 0.5 * np.einsum("md,md->m", near, near) - bg <= bound + float(bf.max()) + slack
-            cand, bq, bg = cand[tight], bq[tight], bg[tight]
+            reach = 0.5 * np.einsum("md,md->m", near, near) - bg - float(bf.max())  # a lower bound of the gaps
+            kept = reach <= bound + slack
+            cand, bq, bg, tight = cand[kept], bq[kept], bg[kept], np.flatnonzero(reach[kept] <= bound)
+            if np.ptp(bf) > SPLIT_SPREAD * bound and len(rows) >= SPLIT_MIN_POINTS:
+                # the potential is far from quadratic here: halve the cube along every axis, each part with its
+                # own fit, on the candidates of the whole that can reach the part (tested in these variables)
+                upper = p[rows] > (p[rows].min(0) + p[rows].max(0)) / 2
+                octant = upper @ (1 << np.arange(p.shape[1]))
+                parts = []
+                for k in np.unique(octant):
+                    sub = octant == k
+                    near = bq - np.clip(bq, bp[sub].min(0), bp[sub].max(0))
+                    reach = 0.5 * np.einsum("md,md->m", near, near) - bg - float(bf[sub].max())
+                    parts += local(rows[sub], cand[reach <= bound + slack])
+                return parts
             lifted_p, top_p = _lift(bp, bf, 0)
-            lifted_q, top_q = _lift(bq, bg, 1)
-            return (rows, bp, fp[rows] - bf, top_p, cKDTree(lifted_p, leafsize=LEAFSIZE),
-                    cand, bq, gq[cand] - bg, top_q, cKDTree(lifted_q, leafsize=LEAFSIZE))
+            lifted_q, top_tight = _lift(bq[tight], bg[tight], 1)
+            return [_Cube(rows=rows, p=bp, offset_p=fp[rows] - bf, top_p=top_p,
+                          tree_p=cKDTree(lifted_p, leafsize=LEAFSIZE), cand=cand, q=bq, offset_q=gq[cand] - bg,
+                          g0=bg, tight=tight, top_tight=top_tight, tree_tight=cKDTree(lifted_q, leafsize=LEAFSIZE))]
 
-        self.blocks = _parallel_map(cube, [order[a:b] for a, b in zip(starts[:-1], starts[1:], strict=True)])
-        for block in self.blocks:
-            self.local[block[0]] = np.arange(len(block[0]))
+        top = [order[a:b] for a, b in zip(starts[:-1], starts[1:], strict=True)]
+        self.cubes = [c for part in _parallel_map(cube, top) for c in part]
+        for k, c in enumerate(self.cubes):
+            self.label[c.rows] = k
+            self.local[c.rows] = np.arange(len(c.rows))
 
     def pairs(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(i, j, gap)`` of all pairs with ``gap_ij <= bound`` at the reference potentials (unsorted, no
         duplicates); the lifted distance ``v_ij`` gives the gap exactly, ``gap_ij = v_ij^2 / 2 - F - G``."""
 
-        def cube(block: tuple) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-            rows, _, _, top_p, tree_p, cand, _, _, top_q, tree_q = block
-            radius = math.sqrt(2.0 * max(self.bound + top_p + top_q, 0.0))
-            found = tree_p.sparse_distance_matrix(tree_q, radius, output_type="ndarray")
-            return rows[found["i"]], cand[found["j"]], 0.5 * found["v"] ** 2 - top_p - top_q
+        def pairs_of(c: _Cube) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+            radius = math.sqrt(2.0 * max(self.bound + c.top_p + c.top_tight, 0.0))
+            found = c.tree_p.sparse_distance_matrix(c.tree_tight, radius, output_type="ndarray")
+            return c.rows[found["i"]], c.cand[c.tight[found["j"]]], 0.5 * found["v"] ** 2 - c.top_p - c.top_tight
 
-        return _joined(_parallel_map(cube, self.blocks))
+        return _joined(_parallel_map(pairs_of, self.cubes))
 
     def query_rows(self, rows: np.ndarray, fp: np.ndarray, gq: np.ndarray
              ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
@@ -294,15 +351,16 @@ class _BlockIndex:
         label = self.label[rows]
         order = np.argsort(label, kind="stable")
 
-        def cube(sel: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-            _, bp, offset, _, _, cand, _, _, top_q, tree_q = self.blocks[int(self.label[sel[0]])]
+        def rows_of(sel: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+            c = self.cubes[int(self.label[sel[0]])]
+            tree_q, top_q = c.fixed_tree()
             loc = self.local[sel]
-            lifted, top = _lift(bp[loc], fp[sel] - offset[loc], 0)
+            lifted, top = _lift(c.p[loc], fp[sel] - c.offset_p[loc], 0)
             radius = math.sqrt(2.0 * max(self.bound + top + top_q + drift, 0.0))
             found = cKDTree(lifted, leafsize=LEAFSIZE).sparse_distance_matrix(tree_q, radius, output_type="ndarray")
-            return self._exact(sel[found["i"]], cand[found["j"]], fp, gq)
+            return self._exact(sel[found["i"]], c.cand[found["j"]], fp, gq)
 
-        return _joined(_parallel_map(cube, np.split(rows[order], np.flatnonzero(np.diff(label[order])) + 1)))
+        return _joined(_parallel_map(rows_of, np.split(rows[order], np.flatnonzero(np.diff(label[order])) + 1)))
 
     def query_cols(self, cols: np.ndarray, fp: np.ndarray, gq: np.ndarray, allowed: np.ndarray
              ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
@@ -316,17 +374,16 @@ class _BlockIndex:
         wanted = np.zeros(len(self.q), bool)
         wanted[cols] = True
 
-        def cube(block: tuple) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-            rows, _, _, top_p, tree_p, cand, bq, offset, _, _ = block
-            loc = np.flatnonzero(wanted[cand])
-            lifted, top = _lift(bq[loc], gq[cand[loc]] - offset[loc], 1)
-            radius = math.sqrt(2.0 * max(self.bound + top_p + top + drift, 0.0))
-            found = tree_p.sparse_distance_matrix(cKDTree(lifted, leafsize=LEAFSIZE), radius, output_type="ndarray")
-            i, j, gap = self._exact(rows[found["i"]], cand[loc[found["j"]]], fp, gq)
+        def cols_of(c: _Cube) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+            loc = np.flatnonzero(wanted[c.cand])
+            lifted, top = _lift(c.q[loc], gq[c.cand[loc]] - c.offset_q[loc], 1)
+            radius = math.sqrt(2.0 * max(self.bound + c.top_p + top + drift, 0.0))
+            found = c.tree_p.sparse_distance_matrix(cKDTree(lifted, leafsize=LEAFSIZE), radius, output_type="ndarray")
+            i, j, gap = self._exact(c.rows[found["i"]], c.cand[loc[found["j"]]], fp, gq)
             keep = allowed[i]
             return i[keep], j[keep], gap[keep]
 
-        return _joined(_parallel_map(cube, [block for block in self.blocks if wanted[block[5]].any()]))
+        return _joined(_parallel_map(cols_of, [c for c in self.cubes if wanted[c.cand].any()]))
 
     def _exact(self, i: np.ndarray, j: np.ndarray, fp: np.ndarray, gq: np.ndarray
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -335,6 +392,13 @@ class _BlockIndex:
         gap = 0.5 * np.einsum("kd,kd->k", diff, diff) - fp[i] - gq[j]
         keep = gap <= self.bound
         return i[keep], j[keep], gap[keep]
+
+
+def _member(sorted_keys: np.ndarray, keys: np.ndarray) -> np.ndarray:
+    """Whether each of ``keys`` is in ``sorted_keys`` (increasing)."""
+    if not sorted_keys.size:
+        return np.zeros(keys.shape, bool)
+    return sorted_keys[np.minimum(np.searchsorted(sorted_keys, keys), sorted_keys.size - 1)] == keys
 
 
 def _joined(parts: list[tuple[np.ndarray, np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -437,7 +501,7 @@ class _Level:
         f, g = fp - eps * self.log_a, gq - eps * self.log_b
         if i.size > self.max_pairs:
             raise SparseUnavailableError(f"{i.size} pairs at blur {math.sqrt(eps):.3g} (limit {self.max_pairs})")
-        f, g = self._set_pairs(i, j, gap + fp[i] + gq[j], f, g, eps)
+        f, g = self._set_pairs(i, j, gap, f, g, eps)
         self.built_margin = margin
         self.f_built, self.g_built = f.copy(), g.copy()
         self.absorb(f, g, eps)
@@ -446,16 +510,18 @@ class _Level:
                   time.perf_counter() - t0)
         return f, g
 
-    def _set_pairs(self, i: np.ndarray, j: np.ndarray, cost: np.ndarray, f: np.ndarray, g: np.ndarray, eps: float
+    def _set_pairs(self, i: np.ndarray, j: np.ndarray, gap: np.ndarray, f: np.ndarray, g: np.ndarray, eps: float
                    ) -> tuple[np.ndarray, np.ndarray]:
-        """Store the pairs ``(i, j)`` (no duplicates) and their costs in canonical CSR order (by row, then column:
-        scipy's counting sort); returns ``(f, g)`` lowered where they overshoot (:meth:`_lower_overshoot`)."""
-        pairs = scipy.sparse.coo_matrix((cost, (i, j)), shape=(len(self.p), len(self.q))).tocsr()
+        """Store the pairs ``(i, j)`` (no duplicates; ``gap``: ``C - f' - g'`` at ``(f, g)``) and their costs in
+        canonical CSR order (by row, then column: scipy's counting sort, which keeps explicit zeros); returns
+        ``(f, g)`` lowered where they overshoot (:meth:`_lower_overshoot`)."""
+        pairs = scipy.sparse.coo_matrix((gap, (i, j)), shape=(len(self.p), len(self.q))).tocsr()
         pairs.sort_indices()
-        self.indptr, self.cols, self.cost = pairs.indptr, pairs.indices, pairs.data
+        self.indptr, self.cols, gap = pairs.indptr, pairs.indices, pairs.data
         self.rows = np.repeat(np.arange(len(self.p), dtype=self.cols.dtype), np.diff(self.indptr))
         self.keys = self.rows.astype(np.int64) * len(self.q) + self.cols  # increasing: the CSR order
-        gap = self.cost - (f + eps * self.log_a)[self.rows] - (g + eps * self.log_b)[self.cols]
+        self.pending = (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0))
+        self.cost = gap + (f + eps * self.log_a)[self.rows] + (g + eps * self.log_b)[self.cols]
         return self._lower_overshoot(f, g, gap, eps)
 
     def update(self, f: np.ndarray, g: np.ndarray, eps: float) -> tuple[np.ndarray, np.ndarray] | None:
@@ -491,17 +557,17 @@ class _Level:
         key = i * len(self.q) + j
         order = np.argsort(key)
         key, i, j, gap = key[order], i[order], j[order], gap[order]
-        at = np.searchsorted(self.keys, key)
-        new = self.keys[np.minimum(at, self.keys.size - 1)] != key
-        if self.keys.size + int(new.sum()) > self.max_pairs:
+        new = ~(_member(self.keys, key) | _member(self.pending[0], key))
+        if self.keys.size + self.pending[0].size + int(new.sum()) > self.max_pairs:
             return None
-        f_low, g_low = self._insert(at[new], i[new], j[new], gap[new], f, g, eps)
+        f_low, g_low = self._insert(i[new], j[new], gap[new], f, g, eps)
         shift = t_f - 0.5 * budget
         self.f_built = np.where(moved_rows, f, np.minimum(self.f_built + shift, f))
         self.g_built = np.where(moved_cols, g, np.minimum(self.g_built - shift, g))
         self.updates += 1
         log.debug("sparse: support updated on %d rows and %d columns -> %d pairs (%d new) at sigma %.3g in %.3f s",
-                  rows_a.size, cols_b.size, self.keys.size, int(new.sum()), math.sqrt(eps), time.perf_counter() - t0)
+                  rows_a.size, cols_b.size, self.keys.size + self.pending[0].size, int(new.sum()), math.sqrt(eps),
+                  time.perf_counter() - t0)
         return f_low, g_low
 
     def _query_moved(self, rows: np.ndarray, cols: np.ndarray, moved_rows: np.ndarray, fp: np.ndarray,
@@ -519,23 +585,42 @@ class _Level:
                 return _joined([by_rows, by_cols])
         raise RuntimeError("sparse support: a fresh query index exceeded its slack")
 
-    def _insert(self, at: np.ndarray, i: np.ndarray, j: np.ndarray, gap: np.ndarray, f: np.ndarray,
-                g: np.ndarray, eps: float) -> tuple[np.ndarray, np.ndarray]:
-        """Insert the pairs ``(i, j)`` (not stored yet, sorted by key ``i M + j``; ``at``: their positions in the
-        stored keys) with their gaps at ``(f, g)``; returns ``(f, g)`` lowered where they overshoot on the new pairs
-        (:meth:`_lower_overshoot`). The kernel of the new pairs is taken at the absorbed potentials ``(f^b, g^b)``
-        like the stored ones, so that the scalings ``exp((f - f^b) / eps)`` stay valid for all of them."""
+    def _insert(self, i: np.ndarray, j: np.ndarray, gap: np.ndarray, f: np.ndarray, g: np.ndarray, eps: float
+                ) -> tuple[np.ndarray, np.ndarray]:
+        """Add the pairs ``(i, j)`` (not stored yet) with their gaps at ``(f, g)`` to the pending pairs, which the
+        mat-vecs add to the stored ones until :meth:`merge` moves them into the CSR arrays (inserting into the
+        arrays of millions of pairs at every update cost ~0.05 s each time on 60k points); returns ``(f, g)``
+        lowered where they overshoot on the new pairs (:meth:`_lower_overshoot`). The kernel of the new pairs is
+        taken at the absorbed potentials ``(f^b, g^b)`` like the stored ones, so that the scalings
+        ``exp((f - f^b) / eps)`` stay valid for all of them."""
         fp, gq = f + eps * self.log_a, g + eps * self.log_b
         cost = gap + fp[i] + gq[j]
-        n = len(self.p)
-        self.indptr = self.indptr + np.concatenate([[0], np.cumsum(np.bincount(i, minlength=n))]).astype(
-            self.indptr.dtype)
-        self.keys = np.insert(self.keys, at, i * len(self.q) + j)
+        key, rows, cols, costs = (np.concatenate(pair) for pair in zip(self.pending, (i * len(self.q) + j, i, j, cost),
+                                                                          strict=True))
+        order = np.argsort(key)
+        self._set_pending(key[order], rows[order], cols[order], costs[order])
+        return self._lower_overshoot(f, g, gap, eps, i, j)
+
+    def _set_pending(self, key: np.ndarray, rows: np.ndarray, cols: np.ndarray, cost: np.ndarray) -> None:
+        """Pending pairs (sorted by key ``i M + j``) and their kernel at the absorbed potentials, CSR."""
+        self.pending = (key, rows, cols, cost)
+        indptr = np.concatenate([[0], np.cumsum(np.bincount(rows, minlength=len(self.p)))])
+        values = np.exp((self.fb[rows] + self.gb[cols] - cost) / self.eps) if key.size else np.zeros(0)
+        self.pending_kernel = scipy.sparse.csr_matrix((values, cols, indptr), shape=(len(self.p), len(self.q)))
+
+    def merge(self) -> None:
+        """Insert the pending pairs into the stored CSR arrays (canonical order kept: by row, then column)."""
+        key, i, j, cost = self.pending
+        if not key.size:
+            return
+        at = np.searchsorted(self.keys, key)
+        self.indptr = self.indptr + self.pending_kernel.indptr.astype(self.indptr.dtype)
+        self.keys = np.insert(self.keys, at, key)
         self.rows = np.insert(self.rows, at, i.astype(self.rows.dtype))
         self.cols = np.insert(self.cols, at, j.astype(self.cols.dtype))
         self.cost = np.insert(self.cost, at, cost)
-        self._set_kernel(np.insert(self.kernel.data, at, np.exp((self.fb[i] + self.gb[j] - cost) / self.eps)))
-        return self._lower_overshoot(f, g, gap, eps, i, j)
+        self._set_kernel(np.insert(self.kernel.data, at, self.pending_kernel.data))
+        self._set_pending(*(np.zeros(0, a.dtype) for a in self.pending))
 
     def _lower_overshoot(self, f: np.ndarray, g: np.ndarray, gap: np.ndarray, eps: float,
                          rows: np.ndarray | None = None, cols: np.ndarray | None = None
@@ -564,6 +649,7 @@ class _Level:
 
     def absorb(self, f: np.ndarray, g: np.ndarray, eps: float) -> None:
         """Set the kernel ``K_ij = exp[(f_i + g_j - C_ij) / eps]`` on the support (scalings back to 1)."""
+        self.merge()
         self.fb, self.gb, self.eps = f.copy(), g.copy(), eps
         self._set_kernel(np.exp((f[self.rows] + g[self.cols] - self.cost) / eps))
 
@@ -575,11 +661,11 @@ class _Level:
         parts = min(_threads(), max(1, values.size // PARALLEL_MIN_PAIRS))
         cuts = np.unique(np.searchsorted(self.indptr, np.linspace(0, values.size, parts + 1)))
         cuts[0], cuts[-1] = 0, shape[0]
-        self.blocks = []
+        self.row_blocks = []
         for a, b in zip(cuts[:-1], cuts[1:], strict=True):
             start, stop = self.indptr[a], self.indptr[b]
             block = (values[start:stop], self.cols[start:stop], self.indptr[a : b + 1] - start)
-            self.blocks.append((a, b, scipy.sparse.csr_matrix(block, shape=(b - a, shape[1]))))
+            self.row_blocks.append((a, b, scipy.sparse.csr_matrix(block, shape=(b - a, shape[1]))))
 
     def valid_for(self, f: np.ndarray, g: np.ndarray, eps: float, lag: float = 0.0) -> bool:
         """Whether every pair outside the support has ``C - f - g > truncation * eps - lag`` (see module
@@ -591,16 +677,20 @@ class _Level:
     def row_sums(self, g: np.ndarray) -> np.ndarray:
         """``sum_j K_ij beta_j exp((g_j - g^b_j) / eps)``: the row marginal up to the factor ``alpha_i u_i``."""
         scaled = self.b * np.exp((g - self.gb) / self.eps)
-        if len(self.blocks) == 1:
-            return self.kernel @ scaled
-        return np.concatenate(_parallel_map(lambda block: block[2] @ scaled, self.blocks))
+        if len(self.row_blocks) == 1:
+            sums = self.kernel @ scaled
+        else:
+            sums = np.concatenate(_parallel_map(lambda block: block[2] @ scaled, self.row_blocks))
+        return sums + self.pending_kernel @ scaled if self.pending[0].size else sums
 
     def col_sums(self, f: np.ndarray) -> np.ndarray:
         """``sum_i K_ij alpha_i exp((f_i - f^b_i) / eps)``: the column marginal up to the factor ``beta_j v_j``."""
         scaled = self.a * np.exp((f - self.fb) / self.eps)
-        if len(self.blocks) == 1:
-            return self.kernel.T @ scaled
-        return sum(_parallel_map(lambda block: block[2].T @ scaled[block[0]:block[1]], self.blocks))
+        if len(self.row_blocks) == 1:
+            sums = self.kernel.T @ scaled
+        else:
+            sums = sum(_parallel_map(lambda block: block[2].T @ scaled[block[0] : block[1]], self.row_blocks))
+        return sums + self.pending_kernel.T @ scaled if self.pending[0].size else sums
 
     def residual(self, f: np.ndarray, sums: np.ndarray) -> float:
         """:func:`RobotSlicer.Logic.ot.marginal_residual` of the truncated plan."""
@@ -646,6 +736,7 @@ class _Level:
             f = accel.step(f, lam * (self.fb - eps * np.log(sums)), residual)
             g = lam * (self.gb - eps * np.log(self.col_sums(f)))
             it += 1
+        self.merge()  # the pairs added by the updates join the CSR arrays read by the next level and the matching
         return f, g, residual, it
 
 
