@@ -927,8 +927,8 @@ def _softmin(points: np.ndarray, parent: np.ndarray, pairs: scipy.sparse.csr_mat
     k = np.repeat(np.arange(len(points)), count)
     partner = pairs.indices[np.arange(seg[-1]) + np.repeat(start - seg[:-1], count)]
     diff = points[k] - other_pts[partner]
-    logit = (np.log(np.maximum(other_mass[partner], 1e-300)) * eps + other_pot[partner]
-             - 0.5 * np.einsum("kd,kd->k", diff, diff)) / eps
+    offset = np.log(np.maximum(other_mass, 1e-300)) * eps + other_pot  # per coarse point, gathered once per pair
+    logit = (offset[partner] - 0.5 * np.einsum("kd,kd->k", diff, diff)) / eps
     top = np.maximum.reduceat(logit, seg[:-1])
     return -lam * eps * (top + np.log(np.add.reduceat(np.exp(logit - top[k]), seg[:-1])))
 
