@@ -23,7 +23,12 @@ by :func:`RobotSlicer.Logic.demo.load_synthetic_pair`; source = moving, target =
 point i of the other). Smaller sizes take one seeded random subset of indices (the same indices in both clouds, so
 the correspondence is kept); larger sizes add copies of every point with a seeded Gaussian jitter (``--jitter``,
 default 0.5 mm per coordinate, independent in the two clouds; the radius is copied too), then take a seeded subset
-if the size is not a multiple of 30,000. Masses: ``VesselCloud.masses()`` (proportional to the vessel radius).
+if the size is not a multiple of 30,000. These denser clouds have more pairs per point within a few blur: at blur
+1 mm the sparse backend's plan holds 23 pairs per point at 30k and 43 at 60k, so its time grows faster than N.
+``--growth tile`` instead places translated copies of the pair side by side along x (each shifted by the pair's
+extent plus 100 mm): N grows at a fixed sampling density, the pairs per point stay the same (the copies do not
+interact), which shows how the time scales with N alone. Masses: ``VesselCloud.masses()`` (proportional to the
+vessel radius).
 
 How
 ---
@@ -89,8 +94,10 @@ LABELS = {"tensorized": "tensorized", "online": "online", "multiscale": "multisc
 
 
 # --------------------------------------------------------------------------------------------------------- data
-def make_pair(shared: Path, size: int, seed: int, jitter: float) -> tuple[Any, Any]:
-    """Source (moving) and target (fixed) clouds of ``size`` points in mm, point i corresponding to point i."""
+def make_pair(shared: Path, size: int, seed: int, jitter: float, growth: str = "jitter") -> tuple[Any, Any]:
+    """Source (moving) and target (fixed) clouds of ``size`` points in mm, point i corresponding to point i; above
+    the pair's size, jittered copies of every point (``growth="jitter"``) or translated copies of the pair
+    (``"tile"``)."""
     from RobotSlicer.Logic.cloud import VesselCloud
     from RobotSlicer.Logic.demo import load_synthetic_pair
 
@@ -103,7 +110,12 @@ def make_pair(shared: Path, size: int, seed: int, jitter: float) -> tuple[Any, A
     copies = math.ceil(size / n)
     clouds = []
     for cloud in (source, target):
-        points = [cloud.points] + [cloud.points + rng.normal(0.0, jitter, cloud.points.shape) for _ in range(1, copies)]
+        if growth == "tile":
+            extent = np.ptp(np.vstack([source.points, target.points]), axis=0)[0] + 100.0
+            points = [cloud.points + [k * extent, 0.0, 0.0] for k in range(copies)]
+        else:
+            points = [cloud.points] + [cloud.points + rng.normal(0.0, jitter, cloud.points.shape)
+                                       for _ in range(1, copies)]
         radius = None if cloud.radius is None else np.tile(cloud.radius, copies)
         clouds.append(VesselCloud(np.concatenate(points), radius=radius))
     if copies * n > size:
@@ -215,7 +227,7 @@ def worker(args: argparse.Namespace) -> int:
     logging_setup()
     if args.threads:
         torch.set_num_threads(args.threads)
-    source, target = make_pair(args.shared, args.worker_size, args.seed, args.jitter)
+    source, target = make_pair(args.shared, args.worker_size, args.seed, args.jitter, args.growth)
     data = _tensors(source, target)
     small = np.sort(np.random.default_rng(args.seed + 1).choice(len(source), size=min(WARMUP_POINTS, len(source)),
                                                                 replace=False))
@@ -261,7 +273,7 @@ def run_case(size: int, method: str, args: argparse.Namespace, tmp: Path) -> Row
     cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", "--worker-size", str(size),
            "--worker-method", method, "--worker-out", str(out), "--shared", str(args.shared), "--tol", str(args.tol),
            "--max-iter", str(args.max_iter), "--blur", str(args.blur), "--seed", str(args.seed),
-           "--jitter", str(args.jitter)]
+           "--jitter", str(args.jitter), "--growth", args.growth]
     env = os.environ.copy()
     if args.threads:
         cmd += ["--threads", str(args.threads)]
@@ -362,7 +374,8 @@ def render(cells: list[list[str]]) -> str:
 def notes(args: argparse.Namespace, rows: list[Row]) -> str:
     text = [
         f"Settings: balanced OT, blur {args.blur:g} mm (eps = {args.blur**2:g} mm^2), float32, tol {args.tol:g}, "
-        f"max-iter {args.max_iter}, timeout {args.timeout:g} s per case, seed {args.seed}, jitter {args.jitter:g} mm.",
+        f"max-iter {args.max_iter}, timeout {args.timeout:g} s per case, seed {args.seed}, jitter {args.jitter:g} mm, "
+        f"growth above 30k: {args.growth}.",
         "- time s: one RobotMatching.match call (GeomLoss warm start + final Sinkhorn + matching); POT: cost + "
         "ot.sinkhorn + matching; NN: cKDTree build + query. Kernels are warmed up once per process before timing, "
         f"with the same method on {WARMUP_POINTS} points: 'warm-up s' (includes the first KeOps compile if the cache "
@@ -403,6 +416,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                         help="CPU threads per case (OMP_NUM_THREADS and torch.set_num_threads); None: unchanged")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--jitter", type=float, default=0.5, help="std (mm per coordinate) of the duplicates' jitter")
+    parser.add_argument("--growth", choices=("jitter", "tile"), default="jitter",
+                        help="sizes above the pair's 30k points: jittered duplicates (denser clouds) or translated "
+                             "copies of the pair side by side (same density)")
     parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--worker-size", type=int, help=argparse.SUPPRESS)
     parser.add_argument("--worker-method", help=argparse.SUPPRESS)
