@@ -143,6 +143,14 @@ def _parallel_map(fn: Callable[[_Item], _Out], items: Sequence[_Item]) -> list[_
     return list(_executor(workers).map(fn, items))
 
 
+def _in_slices(size: int, fn: Callable[[slice], np.ndarray], least: int = PARALLEL_MIN_PAIRS) -> np.ndarray:
+    """``fn(slice(0, size))``, computed as the concatenation of ``fn`` over contiguous slices of about equal length,
+    one per thread, each of at least ``least`` items (numpy's element-wise operations and gathers release the GIL)."""
+    parts = min(_threads(), max(1, size // least))
+    cuts = np.linspace(0, size, parts + 1).astype(np.int64)
+    return np.concatenate(_parallel_map(fn, [slice(a, b) for a, b in zip(cuts[:-1], cuts[1:], strict=True)]))
+
+
 class SparseUnavailableError(RuntimeError):
     """No trustworthy sparse answer: the truncated plan would hold too many pairs, or the iterations broke down
     numerically. The matching layer then runs the problem on an exact (dense) backend."""
@@ -651,7 +659,8 @@ class _Level:
         """Set the kernel ``K_ij = exp[(f_i + g_j - C_ij) / eps]`` on the support (scalings back to 1)."""
         self.merge()
         self.fb, self.gb, self.eps = f.copy(), g.copy(), eps
-        self._set_kernel(np.exp((f[self.rows] + g[self.cols] - self.cost) / eps))
+        self._set_kernel(_in_slices(self.cost.size, lambda part: np.exp(
+            (f[self.rows[part]] + g[self.cols[part]] - self.cost[part]) / eps)))
 
     def _set_kernel(self, values: np.ndarray) -> None:
         """The kernel, CSR with the stored pairs' structure, and its row blocks of about equal numbers of pairs, one
@@ -921,16 +930,21 @@ def _refine(level: _Level, f: np.ndarray, g: np.ndarray, coarse: tuple[Grid, Gri
 def _softmin(points: np.ndarray, parent: np.ndarray, pairs: scipy.sparse.csr_matrix, other_pts: np.ndarray,
              other_mass: np.ndarray, other_pot: np.ndarray, eps: float, lam: float) -> np.ndarray:
     """``-lam eps LSE_J [log m_J + (h_J - |x_k - y_J|^2 / 2) / eps]`` for each point ``x_k``, over the ``J`` of row
-    ``parent[k]`` of ``pairs`` (``m``, ``h``, ``y``: ``other_mass``, ``other_pot``, ``other_pts``)."""
-    start, count = pairs.indptr[parent], np.diff(pairs.indptr)[parent]
-    seg = np.concatenate([[0], np.cumsum(count)])
-    k = np.repeat(np.arange(len(points)), count)
-    partner = pairs.indices[np.arange(seg[-1]) + np.repeat(start - seg[:-1], count)]
-    diff = points[k] - other_pts[partner]
+    ``parent[k]`` of ``pairs`` (``m``, ``h``, ``y``: ``other_mass``, ``other_pot``, ``other_pts``); the points are
+    split among the threads."""
     offset = np.log(np.maximum(other_mass, 1e-300)) * eps + other_pot  # per coarse point, gathered once per pair
-    logit = (offset[partner] - 0.5 * np.einsum("kd,kd->k", diff, diff)) / eps
-    top = np.maximum.reduceat(logit, seg[:-1])
-    return -lam * eps * (top + np.log(np.add.reduceat(np.exp(logit - top[k]), seg[:-1])))
+
+    def part(sel: slice) -> np.ndarray:
+        start, count = pairs.indptr[parent[sel]], np.diff(pairs.indptr)[parent[sel]]
+        seg = np.concatenate([[0], np.cumsum(count)])
+        k = np.repeat(np.arange(len(count)), count)
+        partner = pairs.indices[np.arange(seg[-1]) + np.repeat(start - seg[:-1], count)]
+        diff = points[sel][k] - other_pts[partner]
+        logit = (offset[partner] - 0.5 * np.einsum("kd,kd->k", diff, diff)) / eps
+        top = np.maximum.reduceat(logit, seg[:-1])
+        return -lam * eps * (top + np.log(np.add.reduceat(np.exp(logit - top[k]), seg[:-1])))
+
+    return _in_slices(len(points), part, least=PARALLEL_MIN_PAIRS // 20)
 
 
 # ------------------------------------------------------------------------- differentiable reductions (torch)
