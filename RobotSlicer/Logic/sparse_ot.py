@@ -529,7 +529,8 @@ class _Level:
         self.rows = np.repeat(np.arange(len(self.p), dtype=self.cols.dtype), np.diff(self.indptr))
         self.keys = self.rows.astype(np.int64) * len(self.q) + self.cols  # increasing: the CSR order
         self.pending = (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0))
-        self.cost = gap + (f + eps * self.log_a)[self.rows] + (g + eps * self.log_b)[self.cols]
+        fp, gq = f + eps * self.log_a, g + eps * self.log_b
+        self.cost = _in_slices(gap.size, lambda part: gap[part] + fp[self.rows[part]] + gq[self.cols[part]])
         return self._lower_overshoot(f, g, gap, eps)
 
     def update(self, f: np.ndarray, g: np.ndarray, eps: float) -> tuple[np.ndarray, np.ndarray] | None:
