@@ -23,11 +23,15 @@ def vessel_patch(vessel_pair):
     return src.points, tgt.points, src.masses(), tgt.masses()
 
 
-@pytest.mark.parametrize("block", [None, 8.0])
-def test_truncated_pairs_are_exactly_the_pairs_below_the_bound(block, monkeypatch):
-    # block None: one global query; 8.0: the moving points split into cubes of 8 mm, each queried on its own
+@pytest.mark.parametrize(("block", "split"), [(None, False), (8.0, False), (30.0, True)])
+def test_truncated_pairs_are_exactly_the_pairs_below_the_bound(block, split, monkeypatch):
+    # block None: one global query; 8.0: the moving points split into cubes of 8 mm, each queried on its own;
+    # split: cubes of 30 mm halved again and again (down to 8 points), each part with its own change of variables
     if block is not None:
         monkeypatch.setattr(sparse_ot, "BLOCK_MIN_POINTS", 0)
+    if split:
+        monkeypatch.setattr(sparse_ot, "SPLIT_SPREAD", 0.0)
+        monkeypatch.setattr(sparse_ot, "SPLIT_MIN_POINTS", 8)
     rng = np.random.default_rng(0)
     p, q = rng.normal(size=(300, 3)) * 10, rng.normal(size=(280, 3)) * 10 + 3
     # potentials with a strong quadratic trend (moved into the positions by the lifted query) and noise
@@ -45,6 +49,9 @@ def test_truncated_pairs_are_exactly_the_pairs_below_the_bound(block, monkeypatc
     assert np.all(fp2 >= fp - 1e-9) and np.all(gq2 >= gq - 1e-9)
     assert np.bincount(i, minlength=300).min() > 0 and np.bincount(j, minlength=280).min() > 0
     assert np.all(gap.min(1)[fp2 > fp + 1e-9] <= 1e-6)  # a raised row reaches gap 0 at its best pair
+    if split:  # the parts are many more than the cubes of 30 mm
+        cubes = int(sparse_ot.cell_index(p, p.min(0), block).max()) + 1
+        assert len(sparse_ot._BlockIndex(p, q, fp2, gq2, bound, block=block).cubes) > 5 * cubes
 
 
 @pytest.mark.parametrize(("blur", "reach"), [(2.0, None), (2.0, 10.0), (1.0, 5.0)])
@@ -135,11 +142,15 @@ def test_accelerated_balanced_sinkhorn_converges_where_plain_stalls(vessel_pair)
     assert np.abs(np.bincount(cols, plan, 1000) - b).sum() <= 1e-4
 
 
-def test_block_index_queries_at_moved_potentials_are_exact(monkeypatch):
+@pytest.mark.parametrize("split", [False, True])
+def test_block_index_queries_at_moved_potentials_are_exact(monkeypatch, split):
     # the stored KD-trees of a support's index (built at fp, gq) give exactly the pairs below the bound of any moving
     # or fixed points at potentials that moved by less than its slack (brute force over all pairs), and refuse
-    # (None) once they moved by more
+    # (None) once they moved by more; split: the cubes halved down to 16 points (parts with their own variables)
     monkeypatch.setattr(sparse_ot, "BLOCK_MIN_POINTS", 0)
+    if split:
+        monkeypatch.setattr(sparse_ot, "SPLIT_SPREAD", 0.0)
+        monkeypatch.setattr(sparse_ot, "SPLIT_MIN_POINTS", 16)
     rng = np.random.default_rng(5)
     p, q = rng.uniform(-100, 100, (1500, 3)), rng.uniform(-100, 100, (1400, 3))
     fp, gq = rng.normal(size=1500) * 5 + p @ [0.5, 0.0, -0.3], rng.normal(size=1400) * 5

@@ -312,11 +312,11 @@ class _BlockIndex:
             reach = 0.5 * np.einsum("md,md->m", near, near) - bg - float(bf.max())  # a lower bound of the gaps
             kept = reach <= bound + slack
             cand, bq, bg, tight = cand[kept], bq[kept], bg[kept], np.flatnonzero(reach[kept] <= bound)
-            if np.ptp(bf) > SPLIT_SPREAD * bound and len(rows) >= SPLIT_MIN_POINTS:
+            upper = p[rows] > (p[rows].min(0) + p[rows].max(0)) / 2
+            octant = upper @ (1 << np.arange(p.shape[1]))
+            if np.ptp(bf) > SPLIT_SPREAD * bound and len(rows) >= SPLIT_MIN_POINTS and np.ptp(octant) > 0:
                 # the potential is far from quadratic here: halve the cube along every axis, each part with its
                 # own fit, on the candidates of the whole that can reach the part (tested in these variables)
-                upper = p[rows] > (p[rows].min(0) + p[rows].max(0)) / 2
-                octant = upper @ (1 << np.arange(p.shape[1]))
                 parts = []
                 for k in np.unique(octant):
                     sub = octant == k
