@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 import torch
+from scipy.spatial import cKDTree
 
 from RobotSlicer.Logic import sparse_ot
 from RobotSlicer.Logic.ot import RobotMatching
@@ -133,6 +134,31 @@ def test_accelerated_balanced_sinkhorn_converges_where_plain_stalls(vessel_pair)
     plan = a[rows] * b[cols] * np.exp(fast.f[rows] + fast.g[cols] - ((x[rows] - y[cols]) ** 2).sum(1) / 2)  # eps 1
     assert np.abs(np.bincount(rows, plan, 1000) - a).sum() <= 1e-4
     assert np.abs(np.bincount(cols, plan, 1000) - b).sum() <= 1e-4
+
+
+def test_cell_correction_moves_the_mass_between_weakly_coupled_lungs(vessel_pair):
+    # balanced OT at blur 1 mm on the first 5,000 points of the shared pair: the moving cloud's left lung holds 9.9e-4
+    # more of the mass than the fixed cloud's, and that mass must cross to the other lung over pairs of 74 mm and
+    # more (C >= 2,700 eps). The Anderson iterations stalled on that mode at a residual of 1.35e-3 (792 fine
+    # iterations to 1e-3, 621 through the float32 matching layer); the cell corrections of the stalled iterations
+    # reach tol in ~45, and the plan's net flow between the lungs is then the imbalance (direct sums on the plan)
+    source, target = vessel_pair
+    x, y = source.points[:5000], target.points[:5000]
+    x, y = x - y.mean(0), y - y.mean(0)
+    a, b = source.masses()[:5000], target.masses()[:5000]
+    a, b = a / a.sum(), b / b.sum()
+    left_x, left_y = x[:, 0] < 0, y[:, 0] < 0
+    imbalance = a[left_x].sum() - b[left_y].sum()
+    assert 5e-4 < imbalance < 2e-3
+    assert cKDTree(y[~left_y]).query(x[left_x])[0].min() > 70.0  # mm
+    sol = sparse_ot.sparse_potentials(x, y, a, b, blur=1.0, reach=None, tol=1e-3, max_iter=1000)
+    assert sol.residual <= 1e-3 and sol.iterations < 150 and sol.corrections >= 1
+    rows, cols = sol.support.rows.numpy(), sol.support.cols.numpy()
+    plan = a[rows] * b[cols] * np.exp(sol.f[rows] + sol.g[cols] - ((x[rows] - y[cols]) ** 2).sum(1) / 2)  # eps 1
+    assert np.abs(np.bincount(rows, plan, 5000) - a).sum() <= 1e-3
+    assert np.abs(np.bincount(cols, plan, 5000) - b).sum() <= 1e-5
+    net = plan[left_x[rows] & ~left_y[cols]].sum() - plan[~left_x[rows] & left_y[cols]].sum()
+    assert abs(net - imbalance) <= 5e-4
 
 
 def test_block_index_queries_at_moved_potentials_are_exact(monkeypatch):

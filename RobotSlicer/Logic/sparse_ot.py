@@ -48,6 +48,23 @@ exchange mass through exponentially small kernel entries; over-relaxation with a
 helps). The iterations are therefore Anderson-accelerated (:class:`Anderson`): about 40-70 iterations per level
 reach 1e-3.
 
+**Cell corrections.** Anderson too stalls where mass must travel between weakly coupled pieces of the clouds. On the
+first 5,000 points of the shared pair, the moving cloud's left lung holds 9.9e-4 more of the mass than the fixed
+cloud's, and that mass can only cross on pairs of 74 mm and more (C > 2,700 eps at blur 1 mm). The residual is at
+least twice the error of the net flow between the lungs, a mode that Sinkhorn's local updates move by a fraction of
+about (flow between the lungs) / (mass of a lung) ~ 1e-3 per iteration: the residual sat at 1.5e-3 and 1.1e-3 on
+the levels of sigma 4 and 2 (83 iterations, and 100: the cap), and at 1.35e-3 on the full clouds for hundreds of
+iterations (621 in all).
+The same clouds with the lungs' masses made equal converge in 52; the first 2,000 points (imbalance 5.2e-4 < tol / 2)
+in 79, in 355 once made equal (then a flow from the coarse levels must be undone). When balanced iterations did not
+halve their residual over ``STALL`` iterations, the potentials are therefore corrected by the shifts, constant on
+the cells of a grid of ``CELL`` sigma, that maximise the dual objective over that subspace
+(:meth:`_Level.cell_correction`): a small concave problem on the plan summed over the cells, solved by Newton
+(:func:`cell_scaling`) -- a two-level (aggregation) correction of the modes that the local updates hardly move.
+Fine (coarse) iterations on the first 2,000, 3,000, 5,000, 8,000, 10,000, 20,000 points: 79 (151) 70 (152)
+621 (217) 66 (123) 58 (171) 69 (134) -> 66 (158) 60 (142) 43 (165) 56 (123) 58 (148) 66 (132); the 10k-60k bench
+clouds do not stall (50 50 53, unchanged).
+
 A problem whose support is not sparse (blur comparable to the clouds, see ``max_pairs_per_point``) raises
 :class:`SparseUnavailableError`; the matching layer then falls back to an exact backend.
 
@@ -68,6 +85,7 @@ from typing import TypeVar
 
 import numpy as np
 import scipy.sparse
+import scipy.sparse.linalg
 import torch
 from scipy.spatial import cKDTree
 
@@ -113,6 +131,25 @@ MEMORY = 8
 RESTART = 2.0
 #: Most Sinkhorn iterations per coarse level.
 COARSE_ITER = 100
+#: Balanced iterations whose residual did not halve over the last STALL iterations get a cell correction
+#: (:meth:`_Level.cell_correction`; fine iterations on the first 2,000 / 5,000 points of the shared pair: 10 20 30 ->
+#: 58/48 66/43 82/45; with 10 it fires on the 60k bench clouds too, 53 -> 55 fine and 106 -> 117 coarse iterations,
+#: with 20 never on the 10k-60k ones).
+STALL = 20
+#: Edge of the cells of that correction, in units of the level's sigma (first 5,000 points: 2 4 8 16 -> 94 43 109
+#: 466 fine iterations: the potentials must ramp across a lung, which cells of a few sigma follow; constant shifts
+#: on larger cells misplace the mass at their borders).
+CELL = 4.0
+#: Trust region of a cell correction: largest shift of a cell's potential, in units of eps, so that the kernel of
+#: the pairs a support update then adds stays far from overflow (first 5,000 points: 4 8 14 30 60 -> 225 115 59 43 43
+#: fine iterations; unbounded, shifts of 500 eps overflowed it at sigma 2).
+CELL_SHIFT = 30.0
+#: Newton iterations of a cell correction, and the relative tolerance and most iterations of the conjugate gradients
+#: of each Newton step (inexact Newton: 5, 1e-2, 100 or 10, 1e-4, 500 give the same iteration counts within 2; the
+#: first costs 0.4 s on the 7,430 x 7,487 cells of the first 20,000 points, the time of about 4 fine iterations).
+NEWTON_ITER = 5
+CG_TOL = 1e-2
+CG_ITER = 100
 #: Kernels with fewer pairs are multiplied on one thread (splitting them costs more than it saves).
 PARALLEL_MIN_PAIRS = 200_000
 
@@ -419,7 +456,8 @@ class _Level:
         self.log_a = np.log(np.maximum(a / a.sum(), 1e-300))
         self.log_b = np.log(np.maximum(b / b.sum(), 1e-300))
         self.log_size = math.log(max(len(a), len(b)))
-        self.rebuilds = self.updates = self.index_builds = 0
+        self.rebuilds = self.updates = self.index_builds = self.cell_corrections = 0
+        self._cells: dict[float, tuple[np.ndarray, np.ndarray]] = {}  # cell of each point, by eps
 
     # ------------------------------------------------------------------ kernel
     def build(self, f: np.ndarray, g: np.ndarray, eps: float) -> tuple[np.ndarray, np.ndarray]:
@@ -618,12 +656,15 @@ class _Level:
         the potentials returned are always those of a valid support.
         The iterations are accelerated by :class:`Anderson` with ``memory`` past iterates (0: plain Sinkhorn); an
         update only adds pairs below the margin, which leaves the fixed-point map of the iterations unchanged up to
-        their tiny weights, so the history is kept (a rebuild resets it).
+        their tiny weights, so the history is kept (a rebuild resets it). Balanced iterations whose residual did not
+        halve over the last ``STALL`` ones get a cell correction (:meth:`cell_correction`; not with ``memory`` 0,
+        plain Sinkhorn), which restarts the acceleration.
         """
         f, g = self.build(f, g, eps)
         lam = 1.0 if self.rho is None else 1.0 / (1.0 + eps / self.rho)
         it = 0
         accel = Anderson(np.sqrt(self.a / self.a.sum()), memory)
+        history: list[float] = []  # residuals since the start or the last cell correction
         while True:
             if max(np.abs(f - self.fb).max(), np.abs(g - self.gb).max()) > ABSORB * eps:
                 self.absorb(f, g, eps)
@@ -643,10 +684,101 @@ class _Level:
                 continue
             if done:
                 break
+            history.append(residual)
+            if memory and self.rho is None and len(history) > STALL and residual > 0.5 * history[-1 - STALL]:
+                f, g = self.cell_correction(f, g, eps)
+                history = []
+                accel.reset()
+                continue
             f = accel.step(f, lam * (self.fb - eps * np.log(sums)), residual)
             g = lam * (self.gb - eps * np.log(self.col_sums(f)))
             it += 1
         return f, g, residual, it
+
+    def cell_correction(self, f: np.ndarray, g: np.ndarray, eps: float) -> tuple[np.ndarray, np.ndarray]:
+        r"""Balanced potentials corrected by the best shifts that are constant on the cells of a grid of edge
+        ``CELL * sqrt(eps)``: ``f_i + eps x_{k(i)}``, ``g_j + eps y_{l(j)}`` with ``(x, y)`` from
+        :func:`cell_scaling` on the plan summed over the cells, ``P_kl = sum_{i in k, j in l} pi_ij``.
+
+        Along such shifts the (truncated) dual objective of the level is, up to a constant,
+        ``eps [sum_k A_k x_k + sum_l B_l y_l - sum_kl P_kl exp(x_k + y_l)]`` (``A``, ``B``: the masses of the
+        cells): the correction maximises the dual over this subspace exactly -- a two-level (aggregation)
+        correction of the modes that Sinkhorn's local updates hardly move, the mass that must travel between
+        weakly coupled pieces of the clouds (see the module docstring).
+        """
+        cells = self._cells.get(eps)
+        if cells is None:
+            origin = np.minimum(self.p.min(0), self.q.min(0))
+            cells = self._cells[eps] = (cell_index(self.p, origin, CELL * math.sqrt(eps)),
+                                        cell_index(self.q, origin, CELL * math.sqrt(eps)))
+        rows, cols = cells
+        n_rows, n_cols = int(rows.max()) + 1, int(cols.max()) + 1
+        # pi_ij = alpha_i u_i K_ij beta_j v_j, summed over the cells: P = R diag(alpha u) K diag(beta v) C
+        scaled_rows = scipy.sparse.csr_matrix((self.a * np.exp((f - self.fb) / self.eps),
+                                               (rows, np.arange(len(f)))), shape=(n_rows, len(f)))
+        scaled_cols = scipy.sparse.csr_matrix((self.b * np.exp((g - self.gb) / self.eps),
+                                               (np.arange(len(g)), cols)), shape=(len(g), n_cols))
+        plan = (scaled_rows @ self.kernel @ scaled_cols).tocoo()
+        x, y = cell_scaling(plan.row, plan.col, plan.data, np.bincount(rows, self.a, n_rows),
+                            np.bincount(cols, self.b, n_cols), CELL_SHIFT)
+        self.cell_corrections += 1
+        log.debug("sparse: cell correction on %d x %d cells at sigma %.3g, shifts up to %.3g eps", n_rows, n_cols,
+                  math.sqrt(eps), max(np.abs(x).max(), np.abs(y).max()))
+        return f + eps * x[rows], g + eps * y[cols]
+
+
+def cell_scaling(i: np.ndarray, j: np.ndarray, plan: np.ndarray, a: np.ndarray, b: np.ndarray, bound: float
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    r"""Scalings ``(x, y)`` of a small sparse plan towards the marginals ``(a, b)``, by damped Newton ascent on::
+
+        Phi(x, y) = sum_k a_k x_k + sum_l b_l y_l - sum_kl P_kl exp(x_k + y_l),        |x|, |y| <= bound
+
+    (``P_kl = plan`` at the pairs ``(i, j)``; ``b`` is rescaled to the total of ``a``, so that the constant shift
+    ``(x + c, y - c)`` of balanced OT leaves ``Phi`` unchanged). ``grad Phi = (a - r, b - c)`` with ``r``, ``c`` the
+    marginals of ``P_kl exp(x_k + y_l)``, and the Newton system ``[[diag r, M], [M^T, diag c]] d = grad`` is solved
+    on its Schur complement ``(diag r - M diag(1/c) M^T) d_x`` (a graph Laplacian, null vector 1) by Jacobi-
+    preconditioned conjugate gradients. Newton -- unlike Sinkhorn's alternating updates, which move a mode of
+    curvature ``mu`` by a fraction ``mu`` per iteration -- solves the weakly coupled modes of ``P`` in one step.
+    Steps are backtracked (Armijo) so that ``Phi`` increases, and end at the box ``bound`` (a trust region: the
+    plan is truncated, the pairs it misses must stay negligible). Stops early, with the shifts reached so far, when a
+    row or column of ``P`` carries no mass or a step is not finite.
+    """
+    n_a, n_b = len(a), len(b)
+    b = b * (a.sum() / b.sum())
+    x, y = np.zeros(n_a), np.zeros(n_b)
+
+    def objective(x: np.ndarray, y: np.ndarray) -> float:
+        return float(a @ x + b @ y - (plan * np.exp(x[i] + y[j])).sum())
+
+    value = objective(x, y)
+    for _ in range(NEWTON_ITER):
+        weight = plan * np.exp(x[i] + y[j])
+        r, c = np.bincount(i, weight, n_a), np.bincount(j, weight, n_b)
+        if not (r.min() > 0 and c.min() > 0):
+            break
+        grad = np.concatenate([a - r, b - c])
+        m = scipy.sparse.csr_matrix((weight, (i, j)), shape=(n_a, n_b))
+        schur = (scipy.sparse.diags(r) - m @ scipy.sparse.diags(1.0 / c) @ m.T).tocsr()
+        diag = schur.diagonal()  # 0 (to rounding) on a row cell whose columns serve no other: any step fits it
+        d_x = scipy.sparse.linalg.cg(schur, grad[:n_a] - m @ (grad[n_a:] / c), rtol=CG_TOL, maxiter=CG_ITER,
+                                     M=scipy.sparse.diags(1.0 / np.where(diag > 1e-9 * r, diag, r)))[0]
+        step = np.concatenate([d_x, (grad[n_a:] - m.T @ d_x) / c])
+        if not np.isfinite(step).all():
+            break
+        now = np.concatenate([x, y])
+        room = np.where(step > 0, bound - now, -bound - now)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t_box = float(np.min(np.where(step != 0, room / step, np.inf)))
+        t, slope = min(1.0, t_box), float(grad @ step)
+        while t > 1e-6 and objective(x + t * step[:n_a], y + t * step[n_a:]) < value + 1e-4 * t * slope:
+            t /= 2
+        if t <= 1e-6 or slope <= 0:
+            break
+        x, y = x + t * step[:n_a], y + t * step[n_a:]
+        value = objective(x, y)
+        if t >= t_box:
+            break
+    return x, y
 
 
 class Anderson:
@@ -698,7 +830,8 @@ class Anderson:
 @dataclass
 class SparseSolution:
     """Converged potentials (float64 numpy), the final support and diagnostics of :func:`sparse_potentials`:
-    ``rebuilds`` full support builds and ``updates`` partial ones (:meth:`_Level.update`), all levels together."""
+    ``rebuilds`` full support builds, ``updates`` partial ones (:meth:`_Level.update`) and ``corrections`` cell
+    corrections of stalled iterations (:meth:`_Level.cell_correction`), all levels together."""
 
     f: np.ndarray
     g: np.ndarray
@@ -708,6 +841,7 @@ class SparseSolution:
     rebuilds: int
     updates: int
     levels: int
+    corrections: int = 0
 
 
 def sparse_potentials(
@@ -741,7 +875,7 @@ def sparse_potentials(
         Raise :class:`SparseUnavailableError` when a support exceeds this many pairs per point.
     memory : int
         Iterates kept by the Anderson acceleration of the Sinkhorn iterations (:class:`Anderson`); 0 for plain
-        Sinkhorn.
+        Sinkhorn (without the cell corrections of :meth:`_Level.cell_correction` either).
     coarse_iter : int
         Most Sinkhorn iterations on each coarse level (each stops earlier at ``tol``).
 
@@ -752,7 +886,7 @@ def sparse_potentials(
     n, m = len(p), len(q)
     # not sparse: more pairs per point than allowed, or a good part of all pairs (a dense backend is then better)
     fine = _Level(p, q, alpha, beta, rho, truncation, int(min(max_pairs_per_point * (n + m), DENSE_FRACTION * n * m)))
-    levels, rebuilds, updates, it_coarse = 1, 0, 0, 0
+    levels, rebuilds, updates, corrections, it_coarse = 1, 0, 0, 0, 0
     both = np.vstack([p, q])
     lo = both.min(0)
     diameter = max(float(np.linalg.norm(both.max(0) - lo)), blur)
@@ -770,7 +904,8 @@ def sparse_potentials(
         log.debug("sparse: level sigma %.3g: %d x %d points, %d iterations, residual %.3g", sigma,
                   len(gp.points), len(gq.points), its, res)
         it_coarse += its
-        rebuilds, updates = rebuilds + new.rebuilds, updates + new.updates
+        rebuilds, updates, corrections = (rebuilds + new.rebuilds, updates + new.updates,
+                                          corrections + new.cell_corrections)
         levels += 1
         level, grids = new, (gp, gq)
     eps = blur * blur
@@ -781,10 +916,11 @@ def sparse_potentials(
     keep = gap <= (truncation + fine.log_size) * eps
     support = Support(rows=torch.from_numpy(fine.rows[keep].astype(np.int64)),
                       cols=torch.from_numpy(fine.cols[keep].astype(np.int64)), n=n, m=m)
-    log.debug("sparse: %d levels, %d coarse + %d fine iterations, %d fine support updates, residual %.3g", levels,
-              it_coarse, it, fine.updates, residual)
+    log.debug("sparse: %d levels, %d coarse + %d fine iterations, %d fine support updates, %d cell corrections, "
+              "residual %.3g", levels, it_coarse, it, fine.updates, corrections + fine.cell_corrections, residual)
     return SparseSolution(f=f, g=g, support=support, residual=residual, iterations=it,
-                          rebuilds=rebuilds + fine.rebuilds, updates=updates + fine.updates, levels=levels)
+                          rebuilds=rebuilds + fine.rebuilds, updates=updates + fine.updates, levels=levels,
+                          corrections=corrections + fine.cell_corrections)
 
 
 def _refine(level: _Level, f: np.ndarray, g: np.ndarray, coarse: tuple[Grid, Grid],
