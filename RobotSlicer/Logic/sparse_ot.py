@@ -804,6 +804,7 @@ class _Level:
                                         cell_index(self.q, origin, CELL * math.sqrt(eps)))
         rows, cols = cells
         n_rows, n_cols = int(rows.max()) + 1, int(cols.max()) + 1
+        self.merge()  # the pending pairs of the support updates into the kernel read here
         # pi_ij = alpha_i u_i K_ij beta_j v_j, summed over the cells: P = R diag(alpha u) K diag(beta v) C
         scaled_rows = scipy.sparse.csr_matrix((self.a * np.exp((f - self.fb) / self.eps),
                                                (rows, np.arange(len(f)))), shape=(n_rows, len(f)))
