@@ -140,7 +140,7 @@ def test_cell_correction_moves_the_mass_between_weakly_coupled_lungs(vessel_pair
     # balanced OT at blur 1 mm on the first 5,000 points of the shared pair: the moving cloud's left lung holds 9.9e-4
     # more of the mass than the fixed cloud's, and that mass must cross to the other lung over pairs of 74 mm and
     # more (C >= 2,700 eps). The Anderson iterations stalled on that mode at a residual of 1.35e-3 (792 fine
-    # iterations to 1e-3, 621 through the float32 matching layer); the cell corrections of the stalled iterations
+    # iterations to 1e-3, 687 through the float32 matching layer); the cell corrections of the stalled iterations
     # reach tol in ~45, and the plan's net flow between the lungs is then the imbalance (direct sums on the plan)
     source, target = vessel_pair
     x, y = source.points[:5000], target.points[:5000]

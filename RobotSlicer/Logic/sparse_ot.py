@@ -54,16 +54,19 @@ cloud's, and that mass can only cross on pairs of 74 mm and more (C > 2,700 eps 
 least twice the error of the net flow between the lungs, a mode that Sinkhorn's local updates move by a fraction of
 about (flow between the lungs) / (mass of a lung) ~ 1e-3 per iteration: the residual sat at 1.5e-3 and 1.1e-3 on
 the levels of sigma 4 and 2 (83 iterations, and 100: the cap), and at 1.35e-3 on the full clouds for hundreds of
-iterations (621 in all).
-The same clouds with the lungs' masses made equal converge in 52; the first 2,000 points (imbalance 5.2e-4 < tol / 2)
-in 79, in 355 once made equal (then a flow from the coarse levels must be undone). When balanced iterations did not
+iterations (600-700 in all, with the support updates' exact timing).
+The same clouds with the lungs' masses made equal converge in 52, with twice the imbalance in 78; the first 2,000
+points (imbalance 5.2e-4 < tol / 2) in 79, but in 831 once made equal (then a flow that the coarse levels set up must
+be undone), 84 with twice the imbalance. When balanced iterations did not
 halve their residual over ``STALL`` iterations, the potentials are therefore corrected by the shifts, constant on
 the cells of a grid of ``CELL`` sigma, that maximise the dual objective over that subspace
 (:meth:`_Level.cell_correction`): a small concave problem on the plan summed over the cells, solved by Newton
 (:func:`cell_scaling`) -- a two-level (aggregation) correction of the modes that the local updates hardly move.
 Fine (coarse) iterations on the first 2,000, 3,000, 5,000, 8,000, 10,000, 20,000 points: 79 (151) 70 (152)
-621 (217) 66 (123) 58 (171) 69 (134) -> 66 (158) 60 (142) 43 (165) 56 (123) 58 (148) 66 (132); the 10k-60k bench
-clouds do not stall (50 50 53, unchanged).
+687 (217) 66 (123) 58 (171) 69 (134) -> 66 (158) 60 (142) 43 (167) 56 (123) 58 (148) 66 (132); the 10k-60k bench
+clouds do not stall (50 50 53, unchanged). On the first 5,000 points the corrections fire on the levels of sigma 4
+(once) and 2 (twice), and the full clouds, refined from converged potentials, then need none; the six variants of
+the lungs' masses above take 43-75 fine iterations.
 
 A problem whose support is not sparse (blur comparable to the clouds, see ``max_pairs_per_point``) raises
 :class:`SparseUnavailableError`; the matching layer then falls back to an exact backend.
