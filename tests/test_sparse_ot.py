@@ -303,32 +303,3 @@ def test_matching_sequence_of_moving_points_converges_on_the_sparse_backend(vess
     fresh = layer.match(x, y, alpha=a, beta=b)
     assert float((fresh.v - result.v).norm(dim=1).max()) <= 1e-4
 
-
-def test_threads_split_the_work_without_changing_the_solution(vessel_pair, monkeypatch):
-    # the cube queries and the mat-vecs (row blocks of the kernel) run on torch's thread count; 2,000 vessel points
-    # over many cubes, every kernel split: the same support and the same potentials as on one thread (up to the
-    # rounding of the column sums, added in another order, carried through the iterations: 1e-7 eps)
-    monkeypatch.setattr(sparse_ot, "BLOCK_MIN_POINTS", 0)
-    monkeypatch.setattr(sparse_ot, "BLOCK", 20.0)
-    monkeypatch.setattr(sparse_ot, "PARALLEL_MIN_PAIRS", 1000)
-    source, target = vessel_pair
-    x, y = source.points[:2000], target.points[:2000]
-    x, y = x - y.mean(0), y - y.mean(0)
-    a, b = source.masses()[:2000], target.masses()[:2000]
-    kw = dict(blur=1.0, reach=10.0, tol=1e-4, max_iter=300)
-    threads = torch.get_num_threads()
-    try:
-        solutions = []
-        for count in (1, 3):
-            torch.set_num_threads(count)
-            level = sparse_ot._Level(x, y, a, b, None, sparse_ot.TRUNCATION, 10**9)
-            level.build(np.zeros(2000), np.zeros(2000), 1.0)
-            assert len(level.row_blocks) == count  # the kernel is split into one row block per thread
-            solutions.append(sparse_ot.sparse_potentials(x, y, a / a.sum(), b / b.sum(), **kw))
-    finally:
-        torch.set_num_threads(threads)
-    one, many = solutions
-    assert torch.equal(one.support.rows, many.support.rows) and torch.equal(one.support.cols, many.support.cols)
-    assert one.iterations == many.iterations and one.residual <= 1e-4
-    np.testing.assert_allclose(many.f, one.f, rtol=0, atol=1e-6)
-    np.testing.assert_allclose(many.g, one.g, rtol=0, atol=1e-6)

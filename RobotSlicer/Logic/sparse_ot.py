@@ -78,14 +78,10 @@ torch functions at the end of the module.
 
 from __future__ import annotations
 
-import functools
 import logging
 import math
 import time
-from collections.abc import Callable, Sequence
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
-from typing import TypeVar
 
 import numpy as np
 import scipy.sparse
@@ -94,8 +90,6 @@ import torch
 from scipy.spatial import cKDTree
 
 log = logging.getLogger(__name__)
-_Item = TypeVar("_Item")
-_Out = TypeVar("_Out")
 
 #: Pairs with ``C - f' - g' > TRUNCATION * eps`` are dropped (relative weight below exp(-14) = 8e-7).
 TRUNCATION = 14.0
@@ -162,36 +156,6 @@ CELL_SHIFT = 30.0
 NEWTON_ITER = 5
 CG_TOL = 1e-2
 CG_ITER = 100
-#: Kernels with fewer pairs are multiplied on one thread (splitting them costs more than it saves).
-PARALLEL_MIN_PAIRS = 200_000
-
-
-# ----------------------------------------------------------------------------------------------------- threads
-@functools.cache
-def _executor(workers: int) -> ThreadPoolExecutor:
-    return ThreadPoolExecutor(workers, thread_name_prefix="sparse_ot")
-
-
-def _threads() -> int:
-    """Worker threads of this backend: torch's CPU thread count (``torch.set_num_threads``, the CLI's ``--threads``)."""
-    return max(1, torch.get_num_threads())
-
-
-def _parallel_map(fn: Callable[[_Item], _Out], items: Sequence[_Item]) -> list[_Out]:
-    """``[fn(x) for x in items]`` on :func:`_threads` threads. Worth it because the work inside releases the GIL:
-    scipy's KD-tree builds and queries and its sparse mat-vecs run in C++ without it, as do large numpy operations."""
-    workers = min(_threads(), len(items))
-    if workers <= 1:
-        return [fn(x) for x in items]
-    return list(_executor(workers).map(fn, items))
-
-
-def _in_slices(size: int, fn: Callable[[slice], np.ndarray], least: int = PARALLEL_MIN_PAIRS) -> np.ndarray:
-    """``fn(slice(0, size))``, computed as the concatenation of ``fn`` over contiguous slices of about equal length,
-    one per thread, each of at least ``least`` items (numpy's element-wise operations and gathers release the GIL)."""
-    parts = min(_threads(), max(1, size // least))
-    cuts = np.linspace(0, size, parts + 1).astype(np.int64)
-    return np.concatenate(_parallel_map(fn, [slice(a, b) for a, b in zip(cuts[:-1], cuts[1:], strict=True)]))
 
 
 class SparseUnavailableError(RuntimeError):
@@ -374,7 +338,7 @@ class _BlockIndex:
                           g0=bg, tight=tight, top_tight=top_tight, tree_tight=cKDTree(lifted_q, leafsize=LEAFSIZE))]
 
         top = [order[a:b] for a, b in zip(starts[:-1], starts[1:], strict=True)]
-        self.cubes = [c for part in _parallel_map(cube, top) for c in part]
+        self.cubes = [c for rows in top for c in cube(rows)]
         for k, c in enumerate(self.cubes):
             self.label[c.rows] = k
             self.local[c.rows] = np.arange(len(c.rows))
@@ -388,7 +352,7 @@ class _BlockIndex:
             found = c.tree_p.sparse_distance_matrix(c.tree_tight, radius, output_type="ndarray")
             return c.rows[found["i"]], c.cand[c.tight[found["j"]]], 0.5 * found["v"] ** 2 - c.top_p - c.top_tight
 
-        return _joined(_parallel_map(pairs_of, self.cubes))
+        return _joined([pairs_of(c) for c in self.cubes])
 
     def query_rows(self, rows: np.ndarray, fp: np.ndarray, gq: np.ndarray
              ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
@@ -411,7 +375,7 @@ class _BlockIndex:
             found = cKDTree(lifted, leafsize=LEAFSIZE).sparse_distance_matrix(tree_q, radius, output_type="ndarray")
             return self._exact(sel[found["i"]], c.cand[found["j"]], fp, gq)
 
-        return _joined(_parallel_map(rows_of, np.split(rows[order], np.flatnonzero(np.diff(label[order])) + 1)))
+        return _joined([rows_of(sel) for sel in np.split(rows[order], np.flatnonzero(np.diff(label[order])) + 1)])
 
     def query_cols(self, cols: np.ndarray, fp: np.ndarray, gq: np.ndarray, allowed: np.ndarray
              ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
@@ -434,7 +398,7 @@ class _BlockIndex:
             keep = allowed[i]
             return i[keep], j[keep], gap[keep]
 
-        return _joined(_parallel_map(cols_of, [c for c in self.cubes if wanted[c.cand].any()]))
+        return _joined([cols_of(c) for c in self.cubes if wanted[c.cand].any()])
 
     def _exact(self, i: np.ndarray, j: np.ndarray, fp: np.ndarray, gq: np.ndarray
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -573,8 +537,7 @@ class _Level:
         self.rows = np.repeat(np.arange(len(self.p), dtype=self.cols.dtype), np.diff(self.indptr))
         self.keys = self.rows.astype(np.int64) * len(self.q) + self.cols  # increasing: the CSR order
         self.pending = (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0))
-        fp, gq = f + eps * self.log_a, g + eps * self.log_b
-        self.cost = _in_slices(gap.size, lambda part: gap[part] + fp[self.rows[part]] + gq[self.cols[part]])
+        self.cost = gap + (f + eps * self.log_a)[self.rows] + (g + eps * self.log_b)[self.cols]
         return self._lower_overshoot(f, g, gap, eps)
 
     def update(self, f: np.ndarray, g: np.ndarray, eps: float) -> tuple[np.ndarray, np.ndarray] | None:
@@ -704,22 +667,11 @@ class _Level:
         """Set the kernel ``K_ij = exp[(f_i + g_j - C_ij) / eps]`` on the support (scalings back to 1)."""
         self.merge()
         self.fb, self.gb, self.eps = f.copy(), g.copy(), eps
-        self._set_kernel(_in_slices(self.cost.size, lambda part: np.exp(
-            (f[self.rows[part]] + g[self.cols[part]] - self.cost[part]) / eps)))
+        self._set_kernel(np.exp((f[self.rows] + g[self.cols] - self.cost) / eps))
 
     def _set_kernel(self, values: np.ndarray) -> None:
-        """The kernel, CSR with the stored pairs' structure, and its row blocks of about equal numbers of pairs, one
-        per thread (views of the same arrays), for the mat-vecs of :meth:`row_sums` and :meth:`col_sums`."""
-        shape = (len(self.p), len(self.q))
-        self.kernel = scipy.sparse.csr_matrix((values, self.cols, self.indptr), shape=shape)
-        parts = min(_threads(), max(1, values.size // PARALLEL_MIN_PAIRS))
-        cuts = np.unique(np.searchsorted(self.indptr, np.linspace(0, values.size, parts + 1)))
-        cuts[0], cuts[-1] = 0, shape[0]
-        self.row_blocks = []
-        for a, b in zip(cuts[:-1], cuts[1:], strict=True):
-            start, stop = self.indptr[a], self.indptr[b]
-            block = (values[start:stop], self.cols[start:stop], self.indptr[a : b + 1] - start)
-            self.row_blocks.append((a, b, scipy.sparse.csr_matrix(block, shape=(b - a, shape[1]))))
+        """The kernel: CSR with the stored pairs' structure."""
+        self.kernel = scipy.sparse.csr_matrix((values, self.cols, self.indptr), shape=(len(self.p), len(self.q)))
 
     def valid_for(self, f: np.ndarray, g: np.ndarray, eps: float, lag: float = 0.0) -> bool:
         """Whether every pair outside the support has ``C - f - g > truncation * eps - lag`` (see module
@@ -731,19 +683,13 @@ class _Level:
     def row_sums(self, g: np.ndarray) -> np.ndarray:
         """``sum_j K_ij beta_j exp((g_j - g^b_j) / eps)``: the row marginal up to the factor ``alpha_i u_i``."""
         scaled = self.b * np.exp((g - self.gb) / self.eps)
-        if len(self.row_blocks) == 1:
-            sums = self.kernel @ scaled
-        else:
-            sums = np.concatenate(_parallel_map(lambda block: block[2] @ scaled, self.row_blocks))
+        sums = self.kernel @ scaled
         return sums + self.pending_kernel @ scaled if self.pending[0].size else sums
 
     def col_sums(self, f: np.ndarray) -> np.ndarray:
         """``sum_i K_ij alpha_i exp((f_i - f^b_i) / eps)``: the column marginal up to the factor ``beta_j v_j``."""
         scaled = self.a * np.exp((f - self.fb) / self.eps)
-        if len(self.row_blocks) == 1:
-            sums = self.kernel.T @ scaled
-        else:
-            sums = sum(_parallel_map(lambda block: block[2].T @ scaled[block[0] : block[1]], self.row_blocks))
+        sums = self.kernel.T @ scaled
         return sums + self.pending_kernel.T @ scaled if self.pending[0].size else sums
 
     def residual(self, f: np.ndarray, sums: np.ndarray) -> float:
@@ -1074,21 +1020,16 @@ def _refine(level: _Level, f: np.ndarray, g: np.ndarray, coarse: tuple[Grid, Gri
 def _softmin(points: np.ndarray, parent: np.ndarray, pairs: scipy.sparse.csr_matrix, other_pts: np.ndarray,
              other_mass: np.ndarray, other_pot: np.ndarray, eps: float, lam: float) -> np.ndarray:
     """``-lam eps LSE_J [log m_J + (h_J - |x_k - y_J|^2 / 2) / eps]`` for each point ``x_k``, over the ``J`` of row
-    ``parent[k]`` of ``pairs`` (``m``, ``h``, ``y``: ``other_mass``, ``other_pot``, ``other_pts``); the points are
-    split among the threads."""
+    ``parent[k]`` of ``pairs`` (``m``, ``h``, ``y``: ``other_mass``, ``other_pot``, ``other_pts``)."""
+    start, count = pairs.indptr[parent], np.diff(pairs.indptr)[parent]
+    seg = np.concatenate([[0], np.cumsum(count)])
+    k = np.repeat(np.arange(len(points)), count)
+    partner = pairs.indices[np.arange(seg[-1]) + np.repeat(start - seg[:-1], count)]
+    diff = points[k] - other_pts[partner]
     offset = np.log(np.maximum(other_mass, 1e-300)) * eps + other_pot  # per coarse point, gathered once per pair
-
-    def part(sel: slice) -> np.ndarray:
-        start, count = pairs.indptr[parent[sel]], np.diff(pairs.indptr)[parent[sel]]
-        seg = np.concatenate([[0], np.cumsum(count)])
-        k = np.repeat(np.arange(len(count)), count)
-        partner = pairs.indices[np.arange(seg[-1]) + np.repeat(start - seg[:-1], count)]
-        diff = points[sel][k] - other_pts[partner]
-        logit = (offset[partner] - 0.5 * np.einsum("kd,kd->k", diff, diff)) / eps
-        top = np.maximum.reduceat(logit, seg[:-1])
-        return -lam * eps * (top + np.log(np.add.reduceat(np.exp(logit - top[k]), seg[:-1])))
-
-    return _in_slices(len(points), part, least=PARALLEL_MIN_PAIRS // 20)
+    logit = (offset[partner] - 0.5 * np.einsum("kd,kd->k", diff, diff)) / eps
+    top = np.maximum.reduceat(logit, seg[:-1])
+    return -lam * eps * (top + np.log(np.add.reduceat(np.exp(logit - top[k]), seg[:-1])))
 
 
 # ------------------------------------------------------------------------- differentiable reductions (torch)
