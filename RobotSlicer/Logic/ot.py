@@ -392,14 +392,14 @@ class RobotMatching:
         pot = self.potentials(s, init)
         reduction = pot.backend.split("+")[0]
         h = s.beta.log() + pot.g / pot.eps
-        lse = _lse(s.p, s.q, h, pot.eps, reduction, pot.support)
-        w = s.alpha * torch.exp(pot.f / pot.eps + lse)
         if reduction == "sparse":
             from . import sparse_ot
 
-            y_bar = sparse_ot.softmax_average(pot.support, s.p, s.q, h, pot.eps, lse, s.y)
+            lse, y_bar = sparse_ot.softmax_matching(pot.support, s.p, s.q, h, pot.eps, s.y)
         else:
+            lse = _lse(s.p, s.q, h, pot.eps, reduction, pot.support)
             y_bar = backends.softmax_average(s.p, s.q, h, pot.eps, lse, s.y, reduction)
+        w = s.alpha * torch.exp(pot.f / pot.eps + lse)
         return MatchingResult(v=y_bar - s.x, w=w, potentials=pot)
 
     def hard_match(self, x: Any, y: Any, *, alpha: Any = None, beta: Any = None, p: Any = None, q: Any = None

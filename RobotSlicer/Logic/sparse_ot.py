@@ -1041,7 +1041,11 @@ def _logits(support: Support, p: torch.Tensor, q: torch.Tensor, h: torch.Tensor,
 def logsumexp_cost(support: Support, p: torch.Tensor, q: torch.Tensor, h: torch.Tensor, eps: float) -> torch.Tensor:
     """``LSE_{j in support(i)} [h_j - |p_i - q_j|^2 / (2 eps)]``, shape (N,): :func:`backends.logsumexp_cost` on
     the kept pairs (rows without pairs give -inf). Differentiable in ``p``, ``q`` and ``h``."""
-    t = _logits(support, p, q, h, eps)
+    return _row_logsumexp(support, _logits(support, p, q, h, eps))
+
+
+def _row_logsumexp(support: Support, t: torch.Tensor) -> torch.Tensor:
+    """``LSE_{j in support(i)} t_ij`` for the logits ``t`` of the kept pairs, shape (N,)."""
     shift = torch.full((support.n,), -math.inf, dtype=t.dtype, device=t.device)
     shift = shift.scatter_reduce(0, support.rows, t.detach(), reduce="amax", include_self=True)
     safe = torch.where(torch.isfinite(shift), shift, torch.zeros_like(shift))
@@ -1050,12 +1054,16 @@ def logsumexp_cost(support: Support, p: torch.Tensor, q: torch.Tensor, h: torch.
     return safe + torch.log(sums)
 
 
-def softmax_average(support: Support, p: torch.Tensor, q: torch.Tensor, h: torch.Tensor, eps: float,
-                    lse: torch.Tensor, values: torch.Tensor) -> torch.Tensor:
-    """``sum_{j in support(i)} exp(h_j - |p_i - q_j|^2 / (2 eps) - lse_i) values_j``, shape (N, K)."""
-    weight = torch.exp(_logits(support, p, q, h, eps) - lse[support.rows])
+def softmax_matching(support: Support, p: torch.Tensor, q: torch.Tensor, h: torch.Tensor, eps: float,
+                     values: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``lse_i`` of :func:`logsumexp_cost` and the softmax average
+    ``sum_{j in support(i)} exp(h_j - |p_i - q_j|^2 / (2 eps) - lse_i) values_j``, shape (N, K), from one
+    evaluation of the logits (they cost ~0.1 s on the 2.6M pairs of 60k vessel points). Differentiable."""
+    t = _logits(support, p, q, h, eps)
+    lse = _row_logsumexp(support, t)
+    weight = torch.exp(t - lse[support.rows])
     out = torch.zeros(support.n, values.shape[1], dtype=values.dtype, device=values.device)
-    return out.index_add(0, support.rows, weight[:, None] * values[support.cols])
+    return lse, out.index_add(0, support.rows, weight[:, None] * values[support.cols])
 
 
 def argmax_cost(support: Support, p: torch.Tensor, q: torch.Tensor, h: torch.Tensor, eps: float) -> torch.Tensor:
