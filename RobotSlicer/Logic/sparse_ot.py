@@ -100,9 +100,12 @@ BLOCK_MIN_POINTS = 5000
 #: A cube of the support query whose potential, after its own quadratic fit, still spreads over more than
 #: SPLIT_SPREAD times the bound is halved along every axis (when it holds at least SPLIT_MIN_POINTS moving points):
 #: lifted coordinates spread that widely make the KD-trees visit tens of times more pairs than they return (60k
-#: vessel points, blur 1 mm, 40 mm cubes: spreads of 108 mm^2 (median) to 328 (p90) for a bound of 33).
+#: vessel points, blur 1 mm, 40 mm cubes: spreads of 108 mm^2 (median) to 328 (p90) for a bound of 33; the full
+#: query 1.1-1.5 -> 0.5 s, the index 0.5-0.7 -> 0.9-1.1 s at 256 points). Each part costs its own fit and trees, so
+#: small cubes are left whole (sparse_potentials, 30k / 60k points, medians in one process: SPLIT_MIN_POINTS 256
+#: 2.02 / 5.53 s, 1024 1.86 / 5.13 s, 2048 1.98 / 5.44 s, 4096 1.94 / 5.83 s; SPLIT_SPREAD 4 instead of 2: no gain).
 SPLIT_SPREAD = 2.0
-SPLIT_MIN_POINTS = 256
+SPLIT_MIN_POINTS = 1024
 #: Points per leaf of the KD-trees of the support queries: the dual-tree search of a fixed radius that holds tens of
 #: pairs per point is cheaper with larger leaves than scipy's 16 (60k vessel points, blur 1 mm, fine support of
 #: 4.1M pairs: 16 32 64 128 256 -> 2.2 1.7 1.5 1.4 1.5 s).
