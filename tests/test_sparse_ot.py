@@ -77,6 +77,22 @@ def test_sparse_matching_equals_exact_backend(vessel_patch, blur, reach):
         assert got.potentials.support.rows.numel() < 0.1 * len(x) * len(y)
 
 
+def test_plan_matching_equals_the_softmax_matching_of_the_kept_pairs(vessel_patch):
+    # without gradients the matching comes from the plan stored on the support (two sparse products); it must
+    # equal the torch reductions over the same pairs (which autograd needs), and match() must take it
+    x, y, a, b = (torch.tensor(v) for v in vessel_patch)
+    layer = RobotMatching(blur=1.0, reach=5.0, backend="sparse", tol=1e-4)
+    s = layer.shapes(x, y, a, b, None, None)
+    pot = layer.potentials(s)
+    lse, y_bar = sparse_ot.softmax_matching(pot.support, s.p, s.q, s.beta.log() + pot.g / pot.eps, pot.eps, s.y)
+    w, y_plan = sparse_ot.plan_matching(pot.support, s.y)
+    torch.testing.assert_close(w, s.alpha * torch.exp(pot.f / pot.eps + lse), rtol=1e-8, atol=0)
+    torch.testing.assert_close(y_plan, y_bar, rtol=0, atol=1e-8)  # mm
+    assert 0.2 < float(w.sum() / a.sum()) < 0.8  # unbalanced at reach 5 mm: part of the mass is not matched
+    result = layer.match(x, y, alpha=a, beta=b)
+    torch.testing.assert_close(result.v, y_plan - x, rtol=0, atol=1e-8)
+
+
 def test_sparse_backend_is_differentiable(vessel_patch):
     x, y, a, b = (torch.tensor(t) for t in vessel_patch)
     xt = x[:300].clone().requires_grad_(True)

@@ -340,7 +340,7 @@ class RobotMatching:
     def _extrapolate(self, s: Shapes, f: torch.Tensor, g: torch.Tensor, reduction: str, support: Any
                      ) -> tuple[torch.Tensor, torch.Tensor]:
         """GeomLoss's "last extrapolation": one Sinkhorn update with autograd on, when an input needs gradients."""
-        if not any(t.requires_grad for t in (s.x, s.y, s.p, s.q, s.alpha, s.beta)):
+        if not _differentiable(s):
             return f, g
         eps, lam = self.eps, _damping(self.eps, self.rho)
         f_new = -lam * eps * _lse(s.p, s.q, s.beta.log() + g / eps, eps, reduction, support)
@@ -395,6 +395,9 @@ class RobotMatching:
         if reduction == "sparse":
             from . import sparse_ot
 
+            if pot.support.weights is not None and not _differentiable(s):
+                w, y_bar = sparse_ot.plan_matching(pot.support, s.y)
+                return MatchingResult(v=y_bar - s.x, w=w, potentials=pot)
             lse, y_bar = sparse_ot.softmax_matching(pot.support, s.p, s.q, h, pot.eps, s.y)
         else:
             lse = _lse(s.p, s.q, h, pot.eps, reduction, pot.support)
@@ -430,6 +433,11 @@ class RobotMatching:
         cost = ((s.p[:, None, :] - s.q[None, :, :]) ** 2).sum(-1) / 2
         logits = s.alpha.log()[:, None] + s.beta.log()[None, :] + (pot.f[:, None] + pot.g[None, :] - cost) / pot.eps
         return logits.exp()
+
+
+def _differentiable(s: Shapes) -> bool:
+    """Whether an input of the matching needs gradients."""
+    return any(t.requires_grad for t in (s.x, s.y, s.p, s.q, s.alpha, s.beta))
 
 
 def _lse(p: torch.Tensor, q: torch.Tensor, h: torch.Tensor, eps: float, reduction: str, support: Any

@@ -168,20 +168,27 @@ class SparseUnavailableError(RuntimeError):
 
 @dataclass
 class Support:
-    """The kept pairs ``(rows[k], cols[k])`` of an N x M plan, sorted by row (CSR order), as int64 torch tensors."""
+    """The kept pairs ``(rows[k], cols[k])`` of an N x M plan, sorted by row (CSR order), as int64 torch tensors, and
+    (from :func:`sparse_potentials`) the plan ``pi_ij`` of Eq. ``trans_plan`` on them at the potentials returned,
+    which gives the matching without gradients in one sparse product (:func:`plan_matching`): its row masses
+    ``mass`` (float64, (N,)) and ``weights = pi_ij / mass_i`` (float64 scipy CSR; rows of 0 where no pair is kept),
+    kept apart so that rows of vanishing mass still have their averages."""
 
     rows: torch.Tensor
     cols: torch.Tensor
     n: int
     m: int
+    mass: np.ndarray | None = None
+    weights: scipy.sparse.csr_matrix | None = None
 
     def transpose(self) -> Support:
-        """The same pairs seen from the other cloud (sorted by column)."""
+        """The same pairs seen from the other cloud (sorted by column; without the plan's rows)."""
         order = torch.argsort(self.cols, stable=True)
         return Support(rows=self.cols[order], cols=self.rows[order], n=self.m, m=self.n)
 
     def to(self, device: torch.device) -> Support:
-        return Support(rows=self.rows.to(device), cols=self.cols.to(device), n=self.n, m=self.m)
+        return Support(rows=self.rows.to(device), cols=self.cols.to(device), n=self.n, m=self.m, mass=self.mass,
+                       weights=self.weights)
 
 
 # ----------------------------------------------------------------------------------------------------- support
@@ -971,8 +978,18 @@ def sparse_potentials(
     # Final support: the pairs within ``truncation`` of the final potentials (what the matching sums over).
     gap = fine.cost - (f + eps * fine.log_a)[fine.rows] - (g + eps * fine.log_b)[fine.cols]
     keep = gap <= (truncation + fine.log_size) * eps
-    support = Support(rows=torch.from_numpy(fine.rows[keep].astype(np.int64)),
-                      cols=torch.from_numpy(fine.cols[keep].astype(np.int64)), n=n, m=m)
+    rows, cols, gap = fine.rows[keep], fine.cols[keep], gap[keep]
+    # pi_ij = alpha_i beta_j exp((f_i + g_j - C_ij) / eps) = |alpha| |beta| exp(-gap_ij / eps) (gap: log-masses in),
+    # summed per row from its smallest gap
+    least = np.full(n, np.inf)
+    np.minimum.at(least, rows, gap)
+    scaled = np.exp(-(gap - least[rows]) / eps)
+    sums = np.bincount(rows, scaled, minlength=n)
+    mass = np.where(sums > 0, alpha.sum() * beta.sum() * np.exp(-np.where(sums > 0, least, 0.0) / eps) * sums, 0.0)
+    indptr = np.concatenate([[0], np.cumsum(np.bincount(rows, minlength=n))])
+    weights = scipy.sparse.csr_matrix((scaled / sums[rows], cols, indptr), shape=(n, m))
+    support = Support(rows=torch.from_numpy(rows.astype(np.int64)), cols=torch.from_numpy(cols.astype(np.int64)),
+                      n=n, m=m, mass=mass, weights=weights)
     log.debug("sparse: %d levels, %d coarse + %d fine iterations, %d fine support updates, %d cell corrections, "
               "residual %.3g", levels, it_coarse, it, fine.updates, corrections + fine.cell_corrections, residual)
     return SparseSolution(f=f, g=g, support=support, residual=residual, iterations=it,
@@ -1067,6 +1084,16 @@ def softmax_matching(support: Support, p: torch.Tensor, q: torch.Tensor, h: torc
     weight = torch.exp(t - lse[support.rows])
     out = torch.zeros(support.n, values.shape[1], dtype=values.dtype, device=values.device)
     return lse, out.index_add(0, support.rows, weight[:, None] * values[support.cols])
+
+
+def plan_matching(support: Support, values: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Without gradients, from the plan stored on the support: the row masses ``w_i = sum_j pi_ij`` and the
+    averages ``sum_j pi_ij values_j / w_i`` (the barycentres of Eq. ``robot_matching`` for ``values = y``; 0 on rows
+    without pairs, as :func:`softmax_matching`), in the dtype and on the device of ``values`` (one sparse product
+    instead of the logits of every kept pair: 60k vessel points, 2.6M pairs, ~0.3 s less)."""
+    average = support.weights @ values.detach().double().cpu().numpy()
+    return (torch.as_tensor(support.mass, dtype=values.dtype, device=values.device),
+            torch.as_tensor(average, dtype=values.dtype, device=values.device))
 
 
 def argmax_cost(support: Support, p: torch.Tensor, q: torch.Tensor, h: torch.Tensor, eps: float) -> torch.Tensor:
