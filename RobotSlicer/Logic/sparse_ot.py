@@ -320,13 +320,11 @@ class _BlockIndex:
             ball = np.asarray(near_tree.query_ball_point(
                 np.concatenate([(lo + hi) / 2, np.zeros(lifted.shape[1] - len(lo))]),
                 math.sqrt(2.0 * max(limit + top_g, 0.0)) + float(np.linalg.norm(hi - lo)) / 2), np.int64)
-            near = qh[ball] - np.clip(qh[ball], lo, hi)
-            return local(rows, ball[0.5 * np.einsum("md,md->m", near, near) - g_t[ball] <= limit])
+            return local(rows, ball[_box_bound(qh[ball], g_t[ball], lo, hi) <= limit])
 
         def local(rows: np.ndarray, cand: np.ndarray) -> list[_Cube]:
             bp, bq, bf, bg = _affine_change_of_variables(p[rows], q[cand], fp[rows], gq[cand])
-            near = bq - np.clip(bq, bp.min(0), bp.max(0))
-            reach = 0.5 * np.einsum("md,md->m", near, near) - bg - float(bf.max())  # a lower bound of the gaps
+            reach = _box_bound(bq, bg, bp.min(0), bp.max(0)) - float(bf.max())  # a lower bound of the gaps
             kept = reach <= bound + slack
             cand, bq, bg, tight = cand[kept], bq[kept], bg[kept], np.flatnonzero(reach[kept] <= bound)
             upper = p[rows] > (p[rows].min(0) + p[rows].max(0)) / 2
@@ -337,8 +335,7 @@ class _BlockIndex:
                 parts = []
                 for k in np.unique(octant):
                     sub = octant == k
-                    near = bq - np.clip(bq, bp[sub].min(0), bp[sub].max(0))
-                    reach = 0.5 * np.einsum("md,md->m", near, near) - bg - float(bf[sub].max())
+                    reach = _box_bound(bq, bg, bp[sub].min(0), bp[sub].max(0)) - float(bf[sub].max())
                     parts += local(rows[sub], cand[reach <= bound + slack])
                 return parts
             lifted_p, top_p = _lift(bp, bf, 0)
@@ -417,6 +414,18 @@ class _BlockIndex:
         gap = 0.5 * np.einsum("kd,kd->k", diff, diff) - fp[i] - gq[j]
         keep = gap <= self.bound
         return i[keep], j[keep], gap[keep]
+
+
+def _box_bound(q: np.ndarray, g: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """``|q_j - box|^2 / 2 - g_j`` for the box ``[lo, hi]``: minus the largest potential of the moving points in the
+    box, a lower bound of the gaps ``|p_i - q_j|^2 / 2 - f_i - g_j`` of every pair with ``p_i`` in it."""
+    near = q - np.clip(q, lo, hi)
+    return 0.5 * np.einsum("md,md->m", near, near) - g
+
+
+def _indptr(rows: np.ndarray, n: int) -> np.ndarray:
+    """CSR row pointers of pairs sorted by row."""
+    return np.concatenate([[0], np.cumsum(np.bincount(rows, minlength=n))])
 
 
 def _member(sorted_keys: np.ndarray, keys: np.ndarray) -> np.ndarray:
@@ -630,7 +639,7 @@ class _Level:
     def _set_pending(self, key: np.ndarray, rows: np.ndarray, cols: np.ndarray, cost: np.ndarray) -> None:
         """Pending pairs (sorted by key ``i M + j``) and their kernel at the absorbed potentials, CSR."""
         self.pending = (key, rows, cols, cost)
-        indptr = np.concatenate([[0], np.cumsum(np.bincount(rows, minlength=len(self.p)))])
+        indptr = _indptr(rows, len(self.p))
         values = np.exp((self.fb[rows] + self.gb[cols] - cost) / self.eps) if key.size else np.zeros(0)
         self.pending_kernel = scipy.sparse.csr_matrix((values, cols, indptr), shape=(len(self.p), len(self.q)))
 
@@ -690,21 +699,29 @@ class _Level:
         return drift <= self.built_margin - self.truncation * eps + lag
 
     # -------------------------------------------------------------- iterations
+    def row_scaling(self, f: np.ndarray) -> np.ndarray:
+        """``alpha_i u_i = alpha_i exp((f_i - f^b_i) / eps)``."""
+        return self.a * np.exp((f - self.fb) / self.eps)
+
+    def col_scaling(self, g: np.ndarray) -> np.ndarray:
+        """``beta_j v_j = beta_j exp((g_j - g^b_j) / eps)``."""
+        return self.b * np.exp((g - self.gb) / self.eps)
+
     def row_sums(self, g: np.ndarray) -> np.ndarray:
         """``sum_j K_ij beta_j exp((g_j - g^b_j) / eps)``: the row marginal up to the factor ``alpha_i u_i``."""
-        scaled = self.b * np.exp((g - self.gb) / self.eps)
+        scaled = self.col_scaling(g)
         sums = self.kernel @ scaled
         return sums + self.pending_kernel @ scaled if self.pending[0].size else sums
 
     def col_sums(self, f: np.ndarray) -> np.ndarray:
         """``sum_i K_ij alpha_i exp((f_i - f^b_i) / eps)``: the column marginal up to the factor ``beta_j v_j``."""
-        scaled = self.a * np.exp((f - self.fb) / self.eps)
+        scaled = self.row_scaling(f)
         sums = self.kernel.T @ scaled
         return sums + self.pending_kernel.T @ scaled if self.pending[0].size else sums
 
     def residual(self, f: np.ndarray, sums: np.ndarray) -> float:
         """:func:`RobotSlicer.Logic.ot.marginal_residual` of the truncated plan."""
-        row = self.a * np.exp((f - self.fb) / self.eps) * sums
+        row = self.row_scaling(f) * sums
         target = self.a if self.rho is None else self.a * np.exp(-f / self.rho)
         return float(np.abs(row - target).sum() / self.a.sum())
 
@@ -778,10 +795,8 @@ class _Level:
         n_rows, n_cols = int(rows.max()) + 1, int(cols.max()) + 1
         self.merge()  # the pending pairs of the support updates into the kernel read here
         # pi_ij = alpha_i u_i K_ij beta_j v_j, summed over the cells: P = R diag(alpha u) K diag(beta v) C
-        scaled_rows = scipy.sparse.csr_matrix((self.a * np.exp((f - self.fb) / self.eps),
-                                               (rows, np.arange(len(f)))), shape=(n_rows, len(f)))
-        scaled_cols = scipy.sparse.csr_matrix((self.b * np.exp((g - self.gb) / self.eps),
-                                               (np.arange(len(g)), cols)), shape=(len(g), n_cols))
+        scaled_rows = scipy.sparse.csr_matrix((self.row_scaling(f), (rows, np.arange(len(f)))), shape=(n_rows, len(f)))
+        scaled_cols = scipy.sparse.csr_matrix((self.col_scaling(g), (np.arange(len(g)), cols)), shape=(len(g), n_cols))
         plan = (scaled_rows @ self.kernel @ scaled_cols).tocoo()
         x, y = cell_scaling(plan.row, plan.col, plan.data, np.bincount(rows, self.a, n_rows),
                             np.bincount(cols, self.b, n_cols), CELL_SHIFT)
@@ -978,23 +993,30 @@ def sparse_potentials(
     # Final support: the pairs within ``truncation`` of the final potentials (what the matching sums over).
     gap = fine.cost - (f + eps * fine.log_a)[fine.rows] - (g + eps * fine.log_b)[fine.cols]
     keep = gap <= (truncation + fine.log_size) * eps
-    rows, cols, gap = fine.rows[keep], fine.cols[keep], gap[keep]
-    # pi_ij = alpha_i beta_j exp((f_i + g_j - C_ij) / eps) = |alpha| |beta| exp(-gap_ij / eps) (gap: log-masses in),
-    # summed per row from its smallest gap
-    least = np.full(n, np.inf)
-    np.minimum.at(least, rows, gap)
-    scaled = np.exp(-(gap - least[rows]) / eps)
-    sums = np.bincount(rows, scaled, minlength=n)
-    mass = np.where(sums > 0, alpha.sum() * beta.sum() * np.exp(-np.where(sums > 0, least, 0.0) / eps) * sums, 0.0)
-    indptr = np.concatenate([[0], np.cumsum(np.bincount(rows, minlength=n))])
-    weights = scipy.sparse.csr_matrix((scaled / sums[rows], cols, indptr), shape=(n, m))
-    support = Support(rows=torch.from_numpy(rows.astype(np.int64)), cols=torch.from_numpy(cols.astype(np.int64)),
-                      n=n, m=m, mass=mass, weights=weights)
+    support = _support_with_plan(fine.rows[keep], fine.cols[keep], gap[keep], n, m, eps,
+                                 float(alpha.sum() * beta.sum()))
     log.debug("sparse: %d levels, %d coarse + %d fine iterations, %d fine support updates, %d cell corrections, "
               "residual %.3g", levels, it_coarse, it, fine.updates, corrections + fine.cell_corrections, residual)
     return SparseSolution(f=f, g=g, support=support, residual=residual, iterations=it,
                           rebuilds=rebuilds + fine.rebuilds, updates=updates + fine.updates, levels=levels,
                           corrections=corrections + fine.cell_corrections)
+
+
+def _support_with_plan(rows: np.ndarray, cols: np.ndarray, gap: np.ndarray, n: int, m: int, eps: float,
+                       total: float) -> Support:
+    """The :class:`Support` of the pairs ``(rows, cols)`` (CSR order) with the plan on them:
+    ``pi_ij = alpha_i beta_j exp((f_i + g_j - C_ij) / eps) = |alpha| |beta| exp(-gap_ij / eps)`` (``gap`` with the
+    log-masses in, ``total = |alpha| |beta|``), each row summed from its smallest gap so that no row underflows."""
+    least = np.full(n, np.inf)
+    np.minimum.at(least, rows, gap)
+    scaled = np.exp(-(gap - least[rows]) / eps)
+    sums = np.bincount(rows, scaled, minlength=n)
+    mass = np.zeros(n)
+    has = sums > 0
+    mass[has] = total * np.exp(-least[has] / eps) * sums[has]
+    weights = scipy.sparse.csr_matrix((scaled / sums[rows], cols, _indptr(rows, n)), shape=(n, m))
+    return Support(rows=torch.from_numpy(rows.astype(np.int64)), cols=torch.from_numpy(cols.astype(np.int64)), n=n,
+                   m=m, mass=mass, weights=weights)
 
 
 def _refine(level: _Level, f: np.ndarray, g: np.ndarray, coarse: tuple[Grid, Grid],
