@@ -184,6 +184,25 @@ def test_cell_correction_moves_the_mass_between_weakly_coupled_lungs(vessel_pair
     assert abs(net - imbalance) <= 5e-4
 
 
+def test_iterations_stopped_after_a_cell_correction_have_exact_columns(vessel_pair, monkeypatch):
+    # the stopping test measures the row marginal only (the g-update of every iteration makes the columns exact): a
+    # cell correction shifts both potentials, so it must end with that g-update too. With corrections forced every
+    # few iterations (STALL 2) the columns of 2,000 vessel points were off by up to 1.3e-3 (> tol) on return.
+    monkeypatch.setattr(sparse_ot, "STALL", 2)
+    source, target = vessel_pair
+    idx = np.sort(np.random.default_rng(2).choice(len(source), 2000, replace=False))
+    x, y = source.points[idx], target.points[idx]
+    x, y = x - y.mean(0), y - y.mean(0)
+    a, b = source.masses()[idx], target.masses()[idx]
+    a, b = a / a.sum(), b / b.sum()
+    sol = sparse_ot.sparse_potentials(x, y, a, b, blur=1.0, reach=None, tol=1e-3, max_iter=300)
+    assert sol.residual <= 1e-3 and sol.corrections >= 5
+    rows, cols = sol.support.rows.numpy(), sol.support.cols.numpy()
+    plan = a[rows] * b[cols] * np.exp(sol.f[rows] + sol.g[cols] - ((x[rows] - y[cols]) ** 2).sum(1) / 2)  # eps 1
+    assert np.abs(np.bincount(rows, plan, 2000) - a).sum() <= 1e-3
+    assert np.abs(np.bincount(cols, plan, 2000) - b).sum() <= 1e-5
+
+
 @pytest.mark.parametrize("split", [False, True])
 def test_block_index_queries_at_moved_potentials_are_exact(monkeypatch, split):
     # the stored KD-trees of a support's index (built at fp, gq) give exactly the pairs below the bound of any moving

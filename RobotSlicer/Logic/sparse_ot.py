@@ -766,6 +766,8 @@ class _Level:
             history.append(residual)
             if memory and self.rho is None and len(history) > STALL and residual > 0.5 * history[-1 - STALL]:
                 f, g = self.cell_correction(f, g, eps)
+                # the g-update of an iteration: the stopping test measures the rows only, the columns must be exact
+                g = self.gb - eps * np.log(self.col_sums(f))
                 history = []
                 accel.reset()
                 continue
