@@ -136,6 +136,9 @@ EXTEND = 20.0
 MEMORY = 8
 #: The acceleration restarts when the marginal residual exceeds this factor times the best one reached.
 RESTART = 2.0
+#: Anderson's least squares drop the directions whose squared singular value is below GRAM_RCOND times the largest
+#: (the normal equations resolve no finer; ``lstsq`` on the 60k x 8 differences cost ~2 ms per iteration).
+GRAM_RCOND = 1e-14
 #: Most Sinkhorn iterations per coarse level.
 COARSE_ITER = 100
 #: Balanced iterations whose residual did not halve over the last STALL iterations get a cell correction
@@ -469,6 +472,21 @@ def truncated_pairs(p: np.ndarray, q: np.ndarray, fp: np.ndarray, gq: np.ndarray
     return i, j, gap, index.fp0, index.gq0
 
 
+def spatial_order(points: np.ndarray, bits: int = 10) -> np.ndarray:
+    """The permutation that sorts ``points`` (N, D) along the Z-order (Morton) curve of the grid of ``2^bits`` cells
+    per axis spanning their bounding box: points close in space end up close in memory, so that the gathers of the
+    sparse mat-vecs (``K v`` reads ``v`` at the columns of each row) and of the support builds stay in cache."""
+    bits = min(bits, 62 // max(points.shape[1], 1))  # the interleaved code fits an int64
+    extent = float(np.ptp(points, axis=0).max()) if len(points) else 0.0
+    scale = (2**bits - 1) / extent if extent > 0 else 0.0
+    cell = ((points - points.min(0)) * scale).astype(np.int64)  # 0 .. 2^bits - 1 on each axis
+    code = np.zeros(len(points), np.int64)
+    for bit in range(bits):
+        for axis in range(points.shape[1]):
+            code |= ((cell[:, axis] >> bit) & 1) << (bit * points.shape[1] + axis)
+    return np.argsort(code, kind="stable")
+
+
 def cell_index(points: np.ndarray, origin: np.ndarray, cell: float) -> np.ndarray:
     """Index (0, 1, ... in lexicographic order of the cells) of the grid cell of spacing ``cell`` anchored at
     ``origin`` that holds each point."""
@@ -668,19 +686,19 @@ class _Level:
         on the support (CSR order), or on the pairs ``(rows, cols)`` only (the new pairs of :meth:`update`; the
         stored ones had their gaps brought back above 0 by the Sinkhorn updates).
         """
-        if rows is None:
-            rows, cols = self.rows, self.cols
-            row_min = np.minimum.reduceat(gap, self.indptr[:-1]) if gap.size else np.zeros(len(f))
-        else:
-            row_min = np.full(len(f), np.inf)
-            np.minimum.at(row_min, rows, gap)
-        row_drop = np.where(row_min < -OVERSHOOT * eps, row_min, 0.0)
-        f = f + row_drop
-        gap = gap - row_drop[rows]
-        col_min = np.full(len(g), np.inf)
-        np.minimum.at(col_min, cols, gap)
-        g = g + np.where(col_min < -OVERSHOOT * eps, col_min, 0.0)
-        return f, g
+        rows, cols = (self.rows, self.cols) if rows is None else (rows, cols)
+        # only the pairs below the threshold can lower a potential (lowering a row only raises its gaps)
+        low = np.flatnonzero(gap < -OVERSHOOT * eps)
+        if not low.size:
+            return f, g
+        rows, cols, gap = rows[low], cols[low], gap[low]
+        row_min = np.zeros(len(f))
+        np.minimum.at(row_min, rows, gap)
+        f = f + row_min
+        gap = gap - row_min[rows]
+        col_min = np.zeros(len(g))
+        np.minimum.at(col_min, cols, np.where(gap < -OVERSHOOT * eps, gap, 0.0))
+        return f, g + col_min
 
     def absorb(self, f: np.ndarray, g: np.ndarray, eps: float) -> None:
         """Set the kernel ``K_ij = exp[(f_i + g_j - C_ij) / eps]`` on the support (scalings back to 1)."""
@@ -881,6 +899,7 @@ class Anderson:
         # the column order does not matter to the least-squares fit, so nothing is ever shifted or re-stacked
         self.d_res = np.zeros((len(weight), memory), order="F")
         self.d_t = np.zeros((len(weight), memory), order="F")
+        self.gram = np.zeros((memory, memory))  # d_res^T d_res, one row and column updated per step
         self.reset()
 
     def reset(self) -> None:
@@ -899,12 +918,17 @@ class Anderson:
         if self.f_prev is not None:
             np.subtract(res, self.res_prev, out=self.d_res[:, self.head])
             np.subtract(t, self.t_prev, out=self.d_t[:, self.head])
-            self.head = (self.head + 1) % self.memory
             self.count = min(self.count + 1, self.memory)
+            self.gram[self.head, : self.count] = self.gram[: self.count, self.head] = (
+                self.d_res[:, self.head] @ self.d_res[:, : self.count])
+            self.head = (self.head + 1) % self.memory
         self.f_prev, self.t_prev, self.res_prev = f, t, res
         if not self.count:
             return t
-        gamma = np.linalg.lstsq(self.d_res[:, : self.count], res, rcond=1e-10)[0]
+        # least squares on the normal equations, directions of relative curvature below GRAM_RCOND dropped
+        ev, vec = np.linalg.eigh(self.gram[: self.count, : self.count])
+        keep = ev > GRAM_RCOND * ev[-1]
+        gamma = vec[:, keep] @ ((vec[:, keep].T @ (self.d_res[:, : self.count].T @ res)) / ev[keep])
         return t - self.d_t[:, : self.count] @ gamma
 
 
@@ -965,6 +989,9 @@ def sparse_potentials(
     """
     rho = None if reach is None else reach * reach
     n, m = len(p), len(q)
+    # solved with both clouds in Z-order: neighbours in space are neighbours in memory (see spatial_order)
+    order_p, order_q = spatial_order(p), spatial_order(q)
+    p, q, alpha, beta = p[order_p], q[order_q], alpha[order_p], beta[order_q]
     # not sparse: more pairs per point than allowed, or a good part of all pairs (a dense backend is then better)
     fine = _Level(p, q, alpha, beta, rho, truncation, int(min(max_pairs_per_point * (n + m), DENSE_FRACTION * n * m)))
     levels, rebuilds, updates, corrections, it_coarse = 1, 0, 0, 0, 0
@@ -995,20 +1022,24 @@ def sparse_potentials(
     # Final support: the pairs within ``truncation`` of the final potentials (what the matching sums over).
     gap = fine.cost - (f + eps * fine.log_a)[fine.rows] - (g + eps * fine.log_b)[fine.cols]
     keep = gap <= (truncation + fine.log_size) * eps
-    support = _support_with_plan(fine.rows[keep], fine.cols[keep], gap[keep], n, m, eps,
+    support = _support_with_plan(order_p[fine.rows[keep]], order_q[fine.cols[keep]], gap[keep], n, m, eps,
                                  float(alpha.sum() * beta.sum()))
+    f_out, g_out = np.empty(n), np.empty(m)
+    f_out[order_p], g_out[order_q] = f, g
     log.debug("sparse: %d levels, %d coarse + %d fine iterations, %d fine support updates, %d cell corrections, "
               "residual %.3g", levels, it_coarse, it, fine.updates, corrections + fine.cell_corrections, residual)
-    return SparseSolution(f=f, g=g, support=support, residual=residual, iterations=it,
+    return SparseSolution(f=f_out, g=g_out, support=support, residual=residual, iterations=it,
                           rebuilds=rebuilds + fine.rebuilds, updates=updates + fine.updates, levels=levels,
                           corrections=corrections + fine.cell_corrections)
 
 
 def _support_with_plan(rows: np.ndarray, cols: np.ndarray, gap: np.ndarray, n: int, m: int, eps: float,
                        total: float) -> Support:
-    """The :class:`Support` of the pairs ``(rows, cols)`` (CSR order) with the plan on them:
+    """The :class:`Support` of the pairs ``(rows, cols)`` (no duplicates, any order) with the plan on them:
     ``pi_ij = alpha_i beta_j exp((f_i + g_j - C_ij) / eps) = |alpha| |beta| exp(-gap_ij / eps)`` (``gap`` with the
     log-masses in, ``total = |alpha| |beta|``), each row summed from its smallest gap so that no row underflows."""
+    by_row = scipy.sparse.coo_matrix((gap, (rows, cols)), shape=(n, m)).tocsr()  # grouped by row (counting sort)
+    rows, cols, gap = np.repeat(np.arange(n), np.diff(by_row.indptr)), by_row.indices, by_row.data
     least = np.full(n, np.inf)
     np.minimum.at(least, rows, gap)
     scaled = np.exp(-(gap - least[rows]) / eps)
@@ -1016,9 +1047,9 @@ def _support_with_plan(rows: np.ndarray, cols: np.ndarray, gap: np.ndarray, n: i
     mass = np.zeros(n)
     has = sums > 0
     mass[has] = total * np.exp(-least[has] / eps) * sums[has]
-    weights = scipy.sparse.csr_matrix((scaled / sums[rows], cols, _indptr(rows, n)), shape=(n, m))
-    return Support(rows=torch.from_numpy(rows.astype(np.int64)), cols=torch.from_numpy(cols.astype(np.int64)), n=n,
-                   m=m, mass=mass, weights=weights)
+    weights = scipy.sparse.csr_matrix((scaled / sums[rows], cols, by_row.indptr), shape=(n, m))
+    return Support(rows=torch.from_numpy(rows), cols=torch.from_numpy(cols.astype(np.int64)), n=n, m=m, mass=mass,
+                   weights=weights)
 
 
 def _refine(level: _Level, f: np.ndarray, g: np.ndarray, coarse: tuple[Grid, Grid],
