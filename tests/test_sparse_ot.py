@@ -55,6 +55,18 @@ def test_truncated_pairs_are_exactly_the_pairs_below_the_bound(block, split, mon
         assert len(sparse_ot._BlockIndex(p, q, fp2, gq2, bound, block=block).cubes) > 5 * cubes
 
 
+def test_csr_order_sorts_pairs_by_row_then_column_like_numpy():
+    # the radix sort through scipy's CSR -> CSC conversion against numpy's lexsort, with empty rows and columns
+    rng = np.random.default_rng(0)
+    keys = rng.choice(40 * 50, 700, replace=False)
+    i, j = keys // 50, keys % 50
+    order, indptr = sparse_ot._csr_order(i, j, 40, 50)
+    assert np.array_equal(order, np.lexsort((j, i)))
+    assert np.array_equal(indptr, np.concatenate([[0], np.cumsum(np.bincount(i, minlength=40))]))
+    stable, starts = sparse_ot._counting_sort(i, 40)
+    assert np.array_equal(stable, np.argsort(i, kind="stable")) and np.array_equal(starts, indptr)
+
+
 @pytest.mark.parametrize(("blur", "reach"), [(2.0, None), (2.0, 10.0), (1.0, 5.0)])
 def test_sparse_matching_equals_exact_backend(vessel_patch, blur, reach):
     x, y, a, b = vessel_patch

@@ -434,6 +434,26 @@ def _indptr(rows: np.ndarray, n: int) -> np.ndarray:
     return np.concatenate([[0], np.cumsum(np.bincount(rows, minlength=n))])
 
 
+def _counting_sort(keys: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray]:
+    """The stable permutation that sorts ``keys`` (integers in ``[0, size)``) and the start of each key's run
+    (``size + 1`` offsets): one counting sort, scipy's CSR -> CSC conversion of the matrix with one entry per key
+    (which lists the entries of each column by increasing row). A comparison sort of 4M keys costs ~4x more."""
+    count = len(keys)
+    index = np.int32 if max(count, size) < 2**31 - 1 else np.int64
+    one_per_row = scipy.sparse.csr_matrix((np.ones(count, bool), keys.astype(index, copy=False),
+                                           np.arange(count + 1, dtype=index)), shape=(count, size))
+    by_key = one_per_row.tocsc()
+    return by_key.indices, by_key.indptr
+
+
+def _csr_order(i: np.ndarray, j: np.ndarray, n: int, m: int) -> tuple[np.ndarray, np.ndarray]:
+    """The permutation that sorts the pairs ``(i, j)`` by row, then column (a two-pass radix sort of
+    :func:`_counting_sort`), and the CSR row pointers of the sorted pairs."""
+    by_col = _counting_sort(j, m)[0]
+    by_row, indptr = _counting_sort(i[by_col], n)
+    return by_col[by_row], indptr
+
+
 def _member(sorted_keys: np.ndarray, keys: np.ndarray) -> np.ndarray:
     """Whether each of ``keys`` is in ``sorted_keys`` (increasing)."""
     if not sorted_keys.size:
@@ -569,11 +589,10 @@ class _Level:
     def _set_pairs(self, i: np.ndarray, j: np.ndarray, gap: np.ndarray, f: np.ndarray, g: np.ndarray, eps: float
                    ) -> tuple[np.ndarray, np.ndarray]:
         """Store the pairs ``(i, j)`` (no duplicates; ``gap``: ``C - f' - g'`` at ``(f, g)``) and their costs in
-        canonical CSR order (by row, then column: scipy's counting sort, which keeps explicit zeros); returns
+        canonical CSR order (by row, then column: :func:`_csr_order`); returns
         ``(f, g)`` lowered where they overshoot (:meth:`_lower_overshoot`)."""
-        pairs = scipy.sparse.coo_matrix((gap, (i, j)), shape=(len(self.p), len(self.q))).tocsr()
-        pairs.sort_indices()
-        self.indptr, self.cols, gap = pairs.indptr, pairs.indices, pairs.data
+        order, self.indptr = _csr_order(i, j, len(self.p), len(self.q))
+        self.cols, gap = j[order].astype(self.indptr.dtype), gap[order]
         self.rows = np.repeat(np.arange(len(self.p), dtype=self.cols.dtype), np.diff(self.indptr))
         self.keys = self.rows.astype(np.int64) * len(self.q) + self.cols  # increasing: the CSR order
         self.pending = (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0))
@@ -1041,18 +1060,20 @@ def _support_with_plan(rows: np.ndarray, cols: np.ndarray, gap: np.ndarray, n: i
     """The :class:`Support` of the pairs ``(rows, cols)`` (no duplicates, any order) with the plan on them:
     ``pi_ij = alpha_i beta_j exp((f_i + g_j - C_ij) / eps) = |alpha| |beta| exp(-gap_ij / eps)`` (``gap`` with the
     log-masses in, ``total = |alpha| |beta|``), each row summed from its smallest gap so that no row underflows."""
-    by_row = scipy.sparse.coo_matrix((gap, (rows, cols)), shape=(n, m)).tocsr()  # grouped by row (counting sort)
-    rows, cols, gap = np.repeat(np.arange(n), np.diff(by_row.indptr)), by_row.indices, by_row.data
+    order, indptr = _counting_sort(rows, n)  # grouped by row
+    rows, cols, gap = rows[order], cols[order], gap[order]
     least = np.full(n, np.inf)
-    np.minimum.at(least, rows, gap)
+    nonempty = np.flatnonzero(np.diff(indptr))
+    if nonempty.size:
+        least[nonempty] = np.minimum.reduceat(gap, indptr[nonempty])
     scaled = np.exp(-(gap - least[rows]) / eps)
     sums = np.bincount(rows, scaled, minlength=n)
     mass = np.zeros(n)
     has = sums > 0
     mass[has] = total * np.exp(-least[has] / eps) * sums[has]
-    weights = scipy.sparse.csr_matrix((scaled / sums[rows], cols, by_row.indptr), shape=(n, m))
-    return Support(rows=torch.from_numpy(rows), cols=torch.from_numpy(cols.astype(np.int64)), n=n, m=m, mass=mass,
-                   weights=weights)
+    weights = scipy.sparse.csr_matrix((scaled / sums[rows], cols, indptr), shape=(n, m))
+    return Support(rows=torch.from_numpy(rows.astype(np.int64)), cols=torch.from_numpy(cols.astype(np.int64)), n=n,
+                   m=m, mass=mass, weights=weights)
 
 
 def _refine(level: _Level, f: np.ndarray, g: np.ndarray, coarse: tuple[Grid, Grid],
@@ -1077,8 +1098,9 @@ def _refine(level: _Level, f: np.ndarray, g: np.ndarray, coarse: tuple[Grid, Gri
     keep = ((gap <= EXTEND * level.eps) | (gap <= np.minimum.reduceat(gap, level.indptr[:-1])[level.rows])
             | (gap <= col_min[level.cols]))
     shape = (len(level.p), len(level.q))
-    rows_csr = scipy.sparse.coo_matrix((np.ones(int(keep.sum())), (level.rows[keep], level.cols[keep])), shape)
-    rows_csr = rows_csr.tocsr()
+    kept_rows = level.rows[keep]  # CSR order
+    rows_csr = scipy.sparse.csr_matrix((np.ones(kept_rows.size), level.cols[keep], _indptr(kept_rows, shape[0])),
+                                       shape)
     cols_csr = rows_csr.T.tocsr()
     f_coarse = _softmin(level.p, np.arange(len(level.p)), rows_csr, level.q, level.b, g, eps, lam)
     out = []
