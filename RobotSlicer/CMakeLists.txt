@@ -38,6 +38,7 @@ set(MODULE_PYTHON_SCRIPTS
   Logic/projection.py
   Logic/report_figure.py
   Logic/sparse_ot.py
+  Logic/support_index.py
   Logic/synthetic/__init__.py
   Logic/synthetic/__main__.py
   Logic/synthetic/augmentation.py

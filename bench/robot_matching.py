@@ -40,7 +40,10 @@ timed call runs. Peak memory: the kernel's resident-set high-water mark is reset
 (``/proc/self/clear_refs``) and ``peak +MB`` is ``VmHWM`` after the call minus ``VmRSS`` before it (without
 ``/proc``: the rise of ``getrusage().ru_maxrss``); ``proc MB`` is the process's ``ru_maxrss`` at the end.
 
-Sinkhorn iterations are capped by ``--max-iter`` and stop at ``--tol`` on the relative L1 marginal violation of the
+Sinkhorn iterations are capped by ``--max-iter`` (``--peer-max-iter`` for the tensorized, online and multiscale
+backends when given: 0 times GeomLoss's own epsilon-scaling, the potentials GeomLoss returns, without the layer's
+convergence loop -- the cheapest the peers can be; on these clouds at blur 1 mm they then stop at residuals of
+0.1-0.5) and stop at ``--tol`` on the relative L1 marginal violation of the
 plan (:func:`RobotSlicer.Logic.ot.marginal_residual`); the table prints the residual reached and whether it met
 ``tol``, so that the reader sees how converged each timing is. The matchings are compared with a reference: the RobOT
 row with the smallest residual at that size.
@@ -178,11 +181,17 @@ def _run_robot(method: str, data: dict[str, Any], args: argparse.Namespace) -> t
     from RobotSlicer.Logic.ot import RobotMatching
 
     layer = RobotMatching(blur=args.blur, reach=None, backend=method, normalize=True, tol=args.tol,
-                          max_iter=args.max_iter)
+                          max_iter=_max_iter(method, args))
     result = layer.match(data["x"], data["y"], alpha=data["alpha"], beta=data["beta"])
     pot = result.potentials
     return result.v, {"iterations": pot.iterations, "residual": pot.residual, "converged": pot.converged,
                       "backend": pot.backend}
+
+
+def _max_iter(method: str, args: argparse.Namespace) -> int:
+    """The cap on the final Sinkhorn iterations of ``method``: ``--peer-max-iter`` for the KeOps and dense backends
+    when given (0: GeomLoss's epsilon-scaling alone, as GeomLoss returns its potentials), else ``--max-iter``."""
+    return args.max_iter if method == "sparse" or args.peer_max_iter is None else args.peer_max_iter
 
 
 def _run_pot(data: dict[str, Any], args: argparse.Namespace) -> tuple[Any, dict[str, Any]]:
@@ -274,6 +283,8 @@ def run_case(size: int, method: str, args: argparse.Namespace, tmp: Path) -> Row
            "--worker-method", method, "--worker-out", str(out), "--shared", str(args.shared), "--tol", str(args.tol),
            "--max-iter", str(args.max_iter), "--blur", str(args.blur), "--seed", str(args.seed),
            "--jitter", str(args.jitter), "--growth", args.growth]
+    if args.peer_max_iter is not None:
+        cmd += ["--peer-max-iter", str(args.peer_max_iter)]
     env = os.environ.copy()
     if args.threads:
         cmd += ["--threads", str(args.threads)]
@@ -374,7 +385,9 @@ def render(cells: list[list[str]]) -> str:
 def notes(args: argparse.Namespace, rows: list[Row]) -> str:
     text = [
         f"Settings: balanced OT, blur {args.blur:g} mm (eps = {args.blur**2:g} mm^2), float32, tol {args.tol:g}, "
-        f"max-iter {args.max_iter}, timeout {args.timeout:g} s per case, seed {args.seed}, jitter {args.jitter:g} mm, "
+        f"max-iter {args.max_iter}"
+        + ("" if args.peer_max_iter is None else f" (tensorized, online, multiscale: {args.peer_max_iter})")
+        + f", timeout {args.timeout:g} s per case, seed {args.seed}, jitter {args.jitter:g} mm, "
         f"growth above 30k: {args.growth}.",
         "- time s: one RobotMatching.match call (GeomLoss warm start + final Sinkhorn + matching); POT: cost + "
         "ot.sinkhorn + matching; NN: cKDTree build + query. Kernels are warmed up once per process before timing, "
@@ -406,6 +419,10 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--baselines", default=",".join(BASELINES), help="baselines (pot, nn), comma-separated; '' "
                         "for none")
     parser.add_argument("--max-iter", type=int, default=200, help="cap on the final Sinkhorn iterations")
+    parser.add_argument("--peer-max-iter", type=int, default=None,
+                        help="cap on the final iterations of the tensorized, online and multiscale backends "
+                             "(default: --max-iter); 0 times GeomLoss's epsilon-scaling alone, as GeomLoss returns its "
+                             "potentials (its residual is in the table)")
     parser.add_argument("--tol", type=float, default=1e-3, help="target marginal residual")
     parser.add_argument("--blur", type=float, default=1.0, help="entropic blur sigma in mm")
     parser.add_argument("--timeout", type=float, default=900.0,
