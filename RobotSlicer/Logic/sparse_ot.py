@@ -753,19 +753,22 @@ def sparse_potentials(
         level, grids = new, (gp, gq)
     eps = blur * blur
     f, g = _refine(level, f, g, grids, (None, None), p, q, eps)
+    del level, grids  # the coarse kernels go before the fine support is built (peak memory)
     f, g, residual, it = fine.solve(f, g, eps, tol, max_iter, memory)
+    rebuilds, updates, corrections = (rebuilds + fine.rebuilds, updates + fine.updates,
+                                      corrections + fine.cell_corrections)
+    log.debug("sparse: %d levels, %d coarse + %d fine iterations, %d fine support updates, %d cell corrections, "
+              "residual %.3g", levels, it_coarse, it, fine.updates, corrections, residual)
     # Final support: the pairs within ``truncation`` of the final potentials (what the matching sums over).
     gap = fine.cost - (f + eps * fine.log_a)[fine.rows] - (g + eps * fine.log_b)[fine.cols]
     keep = gap <= (truncation + fine.log_size) * eps
-    support = _support_with_plan(order_p[fine.rows[keep]], order_q[fine.cols[keep]], gap[keep], n, m, eps,
-                                 float(alpha.sum() * beta.sum()))
+    rows, cols, gap = order_p[fine.rows[keep]], order_q[fine.cols[keep]], gap[keep]
+    del fine, keep  # its pairs, kernel and query index (~60 bytes per stored pair) before the plan is built
+    support = _support_with_plan(rows, cols, gap, n, m, eps, float(alpha.sum() * beta.sum()))
     f_out, g_out = np.empty(n), np.empty(m)
     f_out[order_p], g_out[order_q] = f, g
-    log.debug("sparse: %d levels, %d coarse + %d fine iterations, %d fine support updates, %d cell corrections, "
-              "residual %.3g", levels, it_coarse, it, fine.updates, corrections + fine.cell_corrections, residual)
-    return SparseSolution(f=f_out, g=g_out, support=support, residual=residual, iterations=it,
-                          rebuilds=rebuilds + fine.rebuilds, updates=updates + fine.updates, levels=levels,
-                          corrections=corrections + fine.cell_corrections)
+    return SparseSolution(f=f_out, g=g_out, support=support, residual=residual, iterations=it, rebuilds=rebuilds,
+                          updates=updates, levels=levels, corrections=corrections)
 
 
 def _support_with_plan(rows: np.ndarray, cols: np.ndarray, gap: np.ndarray, n: int, m: int, eps: float,
