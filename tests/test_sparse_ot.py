@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import math
 
 import numpy as np
@@ -9,7 +10,7 @@ import pytest
 import torch
 from scipy.spatial import cKDTree
 
-from RobotSlicer.Logic import sparse_ot, support_index
+from RobotSlicer.Logic import backends, ot, sparse_ot, support_index
 from RobotSlicer.Logic.ot import RobotMatching
 
 
@@ -58,20 +59,50 @@ def test_sparse_matching_equals_exact_backend(vessel_patch, blur, reach):
         assert got.potentials.support.rows.numel() < 0.1 * len(x) * len(y)
 
 
+def test_sparse_matching_of_outliers_equals_exact_backend(vessel_pair, caplog):
+    # unbalanced OT at blur 0.5 mm, reach 5 mm on 2,000 vessel points: the rows that carry almost none of their mass
+    # (outliers) rest on their few heaviest kept pairs; their barycentres were off by up to 55 mm (25 rows, p99 of
+    # |dv| 0.10 mm over all rows) until recomputed over all fixed points
+    source, target = vessel_pair
+    idx = np.sort(np.argsort(np.linalg.norm(source.points - source.points.mean(0), axis=1))[:2000])
+    x, y = torch.tensor(source.points[idx]), torch.tensor(target.points[idx])
+    a, b = source.masses()[idx], target.masses()[idx]
+    a, b = torch.tensor(a / a.sum()), torch.tensor(b / b.sum())
+    ref = RobotMatching(blur=0.5, reach=5.0, backend="online", tol=1e-5, max_iter=5000).match(x, y, alpha=a, beta=b)
+    with caplog.at_level(logging.DEBUG, logger="RobotSlicer.Logic.ot"):
+        got = RobotMatching(blur=0.5, reach=5.0, backend="sparse", tol=1e-5, max_iter=5000).match(x, y, alpha=a,
+                                                                                                   beta=b)
+    assert ref.potentials.converged and got.potentials.converged and got.potentials.backend == "sparse+sparse"
+    assert "reduced over all 2000 fixed points" in caplog.text
+    light = ref.w < 1e-4 * a
+    assert light.sum() >= 20  # outliers
+    dv = (got.v - ref.v).norm(dim=1).numpy()
+    assert np.quantile(dv, 0.99) <= 0.05 and dv[light.numpy()].max() <= 0.05, dv.max()
+    assert float((got.w - ref.w).abs().max() / ref.w.max()) <= 1e-3
+
+
 def test_plan_matching_equals_the_softmax_matching_of_the_kept_pairs(vessel_patch):
     # without gradients the matching comes from the plan stored on the support (two sparse products); it must
-    # equal the torch reductions over the same pairs (which autograd needs), and match() must take it
+    # equal the torch reductions over the same pairs (which autograd needs), and match() must take it -- except on
+    # the rows that carry almost none of their mass, which match() reduces over all fixed points
     x, y, a, b = (torch.tensor(v) for v in vessel_patch)
     layer = RobotMatching(blur=1.0, reach=5.0, backend="sparse", tol=1e-4)
     s = layer.shapes(x, y, a, b, None, None)
     pot = layer.potentials(s)
-    lse, y_bar = sparse_ot.softmax_matching(pot.support, s.p, s.q, s.beta.log() + pot.g / pot.eps, pot.eps, s.y)
+    h = s.beta.log() + pot.g / pot.eps
+    lse, y_bar = sparse_ot.softmax_matching(pot.support, s.p, s.q, h, pot.eps, s.y)
     w, y_plan = sparse_ot.plan_matching(pot.support, s.y)
     torch.testing.assert_close(w, s.alpha * torch.exp(pot.f / pot.eps + lse), rtol=1e-8, atol=0)
     torch.testing.assert_close(y_plan, y_bar, rtol=0, atol=1e-8)  # mm
     assert 0.2 < float(w.sum() / a.sum()) < 0.8  # unbalanced at reach 5 mm: part of the mass is not matched
     result = layer.match(x, y, alpha=a, beta=b)
-    torch.testing.assert_close(result.v, y_plan - x, rtol=0, atol=1e-8)
+    light = w < ot.LIGHT_ROW * s.alpha
+    assert 0 < int(light.sum()) < 0.2 * len(x)
+    torch.testing.assert_close(result.v[~light], (y_plan - x)[~light], rtol=0, atol=1e-8)
+    lse_all = backends.logsumexp_cost(s.p[light], s.q, h, pot.eps, "torch")  # dense, over all fixed points
+    exact = backends.softmax_average(s.p[light], s.q, h, pot.eps, lse_all, s.y, "torch")
+    torch.testing.assert_close(result.v[light], exact - x[light], rtol=0, atol=1e-6)
+    torch.testing.assert_close(result.w[light], s.alpha[light] * torch.exp(pot.f[light] / pot.eps + lse_all))
 
 
 def test_sparse_backend_is_differentiable(vessel_patch):

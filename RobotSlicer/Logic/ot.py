@@ -57,6 +57,10 @@ CPU_TENSORIZED_MAX_PAIRS = 250_000
 MULTISCALE_MIN_PAIRS = 400_000_000
 #: Largest N x M for which :meth:`RobotMatching.plan` builds the explicit plan.
 PLAN_MAX_PAIRS = 25_000_000
+#: The sparse backend's rows that carry less than this fraction of their own mass (``w_i < LIGHT_ROW alpha_i``:
+#: outliers of unbalanced OT) get their matching from the exact reduction over all fixed points (see
+#: :meth:`RobotMatching._exact_light_rows`).
+LIGHT_ROW = 1e-3
 
 
 @dataclass
@@ -397,13 +401,40 @@ class RobotMatching:
 
             if pot.support.weights is not None and not _differentiable(s):
                 w, y_bar = sparse_ot.plan_matching(pot.support, s.y)
-                return MatchingResult(v=y_bar - s.x, w=w, potentials=pot)
-            lse, y_bar = sparse_ot.softmax_matching(pot.support, s.p, s.q, h, pot.eps, s.y)
+            else:
+                lse, y_bar = sparse_ot.softmax_matching(pot.support, s.p, s.q, h, pot.eps, s.y)
+                w = s.alpha * torch.exp(pot.f / pot.eps + lse)
+            w, y_bar = self._exact_light_rows(s, pot, h, w, y_bar)
+            return MatchingResult(v=y_bar - s.x, w=w, potentials=pot)
         else:
             lse = _lse(s.p, s.q, h, pot.eps, reduction, pot.support)
             y_bar = backends.softmax_average(s.p, s.q, h, pot.eps, lse, s.y, reduction)
         w = s.alpha * torch.exp(pot.f / pot.eps + lse)
         return MatchingResult(v=y_bar - s.x, w=w, potentials=pot)
+
+    def _exact_light_rows(self, s: Shapes, pot: Potentials, h: torch.Tensor, w: torch.Tensor, y_bar: torch.Tensor
+                          ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(w, y_bar)`` of the sparse backend with the rows of ``w_i < LIGHT_ROW alpha_i`` recomputed exactly.
+
+        The sparse support keeps the pairs above ``exp(-TRUNCATION)`` times a uniform share of the whole plan, which
+        is that fraction of a row that carries its mass; the barycentre of a row that carries almost none of it (an
+        outlier of unbalanced OT) then rests on its few heaviest pairs only (2,000 vessel points, blur 0.5 mm, reach
+        5 mm: 25 rows of ``w_i < 1e-4 alpha_i`` off by up to 55 mm, p99 of the error over all rows 0.10 mm; every
+        row above 1e-4 within 0.05 mm). Those rows get the reductions of Eq. ``robot_matching`` over all fixed points,
+        on the exact backend (KeOps, else chunked torch): none in balanced OT, the outliers otherwise (the 60k bench
+        clouds at blur 1 mm, reach 5 mm: 2,221 rows, 3.7 %).
+        """
+        light = torch.nonzero(w < LIGHT_ROW * s.alpha).view(-1)
+        if not light.numel():
+            return w, y_bar
+        reduction = self._exact_backend(s)[0]
+        p_light = s.p[light]
+        lse = backends.logsumexp_cost(p_light, s.q, h, pot.eps, reduction)
+        average = backends.softmax_average(p_light, s.q, h, pot.eps, lse, s.y, reduction)
+        log.debug("RobOT sparse matching: %d rows below %.3g of their mass reduced over all %d fixed points",
+                  light.numel(), LIGHT_ROW, s.q.shape[0])
+        w_light = s.alpha[light] * torch.exp(pot.f[light] / pot.eps + lse)
+        return (w.index_copy(0, light, w_light.to(w.dtype)), y_bar.index_copy(0, light, average.to(y_bar.dtype)))
 
     def hard_match(self, x: Any, y: Any, *, alpha: Any = None, beta: Any = None, p: Any = None, q: Any = None
                    ) -> tuple[torch.Tensor, torch.Tensor]:
