@@ -59,6 +59,26 @@ def test_sparse_matching_equals_exact_backend(vessel_patch, blur, reach):
         assert got.potentials.support.rows.numel() < 0.1 * len(x) * len(y)
 
 
+def test_sparse_matching_equals_exact_backend_at_5_mm_blur(vessel_pair):
+    # 2,000 points drawn over both lungs (~5 mm apart along the vessels), blur 5 mm, reach 20 mm: the plan is still
+    # sparse there (~55 pairs per point), and the matching equals the dense one (balanced, same points: p99 of |dv|
+    # 8.5e-3 mm, measured once -- its dense reference needs ~4 minutes here)
+    source, target = vessel_pair
+    idx = np.sort(np.random.default_rng(0).choice(len(source), 2000, replace=False))
+    x, y = torch.tensor(source.points[idx]), torch.tensor(target.points[idx])
+    a, b = source.masses()[idx], target.masses()[idx]
+    a, b = torch.tensor(a / a.sum()), torch.tensor(b / b.sum())
+    kw = dict(blur=5.0, reach=20.0, tol=1e-5, max_iter=5000)
+    ref = RobotMatching(backend="tensorized", **kw).match(x, y, alpha=a, beta=b)
+    got = RobotMatching(backend="sparse", **kw).match(x, y, alpha=a, beta=b)
+    assert ref.potentials.converged and got.potentials.converged and got.potentials.backend == "sparse+sparse"
+    assert got.potentials.support.rows.numel() < 100 * len(x)
+    assert np.quantile((got.v - ref.v).norm(dim=1).numpy(), 0.99) <= 0.05
+    assert float((got.w - ref.w).abs().max() / ref.w.max()) <= 1e-3
+    f_ref, f = ref.potentials.f.numpy(), got.potentials.f.numpy()
+    assert np.abs(f - f_ref).max() <= 1e-3 * np.ptp(f_ref) + 1e-2 * 25.0
+
+
 def test_sparse_matching_of_outliers_equals_exact_backend(vessel_pair, caplog):
     # unbalanced OT at blur 0.5 mm, reach 5 mm on 2,000 vessel points: the rows that carry almost none of their mass
     # (outliers) rest on their few heaviest kept pairs; their barycentres were off by up to 55 mm (25 rows, p99 of
