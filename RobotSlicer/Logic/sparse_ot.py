@@ -126,9 +126,6 @@ EXTEND = 20.0
 MEMORY = 8
 #: The acceleration restarts when the marginal residual exceeds this factor times the best one reached.
 RESTART = 2.0
-#: Anderson's least squares drop the directions whose squared singular value is below GRAM_RCOND times the largest
-#: (the normal equations resolve no finer; ``lstsq`` on the 60k x 8 differences cost ~2 ms per iteration).
-GRAM_RCOND = 1e-14
 #: Most Sinkhorn iterations per coarse level.
 COARSE_ITER = 100
 #: Balanced iterations whose residual did not halve over the last STALL iterations get a cell correction
@@ -525,6 +522,8 @@ class _Level:
                 accel.reset()
                 continue
             f = accel.step(f, lam * (self.fb - eps * np.log(sums)), residual)
+            if np.abs(f - self.fb).max() > ABSORB * eps:  # an extrapolated step can move far: rebase before exp
+                self.absorb(f, g, eps)
             g = lam * (self.gb - eps * np.log(self.col_sums(f)))
             it += 1
         self.merge()  # the pairs added by the updates join the CSR arrays read by the next level and the matching
@@ -634,7 +633,6 @@ class Anderson:
         # the column order does not matter to the least-squares fit, so nothing is ever shifted or re-stacked
         self.d_res = np.zeros((len(weight), memory), order="F")
         self.d_t = np.zeros((len(weight), memory), order="F")
-        self.gram = np.zeros((memory, memory))  # d_res^T d_res, one row and column updated per step
         self.reset()
 
     def reset(self) -> None:
@@ -653,17 +651,12 @@ class Anderson:
         if self.f_prev is not None:
             np.subtract(res, self.res_prev, out=self.d_res[:, self.head])
             np.subtract(t, self.t_prev, out=self.d_t[:, self.head])
-            self.count = min(self.count + 1, self.memory)
-            self.gram[self.head, : self.count] = self.gram[: self.count, self.head] = (
-                self.d_res[:, self.head] @ self.d_res[:, : self.count])
             self.head = (self.head + 1) % self.memory
+            self.count = min(self.count + 1, self.memory)
         self.f_prev, self.t_prev, self.res_prev = f, t, res
         if not self.count:
             return t
-        # least squares on the normal equations, directions of relative curvature below GRAM_RCOND dropped
-        ev, vec = np.linalg.eigh(self.gram[: self.count, : self.count])
-        keep = ev > GRAM_RCOND * ev[-1]
-        gamma = vec[:, keep] @ ((vec[:, keep].T @ (self.d_res[:, : self.count].T @ res)) / ev[keep])
+        gamma = np.linalg.lstsq(self.d_res[:, : self.count], res, rcond=1e-10)[0]
         return t - self.d_t[:, : self.count] @ gamma
 
 
