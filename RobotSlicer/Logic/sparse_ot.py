@@ -115,11 +115,12 @@ DENSE_FRACTION = 0.25
 LAG = 14.0
 #: Rows or columns whose smallest gap is below -OVERSHOOT eps have their potential lowered (stale restarts).
 OVERSHOOT = 100.0
-#: Potentials are re-absorbed into the kernel when they moved by more than ABSORB * eps, so that the scalings
-#: ``exp((f - f^b) / eps)`` stay far from float64 overflow. 100 saved 4 of 5 absorptions on the 60k bench clouds
-#: (4.90 -> 4.47 s) but overflowed in the demo's first matchings (f rose by > 709 eps between two absorptions in
-#: the first iterations of the fine level; the backend fell back to KeOps: 107 s -> 12 minutes).
-ABSORB = 30.0
+#: Potentials are re-absorbed into the kernel when they moved by more than ABSORB * eps (checked before each
+#: half-step: an extrapolated f can jump), so that the scalings ``exp((f - f^b) / eps)`` stay far from float64
+#: overflow (e^709); each absorption costs a pass over all pairs and merges the pending ones (60k vessel points,
+#: blur 1 mm: 30 -> 100, fine absorptions of ~80 ms each 5 -> 1, sparse_potentials 4.90 -> 4.47 s in one process;
+#: without the check before the g-update the demo's first matchings overflowed and fell back to KeOps).
+ABSORB = 100.0
 #: The extrapolation to a finer level sums over the coarse pairs with gap below EXTEND * eps (weight > 2e-9).
 EXTEND = 20.0
 #: Iterates kept by the Anderson acceleration of the Sinkhorn iterations (0: plain Sinkhorn).
