@@ -172,23 +172,32 @@ def test_anderson_solves_a_slow_linear_fixed_point():
     assert np.abs(x - exact).max() <= 1e-6 * np.abs(exact).max()
 
 
+def _centred_subset(vessel_pair, idx):
+    """Points ``idx`` of both clouds, centred on the fixed one's mean, and their masses normalised to 1."""
+    source, target = vessel_pair
+    x, y = source.points[idx], target.points[idx]
+    a, b = source.masses()[idx], target.masses()[idx]
+    return x - y.mean(0), y - y.mean(0), a / a.sum(), b / b.sum()
+
+
+def _marginal_errors(sol, x, y, a, b):
+    """L1 errors of the row and column marginals of the plan of ``sol`` on its support, by direct sums (eps 1)."""
+    rows, cols = sol.support.rows.numpy(), sol.support.cols.numpy()
+    plan = a[rows] * b[cols] * np.exp(sol.f[rows] + sol.g[cols] - ((x[rows] - y[cols]) ** 2).sum(1) / 2)
+    return np.abs(np.bincount(rows, plan, len(a)) - a).sum(), np.abs(np.bincount(cols, plan, len(b)) - b).sum()
+
+
 def test_accelerated_balanced_sinkhorn_converges_where_plain_stalls(vessel_pair):
     # balanced OT at blur 1 mm on 1,000 vessel points: plain Sinkhorn stalls near 3e-3 (the exact backends too),
     # the Anderson-accelerated iterations reach tol; the result is a fixed point checked by direct sums on the plan
-    source, target = vessel_pair
-    idx = np.sort(np.random.default_rng(1).choice(len(source), 1000, replace=False))
-    x, y = source.points[idx], target.points[idx]
-    x, y = x - y.mean(0), y - y.mean(0)
-    a, b = source.masses()[idx], target.masses()[idx]
-    a, b = a / a.sum(), b / b.sum()
+    idx = np.sort(np.random.default_rng(1).choice(len(vessel_pair[0]), 1000, replace=False))
+    x, y, a, b = _centred_subset(vessel_pair, idx)
     kw = dict(blur=1.0, reach=None, tol=1e-4, max_iter=1000)
     plain = sparse_ot.sparse_potentials(x, y, a, b, memory=0, **kw)
     fast = sparse_ot.sparse_potentials(x, y, a, b, **kw)
     assert plain.residual > 1e-3 and fast.residual <= 1e-4 and fast.iterations < 500
-    rows, cols = fast.support.rows.numpy(), fast.support.cols.numpy()
-    plan = a[rows] * b[cols] * np.exp(fast.f[rows] + fast.g[cols] - ((x[rows] - y[cols]) ** 2).sum(1) / 2)  # eps 1
-    assert np.abs(np.bincount(rows, plan, 1000) - a).sum() <= 1e-4
-    assert np.abs(np.bincount(cols, plan, 1000) - b).sum() <= 1e-4
+    row_error, col_error = _marginal_errors(fast, x, y, a, b)
+    assert row_error <= 1e-4 and col_error <= 1e-4
 
 
 def test_cell_correction_moves_the_mass_between_weakly_coupled_lungs(vessel_pair):
@@ -197,21 +206,17 @@ def test_cell_correction_moves_the_mass_between_weakly_coupled_lungs(vessel_pair
     # more (C >= 2,700 eps). The Anderson iterations stalled on that mode at a residual of 1.35e-3 (792 fine
     # iterations to 1e-3, 687 through the float32 matching layer); the cell corrections of the stalled iterations
     # reach tol in ~45, and the plan's net flow between the lungs is then the imbalance (direct sums on the plan)
-    source, target = vessel_pair
-    x, y = source.points[:5000], target.points[:5000]
-    x, y = x - y.mean(0), y - y.mean(0)
-    a, b = source.masses()[:5000], target.masses()[:5000]
-    a, b = a / a.sum(), b / b.sum()
+    x, y, a, b = _centred_subset(vessel_pair, np.arange(5000))
     left_x, left_y = x[:, 0] < 0, y[:, 0] < 0
     imbalance = a[left_x].sum() - b[left_y].sum()
     assert 5e-4 < imbalance < 2e-3
     assert cKDTree(y[~left_y]).query(x[left_x])[0].min() > 70.0  # mm
     sol = sparse_ot.sparse_potentials(x, y, a, b, blur=1.0, reach=None, tol=1e-3, max_iter=1000)
     assert sol.residual <= 1e-3 and sol.iterations < 150 and sol.corrections >= 1
+    row_error, col_error = _marginal_errors(sol, x, y, a, b)
+    assert row_error <= 1e-3 and col_error <= 1e-5
     rows, cols = sol.support.rows.numpy(), sol.support.cols.numpy()
     plan = a[rows] * b[cols] * np.exp(sol.f[rows] + sol.g[cols] - ((x[rows] - y[cols]) ** 2).sum(1) / 2)  # eps 1
-    assert np.abs(np.bincount(rows, plan, 5000) - a).sum() <= 1e-3
-    assert np.abs(np.bincount(cols, plan, 5000) - b).sum() <= 1e-5
     net = plan[left_x[rows] & ~left_y[cols]].sum() - plan[~left_x[rows] & left_y[cols]].sum()
     assert abs(net - imbalance) <= 5e-4
 
@@ -221,18 +226,12 @@ def test_iterations_stopped_after_a_cell_correction_have_exact_columns(vessel_pa
     # cell correction shifts both potentials, so it must end with that g-update too. With corrections forced every
     # few iterations (STALL 2) the columns of 2,000 vessel points were off by up to 1.3e-3 (> tol) on return.
     monkeypatch.setattr(sparse_ot, "STALL", 2)
-    source, target = vessel_pair
-    idx = np.sort(np.random.default_rng(2).choice(len(source), 2000, replace=False))
-    x, y = source.points[idx], target.points[idx]
-    x, y = x - y.mean(0), y - y.mean(0)
-    a, b = source.masses()[idx], target.masses()[idx]
-    a, b = a / a.sum(), b / b.sum()
+    idx = np.sort(np.random.default_rng(2).choice(len(vessel_pair[0]), 2000, replace=False))
+    x, y, a, b = _centred_subset(vessel_pair, idx)
     sol = sparse_ot.sparse_potentials(x, y, a, b, blur=1.0, reach=None, tol=1e-3, max_iter=300)
     assert sol.residual <= 1e-3 and sol.corrections >= 5
-    rows, cols = sol.support.rows.numpy(), sol.support.cols.numpy()
-    plan = a[rows] * b[cols] * np.exp(sol.f[rows] + sol.g[cols] - ((x[rows] - y[cols]) ** 2).sum(1) / 2)  # eps 1
-    assert np.abs(np.bincount(rows, plan, 2000) - a).sum() <= 1e-3
-    assert np.abs(np.bincount(cols, plan, 2000) - b).sum() <= 1e-5
+    row_error, col_error = _marginal_errors(sol, x, y, a, b)
+    assert row_error <= 1e-3 and col_error <= 1e-5
 
 
 @pytest.mark.parametrize(("index_slack", "scale", "gauge"), [(sparse_ot.INDEX_SLACK, 1.0, -1.0), (8.0, 1.0, -1.0),

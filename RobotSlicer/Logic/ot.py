@@ -396,20 +396,18 @@ class RobotMatching:
         pot = self.potentials(s, init)
         reduction = pot.backend.split("+")[0]
         h = s.beta.log() + pot.g / pot.eps
-        if reduction == "sparse":
-            from . import sparse_ot
-
-            if pot.support.weights is not None and not _differentiable(s):
-                w, y_bar = sparse_ot.plan_matching(pot.support, s.y)
-            else:
-                lse, y_bar = sparse_ot.softmax_matching(pot.support, s.p, s.q, h, pot.eps, s.y)
-                w = s.alpha * torch.exp(pot.f / pot.eps + lse)
-            w, y_bar = self._exact_light_rows(s, pot, h, w, y_bar)
-            return MatchingResult(v=y_bar - s.x, w=w, potentials=pot)
-        else:
+        if reduction != "sparse":
             lse = _lse(s.p, s.q, h, pot.eps, reduction, pot.support)
             y_bar = backends.softmax_average(s.p, s.q, h, pot.eps, lse, s.y, reduction)
-        w = s.alpha * torch.exp(pot.f / pot.eps + lse)
+            return MatchingResult(v=y_bar - s.x, w=_row_masses(s, pot, lse), potentials=pot)
+        from . import sparse_ot
+
+        if pot.support.weights is not None and not _differentiable(s):
+            w, y_bar = sparse_ot.plan_matching(pot.support, s.y)
+        else:
+            lse, y_bar = sparse_ot.softmax_matching(pot.support, s.p, s.q, h, pot.eps, s.y)
+            w = _row_masses(s, pot, lse)
+        w, y_bar = self._exact_light_rows(s, pot, h, w, y_bar)
         return MatchingResult(v=y_bar - s.x, w=w, potentials=pot)
 
     def _exact_light_rows(self, s: Shapes, pot: Potentials, h: torch.Tensor, w: torch.Tensor, y_bar: torch.Tensor
@@ -433,7 +431,7 @@ class RobotMatching:
         average = backends.softmax_average(p_light, s.q, h, pot.eps, lse, s.y, reduction)
         log.debug("RobOT sparse matching: %d rows below %.3g of their mass reduced over all %d fixed points",
                   light.numel(), LIGHT_ROW, s.q.shape[0])
-        w_light = s.alpha[light] * torch.exp(pot.f[light] / pot.eps + lse)
+        w_light = _row_masses(s, pot, lse, light)
         return (w.index_copy(0, light, w_light.to(w.dtype)), y_bar.index_copy(0, light, average.to(y_bar.dtype)))
 
     def hard_match(self, x: Any, y: Any, *, alpha: Any = None, beta: Any = None, p: Any = None, q: Any = None
@@ -464,6 +462,13 @@ class RobotMatching:
         cost = ((s.p[:, None, :] - s.q[None, :, :]) ** 2).sum(-1) / 2
         logits = s.alpha.log()[:, None] + s.beta.log()[None, :] + (pot.f[:, None] + pot.g[None, :] - cost) / pot.eps
         return logits.exp()
+
+
+def _row_masses(s: Shapes, pot: Potentials, lse: torch.Tensor, rows: torch.Tensor | None = None) -> torch.Tensor:
+    """``w_i = alpha_i exp(f_i / eps + lse_i)`` (Eq. ``robot_matching``) from the log-sum-exp of the rows ``rows``
+    (all when None)."""
+    alpha, f = (s.alpha, pot.f) if rows is None else (s.alpha[rows], pot.f[rows])
+    return alpha * torch.exp(f / pot.eps + lse)
 
 
 def _differentiable(s: Shapes) -> bool:

@@ -496,8 +496,7 @@ class _Level:
         accel = Anderson(np.sqrt(self.a / self.a.sum()), memory)
         history: list[float] = []  # residuals since the start or the last cell correction
         while True:
-            if max(np.abs(f - self.fb).max(), np.abs(g - self.gb).max()) > ABSORB * eps:
-                self.absorb(f, g, eps)
+            self.rebase(f, g, eps)
             sums = self.row_sums(g)
             residual = self.residual(f, sums)
             if not math.isfinite(residual):
@@ -518,17 +517,27 @@ class _Level:
             if memory and self.rho is None and len(history) > STALL and residual > 0.5 * history[-1 - STALL]:
                 f, g = self.cell_correction(f, g, eps)
                 # the g-update of an iteration: the stopping test measures the rows only, the columns must be exact
-                g = self.gb - eps * np.log(self.col_sums(f))
+                g = self.g_update(f, g, eps, lam)
                 history = []
                 accel.reset()
                 continue
             f = accel.step(f, lam * (self.fb - eps * np.log(sums)), residual)
-            if np.abs(f - self.fb).max() > ABSORB * eps:  # an extrapolated step can move far: rebase before exp
-                self.absorb(f, g, eps)
-            g = lam * (self.gb - eps * np.log(self.col_sums(f)))
+            g = self.g_update(f, g, eps, lam)
             it += 1
         self.merge()  # the pairs added by the updates join the CSR arrays read by the next level and the matching
         return f, g, residual, it
+
+    def rebase(self, f: np.ndarray, g: np.ndarray, eps: float) -> None:
+        """Absorb ``(f, g)`` into the kernel once either moved by more than ``ABSORB * eps`` from the absorbed
+        potentials, so that the scalings ``exp((f - f^b) / eps)`` of the next sums stay far from overflow."""
+        if max(np.abs(f - self.fb).max(), np.abs(g - self.gb).max()) > ABSORB * eps:
+            self.absorb(f, g, eps)
+
+    def g_update(self, f: np.ndarray, g: np.ndarray, eps: float, lam: float) -> np.ndarray:
+        """``g_j <- lambda g^b_j - lambda eps log sum_i K_ij alpha_i u_i`` at ``f``, rebased first: an extrapolated
+        or corrected ``f`` can jump by hundreds of eps (the demo's first matchings overflowed without it)."""
+        self.rebase(f, g, eps)
+        return lam * (self.gb - eps * np.log(self.col_sums(f)))
 
     def cell_correction(self, f: np.ndarray, g: np.ndarray, eps: float) -> tuple[np.ndarray, np.ndarray]:
         r"""Balanced potentials corrected by the best shifts that are constant on the cells of a grid of edge
