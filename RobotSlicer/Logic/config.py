@@ -24,7 +24,7 @@ from pathlib import Path
 from typing import Any
 
 from .particles import ParticleParameters
-from .pipeline import METHODS, RegistrationOptions
+from .pipeline import METHODS, RegistrationOptions, to_plain
 
 #: The method ``auto`` resolves to: the most accurate method available (see the README's accuracy table).
 AUTO_METHOD = "srobot-spline"
@@ -97,13 +97,7 @@ PRESETS: dict[str, dict[str, Any]] = {
 }
 
 
-def to_dict(value: Any) -> Any:
-    """A dataclass tree as plain JSON-able data (tuples become lists)."""
-    if dataclasses.is_dataclass(value) and not isinstance(value, type):
-        return {f.name: to_dict(getattr(value, f.name)) for f in dataclasses.fields(value)}
-    if isinstance(value, tuple | list):
-        return [to_dict(v) for v in value]
-    return value
+to_dict = to_plain
 
 
 def _coerce(current: Any, value: Any, where: str) -> Any:

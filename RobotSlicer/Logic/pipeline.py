@@ -22,6 +22,13 @@ Methods (paper's lung hyperparameters, mm):
   sampling). On 10,000 points of the shared vessel pair a 4/2/1 schedule took 7x the time of one blur and fitted
   worse (mean error 7.9 vs 7.5 mm, random control points).
 
+- ``density``: density alignment (:mod:`~RobotSlicer.Logic.density`): an affine RobOT pre-alignment on a seeded
+  subsample of ``density_prealign_points`` points per cloud, then a diffeomorphic velocity field fitted coarse to
+  fine on the splatted, Gaussian-smoothed radius-weighted densities of the two clouds (``density`` options), then
+  ``density_smoothing_passes`` rounds of the D-RobOT post-processing below. Densities do not need the two trees to
+  hold the same vessels: a vessel present in one tree only costs its own mass in the L1 loss, it does not pull the
+  rest of the tree towards it as a balanced matching does.
+
 ``smoothing_passes`` > 0 appends the D-RobOT post-processing to ``srobot-spline`` and ``srobot-lddmm``: a RobOT
 matching of the warped moving points (unbalanced, ``smoothing_reach`` = 10 mm as the paper) smoothed by the
 vessel-preserving anisotropic spline (``s_local`` mm), composed with the transform; the paper applies it twice.
@@ -60,6 +67,7 @@ import torch
 
 from .arrays import check_positive, resolve_device
 from .cloud import VesselCloud
+from .density import DensityOptions, fit_density
 from .kernels import LUNG_KERNEL, MultiGaussianKernel
 from .lddmm import LddmmFitOptions, LddmmTransform, fit_lddmm
 from .models import (
@@ -75,7 +83,7 @@ from .ot import MATCHING_BACKENDS, Potentials, RobotMatching
 from .projection import nearest_neighbour_matching
 
 BACKENDS = ("auto", *MATCHING_BACKENDS)
-METHODS = ("nn", "robot-raw", "robot-rigid", "robot-affine", "srobot-spline", "srobot-lddmm")
+METHODS = ("nn", "robot-raw", "robot-rigid", "robot-affine", "srobot-spline", "srobot-lddmm", "density")
 
 Progress = Callable[[str], None]
 
@@ -95,7 +103,9 @@ class RegistrationOptions:
     ``max_points``: the matching uses a seeded random subset of at most this many points of each cloud (None: all);
     the transform is applied to every point. ``kernel``: the spline and LDDMM kernel. ``lddmm``: the momentum
     solver; ``lddmm_control`` control points and ``lddmm_fit_points`` data points (None: all) for the LDDMM fit;
-    ``blur_schedule``: factors of ``blur`` for its coarse-to-fine matchings.
+    ``blur_schedule``: factors of ``blur`` for its coarse-to-fine matchings. ``density``: the density alignment's
+    options; ``density_prealign_points``: points per cloud of its affine pre-alignment (None: all);
+    ``density_smoothing_passes``: its rounds of post-processing (``smoothing_reach``, ``s_local``).
     """
 
     blur: float | None = None
@@ -116,6 +126,9 @@ class RegistrationOptions:
     blur_schedule: tuple[float, ...] = (1.0,)
     lddmm_reaches: tuple[float | None, ...] = (20.0, 10.0, 5.0)
     smoothing_passes: int = 0
+    density: DensityOptions = field(default_factory=DensityOptions)
+    density_prealign_points: int | None = 15000
+    density_smoothing_passes: int = 2
     s_local: float = 8.0
     smoothing_reach: float | None = 10.0
     device: str = "auto"
@@ -138,12 +151,14 @@ class RegistrationOptions:
         for name in ("max_iter", "iterations", "lddmm_control"):
             if isinstance(getattr(self, name), bool) or int(getattr(self, name)) < 1:
                 raise ValueError(f"{name}: must be an integer >= 1, got {getattr(self, name)!r}")
-        for name in ("max_points", "lddmm_fit_points"):
+        for name in ("max_points", "lddmm_fit_points", "density_prealign_points"):
             value = getattr(self, name)
             if value is not None and (isinstance(value, bool) or int(value) < 1):
                 raise ValueError(f"{name}: must be an integer >= 1 or None, got {value!r}")
-        if isinstance(self.smoothing_passes, bool) or int(self.smoothing_passes) < 0:
-            raise ValueError(f"smoothing_passes: must be an integer >= 0, got {self.smoothing_passes!r}")
+        for name in ("smoothing_passes", "density_smoothing_passes"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or int(value) < 0:
+                raise ValueError(f"{name}: must be an integer >= 0, got {value!r}")
         if self.backend not in BACKENDS:
             raise ValueError(f"backend: expected one of {BACKENDS}, got {self.backend!r}")
         resolve_device(self.device)
@@ -158,6 +173,8 @@ class RegistrationOptions:
                       "iterations": self.lddmm.iterations, "integrator": self.lddmm.integrator.describe(),
                       "control_points": self.lddmm_control, "fit_points": self.lddmm_fit_points,
                       "blur_schedule": list(self.blur_schedule), "reaches_mm": list(self.lddmm_reaches)},
+            "density": to_plain(self.density), "density_prealign_points": self.density_prealign_points,
+            "density_smoothing_passes": self.density_smoothing_passes,
             "smoothing_passes": self.smoothing_passes, "s_local_mm": self.s_local,
             "smoothing_reach_mm": self.smoothing_reach, "device": str(resolve_device(self.device)),
         }
@@ -312,12 +329,43 @@ class _Run:
         return transform
 
 
-    def smooth(self, transform: Transform) -> Transform:
-        """``smoothing_passes`` rounds of RobOT matching (``smoothing_reach``) + vessel-preserving anisotropic spline
-        after ``transform``."""
+    def smooth(self, transform: Transform, passes: int | None = None) -> Transform:
+        """``passes`` (default ``smoothing_passes``) rounds of RobOT matching (``smoothing_reach``) +
+        vessel-preserving anisotropic spline after ``transform``."""
         opts = self.options
-        return self.passes(transform, "smoothing", (opts.smoothing_reach,) * int(opts.smoothing_passes),
+        n = int(opts.smoothing_passes if passes is None else passes)
+        return self.passes(transform, "smoothing", (opts.smoothing_reach,) * n,
                            lambda x, v, w: fit_anisotropic_spline(x, v, w, s_local=opts.s_local, seed=opts.seed))
+
+
+def _density(run: _Run, moving: VesselCloud, fixed: VesselCloud, options: RegistrationOptions, blur: float | None,
+             progress: Progress | None) -> Transform:
+    """The ``density`` method: affine pre-alignment on a subsample (at ``blur``, None: that subsample's sampling
+    distance), density alignment, post-processing."""
+    n = options.density_prealign_points
+    if options.max_points is not None:
+        n = options.max_points if n is None else min(n, options.max_points)
+    sub = _Run(moving, fixed, dataclasses.replace(options, max_points=n, blur=blur), progress)
+    prealign = sub.linear("affine", fit_affine)
+    run.matchings.extend(sub.matchings)
+    for stage, seconds in sub.timings.items():
+        run.timings[f"prealign {stage}"] = seconds
+    start = time.perf_counter()
+    run.progress("density alignment")
+    log: list[dict] = []
+    transform = fit_density(run.x, run.y, run.alpha, run.beta, start=prealign, options=options.density, log=log)
+    run.timed("density", start)
+    run.matchings.extend({"stage": f"density sigma {lvl['sigma_mm']:g}", **lvl} for lvl in log)
+    return run.smooth(transform, options.density_smoothing_passes)
+
+
+def to_plain(value: object) -> object:
+    """A dataclass tree as plain JSON-able data (tuples become lists)."""
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return {f.name: to_plain(getattr(value, f.name)) for f in dataclasses.fields(value)}
+    if isinstance(value, tuple | list):
+        return [to_plain(v) for v in value]
+    return value
 
 
 def sampling_distance(points: np.ndarray) -> float:
@@ -337,6 +385,7 @@ def register(moving: VesselCloud, fixed: VesselCloud, method: str = "srobot-spli
         raise ValueError(f"method: expected one of {METHODS}, got {method!r}")
     options = dataclasses.replace(options) if options is not None else RegistrationOptions()
     t0 = time.perf_counter()
+    user_blur = options.blur
     run = _Run(moving, fixed, options, progress)
     transform: Transform
     if method == "nn":
@@ -351,6 +400,8 @@ def register(moving: VesselCloud, fixed: VesselCloud, method: str = "srobot-spli
         transform = run.linear("rigid", fit_rigid)
     elif method == "robot-affine":
         transform = run.linear("affine", fit_affine)
+    elif method == "density":
+        transform = _density(run, moving, fixed, options, user_blur, progress)
     elif method == "srobot-lddmm":
         prealign = run.linear("affine", fit_affine)
         transform = run.smooth(prealign.then(run.lddmm(prealign._apply(run.x))))
