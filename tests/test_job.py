@@ -188,7 +188,7 @@ def test_default_method_is_resolved_and_recorded(cloud_pair, tmp_path):
     report = json.loads((out / "report.json").read_text())
     config = json.loads((out / "config.json").read_text())
     assert report["requested_method"] == "auto" and report["method"] == config["resolved_method"]
-    assert report["method"] in ("srobot-spline", "srobot-lddmm")
+    assert report["method"] == "density"
     assert config["registration"]["max_iter"] == 50 and report["parameters"]["sinkhorn_max_iter"] == 50
 
 

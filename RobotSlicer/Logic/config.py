@@ -27,7 +27,7 @@ from .particles import ParticleParameters
 from .pipeline import METHODS, RegistrationOptions, to_plain
 
 #: The method ``auto`` resolves to: the most accurate method available (see the README's accuracy table).
-AUTO_METHOD = "srobot-spline"
+AUTO_METHOD = "density"
 JOB_METHODS = ("auto", *METHODS)
 
 

@@ -127,7 +127,7 @@ class RegistrationOptions:
     lddmm_reaches: tuple[float | None, ...] = (20.0, 10.0, 5.0)
     smoothing_passes: int = 0
     density: DensityOptions = field(default_factory=DensityOptions)
-    density_prealign_points: int | None = 15000
+    density_prealign_points: int | None = 5000
     density_smoothing_passes: int = 2
     s_local: float = 8.0
     smoothing_reach: float | None = 10.0
