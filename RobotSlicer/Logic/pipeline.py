@@ -128,7 +128,7 @@ class RegistrationOptions:
     smoothing_passes: int = 0
     density: DensityOptions = field(default_factory=DensityOptions)
     density_prealign_points: int | None = 5000
-    density_smoothing_passes: int = 2
+    density_smoothing_passes: int = 1
     s_local: float = 8.0
     smoothing_reach: float | None = 10.0
     device: str = "auto"
