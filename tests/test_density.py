@@ -11,17 +11,8 @@ from scipy.linalg import expm
 from scipy.ndimage import gaussian_filter
 
 from RobotSlicer.Logic import RegistrationOptions, VesselCloud, io, register
-from RobotSlicer.Logic.density import (
-    DensityLevel,
-    DensityOptions,
-    DensityTransform,
-    Grid,
-    blur,
-    exponential,
-    fit_density,
-    sample,
-    splat,
-)
+from RobotSlicer.Logic.density import DensityLevel, DensityOptions, exponential, fit_density
+from RobotSlicer.Logic.grids import Grid, GridTransform, blur, sample, splat
 from RobotSlicer.Logic.synthetic import LungPair, grow_tree
 from RobotSlicer.Logic.transfer import bounding_geometry, displacement_field, quality
 
@@ -108,6 +99,7 @@ def test_fit_density_recovers_a_smooth_deformation_of_a_vessel_tree():
     assert all(entry["loss_last"] < entry["loss_first"] for entry in log)
     q = quality(phi, moving, spacing=6.0)
     assert q["jacobian_min"] > 0 and q["folded_fraction"] == 0.0
+    assert q["inverse_consistency_p95_mm"] < 0.2  # phi^-1 = A^-1 o exp(-v)
 
 
 def test_density_transform_through_an_itk_field_read_by_simpleitk(tmp_path):
@@ -116,7 +108,7 @@ def test_density_transform_through_an_itk_field_read_by_simpleitk(tmp_path):
     nodes = grid.nodes(torch.float64, torch.device("cpu"))
     shift = torch.tensor([3.0, -2.0, 5.0], dtype=torch.float64)
     u = (shift[:, None, None, None] * torch.exp(-(nodes**2).sum(-1) / (2 * 30.0**2))).float()
-    phi = DensityTransform(None, u, grid)
+    phi = GridTransform(None, u, grid)
     x = np.array([[0.0, 0.0, 0.0], [10.0, -5.0, 8.0], [-20.0, 15.0, -3.0]])
     y = phi.transform_points(x)
     assert np.allclose(y[0], x[0] + shift.numpy(), atol=1e-4)  # the bump's centre moves by +shift
@@ -168,3 +160,40 @@ def test_fit_density_refuses_bad_masses(kwargs, message):
 def test_density_options_refuse_bad_values(make, message):
     with pytest.raises(ValueError, match=message):
         make()
+
+
+def test_anisotropic_spline_on_a_subset_of_centres_and_its_sampled_stand_in():
+    """The post-processing spline on 1/4 of the matched points, and its sampled stand-in (what the density method
+    stores): both reproduce a smooth matching on the tree within a fraction of a mm."""
+    from RobotSlicer.Logic.models import SampledTransform, fit_anisotropic_spline
+
+    x = TREE.points
+    c = x.mean(0)
+    v = 3.0 * np.stack([np.sin((x[:, 0] - c[0]) / 30), np.cos((x[:, 1] - c[1]) / 40),
+                        np.sin((x[:, 2] - c[2]) / 25)], axis=1)
+    full = fit_anisotropic_spline(x, v)
+    sub = fit_anisotropic_spline(x, v, n_centres=len(x) // 4)
+    assert sub.centers.shape[0] == len(x) // 4
+    stand_in = sub.sampled()
+    assert isinstance(stand_in, SampledTransform)
+    q = x[np.random.default_rng(0).choice(len(x), 500, replace=False)]
+    exact = full.transform_points(q)
+    for approx in (sub.transform_points(q), stand_in.transform_points(q)):
+        err = np.linalg.norm(approx - exact, axis=1)
+        assert np.median(err) < 0.15 and np.percentile(err, 95) < 0.4
+    with pytest.raises(ValueError, match="n_centres"):
+        fit_anisotropic_spline(x, v, n_centres=0)
+
+
+def test_as_velocity_is_a_diffeomorphic_stand_in_for_a_small_correction():
+    """exp(u) of a small smooth correction equals id + u to first order, and its stored inverse undoes it."""
+    from RobotSlicer.Logic.density import as_velocity
+
+    grid = Grid(np.zeros(3), np.full(3, 60.0), 3.0)
+    truth = GridTransform(None, torch.zeros(3, *grid.shape), grid)
+    nodes = grid.nodes(torch.float64, torch.device("cpu"))
+    truth.displacement = (0.5 * torch.sin(nodes / 15.0)).permute(3, 0, 1, 2).float()
+    stand_in = as_velocity(truth, np.zeros(3), np.full(3, 60.0), spacing=3.0)
+    x = torch.rand(200, 3, dtype=torch.float64) * 40 + 10
+    assert (stand_in.transform_points(x) - truth.transform_points(x)).norm(dim=1).max() < 0.05
+    assert (stand_in.inverse_points(stand_in.transform_points(x)) - x).norm(dim=1).max() < 0.05

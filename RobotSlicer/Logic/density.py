@@ -18,9 +18,9 @@ the control grid, smoothed by a Gaussian of width ``s`` mm: the regularisation) 
 levels, and runs ``steps`` Adam steps of ``lr * h`` mm on ``theta_l``. Large density blurs and stiff fields first
 carry the gross motion; fine ones then align individual vessels.
 
-The result is a :class:`DensityTransform`: ``phi(x) = A x + u(A x)`` with ``u = exp(v) - id`` sampled on the control
-grid (trilinear inside, border values outside), invertible by the fixed-point iteration of
-:meth:`~RobotSlicer.Logic.models.Transform._invert`.
+The result is a :class:`~RobotSlicer.Logic.grids.GridTransform`: ``phi(x) = A x + u(A x)`` with
+``u = exp(v) - id`` sampled on the control grid (trilinear inside, border values outside), and its inverse
+``phi^{-1} = A^{-1} o exp(-v)``.
 """
 
 from __future__ import annotations
@@ -31,9 +31,9 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-import torch.nn.functional as F  # noqa: N812 (torch's spelling)
 
 from .arrays import check_positive
+from .grids import Grid, GridTransform, blur, sample, splat
 from .models import Transform
 
 
@@ -92,85 +92,6 @@ class DensityOptions:
             raise ValueError(f"density squarings: must be an integer >= 0, got {self.squarings!r}")
 
 
-# ----------------------------------------------------------------------------------------------- grid operations
-
-
-class Grid:
-    """An axis-aligned grid ``origin + spacing * (i, j, k)`` of ``shape`` nodes; arrays are indexed ``[i, j, k]``
-    along L, P, S (torch's ``(D, H, W)``)."""
-
-    def __init__(self, low: np.ndarray, high: np.ndarray, spacing: float) -> None:
-        self.spacing = float(spacing)
-        self.origin = np.asarray(low, dtype=np.float64)
-        self.shape = tuple(int(n) for n in np.ceil((np.asarray(high) - self.origin) / self.spacing).astype(int) + 1)
-
-    def normalised(self, points: torch.Tensor) -> torch.Tensor:
-        """``grid_sample`` coordinates (align_corners=True) of (N, 3) world points, last axis reversed (W, H, D)."""
-        origin = torch.as_tensor(self.origin, dtype=points.dtype, device=points.device)
-        size = torch.as_tensor(self.shape, dtype=points.dtype, device=points.device)
-        t = (points - origin) / self.spacing
-        return (2.0 * t / (size - 1).clamp_min(1) - 1.0).flip(-1)
-
-    def nodes(self, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
-        """World positions of the nodes, shape ``(*shape, 3)``."""
-        axes = [torch.arange(n, dtype=dtype, device=device) * self.spacing + float(o)
-                for n, o in zip(self.shape, self.origin, strict=True)]
-        return torch.stack(torch.meshgrid(*axes, indexing="ij"), dim=-1)
-
-
-def sample(field: torch.Tensor, grid: Grid, points: torch.Tensor) -> torch.Tensor:
-    """Trilinear values (N, C) of ``field`` (C, *grid.shape) at world ``points`` (N, 3); border values outside."""
-    coords = grid.normalised(points).reshape(1, -1, 1, 1, 3).to(field.dtype)
-    out = F.grid_sample(field[None], coords, mode="bilinear", padding_mode="border", align_corners=True)
-    return out.reshape(field.shape[0], -1).T
-
-
-def splat(points: torch.Tensor, masses: torch.Tensor, grid: Grid) -> torch.Tensor:
-    """Trilinear splat ``sum_i m_i delta_{x_i}`` on ``grid`` (differentiable in ``points`` and ``masses``).
-
-    Points outside the grid lose their mass (the grid's margin keeps the clouds inside).
-    """
-    origin = torch.as_tensor(grid.origin, dtype=points.dtype, device=points.device)
-    t = (points - origin) / grid.spacing
-    base = torch.floor(t.detach())
-    frac = t - base
-    base = base.long()
-    shape = torch.as_tensor(grid.shape, device=points.device)
-    out = torch.zeros(math.prod(grid.shape), dtype=points.dtype, device=points.device)
-    for corner in ((0, 0, 0), (0, 0, 1), (0, 1, 0), (0, 1, 1), (1, 0, 0), (1, 0, 1), (1, 1, 0), (1, 1, 1)):
-        off = torch.as_tensor(corner, device=points.device)
-        idx = base + off
-        inside = ((idx >= 0) & (idx < shape)).all(dim=1)
-        w = torch.where(off.bool(), frac, 1.0 - frac).prod(dim=1) * masses * inside
-        flat = (idx[:, 0].clamp(0, grid.shape[0] - 1) * grid.shape[1] + idx[:, 1].clamp(0, grid.shape[1] - 1)) \
-            * grid.shape[2] + idx[:, 2].clamp(0, grid.shape[2] - 1)
-        out = out.index_add(0, flat, w)
-    return out.reshape(grid.shape)
-
-
-def gaussian_matrix(n: int, sigma_voxels: float, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
-    """The (n, n) matrix of a 1D Gaussian filter of standard deviation ``sigma_voxels``, truncated at 3 sigma,
-    with zero padding: row i holds the normalised kernel centred on i (weights beyond the ends are lost)."""
-    radius = max(1, int(math.ceil(3.0 * sigma_voxels)))
-    offsets = torch.arange(-radius, radius + 1, dtype=dtype, device=device)
-    norm = torch.exp(-0.5 * (offsets / sigma_voxels) ** 2).sum()
-    i = torch.arange(n, dtype=dtype, device=device)
-    d = i[:, None] - i[None, :]
-    return torch.exp(-0.5 * (d / sigma_voxels) ** 2) * (d.abs() <= radius) / norm
-
-
-def blur(volume: torch.Tensor, sigma_voxels: float) -> torch.Tensor:
-    """Separable Gaussian smoothing of (C, D, H, W) channels (zero padding: mass near the border leaks out), one
-    matrix product per axis (faster than a grouped convolution on CPU at these kernel widths)."""
-    if sigma_voxels <= 0:
-        return volume
-    out = volume
-    for axis in (1, 2, 3):
-        m = gaussian_matrix(volume.shape[axis], sigma_voxels, volume.dtype, volume.device)
-        out = torch.movedim(torch.tensordot(out, m, dims=([axis], [1])), -1, axis)
-    return out
-
-
 def exponential(velocity: torch.Tensor, grid: Grid, squarings: int) -> torch.Tensor:
     """``exp(v) - id`` on ``grid`` by scaling and squaring: ``u <- v / 2^K``, then K times ``u <- u + u o (id + u)``."""
     u = velocity / (2.0 ** squarings)
@@ -183,33 +104,20 @@ def exponential(velocity: torch.Tensor, grid: Grid, squarings: int) -> torch.Ten
     return u
 
 
-# ----------------------------------------------------------------------------------------------- the transform
-
-
-class DensityTransform(Transform):
-    """``phi(x) = y + u(y)``, ``y = A(x)``: a displacement ``u`` (3, *grid.shape) mm on a fixed-space grid after
-    the affine start ``A`` (any :class:`Transform`; None: identity). Trilinear inside the grid, border values
-    outside."""
-
-    def __init__(self, start: Transform | None, displacement: torch.Tensor, grid: Grid) -> None:
-        self.start = start
-        self.displacement = displacement.detach().to(torch.float32).cpu()
-        self.grid = grid
-
-    def _apply(self, points: torch.Tensor) -> torch.Tensor:
-        y = points if self.start is None else self.start._apply(points)
-        u = sample(self.displacement.to(y.device), self.grid, y.to(torch.float32))
-        return y + u.to(y.dtype)
-
-    def parameters(self) -> dict:
-        return {"type": "density-aligned velocity field (scaling and squaring)",
-                "start": None if self.start is None else self.start.parameters(),
-                "grid": {"origin_mm": [float(v) for v in self.grid.origin], "spacing_mm": self.grid.spacing,
-                         "size": list(self.grid.shape), "coordinate_system": "LPS"},
-                "max_displacement_mm": float(self.displacement.norm(dim=0).max())}
-
-
 # ----------------------------------------------------------------------------------------------- the fit
+
+
+def as_velocity(transform: Transform, low: np.ndarray, high: np.ndarray, spacing: float = 3.0,
+                squarings: int = 6) -> GridTransform:
+    """A diffeomorphic stand-in for a small correction ``phi = id + u`` (the post-processing spline): ``u``
+    sampled on the grid spanning ``low``-``high`` mm at ``spacing`` mm, taken as a stationary velocity and
+    exponentiated, ``exp(u) = id + u + O(|u| |Du|)``. Where ``u`` varies faster than the grid can fold (nearby
+    vessels matched in different directions), ``exp(u)`` stays invertible."""
+    grid = Grid(low, high, spacing)
+    nodes = grid.nodes(torch.float64, torch.device("cpu")).reshape(-1, 3)
+    with torch.no_grad():
+        u = (transform._apply(nodes) - nodes).T.reshape(3, *grid.shape).float()
+    return GridTransform(None, exponential(u, grid, squarings), grid, exponential(-u, grid, squarings))
 
 
 def _masses(masses: torch.Tensor | None, n: int, name: str, ref: torch.Tensor) -> torch.Tensor:
@@ -225,7 +133,7 @@ def _masses(masses: torch.Tensor | None, n: int, name: str, ref: torch.Tensor) -
 
 def fit_density(x: torch.Tensor, y: torch.Tensor, alpha: torch.Tensor | None = None,
                 beta: torch.Tensor | None = None, *, start: Transform | None = None,
-                options: DensityOptions | None = None, log: list | None = None) -> DensityTransform:
+                options: DensityOptions | None = None, log: list | None = None) -> GridTransform:
     """Fit ``phi = exp(v) o start`` so that the splatted density of ``phi(x)`` matches that of ``y`` (module
     docstring). ``x`` (N, 3) moving and ``y`` (M, 3) fixed points in mm; ``alpha``/``beta`` their masses (None:
     uniform); ``log``: if a list, one dict per level is appended (loss at start and end, steps, seconds)."""
@@ -281,4 +189,5 @@ def fit_density(x: torch.Tensor, y: torch.Tensor, alpha: torch.Tensor | None = N
     assert velocity is not None and control is not None
     with torch.no_grad():
         u = exponential(velocity, control, opts.squarings)
-    return DensityTransform(start, u, control)
+        u_inverse = exponential(-velocity, control, opts.squarings)
+    return GridTransform(start, u, control, u_inverse)

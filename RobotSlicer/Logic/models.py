@@ -370,6 +370,22 @@ class AnisotropicSplineTransform(Transform):
         disp = sums[:, :3] / np.maximum(sums[:, 3:], np.finfo(np.float64).tiny)
         return points + torch.as_tensor(disp, dtype=points.dtype, device=points.device)
 
+    def sampled(self, sigma: float = 3.0) -> SampledTransform:
+        r"""A sampled stand-in for dense grids (fields, Jacobians): the isotropic Nadaraya--Watson spline of width
+        ``sigma`` mm through this spline's exact displacements at its own centres, sampled as
+        :meth:`SplineTransform.sampled`.
+
+        The exact sum costs every centre for every voxel far from the tree (where the normalised kernels are all
+        small), minutes for a 60k-centre lung on a 4 mm field grid. At the centres the stand-in is the exact
+        displacement smoothed over ``sigma``; between vessels it interpolates isotropically instead of along the
+        vessels.
+        """
+        sums = nadaraya_watson(self.centers, self.centers, self.values, self.covariances)
+        disp = sums[:, :3] / np.maximum(sums[:, 3:], np.finfo(np.float64).tiny)
+        spline = SplineTransform(torch.as_tensor(self.centers), torch.as_tensor(disp),
+                                 torch.as_tensor(self.values[:, 3]), MultiGaussianKernel([sigma]))
+        return spline.sampled()
+
     def parameters(self) -> dict:
         return {"type": "anisotropic spline", "kernel": "vessel-preserving (Suppl. A.2 step 2)",
                 "s_local_mm": self.s_local, "n_control_points": int(self.centers.shape[0])}
@@ -377,12 +393,14 @@ class AnisotropicSplineTransform(Transform):
 
 def fit_anisotropic_spline(x: Any, v: Any, w: Any = None, *, s_local: float = 8.0, n_windows: int = 2000,
                            window_sigma: float = 2.0, eigenvalue_min: float = 0.2,
-                           seed: int = 0) -> AnisotropicSplineTransform:
+                           seed: int = 0, n_centres: int | None = None) -> AnisotropicSplineTransform:
     """Vessel-preserving smoothing of a matching ``(x_i, v_i, w_i)`` (D-RobOT post-processing, ``s_local = 8`` mm).
 
     The kernel covariances (two passes of local covariance windows, eigenvalue floor, scale ``s_local``; see
     :func:`~RobotSlicer.Logic.kernels.vessel_covariances`) are estimated at ``n_windows`` seeded moving points;
-    every matched point takes the covariance of its nearest window centre (cKDTree).
+    every matched point takes the covariance of its nearest window centre (cKDTree). ``n_centres``: the spline's
+    centres are a seeded subset of that many matched points (None: all); its cost per evaluated point grows with
+    the number of centres within a few kernel widths.
     """
     from scipy.spatial import cKDTree
 
@@ -397,8 +415,14 @@ def fit_anisotropic_spline(x: Any, v: Any, w: Any = None, *, s_local: float = 8.
     pick = np.random.default_rng(seed).choice(len(xt), size=min(int(n_windows), len(xt)), replace=False)
     sigma = vessel_covariances(xt, xt[pick], wt, s_local=s_local, eigenvalue_min=eigenvalue_min,
                                window_sigma=window_sigma)
-    nearest = cKDTree(xt[pick]).query(xt)[1]
-    return AnisotropicSplineTransform(xt, vt, wt / wt.max(), sigma[nearest], s_local)
+    keep = np.arange(len(xt))
+    if n_centres is not None:
+        if isinstance(n_centres, bool) or int(n_centres) < 1:
+            raise ValueError(f"n_centres: must be an integer >= 1 or None, got {n_centres!r}")
+        if int(n_centres) < len(xt):
+            keep = np.sort(np.random.default_rng(seed + 1).choice(len(xt), size=int(n_centres), replace=False))
+    nearest = cKDTree(xt[pick]).query(xt[keep])[1]
+    return AnisotropicSplineTransform(xt[keep], vt[keep], wt[keep] / wt.max(), sigma[nearest], s_local)
 
 
 class NearestNeighbourTransform(Transform):

@@ -67,7 +67,7 @@ import torch
 
 from .arrays import check_positive, resolve_device
 from .cloud import VesselCloud
-from .density import DensityOptions, fit_density
+from .density import DensityOptions, as_velocity, fit_density
 from .kernels import LUNG_KERNEL, MultiGaussianKernel
 from .lddmm import LddmmFitOptions, LddmmTransform, fit_lddmm
 from .models import (
@@ -87,6 +87,9 @@ METHODS = ("nn", "robot-raw", "robot-rigid", "robot-affine", "srobot-spline", "s
 
 Progress = Callable[[str], None]
 
+#: Margin (mm) of the grid of a sampled post-processing spline beyond its matched points.
+SAMPLED_MARGIN = 10.0
+
 
 @dataclass
 class RegistrationOptions:
@@ -105,7 +108,9 @@ class RegistrationOptions:
     solver; ``lddmm_control`` control points and ``lddmm_fit_points`` data points (None: all) for the LDDMM fit;
     ``blur_schedule``: factors of ``blur`` for its coarse-to-fine matchings. ``density``: the density alignment's
     options; ``density_prealign_points``: points per cloud of its affine pre-alignment (None: all);
-    ``density_smoothing_passes``: its rounds of post-processing (``smoothing_reach``, ``s_local``).
+    ``density_smoothing_passes``: its rounds of post-processing (``smoothing_reach``, ``s_local``), each spline
+    on ``density_smoothing_centres`` matched points and stored sampled
+    (:meth:`~RobotSlicer.Logic.models.AnisotropicSplineTransform.sampled`).
     """
 
     blur: float | None = None
@@ -129,6 +134,7 @@ class RegistrationOptions:
     density: DensityOptions = field(default_factory=DensityOptions)
     density_prealign_points: int | None = 5000
     density_smoothing_passes: int = 1
+    density_smoothing_centres: int | None = 10000
     s_local: float = 8.0
     smoothing_reach: float | None = 10.0
     device: str = "auto"
@@ -151,7 +157,7 @@ class RegistrationOptions:
         for name in ("max_iter", "iterations", "lddmm_control"):
             if isinstance(getattr(self, name), bool) or int(getattr(self, name)) < 1:
                 raise ValueError(f"{name}: must be an integer >= 1, got {getattr(self, name)!r}")
-        for name in ("max_points", "lddmm_fit_points", "density_prealign_points"):
+        for name in ("max_points", "lddmm_fit_points", "density_prealign_points", "density_smoothing_centres"):
             value = getattr(self, name)
             if value is not None and (isinstance(value, bool) or int(value) < 1):
                 raise ValueError(f"{name}: must be an integer >= 1 or None, got {value!r}")
@@ -175,6 +181,7 @@ class RegistrationOptions:
                       "blur_schedule": list(self.blur_schedule), "reaches_mm": list(self.lddmm_reaches)},
             "density": to_plain(self.density), "density_prealign_points": self.density_prealign_points,
             "density_smoothing_passes": self.density_smoothing_passes,
+            "density_smoothing_centres": self.density_smoothing_centres,
             "smoothing_passes": self.smoothing_passes, "s_local_mm": self.s_local,
             "smoothing_reach_mm": self.smoothing_reach, "device": str(resolve_device(self.device)),
         }
@@ -329,13 +336,23 @@ class _Run:
         return transform
 
 
-    def smooth(self, transform: Transform, passes: int | None = None) -> Transform:
+    def smooth(self, transform: Transform, passes: int | None = None, centres: int | None = None,
+               sampled: bool = False) -> Transform:
         """``passes`` (default ``smoothing_passes``) rounds of RobOT matching (``smoothing_reach``) +
-        vessel-preserving anisotropic spline after ``transform``."""
+        vessel-preserving anisotropic spline after ``transform``, on ``centres`` matched points (None: all), each
+        spline stored exact or, ``sampled``, as the exponential of its sampled field
+        (:func:`~RobotSlicer.Logic.density.as_velocity`) over the matched points' box plus :data:`SAMPLED_MARGIN`."""
         opts = self.options
         n = int(opts.smoothing_passes if passes is None else passes)
-        return self.passes(transform, "smoothing", (opts.smoothing_reach,) * n,
-                           lambda x, v, w: fit_anisotropic_spline(x, v, w, s_local=opts.s_local, seed=opts.seed))
+
+        def fit(x: torch.Tensor, v: torch.Tensor, w: torch.Tensor) -> Transform:
+            spline = fit_anisotropic_spline(x, v, w, s_local=opts.s_local, seed=opts.seed, n_centres=centres)
+            if not sampled:
+                return spline
+            pts = x.detach().cpu().double().numpy()
+            return as_velocity(spline.sampled(), pts.min(0) - SAMPLED_MARGIN, pts.max(0) + SAMPLED_MARGIN)
+
+        return self.passes(transform, "smoothing", (opts.smoothing_reach,) * n, fit)
 
 
 def _density(run: _Run, moving: VesselCloud, fixed: VesselCloud, options: RegistrationOptions, blur: float | None,
@@ -356,7 +373,7 @@ def _density(run: _Run, moving: VesselCloud, fixed: VesselCloud, options: Regist
     transform = fit_density(run.x, run.y, run.alpha, run.beta, start=prealign, options=options.density, log=log)
     run.timed("density", start)
     run.matchings.extend({"stage": f"density sigma {lvl['sigma_mm']:g}", **lvl} for lvl in log)
-    return run.smooth(transform, options.density_smoothing_passes)
+    return run.smooth(transform, options.density_smoothing_passes, options.density_smoothing_centres, sampled=True)
 
 
 def to_plain(value: object) -> object:

@@ -24,7 +24,7 @@ import torch
 from .arrays import check_non_negative, check_positive
 from .io.transforms import DisplacementField
 from .io.volumes import ImageGeometry, Volume
-from .models import AffineTransform, ComposedTransform, SplineTransform, Transform
+from .models import AffineTransform, AnisotropicSplineTransform, ComposedTransform, SplineTransform, Transform
 
 
 def bounding_geometry(points: np.ndarray, spacing: float, margin: float = 10.0) -> ImageGeometry:
@@ -62,11 +62,12 @@ def _map(transform: Transform, points: np.ndarray, inverse: bool = False) -> np.
 
 
 def dense_view(transform: Transform) -> Transform:
-    """``transform`` with each spline factor replaced by its sampled version (:meth:`SplineTransform.sampled`):
+    """``transform`` with each spline factor replaced by its sampled version (:meth:`SplineTransform.sampled`,
+    :meth:`AnisotropicSplineTransform.sampled`):
     what dense grids (fields, Jacobian maps) evaluate, at the cost of a grid convolution instead of a kernel sum
     over every control point for every voxel."""
     parts = transform.transforms if isinstance(transform, ComposedTransform) else [transform]
-    dense = [t.sampled() if isinstance(t, SplineTransform) else t for t in parts]
+    dense = [t.sampled() if isinstance(t, SplineTransform | AnisotropicSplineTransform) else t for t in parts]
     return dense[0] if len(dense) == 1 else ComposedTransform(dense)
 
 
