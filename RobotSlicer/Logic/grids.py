@@ -115,11 +115,31 @@ class GridTransform(Transform):
         u = sample(self.displacement.to(y.device), self.grid, y.to(torch.float32))
         return y + u.to(y.dtype)
 
-    def _invert(self, points: torch.Tensor) -> torch.Tensor:
-        if self.inverse is None:
-            return super()._invert(points)
+    def _approximate_inverse(self, points: torch.Tensor) -> torch.Tensor:
         y = points + sample(self.inverse.to(points.device), self.grid, points.to(torch.float32)).to(points.dtype)
         return y if self.start is None else self.start._invert(y)
+
+    def _invert(self, points: torch.Tensor) -> torch.Tensor:
+        """With a stored inverse ``psi``: ``x_0 = psi(z)``, then ``x_{k+1} = x_k + psi(z) - psi(phi(x_k))`` (the
+        fixed point ``phi(x) = z`` preconditioned by ``psi``, a contraction wherever ``D psi D phi`` is close to
+        the identity, folds of ``u`` or not), keeping each point's iterate of smallest residual, until
+        :data:`~RobotSlicer.Logic.models.INVERSE_TOL_MM` or 20 rounds."""
+        if self.inverse is None:
+            return super()._invert(points)
+        from .models import INVERSE_TOL_MM
+
+        start = self._approximate_inverse(points)
+        x, best = start.clone(), start.clone()
+        best_residual = torch.full((points.shape[0],), math.inf, dtype=points.dtype, device=points.device)
+        for _ in range(20):
+            image = self._apply(x)
+            residual = (image - points).norm(dim=1)
+            better = residual < best_residual
+            best[better], best_residual[better] = x[better], residual[better]
+            if float(best_residual.max()) < INVERSE_TOL_MM:
+                break
+            x = x + start - self._approximate_inverse(image)
+        return best
 
     def parameters(self) -> dict:
         return {"type": "displacement grid (trilinear)",
