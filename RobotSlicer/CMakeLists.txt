@@ -1,7 +1,8 @@
 # The RobotSlicer scripted module. Every .py file under this folder (the module, the RobotSlicer.Logic library, the
 # Slicer bridge and the scripts) and every resource is listed: tests/test_slicer_module.py checks that none is
 # forgotten and none is stale. They are installed with their relative paths into the module folder, so the module's
-# __path__ (see RobotSlicer.py) reaches Logic/ as RobotSlicer.Logic there too.
+# __path__ (see RobotSlicer.py) reaches Logic/ as RobotSlicer.Logic there too. The folder holds no __init__.py:
+# Slicer takes every .py file directly in a module folder for a module (RobotSlicer.py is the only one).
 set(MODULE_NAME RobotSlicer)
 
 set(MODULE_PYTHON_SCRIPTS
@@ -57,7 +58,6 @@ set(MODULE_PYTHON_SCRIPTS
   SlicerBridge/mrml.py
   SlicerBridge/parameters.py
   SlicerBridge/process.py
-  __init__.py
   )
 
 set(MODULE_PYTHON_RESOURCES

@@ -8,10 +8,19 @@ coloured by radius, the registration as a displacement-field transform ("from pa
 the moving (exhale) volume and landmarks placed under it.
 
 **How the logic is imported.** Slicer executes this file as the top-level module ``RobotSlicer`` (with this folder
-on ``sys.path``), so ``sys.modules["RobotSlicer"]`` is this module, not the package ``RobotSlicer/__init__.py``.
-Giving the module the package's ``__path__`` (this folder) makes ``RobotSlicer.Logic`` and
-``RobotSlicer.SlicerBridge`` its submodules; the library is never imported as a bare ``Logic``. The library itself
-(torch, pykeops ...) is imported only after :meth:`RobotSlicerLogic.ensureDependencies`, never at import time.
+on ``sys.path``), so ``sys.modules["RobotSlicer"]`` is this module. Giving it a package's ``__path__`` (this folder)
+makes ``RobotSlicer.Logic`` and ``RobotSlicer.SlicerBridge`` its submodules; the library is never imported as a bare
+``Logic``. The folder has no ``__init__.py`` (Slicer takes every ``*.py`` file of a module folder for a module);
+outside Slicer ``RobotSlicer`` is a namespace package. The library itself (torch, pykeops ...) is imported only
+after :meth:`RobotSlicerLogic.ensureDependencies`, never at import time.
+
+**Slicer versions.** The library needs Python 3.11: Slicer 5.10 or later. This file and the bridge modules it imports
+at load time run on Python 3.9 too (Slicer 5.6, 5.8), where the module shows which Slicer it needs instead of its GUI
+(:data:`VERSION_PROBLEM`).
+
+**Scene.** Results are copied into the scene (their scratch files are deleted after the job), so Save writes them;
+closing the scene cancels a running job; inputs are read in their own coordinates, and an input under a transform
+that is not a RobotSlicer result is refused (harden it first), so what is registered is what is shown.
 """
 
 # ruff: noqa: N802 (Slicer's API and its module conventions are camelCase: setup, enter, onSceneStartClose, ...)
@@ -24,6 +33,7 @@ import os
 import shutil
 import sys
 import tempfile
+import traceback
 from pathlib import Path
 from typing import Annotated
 
@@ -42,16 +52,32 @@ from slicer.util import VTKObservationMixin
 __path__ = [os.path.dirname(os.path.abspath(__file__))]  # this module is also the package RobotSlicer (see above)
 
 from RobotSlicer.SlicerBridge import parameters as bridge  # noqa: E402 (needs __path__)
-from RobotSlicer.SlicerBridge.dependencies import missing_distributions, requirement_names  # noqa: E402
-from RobotSlicer.SlicerBridge.process import WorkerProgress, parse_summary, worker_command  # noqa: E402
+from RobotSlicer.SlicerBridge.dependencies import (  # noqa: E402
+    missing_distributions,
+    requirement_specs,
+    version_problem,
+)
+from RobotSlicer.SlicerBridge.process import (  # noqa: E402
+    WorkerProgress,
+    parse_summary,
+    terminate_tree,
+    worker_command,
+)
 
 MODULE_FOLDER = Path(__path__[0])
 REQUIREMENTS = MODULE_FOLDER / "Resources" / "requirements.txt"
 PAPER = ("Z. Shen, J. Feydy, P. Liu, A. H. Curiale, R. San Jose Estepar, R. San Jose Estepar, M. Niethammer. "
          "Accurate Point Cloud Registration with Robust Optimal Transport. NeurIPS 2021.")
 RADIUS_COLOR_NODE = "vtkMRMLColorTableNodeFileViridis.txt"
-#: Seconds Cancel waits for the worker to stop after SIGTERM (it removes its temporary files) before killing it.
+#: Milliseconds Cancel waits for the worker to stop after SIGTERM (it removes its temporary files) before killing it.
 CANCEL_GRACE_MS = 3000
+#: None when this Slicer's Python runs the library, else why not and which Slicer is needed (shown instead of the GUI).
+VERSION_PROBLEM = version_problem()
+#: Node attributes: on a result transform, the method (a RobotSlicer result); on a moving node, the ID of the result
+#: transform hardened into it; on the transformed landmarks, the ID of the transform that produced them.
+RESULT_ATTRIBUTE = "RobotSlicer.result"
+HARDENED_ATTRIBUTE = "RobotSlicer.hardenedTransform"
+PRODUCED_BY_ATTRIBUTE = "RobotSlicer.transform"
 
 
 # ---------------------------------------------------------------------------------------------------- module
@@ -80,6 +106,9 @@ Headless: <code>Slicer --no-main-window --python-script RobotSlicer/Scripts/regi
 options) --mrb scene.mrb</code>.
 """
         self.parent.acknowledgementText = f"The method is that of: {PAPER}"
+        if VERSION_PROBLEM:
+            self.parent.helpText = f"<p><b>{VERSION_PROBLEM}</b></p>" + self.parent.helpText
+            logging.error(VERSION_PROBLEM)
 
 
 # ------------------------------------------------------------------------------------------- parameter node
@@ -122,6 +151,12 @@ class RobotSlicerWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
 
     def setup(self) -> None:
         ScriptedLoadableModuleWidget.setup(self)
+        if VERSION_PROBLEM:  # this Slicer's Python cannot run the library: say which Slicer is needed, nothing else
+            label = qt.QLabel(VERSION_PROBLEM)
+            label.wordWrap = True
+            self.layout.addWidget(label)
+            self.layout.addStretch(1)
+            return
         uiWidget = slicer.util.loadUI(self.resourcePath("UI/RobotSlicer.ui"))
         self.layout.addWidget(uiWidget)
         self.ui = slicer.util.childWidgetVariables(uiWidget)
@@ -147,7 +182,8 @@ class RobotSlicerWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
         ScriptedLoadableModuleWidget.onReload(self)
 
     def enter(self) -> None:
-        self.initializeParameterNode()
+        if not VERSION_PROBLEM:
+            self.initializeParameterNode()
 
     def exit(self) -> None:
         if self._parameterNode:
@@ -156,6 +192,10 @@ class RobotSlicerWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
             self.removeObserver(self._parameterNode, vtk.vtkCommand.ModifiedEvent, self._updateButtons)
 
     def onSceneStartClose(self, caller, event) -> None:
+        """The scene closes: a running job is cancelled (its inputs and its parameter node go with the scene; its
+        results are not loaded into the next scene)."""
+        if self._job is not None:
+            self.logic.cancel(self._job)
         self.setParameterNode(None)
 
     def onSceneEndClose(self, caller, event) -> None:
@@ -189,18 +229,29 @@ class RobotSlicerWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
     # ------------------------------------------------------------------------------------- running the worker
     def _start(self, makeJob) -> None:
         """Run the job ``makeJob(parameterNode)`` builds (a :class:`WorkerJob`: it writes the input nodes with the
-        library, so the dependencies come first) with the progress bar, status line, log and Cancel."""
-        if not self.logic.ensureDependencies(confirm=True):
-            return
-        self.ui.logTextEdit.clear()
-        self.ui.progressBar.value = 0
+        library, so the dependencies come first) with the progress bar, status line, log and Cancel. Any error on
+        the way (installing the dependencies, no ``PythonSlicer``, an unreadable input node) is shown."""
         try:
-            self._job = self.logic.startJob(makeJob(self._parameterNode), self._onWorkerOutput,
-                                            self._onWorkerFinished)
-        except Exception as exc:  # a missing or unreadable input node: show it, keep the GUI usable
-            slicer.util.errorDisplay(f"Could not start: {exc}")
+            if not self.logic.ensureDependencies(confirm=True):
+                return
+            self.ui.logTextEdit.clear()
+            self.ui.progressBar.value = 0
+            self.ui.statusLabel.text = "Starting ..."
+            job = makeJob(self._parameterNode)
+            job.context["parameterNode"] = self._parameterNode  # the results go where the inputs came from
+            self._job = job  # before the start: a worker that fails to start finishes the job at once
+            self.logic.startJob(job, self._onWorkerOutput, self._onWorkerFinished)
+        except Exception as exc:
             self._job = None
-        self._updateButtons()
+            self._showError("Could not start", exc)
+        finally:
+            self._updateButtons()
+
+    def _showError(self, what: str, exc: Exception) -> None:
+        """The error on the status line and in a message box (the traceback as its details)."""
+        logging.error("RobotSlicer: %s: %s", what, traceback.format_exc())
+        self.ui.statusLabel.text = f"{what}: {exc}"
+        slicer.util.errorDisplay(f"{what}: {exc}", detailedText=traceback.format_exc())
 
     def _onWorkerOutput(self, progress: WorkerProgress, lines: list[str]) -> None:
         for line in lines:
@@ -209,16 +260,19 @@ class RobotSlicerWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
         self.ui.progressBar.value = int(round(100 * progress.fraction))
 
     def _onWorkerFinished(self, job, exitCode: int, summary: dict | None) -> None:
-        self._job = None
+        if self._job is job:
+            self._job = None
         try:
-            if exitCode == 0:
-                message = self.logic.finishJob(job, self._parameterNode, summary)
+            if job.cancelled:  # Cancel, or the scene closed: nothing is loaded, even if the worker had just ended
+                self.ui.statusLabel.text = "Cancelled."
+            elif exitCode == 0:
+                message = self.logic.finishJob(job, job.context.get("parameterNode"), summary)
                 self.ui.statusLabel.text = message
                 self.ui.progressBar.value = 100
-            elif job.cancelled:
-                self.ui.statusLabel.text = "Cancelled."
             else:
                 self.ui.statusLabel.text = f"Failed (exit code {exitCode}): {job.progress.error or 'see the log'}"
+        except Exception as exc:
+            self._showError("Could not load the results", exc)
         finally:
             job.cleanup()
             self._updateButtons()
@@ -271,11 +325,14 @@ class RobotSlicerLogic(ScriptedLoadableModuleLogic):
     @staticmethod
     def missingDependencies() -> list[str]:
         """Distributions the library needs (torch and ``Resources/requirements.txt``) missing from Slicer's Python."""
-        return missing_distributions(["torch", *requirement_names(REQUIREMENTS.read_text())])
+        return missing_distributions(["torch", *requirement_specs(REQUIREMENTS.read_text())])
 
     def ensureDependencies(self, confirm: bool = True) -> bool:
         """Install what is missing, on first use: torch through the SlicerPyTorch extension when it is installed,
-        the rest from ``Resources/requirements.txt`` with pip. Returns False when the user declines."""
+        the rest from ``Resources/requirements.txt`` with pip. Returns False when the user declines; raises when
+        this Slicer's Python is too old for the library or the installation fails."""
+        if VERSION_PROBLEM:
+            raise RuntimeError(VERSION_PROBLEM)
         missing = self.missingDependencies()
         if not missing:
             return True
@@ -302,32 +359,44 @@ class RobotSlicerLogic(ScriptedLoadableModuleLogic):
 
     # ------------------------------------------------------------------------------ MRML nodes -> files
     @staticmethod
-    def writeVolume(node, path: Path) -> Path:
+    def checkFrame(node) -> None:
+        """Inputs are written in their own coordinates: refuse a node under a transform (other than a RobotSlicer
+        result, whose inputs these are), which would be registered where it is not shown."""
+        parent = node.GetParentTransformNode()
+        if parent is not None and parent.GetAttribute(RESULT_ATTRIBUTE) is None:
+            raise ValueError(f"{node.GetName()} is under the transform {parent.GetName()}: harden it first (Data "
+                             "module, right-click the transform: Harden transform) so that what is shown is registered")
+
+    @classmethod
+    def writeVolume(cls, node, path: Path) -> Path:
         """A scalar volume node as an LPS NRRD file through the library (``[k, j, i]`` array, IJKToRAS -> LPS)."""
         from RobotSlicer.Logic import io
         from RobotSlicer.SlicerBridge.mrml import volume_from_mrml
 
+        cls.checkFrame(node)
         matrix = vtk.vtkMatrix4x4()
         node.GetIJKToRASMatrix(matrix)
         volume = volume_from_mrml(slicer.util.arrayFromVolume(node), slicer.util.arrayFromVTKMatrix(matrix))
         return io.write_volume(path, volume)
 
-    @staticmethod
-    def writeCloud(node, path: Path) -> Path:
+    @classmethod
+    def writeCloud(cls, node, path: Path) -> Path:
         """A particle model node (points RAS, point arrays such as ``radius``) as an LPS vessel cloud file."""
         from RobotSlicer.Logic import io
         from RobotSlicer.SlicerBridge.mrml import cloud_from_model
 
+        cls.checkFrame(node)
         data = node.GetPolyData().GetPointData()
         names = [data.GetArrayName(k) for k in range(data.GetNumberOfArrays()) if data.GetArrayName(k)]
         arrays = {name: slicer.util.arrayFromModelPointData(node, name) for name in names}
         return io.write_cloud(path, cloud_from_model(slicer.util.arrayFromModelPoints(node), arrays))
 
-    @staticmethod
-    def writeLandmarks(node, path: Path) -> Path:
+    @classmethod
+    def writeLandmarks(cls, node, path: Path) -> Path:
         """A markups point list (RAS, its own frame) as an LPS landmark file with its labels."""
         from RobotSlicer.Logic import io
 
+        cls.checkFrame(node)
         labels = [node.GetNthControlPointLabel(i) for i in range(node.GetNumberOfControlPoints())]
         return io.write_landmarks(path, labels, io.ras_to_lps(slicer.util.arrayFromMarkupsControlPoints(node)))
 
@@ -373,13 +442,21 @@ class RobotSlicerLogic(ScriptedLoadableModuleLogic):
             raise RuntimeError("PythonSlicer was not found on the PATH of this Slicer")
         return found
 
+    #: The signals of the worker's QProcess and the names of the closures ``startJob`` connects to them.
+    SIGNALS = {"readyReadStandardError()": "readStderr", "finished(int,QProcess::ExitStatus)": "finished",
+               "errorOccurred(QProcess::ProcessError)": "errorOccurred"}
+
     def startJob(self, job: WorkerJob, onOutput, onFinished):
         """Start the worker for ``job`` as a QProcess; ``onOutput(progress, new log lines)`` while it runs,
-        ``onFinished(job, exit code, summary or None)`` at the end (after the last step of a multi-step job)."""
+        ``onFinished(job, exit code, summary or None)`` exactly once at the end (after the last step of a multi-step
+        job; exit code -1 when the worker was killed, crashed or could not start, 1 when its output is unreadable).
+        At the end the process is disconnected and deleted: the closures PythonQt holds for the connections would
+        otherwise keep it, the job and the widget alive."""
         process = qt.QProcess()
         process.setProcessChannelMode(qt.QProcess.SeparateChannels)
         command = worker_command(self.pythonSlicer(), job.arguments)
         logging.info("RobotSlicer worker: %s", " ".join(command))
+        done = []
 
         def readStderr():
             text = bytes(process.readAllStandardError().data()).decode("utf-8", "replace")
@@ -387,39 +464,77 @@ class RobotSlicerLogic(ScriptedLoadableModuleLogic):
             job.progress.feed(text)
             onOutput(job.progress, job.progress.log[before:])
 
+        def release():
+            done.append(True)
+            for signal, name in self.SIGNALS.items():
+                process.disconnect(signal, slots[name])
+            if job.context.get("process") is process:
+                del job.context["process"]
+            process.deleteLater()
+
+        def end(code, summary):
+            release()
+            onFinished(job, code, summary)
+
         def finished(exitCode, exitStatus):
-            readStderr()
-            job.progress.finish()
-            code = exitCode if exitStatus == qt.QProcess.NormalExit else -1  # -1: killed or crashed
-            summary = None
-            if code == 0 and not job.cancelled:
-                try:
-                    summary = parse_summary(bytes(process.readAllStandardOutput().data()))
-                except ValueError as exc:
-                    code, job.progress.error = 1, str(exc)
+            if done:
+                return
+            try:
+                readStderr()
+                job.progress.finish()
+                code = exitCode if exitStatus == qt.QProcess.NormalExit else -1  # -1: killed or crashed
+                summary = None
+                if code == 0 and not job.cancelled:
+                    try:
+                        summary = parse_summary(bytes(process.readAllStandardOutput().data()))
+                    except ValueError as exc:
+                        code, job.progress.error = 1, str(exc)
+            except Exception as exc:  # never leave the job running: the GUI would stay busy
+                logging.error("RobotSlicer: reading the worker's output: %s", traceback.format_exc())
+                code, summary, job.progress.error = 1, None, f"reading the worker's output: {exc}"
             remaining = job.context.get("remaining", [])
             if summary is not None and remaining:  # the next step of a multi-step job
                 job.context.setdefault("summaries", []).append(summary)
                 job.arguments = remaining.pop(0)
-                self.startJob(job, onOutput, onFinished)
+                release()
+                try:
+                    self.startJob(job, onOutput, onFinished)
+                except Exception as exc:
+                    job.progress.error = str(exc)
+                    onFinished(job, -1, None)
                 return
-            onFinished(job, code, summary)
+            end(code, summary)
 
-        process.connect("readyReadStandardError()", readStderr)
-        process.connect("finished(int,QProcess::ExitStatus)", finished)
+        def errorOccurred(error):
+            # FailedToStart is the one error no finished() follows (Crashed, Timedout, ... come with finished()).
+            if error == qt.QProcess.FailedToStart and not done:
+                job.progress.error = f"the worker could not start ({command[0]}): {process.errorString()}"
+                end(-1, None)
+
+        slots = {"readStderr": readStderr, "finished": finished, "errorOccurred": errorOccurred}
+        for signal, name in self.SIGNALS.items():
+            process.connect(signal, slots[name])
         job.context["process"] = process
         process.start(command[0], command[1:])
         return job
 
     @staticmethod
     def cancel(job: WorkerJob) -> None:
-        """Stop the worker: SIGTERM (it removes files it was writing), then kill it if it is still running."""
+        """Stop the worker and everything it started. ``PythonSlicer`` is a launcher running the real Python as its
+        child and forwarding no signal: SIGTERM goes to the launcher's descendants (the worker removes the files it
+        was writing), SIGKILL to those left after the grace period, then to the launcher (Windows: ``taskkill
+        /T``); :func:`RobotSlicer.SlicerBridge.process.terminate_tree`."""
         job.cancelled = True
         job.context.get("remaining", []).clear()
-        process = job.context["process"]
-        process.terminate()
+        process = job.context.get("process")
+        if process is None:  # not started, or already ended
+            return
+        pid = int(process.processId() or 0)
+        if pid > 0:
+            terminate_tree(pid, CANCEL_GRACE_MS / 1000)
         if not process.waitForFinished(CANCEL_GRACE_MS):
             process.kill()
+            process.waitForFinished(CANCEL_GRACE_MS)
 
     def runJob(self, job: WorkerJob) -> tuple[int, dict | None]:
         """Run ``job`` to the end, blocking (self-test, headless script); worker log lines go to the Python log."""
@@ -427,26 +542,44 @@ class RobotSlicerLogic(ScriptedLoadableModuleLogic):
         self.startJob(job, lambda progress, lines: [logging.info(line) for line in lines],
                       lambda job, code, summary: result.update(code=code, summary=summary))
         while "code" not in result:
-            job.context["process"].waitForFinished(200)
+            process = job.context.get("process")
+            if process is not None:
+                process.waitForFinished(200)
             slicer.app.processEvents()
+        if job.progress.error:
+            logging.error("RobotSlicer worker: %s", job.progress.error)
         return result["code"], result["summary"]
 
     # -------------------------------------------------------------------------------- files -> scene
     def finishJob(self, job: WorkerJob, p, summary: dict | None) -> str:
-        """Load the results of a successful job into the scene; returns a status line."""
+        """Load the results of a successful job into the scene (copies: the job's folder is removed after);
+        returns a status line."""
+        if p is None:
+            raise RuntimeError("the module's parameter node is gone (the scene was closed): results not loaded")
         if job.kind == "extract":
             for side in job.context["sides"]:
                 setattr(p, f"{side}Particles", self.loadParticles(job.folder / f"{side}_particles.vtk",
                                                                   f"{side} particles"))
             counts = [s["particles"] for s in job.context.get("summaries", []) + [summary]]
             sides = job.context["sides"]
-            return "Particles: " + ", ".join(f"{n} {side}" for n, side in zip(counts, sides, strict=True))
+            return "Particles: " + ", ".join(f"{n} {side}" for n, side in zip(counts, sides))
         return self.loadRegistration(job.folder / "result", p, summary)
 
     @staticmethod
-    def loadParticles(path: Path, name: str):
+    def keepInScene(node):
+        """Detach a node loaded from a scratch file from that file: its content stays in the scene, and without a
+        storage node it counts as modified, so Save writes it (the file is deleted with the job's folder)."""
+        storage = node.GetStorageNode()
+        node.SetAndObserveStorageNodeID(None)
+        if storage is not None:
+            slicer.mrmlScene.RemoveNode(storage)
+        node.StorableModified()
+        return node
+
+    @classmethod
+    def loadParticles(cls, path: Path, name: str):
         """A vessel cloud file (LPS, ``SPACE`` in the header) as a model node shown as points coloured by radius."""
-        node = slicer.util.loadModel(str(path))
+        node = cls.keepInScene(slicer.util.loadModel(str(path)))
         node.SetName(slicer.mrmlScene.GenerateUniqueName(name))
         display = node.GetDisplayNode()
         if node.GetPolyData().GetPointData().GetArray("radius") is not None:
@@ -457,17 +590,25 @@ class RobotSlicerLogic(ScriptedLoadableModuleLogic):
         return node
 
     def loadRegistration(self, folder: Path, p, summary: dict | None) -> str:
-        """The transform (ITK displacement field, loaded "from parent"), the warped particles and landmarks."""
+        """The transform (ITK displacement field, loaded "from parent", interpolated linearly as ITK and the library
+        do) and the warped landmarks; without moving landmarks, the previous run's warped landmarks are unset."""
         from RobotSlicer.Logic import io
 
         method = json.loads((folder / "report.json").read_text())["method"]
-        transform = slicer.util.loadTransform(str(folder / "transform.h5"))
+        transform = self.keepInScene(slicer.util.loadTransform(str(folder / "transform.h5")))
         transform.SetName(slicer.mrmlScene.GenerateUniqueName(f"RobotSlicer {method}"))
+        transform.SetAttribute(RESULT_ATTRIBUTE, method)
+        field = transform.GetTransformFromParent()
+        if hasattr(field, "SetInterpolationModeToLinear"):  # Slicer reads ITK fields as cubic grids
+            field.SetInterpolationModeToLinear()
+            field.Modified()
         p.outputTransform = transform
         warped = folder / "moving_landmarks_warped.csv"
+        p.warpedLandmarks = None
         if warped.exists():
-            p.warpedLandmarks = self.landmarksNode(*io.read_landmarks(warped, "warped landmarks"),
-                                                   "moving landmarks registered")
+            node = self.landmarksNode(*io.read_landmarks(warped, "warped landmarks"), "moving landmarks registered")
+            node.SetAttribute(PRODUCED_BY_ATTRIBUTE, transform.GetID())
+            p.warpedLandmarks = node
         message = f"Registered ({method}, {summary['timings_s'].get('total', 0):.0f} s)" if summary else "Registered"
         if summary and "tre_mm" in summary:
             message += (f"; landmark error {summary['initial_tre_mm']['mean']:.2f} -> "
@@ -489,14 +630,30 @@ class RobotSlicerLogic(ScriptedLoadableModuleLogic):
     @staticmethod
     def applyTransform(p) -> None:
         """Place the moving volume, particles and landmarks under the result transform (it maps them onto the fixed
-        scan: a "from parent" resampling field); harden it into them if asked."""
-        if not p.outputTransform:
+        scan: a "from parent" resampling field); harden it into them if asked. Each node is warped once by a
+        result: applying again changes nothing; a node under another transform, or with an earlier result hardened
+        into it, is refused (nothing is changed)."""
+        transform = p.outputTransform
+        if not transform:
             raise ValueError("Register first: there is no result transform")
-        for node in (p.movingVolume, p.movingParticles, p.movingLandmarks):
-            if node:
-                node.SetAndObserveTransformNodeID(p.outputTransform.GetID())
-                if p.hardenTransform:
-                    slicer.vtkSlicerTransformLogic().hardenTransform(node)
+        nodes = [node for node in (p.movingVolume, p.movingParticles, p.movingLandmarks) if node]
+        for node in nodes:
+            hardened = node.GetAttribute(HARDENED_ATTRIBUTE)
+            parent = node.GetParentTransformNode()
+            if hardened and hardened != transform.GetID():
+                raise ValueError(f"{node.GetName()} already has an earlier registration hardened into it: load it "
+                                 "again to apply this one")
+            if parent is not None and parent.GetID() != transform.GetID() and (
+                    parent.GetAttribute(RESULT_ATTRIBUTE) is None or hardened):
+                raise ValueError(f"{node.GetName()} is under the transform {parent.GetName()}: harden or remove it "
+                                 "first (Apply would replace it)")
+        for node in nodes:
+            if node.GetAttribute(HARDENED_ATTRIBUTE) == transform.GetID():
+                continue  # already warped by this transform
+            node.SetAndObserveTransformNodeID(transform.GetID())  # replaces an earlier result, never another one
+            if p.hardenTransform:
+                slicer.vtkSlicerTransformLogic().hardenTransform(node)
+                node.SetAttribute(HARDENED_ATTRIBUTE, transform.GetID())
 
     def export(self, p, folder: str) -> list[Path]:
         """Write the transformed moving landmarks (.mrk.json, .fcsv, .csv; LPS, stated in each) and the transform."""
@@ -505,6 +662,9 @@ class RobotSlicerLogic(ScriptedLoadableModuleLogic):
         node = p.warpedLandmarks
         if not node:
             raise ValueError("Register with moving landmarks first: there are no transformed landmarks")
+        if p.outputTransform and node.GetAttribute(PRODUCED_BY_ATTRIBUTE) != p.outputTransform.GetID():
+            raise ValueError(f"{node.GetName()} are not the landmarks of {p.outputTransform.GetName()}: register "
+                             "again with moving landmarks")
         labels = [node.GetNthControlPointLabel(i) for i in range(node.GetNumberOfControlPoints())]
         points = io.ras_to_lps(slicer.util.arrayFromMarkupsControlPoints(node))
         written = [io.write_landmarks(Path(folder) / f"moving_landmarks_registered{suffix}", labels, points)
@@ -538,6 +698,14 @@ class RobotSlicerTest(ScriptedLoadableModuleTest):
 
     def test_extract_register_landmarks(self) -> None:
         logic = RobotSlicerLogic()
+        if VERSION_PROBLEM:
+            self.fail(VERSION_PROBLEM)
+        missing = logic.missingDependencies()
+        if missing and slicer.app.testingEnabled() and os.environ.get("ROBOTSLICER_INSTALL_DEPENDENCIES") != "1":
+            # an extension build machine runs this as a ctest: no multi-GB torch download there
+            self.delayDisplay(f"RobotSlicer self-test skipped: {', '.join(missing)} not installed (set "
+                              "ROBOTSLICER_INSTALL_DEPENDENCIES=1 to install them and run it)")
+            return
         self.assertTrue(logic.ensureDependencies(confirm=False))
         from RobotSlicer.Logic import io
         from RobotSlicer.Logic.synthetic.grid import VolumeGrid

@@ -8,6 +8,8 @@ runs with this Python on a small pair of vessel clouds.
 from __future__ import annotations
 
 import ast
+import builtins
+import contextlib
 import json
 import os
 import signal
@@ -21,6 +23,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import SimpleITK as sitk  # noqa: N813
+import slicer_standins  # tests/ is on sys.path
 from scipy.spatial import cKDTree
 
 from RobotSlicer.Logic import io
@@ -549,3 +552,503 @@ def test_readme_has_the_slicer_section():
     for needed in ("Additional module paths", "CMakeLists.txt", "Extract particles", "Register", "Apply to landmarks",
                    "Export", "--no-main-window --python-script RobotSlicer/Scripts/register.py", "--mrb"):
         assert needed in section, needed
+
+
+# ------------------------------------------------------------------------------- issue 22: inside a real Slicer
+# Each test is named after the item of issue 22 it settles. Slicer's behaviour is reproduced: its module discovery
+# rule, CTK's launcher (a parent that runs the worker as its child and forwards no signal), Python 3.9, and MRML
+# nodes / QProcess as stand-ins (tests/slicer_standins.py) with the rules the module's code depends on.
+
+
+@pytest.fixture()
+def standin(tmp_path):
+    """RobotSlicer.py loaded as Slicer loads it over the stand-ins: (module, slicer stand-in)."""
+    package = sys.modules["RobotSlicer"]
+    saved_path = list(sys.path)
+    slicer = slicer_standins.install(tmp_path)
+    namespace = {"MODULE_FOLDER": str(MODULE), "sys": sys}
+    exec(SLICER_IMPORT, namespace)  # noqa: S102 (the test's own code)
+    try:
+        yield namespace["module"], slicer
+    finally:
+        for name in [n for n in sys.modules if n.split(".")[0] in ("slicer", "qt")]:
+            del sys.modules[name]
+        sys.modules["RobotSlicer"] = package
+        sys.path[:] = saved_path
+
+
+def _widget(module):
+    widget = module.RobotSlicerWidget()
+    widget.ui = slicer_standins.widget_ui()
+    widget.logic = module.RobotSlicerLogic()
+    widget._parameterNode = widget.logic.getParameterNode()
+    return widget
+
+
+def _alive(pid: int) -> bool:
+    """Process ``pid`` runs (not a zombie)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    stat = Path(f"/proc/{pid}/stat")
+    return not stat.exists() or stat.read_text().rpartition(")")[2].split()[0] != "Z"
+
+
+def _children(pid: int) -> list[int]:
+    listing = subprocess.run(["ps", "-A", "-o", "pid=", "-o", "ppid="], capture_output=True, text=True).stdout
+    return [int(c) for c, p in (line.split() for line in listing.splitlines()) if int(p) == pid]
+
+
+def _script(path: Path, body: str) -> Path:
+    """An executable Python script (a stand-in for ``PythonSlicer``)."""
+    path.write_text(f"#!{sys.executable}\n" + textwrap.dedent(body))
+    path.chmod(0o755)
+    return path
+
+
+#: CTK's AppLauncher as far as Cancel is concerned: runs the real interpreter as its child with the same arguments,
+#: forwards no signal (SIGTERM is caught and dropped), exits with the child's code once the child has ended.
+LAUNCHER = """
+    import signal, subprocess, sys
+    signal.signal(signal.SIGTERM, lambda *args: None)
+    child = subprocess.Popen([sys.executable, *sys.argv[1:]])
+    code = child.wait()
+    sys.exit(code if code >= 0 else 128 - code)
+"""
+
+
+def test_item1_slicer_module_discovery_finds_only_robotslicer_py(tmp_path):
+    """Slicer registers every file directly in a module path (QDir::Files, no recursion) that its scripted module
+    factory accepts (suffix .py, or .pyc without its .py) as a module keyed by its lowercased base name. Applied to
+    the module folder and to the installed tree (CMake's lists, installed with their relative paths), the only
+    candidate is RobotSlicer.py; the library is still ``import RobotSlicer.Logic`` outside Slicer."""
+    def candidates(folder: Path) -> set[str]:
+        files = [f for f in folder.iterdir() if f.is_file()]
+        return {f.name.split(".")[0].lower() for f in files
+                if f.suffix.lower() == ".py" or (f.suffix.lower() == ".pyc" and not f.with_suffix(".py").exists())}
+
+    assert candidates(MODULE) == {"robotslicer"}
+    installed = tmp_path / "qt-scripted-modules"
+    for name in _cmake_list((MODULE / "CMakeLists.txt").read_text(), "MODULE_PYTHON_SCRIPTS"):
+        (installed / name).parent.mkdir(parents=True, exist_ok=True)
+        (installed / name).write_bytes((MODULE / name).read_bytes())
+    assert candidates(installed) == {"robotslicer"}
+    packages = tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"]
+    assert "RobotSlicer" not in packages and "RobotSlicer.Logic" in packages  # a namespace package: no __init__.py
+    run = subprocess.run([sys.executable, "-c", "import RobotSlicer.Logic.cli as c, RobotSlicer; "
+                          "print(c.__file__, RobotSlicer.__file__)"], capture_output=True, text=True, cwd=REPO,
+                         env={k: v for k, v in os.environ.items() if k != "PYTHONPATH"}, timeout=120)
+    assert run.returncode == 0, run.stderr
+    assert run.stdout.split() == [str(MODULE / "Logic" / "cli.py"), "None"]
+
+
+#: A worker stand-in: reports a stage, then works until SIGTERM, whose handler does the cleanup (records it) and exits
+#: with 143 as the real worker does; with ``stubborn`` it ignores SIGTERM (a worker stuck in C code).
+WORKER = """
+    import json, signal, sys, time
+    from pathlib import Path
+    marker = Path(sys.argv[-1])
+    def stop(*args):
+        marker.write_text("cleaned up")
+        sys.exit(143)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN if "stubborn" in sys.argv else stop)
+    print(json.dumps({"event": "stage", "stage": "matching", "status": "start"}), file=sys.stderr, flush=True)
+    time.sleep(30)
+    print(json.dumps({"method": "nn"}))
+"""
+
+
+@pytest.mark.parametrize("stubborn", [False, True])
+def test_item2_cancel_ends_the_launcher_and_the_worker_it_runs(standin, tmp_path, stubborn):
+    """Cancel a worker started through a CTK-like launcher (the launcher ignores SIGTERM): the worker, the launcher's
+    child, gets SIGTERM, its cleanup runs and its exit code comes back through the launcher; a worker that ignores
+    SIGTERM is killed after the grace period. Either way no process of the tree runs on."""
+    module, _ = standin
+    logic = module.RobotSlicerLogic()
+    launcher_script = _script(tmp_path / "PythonSlicer", LAUNCHER)
+    logic.pythonSlicer = lambda: str(launcher_script)
+    worker_script = _script(tmp_path / "worker.py", WORKER)
+    marker = tmp_path / "marker"
+    job = module.WorkerJob("register", [str(worker_script), *(["stubborn"] if stubborn else []), str(marker)],
+                           tmp_path, {})
+    module.worker_command = lambda python, arguments: [python, *arguments]  # the stand-in worker, not worker.py
+    ended = []
+    logic.startJob(job, lambda progress, lines: None, lambda job, code, summary: ended.append(code))
+    launcher = job.context["process"]
+    worker = []
+    try:
+        for _ in range(200):  # until the worker runs (its SIGTERM handler installed)
+            if job.progress.log:
+                break
+            assert not launcher.waitForFinished(50)
+        worker = _children(launcher.processId())
+        assert len(worker) == 1
+        logic.cancel(job)
+        assert not _alive(worker[0]), "the worker runs on after Cancel"
+        assert launcher.ended and len(ended) == 1
+        if stubborn:
+            assert ended == [128 + signal.SIGKILL] and not marker.exists()
+        else:
+            assert ended == [143] and marker.read_text() == "cleaned up", "the worker's SIGTERM cleanup did not run"
+    finally:
+        for pid in worker:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
+
+
+#: The files 3D Slicer imports before the version check: they must run on Slicer 5.6 / 5.8's Python 3.9.
+SLICER_IMPORTED = ["RobotSlicer.py", "SlicerBridge/__init__.py", "SlicerBridge/parameters.py",
+                   "SlicerBridge/process.py", "SlicerBridge/dependencies.py", "Scripts/worker.py",
+                   "Scripts/register.py"]
+#: Standard modules and names that are newer than Python 3.9.
+NEWER_THAN_39 = {"tomllib", "typing.TypeAlias", "typing.ParamSpec", "typing.Concatenate", "typing.TypeGuard",
+                 "typing.Self", "typing.Never", "typing.LiteralString", "typing.Required", "typing.NotRequired",
+                 "typing.assert_never", "typing.reveal_type", "itertools.pairwise", "enum.StrEnum",
+                 "datetime.UTC", "contextlib.chdir", "typing.override"}
+
+
+def _python39_problems(path: Path) -> list[str]:
+    """What would fail on Python 3.9 in ``path``: 3.10+ grammar, and run-time 3.10+ use of X | Y (outside the lazy
+    annotations of ``from __future__ import annotations``), zip(strict=), dataclass(slots=, kw_only=), 3.10+ names."""
+    source = path.read_text()
+    try:
+        tree = ast.parse(source, feature_version=(3, 9))
+    except SyntaxError as exc:
+        return [f"{path.name}:{exc.lineno}: 3.10+ syntax: {exc.msg}"]
+    problems = []
+    future = any(isinstance(n, ast.ImportFrom) and n.module == "__future__" and
+                 any(a.name == "annotations" for a in n.names) for n in tree.body)
+    annotations = set()
+    for node in ast.walk(tree):
+        for ann in ([node.annotation] if isinstance(node, ast.AnnAssign | ast.arg) and node.annotation else []) + (
+                [node.returns] if isinstance(node, ast.FunctionDef) and node.returns else []):
+            annotations |= {id(n) for n in ast.walk(ann)}
+    if annotations and not future:
+        problems.append(f"{path.name}: annotations evaluated at definition without from __future__ import annotations")
+    for node in ast.walk(tree):
+        where = f"{path.name}:{getattr(node, 'lineno', '?')}"
+        if isinstance(node, ast.BinOp) and isinstance(node.op, ast.BitOr) and id(node) not in annotations:
+            sides = [node.left, node.right]
+            if any(isinstance(s, ast.Name) and s.id in {*dir(builtins), "None"} or
+                   isinstance(s, ast.Constant) and s.value is None or isinstance(s, ast.Subscript) for s in sides):
+                problems.append(f"{where}: X | Y of types at run time")
+        if isinstance(node, ast.Call):
+            name = node.func.id if isinstance(node.func, ast.Name) else getattr(node.func, "attr", "")
+            keywords = {k.arg for k in node.keywords}
+            if name == "zip" and "strict" in keywords:
+                problems.append(f"{where}: zip(strict=)")
+            if name == "dataclass" and keywords & {"slots", "kw_only", "match_args"}:
+                problems.append(f"{where}: dataclass({', '.join(keywords)})")
+        if isinstance(node, ast.Import):
+            problems += [f"{where}: import {a.name}" for a in node.names if a.name in NEWER_THAN_39]
+        if isinstance(node, ast.ImportFrom):
+            problems += [f"{where}: from {node.module} import {a.name}" for a in node.names
+                         if node.module in NEWER_THAN_39 or f"{node.module}.{a.name}" in NEWER_THAN_39]
+    return problems
+
+
+def test_item3_what_slicer_imports_runs_on_python39_and_the_module_names_the_slicer_needed(standin, tmp_path):
+    """The files Slicer imports hold no 3.10+ syntax or run-time construct; on an older Python the module, the
+    worker and the headless script say that Slicer 5.10 or later is needed (the GUI shows only that)."""
+    problems = [p for name in SLICER_IMPORTED for p in _python39_problems(MODULE / name)]
+    assert problems == []
+    from RobotSlicer.SlicerBridge.dependencies import MINIMUM_PYTHON, version_problem
+
+    requires = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]["requires-python"]
+    assert requires == ">=" + ".".join(map(str, MINIMUM_PYTHON))
+    assert version_problem(sys.version_info) is None
+    message = version_problem((3, 9, 10, "final", 0))
+    assert "Slicer 5.10 or later" in message and "3.9.10" in message
+    module, slicer = standin
+    assert module.VERSION_PROBLEM is None
+    module.VERSION_PROBLEM = message  # as on Slicer 5.8
+    widget = module.RobotSlicerWidget()
+    widget.setup()
+    assert [w.text for w in widget.layout.widgets] == [message] and not hasattr(widget, "ui")
+    widget.enter()
+    with pytest.raises(RuntimeError, match="5.10"):
+        module.RobotSlicerLogic().ensureDependencies(confirm=False)
+
+
+def _python39() -> str | None:
+    """A Python 3.9 interpreter, if this machine has one (on PATH, or pyenv's)."""
+    import shutil
+
+    root = Path(os.environ.get("PYENV_ROOT", Path.home() / ".pyenv")) / "versions"
+    candidates = sorted(map(str, root.glob("3.9*/bin/python3.9"))) if root.is_dir() else []
+    for python in [*candidates, shutil.which("python3.9")]:
+        if python and subprocess.run([python, "-c", "import sys; assert sys.version_info[:2] == (3, 9)"],
+                                     capture_output=True, timeout=30).returncode == 0:
+            return python
+    return None
+
+
+def test_item3_on_a_real_python39_the_module_loads_and_the_worker_refuses(worker_inputs, tmp_path):
+    """With a Python 3.9 interpreter (Slicer 5.6 / 5.8's version): RobotSlicer.py loads over stand-in slicer / qt /
+    vtk modules and sets VERSION_PROBLEM; the worker's progress parser reads progress lines; the worker exits with 2
+    and one error event naming Slicer 5.10."""
+    python = _python39()
+    if python is None:
+        pytest.skip("no Python 3.9 interpreter here (the AST check of item 3 still ran)")
+    probe = SLICER_STUBS + textwrap.dedent("""
+        import json, os
+        sys.modules["vtk"] = types.ModuleType("vtk")
+        MODULE_FOLDER = os.environ["MODULE_FOLDER"]
+        """) + SLICER_IMPORT + textwrap.dedent("""
+        from RobotSlicer.SlicerBridge.process import WorkerProgress
+        progress = WorkerProgress()
+        progress.feed('{"event": "progress", "stage": "matching", "fraction": 0.5, "seconds": 1}\\n')
+        print(json.dumps({"problem": module.VERSION_PROBLEM, "status": progress.status}))
+        """)
+    run = subprocess.run([python, "-c", probe], capture_output=True, text=True, timeout=60, cwd="/",
+                         env={"MODULE_FOLDER": str(MODULE), "PATH": os.environ["PATH"]})
+    assert run.returncode == 0, run.stderr
+    result = json.loads(run.stdout.splitlines()[-1])
+    assert "Slicer 5.10 or later" in result["problem"] and result["status"] == "matching: 50 %"
+    worker = subprocess.run([python, str(MODULE / "Scripts" / "worker.py"), "register", "--moving", "m.vtk"],
+                            capture_output=True, timeout=60, cwd=tmp_path, env={"PATH": os.environ["PATH"]})
+    errors = [e for e in _events(worker.stderr) if e.event == "error"]
+    assert worker.returncode == 2 and len(errors) == 1 and "Slicer 5.10" in errors[0].message, worker.stderr
+
+
+def _registration_result(folder: Path, landmarks: bool = True) -> Path:
+    """A worker's ``register`` output folder as the module reads it."""
+    folder.mkdir(parents=True)
+    (folder / "report.json").write_text(json.dumps({"method": "robot-affine"}))
+    (folder / "transform.h5").write_bytes(b"HDF")
+    if landmarks:
+        io.write_landmarks(folder / "moving_landmarks_warped.csv", ["1", "2"], np.array([[1.0, 2, 3], [4, 5, 6]]))
+    return folder
+
+
+def test_item4_results_are_kept_when_the_scene_is_saved(standin, tmp_path):
+    """After extraction and registration, with the job folders deleted, every result node is what Save writes:
+    checked as modified (vtkMRMLStorableNode's rule) and tied to no file of the deleted scratch folders."""
+    from RobotSlicer.Logic.cloud import VesselCloud
+
+    module, slicer = standin
+    logic = module.RobotSlicerLogic()
+    p = logic.getParameterNode()
+    extraction = module.WorkerJob("extract", [], tmp_path / "extract", {"sides": ["fixed", "moving"],
+                                                                          "summaries": [{"particles": 3}]})
+    extraction.folder.mkdir()
+    for side in ("fixed", "moving"):
+        io.write_cloud(extraction.folder / f"{side}_particles.vtk",
+                       VesselCloud(np.random.default_rng(0).normal(size=(3, 3)), radius=np.ones(3)))
+    assert logic.finishJob(extraction, p, {"particles": 3}) == "Particles: 3 fixed, 3 moving"
+    registration = module.WorkerJob("register", [], tmp_path / "register", {})
+    _registration_result(registration.folder / "result")
+    logic.finishJob(registration, p, None)
+    for job in (extraction, registration):
+        job.cleanup()
+    results = [p.fixedParticles, p.movingParticles, p.outputTransform, p.warpedLandmarks]
+    for node in results:
+        storage = node.GetStorageNode()
+        assert storage is None or Path(storage.file_name).exists(), f"{node.GetName()}: refers to a deleted file"
+        assert node.GetModifiedSinceRead(), f"{node.GetName()}: left unchecked by Save"
+    assert p.fixedParticles.GetPolyData().GetNumberOfPoints() == 3  # the content is in the scene
+    assert not [n for n in slicer.mrmlScene.nodes.values() if n.file_name], "storage nodes of deleted files remain"
+
+
+def test_item5_closing_the_scene_during_a_run_cancels_it(standin, tmp_path, request):
+    """Close the scene while the worker runs (the module shown or not): the run is cancelled at once, its cleanup
+    runs, nothing is loaded into the next scene, no error, the buttons come back."""
+    module, slicer = standin
+    widget = _widget(module)
+    widget.logic.pythonSlicer = lambda: str(_script(tmp_path / "PythonSlicer", WORKER))
+    marker = tmp_path / "marker"
+    folder = tmp_path / "job"
+    folder.mkdir()
+    widget._start(lambda p: module.WorkerJob("register", [str(marker)], folder, {}))
+    job = widget._job
+    request.addfinalizer(lambda: job.context.get("process") and job.context["process"].kill())
+    assert job is not None and widget.ui.cancelButton.enabled
+    process = job.context["process"]
+    for _ in range(200):  # until the worker runs (its SIGTERM handler installed)
+        if job.progress.log:
+            break
+        assert not process.waitForFinished(50)
+    before = dict(slicer.mrmlScene.nodes)
+    widget.onSceneStartClose(None, None)
+    slicer.mrmlScene.Clear()
+    widget.parent.isEntered = False
+    widget.onSceneEndClose(None, None)
+    assert process.waitForFinished(0) is False and process.ended, "the run goes on after the scene closed"
+    assert marker.read_text() == "cleaned up"
+    assert widget._job is None and widget.ui.statusLabel.text == "Cancelled." and not widget.ui.cancelButton.enabled
+    assert slicer.mrmlScene.nodes == {} and before == {} and not folder.exists()
+
+
+def test_item6_apply_with_harden_twice_warps_once_and_keeps_other_transforms(standin, tmp_path):
+    """Apply (Harden checked) twice: each moving node is warped by the result exactly once. A node under another
+    transform is refused, with nothing changed."""
+    module, slicer = standin
+    scene = slicer.mrmlScene
+    logic = module.RobotSlicerLogic()
+    p = logic.getParameterNode()
+    logic.loadRegistration(_registration_result(tmp_path / "result", landmarks=False), p, None)
+    p.movingVolume = scene.AddNewNodeByClass("vtkMRMLScalarVolumeNode", "exhale")
+    p.movingLandmarks = scene.AddNewNodeByClass("vtkMRMLMarkupsFiducialNode", "exhale landmarks")
+    p.hardenTransform = True
+    logic.applyTransform(p)
+    logic.applyTransform(p)
+    for node in (p.movingVolume, p.movingLandmarks):
+        assert node.hardened == [p.outputTransform.GetID()], f"{node.GetName()} warped {len(node.hardened)} times"
+    user = scene.AddNewNodeByClass("vtkMRMLLinearTransformNode", "initial alignment")
+    p.movingParticles = scene.AddNewNodeByClass("vtkMRMLModelNode", "exhale particles")
+    p.movingParticles.SetAndObserveTransformNodeID(user.GetID())
+    with pytest.raises(ValueError, match="initial alignment"):
+        logic.applyTransform(p)
+    assert p.movingParticles.GetTransformNodeID() == user.GetID() and p.movingParticles.hardened == []
+
+
+def test_item7_a_rerun_without_landmarks_drops_the_previous_warped_landmarks(standin, tmp_path):
+    """Register with landmarks, then again without: the previous warped landmarks are no longer the result, and
+    Export refuses rather than writing them beside the new transform."""
+    module, slicer = standin
+    logic = module.RobotSlicerLogic()
+    p = logic.getParameterNode()
+    logic.loadRegistration(_registration_result(tmp_path / "first"), p, None)
+    first = p.outputTransform
+    assert p.warpedLandmarks is not None
+    (tmp_path / "export1").mkdir()
+    assert len(logic.export(p, str(tmp_path / "export1"))) == 4
+    logic.loadRegistration(_registration_result(tmp_path / "second", landmarks=False), p, None)
+    assert p.outputTransform is not first and p.warpedLandmarks is None
+    out = tmp_path / "export2"
+    out.mkdir()
+    with pytest.raises(ValueError, match="landmarks"):
+        logic.export(p, str(out))
+    assert list(out.iterdir()) == []
+    p.warpedLandmarks = next(n for n in slicer.mrmlScene.nodes.values() if n.GetName() == "moving landmarks registered")
+    with pytest.raises(ValueError, match="not the landmarks of"):  # stale landmarks selected by hand
+        logic.export(p, str(out))
+
+
+def test_item8_a_worker_that_fails_to_start_ends_the_job(standin, tmp_path):
+    """QProcess emits errorOccurred(FailedToStart) and no finished() when the program cannot run: the headless
+    runJob returns (code -1, the reason), and the GUI is not left busy."""
+    import threading
+
+    module, slicer = standin
+    logic = module.RobotSlicerLogic()
+    logic.pythonSlicer = lambda: str(tmp_path / "no-such-PythonSlicer")
+    job = module.WorkerJob("register", ["register"], tmp_path / "job", {})
+    result = []
+    thread = threading.Thread(target=lambda: result.append(logic.runJob(job)), daemon=True)
+    thread.start()
+    thread.join(10)
+    assert result == [(-1, None)], "runJob still waits for a process that never started"
+    assert "could not start" in job.progress.error
+    widget = _widget(module)
+    widget.logic.pythonSlicer = logic.pythonSlicer
+    widget._parameterNode.fixedParticles = widget._parameterNode.movingParticles = object()
+    (tmp_path / "job2").mkdir()
+    widget._start(lambda p: module.WorkerJob("register", ["register"], tmp_path / "job2", {}))
+    assert widget._job is None and widget.ui.registerButton.enabled and not widget.ui.cancelButton.enabled
+    assert "could not start" in widget.ui.statusLabel.text
+
+
+def test_item9_errors_are_shown(standin, tmp_path):
+    """A failing dependency installation (or a missing PythonSlicer) and a failure while loading the results are
+    shown (message box, status line); the GUI stays usable."""
+    module, slicer = standin
+    widget = _widget(module)
+
+    def pip_fails(confirm=True):
+        raise RuntimeError("RobotSlicer: could not install pykeops")
+
+    widget.logic.ensureDependencies = pip_fails
+    widget.onRegisterButton()
+    assert slicer.util.errors and "could not install pykeops" in slicer.util.errors[-1]
+    assert "could not install pykeops" in widget.ui.statusLabel.text and widget._job is None
+    widget.logic.ensureDependencies = lambda confirm=True: True
+    widget.logic.pythonSlicer = lambda: (_ for _ in ()).throw(RuntimeError("PythonSlicer was not found"))
+    widget._start(lambda p: module.WorkerJob("register", ["register"], tmp_path, {}))
+    assert "PythonSlicer was not found" in slicer.util.errors[-1] and widget._job is None
+    job = module.WorkerJob("register", [], tmp_path / "job", {"parameterNode": widget._parameterNode})
+    job.folder.mkdir()
+    widget.ui.statusLabel.text = "matching: 40 %"
+    widget._onWorkerFinished(job, 0, {"timings_s": {}})  # no result folder: loading fails
+    assert widget.ui.statusLabel.text.startswith("Could not load the results"), widget.ui.statusLabel.text
+    assert "Could not load the results" in slicer.util.errors[-1] and not job.folder.exists()
+
+
+# ----------------------------------------------------------------------------------- issue 22: probable items
+def test_probable_grid_transforms_are_interpolated_linearly_as_itk(standin, tmp_path):
+    """Slicer reads an ITK displacement field as a cubic grid (vtkITKTransformConverter); the library and ITK
+    interpolate it linearly: the loaded result is set to linear, so what is shown is what was exported."""
+    module, _ = standin
+    logic = module.RobotSlicerLogic()
+    p = logic.getParameterNode()
+    logic.loadRegistration(_registration_result(tmp_path / "result"), p, None)
+    assert p.outputTransform.GetTransformFromParent().interpolation == "linear"
+    assert p.outputTransform.GetAttribute(module.RESULT_ATTRIBUTE) == "robot-affine"
+
+
+def test_probable_inputs_under_a_transform_are_refused_not_sent_in_local_coordinates(standin, tmp_path):
+    """An input under a transform would be registered where it is not shown: it is refused (harden it first); under
+    a RobotSlicer result (a re-run after Apply) its own coordinates are the registration's inputs."""
+    module, slicer = standin
+    scene = slicer.mrmlScene
+    logic = module.RobotSlicerLogic()
+    landmarks = scene.AddNewNodeByClass("vtkMRMLMarkupsFiducialNode", "exhale landmarks")
+    slicer.util.updateMarkupsControlPointsFromArray(landmarks, np.array([[1.0, 2.0, 3.0]]))
+    user = scene.AddNewNodeByClass("vtkMRMLLinearTransformNode", "initial alignment")
+    landmarks.SetAndObserveTransformNodeID(user.GetID())
+    with pytest.raises(ValueError, match="harden it first"):
+        logic.writeLandmarks(landmarks, tmp_path / "l.csv")
+    assert not (tmp_path / "l.csv").exists()
+    user.SetAttribute(module.RESULT_ATTRIBUTE, "robot-affine")
+    logic.writeLandmarks(landmarks, tmp_path / "l.csv")
+    assert np.allclose(io.read_landmarks(tmp_path / "l.csv")[1], [[-1.0, -2.0, 3.0]])  # RAS -> LPS
+
+
+def test_probable_selftest_installs_nothing_on_a_build_machine(standin, monkeypatch):
+    """As a ctest (Slicer --testing) with the dependencies missing, the self-test is skipped with a message instead
+    of downloading torch; ROBOTSLICER_INSTALL_DEPENDENCIES=1 lets it install them."""
+    module, _ = standin
+    monkeypatch.delenv("ROBOTSLICER_INSTALL_DEPENDENCIES", raising=False)
+    monkeypatch.setattr(module.RobotSlicerLogic, "missingDependencies", staticmethod(lambda: ["torch"]))
+
+    def install(self, confirm=True):
+        raise AssertionError("the self-test installs packages on a build machine")
+
+    monkeypatch.setattr(module.RobotSlicerLogic, "ensureDependencies", install)
+    test = module.RobotSlicerTest("test_extract_register_landmarks")
+    test.test_extract_register_landmarks()
+    assert "skipped" in test.messages[-1] and "ROBOTSLICER_INSTALL_DEPENDENCIES=1" in test.messages[-1]
+    monkeypatch.setenv("ROBOTSLICER_INSTALL_DEPENDENCIES", "1")
+    with pytest.raises(AssertionError, match="installs packages"):
+        test.test_extract_register_landmarks()
+
+
+def test_probable_requirement_extras_are_checked(standin, monkeypatch):
+    """``dask[distributed]`` is missing when ``distributed`` is, though ``dask`` is installed."""
+    import importlib.metadata
+
+    module, _ = standin
+    assert module.RobotSlicerLogic.missingDependencies() == []  # this venv has the library's dependencies
+    real = importlib.metadata.version
+
+    def version(name):
+        if name.lower() == "distributed":
+            raise importlib.metadata.PackageNotFoundError(name)
+        return real(name)
+
+    monkeypatch.setattr(importlib.metadata, "version", version)
+    assert module.RobotSlicerLogic.missingDependencies() == ["dask[distributed]"]
+
+
+def test_probable_worker_processes_and_their_closures_are_released(standin, tmp_path):
+    """When a job ends its QProcess is disconnected (PythonQt holds the connected closures, which hold the process,
+    the job and the widget) and handed to deleteLater; the job no longer refers to it."""
+    module, slicer = standin
+    logic = module.RobotSlicerLogic()
+    logic.pythonSlicer = lambda: str(_script(tmp_path / "PythonSlicer", 'print(\'{"method": "nn"}\')\n'))
+    job = module.WorkerJob("register", ["register"], tmp_path, {})
+    code, summary = logic.runJob(job)
+    assert (code, summary) == (0, {"method": "nn"})
+    process = slicer_standins.QProcess.instances[-1]
+    assert process.deleted and all(slots == [] for slots in process.slots.values()) and "process" not in job.context

@@ -8,7 +8,8 @@ GUI, and writes ``--out`` as the command does; then the fixed and moving clouds 
 (or CT volumes), the landmarks, the transform (ITK displacement field, "from parent") with the moving cloud or CT
 and landmarks under it,
 and the transformed moving landmarks are loaded into the scene, saved as a Medical Reality Bundle with ``--mrb``.
-Missing Python packages are installed first. Exit code: the command's (0 done, 2 bad input, 1 internal error).
+Missing Python packages are installed first. Exit code: the command's (0 done, 2 bad input, 1 internal error; 2 with
+the Slicer version needed on a Slicer whose Python is older than the library's). This file runs on Python 3.9.
 """
 
 from __future__ import annotations
@@ -50,6 +51,9 @@ def main(argv: list[str]) -> int:
     import slicer
 
     module = robotslicer_module()
+    if module.VERSION_PROBLEM:  # Slicer 5.6 / 5.8 (Python 3.9): say which Slicer is needed
+        print(f"register.py: error: {module.VERSION_PROBLEM}", file=sys.stderr)
+        return 2
     from RobotSlicer.SlicerBridge.parameters import headless_arguments
 
     try:

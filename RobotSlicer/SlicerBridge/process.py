@@ -9,14 +9,28 @@ GUI stays responsive and Cancel can stop it: ``PythonSlicer Scripts/worker.py CO
     {"event": "progress", "stage": "matching", "fraction": 0.4, ...}
     {"event": "error", "exit_code": 2, "message": "--moving: no such file: ...", ...}
 
-and the command's summary JSON on stdout. Exit code 0: done; 2: bad input; 1: internal error. Cancel terminates the
-process (the worker then removes its temporary files) and kills it if it does not stop; the library writes every
-output under a temporary name and renames it, so a cancelled run leaves no partial file.
+and the command's summary JSON on stdout. Exit code 0: done; 2: bad input; 1: internal error. The library writes
+every output under a temporary name and renames it, so a cancelled run leaves no partial file.
+
+**Cancel** (:func:`terminate_tree`). Inside Slicer ``PythonSlicer`` is CTK's application launcher: it sets the
+environment up and runs the real interpreter (``python-real``) as its *child*, forwarding no signal, so the process
+the module started is not the worker. Cancel therefore ends the whole tree: SIGTERM to the launcher's descendants (the
+worker unwinds, removes the files it was writing and exits with 143; the launcher then exits with that code), SIGKILL
+to what is left after a grace period, the launcher last. On Windows console programs ignore ``terminate()``:
+``taskkill /T /F`` ends the tree there (no cleanup runs in the worker; the module deletes its scratch folder).
+
+Like :mod:`.parameters`, this module needs only the standard library and runs on the Python of every Slicer the
+module may be loaded into (3.9 in Slicer 5.6 and 5.8), so the module can say which Slicer it needs.
 """
 
 from __future__ import annotations
 
 import json
+import os
+import signal
+import subprocess
+import sys
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -62,7 +76,7 @@ def parse_worker_line(line: str | bytes) -> WorkerEvent | None:
     if not isinstance(record, dict) or record.get("event") not in EVENTS:
         return WorkerEvent("text", message=text, level="WARNING")
     fraction = record.get("fraction")
-    if isinstance(fraction, int | float):
+    if isinstance(fraction, (int, float)):
         fraction = min(max(float(fraction), 0.0), 1.0)
     else:
         fraction = None
@@ -70,7 +84,7 @@ def parse_worker_line(line: str | bytes) -> WorkerEvent | None:
     exit_code = record.get("exit_code")
     return WorkerEvent(record["event"], message=str(record.get("message", "")), level=str(record.get("level", "INFO")),
                        stage=record.get("stage"), status=record.get("status"), fraction=fraction,
-                       seconds=float(seconds) if isinstance(seconds, int | float) else None,
+                       seconds=float(seconds) if isinstance(seconds, (int, float)) else None,
                        exit_code=int(exit_code) if isinstance(exit_code, int) else None)
 
 
@@ -137,3 +151,76 @@ def parse_summary(stdout: str | bytes) -> dict:
     if not isinstance(summary, dict):
         raise ValueError(f"worker: expected a JSON object on stdout, got {type(summary).__name__}")
     return summary
+
+
+# ------------------------------------------------------------------------------------------- cancel
+def child_processes(pid: int) -> list[int]:
+    """The descendants of process ``pid`` (children before grandchildren); POSIX: ``/proc`` or ``ps``."""
+    parents: dict[int, int] = {}
+    if os.path.isdir("/proc/self"):
+        for entry in os.listdir("/proc"):
+            if entry.isdigit():
+                try:
+                    with open(f"/proc/{entry}/stat", "rb") as stat:
+                        fields = stat.read().rpartition(b")")[2].split()  # after "pid (name)": state, ppid, ...
+                except OSError:  # ended meanwhile
+                    continue
+                parents[int(entry)] = int(fields[1])
+    else:
+        listing = subprocess.run(["ps", "-A", "-o", "pid=", "-o", "ppid="], capture_output=True, text=True,
+                                 check=True).stdout
+        for line in listing.splitlines():
+            child, parent = line.split()
+            parents[int(child)] = int(parent)
+    found, frontier = [], [pid]
+    while frontier:
+        frontier = [child for child, parent in parents.items() if parent in frontier and child not in found]
+        found += frontier
+    return found
+
+
+def process_alive(pid: int) -> bool:
+    """Whether process ``pid`` still runs (a zombie, ended but not yet reaped by its parent, does not)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    if os.path.isdir("/proc/self"):
+        try:
+            with open(f"/proc/{pid}/stat", "rb") as stat:
+                return stat.read().rpartition(b")")[2].split()[0] != b"Z"
+        except OSError:
+            return False
+    state = subprocess.run(["ps", "-o", "stat=", "-p", str(pid)], capture_output=True, text=True).stdout.strip()
+    return bool(state) and not state.startswith("Z")
+
+
+def terminate_tree(pid: int, grace_s: float = 3.0) -> None:
+    """End process ``pid`` and all its descendants: the launcher ``PythonSlicer`` and the worker it runs.
+
+    POSIX: SIGTERM to the descendants (the worker's cleanup runs), SIGKILL to those still running after ``grace_s``
+    seconds; then ``pid`` itself is given ``grace_s`` to exit by itself (a launcher does once its child has, with the
+    child's exit code) before SIGTERM and SIGKILL. Without descendants ``pid`` is the worker: SIGTERM at once.
+    Windows: ``taskkill /T /F`` (console programs ignore a polite request)."""
+    if sys.platform == "win32":
+        subprocess.run(["taskkill", "/PID", str(pid), "/T", "/F"], capture_output=True, check=False)
+        return
+    children = child_processes(pid)
+    for group, signals in ((children, (signal.SIGTERM, signal.SIGKILL)),
+                           ([pid], (None, signal.SIGTERM, signal.SIGKILL) if children else
+                            (signal.SIGTERM, signal.SIGKILL))):
+        for sig in signals:
+            group = [p for p in group if process_alive(p)]
+            for p in group if sig is not None else []:
+                try:
+                    os.kill(p, sig)
+                except ProcessLookupError:
+                    pass
+            deadline = time.monotonic() + grace_s
+            while group and time.monotonic() < deadline:
+                time.sleep(0.05)
+                group = [p for p in group if process_alive(p)]
+            if not group:
+                break
