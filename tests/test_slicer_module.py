@@ -550,7 +550,9 @@ def test_readme_has_the_slicer_section():
     section = readme[readme.index("## 3D Slicer"):]
     section = section[:section.index("\n## ", 1)]
     for needed in ("Additional module paths", "CMakeLists.txt", "Extract particles", "Register", "Apply to landmarks",
-                   "Export", "--no-main-window --python-script RobotSlicer/Scripts/register.py", "--mrb"):
+                   "Export", "--no-main-window --python-script RobotSlicer/Scripts/register.py", "--mrb",
+                   "Supported Slicer versions", "5.10 or later", "Slicer 5.6 and 5.8",
+                   "ROBOTSLICER_INSTALL_DEPENDENCIES"):
         assert needed in section, needed
 
 
