@@ -15,7 +15,9 @@ set(MODULE_PYTHON_SCRIPTS
   Logic/cloud.py
   Logic/config.py
   Logic/demo.py
+  Logic/density.py
   Logic/evaluation.py
+  Logic/grids.py
   Logic/io/__init__.py
   Logic/io/clouds.py
   Logic/io/files.py
