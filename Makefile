@@ -11,7 +11,7 @@ SHARED ?= $(abspath ../shared)
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.robotslicer-installed
 
-.PHONY: test demo bench lint install clean
+.PHONY: test demo bench bench-real lint install clean
 
 install: $(STAMP)
 
@@ -31,6 +31,11 @@ demo: $(STAMP)
 
 bench: $(STAMP)
 	ROBOTSLICER_SHARED=$(SHARED) $(PY) bench/robot_matching.py
+
+# every method and the CPD / ICP peers on the real copd1 pair and two synthetic pairs (long: see bench/real_lung.py)
+bench-real: $(STAMP)
+	$(PY) -m pip install --quiet -e ".[bench]"
+	ROBOTSLICER_SHARED=$(SHARED) $(PY) bench/real_lung.py --threads 1
 
 lint: $(STAMP)
 	$(PY) -m ruff check RobotSlicer tests bench

@@ -23,6 +23,17 @@ def tre_stats(a: np.ndarray, b: np.ndarray) -> dict[str, float]:
             "p75": float(p75), "max": float(d.max())}
 
 
+def tre_summary(a: np.ndarray, b: np.ndarray, thresholds_mm: tuple[float, ...] = (2.0, 5.0)) -> dict[str, float]:
+    """:func:`tre_stats` plus the 95th percentile (``p95``) and, for each threshold ``t`` of ``thresholds_mm``, the
+    share of pairs closer than ``t`` mm (``under_2mm``, ``under_5mm`` by default; fractions in [0, 1])."""
+    stats = tre_stats(a, b)
+    d = np.linalg.norm(np.asarray(a, dtype=np.float64) - np.asarray(b, dtype=np.float64), axis=1)
+    stats["p95"] = float(np.percentile(d, 95))
+    for t in thresholds_mm:
+        stats[f"under_{t:g}mm"] = float((d < t).mean())
+    return stats
+
+
 def snap_to_voxel(points: np.ndarray, geometry) -> np.ndarray:
     """The centres of the voxels of ``geometry`` (an :class:`~RobotSlicer.Logic.io.ImageGeometry`) nearest to
     ``points`` (N, 3) mm LPS, as DIR-Lab evaluates warped landmarks (rounded to voxel indices of the fixed image)."""
