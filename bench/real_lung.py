@@ -19,16 +19,17 @@ Methods (``--methods``, default every name of :data:`RobotSlicer.Logic.pipeline.
 :func:`RobotSlicer.Logic.pipeline.register` with the ``lung`` preset's registration options (``--max-points``: the
 matchings use a seeded subset of at most that many points of each cloud; default all), as ``robotslicer register``.
 
-Peers (``--peers``, default all four), in the same table; ``--max-points`` applies to the ICPs as well:
+Peers (``--peers``, default all five), in the same table; ``--max-points`` applies to the ICPs as well:
 
-- ``cpd-affine``, ``cpd-nonrigid``: Coherent Point Drift (pycpd's ``AffineRegistration`` / ``DeformableRegistration``)
-  on seeded subsamples of ``--cpd-points`` points of each cloud (its EM holds dense M x N matrices and, non-rigid,
-  solves an M x M system per iteration), each cloud normalised to zero mean and unit RMS radius as the CPD reference
-  code does, with that code's defaults (outlier weight 0.1; non-rigid beta = 2, lambda = 3 in normalised units) and
-  pycpd's stopping rule (variance change < 1e-3, at most 100 iterations). The non-rigid displacement
-  ``G(z, Y) W`` is extended to any point ``z`` by the same Gaussian kernel (the landmarks, the Jacobian grid). The
-  non-rigid M-step is pycpd's with ``diag(P1) G`` as a row scaling (pycpd 2.0.0 multiplies by the dense diagonal
-  matrix, M^3 operations per iteration; same result).
+- ``cpd-affine``, ``cpd-nonrigid``, ``cpd-affine+nonrigid`` (the affine, then the non-rigid from it): Coherent Point
+  Drift (pycpd's ``AffineRegistration`` / ``DeformableRegistration``) on seeded subsamples of ``--cpd-points``
+  points of each cloud (default 3,000: its EM holds dense M x N matrices and, non-rigid, solves an M x M system per
+  iteration; time, not memory, is what bounds it on a CPU), each cloud normalised to zero mean and unit RMS radius
+  as the CPD reference code does, with that code's defaults (outlier weight 0.1; non-rigid beta = 2, lambda = 3 in
+  normalised units) and pycpd's stopping rule (variance change < 1e-3, at most 100 iterations). The non-rigid
+  displacement ``G(z, Y) W`` is extended to any point ``z`` by the same Gaussian kernel (the landmarks, the
+  Jacobian grid). The non-rigid M-step is pycpd's with ``diag(P1) G`` as a row scaling (pycpd 2.0.0 multiplies by
+  the dense diagonal matrix, M^3 operations per iteration; same result).
 - ``icp-rigid``: Open3D ``registration_icp``, point to point, from the centroid alignment, at correspondence
   distances 20, 10 then 5 mm (the reaches of the ``srobot-spline`` passes), at most 50 iterations each.
 - ``icp-affine``: Open3D has no affine ICP: the same loop written here with scipy's cKDTree (nearest fixed point of
@@ -39,8 +40,9 @@ Columns: TRE (mm) of phi(moving landmarks) against the fixed landmarks: mean, me
 <= 0) from :func:`RobotSlicer.Logic.transfer.quality` over the moving cloud's box at the ``lung`` preset's
 ``quality_spacing`` (8 mm), splines sampled as the register job does (only for transforms with a Jacobian: not for
 ``nn`` / ``robot-raw``, whose nearest-neighbour extension is piecewise constant); wall time per stage (the
-``timings_s`` of the registration result: matching, fit, ...; for the peers their own step) and the total, in s.
-``initial`` is the identity. A method that fails gets a row with its error, and the run goes on.
+``timings_s`` of the registration result: matching, fit, ...; for the peers their own step) and the total, in s;
+``quality s``: the time of the quality summary (not in the total). ``points``: the points each method fitted to
+(moving/fixed). ``initial`` is the identity. A method that fails gets a row with its error, and the run goes on.
 
 Run from the repository root (one thread: the machine is shared)::
 
@@ -98,7 +100,7 @@ from RobotSlicer.Logic.models import (  # noqa: E402
 )
 
 DATASETS = ("copd1", "shared-pair", "synthetic-ct")
-PEERS = ("cpd-affine", "cpd-nonrigid", "icp-rigid", "icp-affine")
+PEERS = ("cpd-affine", "cpd-nonrigid", "cpd-affine+nonrigid", "icp-rigid", "icp-affine")
 #: Correspondence distances of the ICP stages (mm): the reaches of the ``srobot-spline`` passes.
 ICP_DISTANCES_MM = (20.0, 10.0, 5.0)
 ICP_ITERATIONS = 50
@@ -177,6 +179,13 @@ def cpd_nonrigid(moving: np.ndarray, fixed: np.ndarray) -> KernelDisplacementTra
     return KernelDisplacementTransform(y, reg.W, CPD_BETA, (mu_y, s_y), (mu_x, s_x))
 
 
+def cpd_affine_nonrigid(moving: np.ndarray, fixed: np.ndarray) -> Transform:
+    """:func:`cpd_affine`, then :func:`cpd_nonrigid` of the affinely warped moving points: the usual CPD pipeline
+    for large motions (the non-rigid term's regularisation also penalises the global motion)."""
+    affine = cpd_affine(moving, fixed)
+    return affine.then(cpd_nonrigid(np.asarray(affine.transform_points(moving)), fixed))
+
+
 def _centroid_shift(moving: np.ndarray, fixed: np.ndarray) -> np.ndarray:
     start = np.eye(4)
     start[:3, 3] = fixed.mean(0) - moving.mean(0)
@@ -228,8 +237,10 @@ def icp_affine(moving: np.ndarray, fixed: np.ndarray, distances: tuple[float, ..
 
 
 PEER_FUNCTIONS: dict[str, Callable[[np.ndarray, np.ndarray], Transform]] = {
-    "cpd-affine": cpd_affine, "cpd-nonrigid": cpd_nonrigid, "icp-rigid": icp_rigid, "icp-affine": icp_affine}
-PEER_PACKAGES = {"cpd-affine": "pycpd", "cpd-nonrigid": "pycpd", "icp-rigid": "open3d", "icp-affine": "scipy"}
+    "cpd-affine": cpd_affine, "cpd-nonrigid": cpd_nonrigid, "cpd-affine+nonrigid": cpd_affine_nonrigid,
+    "icp-rigid": icp_rigid, "icp-affine": icp_affine}
+PEER_PACKAGES = {"cpd-affine": "pycpd", "cpd-nonrigid": "pycpd", "cpd-affine+nonrigid": "pycpd", "icp-rigid": "open3d",
+                 "icp-affine": "scipy"}
 
 
 # -------------------------------------------------------------------------------------------------------- datasets
@@ -290,7 +301,7 @@ def make_ct_case(size: tuple[int, int, int], seed: int) -> Case:
                 f"synthetic CT pair seed {seed}, {'x'.join(map(str, size))} voxels of "
                 f"{' x '.join(f'{s:.3g}' for s in spacing)} mm, {len(clouds[0])} / {len(clouds[1])} extracted "
                 f"particles, {len(pair.labels)} bifurcation landmarks (pair {made:.0f} s, extraction "
-                f"{extracted:.0f} s)")
+                f"{extracted:.0f} s with the particle cache)")
 
 
 # -------------------------------------------------------------------------------------------------------- measuring
@@ -420,7 +431,7 @@ def _names(text: str | None, known: tuple[str, ...], what: str) -> tuple[str, ..
 
 
 def main(argv: list[str] | None = None) -> int:
-    from RobotSlicer.Logic.config import build_config
+    from RobotSlicer.Logic.config import AUTO_METHOD, build_config
     from RobotSlicer.Logic.pipeline import METHODS
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -449,7 +460,8 @@ def main(argv: list[str] | None = None) -> int:
     print(machine_line(args.threads))
 
     cases: list[Case] = []
-    notes: list[str] = []
+    notes: list[str] = [f"methods: preset lung, max_points {args.max_points or 'all'}; the default (auto) is "
+                        f"{AUTO_METHOD}; CPD on {args.cpd_points} points per cloud"]
     loaders = {"copd1": (lambda: load_copd1(args.shared), args.shared / "data" / "copd1_vessels"),
                "shared-pair": (lambda: load_shared_pair(args.shared, args.seed, args.landmarks),
                                args.shared / "data" / "synthetic_vessel_pair"),
