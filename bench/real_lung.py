@@ -457,7 +457,8 @@ def main(argv: list[str] | None = None) -> int:
     ct_size = tuple(int(n) for n in args.ct_size.split(","))
     config = build_config("lung", [{"registration": {"max_points": args.max_points, "seed": args.seed}}])
     spacing = config.outputs.quality_spacing
-    print(machine_line(args.threads))
+    machine = machine_line(args.threads)
+    print(machine)
 
     cases: list[Case] = []
     notes: list[str] = [f"methods: preset lung, max_points {args.max_points or 'all'}; the default (auto) is "
@@ -498,7 +499,7 @@ def main(argv: list[str] | None = None) -> int:
     for note in notes:
         print(("- " if args.markdown else "") + note)
     if args.json:
-        args.json.write_text(json.dumps({"machine": machine_line(args.threads), "notes": notes,
+        args.json.write_text(json.dumps({"machine": machine, "notes": notes,
                                          "rows": [vars(r) for r in rows]}, indent=2))
     return 0
 
