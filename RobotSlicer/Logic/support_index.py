@@ -53,7 +53,16 @@ def _affine_change_of_variables(p: np.ndarray, q: np.ndarray, fp: np.ndarray, gq
     ``p^ = L p``, ``q^ = L^{-1} (q + w)``, ``f~ = fp - <w, p> - p^T S p / 2`` and
     ``g~ = gq + (q + w)^T A^{-1} (q + w) / 2 - |q|^2 / 2``. The lifted coordinates then only carry the non-affine
     part of the potentials, which keeps the KD-tree query tight.
+
+    With features (D > 3: positions first, then feature coordinates) the fit and the change of variables act on the
+    positions only, the feature coordinates pass through unchanged -- still exact, since the cost is the sum of the
+    two parts. A fit in all D coordinates is degenerate there (the squares of the direction embedding of
+    :mod:`~RobotSlicer.Logic.features` sum to a constant, like the fit's constant term) and made 3,000-point affine
+    re-matchings with features diverge; the features span a few mm, so their trend in the lifted coordinates is small.
     """
+    if p.shape[1] > 3:
+        ph, qh, f_t, g_t = _affine_change_of_variables(p[:, :3], q[:, :3], fp, gq)
+        return np.hstack([ph, p[:, 3:]]), np.hstack([qh, q[:, 3:]]), f_t, g_t
     d = p.shape[1]
     iu = np.triu_indices(d, 1)
     design = np.hstack([np.ones((len(p), 1)), p, 0.5 * p**2, p[:, iu[0]] * p[:, iu[1]]])
@@ -178,10 +187,10 @@ class BlockIndex:
             reach = _box_bound(bq, bg, bp.min(0), bp.max(0)) - float(bf.max())  # a lower bound of the gaps
             kept = reach <= bound + slack
             cand, bq, bg, tight = cand[kept], bq[kept], bg[kept], np.flatnonzero(reach[kept] <= bound)
-            upper = p[rows] > (p[rows].min(0) + p[rows].max(0)) / 2
-            octant = upper @ (1 << np.arange(p.shape[1]))
+            upper = p[rows, :3] > (p[rows, :3].min(0) + p[rows, :3].max(0)) / 2  # positions only (features: D > 3)
+            octant = upper @ (1 << np.arange(upper.shape[1]))
             if np.ptp(bf) > SPLIT_SPREAD * bound and len(rows) >= SPLIT_MIN_POINTS and np.ptp(octant) > 0:
-                # the potential is far from quadratic here: halve the cube along every axis, each part with its
+                # the potential is far from quadratic here: halve the cube along every spatial axis, each part with its
                 # own fit, on the candidates of the whole that can reach the part (tested in these variables)
                 parts = []
                 for k in np.unique(octant):
