@@ -68,6 +68,7 @@ import torch
 from .arrays import check_positive, resolve_device
 from .cloud import VesselCloud
 from .density import DensityOptions, fit_density
+from .features import FeatureOptions, point_features
 from .kernels import LUNG_KERNEL, MultiGaussianKernel
 from .lddmm import LddmmFitOptions, LddmmTransform, fit_lddmm
 from .models import (
@@ -106,6 +107,8 @@ class RegistrationOptions:
     ``blur_schedule``: factors of ``blur`` for its coarse-to-fine matchings. ``density``: the density alignment's
     options; ``density_prealign_points``: points per cloud of its affine pre-alignment (None: all);
     ``density_smoothing_passes``: its rounds of post-processing (``smoothing_reach``, ``s_local``).
+    ``features``: geometric features in the cost of every RobOT matching (:mod:`~RobotSlicer.Logic.features`;
+    default off): ``|x - y|^2 / 2 + s_r^2 (log-radius difference)^2 / 2 + s_d^2 sin^2(angle)`` mm^2.
     """
 
     blur: float | None = None
@@ -131,6 +134,7 @@ class RegistrationOptions:
     density_smoothing_passes: int = 1
     s_local: float = 8.0
     smoothing_reach: float | None = 10.0
+    features: FeatureOptions = field(default_factory=FeatureOptions)
     device: str = "auto"
 
     def __post_init__(self) -> None:
@@ -176,7 +180,8 @@ class RegistrationOptions:
             "density": to_plain(self.density), "density_prealign_points": self.density_prealign_points,
             "density_smoothing_passes": self.density_smoothing_passes,
             "smoothing_passes": self.smoothing_passes, "s_local_mm": self.s_local,
-            "smoothing_reach_mm": self.smoothing_reach, "device": str(resolve_device(self.device)),
+            "smoothing_reach_mm": self.smoothing_reach, "features": self.features.describe(),
+            "device": str(resolve_device(self.device)),
         }
 
 
@@ -206,6 +211,12 @@ class _Run:
         self.alpha = torch.as_tensor(mov.masses(), dtype=torch.float32, device=device)
         self.beta = torch.as_tensor(fix.masses(), dtype=torch.float32, device=device)
         self.timings: dict[str, float] = {}
+        self.radius_x, self.radius_y = mov.radius, fix.radius
+        self.q: torch.Tensor | None = None
+        if options.features.enabled:
+            start = time.perf_counter()
+            self.q = self.features(fix.points, self.radius_y)
+            self.timed("features", start)
         self.matchings: list[dict] = []
         self.previous: Potentials | None = None
         if options.blur is None:
@@ -221,20 +232,46 @@ class _Run:
                                    max_iter=opts.max_iter)
         self.previous = None
 
+    def features(self, points: np.ndarray | torch.Tensor, radius: np.ndarray | None) -> torch.Tensor:
+        """The feature vectors of :func:`~RobotSlicer.Logic.features.point_features` as a tensor like ``x``."""
+        if isinstance(points, torch.Tensor):
+            points = points.detach().double().cpu().numpy()
+        feats = point_features(points, radius, self.options.features)
+        return torch.as_tensor(feats, dtype=self.x.dtype, device=self.x.device)
+
     def timed(self, stage: str, start: float) -> None:
         self.timings[stage] = self.timings.get(stage, 0.0) + time.perf_counter() - start
 
     def match(self, stage: str, x: torch.Tensor, alpha: torch.Tensor | None = None,
-              fixed: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+              fixed: torch.Tensor | None = None, rows: torch.Tensor | None = None
+              ) -> tuple[torch.Tensor, torch.Tensor]:
         """RobOT matching of the (already transformed) moving points ``x`` onto the fixed cloud.
 
         Each matching starts from the potentials of the previous one: the moving points only moved a little.
-        ``alpha``: the masses of ``x`` when it is a subset of the moving points; ``fixed``: indices of a subset of
-        the fixed points to match onto (default: all).
+        ``alpha``: the masses of ``x`` when it is a subset of the moving points, ``rows`` its indices (for the
+        features); ``fixed``: indices of a subset of the fixed points to match onto (default: all).
+
+        With ``features`` on, the features of the moving points are recomputed here from the warped points ``x``
+        (their radius is kept): the local direction of a vessel turns with the deformation (the affine alone shears
+        and stretches it), and the PCA of the warped points is what the fixed points' PCA is compared with, computed
+        the same way on point sets of the same density. A subset of fixed points gets the PCA of that subset.
         """
+        p = q = None
+        if self.q is not None:
+            start = time.perf_counter()
+            radius_x = self.radius_x
+            if radius_x is not None and rows is not None:
+                radius_x = radius_x[np.asarray(rows.cpu())]
+            p = self.features(x, radius_x)
+            if fixed is None:
+                q = self.q
+            else:
+                index = np.asarray(fixed.cpu())
+                q = self.features(self.y[fixed], None if self.radius_y is None else self.radius_y[index])
+            self.timed("features", start)
         start = time.perf_counter()
         y, beta = (self.y, self.beta) if fixed is None else (self.y[fixed], self.beta[fixed])
-        result = self.layer.match(x, y, alpha=self.alpha if alpha is None else alpha, beta=beta,
+        result = self.layer.match(x, y, alpha=self.alpha if alpha is None else alpha, beta=beta, p=p, q=q,
                                   init=self.previous)
         pot = self.previous = result.potentials
         self.matchings.append({"stage": stage, "backend": pot.backend, "sinkhorn_iterations": pot.iterations,
@@ -320,7 +357,7 @@ class _Run:
             with torch.no_grad():
                 x_cur = x[level] if transform is None else transform._apply(x[level])
             v, w = self.match(stage, x_cur, self.alpha[level],
-                              fixed_order[:math.ceil(share * m)])
+                              fixed_order[:math.ceil(share * m)], rows=level)
             start = time.perf_counter()
             transform = fit_lddmm(x_fit, (x_cur + v)[:n_fit] - x_fit, w[:n_fit], n_control=opts.lddmm_control,
                                   seed=opts.seed, kernel=opts.kernel, options=opts.lddmm, init=transform)
