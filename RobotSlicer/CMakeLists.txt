@@ -17,6 +17,7 @@ set(MODULE_PYTHON_SCRIPTS
   Logic/demo.py
   Logic/density.py
   Logic/evaluation.py
+  Logic/features.py
   Logic/grids.py
   Logic/io/__init__.py
   Logic/io/clouds.py
