@@ -184,12 +184,14 @@ def test_cloud_pair_through_the_command(cloud_pair, tmp_path):
 def test_default_method_is_resolved_and_recorded(cloud_pair, tmp_path):
     out = tmp_path / "auto"
     assert main(_cloud_args(cloud_pair, out, "--max-points", "600", "--no-figure", "--param",
-                            "registration.max_iter=50")) == 0
+                            "registration.max_iter=50", "--param",
+                            "registration.density.levels=[[8, 8, 24, 15], [4, 6, 12, 15]]")) == 0
     report = json.loads((out / "report.json").read_text())
     config = json.loads((out / "config.json").read_text())
     assert report["requested_method"] == "auto" and report["method"] == config["resolved_method"]
     assert report["method"] == "density"
     assert config["registration"]["max_iter"] == 50 and report["parameters"]["sinkhorn_max_iter"] == 50
+    assert [level["steps"] for level in config["registration"]["density"]["levels"]] == [15, 15]
 
 
 def test_yaml_config_and_command_line_layers(cloud_pair, tmp_path):
