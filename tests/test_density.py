@@ -141,8 +141,8 @@ def test_density_method_registers_and_reports():
 
 
 @pytest.mark.parametrize(("kwargs", "message"), [
-    ({"alpha": torch.ones(5)}, "alpha: expected 10 masses"),
-    ({"beta": torch.tensor([1.0] * 11 + [float("nan")])}, "beta: masses must be finite"),
+    ({"alpha": torch.ones(5)}, "alpha: expected 10 weights"),
+    ({"beta": torch.tensor([1.0] * 11 + [float("nan")])}, "beta: weights must be finite"),
 ])
 def test_fit_density_refuses_bad_masses(kwargs, message):
     x, y = torch.rand(10, 3) * 50, torch.rand(12, 3) * 50

@@ -32,7 +32,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from .arrays import check_positive
+from .arrays import check_positive, check_weights
 from .grids import Grid, GridTransform, blur, sample, splat
 from .models import Transform
 
@@ -121,13 +121,11 @@ def as_velocity(transform: Transform, low: np.ndarray, high: np.ndarray, spacing
 
 
 def _masses(masses: torch.Tensor | None, n: int, name: str, ref: torch.Tensor) -> torch.Tensor:
+    """The masses of ``n`` points normalised to sum 1 (None: uniform), checked by
+    :func:`~RobotSlicer.Logic.arrays.check_weights`."""
     if masses is None:
         return torch.full((n,), 1.0 / n, dtype=ref.dtype, device=ref.device)
-    m = torch.as_tensor(masses, dtype=ref.dtype, device=ref.device).reshape(-1)
-    if m.shape[0] != n:
-        raise ValueError(f"{name}: expected {n} masses (one per point), got {m.shape[0]}")
-    if not torch.isfinite(m).all() or (m < 0).any() or float(m.sum()) <= 0:
-        raise ValueError(f"{name}: masses must be finite, non-negative and not all zero")
+    m = check_weights(torch.as_tensor(masses, dtype=ref.dtype, device=ref.device), name, n)
     return m / m.sum()
 
 
