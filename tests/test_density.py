@@ -197,3 +197,35 @@ def test_as_velocity_is_a_diffeomorphic_stand_in_for_a_small_correction():
     x = torch.rand(200, 3, dtype=torch.float64) * 40 + 10
     assert (stand_in.transform_points(x) - truth.transform_points(x)).norm(dim=1).max() < 0.05
     assert (stand_in.inverse_points(stand_in.transform_points(x)) - x).norm(dim=1).max() < 0.05
+
+
+def test_zero_displacement_prior_fades_the_correction_between_distant_vessels():
+    """Two vessels 30 mm apart matched 5 mm towards each other, a third still one 40 mm away: the plain
+    Nadaraya--Watson stand-in keeps +5 mm 12 mm from the first vessel and drops from +5 to -5 mm within a few mm
+    halfway between the two (the exponential of the post-processing barely stays unfolded); with the prior the
+    correction fades to zero away from the vessels, compresses far less, and keeps the displacement on them."""
+    from RobotSlicer.Logic.density import as_velocity
+    from RobotSlicer.Logic.models import fit_anisotropic_spline
+
+    t = np.linspace(-40.0, 40.0, 161)
+    a = np.stack([np.zeros_like(t), np.zeros_like(t), t], axis=1)
+    x = np.concatenate([a, a + [30.0, 0.0, 0.0], a - [40.0, 0.0, 0.0]])
+    v = np.select([x[:, :1] < -20.0, x[:, :1] < 15.0], [0.0, 1.0], -1.0) * np.array([5.0, 0.0, 0.0])
+    spline = fit_anisotropic_spline(x, v, n_windows=100)
+    line = torch.as_tensor(np.stack([np.linspace(-20, 50, 701), np.zeros(701), np.zeros(701)], axis=1))
+    region = np.concatenate([x, x + [0, 10, 0], x - [0, 10, 0]])
+    result = {}
+    for prior in (0.0, 0.03):
+        stand_in = spline.sampled(prior=prior)
+        u = (stand_in.transform_points(line) - line)[:, 0].numpy()
+        moving = v[:, 0] != 0
+        on_vessels = (stand_in.transform_points(x[moving]) - x[moving])[:, 0] * np.sign(v[moving, 0])
+        q = quality(as_velocity(stand_in, x.min(0) - 10, x.max(0) + 10), region, spacing=2.0, margin=10)
+        result[prior] = (np.gradient(u[200:], 0.1).min(), u[80], on_vessels.min(), q["jacobian_min"])
+    (slope0, far0, on0, jac0), (slope, far, on, jac) = result[0.0], result[0.03]
+    assert far0 > 4.9 and abs(far) < 0.25  # 12 mm from the first vessel, 28 mm from the still one
+    assert slope0 < -5.0 and slope > -2.0
+    assert on0 > 4.99 and on > 4.5
+    assert jac0 < 0.15 and jac > 0.35
+    with pytest.raises(ValueError, match="prior"):
+        spline.sampled(prior=-1.0)

@@ -308,29 +308,44 @@ def _splat(points: np.ndarray, values: np.ndarray, origin: np.ndarray, h: float,
 
 
 class SampledTransform(Transform):
-    """``phi(x) = x + num(x) / den(x)`` from the sampled kernel sums of :meth:`SplineTransform.sampled` (trilinear
-    between grid nodes; zero displacement where the kernel mass is zero). Defined on the box it was sampled for;
-    points outside it take the value at the nearest box point."""
+    """``phi(x) = x + num(x) / (den(x) + prior)`` from the sampled kernel sums of :meth:`SplineTransform.sampled`
+    (trilinear between grid nodes; zero displacement where the kernel mass is zero). Defined on the box it was
+    sampled for; points outside it take the value at the nearest box point.
 
-    def __init__(self, grids: list[tuple[np.ndarray, float, np.ndarray]], low: np.ndarray, high: np.ndarray) -> None:
+    ``prior`` >= 0 is the mass of a zero-displacement observation present everywhere (0: the plain
+    Nadaraya--Watson ratio): where the control points' kernel mass ``den`` is large against it the displacement is
+    unchanged, where it is small (far from every control point) the displacement fades smoothly to zero instead of
+    taking the value of the closest control point, whose jumps between distant control points can fold the map.
+    """
+
+    def __init__(self, grids: list[tuple[np.ndarray, float, np.ndarray]], low: np.ndarray, high: np.ndarray,
+                 prior: float = 0.0) -> None:
         self.grids, self.low, self.high = grids, low, high
+        if not prior >= 0.0:
+            raise ValueError(f"prior: must be >= 0, got {prior!r}")
+        self.prior = float(prior)
 
-    def _apply(self, points: torch.Tensor) -> torch.Tensor:
+    def sums(self, points: np.ndarray) -> np.ndarray:
+        """The interpolated kernel sums ``(num, den)``, (N, 4), at (N, 3) points (mm)."""
         from scipy.ndimage import map_coordinates
 
-        x = np.clip(points.detach().cpu().double().numpy(), self.low, self.high)
+        x = np.clip(points, self.low, self.high)
         sums = np.zeros((len(x), self.grids[0][2].shape[-1]))
         for origin, h, grid in self.grids:
             coords = ((x - origin) / h).T
             for k in range(grid.shape[-1]):
                 sums[:, k] += map_coordinates(grid[..., k], coords, order=1, mode="nearest")
-        mass = sums[:, 3:]
+        return sums
+
+    def _apply(self, points: torch.Tensor) -> torch.Tensor:
+        sums = self.sums(points.detach().cpu().double().numpy())
+        mass = sums[:, 3:] + self.prior
         disp = np.where(mass > 1e-300, sums[:, :3] / np.maximum(mass, 1e-300), 0.0)
         return points + torch.as_tensor(disp, dtype=points.dtype, device=points.device)
 
     def parameters(self) -> dict:
-        return {"type": "sampled spline", "grids": [{"spacing_mm": h, "size": list(g.shape[:3])}
-                                                    for _, h, g in self.grids]}
+        return {"type": "sampled spline", "prior_mass": self.prior,
+                "grids": [{"spacing_mm": h, "size": list(g.shape[:3])} for _, h, g in self.grids]}
 
 
 def fit_spline(x: Any, v: Any, w: Any = None, *, kernel: MultiGaussianKernel = LUNG_KERNEL,
@@ -370,10 +385,12 @@ class AnisotropicSplineTransform(Transform):
         disp = sums[:, :3] / np.maximum(sums[:, 3:], np.finfo(np.float64).tiny)
         return points + torch.as_tensor(disp, dtype=points.dtype, device=points.device)
 
-    def sampled(self, sigma: float = 3.0) -> SampledTransform:
+    def sampled(self, sigma: float = 3.0, prior: float = 0.0) -> SampledTransform:
         r"""A sampled stand-in for dense grids (fields, Jacobians): the isotropic Nadaraya--Watson spline of width
         ``sigma`` mm through this spline's exact displacements at its own centres, sampled as
-        :meth:`SplineTransform.sampled`.
+        :meth:`SplineTransform.sampled`; ``prior``: the mass of its zero-displacement prior
+        (:class:`SampledTransform`) as a fraction of the median kernel mass at the centres (0: none), so that the
+        displacement fades to zero where the centres' kernel mass falls well below its typical value on the tree.
 
         The exact sum costs every centre for every voxel far from the tree (where the normalised kernels are all
         small), minutes for a 60k-centre lung on a 4 mm field grid. At the centres the stand-in is the exact
@@ -384,7 +401,11 @@ class AnisotropicSplineTransform(Transform):
         disp = sums[:, :3] / np.maximum(sums[:, 3:], np.finfo(np.float64).tiny)
         spline = SplineTransform(torch.as_tensor(self.centers), torch.as_tensor(disp),
                                  torch.as_tensor(self.values[:, 3]), MultiGaussianKernel([sigma]))
-        return spline.sampled()
+        out = spline.sampled()
+        if not prior >= 0.0:
+            raise ValueError(f"prior: must be >= 0, got {prior!r}")
+        out.prior = float(prior) * float(np.median(out.sums(self.centers)[:, 3])) if prior > 0 else 0.0
+        return out
 
     def parameters(self) -> dict:
         return {"type": "anisotropic spline", "kernel": "vessel-preserving (Suppl. A.2 step 2)",

@@ -111,7 +111,9 @@ class RegistrationOptions:
     options; ``density_prealign_points``: points per cloud of its affine pre-alignment (None: all);
     ``density_smoothing_passes``: its rounds of post-processing (``smoothing_reach``, ``s_local``), each spline
     on ``density_smoothing_centres`` matched points and stored sampled
-    (:meth:`~RobotSlicer.Logic.models.AnisotropicSplineTransform.sampled`).
+    (:meth:`~RobotSlicer.Logic.models.AnisotropicSplineTransform.sampled`) with a zero-displacement prior of
+    ``density_smoothing_prior`` times the median kernel mass at its centres (the correction fades to zero away from
+    the matched vessels instead of jumping between distant ones; 0: none).
     ``features``: geometric features in the cost of every RobOT matching (:mod:`~RobotSlicer.Logic.features`;
     default off): ``|x - y|^2 / 2 + s_r^2 (log-radius difference)^2 / 2 + s_d^2 sin^2(angle)`` mm^2.
     """
@@ -138,6 +140,7 @@ class RegistrationOptions:
     density_prealign_points: int | None = 5000
     density_smoothing_passes: int = 1
     density_smoothing_centres: int | None = 10000
+    density_smoothing_prior: float = 0.03
     s_local: float = 8.0
     smoothing_reach: float | None = 10.0
     features: FeatureOptions = field(default_factory=FeatureOptions)
@@ -158,6 +161,8 @@ class RegistrationOptions:
                     check_positive(value, name)
         check_positive(self.tol, "tol")
         check_positive(self.s_local, "s_local")
+        if not self.density_smoothing_prior >= 0.0:
+            raise ValueError(f"density_smoothing_prior: must be >= 0, got {self.density_smoothing_prior!r}")
         for name in ("max_iter", "iterations", "lddmm_control"):
             if isinstance(getattr(self, name), bool) or int(getattr(self, name)) < 1:
                 raise ValueError(f"{name}: must be an integer >= 1, got {getattr(self, name)!r}")
@@ -186,6 +191,7 @@ class RegistrationOptions:
             "density": to_plain(self.density), "density_prealign_points": self.density_prealign_points,
             "density_smoothing_passes": self.density_smoothing_passes,
             "density_smoothing_centres": self.density_smoothing_centres,
+            "density_smoothing_prior": self.density_smoothing_prior,
             "smoothing_passes": self.smoothing_passes, "s_local_mm": self.s_local,
             "smoothing_reach_mm": self.smoothing_reach, "features": self.features.describe(),
             "device": str(resolve_device(self.device)),
@@ -374,11 +380,12 @@ class _Run:
 
 
     def smooth(self, transform: Transform, passes: int | None = None, centres: int | None = None,
-               sampled: bool = False) -> Transform:
+               sampled: bool = False, prior: float = 0.0) -> Transform:
         """``passes`` (default ``smoothing_passes``) rounds of RobOT matching (``smoothing_reach``) +
         vessel-preserving anisotropic spline after ``transform``, on ``centres`` matched points (None: all), each
         spline stored exact or, ``sampled``, as the exponential of its sampled field
-        (:func:`~RobotSlicer.Logic.density.as_velocity`) over the matched points' box plus :data:`SAMPLED_MARGIN`."""
+        (:func:`~RobotSlicer.Logic.density.as_velocity`) over the matched points' box plus :data:`SAMPLED_MARGIN`,
+        with the zero-displacement ``prior`` of :meth:`~RobotSlicer.Logic.models.AnisotropicSplineTransform.sampled`."""
         opts = self.options
         n = int(opts.smoothing_passes if passes is None else passes)
 
@@ -387,7 +394,7 @@ class _Run:
             if not sampled:
                 return spline
             pts = x.detach().cpu().double().numpy()
-            return as_velocity(spline.sampled(), pts.min(0) - SAMPLED_MARGIN, pts.max(0) + SAMPLED_MARGIN)
+            return as_velocity(spline.sampled(prior=prior), pts.min(0) - SAMPLED_MARGIN, pts.max(0) + SAMPLED_MARGIN)
 
         return self.passes(transform, "smoothing", (opts.smoothing_reach,) * n, fit)
 
@@ -410,7 +417,8 @@ def _density(run: _Run, moving: VesselCloud, fixed: VesselCloud, options: Regist
     transform = fit_density(run.x, run.y, run.alpha, run.beta, start=prealign, options=options.density, log=log)
     run.timed("density", start)
     run.matchings.extend({"stage": f"density sigma {lvl['sigma_mm']:g}", **lvl} for lvl in log)
-    return run.smooth(transform, options.density_smoothing_passes, options.density_smoothing_centres, sampled=True)
+    return run.smooth(transform, options.density_smoothing_passes, options.density_smoothing_centres, sampled=True,
+                      prior=options.density_smoothing_prior)
 
 
 def to_plain(value: object) -> object:
