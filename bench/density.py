@@ -9,11 +9,13 @@ tree, a different lung from DIR-Lab copd1):
   independently with 0.3 mm jitter, radius noise on the fixed side, and 95 % of the thin points near 150 random
   seeds (10 mm) removed from the moving tree only: vessels that only the fixed (inhale) tree holds.
 
-For each set: the RobOT affine start (cached per run), then ``fit_density`` with each ``--schedule``, then the
-D-RobOT post-processing passes; the table gives the TRE after every stage and its time.
+For each set: the RobOT affine start (cached per run), then ``fit_density`` with the library's options and with
+each ``--schedule`` / ``--option`` variant, then the D-RobOT post-processing passes as the ``density`` method runs
+them (sampled, with its zero-displacement prior; ``--exact-post`` for the exact anisotropic spline); the table
+gives the TRE after every stage, the Jacobian minimum and folded share on the 8 mm quality grid, and its time.
 
-    ROBOTSLICER_SHARED=../shared .venv/bin/python bench/density.py [--sets shared,inconsistent] [--passes 2]
-        [--schedule "8,8,24,60;5,6,16,60;3,6,10,60"] [--threads 2]
+    ROBOTSLICER_SHARED=../shared .venv/bin/python bench/density.py [--sets shared,inconsistent] [--passes 1]
+        [--schedule "8,8,24,60;5,6,16,60;3,6,10,60"] [--option "squarings=4 min_voxel=3"] [--threads 2]
 """
 
 from __future__ import annotations
@@ -43,6 +45,7 @@ from RobotSlicer.Logic.synthetic.augmentation import (  # noqa: E402
     voxel_grid_resample,
 )
 from RobotSlicer.Logic.synthetic.breathing import BreathingMotion  # noqa: E402
+from RobotSlicer.Logic.transfer import quality  # noqa: E402
 
 SHARED = Path(os.environ.get("ROBOTSLICER_SHARED", REPO.parent / "shared"))
 
@@ -90,18 +93,28 @@ class _Identity:
         return points
 
 
-def parse_schedule(text: str) -> DensityOptions:
-    levels = tuple(DensityLevel(*(float(v) for v in part.split(",")[:3]), int(part.split(",")[3]))
-                   for part in text.split(";"))
-    return DensityOptions(levels=levels)
+def parse_schedule(text: str) -> tuple[DensityLevel, ...]:
+    return tuple(DensityLevel(*(float(v) for v in part.split(",")[:3]), int(part.split(",")[3]))
+                 for part in text.split(";"))
+
+
+def parse_option(text: str) -> dict:
+    """``name=value`` of a :class:`DensityOptions` field (numbers), or ``levels=<schedule>``."""
+    name, _, value = text.partition("=")
+    if name == "levels":
+        return {"levels": parse_schedule(value)}
+    return {name: type(getattr(DensityOptions(), name))(float(value))}
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--sets", default="shared,inconsistent")
     parser.add_argument("--schedule", action="append", help="sigma,spacing,smoothing,steps;... (default: library's)")
-    parser.add_argument("--passes", type=int, default=2, help="post-processing passes after each fit")
-    parser.add_argument("--prealign-points", type=int, default=15000)
+    parser.add_argument("--option", action="append", default=[],
+                        help="name=value name=value: a variant of DensityOptions (e.g. 'squarings=4 min_voxel=3')")
+    parser.add_argument("--passes", type=int, default=1, help="post-processing passes after each fit")
+    parser.add_argument("--exact-post", action="store_true", help="exact anisotropic post-processing spline")
+    parser.add_argument("--prealign-points", type=int, default=RegistrationOptions().density_prealign_points)
     parser.add_argument("--threads", type=int, default=2)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
@@ -110,26 +123,37 @@ def main() -> None:
         return
     print(f"# bench/density.py  {time.strftime('%Y-%m-%d %H:%M')}  {platform.processor() or platform.machine()}, "
           f"{os.cpu_count()} cores, torch {torch.__version__}, {args.threads} threads")
-    schedules = [DensityOptions()] + [parse_schedule(s) for s in (args.schedule or [])]
-    print("| set | stage | mean | median | p75 | p95 | max | s |")
-    print("|---|---|---|---|---|---|---|---|")
+    variants = [DensityOptions()] + [DensityOptions(levels=parse_schedule(s)) for s in (args.schedule or [])]
+    for text in args.option:
+        changes: dict = {}
+        for part in text.split():
+            changes |= parse_option(part)
+        variants.append(DensityOptions(**changes))
+    defaults = RegistrationOptions()
+    print("| set | stage | mean | median | p75 | p95 | max | Jacobian min | folded % | s |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for name in args.sets.split(","):
         moving, fixed, lm, lf = SETS[name]()
 
-        def row(stage: str, transform, seconds: float, name: str = name, lm=lm, lf=lf) -> None:
+        def row(stage: str, transform, seconds: float, name: str = name, lm=lm, lf=lf, region=moving.points,
+                jacobian: bool = True) -> None:
             warped = np.asarray(transform.transform_points(torch.as_tensor(lm)))
             s = tre_stats(warped, lf)
             p95 = float(np.percentile(np.linalg.norm(warped - lf, axis=1), 95))
+            q = quality(transform, region) if jacobian else None
+            jac = f"{q['jacobian_min']:.3f} | {100 * q['folded_fraction']:.4f}" if q else " | "
             print(f"| {name} | {stage} | {s['mean']:.2f} | {s['median']:.2f} | {s['p75']:.2f} | {p95:.2f} | "
-                  f"{s['max']:.2f} | {seconds:.1f} |", flush=True)
+                  f"{s['max']:.2f} | {jac} | {seconds:.1f} |", flush=True)
 
-        row("initial", _Identity(), 0.0)
+        row("initial", _Identity(), 0.0, jacobian=False)
         t0 = time.perf_counter()
         affine = register(moving, fixed, "robot-affine",
                           RegistrationOptions(max_points=args.prealign_points)).transform
         row(f"robot-affine ({args.prealign_points} points)", affine, time.perf_counter() - t0)
-        for options in schedules:
+        for options in variants:
             label = ";".join(f"{lvl.sigma:g},{lvl.spacing:g},{lvl.smoothing:g},{lvl.steps}" for lvl in options.levels)
+            others = {k: v for k, v in vars(options).items() if k != "levels" and v != getattr(DensityOptions(), k)}
+            label += "".join(f" {k}={v:g}" for k, v in others.items())
             t0 = time.perf_counter()
             transform = fit_density(torch.as_tensor(moving.points), torch.as_tensor(fixed.points),
                                     torch.as_tensor(moving.masses()), torch.as_tensor(fixed.masses()),
@@ -138,8 +162,13 @@ def main() -> None:
             run = _Run(moving, fixed, RegistrationOptions(), None)
             for k in range(args.passes):
                 t0 = time.perf_counter()
-                transform = run.smooth(transform, 1)
-                row(f"+ post-processing pass {k + 1}", transform, time.perf_counter() - t0)
+                if args.exact_post:
+                    transform = run.smooth(transform, 1)
+                else:
+                    transform = run.smooth(transform, 1, defaults.density_smoothing_centres, sampled=True,
+                                           prior=defaults.density_smoothing_prior)
+                row(f"+ post-processing pass {k + 1}{' (exact)' if args.exact_post else ''}", transform,
+                    time.perf_counter() - t0, jacobian=not args.exact_post)
 
 
 if __name__ == "__main__":
