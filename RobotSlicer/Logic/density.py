@@ -72,7 +72,7 @@ class DensityOptions:
     lr: float = 0.05
     loss: str = "l1"
     margin: float = 10.0
-    squarings: int = 5
+    squarings: int = 4
     voxel: float = 0.5
     min_voxel: float = 2.5
 
