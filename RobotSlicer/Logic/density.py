@@ -73,7 +73,7 @@ class DensityOptions:
     loss: str = "l1"
     margin: float = 10.0
     squarings: int = 4
-    voxel: float = 0.5
+    voxel: float = 0.6
     min_voxel: float = 2.5
 
     def __post_init__(self) -> None:
