@@ -145,8 +145,8 @@ def test_cip_spacing_enters_through_its_geometric_mean_and_has_a_default(tmp_pat
 
 
 @pytest.mark.parametrize("suffix", CLOUD_FORMATS)
-def test_shared_synthetic_clouds_load_with_arrays_and_round_trip(shared, tmp_path, suffix, caplog):
-    folder = shared / "data" / "synthetic_vessel_pair"
+def test_shared_synthetic_clouds_load_with_arrays_and_round_trip(data, tmp_path, suffix, caplog):
+    folder = data("synthetic_vessel_pair")
     for name in ("synth_source.vtk", "synth_target.vtk"):
         with caplog.at_level(logging.WARNING):
             c = io.read_cloud(folder / name)

@@ -17,8 +17,7 @@ from RobotSlicer.Logic.evaluation import tre_stats
 CASES = list(io.DIRLAB_COPD)
 
 
-def _pair(shared, case, **geometry_options):
-    folder = shared / "data" / "dirlab_copd"
+def _pair(folder, case, **geometry_options):
     grid = io.dirlab_geometry(case, **geometry_options)
     _, inhale = io.read_landmarks(folder / f"{case}_300_iBH_xyz_r1.txt", geometry=grid)
     _, exhale = io.read_landmarks(folder / f"{case}_300_eBH_xyz_r1.txt", geometry=grid)
@@ -26,9 +25,9 @@ def _pair(shared, case, **geometry_options):
 
 
 @pytest.mark.parametrize("case", CASES)
-def test_loader_reproduces_the_published_initial_tre(shared, case):
+def test_loader_reproduces_the_published_initial_tre(dirlab_folder, case):
     """Castillo et al. 2013, Table 1: mean (sd) of the 300 pair distances before registration, to 0.01 mm."""
-    exhale, inhale = _pair(shared, case)
+    exhale, inhale = _pair(dirlab_folder, case)
     assert exhale.shape == inhale.shape == (300, 3)
     stats = tre_stats(exhale, inhale)
     published = io.DIRLAB_COPD[case]
@@ -36,14 +35,14 @@ def test_loader_reproduces_the_published_initial_tre(shared, case):
     assert abs(stats["std"] - published.initial_tre_std) < 0.005 + 1e-9
 
 
-def test_the_published_table_uses_dirlab_three_decimal_spacing(shared):
+def test_the_published_table_uses_dirlab_three_decimal_spacing(dirlab_folder):
     """With the scanners' exact pixel spacing (0.644531 mm), copd2's mean misses the published 21.79 mm."""
-    exhale, inhale = _pair(shared, "copd2", dicom_spacing=True)
+    exhale, inhale = _pair(dirlab_folder, "copd2", dicom_spacing=True)
     assert abs(tre_stats(exhale, inhale)["mean"] - 21.79) > 0.01
 
 
-def test_original_format_files_give_the_integer_files_points(shared):
-    folder = shared / "data" / "dirlab_copd"
+def test_original_format_files_give_the_integer_files_points(dirlab_folder):
+    folder = dirlab_folder
     grid = io.dirlab_geometry("copd1")
     original = folder / "original_format" / "copd1_300_eBH_xyz_r1.txt"
     assert original.read_text().startswith(" 194.000000\t 257.000000\t 7.000000\t")
@@ -94,14 +93,14 @@ def test_raw_image_with_the_wrong_size_is_refused_naming_the_file(tmp_path):
     assert volume.array.shape == (121, 512, 512) and volume.geometry == io.dirlab_geometry("copd1")
 
 
-def test_dirlab_landmarks_need_a_geometry(shared):
-    path = shared / "data" / "dirlab_copd" / "copd1_300_iBH_xyz_r1.txt"
+def test_dirlab_landmarks_need_a_geometry(dirlab_folder):
+    path = dirlab_folder / "copd1_300_iBH_xyz_r1.txt"
     with pytest.raises(ValueError, match="^lm: .*DIR-Lab voxel indices.*--dirlab-case"):
         io.read_landmarks(path, "lm")
 
 
-def test_evaluate_command_prints_the_initial_tre(shared, capsys):
-    folder = shared / "data" / "dirlab_copd"
+def test_evaluate_command_prints_the_initial_tre(dirlab_folder, capsys):
+    folder = dirlab_folder
     args = ["evaluate", "--moving-landmarks", str(folder / "copd4_300_eBH_xyz_r1.txt"),
             "--fixed-landmarks", str(folder / "copd4_300_iBH_xyz_r1.txt"), "--dirlab-case", "copd4"]
     assert main(args) == 0
@@ -139,8 +138,8 @@ def test_evaluate_snaps_to_the_fixed_image_voxels(tmp_path, capsys):
         (["--fixed-image", "missing.nrrd"], "--fixed-image: no such file"),
     ],
 )
-def test_evaluate_bad_input_exits_2_with_one_line(shared, tmp_path, capsys, extra, message):
-    folder = shared / "data" / "dirlab_copd"
+def test_evaluate_bad_input_exits_2_with_one_line(dirlab_folder, tmp_path, capsys, extra, message):
+    folder = dirlab_folder
     moving, fixed = folder / "copd1_300_eBH_xyz_r1.txt", folder / "copd1_300_iBH_xyz_r1.txt"
     if "--fixed-landmarks-short" in extra:
         extra.remove("--fixed-landmarks-short")

@@ -340,8 +340,8 @@ def test_batch_on_local_processes_writes_the_summary(manifest, tmp_path, capsys)
     _no_partial(tmp_path)
 
 
-def test_evaluate_reproduces_the_published_dirlab_table(shared, capsys):
-    assert main(["evaluate", "--dirlab-folder", str(shared / "data" / "dirlab_copd")]) == 0
+def test_evaluate_reproduces_the_published_dirlab_table(dirlab_folder, capsys):
+    assert main(["evaluate", "--dirlab-folder", str(dirlab_folder)]) == 0
     table = json.loads(capsys.readouterr().out)
     assert len(table["cases"]) == 10
     for case in table["cases"]:

@@ -20,7 +20,7 @@ SCRIPT = textwrap.dedent(
     from RobotSlicer.Logic.demo import load_synthetic_pair
     from pathlib import Path
 
-    source, target = load_synthetic_pair(Path(sys.argv[1]) / "data" / "synthetic_vessel_pair")
+    source, target = load_synthetic_pair(Path(sys.argv[1]))
     rng = np.random.default_rng(0)
     def doubled(points):  # 60k vessel points: each point twice, jittered by 0.5 mm
         return np.concatenate([points, points + rng.normal(scale=0.5, size=points.shape)])
@@ -40,8 +40,9 @@ SCRIPT = textwrap.dedent(
 )
 
 
-def test_keops_matching_at_60k_points_allocates_nothing_of_size_n_by_m(shared):
-    out = subprocess.run([sys.executable, "-c", SCRIPT, str(shared)], capture_output=True, text=True, timeout=900)
+def test_keops_matching_at_60k_points_allocates_nothing_of_size_n_by_m(data):
+    folder = data("synthetic_vessel_pair")
+    out = subprocess.run([sys.executable, "-c", SCRIPT, str(folder)], capture_output=True, text=True, timeout=900)
     assert out.returncode == 0, out.stderr[-2000:]
     stats = json.loads(out.stdout.strip().splitlines()[-1])
     assert stats["n"] == stats["m"] == 60000
