@@ -16,6 +16,7 @@ set(MODULE_PYTHON_SCRIPTS
   Logic/config.py
   Logic/demo.py
   Logic/density.py
+  Logic/errors.py
   Logic/evaluation.py
   Logic/features.py
   Logic/grids.py

@@ -257,6 +257,40 @@ def test_internal_error_exits_1_with_a_traceback(cloud_pair, tmp_path, monkeypat
     _no_partial(tmp_path)
 
 
+@pytest.mark.parametrize(
+    ("param", "line"),
+    [
+        ("registration.blur=-1", "--blur: must be a positive finite number, got -1"),
+        ("registration.max_points=0", "--max-points: must be an integer >= 1 or None, got 0"),
+        ("registration.lddmm_control=0", "registration.lddmm_control: must be an integer >= 1, got 0"),
+    ],
+)
+def test_library_input_error_exits_2_naming_the_flag(cloud_pair, tmp_path, param, line, capsys):
+    """The options' own check raises InputError("blur: ...", parameter "blur"); the CLI names the flag that sets
+    it (a configuration name where no flag does)."""
+    assert main(_cloud_args(cloud_pair, tmp_path / "out", "--param", param)) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"robotslicer: error: {line}"]
+    assert not (tmp_path / "out").exists()
+
+
+def test_internal_value_error_exits_1_not_2(cloud_pair, tmp_path, monkeypatch, capsys):
+    """A plain ValueError inside the library is a bug, not bad input: exit 1 and the traceback."""
+    import RobotSlicer.Logic.job as job
+
+    def broken(*args, **kwargs):
+        raise ValueError("blur: a bug that reads like bad input")
+
+    monkeypatch.setattr(job, "register", broken)
+    assert main(_cloud_args(cloud_pair, tmp_path / "out", "--method", "nn", "--log-json")) == 1
+    records = [json.loads(line) for line in capsys.readouterr().err.splitlines() if line.startswith("{")]
+    errors = [r for r in records if r.get("event") == "error"]
+    assert len(errors) == 1 and errors[0]["exit_code"] == 1
+    assert "internal error: ValueError: blur: a bug" in errors[0]["message"] and "Traceback" in errors[0]["traceback"]
+    assert not (tmp_path / "out").exists()
+    _no_partial(tmp_path)
+
+
 # ------------------------------------------------------------------------------------------------- batch
 @pytest.fixture(scope="module")
 def manifest(vessel_pair, tmp_path_factory) -> Path:

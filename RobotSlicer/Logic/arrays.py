@@ -11,6 +11,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from .errors import InputError
+
 ArrayLike = np.ndarray | torch.Tensor
 
 
@@ -27,11 +29,11 @@ def resolve_device(name: str = "auto") -> torch.device:
     try:
         device = torch.device(name)
     except (RuntimeError, TypeError):
-        raise ValueError(f"device: expected 'auto', 'cpu' or 'cuda[:N]', got {name!r}") from None
+        raise InputError(f"device: expected 'auto', 'cpu' or 'cuda[:N]', got {name!r}") from None
     if device.type == "cuda" and not (torch.cuda.is_available() and (device.index or 0) < torch.cuda.device_count()):
-        raise ValueError(f"device: {name} requested but torch sees no such GPU; use 'cpu' or 'auto'")
+        raise InputError(f"device: {name} requested but torch sees no such GPU; use 'cpu' or 'auto'")
     if device.type not in ("cpu", "cuda"):
-        raise ValueError(f"device: expected 'auto', 'cpu' or 'cuda[:N]', got {name!r}")
+        raise InputError(f"device: expected 'auto', 'cpu' or 'cuda[:N]', got {name!r}")
     return device
 
 
@@ -57,34 +59,34 @@ def as_tensor(x: Any, name: str, device: torch.device, dtype: torch.dtype) -> to
     try:
         arr = np.asarray(x, dtype=np.float64)
     except (TypeError, ValueError) as exc:
-        raise ValueError(f"{name}: cannot be read as a numeric array ({exc})") from None
+        raise InputError(f"{name}: cannot be read as a numeric array ({exc})") from None
     return torch.as_tensor(arr, device=device, dtype=dtype)
 
 
 def check_points(x: torch.Tensor, name: str, dim: int | None = None) -> torch.Tensor:
     """Check an (N, D) cloud: two dimensions, at least one point, finite values, optional fixed D."""
     if x.ndim != 2:
-        raise ValueError(f"{name}: expected an (N, D) array of points, got shape {tuple(x.shape)}")
+        raise InputError(f"{name}: expected an (N, D) array of points, got shape {tuple(x.shape)}")
     if x.shape[0] == 0:
-        raise ValueError(f"{name}: the point cloud is empty")
+        raise InputError(f"{name}: the point cloud is empty")
     if dim is not None and x.shape[1] != dim:
-        raise ValueError(f"{name}: expected {dim} columns, got {x.shape[1]}")
+        raise InputError(f"{name}: expected {dim} columns, got {x.shape[1]}")
     if not bool(torch.isfinite(x).all()):
         bad = int((~torch.isfinite(x)).any(dim=1).sum())
-        raise ValueError(f"{name}: {bad} point(s) have NaN or infinite coordinates")
+        raise InputError(f"{name}: {bad} point(s) have NaN or infinite coordinates")
     return x
 
 
 def check_weights(w: torch.Tensor, name: str, n: int) -> torch.Tensor:
     """Check an (N,) vector of non-negative, finite weights with positive total mass."""
     if w.ndim != 1 or w.shape[0] != n:
-        raise ValueError(f"{name}: expected {n} weights (one per point), got shape {tuple(w.shape)}")
+        raise InputError(f"{name}: expected {n} weights (one per point), got shape {tuple(w.shape)}")
     if not bool(torch.isfinite(w).all()):
-        raise ValueError(f"{name}: weights must be finite")
+        raise InputError(f"{name}: weights must be finite")
     if bool((w < 0).any()):
-        raise ValueError(f"{name}: weights must be non-negative ({int((w < 0).sum())} negative)")
+        raise InputError(f"{name}: weights must be non-negative ({int((w < 0).sum())} negative)")
     if float(w.sum()) <= 0:
-        raise ValueError(f"{name}: the total mass is zero")
+        raise InputError(f"{name}: the total mass is zero")
     return w
 
 
@@ -93,9 +95,9 @@ def check_positive(value: float, name: str) -> float:
     try:
         v = float(value)
     except (TypeError, ValueError):
-        raise ValueError(f"{name}: expected a positive number, got {value!r}") from None
+        raise InputError(f"{name}: expected a positive number, got {value!r}") from None
     if not np.isfinite(v) or v <= 0:
-        raise ValueError(f"{name}: must be a positive finite number, got {value!r}")
+        raise InputError(f"{name}: must be a positive finite number, got {value!r}")
     return v
 
 
@@ -104,9 +106,9 @@ def check_non_negative(value: float, name: str) -> float:
     try:
         v = float(value)
     except (TypeError, ValueError):
-        raise ValueError(f"{name}: expected a non-negative number, got {value!r}") from None
+        raise InputError(f"{name}: expected a non-negative number, got {value!r}") from None
     if not np.isfinite(v) or v < 0:
-        raise ValueError(f"{name}: must be a finite, non-negative number, got {value!r}")
+        raise InputError(f"{name}: must be a finite, non-negative number, got {value!r}")
     return v
 
 

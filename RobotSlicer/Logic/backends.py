@@ -30,6 +30,8 @@ from collections.abc import Iterator, Sequence
 import numpy as np
 import torch
 
+from .errors import InputError
+
 log = logging.getLogger(__name__)
 
 #: Number of (i, j) pairs a torch block holds at once (times the feature dimension for squared distances).
@@ -62,9 +64,9 @@ def resolve(backend: str) -> str:
     if backend == "auto":
         return "keops" if keops_available() else "torch"
     if backend not in BACKENDS:
-        raise ValueError(f"backend: expected one of {('auto',) + BACKENDS}, got {backend!r}")
+        raise InputError(f"backend: expected one of {('auto',) + BACKENDS}, got {backend!r}")
     if backend == "keops" and not keops_available():
-        raise ValueError("backend: 'keops' was requested but KeOps cannot compile on this machine")
+        raise InputError("backend: 'keops' was requested but KeOps cannot compile on this machine")
     return backend
 
 

@@ -27,6 +27,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from .config import JOB_METHODS, JobConfig
+from .errors import InputError
 from .io import atomic_output
 from .job import JobInputs, run_job
 from .progress import LOGGER, Reporter
@@ -58,16 +59,16 @@ def read_manifest(path: str | os.PathLike) -> list[Pair]:
         rows = list(csv.DictReader(f))
         header = tuple(rows[0].keys()) if rows else ()
     if not rows:
-        raise ValueError(f"manifest: {manifest} has no pairs (expected a header with id, moving, fixed and rows)")
+        raise InputError(f"manifest: {manifest} has no pairs (expected a header with id, moving, fixed and rows)")
     unknown = [c for c in header if c not in COLUMNS]
     missing = [c for c in ("id", "moving", "fixed") if c not in header]
     if unknown or missing:
-        raise ValueError(f"manifest: columns {missing or ''} missing, {unknown or ''} unknown; expected {COLUMNS}")
+        raise InputError(f"manifest: columns {missing or ''} missing, {unknown or ''} unknown; expected {COLUMNS}")
     pairs, seen = [], set()
     for line, row in enumerate(rows, start=2):
         pair_id = (row["id"] or "").strip()
         if not _ID.match(pair_id) or pair_id in seen:
-            raise ValueError(f"manifest: line {line}: id {pair_id!r} is empty, repeated or not a plain folder name")
+            raise InputError(f"manifest: line {line}: id {pair_id!r} is empty, repeated or not a plain folder name")
         seen.add(pair_id)
         paths = {}
         for column in PATH_COLUMNS:
@@ -79,10 +80,10 @@ def read_manifest(path: str | os.PathLike) -> list[Pair]:
                 paths[column] = p
         for column in ("moving", "fixed"):
             if column not in paths:
-                raise ValueError(f"manifest: line {line} ({pair_id}): {column} is empty")
+                raise InputError(f"manifest: line {line} ({pair_id}): {column} is empty")
         method = (row.get("method") or "").strip() or None
         if method is not None and method not in JOB_METHODS:
-            raise ValueError(f"manifest: line {line} ({pair_id}): method {method!r} is not one of {JOB_METHODS}")
+            raise InputError(f"manifest: line {line} ({pair_id}): method {method!r} is not one of {JOB_METHODS}")
         pairs.append(Pair(pair_id, JobInputs(dirlab_case=(row.get("dirlab_case") or "").strip() or None, **paths),
                           method))
     return pairs
@@ -153,11 +154,11 @@ def _dask(todo: list[Pair], config: JobConfig, out: Path, scheduler: str):
     try:
         from dask.distributed import Client, as_completed
     except ImportError:  # pragma: no cover - distributed is a declared dependency
-        raise ValueError("--scheduler: needs the 'distributed' package (pip install 'dask[distributed]')") from None
+        raise InputError("--scheduler: needs the 'distributed' package (pip install 'dask[distributed]')") from None
     try:
         client = Client(scheduler, timeout="20s")
     except (OSError, TimeoutError) as exc:
-        raise ValueError(f"--scheduler: cannot reach a Dask scheduler at {scheduler}: {exc}") from None
+        raise InputError(f"--scheduler: cannot reach a Dask scheduler at {scheduler}: {exc}") from None
     with client:
         futures = [client.submit(run_pair, pair, config, out, key=f"robotslicer-{pair.id}-{os.getpid()}",
                                  pure=False) for pair in todo]
@@ -175,7 +176,7 @@ def run_batch(pairs: list[Pair], config: JobConfig, out: str | os.PathLike, *, s
     reporter = reporter or Reporter(bars=False)
     out = Path(out)
     if out.exists() and not out.is_dir():
-        raise ValueError(f"--out: {out} exists and is not a folder")
+        raise InputError(f"--out: {out} exists and is not a folder")
     out.mkdir(parents=True, exist_ok=True)
     rows = {pair.id: summary_row(pair.id, report) for pair in pairs if (report := _finished(out / pair.id))}
     todo = [pair for pair in pairs if pair.id not in rows]

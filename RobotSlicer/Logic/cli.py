@@ -16,8 +16,10 @@ of two landmark files; ``robotslicer evaluate --dirlab-folder F [--results R]``:
 Parameters come from a preset (``--preset lung``), a JSON/YAML file (``--config``), then flags (``--blur``,
 ``--param registration.lddmm.iterations=50``, ...): :mod:`RobotSlicer.Logic.config`. Every command takes
 ``--quiet``, ``--verbose``, ``--log-json`` (JSON lines on stderr, :mod:`RobotSlicer.Logic.progress`), ``--device``,
-``--threads`` and ``--seed``. Exit codes: 0 done; 2 bad input (one line on stderr naming the problem, nothing
-written); 1 internal error (traceback in the log); 130 / 143 interrupted (nothing written).
+``--threads`` and ``--seed``. Exit codes: 0 done; 2 bad input (the library's
+:class:`~RobotSlicer.Logic.errors.InputError`, an argument argparse refuses, a file that cannot be read or written:
+one line on stderr naming the problem and the flag, nothing written); 1 any other exception, an internal error
+(traceback in the log); 130 / 143 interrupted (nothing written).
 """
 
 from __future__ import annotations
@@ -34,6 +36,7 @@ from pathlib import Path
 
 from . import io
 from .config import JOB_METHODS, PRESETS, build_config, parse_assignment, read_config_file
+from .errors import InputError, leading_name
 from .evaluation import dirlab_table, snap_to_voxel, tre_stats
 from .pipeline import BACKENDS
 from .progress import LOGGER, logging_to_stderr
@@ -49,8 +52,8 @@ SHORTCUTS = {
 }
 
 
-class BadInputError(ValueError):
-    """A command-line error (exit code 2)."""
+class BadInputError(InputError):
+    """A command-line error (exit code 2); its message starts with the flag."""
 
 
 class _Parser(argparse.ArgumentParser):
@@ -265,7 +268,7 @@ def _extract(args: argparse.Namespace) -> tuple[int, str]:
     with _reporter(args).stage("extract") as stage:
         cloud = extract_particles(ct, mask, parameters, cache_dir=cache, progress=stage.message)
     if len(cloud) == 0:
-        raise ValueError(f"ct: no vessel found in {args.ct}; nothing written")
+        raise InputError(f"ct: no vessel found in {args.ct}; nothing written")
     io.write_cloud(args.out, cloud)
     return 0, json.dumps({"particles": len(cloud), "out": str(args.out), "coordinate_system": "LPS", "units": "mm"})
 
@@ -303,6 +306,38 @@ def _demo(args: argparse.Namespace) -> tuple[int, str]:
 
     return 0, run_demo(Path(args.out), job_config(args), size=args.size, spacing=args.spacing, scale=args.scale,
                        seed=args.seed or 0, reporter=_reporter(args))
+
+
+def flag_of(parameter: str | None) -> str | None:
+    """The flag that sets the library parameter ``parameter`` (:attr:`InputError.parameter`): a flag itself, the
+    flag of a configuration name (``registration.blur`` -> ``--blur``, :data:`SHORTCUTS`; names under
+    ``config.`` are those of --config / --param), else the configuration name itself; None where there is none."""
+    if not parameter:
+        return None
+    if parameter.startswith("--"):
+        return parameter
+    if not parameter.startswith("config."):
+        return None
+    name = parameter.removeprefix("config.")
+    flags = {path: "--" + dest.replace("_", "-") for dest, path in SHORTCUTS.items()}
+    return flags.get(name, name)
+
+
+def input_error_line(exc: BaseException) -> str:
+    """The one line of a bad-input error: its message's first line, the leading library names replaced by the
+    flag (``config.registration: blur: must be ...`` -> ``--blur: must be ...``) where one sets the parameter."""
+    text = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+    parameter = getattr(exc, "parameter", None)
+    flag = flag_of(parameter)
+    if flag is None or flag == parameter:
+        return text
+    rest, names = text, []
+    while (name := leading_name(rest)) is not None and parameter.startswith(".".join([*names, name])):
+        names.append(name)
+        rest = rest[len(name) + 2:]
+        if ".".join(names) == parameter:
+            return f"{flag}: {rest}"
+    return f"{flag}: {text}"
 
 
 #: Each command returns its exit code and its result, printed on stdout.
@@ -365,10 +400,10 @@ def _run(argv: list[str], log_json: bool) -> int:
     except KeyboardInterrupt as exc:
         code = 143 if "signal" in str(exc) else 130
         return _fail(f"interrupted ({exc or 'Ctrl-C'}); nothing written", code, log_json)
-    except (ValueError, OSError) as exc:  # bad input: FileNotFoundError, BadInputError, the library's ValueErrors
-        text = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-        return _fail(text, 2, log_json)
-    except Exception as exc:  # an internal error: the traceback goes to the log
+    except (InputError, OSError) as exc:  # bad input: the library's InputError (BadInputError, argparse's errors
+        # included), a file that cannot be read or written (FileNotFoundError, PermissionError, ...)
+        return _fail(input_error_line(exc), 2, log_json)
+    except Exception as exc:  # an internal error, a plain ValueError included: the traceback goes to the log
         return _fail(f"internal error: {type(exc).__name__}: {exc}", 1, log_json, traceback.format_exc())
 
 

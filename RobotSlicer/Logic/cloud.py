@@ -6,6 +6,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .errors import InputError
+
 
 @dataclass
 class VesselCloud:
@@ -33,9 +35,9 @@ class VesselCloud:
     def __post_init__(self) -> None:
         self.points = np.asarray(self.points, dtype=np.float64)
         if self.points.ndim != 2 or self.points.shape[1] != 3:
-            raise ValueError(f"points: expected an (N, 3) array, got shape {self.points.shape}")
+            raise InputError(f"points: expected an (N, 3) array, got shape {self.points.shape}")
         if not np.isfinite(self.points).all():
-            raise ValueError("points: NaN or infinite coordinates")
+            raise InputError("points: NaN or infinite coordinates")
         n = self.points.shape[0]
         for name in ("radius", "weights"):
             value = getattr(self, name)
@@ -43,9 +45,9 @@ class VesselCloud:
                 continue
             value = np.asarray(value, dtype=np.float64).reshape(-1)
             if value.shape[0] != n:
-                raise ValueError(f"{name}: expected {n} values (one per point), got {value.shape[0]}")
+                raise InputError(f"{name}: expected {n} values (one per point), got {value.shape[0]}")
             if not np.isfinite(value).all() or (value < 0).any():
-                raise ValueError(f"{name}: values must be finite and non-negative")
+                raise InputError(f"{name}: values must be finite and non-negative")
             setattr(self, name, value)
 
     def __len__(self) -> int:
@@ -75,6 +77,6 @@ class VesselCloud:
         if max_points is None or len(self) <= max_points:
             return self
         if max_points < 1:
-            raise ValueError(f"max_points: must be >= 1, got {max_points}")
+            raise InputError(f"max_points: must be >= 1, got {max_points}")
         index = np.sort(np.random.default_rng(seed).choice(len(self), size=max_points, replace=False))
         return self.subset(index)

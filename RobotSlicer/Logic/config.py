@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from .errors import InputError
 from .particles import ParticleParameters
 from .pipeline import METHODS, RegistrationOptions, to_plain
 
@@ -50,7 +51,7 @@ class OutputOptions:
         for name in ("field_spacing", "quality_spacing"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, numbers.Real) or not 0 < value < float("inf"):
-                raise ValueError(f"{name}: must be a positive number of mm, got {value!r}")
+                raise InputError(f"{name}: must be a positive number of mm, got {value!r}")
 
 
 @dataclass(frozen=True)
@@ -65,7 +66,7 @@ class JobConfig:
 
     def __post_init__(self) -> None:
         if self.method not in JOB_METHODS:
-            raise ValueError(f"method: expected one of {JOB_METHODS}, got {self.method!r}")
+            raise InputError(f"method: expected one of {JOB_METHODS}, got {self.method!r}")
 
     @property
     def resolved_method(self) -> str:
@@ -118,20 +119,20 @@ def _coerce(current: Any, value: Any, where: str) -> Any:
     else:
         ok = isinstance(value, type(current))
     if not ok:
-        raise ValueError(f"{where}: expected a value like {to_dict(current)!r}, got {value!r}")
+        raise InputError(f"{where}: expected a value like {to_dict(current)!r}, got {value!r}")
     return value
 
 
 def merged(obj: Any, changes: dict[str, Any], where: str = "config") -> Any:
     """``obj`` (a dataclass) with the nested ``changes`` applied; unknown names are refused, naming them."""
     if not isinstance(changes, dict):
-        raise ValueError(f"{where}: expected a mapping of parameters, got {changes!r}")
+        raise InputError(f"{where}: expected a mapping of parameters, got {changes!r}")
     names = {f.name for f in dataclasses.fields(obj)}
     updates = {}
     for key, value in changes.items():
         path = f"{where}.{key}"
         if key not in names:
-            raise ValueError(f"{path}: unknown parameter; known: {', '.join(sorted(names))}")
+            raise InputError(f"{path}: unknown parameter; known: {', '.join(sorted(names))}")
         current = getattr(obj, key)
         if dataclasses.is_dataclass(current) and isinstance(value, dict):
             updates[key] = merged(current, value, path)
@@ -139,8 +140,9 @@ def merged(obj: Any, changes: dict[str, Any], where: str = "config") -> Any:
             updates[key] = _coerce(current, value, path)
     try:
         return dataclasses.replace(obj, **updates)
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"{where}: {exc}") from None
+    except (TypeError, ValueError) as exc:  # a check of the options' own (their parameter, under ``where``)
+        inner = exc.parameter if isinstance(exc, InputError) else None
+        raise InputError(f"{where}: {exc}", f"{where}.{inner}" if inner else where) from None
 
 
 def read_config_file(path: str | os.PathLike) -> dict[str, Any]:
@@ -157,15 +159,15 @@ def read_config_file(path: str | os.PathLike) -> dict[str, Any]:
         elif p.suffix.lower() == ".json":
             data = json.loads(text)
         else:
-            raise ValueError(f"--config: expected a .json, .yaml or .yml file, got {p.name}")
+            raise InputError(f"--config: expected a .json, .yaml or .yml file, got {p.name}")
     except (json.JSONDecodeError, ImportError) as exc:
-        raise ValueError(f"--config: cannot read {p}: {exc}") from None
+        raise InputError(f"--config: cannot read {p}: {exc}") from None
     except Exception as exc:  # yaml.YAMLError and its subclasses
         if type(exc).__module__.startswith("yaml"):
-            raise ValueError(f"--config: cannot read {p}: {str(exc).splitlines()[0]}") from None
+            raise InputError(f"--config: cannot read {p}: {str(exc).splitlines()[0]}") from None
         raise
     if not isinstance(data, dict):
-        raise ValueError(f"--config: {p} must hold a mapping of parameters, got {type(data).__name__}")
+        raise InputError(f"--config: {p} must hold a mapping of parameters, got {type(data).__name__}")
     return data
 
 
@@ -174,7 +176,7 @@ def parse_assignment(text: str) -> dict[str, Any]:
     read as JSON, else kept as a string)."""
     key, sep, raw = text.partition("=")
     if not sep or not key.strip():
-        raise ValueError(f"--param: expected NAME=VALUE (e.g. registration.blur=1.5), got {text!r}")
+        raise InputError(f"--param: expected NAME=VALUE (e.g. registration.blur=1.5), got {text!r}")
     try:
         value: Any = json.loads(raw)
     except json.JSONDecodeError:
@@ -191,12 +193,12 @@ def parse_assignment(text: str) -> dict[str, Any]:
 def build_config(preset: str = "lung", layers: list[dict[str, Any]] | tuple = ()) -> JobConfig:
     """The configuration of ``preset`` with each layer of nested overrides applied in turn."""
     if preset not in PRESETS:
-        raise ValueError(f"--preset: expected one of {tuple(PRESETS)}, got {preset!r}")
+        raise InputError(f"--preset: expected one of {tuple(PRESETS)}, got {preset!r}")
     config = merged(JobConfig(preset=preset), PRESETS[preset], "preset " + preset)
     for layer in layers:
         layer = dict(layer)
         layer.pop("resolved_method", None)  # a record of what ``auto`` ran, in saved config.json files
         if layer.pop("preset", preset) != preset:
-            raise ValueError("--config: its preset differs from --preset; give one of them")
+            raise InputError("--config: its preset differs from --preset; give one of them")
         config = merged(config, layer)
     return config

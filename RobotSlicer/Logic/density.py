@@ -33,6 +33,7 @@ import numpy as np
 import torch
 
 from .arrays import check_positive, check_weights
+from .errors import InputError
 from .grids import Grid, GridTransform, blur, sample, splat
 from .models import Transform
 
@@ -51,7 +52,7 @@ class DensityLevel:
         for name in ("sigma", "spacing", "smoothing"):
             check_positive(getattr(self, name), f"density level {name}")
         if isinstance(self.steps, bool) or int(self.steps) < 1:
-            raise ValueError(f"density level steps: must be an integer >= 1, got {self.steps!r}")
+            raise InputError(f"density level steps: must be an integer >= 1, got {self.steps!r}")
 
 
 @dataclass(frozen=True)
@@ -78,7 +79,7 @@ class DensityOptions:
 
     def __post_init__(self) -> None:
         if not self.levels:
-            raise ValueError("density levels: at least one level is needed")
+            raise InputError("density levels: at least one level is needed")
         levels = tuple(lvl if isinstance(lvl, DensityLevel) else DensityLevel(**lvl) if isinstance(lvl, dict)
                        else DensityLevel(*lvl) for lvl in self.levels)
         object.__setattr__(self, "levels", levels)
@@ -87,9 +88,9 @@ class DensityOptions:
         check_positive(self.voxel, "density voxel")
         check_positive(self.min_voxel, "density min_voxel")
         if self.loss not in ("l1", "l2"):
-            raise ValueError(f"density loss: expected 'l1' or 'l2', got {self.loss!r}")
+            raise InputError(f"density loss: expected 'l1' or 'l2', got {self.loss!r}")
         if isinstance(self.squarings, bool) or int(self.squarings) < 0:
-            raise ValueError(f"density squarings: must be an integer >= 0, got {self.squarings!r}")
+            raise InputError(f"density squarings: must be an integer >= 0, got {self.squarings!r}")
 
 
 def exponential(velocity: torch.Tensor, grid: Grid, squarings: int) -> torch.Tensor:
@@ -139,7 +140,7 @@ def fit_density(x: torch.Tensor, y: torch.Tensor, alpha: torch.Tensor | None = N
     x = torch.as_tensor(x, dtype=torch.float32)
     y = torch.as_tensor(y, dtype=torch.float32)
     if x.ndim != 2 or x.shape[1] != 3 or y.ndim != 2 or y.shape[1] != 3:
-        raise ValueError("x, y: expected (N, 3) point arrays")
+        raise InputError("x, y: expected (N, 3) point arrays")
     a = _masses(alpha, x.shape[0], "alpha", x)
     b = _masses(beta, y.shape[0], "beta", y)
     with torch.no_grad():

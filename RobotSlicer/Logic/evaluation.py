@@ -6,6 +6,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .errors import InputError
+
 
 def tre_stats(a: np.ndarray, b: np.ndarray) -> dict[str, float]:
     """Statistics of the Euclidean distances ``|a_i - b_i|`` between corresponding points (mm).
@@ -14,9 +16,9 @@ def tre_stats(a: np.ndarray, b: np.ndarray) -> dict[str, float]:
     """
     a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
     if a.shape != b.shape or a.ndim != 2 or a.shape[1] != 3:
-        raise ValueError(f"a, b: expected two (N, 3) arrays of corresponding points, got {a.shape} and {b.shape}")
+        raise InputError(f"a, b: expected two (N, 3) arrays of corresponding points, got {a.shape} and {b.shape}")
     if a.shape[0] == 0:
-        raise ValueError("a, b: no landmark pairs")
+        raise InputError("a, b: no landmark pairs")
     d = np.linalg.norm(a - b, axis=1)
     p25, median, p75 = np.percentile(d, [25, 50, 75])
     return {"mean": float(d.mean()), "std": float(d.std()), "p25": float(p25), "median": float(median),
@@ -66,7 +68,7 @@ def dirlab_table(folder: Path, results: Path | None = None, snap: bool = False) 
             row["registered"] = tre_stats(snap_to_voxel(warped, grid) if snap else warped, fixed)
         rows.append(row)
     if not rows:
-        raise ValueError(f"--dirlab-folder: no copdN_300_eBH_xyz_r1.txt / _iBH_ pair in {folder}")
+        raise InputError(f"--dirlab-folder: no copdN_300_eBH_xyz_r1.txt / _iBH_ pair in {folder}")
     columns = ("initial", "registered")
     mean = {c: float(np.mean([r[c]["mean"] for r in rows if c in r])) for c in columns if any(c in r for r in rows)}
     lines = ["| case | initial mean (sd) mm | published initial | registered mean (sd) mm |", "|---|---|---|---|"]

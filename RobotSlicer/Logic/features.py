@@ -32,6 +32,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .cloud import VesselCloud
+from .errors import InputError
 
 #: Radii below this (mm) are raised to it before the logarithm (a radius of 0 in a file).
 RADIUS_FLOOR_MM = 0.05
@@ -53,10 +54,10 @@ class FeatureOptions:
         for name in ("radius", "direction"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int | float) or not 0 <= value < math.inf:
-                raise ValueError(f"features.{name}: expected a scale >= 0 (mm), got {value!r}")
+                raise InputError(f"features.{name}: expected a scale >= 0 (mm), got {value!r}")
         k = self.neighbours
         if isinstance(k, bool) or not isinstance(k, int) or k < 3:
-            raise ValueError(f"features.neighbours: expected an integer >= 3, got {k!r}")
+            raise InputError(f"features.neighbours: expected an integer >= 3, got {k!r}")
 
     @property
     def enabled(self) -> bool:
@@ -77,7 +78,7 @@ def local_directions(points: np.ndarray, neighbours: int = 8) -> np.ndarray:
     points = _points(points, "points")
     n = len(points)
     if n < 2:
-        raise ValueError(f"points: at least two points are needed for a local direction, got {n}")
+        raise InputError(f"points: at least two points are needed for a local direction, got {n}")
     k = min(int(neighbours), n)
     _, idx = cKDTree(points).query(points, k=k)
     local = points[idx]
@@ -96,10 +97,10 @@ def direction_embedding(directions: np.ndarray) -> np.ndarray:
     """
     d = np.asarray(directions, dtype=np.float64)
     if d.ndim != 2 or d.shape[1] != 3:
-        raise ValueError(f"directions: expected an (N, 3) array, got shape {d.shape}")
+        raise InputError(f"directions: expected an (N, 3) array, got shape {d.shape}")
     norm = np.linalg.norm(d, axis=1, keepdims=True)
     if not np.isfinite(d).all() or (norm == 0).any():
-        raise ValueError("directions: NaN, infinite or zero vectors")
+        raise InputError("directions: NaN, infinite or zero vectors")
     d = d / norm
     s2 = math.sqrt(2.0)
     return np.stack([(d[:, 0] ** 2 - d[:, 1] ** 2) / s2,
@@ -111,11 +112,11 @@ def radius_feature(radius: np.ndarray, n: int | None = None) -> np.ndarray:
     """(N,) ``log(radius) - median(log radius)`` (radii floored at ``RADIUS_FLOOR_MM``)."""
     r = np.asarray(radius, dtype=np.float64).reshape(-1) if radius is not None else None
     if r is None:
-        raise ValueError("radius: the radius feature needs a radius per point; this cloud has none")
+        raise InputError("radius: the radius feature needs a radius per point; this cloud has none")
     if n is not None and r.shape[0] != n:
-        raise ValueError(f"radius: expected {n} values (one per point), got {r.shape[0]}")
+        raise InputError(f"radius: expected {n} values (one per point), got {r.shape[0]}")
     if not np.isfinite(r).all() or (r < 0).any():
-        raise ValueError("radius: values must be finite and non-negative (NaN or negative radius)")
+        raise InputError("radius: values must be finite and non-negative (NaN or negative radius)")
     log_r = np.log(np.maximum(r, RADIUS_FLOOR_MM))
     return log_r - (np.median(log_r) if len(log_r) else 0.0)
 
@@ -139,7 +140,7 @@ def cloud_features(cloud: VesselCloud, options: FeatureOptions) -> np.ndarray:
 def _points(points: np.ndarray, name: str) -> np.ndarray:
     x = np.asarray(points, dtype=np.float64)
     if x.ndim != 2 or x.shape[1] != 3:
-        raise ValueError(f"{name}: expected an (N, 3) array, got shape {x.shape}")
+        raise InputError(f"{name}: expected an (N, 3) array, got shape {x.shape}")
     if not np.isfinite(x).all():
-        raise ValueError(f"{name}: NaN or infinite coordinates")
+        raise InputError(f"{name}: NaN or infinite coordinates")
     return x

@@ -45,6 +45,7 @@ from . import io
 from .arrays import resolve_device
 from .cloud import VesselCloud
 from .config import JobConfig, to_dict
+from .errors import InputError
 from .evaluation import snap_to_voxel, tre_stats
 from .particles.extract import check_mask
 from .pipeline import register, warp_cloud
@@ -98,7 +99,7 @@ def input_kind(path: Path, name: str) -> str:
         return "ct"
     if suffix in io.CLOUD_SUFFIXES:
         return "cloud"
-    raise ValueError(f"{name}: {p.name} is neither a CT volume {io.volumes.VOLUME_SUFFIXES} (or DICOM folder) nor a "
+    raise InputError(f"{name}: {p.name} is neither a CT volume {io.volumes.VOLUME_SUFFIXES} (or DICOM folder) nor a "
                      f"vessel cloud {io.CLOUD_SUFFIXES}")
 
 
@@ -122,12 +123,12 @@ def _load(inputs: JobInputs, config: JobConfig) -> _Loaded:
     """Read and cross-check every input (kinds, grids, landmark counts) so that bad input fails in seconds."""
     kind, fixed_kind = input_kind(inputs.moving, "--moving"), input_kind(inputs.fixed, "--fixed")
     if kind != fixed_kind:
-        raise ValueError(f"--fixed: is a {'CT volume' if fixed_kind == 'ct' else 'vessel cloud'} but --moving is a "
+        raise InputError(f"--fixed: is a {'CT volume' if fixed_kind == 'ct' else 'vessel cloud'} but --moving is a "
                          f"{'CT volume' if kind == 'ct' else 'vessel cloud'}; give two CT volumes or two clouds")
     if kind == "cloud" and (inputs.moving_mask or inputs.fixed_mask):
-        raise ValueError("--moving-mask/--fixed-mask: lung masks go with CT inputs, not vessel clouds")
+        raise InputError("--moving-mask/--fixed-mask: lung masks go with CT inputs, not vessel clouds")
     if kind == "ct" and inputs.warp_image:
-        raise ValueError("--warp-image: the moving CT is warped already; give it only with cloud inputs")
+        raise InputError("--warp-image: the moving CT is warped already; give it only with cloud inputs")
     moving_grid, fixed_grid = landmark_grids(inputs.dirlab_case, inputs.moving_image, inputs.fixed_image)
     moving_ct = fixed_ct = moving_mask = fixed_mask = None
     if kind == "ct":
@@ -140,7 +141,7 @@ def _load(inputs: JobInputs, config: JobConfig) -> _Loaded:
         moving_grid, fixed_grid = moving_ct.geometry, fixed_ct.geometry  # a CT is the grid of its landmarks
     lm_moving, lm_fixed = read_landmark_pair(inputs.moving_landmarks, inputs.fixed_landmarks, moving_grid, fixed_grid)
     if config.outputs.snap_to_voxel and fixed_grid is None:
-        raise ValueError("--snap-to-voxel: needs the fixed image grid (CT inputs, --fixed-image or --dirlab-case)")
+        raise InputError("--snap-to-voxel: needs the fixed image grid (CT inputs, --fixed-image or --dirlab-case)")
     warp = io.read_volume(inputs.warp_image, "--warp-image") if inputs.warp_image else None
     return _Loaded(kind, moving_ct, fixed_ct, moving_mask, fixed_mask, moving_grid, fixed_grid, lm_moving, lm_fixed,
                    warp)
@@ -151,7 +152,7 @@ def landmark_grids(dirlab_case: str | None, moving_image: Path | None, fixed_ima
     """The voxel grids that DIR-Lab ``.txt`` landmarks index: a DIR-Lab case (both sides), else each image's header
     (``--moving-image`` / ``--fixed-image``); None where neither is given."""
     if dirlab_case and (moving_image or fixed_image):
-        raise ValueError("--dirlab-case: give either a DIR-Lab case or --moving-image/--fixed-image, not both")
+        raise InputError("--dirlab-case: give either a DIR-Lab case or --moving-image/--fixed-image, not both")
     if dirlab_case:
         grid = io.dirlab_geometry(dirlab_case)
         return grid, grid
@@ -166,7 +167,7 @@ def read_landmark_pair(moving: Path | None, fixed: Path | None, moving_grid: io.
     lm_moving = io.read_landmarks(moving, "--moving-landmarks", geometry=moving_grid) if moving else None
     lm_fixed = io.read_landmarks(fixed, "--fixed-landmarks", geometry=fixed_grid) if fixed else None
     if lm_moving is not None and lm_fixed is not None and len(lm_moving[0]) != len(lm_fixed[0]):
-        raise ValueError(f"--fixed-landmarks: {len(lm_fixed[0])} landmarks, but --moving-landmarks has "
+        raise InputError(f"--fixed-landmarks: {len(lm_fixed[0])} landmarks, but --moving-landmarks has "
                          f"{len(lm_moving[0])}; rows must correspond")
     return lm_moving, lm_fixed
 
@@ -186,7 +187,7 @@ def staged_output(out: Path):
     last), on any failure (or interruption) delete it. Stale staging folders of dead jobs are removed first."""
     out = Path(out)
     if out.exists() and not out.is_dir():
-        raise ValueError(f"--out: {out} exists and is not a folder")
+        raise InputError(f"--out: {out} exists and is not a folder")
     out.parent.mkdir(parents=True, exist_ok=True)
     for stale in out.parent.glob(f".{out.name}.partial-*"):
         pid = stale.name.rsplit("-", 2)[-2]
@@ -219,7 +220,7 @@ def _extract(ct: io.Volume, mask: io.Volume | None, config: JobConfig, reporter:
     with reporter.stage(f"extract {side}") as stage:
         cloud = extract_particles(ct, mask, config.particles, cache_dir=DEFAULT_CACHE, progress=stage.message)
     if len(cloud) < 2:
-        raise ValueError(f"--{side}: {len(cloud)} vessel particles found in the CT; is it a chest CT in HU?")
+        raise InputError(f"--{side}: {len(cloud)} vessel particles found in the CT; is it a chest CT in HU?")
     return cloud
 
 

@@ -16,6 +16,7 @@ from scipy.spatial import cKDTree
 
 from . import backends
 from .arrays import check_positive
+from .errors import InputError
 
 
 @dataclass(frozen=True)
@@ -28,12 +29,12 @@ class MultiGaussianKernel:
     def __init__(self, sigmas: Sequence[float], weights: Sequence[float] | None = None) -> None:
         sig = tuple(check_positive(s, "sigmas") for s in sigmas)
         if not sig:
-            raise ValueError("sigmas: at least one kernel scale is needed")
+            raise InputError("sigmas: at least one kernel scale is needed")
         wts = tuple(1.0 / len(sig) for _ in sig) if weights is None else tuple(
             check_positive(a, "weights") for a in weights
         )
         if len(wts) != len(sig):
-            raise ValueError(f"weights: expected {len(sig)} values (one per sigma), got {len(wts)}")
+            raise InputError(f"weights: expected {len(sig)} values (one per sigma), got {len(wts)}")
         object.__setattr__(self, "sigmas", sig)
         object.__setattr__(self, "weights", wts)
 
@@ -112,7 +113,7 @@ def vessel_covariances(points: np.ndarray, centers: np.ndarray, weights: np.ndar
     s = check_positive(s_local, "s_local")
     win = check_positive(window_sigma, "window_sigma")
     if not 0.0 < eigenvalue_min <= 1.0:
-        raise ValueError(f"eigenvalue_min: must lie in (0, 1], got {eigenvalue_min}")
+        raise InputError(f"eigenvalue_min: must lie in (0, 1], got {eigenvalue_min}")
     pts = np.asarray(points, dtype=np.float64)
     ctr = np.asarray(centers, dtype=np.float64)
     w_pt = np.ones(len(pts)) if weights is None else np.asarray(weights, dtype=np.float64)

@@ -36,6 +36,7 @@ import numpy as np
 import torch
 
 from .arrays import as_tensor, check_points, check_positive, check_weights, reference_tensor
+from .errors import InputError
 from .kernels import LUNG_KERNEL, MultiGaussianKernel
 from .models import Transform
 
@@ -63,9 +64,9 @@ class Integrator:
 
     def __post_init__(self) -> None:
         if self.method not in INTEGRATORS:
-            raise ValueError(f"method: expected one of {INTEGRATORS}, got {self.method!r}")
+            raise InputError(f"method: expected one of {INTEGRATORS}, got {self.method!r}")
         if isinstance(self.steps, bool) or not isinstance(self.steps, int | np.integer) or self.steps < 1:
-            raise ValueError(f"steps: the integrator needs an integer number of time steps >= 1, got {self.steps!r}")
+            raise InputError(f"steps: the integrator needs an integer number of time steps >= 1, got {self.steps!r}")
         check_positive(self.rtol, "rtol")
         check_positive(self.atol, "atol")
 
@@ -163,10 +164,10 @@ class LddmmTransform(Transform):
                                            "control_points", dim=3).detach()
         self.momentum = check_points(as_tensor(momentum, "momentum", device, dtype), "momentum", dim=3).detach()
         if self.momentum.shape != self.control_points.shape:
-            raise ValueError(f"momentum: expected shape {tuple(self.control_points.shape)} (one vector per control "
+            raise InputError(f"momentum: expected shape {tuple(self.control_points.shape)} (one vector per control "
                              f"point), got {tuple(self.momentum.shape)}")
         if int(chunk) < 1:
-            raise ValueError(f"chunk: must be >= 1, got {chunk}")
+            raise InputError(f"chunk: must be >= 1, got {chunk}")
         self.kernel = kernel
         self.integrator = integrator or Integrator()
         self.backend = backend
@@ -223,11 +224,11 @@ class LddmmFitOptions:
 
     def __post_init__(self) -> None:
         if self.optimizer not in OPTIMIZERS:
-            raise ValueError(f"optimizer: expected one of {OPTIMIZERS}, got {self.optimizer!r}")
+            raise InputError(f"optimizer: expected one of {OPTIMIZERS}, got {self.optimizer!r}")
         if not (math.isfinite(self.regularization) and self.regularization >= 0):
-            raise ValueError(f"regularization: must be a finite number >= 0, got {self.regularization}")
+            raise InputError(f"regularization: must be a finite number >= 0, got {self.regularization}")
         if int(self.iterations) < 1:
-            raise ValueError(f"iterations: must be >= 1, got {self.iterations}")
+            raise InputError(f"iterations: must be >= 1, got {self.iterations}")
         check_positive(self.lr, "lr")
 
 
@@ -298,7 +299,7 @@ def fit_lddmm(x: Any, v: Any, w: Any = None, *, control: Any = None, n_control: 
     xt = check_points(as_tensor(x, "x", device, dtype), "x", dim=3).detach()
     vt = check_points(as_tensor(v, "v", device, dtype), "v", dim=3).detach()
     if vt.shape != xt.shape:
-        raise ValueError(f"v: expected {xt.shape[0]} displacements (one per point), got {vt.shape[0]}")
+        raise InputError(f"v: expected {xt.shape[0]} displacements (one per point), got {vt.shape[0]}")
     wt = torch.ones(xt.shape[0], dtype=dtype, device=device) if w is None else check_weights(
         as_tensor(w, "w", device, dtype).detach(), "w", xt.shape[0])
     wt = wt / wt.sum()
@@ -322,7 +323,7 @@ def fit_lddmm(x: Any, v: Any, w: Any = None, *, control: Any = None, n_control: 
             q = check_points(as_tensor(control, "control", device, dtype), "control", dim=3).detach()
         else:
             if int(n_control) < 1:
-                raise ValueError(f"n_control: must be >= 1, got {n_control}")
+                raise InputError(f"n_control: must be >= 1, got {n_control}")
             q = xt[torch.as_tensor(farthest_point_sampling(xt, n_control, seed), device=device)]
         n_c = q.shape[0]
         p0 = linearized_momentum(xt, vt, wt, q, kernel, opts.regularization)

@@ -21,6 +21,7 @@ import numpy as np
 import torch
 
 from .arrays import as_tensor, check_points, check_weights, like_input, reference_tensor
+from .errors import InputError
 from .kernels import LUNG_KERNEL, MultiGaussianKernel, nadaraya_watson, vessel_covariances
 
 log = logging.getLogger(__name__)
@@ -107,7 +108,7 @@ class ComposedTransform(Transform):
         for t in transforms:
             flat.extend(t.transforms if isinstance(t, ComposedTransform) else [t])
         if not flat:
-            raise ValueError("transforms: a composition needs at least one transform")
+            raise InputError("transforms: a composition needs at least one transform")
         self.transforms = flat
 
     def _apply(self, points: torch.Tensor) -> torch.Tensor:
@@ -132,9 +133,9 @@ class AffineTransform(Transform):
         self.matrix = torch.as_tensor(np.asarray(matrix, dtype=np.float64))
         self.translation = torch.as_tensor(np.asarray(translation, dtype=np.float64))
         if self.matrix.shape != (3, 3) or self.translation.shape != (3,):
-            raise ValueError("matrix, translation: expected shapes (3, 3) and (3,)")
+            raise InputError("matrix, translation: expected shapes (3, 3) and (3,)")
         if not bool(torch.isfinite(self.matrix).all()) or float(torch.linalg.cond(self.matrix)) > 1e12:
-            raise ValueError(f"matrix: the affine matrix is singular or not finite (det = "
+            raise InputError(f"matrix: the affine matrix is singular or not finite (det = "
                              f"{float(torch.linalg.det(self.matrix)):.3g}); a transform must be invertible")
 
     def _apply(self, points: torch.Tensor) -> torch.Tensor:
@@ -181,7 +182,7 @@ def _weighted_frames(x: Any, v: Any, w: Any) -> tuple[torch.Tensor, torch.Tensor
     xt = check_points(as_tensor(x, "x", device, torch.float64), "x", dim=3).detach()
     vt = check_points(as_tensor(v, "v", device, torch.float64), "v", dim=3).detach()
     if vt.shape[0] != xt.shape[0]:
-        raise ValueError(f"v: expected {xt.shape[0]} displacements (one per point), got {vt.shape[0]}")
+        raise InputError(f"v: expected {xt.shape[0]} displacements (one per point), got {vt.shape[0]}")
     if w is None:
         wt = torch.ones(xt.shape[0], dtype=torch.float64, device=device)
     else:
@@ -217,7 +218,7 @@ def fit_affine(x: Any, v: Any, w: Any = None) -> AffineTransform:
     gram = xc.T @ (wt[:, None] * xc)
     eig = torch.linalg.eigvalsh(gram)
     if float(eig[0]) <= 1e-10 * max(float(eig[-1]), 1e-300):
-        raise ValueError("x: the weighted points are (nearly) coplanar; an affine transform is not determined")
+        raise InputError("x: the weighted points are (nearly) coplanar; an affine transform is not determined")
     b_row = torch.linalg.solve(gram, xc.T @ (wt[:, None] * yc))
     matrix = b_row.T
     return AffineTransform(matrix.cpu(), (x_c + v_c - matrix @ x_c).cpu())
@@ -340,7 +341,7 @@ def fit_spline(x: Any, v: Any, w: Any = None, *, kernel: MultiGaussianKernel = L
     xt = check_points(as_tensor(x, "x", device, dtype), "x", dim=3)
     vt = check_points(as_tensor(v, "v", device, dtype), "v", dim=3)
     if vt.shape[0] != xt.shape[0]:
-        raise ValueError(f"v: expected {xt.shape[0]} displacements (one per point), got {vt.shape[0]}")
+        raise InputError(f"v: expected {xt.shape[0]} displacements (one per point), got {vt.shape[0]}")
     wt = torch.ones(xt.shape[0], dtype=dtype, device=device) if w is None else check_weights(
         as_tensor(w, "w", device, dtype), "w", xt.shape[0]
     )
@@ -407,18 +408,18 @@ def fit_anisotropic_spline(x: Any, v: Any, w: Any = None, *, s_local: float = 8.
     xt = check_points(as_tensor(x, "x", torch.device("cpu"), torch.float64), "x", dim=3).numpy()
     vt = check_points(as_tensor(v, "v", torch.device("cpu"), torch.float64), "v", dim=3).numpy()
     if vt.shape != xt.shape:
-        raise ValueError(f"v: expected {xt.shape[0]} displacements (one per point), got {vt.shape[0]}")
+        raise InputError(f"v: expected {xt.shape[0]} displacements (one per point), got {vt.shape[0]}")
     wt = np.ones(len(xt)) if w is None else check_weights(
         as_tensor(w, "w", torch.device("cpu"), torch.float64), "w", len(xt)).numpy()
     if int(n_windows) < 1:
-        raise ValueError(f"n_windows: must be >= 1, got {n_windows}")
+        raise InputError(f"n_windows: must be >= 1, got {n_windows}")
     pick = np.random.default_rng(seed).choice(len(xt), size=min(int(n_windows), len(xt)), replace=False)
     sigma = vessel_covariances(xt, xt[pick], wt, s_local=s_local, eigenvalue_min=eigenvalue_min,
                                window_sigma=window_sigma)
     keep = np.arange(len(xt))
     if n_centres is not None:
         if isinstance(n_centres, bool) or int(n_centres) < 1:
-            raise ValueError(f"n_centres: must be an integer >= 1 or None, got {n_centres!r}")
+            raise InputError(f"n_centres: must be an integer >= 1 or None, got {n_centres!r}")
         if int(n_centres) < len(xt):
             keep = np.sort(np.random.default_rng(seed + 1).choice(len(xt), size=int(n_centres), replace=False))
     nearest = cKDTree(xt[pick]).query(xt[keep])[1]
@@ -438,7 +439,7 @@ class NearestNeighbourTransform(Transform):
         self.points = check_points(as_tensor(points, "points", device, dtype), "points", dim=3).detach()
         self.displacements = as_tensor(displacements, "displacements", device, dtype).detach()
         if self.displacements.shape != self.points.shape:
-            raise ValueError(f"displacements: expected shape {tuple(self.points.shape)}, got "
+            raise InputError(f"displacements: expected shape {tuple(self.points.shape)}, got "
                              f"{tuple(self.displacements.shape)}")
         self._tree = cKDTree(self.points.cpu().double().numpy())
 

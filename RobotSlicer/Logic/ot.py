@@ -38,6 +38,7 @@ import torch
 
 from . import backends
 from .arrays import as_tensor, check_points, check_positive, check_weights, like_input, reference_tensor
+from .errors import InputError
 
 log = logging.getLogger(__name__)
 
@@ -179,15 +180,15 @@ class RobotMatching:
         self.blur = check_positive(blur, "blur")
         self.reach = None if reach is None else check_positive(reach, "reach")
         if backend != "auto" and backend not in MATCHING_BACKENDS:
-            raise ValueError(f"backend: expected 'auto' or one of {tuple(MATCHING_BACKENDS)}, got {backend!r}")
+            raise InputError(f"backend: expected 'auto' or one of {tuple(MATCHING_BACKENDS)}, got {backend!r}")
         self.backend = backend
         self.normalize = bool(normalize)
         self.tol = check_positive(tol, "tol")
         if int(max_iter) < 0:
-            raise ValueError(f"max_iter: must be >= 0, got {max_iter!r}")
+            raise InputError(f"max_iter: must be >= 0, got {max_iter!r}")
         self.max_iter = int(max_iter)
         if not 0 < float(scaling) < 1:
-            raise ValueError(f"scaling: must be in (0, 1), got {scaling!r}")
+            raise InputError(f"scaling: must be in (0, 1), got {scaling!r}")
         self.scaling = float(scaling)
 
     @property
@@ -214,20 +215,20 @@ class RobotMatching:
         check_weights(at, "alpha", n)
         check_weights(bt, "beta", m)
         if (p is None) != (q is None):
-            raise ValueError("p, q: give features for both shapes or for neither")
+            raise InputError("p, q: give features for both shapes or for neither")
         pt = xt if p is None else check_points(as_tensor(p, "p", device, dtype), "p")
         qt = yt if q is None else check_points(as_tensor(q, "q", device, dtype), "q")
         if pt.shape[0] != n:
-            raise ValueError(f"p: expected {n} feature vectors (one per moving point), got {pt.shape[0]}")
+            raise InputError(f"p: expected {n} feature vectors (one per moving point), got {pt.shape[0]}")
         if qt.shape[0] != m:
-            raise ValueError(f"q: expected {m} feature vectors (one per fixed point), got {qt.shape[0]}")
+            raise InputError(f"q: expected {m} feature vectors (one per fixed point), got {qt.shape[0]}")
         if pt.shape[1] != qt.shape[1]:
-            raise ValueError(f"p, q: feature dimensions differ ({pt.shape[1]} vs {qt.shape[1]})")
+            raise InputError(f"p, q: feature dimensions differ ({pt.shape[1]} vs {qt.shape[1]})")
         if self.reach is None:
             sa, sb = float(at.sum()), float(bt.sum())
             if abs(sa - sb) > 1e-5 * max(sa, sb):
                 if not self.normalize:
-                    raise ValueError(
+                    raise InputError(
                         f"alpha, beta: balanced OT (reach=None) needs equal total masses, got {sa:.6g} and {sb:.6g}; "
                         "pass normalize=True to rescale both to 1, or set a finite reach"
                     )
@@ -252,9 +253,9 @@ class RobotMatching:
                             s.x.shape[0], s.y.shape[0])
         reduction, warm = MATCHING_BACKENDS[name]
         if reduction == "keops" and not backends.keops_available():
-            raise ValueError(f"backend: {name!r} needs KeOps, which cannot compile on this machine")
+            raise InputError(f"backend: {name!r} needs KeOps, which cannot compile on this machine")
         if name == "multiscale" and s.p.shape[1] > 3:
-            raise ValueError(f"backend: 'multiscale' needs features of dimension <= 3, got {s.p.shape[1]}")
+            raise InputError(f"backend: 'multiscale' needs features of dimension <= 3, got {s.p.shape[1]}")
         if warm == "tensorized" and s.pairs > TENSORIZED_MAX_PAIRS:
             warm = "annealing"
         return reduction, warm
@@ -321,7 +322,7 @@ class RobotMatching:
             else:
                 f, g, warm = init.f.detach().to(s.alpha), init.g.detach().to(s.beta), "previous"
                 if f.shape != s.alpha.shape or g.shape != s.beta.shape:
-                    raise ValueError("init: potentials do not match the sizes of the two clouds")
+                    raise InputError("init: potentials do not match the sizes of the two clouds")
             residual, it = math.inf, 0
             while True:
                 lse = backends.logsumexp_cost(s.p, s.q, s.beta.log() + g / eps, eps, reduction)
@@ -454,7 +455,7 @@ class RobotMatching:
         """The explicit N x M transport plan of Eq. ``trans_plan``, for small problems (N x M <= PLAN_MAX_PAIRS)."""
         s = self.shapes(x, y, alpha, beta, p, q)
         if s.pairs > PLAN_MAX_PAIRS:
-            raise ValueError(
+            raise InputError(
                 f"x, y: the explicit plan of a {s.x.shape[0]} x {s.y.shape[0]} problem is too large "
                 f"(limit {PLAN_MAX_PAIRS} entries); use match() for the O(N + M) matching"
             )

@@ -68,6 +68,7 @@ import torch
 from .arrays import check_positive, resolve_device
 from .cloud import VesselCloud
 from .density import DensityOptions, as_velocity, fit_density
+from .errors import InputError
 from .features import FeatureOptions, point_features
 from .kernels import LUNG_KERNEL, MultiGaussianKernel
 from .lddmm import LddmmFitOptions, LddmmTransform, fit_lddmm
@@ -151,7 +152,7 @@ class RegistrationOptions:
         for name in ("spline_reaches", "lddmm_reaches"):
             reaches = getattr(self, name)
             if not isinstance(reaches, tuple) or (name == "spline_reaches" and not reaches):
-                raise ValueError(f"{name}: expected a {'non-empty ' if name == 'spline_reaches' else ''}tuple of "
+                raise InputError(f"{name}: expected a {'non-empty ' if name == 'spline_reaches' else ''}tuple of "
                                  f"reaches (mm or None), got {reaches!r}")
             for value in reaches:
                 if value is not None:
@@ -160,17 +161,17 @@ class RegistrationOptions:
         check_positive(self.s_local, "s_local")
         for name in ("max_iter", "iterations", "lddmm_control"):
             if isinstance(getattr(self, name), bool) or int(getattr(self, name)) < 1:
-                raise ValueError(f"{name}: must be an integer >= 1, got {getattr(self, name)!r}")
+                raise InputError(f"{name}: must be an integer >= 1, got {getattr(self, name)!r}")
         for name in ("max_points", "lddmm_fit_points", "density_prealign_points", "density_smoothing_centres"):
             value = getattr(self, name)
             if value is not None and (isinstance(value, bool) or int(value) < 1):
-                raise ValueError(f"{name}: must be an integer >= 1 or None, got {value!r}")
+                raise InputError(f"{name}: must be an integer >= 1 or None, got {value!r}")
         for name in ("smoothing_passes", "density_smoothing_passes"):
             value = getattr(self, name)
             if isinstance(value, bool) or int(value) < 0:
-                raise ValueError(f"{name}: must be an integer >= 0, got {value!r}")
+                raise InputError(f"{name}: must be an integer >= 0, got {value!r}")
         if self.backend not in BACKENDS:
-            raise ValueError(f"backend: expected one of {BACKENDS}, got {self.backend!r}")
+            raise InputError(f"backend: expected one of {BACKENDS}, got {self.backend!r}")
         resolve_device(self.device)
 
     def describe(self) -> dict:
@@ -345,7 +346,7 @@ class _Run:
         """
         opts = self.options
         if not opts.blur_schedule:
-            raise ValueError("blur_schedule: at least one blur factor is needed")
+            raise InputError("blur_schedule: at least one blur factor is needed")
         stages = [(check_positive(f, "blur_schedule"), opts.reach) for f in opts.blur_schedule]
         stages += [(1.0, r) for r in opts.lddmm_reaches]
         n, m = x.shape[0], self.y.shape[0]
@@ -427,7 +428,7 @@ def sampling_distance(points: np.ndarray) -> float:
     from scipy.spatial import cKDTree
 
     if len(points) < 2:
-        raise ValueError("points: at least two points are needed to estimate the sampling distance")
+        raise InputError("points: at least two points are needed to estimate the sampling distance")
     d, _ = cKDTree(points).query(points, k=2)
     return float(d[:, 1].mean())
 
@@ -436,7 +437,7 @@ def register(moving: VesselCloud, fixed: VesselCloud, method: str = "srobot-spli
              options: RegistrationOptions | None = None, progress: Progress | None = None) -> RegistrationResult:
     """Register the moving (exhale) cloud onto the fixed (inhale) cloud with ``method`` (see module docstring)."""
     if method not in METHODS:
-        raise ValueError(f"method: expected one of {METHODS}, got {method!r}")
+        raise InputError(f"method: expected one of {METHODS}, got {method!r}")
     options = dataclasses.replace(options) if options is not None else RegistrationOptions()
     t0 = time.perf_counter()
     user_blur = options.blur

@@ -11,6 +11,7 @@ from typing import Any
 import torch
 
 from .arrays import as_tensor, check_points, check_weights, like_input, reference_tensor
+from .errors import InputError
 
 
 def nearest_neighbour_indices(p: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
@@ -30,11 +31,11 @@ def nearest_neighbour_matching(x: Any, y: Any, *, alpha: Any = None, p: Any = No
     xt = check_points(as_tensor(x, "x", device, dtype), "x", dim=3)
     yt = check_points(as_tensor(y, "y", device, dtype), "y", dim=3)
     if (p is None) != (q is None):
-        raise ValueError("p, q: give features for both shapes or for neither")
+        raise InputError("p, q: give features for both shapes or for neither")
     pt = xt if p is None else check_points(as_tensor(p, "p", device, dtype), "p")
     qt = yt if q is None else check_points(as_tensor(q, "q", device, dtype), "q", dim=pt.shape[1])
     if pt.shape[0] != xt.shape[0] or qt.shape[0] != yt.shape[0]:
-        raise ValueError("p, q: need one feature vector per point")
+        raise InputError("p, q: need one feature vector per point")
     n = xt.shape[0]
     wt = torch.full((n,), 1.0 / n, dtype=dtype, device=device) if alpha is None else check_weights(
         as_tensor(alpha, "alpha", device, dtype), "alpha", n

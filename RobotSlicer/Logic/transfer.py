@@ -22,6 +22,7 @@ import SimpleITK as sitk  # noqa: N813 (the library's own spelling)
 import torch
 
 from .arrays import check_non_negative, check_positive
+from .errors import InputError
 from .io.transforms import DisplacementField
 from .io.volumes import ImageGeometry, Volume
 from .models import AffineTransform, AnisotropicSplineTransform, ComposedTransform, SplineTransform, Transform
@@ -33,7 +34,7 @@ def bounding_geometry(points: np.ndarray, spacing: float, margin: float = 10.0) 
     pad = check_non_negative(margin, "margin")
     pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     if len(pts) == 0 or not np.isfinite(pts).all():
-        raise ValueError("points: need at least one finite point to bound")
+        raise InputError("points: need at least one finite point to bound")
     lo, hi = pts.min(0) - pad, pts.max(0) + pad
     size = tuple(int(n) for n in np.floor((hi - lo) / s).astype(int) + 1)
     return ImageGeometry(size, (s, s, s), tuple(lo))
@@ -131,7 +132,7 @@ def _jacobian_of_map(phi: np.ndarray, geometry: ImageGeometry) -> np.ndarray:
 
 def _check_jacobian_grid(geometry: ImageGeometry) -> None:
     if min(geometry.size) < 2:
-        raise ValueError(f"geometry: a Jacobian needs at least 2 voxels along each axis, got size {geometry.size}")
+        raise InputError(f"geometry: a Jacobian needs at least 2 voxels along each axis, got size {geometry.size}")
 
 
 def jacobian_determinant(transform: Transform, geometry: ImageGeometry, slab: int = 16) -> np.ndarray:
@@ -143,7 +144,7 @@ def jacobian_determinant(transform: Transform, geometry: ImageGeometry, slab: in
     """
     _check_jacobian_grid(geometry)
     if int(slab) < 1:
-        raise ValueError(f"slab: must be >= 1 slice, got {slab}")
+        raise InputError(f"slab: must be >= 1 slice, got {slab}")
     nz = geometry.size[2]
     out = np.empty(tuple(reversed(geometry.size)))
     for k0 in range(0, nz, slab):
@@ -174,9 +175,9 @@ def folded_fraction(jacobian: Volume | np.ndarray, mask: np.ndarray | None = Non
     det = np.asarray(jacobian.array if isinstance(jacobian, Volume) else jacobian)
     keep = np.ones(det.shape, bool) if mask is None else np.asarray(mask, bool)
     if keep.shape != det.shape:
-        raise ValueError(f"mask: expected shape {det.shape} (the Jacobian grid, [k, j, i]), got {keep.shape}")
+        raise InputError(f"mask: expected shape {det.shape} (the Jacobian grid, [k, j, i]), got {keep.shape}")
     if not keep.any():
-        raise ValueError("mask: selects no voxel")
+        raise InputError("mask: selects no voxel")
     return float((det[keep] <= 0).mean())
 
 
@@ -197,7 +198,7 @@ def quality(transform: Transform, region: np.ndarray, spacing: float = 8.0, marg
     det = _jacobian_of_map(phi, grid)
     keep = np.ones(det.shape, bool) if mask is None else np.asarray(mask, bool)
     if keep.shape != det.shape:
-        raise ValueError(f"mask: expected shape {det.shape} (the quality grid, [k, j, i]), got {keep.shape}")
+        raise InputError(f"mask: expected shape {det.shape} (the quality grid, [k, j, i]), got {keep.shape}")
     error = np.linalg.norm(_map(transform, phi[keep], inverse=True) - x[keep], axis=1)
     values = det[keep]
     return {"jacobian_min": float(values.min()), "jacobian_max": float(values.max()),

@@ -35,6 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from ..cloud import VesselCloud
+from ..errors import InputError
 from .files import (
     atomic_output,
     check_system,
@@ -65,11 +66,11 @@ def read_cloud(path: str | os.PathLike, name: str = "path") -> VesselCloud:
     suffix = full_suffix(p)
     readers = {".vtk": _read_vtk, ".vtp": _read_vtp, ".csv": _read_csv, ".npz": _read_npz}
     if suffix not in readers:
-        raise ValueError(f"{name}: unsupported cloud format {suffix!r} (expected one of {CLOUD_SUFFIXES})")
+        raise InputError(f"{name}: unsupported cloud format {suffix!r} (expected one of {CLOUD_SUFFIXES})")
     try:
         return readers[suffix](p)
     except ValueError as exc:
-        raise ValueError(f"{name}: cannot read {p}: {exc}") from None
+        raise InputError(f"{name}: cannot read {p}: {exc}") from None
 
 
 def write_cloud(path: str | os.PathLike, cloud: VesselCloud, coordinate_system: str = "LPS") -> Path:
@@ -81,7 +82,7 @@ def write_cloud(path: str | os.PathLike, cloud: VesselCloud, coordinate_system: 
     suffix = full_suffix(target)
     writers = {".vtk": _write_vtk, ".vtp": _write_vtp, ".csv": _write_csv, ".npz": _write_npz}
     if suffix not in writers:
-        raise ValueError(f"path: cannot write a cloud as {suffix!r} (expected one of {CLOUD_SUFFIXES})")
+        raise InputError(f"path: cannot write a cloud as {suffix!r} (expected one of {CLOUD_SUFFIXES})")
     system = check_system(coordinate_system, "coordinate_system")
     points = to_system(cloud.points, system)
     with atomic_output(target) as tmp:
@@ -115,7 +116,7 @@ def _from_polydata(polydata, system: str) -> VesselCloud:
     from vtk.util.numpy_support import vtk_to_numpy
 
     if polydata is None or polydata.GetNumberOfPoints() == 0:
-        raise ValueError("the polydata holds no points")
+        raise InputError("the polydata holds no points")
     points = from_system(vtk_to_numpy(polydata.GetPoints().GetData()).astype(np.float64), system)
     pd = polydata.GetPointData()
     arrays = {}
@@ -147,7 +148,7 @@ def _vtk_messages_as_errors() -> Iterator[None]:
         vtk.vtkOutputWindow.SetInstance(previous)
     messages = [line.strip() for line in window.GetOutput().splitlines() if line.strip()]
     if messages:
-        raise ValueError(f"VTK could not parse the file (truncated or corrupt?): {messages[-1]}")
+        raise InputError(f"VTK could not parse the file (truncated or corrupt?): {messages[-1]}")
 
 
 def _read_vtk(p: Path) -> VesselCloud:
@@ -161,7 +162,7 @@ def _read_vtk(p: Path) -> VesselCloud:
     reader.ReadAllFieldsOn()
     with _vtk_messages_as_errors():
         if not reader.IsFilePolyData():
-            raise ValueError("not a legacy VTK polydata file")
+            raise InputError("not a legacy VTK polydata file")
         reader.Update()
     return _from_polydata(reader.GetOutput(), _space_in_header(reader.GetHeader()) or default_system(p, "LPS"))
 
@@ -171,7 +172,7 @@ def _read_vtp(p: Path) -> VesselCloud:
 
     reader = vtk.vtkXMLPolyDataReader()
     if not reader.CanReadFile(str(p)):
-        raise ValueError("not a VTK XML polydata file")
+        raise InputError("not a VTK XML polydata file")
     reader.SetFileName(str(p))
     with _vtk_messages_as_errors():
         reader.Update()
@@ -235,7 +236,7 @@ def read_table(p: Path) -> tuple[list[str], list[list[str]]]:
     with open(p, newline="") as fh:
         rows = [r for r in csv.reader(line for line in fh if not line.lstrip().startswith("#")) if r]
     if not rows:
-        raise ValueError("the file is empty")
+        raise InputError("the file is empty")
     return [h.strip() for h in rows[0]], rows[1:]
 
 
@@ -245,7 +246,7 @@ def coordinate_columns(header: list[str]) -> tuple[list[int], str]:
     for axes, system in ((("l", "p", "s"), "LPS"), (("r", "a", "s"), "RAS")):
         if all(a in lower for a in axes):
             return [lower.index(a) for a in axes], system
-    raise ValueError(f"expected coordinate columns l,p,s (LPS) or r,a,s (RAS) in the header, got {header}")
+    raise InputError(f"expected coordinate columns l,p,s (LPS) or r,a,s (RAS) in the header, got {header}")
 
 
 def float_column(rows: list[list[str]], col: int, what: str) -> np.ndarray:
@@ -253,7 +254,7 @@ def float_column(rows: list[list[str]], col: int, what: str) -> np.ndarray:
     try:
         return np.array([float(r[col]) for r in rows], dtype=np.float64)
     except (ValueError, IndexError):
-        raise ValueError(f"non-numeric or missing value in column {what!r}") from None
+        raise InputError(f"non-numeric or missing value in column {what!r}") from None
 
 
 def read_points_table(p: Path) -> tuple[list[str], np.ndarray, list[list[str]]]:
@@ -281,7 +282,7 @@ def _read_csv(p: Path) -> VesselCloud:
         elif sorted(comps) == list(range(len(comps))):
             arrays[key] = np.stack([comps[i] for i in range(len(comps))], axis=1)
         else:
-            raise ValueError(f"columns {key}[...] must be numbered 0..k-1, got {sorted(comps)}")
+            raise InputError(f"columns {key}[...] must be numbered 0..k-1, got {sorted(comps)}")
     return _cloud(points, arrays)
 
 
@@ -303,13 +304,13 @@ def _read_npz(p: Path) -> VesselCloud:
     try:
         return _cloud_from_npz(p)
     except (EOFError, OSError, zipfile.BadZipFile) as exc:
-        raise ValueError(f"not a readable .npz archive ({exc})") from None
+        raise InputError(f"not a readable .npz archive ({exc})") from None
 
 
 def _cloud_from_npz(p: Path) -> VesselCloud:
     with np.load(p, allow_pickle=False) as data:
         if "points" not in data:
-            raise ValueError("an .npz cloud needs a 'points' array of shape (N, 3)")
+            raise InputError("an .npz cloud needs a 'points' array of shape (N, 3)")
         if "coordinate_system" in data:
             system = check_system(str(data["coordinate_system"]), "coordinate_system")
         else:

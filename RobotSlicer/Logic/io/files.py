@@ -16,6 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ..errors import InputError
+
 log = logging.getLogger("RobotSlicer.Logic.io")
 
 COORDINATE_SYSTEMS = ("LPS", "RAS")
@@ -42,7 +44,7 @@ def check_system(system: str, name: str) -> str:
     """``system`` upper-cased, or a ValueError naming ``name`` when it is neither LPS nor RAS."""
     value = str(system).strip().upper()
     if value not in COORDINATE_SYSTEMS:
-        raise ValueError(f"{name}: coordinate system must be 'LPS' or 'RAS', got {system!r}")
+        raise InputError(f"{name}: coordinate system must be 'LPS' or 'RAS', got {system!r}")
     return value
 
 
@@ -72,7 +74,7 @@ def full_suffix(path: str | os.PathLike) -> str:
 def check_finite(points: np.ndarray, path: Path, name: str) -> np.ndarray:
     """``points`` unchanged, or a ValueError naming the file when any coordinate is NaN or infinite."""
     if not np.isfinite(points).all():
-        raise ValueError(f"{name}: {path} has NaN or infinite coordinates")
+        raise InputError(f"{name}: {path} has NaN or infinite coordinates")
     return points
 
 

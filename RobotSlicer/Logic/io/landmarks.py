@@ -31,6 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..errors import InputError
 from .clouds import read_points_table
 from .files import (
     atomic_output,
@@ -65,19 +66,19 @@ def read_landmarks(path: str | os.PathLike, name: str = "landmarks", *,
     readers = {".csv": _read_csv, ".fcsv": _read_fcsv, ".mrk.json": _read_markups_json}
     if suffix == ".txt":
         if geometry is None:
-            raise ValueError(f"{name}: {p} holds DIR-Lab voxel indices; give the image geometry it belongs to "
+            raise InputError(f"{name}: {p} holds DIR-Lab voxel indices; give the image geometry it belongs to "
                              "(--dirlab-case copdN or the image)")
         reader = functools.partial(_read_dirlab, geometry=geometry)
     elif suffix in readers:
         reader = readers[suffix]
     else:
-        raise ValueError(f"{name}: unsupported landmark format {suffix!r} (expected one of {LANDMARK_SUFFIXES})")
+        raise InputError(f"{name}: unsupported landmark format {suffix!r} (expected one of {LANDMARK_SUFFIXES})")
     try:
         labels, points = reader(p)
     except (ValueError, KeyError, TypeError, IndexError, json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise ValueError(f"{name}: cannot read {p}: {exc}") from None
+        raise InputError(f"{name}: cannot read {p}: {exc}") from None
     if points.shape[0] == 0:
-        raise ValueError(f"{name}: {p} holds no landmarks")
+        raise InputError(f"{name}: {p} holds no landmarks")
     return labels, check_finite(points, p, name)
 
 
@@ -89,18 +90,18 @@ def write_landmarks(path: str | os.PathLike, labels: list[str], points: np.ndarr
     suffix = full_suffix(target)
     writers = {".csv": _write_csv, ".fcsv": _write_fcsv, ".mrk.json": _write_markups_json}
     if suffix not in LANDMARK_SUFFIXES:
-        raise ValueError(f"path: unsupported landmark format {suffix!r} (expected one of {LANDMARK_SUFFIXES})")
+        raise InputError(f"path: unsupported landmark format {suffix!r} (expected one of {LANDMARK_SUFFIXES})")
     points = np.asarray(points, dtype=np.float64)
     if points.ndim != 2 or points.shape[1] != 3:
-        raise ValueError(f"points: expected an (N, 3) array, got shape {points.shape}")
+        raise InputError(f"points: expected an (N, 3) array, got shape {points.shape}")
     if len(labels) != points.shape[0]:
-        raise ValueError(f"labels: expected {points.shape[0]} labels, got {len(labels)}")
+        raise InputError(f"labels: expected {points.shape[0]} labels, got {len(labels)}")
     if not np.isfinite(points).all():
-        raise ValueError("points: NaN or infinite coordinates")
+        raise InputError("points: NaN or infinite coordinates")
     system = check_system(coordinate_system, "coordinate_system")
     if suffix == ".txt":
         if geometry is None:
-            raise ValueError("geometry: DIR-Lab .txt landmarks are voxel indices; give the image geometry")
+            raise InputError("geometry: DIR-Lab .txt landmarks are voxel indices; give the image geometry")
         text = _dirlab_text(geometry.world_to_index(points) + 1.0)
     else:
         text = writers[suffix]([str(lab) for lab in labels], to_system(points, system), system)
@@ -142,7 +143,7 @@ def _read_fcsv(p: Path) -> Landmarks:
             if key.strip().lower() == "coordinatesystem":
                 code = value.strip().upper()
                 if code not in FCSV_CODES:
-                    raise ValueError(f"unknown CoordinateSystem {value.strip()!r} (expected LPS, RAS, 0 or 1)")
+                    raise InputError(f"unknown CoordinateSystem {value.strip()!r} (expected LPS, RAS, 0 or 1)")
                 system = FCSV_CODES[code]
             elif key.strip().lower() == "columns":
                 columns = [c.strip() for c in value.split(",")]
@@ -152,7 +153,7 @@ def _read_fcsv(p: Path) -> Landmarks:
         system = default_system(p, "RAS")
     index = {c.lower(): k for k, c in enumerate(columns)}
     if not {"x", "y", "z"} <= set(index):
-        raise ValueError(f"the columns line must name x, y, z, got {columns}")
+        raise InputError(f"the columns line must name x, y, z, got {columns}")
     table = list(csv.reader(rows))
     coords = np.stack([_column(table, index[a], a) for a in "xyz"], axis=1) if table else np.zeros((0, 3))
     if "label" in index:
@@ -166,7 +167,7 @@ def _column(table: list[list[str]], col: int, what: str) -> np.ndarray:
     try:
         return np.array([float(r[col]) for r in table], dtype=np.float64)
     except (ValueError, IndexError):
-        raise ValueError(f"non-numeric or missing value in column {what!r}") from None
+        raise InputError(f"non-numeric or missing value in column {what!r}") from None
 
 
 def _write_fcsv(labels: list[str], points: np.ndarray, system: str) -> str:
@@ -185,7 +186,7 @@ def _read_markups_json(p: Path) -> Landmarks:
     data = json.loads(p.read_text())
     markups = data.get("markups") if isinstance(data, dict) else None
     if not isinstance(markups, list):
-        raise ValueError("not a Slicer markups file (no 'markups' list)")
+        raise InputError("not a Slicer markups file (no 'markups' list)")
     labels, points = [], []
     for m, markup in enumerate(markups):
         if "coordinateSystem" in markup:
@@ -194,10 +195,10 @@ def _read_markups_json(p: Path) -> Landmarks:
             system = default_system(p, "LPS")
         for c, point in enumerate(markup.get("controlPoints", [])):
             if point.get("positionStatus", "defined") != "defined" or "position" not in point:
-                raise ValueError(f"markups[{m}].controlPoints[{c}] has no defined position")
+                raise InputError(f"markups[{m}].controlPoints[{c}] has no defined position")
             position = np.asarray(point["position"], dtype=np.float64)
             if position.shape != (3,):
-                raise ValueError(f"markups[{m}].controlPoints[{c}].position must have 3 numbers")
+                raise InputError(f"markups[{m}].controlPoints[{c}].position must have 3 numbers")
             points.append(from_system(position[None], system)[0])
             labels.append(str(point.get("label", point.get("id", len(labels) + 1))))
     return labels, np.array(points, dtype=np.float64).reshape(-1, 3)
@@ -220,11 +221,11 @@ def _read_dirlab(p: Path, geometry: ImageGeometry) -> Landmarks:
         if not fields:
             continue
         if len(fields) != 3:
-            raise ValueError(f"line {k + 1}: expected 3 voxel indices, got {len(fields)} values")
+            raise InputError(f"line {k + 1}: expected 3 voxel indices, got {len(fields)} values")
         try:
             rows.append([float(f) for f in fields])
         except ValueError:
-            raise ValueError(f"line {k + 1}: non-numeric voxel index in {line.strip()!r}") from None
+            raise InputError(f"line {k + 1}: non-numeric voxel index in {line.strip()!r}") from None
     index = np.array(rows, dtype=np.float64).reshape(-1, 3)
     check_finite(index, p, "indices")
     return [str(i + 1) for i in range(len(index))], geometry.index_to_world(index - 1.0)

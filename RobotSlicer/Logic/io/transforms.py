@@ -27,6 +27,7 @@ import numpy as np
 import SimpleITK as sitk  # noqa: N813 (the library's own spelling)
 import torch
 
+from ..errors import InputError
 from ..models import AffineTransform, Transform
 from .files import atomic_output, error_message, existing_file, full_suffix, log
 from .volumes import ImageGeometry, read_image
@@ -47,10 +48,10 @@ class DisplacementField(Transform):
         self.geometry = geometry
         self.vectors = np.asarray(vectors, dtype=np.float64)
         if self.vectors.shape != (*reversed(geometry.size), 3):
-            raise ValueError(f"vectors: expected shape {(*reversed(geometry.size), 3)} for the grid, "
+            raise InputError(f"vectors: expected shape {(*reversed(geometry.size), 3)} for the grid, "
                              f"got {self.vectors.shape}")
         if not np.isfinite(self.vectors).all():
-            raise ValueError("vectors: NaN or infinite displacements")
+            raise InputError("vectors: NaN or infinite displacements")
 
     @classmethod
     def from_inverse(cls, inverse: Callable[[np.ndarray], np.ndarray], geometry: ImageGeometry) -> DisplacementField:
@@ -128,7 +129,7 @@ class DisplacementField(Transform):
     def from_sitk_image(cls, image, where: str) -> DisplacementField:
         """A field from a 3D SimpleITK image with 3 components per voxel (LPS vectors)."""
         if image.GetDimension() != 3 or image.GetNumberOfComponentsPerPixel() != 3:
-            raise ValueError(f"{where} is not a 3D displacement field (dimension {image.GetDimension()}, "
+            raise InputError(f"{where} is not a 3D displacement field (dimension {image.GetDimension()}, "
                              f"{image.GetNumberOfComponentsPerPixel()} components per voxel)")
         vectors = sitk.GetArrayFromImage(sitk.Cast(image, sitk.sitkVectorFloat64))
         return cls(ImageGeometry.of(image), vectors)
@@ -142,7 +143,7 @@ def write_transform(path: str | os.PathLike, transform: DisplacementField | Affi
     suffix = full_suffix(target)
     if isinstance(transform, DisplacementField):
         if suffix not in FIELD_SUFFIXES:
-            raise ValueError(f"path: cannot write a displacement field as {suffix!r} (expected {FIELD_SUFFIXES})")
+            raise InputError(f"path: cannot write a displacement field as {suffix!r} (expected {FIELD_SUFFIXES})")
         with atomic_output(target) as tmp:
             if suffix == ".nrrd":
                 image = transform.to_sitk_image()
@@ -154,7 +155,7 @@ def write_transform(path: str | os.PathLike, transform: DisplacementField | Affi
         return target
     if isinstance(transform, AffineTransform):
         if suffix not in AFFINE_SUFFIXES:
-            raise ValueError(f"path: cannot write an affine transform as {suffix!r} (expected {AFFINE_SUFFIXES})")
+            raise InputError(f"path: cannot write an affine transform as {suffix!r} (expected {AFFINE_SUFFIXES})")
         a = transform.matrix.double().numpy()
         b = transform.translation.double().numpy()
         a_inv = np.linalg.inv(a)
@@ -162,7 +163,7 @@ def write_transform(path: str | os.PathLike, transform: DisplacementField | Affi
         with atomic_output(target) as tmp:
             sitk.WriteTransform(itk, str(tmp))
         return target
-    raise ValueError(f"transform: cannot write a {type(transform).__name__} (a DisplacementField or AffineTransform "
+    raise InputError(f"transform: cannot write a {type(transform).__name__} (a DisplacementField or AffineTransform "
                      "is needed; sample other transforms with DisplacementField.from_inverse)")
 
 
@@ -178,18 +179,18 @@ def read_transform(path: str | os.PathLike, name: str = "transform") -> Displace
     if suffix == ".nrrd":
         return _read_nrrd_field(p, name)
     if suffix not in AFFINE_SUFFIXES:
-        raise ValueError(f"{name}: unsupported transform format {suffix!r} (expected .nrrd or one of "
+        raise InputError(f"{name}: unsupported transform format {suffix!r} (expected .nrrd or one of "
                          f"{AFFINE_SUFFIXES})")
     try:
         itk = sitk.ReadTransform(str(p))
     except RuntimeError as exc:
-        raise ValueError(f"{name}: cannot read {p}: {error_message(exc)}") from None
+        raise InputError(f"{name}: cannot read {p}: {error_message(exc)}") from None
     itk = _single(itk, p, name)
     if itk.GetName() == "DisplacementFieldTransform":
         field = sitk.DisplacementFieldTransform(itk).GetDisplacementField()
         return DisplacementField.from_sitk_image(field, f"{name}: {p}")
     if itk.GetDimension() != 3 or not itk.IsLinear():
-        raise ValueError(f"{name}: {p} holds a {itk.GetName()}, expected a displacement field or a linear transform")
+        raise InputError(f"{name}: {p} holds a {itk.GetName()}, expected a displacement field or a linear transform")
     return _affine_from_itk(itk)
 
 
@@ -197,7 +198,7 @@ def _single(itk: Any, p: Path, name: str) -> Any:
     if itk.GetName() == "CompositeTransform":
         composite = sitk.CompositeTransform(itk)
         if composite.GetNumberOfTransforms() != 1:
-            raise ValueError(f"{name}: {p} holds {composite.GetNumberOfTransforms()} composed transforms, expected 1")
+            raise InputError(f"{name}: {p} holds {composite.GetNumberOfTransforms()} composed transforms, expected 1")
         return composite.GetNthTransform(0)
     return itk
 
@@ -215,7 +216,7 @@ def nrrd_header(p: Path) -> dict[str, str]:
     with open(p, "rb") as fh:
         raw = fh.read(65536)
     if not raw.startswith(b"NRRD"):
-        raise ValueError("not a NRRD file (no NRRD magic)")
+        raise InputError("not a NRRD file (no NRRD magic)")
     fields: dict[str, str] = {}
     for line in raw.split(b"\n\n", 1)[0].decode("latin-1").splitlines()[1:]:
         if line.startswith("#"):
@@ -234,21 +235,21 @@ def _read_nrrd_field(p: Path, name: str) -> DisplacementField:
     try:
         header = nrrd_header(p)
     except ValueError as exc:
-        raise ValueError(f"{name}: cannot read {p}: {exc}") from None
+        raise InputError(f"{name}: cannot read {p}: {exc}") from None
     frame = header.get("measurement frame")
     if frame is not None:
         rows = [[float(v) for v in vec.split(",")] for vec in re.findall(r"\(([^)]*)\)", frame)]
         if np.asarray(rows).shape != (3, 3) or not np.allclose(rows, np.eye(3)):
-            raise ValueError(f"{name}: {p} has a measurement frame {frame!r} that is not the identity; "
+            raise InputError(f"{name}: {p} has a measurement frame {frame!r} that is not the identity; "
                              "displacement vectors must be given in the LPS world frame")
     if header.get("displacement field type", "resampling").lower() != "resampling":
-        raise ValueError(f"{name}: {p} is a {header['displacement field type']!r} displacement field; only "
+        raise InputError(f"{name}: {p} is a {header['displacement field type']!r} displacement field; only "
                          "'resampling' (ITK convention, fixed -> moving) fields are supported")
     field = DisplacementField.from_sitk_image(read_image(p, name), f"{name}: {p}")
     space = header.get("space", "left-posterior-superior").lower()
     if space in ("right-anterior-superior", "ras"):
         field.vectors[..., :2] *= -1.0  # the vectors are expressed in the header's space (measurement frame = I)
     elif space not in ("left-posterior-superior", "lps"):
-        raise ValueError(f"{name}: {p} has space {header.get('space')!r}; expected left-posterior-superior or "
+        raise InputError(f"{name}: {p} has space {header.get('space')!r}; expected left-posterior-superior or "
                          "right-anterior-superior")
     return field

@@ -33,6 +33,7 @@ from pathlib import Path
 import numpy as np
 import SimpleITK as sitk  # noqa: N813 (the library's own spelling)
 
+from ..errors import InputError
 from .files import atomic_output, error_message, existing_file, full_suffix
 
 VOLUME_SUFFIXES = (".nrrd", ".nhdr", ".nii", ".nii.gz", ".mha", ".mhd")
@@ -58,14 +59,14 @@ class ImageGeometry:
         origin = tuple(float(o) for o in np.asarray(self.origin, dtype=np.float64).reshape(-1))
         direction = tuple(float(d) for d in np.asarray(self.direction, dtype=np.float64).reshape(-1))
         if len(size) != 3 or min(size) < 1:
-            raise ValueError(f"size: expected three positive voxel counts, got {self.size}")
+            raise InputError(f"size: expected three positive voxel counts, got {self.size}")
         if len(spacing) != 3 or not all(np.isfinite(spacing)) or min(spacing) <= 0:
-            raise ValueError(f"spacing: expected three positive finite values (mm), got {self.spacing}")
+            raise InputError(f"spacing: expected three positive finite values (mm), got {self.spacing}")
         if len(origin) != 3 or not all(np.isfinite(origin)):
-            raise ValueError(f"origin: expected three finite values (mm), got {self.origin}")
+            raise InputError(f"origin: expected three finite values (mm), got {self.origin}")
         d = np.reshape(direction, (3, 3)) if len(direction) == 9 else None
         if d is None or not np.allclose(d.T @ d, np.eye(3), atol=1e-5):
-            raise ValueError(f"direction: expected an orthonormal 3 x 3 matrix, got {self.direction}")
+            raise InputError(f"direction: expected an orthonormal 3 x 3 matrix, got {self.direction}")
         object.__setattr__(self, "size", size)
         object.__setattr__(self, "spacing", spacing)
         object.__setattr__(self, "origin", origin)
@@ -106,7 +107,7 @@ class Volume:
 
     def __post_init__(self) -> None:
         if self.array.shape != tuple(reversed(self.geometry.size)):
-            raise ValueError(f"array: shape {self.array.shape} does not match the geometry size "
+            raise InputError(f"array: shape {self.array.shape} does not match the geometry size "
                              f"{self.geometry.size} (array is indexed [k, j, i])")
 
     def to_sitk(self):
@@ -120,7 +121,7 @@ class Volume:
         """A Volume from a scalar SimpleITK image (ValueError naming ``path`` for vector or non-3D images)."""
         where = f"{name}: {path}" if path is not None else name
         if image.GetDimension() != 3 or image.GetNumberOfComponentsPerPixel() != 1:
-            raise ValueError(f"{where} is not a 3D scalar volume ({image.GetDimension()}D, "
+            raise InputError(f"{where} is not a 3D scalar volume ({image.GetDimension()}D, "
                              f"{image.GetNumberOfComponentsPerPixel()} components per voxel)")
         return cls(sitk.GetArrayFromImage(image), ImageGeometry.of(image))
 
@@ -137,9 +138,9 @@ def read_volume(path: str | os.PathLike, name: str = "path") -> Volume:
     p = existing_file(p, name)
     suffix = full_suffix(p)
     if suffix == ".img":
-        raise ValueError(f"{name}: {p} is a headerless raw volume; read it with read_dirlab_image (DIR-Lab case)")
+        raise InputError(f"{name}: {p} is a headerless raw volume; read it with read_dirlab_image (DIR-Lab case)")
     if suffix not in VOLUME_SUFFIXES:
-        raise ValueError(f"{name}: unsupported volume format {suffix!r} (expected one of {VOLUME_SUFFIXES} or a "
+        raise InputError(f"{name}: unsupported volume format {suffix!r} (expected one of {VOLUME_SUFFIXES} or a "
                          "DICOM series folder)")
     return Volume.from_sitk(read_image(p, name), p, name)
 
@@ -149,7 +150,7 @@ def read_image(p: Path, name: str):
     try:
         return sitk.ReadImage(str(p))
     except RuntimeError as exc:
-        raise ValueError(f"{name}: cannot read {p}: {error_message(exc)}") from None
+        raise InputError(f"{name}: cannot read {p}: {error_message(exc)}") from None
 
 
 def read_volume_geometry(path: str | os.PathLike, name: str = "path") -> ImageGeometry:
@@ -159,31 +160,31 @@ def read_volume_geometry(path: str | os.PathLike, name: str = "path") -> ImageGe
         return _read_dicom_series(p, name).geometry
     p = existing_file(p, name)
     if full_suffix(p) not in VOLUME_SUFFIXES:
-        raise ValueError(f"{name}: unsupported volume format {full_suffix(p)!r} (expected one of {VOLUME_SUFFIXES})")
+        raise InputError(f"{name}: unsupported volume format {full_suffix(p)!r} (expected one of {VOLUME_SUFFIXES})")
     reader = sitk.ImageFileReader()
     reader.SetFileName(str(p))
     try:
         reader.ReadImageInformation()
     except RuntimeError as exc:
-        raise ValueError(f"{name}: cannot read {p}: {error_message(exc)}") from None
+        raise InputError(f"{name}: cannot read {p}: {error_message(exc)}") from None
     if reader.GetDimension() != 3:
-        raise ValueError(f"{name}: {p} is not a 3D volume ({reader.GetDimension()}D)")
+        raise InputError(f"{name}: {p} is not a 3D volume ({reader.GetDimension()}D)")
     return ImageGeometry.of(reader)
 
 
 def _read_dicom_series(folder: Path, name: str) -> Volume:
     series = sitk.ImageSeriesReader.GetGDCMSeriesIDs(str(folder))
     if not series:
-        raise ValueError(f"{name}: no DICOM series in folder {folder}")
+        raise InputError(f"{name}: no DICOM series in folder {folder}")
     if len(series) > 1:
-        raise ValueError(f"{name}: folder {folder} holds {len(series)} DICOM series; give a folder with one")
+        raise InputError(f"{name}: folder {folder} holds {len(series)} DICOM series; give a folder with one")
     files = sitk.ImageSeriesReader.GetGDCMSeriesFileNames(str(folder), series[0])
     reader = sitk.ImageSeriesReader()
     reader.SetFileNames(files)
     try:
         image = reader.Execute()
     except RuntimeError as exc:
-        raise ValueError(f"{name}: cannot read the DICOM series in {folder}: {error_message(exc)}") from None
+        raise InputError(f"{name}: cannot read the DICOM series in {folder}: {error_message(exc)}") from None
     return Volume.from_sitk(image, folder, name)
 
 
@@ -191,7 +192,7 @@ def write_volume(path: str | os.PathLike, volume: Volume) -> Path:
     """Write ``volume`` with its geometry (NRRD by default: ``space: left-posterior-superior``), atomically."""
     target = Path(path)
     if full_suffix(target) not in VOLUME_WRITE_SUFFIXES:
-        raise ValueError(f"path: cannot write a volume as {full_suffix(target)!r} "
+        raise InputError(f"path: cannot write a volume as {full_suffix(target)!r} "
                          f"(expected one of {VOLUME_WRITE_SUFFIXES})")
     with atomic_output(target) as tmp:
         sitk.WriteImage(volume.to_sitk(), str(tmp), True)
@@ -236,7 +237,7 @@ def dirlab_geometry(case: str, *, dicom_spacing: bool = False) -> ImageGeometry:
     """
     key = str(case).lower()
     if key not in DIRLAB_COPD:
-        raise ValueError(f"case: unknown DIR-Lab COPD case {case!r} (expected one of {', '.join(DIRLAB_COPD)})")
+        raise InputError(f"case: unknown DIR-Lab COPD case {case!r} (expected one of {', '.join(DIRLAB_COPD)})")
     c = DIRLAB_COPD[key]
     s = c.dicom_pixel_spacing if dicom_spacing else c.pixel_spacing
     return dirlab_like_geometry(c.slices, (s, s, c.slice_thickness))
@@ -258,13 +259,13 @@ def read_dirlab_image(path: str | os.PathLike, case: str | None = None, *, geome
     """
     p = existing_file(path, name)
     if (case is None) == (geometry is None):
-        raise ValueError(f"{name}: give exactly one of case (a DIR-Lab case name) or geometry for {p}")
+        raise InputError(f"{name}: give exactly one of case (a DIR-Lab case name) or geometry for {p}")
     grid = dirlab_geometry(case) if geometry is None else geometry
     nx, ny, nz = grid.size
     expected = 2 * nx * ny * nz
     actual = p.stat().st_size
     if actual != expected:
-        raise ValueError(f"{name}: {p} has {actual} bytes, but a {nx} x {ny} x {nz} int16 volume needs {expected}")
+        raise InputError(f"{name}: {p} has {actual} bytes, but a {nx} x {ny} x {nz} int16 volume needs {expected}")
     array = np.fromfile(p, dtype="<i2").reshape(nz, ny, nx)
     return Volume(array.astype(np.int16, copy=False), grid)
 

@@ -37,6 +37,7 @@ import numpy as np
 from scipy import ndimage as ndi
 
 from ..cloud import VesselCloud
+from ..errors import InputError
 from ..io import ImageGeometry, Volume, read_cloud, write_cloud
 from .centerlines import Centerline, ridge_centerline
 from .lungmask import left_right_labels, segment_lungs
@@ -83,37 +84,37 @@ class ParticleParameters:
     def __post_init__(self) -> None:
         sig = np.asarray(self.sigmas_mm, dtype=np.float64)
         if sig.ndim != 1 or sig.size < 3 or np.any(sig <= 0) or np.any(np.diff(np.log(sig)) <= 0):
-            raise ValueError(f"sigmas_mm: expected at least three increasing positive scales, got {self.sigmas_mm}")
+            raise InputError(f"sigmas_mm: expected at least three increasing positive scales, got {self.sigmas_mm}")
         for name in ("alpha", "beta", "c_hu", "min_voxels", "psf_mm", "step_mm"):
             if not getattr(self, name) > 0:
-                raise ValueError(f"{name}: must be positive, got {getattr(self, name)}")
+                raise InputError(f"{name}: must be positive, got {getattr(self, name)}")
         if not 0 <= self.min_vesselness <= self.threshold <= 1:
-            raise ValueError(f"threshold: need 0 <= min_vesselness <= threshold <= 1, got {self.min_vesselness}, "
+            raise InputError(f"threshold: need 0 <= min_vesselness <= threshold <= 1, got {self.min_vesselness}, "
                              f"{self.threshold}")
         if self.spacing_mm is not None and self.count is not None:
-            raise ValueError("spacing_mm, count: give at most one resampling target")
+            raise InputError("spacing_mm, count: give at most one resampling target")
         if self.spacing_mm is not None and not self.spacing_mm > 0:
-            raise ValueError(f"spacing_mm: must be positive, got {self.spacing_mm}")
+            raise InputError(f"spacing_mm: must be positive, got {self.spacing_mm}")
         if self.count is not None and int(self.count) < 1:
-            raise ValueError(f"count: must be >= 1, got {self.count}")
+            raise InputError(f"count: must be >= 1, got {self.count}")
 
 
 # ------------------------------------------------------------------------------------------------ checks
 def check_ct(ct: Volume, name: str = "ct") -> np.ndarray:
     """The CT array as float32 after checking it is a 3D volume in Hounsfield units (ValueError naming ``name``)."""
     if not isinstance(ct, Volume):
-        raise ValueError(f"{name}: expected a Volume (array with its geometry), got {type(ct).__name__}")
+        raise InputError(f"{name}: expected a Volume (array with its geometry), got {type(ct).__name__}")
     array = np.asarray(ct.array)
     if array.ndim != 3 or min(array.shape) < 5:
-        raise ValueError(f"{name}: expected a 3D volume of at least 5 voxels per axis, got shape {array.shape}")
+        raise InputError(f"{name}: expected a 3D volume of at least 5 voxels per axis, got shape {array.shape}")
     if not np.issubdtype(array.dtype, np.number) or np.issubdtype(array.dtype, np.complexfloating):
-        raise ValueError(f"{name}: expected real intensities, got dtype {array.dtype}")
+        raise InputError(f"{name}: expected real intensities, got dtype {array.dtype}")
     hu = array.astype(np.float32, copy=False)
     lo, hi = float(hu.min()), float(hu.max())
     if not (np.isfinite(lo) and np.isfinite(hi)):
-        raise ValueError(f"{name}: the volume holds NaN or infinite values")
+        raise InputError(f"{name}: the volume holds NaN or infinite values")
     if lo > -500.0 or hi - lo < 500.0:
-        raise ValueError(f"{name}: intensities span [{lo:g}, {hi:g}], which is not a CT in Hounsfield units "
+        raise InputError(f"{name}: intensities span [{lo:g}, {hi:g}], which is not a CT in Hounsfield units "
                          "(air near -1000 HU, lung about -850 HU, vessels about 40 HU)")
     return hu
 
@@ -126,16 +127,16 @@ def check_mask(mask: Volume | np.ndarray, geometry: ImageGeometry, name: str = "
                 and np.allclose(g.origin, geometry.origin, atol=1e-3)
                 and np.allclose(g.direction, geometry.direction, atol=1e-5))
         if not same:
-            raise ValueError(f"{name}: its geometry {g} does not match the CT's {geometry}")
+            raise InputError(f"{name}: its geometry {g} does not match the CT's {geometry}")
         array = mask.array
     else:
         array = np.asarray(mask)
         shape = tuple(reversed(geometry.size))
         if array.shape != shape:
-            raise ValueError(f"{name}: shape {array.shape} does not match the CT array shape {shape}")
+            raise InputError(f"{name}: shape {array.shape} does not match the CT array shape {shape}")
     out = array != 0
     if not out.any():
-        raise ValueError(f"{name}: the lung mask is empty")
+        raise InputError(f"{name}: the lung mask is empty")
     return out
 
 
@@ -190,7 +191,7 @@ def _extract(hu: np.ndarray, geometry: ImageGeometry, lung: np.ndarray | None, p
     labels = segment_lungs(hu, geometry) if lung is None else left_right_labels(lung, geometry, keep_all=True)
     progress("lung mask")
     if not labels.any():
-        raise ValueError("ct: no lung found (no air region inside the body below -400 HU)")
+        raise InputError("ct: no lung found (no air region inside the body below -400 HU)")
     spacing = np.asarray(geometry.spacing, dtype=np.float64)[::-1]  # array-axis order (k, j, i)
     margin = np.ceil(3.0 * max(p.sigmas_mm) / spacing).astype(np.int64) + 2
     box = _lung_box(labels, margin)

@@ -11,6 +11,7 @@ import sys
 import time
 from pathlib import Path
 
+from ..errors import InputError
 from .grid import DIRLAB_SIZE, DIRLAB_SPACING, VolumeGrid
 from .pair import make_breathing_pair, write_breathing_pair
 from .picture import write_pair_picture
@@ -36,7 +37,7 @@ def main(argv: list[str] | None = None) -> int:
                                    progress=lambda stage: print(f"{time.perf_counter() - start:6.1f} s  {stage}"))
         paths = write_breathing_pair(args.out, pair)
         picture = write_pair_picture(args.out / "pair.png", pair)
-    except (ValueError, OSError) as exc:
+    except (InputError, OSError) as exc:  # bad input; any other exception is a bug (traceback)
         print(f"error: {exc}", file=sys.stderr)
         return 2
     d = pair.info["landmark_displacement_mm"]

@@ -36,6 +36,7 @@ import numpy as np
 
 from ..arrays import check_non_negative, check_positive
 from ..cloud import VesselCloud
+from ..errors import InputError
 from ..kernels import nadaraya_watson, vessel_covariances
 
 
@@ -65,12 +66,12 @@ class AugmentationParameters:
         for name in ("d_local", "d_global", "source_d_global", "s_radius"):
             check_non_negative(getattr(self, name), name)
         if not 0.0 < self.eigenvalue_min <= 1.0:
-            raise ValueError(f"eigenvalue_min: must lie in (0, 1], got {self.eigenvalue_min}")
+            raise InputError(f"eigenvalue_min: must lie in (0, 1], got {self.eigenvalue_min}")
         if self.s_radius >= 1.0:
-            raise ValueError(f"s_radius: must be < 1 (radii stay positive), got {self.s_radius}")
+            raise InputError(f"s_radius: must be < 1 (radii stay positive), got {self.s_radius}")
         for name in ("n_control", "n_points"):
             if int(getattr(self, name)) < 1:
-                raise ValueError(f"{name}: must be >= 1, got {getattr(self, name)}")
+                raise InputError(f"{name}: must be >= 1, got {getattr(self, name)}")
 
 
 # ------------------------------------------------------------------------------------ 1. voxel-grid sampling
@@ -92,7 +93,7 @@ def voxel_grid_resample(cloud: VesselCloud, spacing: float) -> VesselCloud:
     """
     h = check_positive(spacing, "spacing")
     if len(cloud) == 0:
-        raise ValueError("cloud: the vessel cloud is empty")
+        raise InputError("cloud: the vessel cloud is empty")
     w = _base_weights(cloud)
     cells = np.floor((cloud.points - cloud.points.min(axis=0)) / h).astype(np.int64)
     extent = cells.max(axis=0) + 1
@@ -124,7 +125,7 @@ def local_deformation(cloud: VesselCloud, rng: np.random.Generator, *, n_control
     """The vessel-preserving local displacement of every point (step 2), (N, 3) mm."""
     check_non_negative(d_local, "d_local")
     if int(n_control) < 1:
-        raise ValueError(f"n_control: must be >= 1, got {n_control}")
+        raise InputError(f"n_control: must be >= 1, got {n_control}")
     pts = cloud.points
     control = pts[rng.choice(len(pts), size=min(int(n_control), len(pts)), replace=False)]
     sigma = vessel_covariances(pts, control, _base_weights(cloud), s_local=s_local, eigenvalue_min=eigenvalue_min,
@@ -153,7 +154,7 @@ def distort_radius(cloud: VesselCloud, s_radius: float, rng: np.random.Generator
     """Multiply radius and weights by ``1 + U[-s_radius, s_radius]`` (step 4.a), independently per point."""
     s = check_non_negative(s_radius, "s_radius")
     if s >= 1.0:
-        raise ValueError(f"s_radius: must be < 1 (radii stay positive), got {s_radius}")
+        raise InputError(f"s_radius: must be < 1 (radii stay positive), got {s_radius}")
     factor = 1.0 + rng.uniform(-s, s, size=len(cloud))
     return VesselCloud(cloud.points, None if cloud.radius is None else cloud.radius * factor,
                        None if cloud.weights is None else cloud.weights * factor, dict(cloud.arrays))

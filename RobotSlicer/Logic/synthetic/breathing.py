@@ -34,6 +34,7 @@ import torch
 from scipy.optimize import brentq
 
 from ..arrays import check_non_negative
+from ..errors import InputError
 from ..models import Transform
 from .grid import VolumeGrid
 from .trees import LungPair
@@ -76,9 +77,9 @@ class BreathingMotion:
         for name in ("diaphragm_mm", "anterior_mm", "lateral_mm"):
             check_non_negative(getattr(self, name), name)
         if not self.z_apex > self.z_base:
-            raise ValueError(f"z_apex: must lie above z_base ({self.z_apex} <= {self.z_base})")
+            raise InputError(f"z_apex: must lie above z_base ({self.z_apex} <= {self.z_base})")
         if not (self.ap_depth > 0 and self.x_lateral > 0):
-            raise ValueError("ap_depth, x_lateral: must be positive (empty lung domain)")
+            raise InputError("ap_depth, x_lateral: must be positive (empty lung domain)")
 
     # ------------------------------------------------------------------------------------------ construction
     @classmethod
@@ -88,7 +89,7 @@ class BreathingMotion:
         a_s = check_non_negative(diaphragm_mm, "diaphragm_mm")
         low, high = lungs.bounds()
         if not np.all(high > low):
-            raise ValueError("lungs: the domain is empty")
+            raise InputError("lungs: the domain is empty")
         return cls(
             diaphragm_mm=a_s,
             anterior_mm=0.35 * a_s if anterior_mm is None else check_non_negative(anterior_mm, "anterior_mm"),
@@ -130,7 +131,7 @@ class BreathingMotion:
         while excess(high) < 0:
             high *= 2.0
             if high > 1e4:
-                raise ValueError(f"mean_mm: {target} mm cannot be reached by this motion model")
+                raise InputError(f"mean_mm: {target} mm cannot be reached by this motion model")
         return motion(brentq(excess, 0.0, high, xtol=1e-6))
 
     # ----------------------------------------------------------------------------------------- the profiles
@@ -242,10 +243,10 @@ def warp_volumes(volumes: Sequence[np.ndarray], grid: VolumeGrid, motion: Breath
     from scipy.ndimage import map_coordinates
 
     if not len(volumes) == len(orders) == len(fills):
-        raise ValueError("orders, fills: expected one order and one fill value per volume")
+        raise InputError("orders, fills: expected one order and one fill value per volume")
     for v in volumes:
         if tuple(v.shape) != grid.shape:
-            raise ValueError(f"volumes: expected arrays of shape {grid.shape}, got {v.shape}")
+            raise InputError(f"volumes: expected arrays of shape {grid.shape}, got {v.shape}")
     out = [np.empty(grid.shape, dtype=v.dtype) for v in volumes]
     det = np.empty(grid.shape, dtype=np.float32) if jacobian else None
     for zs, pts in grid.slabs():

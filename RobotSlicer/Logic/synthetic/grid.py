@@ -12,6 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..arrays import check_positive
+from ..errors import InputError
 
 #: DIR-Lab COPD case 1: 512 x 512 x 121 voxels of 0.625 x 0.625 x 2.5 mm.
 DIRLAB_SIZE = (512, 512, 121)
@@ -28,9 +29,9 @@ class VolumeGrid:
 
     def __post_init__(self) -> None:
         if len(self.size) != 3 or any(int(n) < 1 for n in self.size):
-            raise ValueError(f"size: expected three positive voxel counts, got {self.size}")
+            raise InputError(f"size: expected three positive voxel counts, got {self.size}")
         if len(self.spacing) != 3:
-            raise ValueError(f"spacing: expected three values, got {self.spacing}")
+            raise InputError(f"spacing: expected three values, got {self.spacing}")
         for s in self.spacing:
             check_positive(s, "spacing")
         object.__setattr__(self, "size", tuple(int(n) for n in self.size))
@@ -76,7 +77,7 @@ class VolumeGrid:
         hi = np.floor((np.asarray(upper) - self.origin) / self.spacing).astype(np.int64) + 1
         lo, hi = np.maximum(lo, 0), np.minimum(hi, self.size)
         if np.any(hi <= lo):
-            raise ValueError(f"lower, upper: the box {lower} - {upper} mm holds no voxel of the grid")
+            raise InputError(f"lower, upper: the box {lower} - {upper} mm holds no voxel of the grid")
         origin = tuple(float(o + s * k) for o, s, k in zip(self.origin, self.spacing, lo, strict=True))
         sub = VolumeGrid(tuple(int(n) for n in hi - lo), self.spacing, origin)
         return sub, (slice(lo[2], hi[2]), slice(lo[1], hi[1]), slice(lo[0], hi[0]))
@@ -95,7 +96,7 @@ class VolumeGrid:
         import SimpleITK as sitk  # noqa: N813 - the usual name
 
         if tuple(array.shape[:3]) != self.shape:
-            raise ValueError(f"array: expected shape {self.shape}, got {array.shape}")
+            raise InputError(f"array: expected shape {self.shape}, got {array.shape}")
         image = sitk.GetImageFromArray(array, isVector=array.ndim == 4)
         image.SetSpacing(self.spacing)
         image.SetOrigin(self.origin)

@@ -29,6 +29,7 @@ import numpy as np
 
 from .. import io
 from ..cloud import VesselCloud
+from ..errors import InputError
 from .breathing import BreathingMotion, warp_volumes
 from .grid import VolumeGrid
 from .phantom import PhantomParameters, add_noise, render_ct
@@ -65,9 +66,9 @@ def select_landmarks(tree: VesselTree, n: int, rng: np.random.Generator,
     """
     points, branch = tree.bifurcations()
     if n < 1:
-        raise ValueError(f"n_landmarks: must be >= 1, got {n}")
+        raise InputError(f"n_landmarks: must be >= 1, got {n}")
     if len(branch) < n:
-        raise ValueError(f"n_landmarks: the tree has only {len(branch)} bifurcations, {n} requested")
+        raise InputError(f"n_landmarks: the tree has only {len(branch)} bifurcations, {n} requested")
     thick = np.flatnonzero(tree.radius[branch] >= min_radius)
     if len(thick) >= n:
         chosen = rng.choice(thick, size=n, replace=False)
@@ -164,7 +165,7 @@ def write_nrrd(path: str | os.PathLike, array: np.ndarray, grid: VolumeGrid, com
 
     target = Path(path)
     if target.suffix.lower() != ".nrrd":
-        raise ValueError(f"path: expected a .nrrd file name, got {target.name!r}")
+        raise InputError(f"path: expected a .nrrd file name, got {target.name!r}")
     writer = sitk.ImageFileWriter()
     writer.SetImageIO("NrrdImageIO")
     writer.SetUseCompression(compress)

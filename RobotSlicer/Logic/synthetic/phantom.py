@@ -30,6 +30,7 @@ from scipy.ndimage import gaussian_filter
 from scipy.special import ndtr
 
 from ..arrays import check_non_negative, check_positive
+from ..errors import InputError
 from .grid import VolumeGrid
 from .trees import LungPair, VesselTree
 
@@ -192,10 +193,10 @@ def render_ct(tree: VesselTree, lungs: LungPair, grid: VolumeGrid, parameters: P
     try:
         sub, box = grid.crop(low - margin, high + margin)
     except ValueError:
-        raise ValueError("grid: no voxel of the grid lies inside the lungs") from None
+        raise InputError("grid: no voxel of the grid lies inside the lungs") from None
     mask_sub = lung_mask(lungs, sub)
     if not mask_sub.any():
-        raise ValueError("grid: no voxel of the grid lies inside the lungs")
+        raise InputError("grid: no voxel of the grid lies inside the lungs")
     hu = np.broadcast_to(_body(lungs, grid, p), grid.shape).copy()
     lung_part = gaussian_filter(mask_sub.astype(np.float32), sig_mm[::-1] / np.asarray(grid.spacing)[::-1],
                                 truncate=3.0)

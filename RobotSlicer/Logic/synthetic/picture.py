@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import io
+from ..errors import InputError
 from .pair import BreathingPair
 
 
@@ -24,10 +25,10 @@ def write_pair_picture(path: str | os.PathLike, pair: BreathingPair, dpi: int = 
     import matplotlib.pyplot as plt
 
     if pair.grid is None or pair.exhale_ct is None:
-        raise ValueError("pair: the pair holds no CT volumes (make it with volumes=True)")
+        raise InputError("pair: the pair holds no CT volumes (make it with volumes=True)")
     target = Path(path)
     if target.suffix.lower() != ".png":
-        raise ValueError(f"path: expected a .png file name, got {target.name!r}")
+        raise InputError(f"path: expected a .png file name, got {target.name!r}")
     g = pair.grid
     x, y, z = (g.axis(k) for k in range(3))
     half = np.asarray(g.spacing) / 2

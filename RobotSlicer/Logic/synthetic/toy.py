@@ -8,11 +8,13 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..errors import InputError
+
 
 def sphere_points(n: int, radius: float = 1.0) -> np.ndarray:
     """``n`` points evenly spread on the sphere of ``radius`` about 0 (Fibonacci spiral), (n, 3)."""
     if int(n) < 1:
-        raise ValueError(f"n: must be >= 1, got {n}")
+        raise InputError(f"n: must be >= 1, got {n}")
     k = np.arange(int(n)) + 0.5
     z = 1.0 - 2.0 * k / n
     theta = np.pi * (1.0 + 5.0**0.5) * k
@@ -23,7 +25,7 @@ def sphere_points(n: int, radius: float = 1.0) -> np.ndarray:
 def cube_points(per_side: int, half_width: float = 1.0) -> np.ndarray:
     """A ``per_side`` x ``per_side`` grid on each face of the cube ``[-h, h]^3`` (edges shared once), (M, 3)."""
     if int(per_side) < 2:
-        raise ValueError(f"per_side: must be >= 2, got {per_side}")
+        raise InputError(f"per_side: must be >= 2, got {per_side}")
     t = np.linspace(-half_width, half_width, int(per_side))
     a, b = (g.ravel() for g in np.meshgrid(t, t, indexing="ij"))
     faces = [np.stack([np.full_like(a, s * half_width), a, b], 1) for s in (-1, 1)]

@@ -34,6 +34,7 @@ import numpy as np
 
 from ..arrays import check_positive
 from ..cloud import VesselCloud
+from ..errors import InputError
 
 
 @dataclass(frozen=True)
@@ -64,11 +65,11 @@ class Lung:
         for value in self.semi_axes:
             check_positive(value, "semi_axes")
         if not 0.0 <= self.taper <= 0.6:
-            raise ValueError(f"taper: must lie in [0, 0.6] (convex lung), got {self.taper}")
+            raise InputError(f"taper: must lie in [0, 0.6] (convex lung), got {self.taper}")
         if not 0.0 < self.base <= 1.0:
-            raise ValueError(f"base: must lie in (0, 1], got {self.base}")
+            raise InputError(f"base: must lie in (0, 1], got {self.base}")
         if not self.contains(np.asarray(self.hilum, dtype=np.float64)[None])[0]:
-            raise ValueError(f"hilum: {self.hilum} is not inside the lung")
+            raise InputError(f"hilum: {self.hilum} is not inside the lung")
 
     def contains(self, points: np.ndarray) -> np.ndarray:
         """Boolean mask of the (N, 3) points (mm, LPS) that lie inside the lung."""
@@ -140,7 +141,7 @@ class LungPair:
 def sample_uniform(lung: Lung, n: int, rng: np.random.Generator) -> np.ndarray:
     """``n`` points drawn uniformly inside ``lung`` by rejection sampling, (n, 3) mm."""
     if n < 1:
-        raise ValueError(f"n: must be >= 1, got {n}")
+        raise InputError(f"n: must be >= 1, got {n}")
     low, high = lung.bounds()
     chunks, have = [], 0
     for _ in range(100):
@@ -150,7 +151,7 @@ def sample_uniform(lung: Lung, n: int, rng: np.random.Generator) -> np.ndarray:
         have += len(pts)
         if have >= n:
             return np.concatenate(chunks)[:n]
-    raise ValueError("lung: the domain is empty (no sample point falls inside it)")
+    raise InputError("lung: the domain is empty (no sample point falls inside it)")
 
 
 @dataclass
@@ -260,11 +261,11 @@ def grow_tree(lungs: LungPair | None = None, *, hilum_radius: float = 7.0, termi
     r_hilum = check_positive(hilum_radius, "hilum_radius")
     r_term = check_positive(terminal_radius, "terminal_radius")
     if r_term >= r_hilum:
-        raise ValueError(f"terminal_radius: must be smaller than hilum_radius ({r_term} >= {r_hilum})")
+        raise InputError(f"terminal_radius: must be smaller than hilum_radius ({r_term} >= {r_hilum})")
     if int(points_per_leaf) < 1:
-        raise ValueError(f"points_per_leaf: must be >= 1, got {points_per_leaf}")
+        raise InputError(f"points_per_leaf: must be >= 1, got {points_per_leaf}")
     if not 0.0 < length_fraction < 1.0:
-        raise ValueError(f"length_fraction: must lie in (0, 1), got {length_fraction}")
+        raise InputError(f"length_fraction: must lie in (0, 1), got {length_fraction}")
     n_leaf = int(points_per_leaf)
     n_total = int(round(n_leaf * (r_hilum / r_term) ** 3))
     rng = np.random.default_rng(seed)
