@@ -407,8 +407,13 @@ def notes(args: argparse.Namespace, rows: list[Row]) -> str:
 
 
 def default_shared() -> Path:
+    """``$ROBOTSLICER_SHARED``, else ``../shared``; where that holds no ``data/synthetic_vessel_pair``, ``tests/``
+    (whose ``data/`` holds the repository's copy of the pair, ``tests/data/README.md``)."""
     env = os.environ.get("ROBOTSLICER_SHARED")
-    return Path(env) if env else REPO_ROOT.parent / "shared"
+    shared = Path(env) if env else REPO_ROOT.parent / "shared"
+    if not (shared / "data" / "synthetic_vessel_pair").is_dir() and (REPO_ROOT / "tests" / "data").is_dir():
+        return REPO_ROOT / "tests"
+    return shared
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
