@@ -4,7 +4,6 @@ Coordinates are world mm in LPS; phi maps moving (exhale) points to fixed (inhal
 """
 
 from .cloud import VesselCloud
-from .errors import InputError
 from .kernels import LUNG_KERNEL, GaussianKernel, MultiGaussianKernel
 from .models import (
     AffineTransform,
@@ -22,7 +21,7 @@ from .pipeline import METHODS, RegistrationOptions, RegistrationResult, register
 from .projection import nearest_neighbour_matching
 
 __all__ = [
-    "LUNG_KERNEL", "METHODS", "AffineTransform", "ComposedTransform", "GaussianKernel", "InputError", "MatchingResult",
+    "LUNG_KERNEL", "METHODS", "AffineTransform", "ComposedTransform", "GaussianKernel", "MatchingResult",
     "MultiGaussianKernel", "NearestNeighbourTransform", "Potentials", "RegistrationOptions", "RegistrationResult",
     "RigidTransform", "RobotMatching", "SplineTransform", "Transform", "VesselCloud", "fit_affine", "fit_rigid",
     "fit_spline", "nearest_neighbour_matching", "register", "robot_matching",
