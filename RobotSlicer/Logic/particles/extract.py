@@ -264,7 +264,8 @@ def extract_particles(ct: Volume, mask: Volume | np.ndarray | None = None,
     Raises
     ------
     InputError
-        (a ``ValueError``) naming the argument: not a 3D volume, not HU, mask empty or not on the CT grid, no lung found.
+        (a ``ValueError``) naming the argument: not a 3D volume, not HU, mask empty or not on the CT grid, no lung
+        found.
     """
     p = ParticleParameters() if parameters is None else parameters
     hu = check_ct(ct)
