@@ -175,6 +175,12 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--scale", type=float, default=1.0, help="lung size factor (1 = adult)")
     _job_arguments(demo)
     _common_arguments(demo, top=False)
+
+    from .drobot.training import add_train_arguments
+
+    train = sub.add_parser("train", help="train the D-RobOT network on synthetic pairs (seeded, resumable)")
+    add_train_arguments(train)
+    _common_arguments(train, top=False)
     return parser
 
 
@@ -305,8 +311,15 @@ def _demo(args: argparse.Namespace) -> tuple[int, str]:
                        seed=args.seed or 0, reporter=_reporter(args))
 
 
+def _train(args: argparse.Namespace) -> tuple[int, str]:
+    from .drobot.training import run_train_command
+
+    return 0, run_train_command(args, _reporter(args))
+
+
 #: Each command returns its exit code and its result, printed on stdout.
-COMMANDS = {"register": _register, "batch": _batch, "evaluate": _evaluate, "extract": _extract, "demo": _demo}
+COMMANDS = {"register": _register, "batch": _batch, "evaluate": _evaluate, "extract": _extract, "demo": _demo,
+            "train": _train}
 
 
 def _interrupted(signum, frame):

@@ -1,0 +1,156 @@
+r"""A trained D-RobOT network as a transform (step 2 of D-RobOT, between the RobOT pre-alignment and post-processing).
+
+:func:`deep_transform` samples ``levels[0]`` points of each (pre-aligned) cloud (:func:`sample_cloud`), runs the
+network in eval mode and turns its output into a :class:`~RobotSlicer.Logic.models.Transform` of the moving space
+(mm, LPS), for one of the deformation models:
+
+- ``raw``: the level-0 flow ``Delta x_i`` at the sampled moving points, extended to any point by its nearest sampled
+  point (:class:`~RobotSlicer.Logic.models.NearestNeighbourTransform`: exact at the samples, piecewise constant
+  elsewhere, no Jacobian);
+- ``spline``: ``x + sum_l k(x, c_l) Delta c_l / sum_l k(x, c_l)`` on the ``C`` control points
+  (:class:`~RobotSlicer.Logic.models.SplineTransform`, the lung multi-Gaussian kernel);
+- ``lddmm``: the diffeomorphism of Eq. ``shooting`` on the same control points whose geodesic fits the spline's
+  displacements at the sampled moving points (radius weights, regularisation ``lddmm_reg``): the first-order
+  momentum :func:`~RobotSlicer.Logic.lddmm.linearized_momentum` (``lddmm_iterations = 0``, the default: one linear
+  solve), or that many L-BFGS evaluations of :func:`~RobotSlicer.Logic.lddmm.fit_lddmm` from it (minutes on a CPU).
+  The shipped network is trained with the spline model; this is its projection on diffeomorphisms, not a network
+  trained through the shooting.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import logging
+import time
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+import torch
+
+from ..cloud import VesselCloud
+from ..lddmm import LddmmFitOptions, LddmmTransform, fit_lddmm, linearized_momentum
+from ..models import NearestNeighbourTransform, SplineTransform, Transform
+from .network import DrobotNet, Prediction
+from .weights import DEFAULT_RECORD, load_network
+
+if TYPE_CHECKING:
+    from ..pipeline import _Run
+
+log = logging.getLogger(__name__)
+
+DEFORMATION_MODELS = ("raw", "spline", "lddmm")
+
+
+def sample_cloud(points: np.ndarray, radius: np.ndarray | None, n: int, least: int, seed: int, name: str
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """Exactly ``n`` points of a cloud (and their radii, mm) for the network: a seeded random subset, or, for a
+    cloud of fewer than ``n`` points, all of them plus seeded repeats (with a warning). A cloud of fewer than
+    ``least`` points (the control points of the pyramid) is refused. Without radii every radius is 1 mm (the
+    network reads only the log-ratio to the median radius, then 0) and a warning says so."""
+    pts = np.asarray(points, dtype=np.float64)
+    if len(pts) < least:
+        raise ValueError(f"{name}: {len(pts)} points, fewer than the {least} the D-RobOT network's pyramid needs "
+                         f"(its control points)")
+    if radius is None:
+        log.warning("%s: the cloud has no radius; D-RobOT uses 1 mm for every point (no radius feature)", name)
+        radius = np.ones(len(pts))
+    rng = np.random.default_rng(seed)
+    if len(pts) >= n:
+        idx = np.sort(rng.choice(len(pts), size=n, replace=False))
+    else:
+        log.warning("%s: %d points, fewer than the network's %d: %d points are repeated", name, len(pts), n,
+                    n - len(pts))
+        idx = np.concatenate([np.arange(len(pts)), rng.choice(len(pts), size=n - len(pts), replace=True)])
+    return pts[idx], np.asarray(radius, dtype=np.float64)[idx]
+
+
+def predict(model: DrobotNet, moving: np.ndarray, moving_radius: np.ndarray | None, fixed: np.ndarray,
+            fixed_radius: np.ndarray | None, seed: int = 0) -> tuple[Prediction, torch.Tensor, torch.Tensor]:
+    """Eval-mode forward pass on samples of both clouds (mm). Returns the prediction, the sampled moving points
+    (float32) and their radii."""
+    cfg = model.config
+    x, rx = sample_cloud(moving, moving_radius, cfg.n_points, cfg.n_control, seed, "moving")
+    y, ry = sample_cloud(fixed, fixed_radius, cfg.n_points, cfg.n_control, seed + 1, "fixed")
+    device = next(model.parameters()).device
+    xt, rxt, yt, ryt = (torch.as_tensor(a, dtype=torch.float32, device=device) for a in (x, rx, y, ry))
+    model.eval()
+    with torch.no_grad():
+        pred = model(xt, rxt, yt, ryt)
+    return pred, xt, rxt
+
+
+def deep_transform(model: DrobotNet, moving: np.ndarray, moving_radius: np.ndarray | None, fixed: np.ndarray,
+                   fixed_radius: np.ndarray | None, deformation: str = "spline", *, seed: int = 0,
+                   lddmm_iterations: int = 0, lddmm_reg: float = 0.1) -> Transform:
+    """The network's deformation of the (pre-aligned) moving cloud as a Transform (module docstring)."""
+    if deformation not in DEFORMATION_MODELS:
+        raise ValueError(f"deformation: expected one of {DEFORMATION_MODELS}, got {deformation!r}")
+    pred, x, rx = predict(model, moving, moving_radius, fixed, fixed_radius, seed)
+    if deformation == "raw":
+        return NearestNeighbourTransform(x.double(), pred.flows[0].double())
+    spline = SplineTransform(pred.control.double(), pred.theta.double(), torch.ones_like(pred.theta[:, 0]).double(),
+                             model.config.kernel)
+    if deformation == "spline":
+        return spline
+    kernel = model.config.kernel
+    if int(lddmm_iterations) == 0:
+        w = rx / rx.sum()
+        momentum = linearized_momentum(x, pred.spline, w, pred.control, kernel, float(lddmm_reg))
+        return LddmmTransform(pred.control, momentum, kernel=kernel, integrator=LddmmFitOptions().integrator)
+    options = LddmmFitOptions(regularization=lddmm_reg, iterations=int(lddmm_iterations))
+    return fit_lddmm(x, pred.spline, rx, control=pred.control, kernel=kernel, options=options)
+
+
+@functools.lru_cache(maxsize=4)
+def _cached_network(record: str, device: str) -> DrobotNet:
+    return load_network(record, device=device)[0]
+
+
+def drobot_prealign(run: _Run, moving: VesselCloud, fixed: VesselCloud, blur: float | None) -> Transform:
+    """Step 1 of D-RobOT on a prepared run: the affine RobOT pre-alignment of ``density`` on
+    ``density_prealign_points`` points per cloud (at ``blur``; None: that subsample's sampling distance); its
+    matchings and timings (``prealign ...``) are added to the run's."""
+    from ..models import fit_affine
+    from ..pipeline import _Run as Run
+
+    opts = run.options
+    n = opts.density_prealign_points
+    if opts.max_points is not None:
+        n = opts.max_points if n is None else min(n, opts.max_points)
+    sub = Run(moving, fixed, dataclasses.replace(opts, max_points=n, blur=blur), run.progress)
+    prealign = sub.linear("affine", fit_affine)
+    run.matchings.extend(sub.matchings)
+    for stage, seconds in sub.timings.items():
+        run.timings[f"prealign {stage}"] = seconds
+    return prealign
+
+
+def drobot_deform(run: _Run, prealign: Transform | None, moving: VesselCloud, fixed: VesselCloud,
+                  deformation: str, passes: int | None = None) -> Transform:
+    """Steps 2 and 3 of D-RobOT after ``prealign`` (None: the identity): the network (``drobot_weights``) with
+    ``deformation`` on the pre-aligned moving cloud and the fixed cloud, then ``passes`` (default
+    ``drobot_smoothing_passes``) rounds of RobOT + anisotropic spline post-processing (``smoothing_reach``,
+    ``s_local``; splines on ``density_smoothing_centres`` matched points, stored sampled)."""
+    opts = run.options
+    start = time.perf_counter()
+    run.progress(f"D-RobOT network ({deformation})")
+    record = str(Path(opts.drobot_weights) if opts.drobot_weights is not None else DEFAULT_RECORD)
+    model = _cached_network(record, str(run.x.device))
+    aligned = moving.points
+    if prealign is not None:
+        with torch.no_grad():
+            aligned = prealign._apply(torch.as_tensor(moving.points, dtype=torch.float64)).numpy()
+    deep = deep_transform(model, aligned, moving.radius, fixed.points, fixed.radius, deformation, seed=opts.seed)
+    run.timed("network", start)
+    transform = deep if prealign is None else prealign.then(deep)
+    n = opts.drobot_smoothing_passes if passes is None else passes
+    return run.smooth(transform, n, opts.density_smoothing_centres, sampled=True) if n else transform
+
+
+def drobot_register(run: _Run, moving: VesselCloud, fixed: VesselCloud, deformation: str,
+                    blur: float | None) -> Transform:
+    """The ``drobot-*`` methods of :func:`~RobotSlicer.Logic.pipeline.register`: :func:`drobot_prealign`, then
+    :func:`drobot_deform`."""
+    return drobot_deform(run, drobot_prealign(run, moving, fixed, blur), moving, fixed, deformation)

@@ -1,0 +1,297 @@
+r"""Supervised training of the D-RobOT network on synthetic pairs (paper Suppl., Eq. ``training_loss``).
+
+**Loss.** For one pair with moving points ``x_i`` (level-0 sample), ground-truth targets ``y_i = x_i + u_i`` and
+point weights ``w_i`` proportional to the vessel radius (normalised to sum 1 on each level)::
+
+    Loss = 1/100 Reg(theta) + sum_l W^l sum_{i in level l} w_i |yhat^l_i - y^l_i|^2          (mm^2)
+
+with ``W = (1.0, 0.8, 0.4, 0.2)`` from the finest level to the coarsest; ``yhat^l`` (l >= 1) the raw flows of the
+coarser blocks. The finest level carries the two parallel level-0 estimations of the network, each with weight
+``W^0``: the ``spline`` model's ``Morph(theta, x_i)`` and the ``raw`` model's level-0 flow, so that one network
+serves both deformation models. ``Reg`` is the paper's squared Euclidean norm of the parameters:
+``Reg = 1/C sum_l |Delta c_l|^2 + 1/N sum_i |Delta x_i|^2`` (mm^2).
+
+**Loop** (:func:`train`). Adam; step ``k`` of the run trains on the pair of seed ``seed * 10^6 + k``
+(:func:`~.data.make_pair`, generated online), so a run resumed from a checkpoint (model, optimiser, step, log)
+continues exactly as it would have gone. After every epoch (``steps_per_epoch`` steps) the mean end-point error
+(mm) of both models on ``n_validation`` validation pairs (seeds disjoint from the training seeds) is logged with the
+epoch's mean loss, and a checkpoint is written (to a temporary name, then renamed); the best checkpoint by
+validation error of the spline model is kept beside it (``best.pt``).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .data import VALIDATION_SEED_BASE, DataConfig, TrainingPair, load_shared_tree, make_pair, validation_seeds
+from .network import CONFIGS, DrobotNet, NetworkConfig, Prediction
+
+log = logging.getLogger(__name__)
+
+#: The paper's level weights W^0..W^3 (finest first) and the regulariser's weight.
+LEVEL_WEIGHTS = (1.0, 0.8, 0.4, 0.2)
+REG_WEIGHT = 0.01
+#: Training step k of a run of seed s uses the pair of seed s * SEED_STRIDE + k.
+SEED_STRIDE = 1_000_000
+
+
+@dataclass
+class TrainConfig:
+    """A training run. ``network``: ``"cpu"`` or ``"gpu"`` (:data:`~.network.CONFIGS`); ``shared``: the shared
+    data folder (its ``data/synthetic_vessel_pair`` source tree is one of the base trees; None: grown trees only)."""
+
+    network: str = "cpu"
+    epochs: int = 40
+    steps_per_epoch: int = 50
+    lr: float = 1e-3
+    lr_final: float = 1e-4
+    grad_clip: float = 10.0
+    n_validation: int = 4
+    seed: int = 0
+    shared: str | None = None
+    data: DataConfig = field(default_factory=DataConfig)
+
+    def __post_init__(self) -> None:
+        for name in ("epochs", "steps_per_epoch", "n_validation"):
+            if isinstance(getattr(self, name), bool) or int(getattr(self, name)) < 1:
+                raise ValueError(f"{name}: must be an integer >= 1, got {getattr(self, name)!r}")
+        last = int(self.seed) * SEED_STRIDE + int(self.epochs) * int(self.steps_per_epoch)
+        if self.seed < 0 or self.epochs * self.steps_per_epoch > SEED_STRIDE or last >= VALIDATION_SEED_BASE:
+            raise ValueError(f"seed, epochs, steps_per_epoch: training seeds up to {last} would reach the "
+                             f"validation seeds (from {VALIDATION_SEED_BASE}); use seed < "
+                             f"{VALIDATION_SEED_BASE // SEED_STRIDE - 1} and at most {SEED_STRIDE} steps")
+        self.network_config()
+
+    def network_config(self) -> NetworkConfig:
+        if self.network not in CONFIGS:
+            raise ValueError(f"network: expected one of {tuple(CONFIGS)}, got {self.network!r}")
+        return CONFIGS[self.network]
+
+    def to_dict(self) -> dict:
+        out = asdict(self)
+        out["data"] = {k: list(v) if isinstance(v, tuple) else v for k, v in out["data"].items()}
+        return out
+
+    @classmethod
+    def from_dict(cls, data: dict) -> TrainConfig:
+        d = dict(data)
+        d["data"] = DataConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.get("data", {}).items()})
+        return cls(**d)
+
+
+def _tensors(pair: TrainingPair, device: torch.device) -> tuple[torch.Tensor, ...]:
+    return tuple(torch.as_tensor(a, dtype=torch.float32, device=device)
+                 for a in (pair.moving, pair.moving_radius, pair.fixed, pair.fixed_radius, pair.flow))
+
+
+def _weighted_sq(pred: torch.Tensor, goal: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    return (w / w.sum() * ((pred - goal) ** 2).sum(1)).sum()
+
+
+def training_loss(pred: Prediction, flow: torch.Tensor, radius: torch.Tensor) -> tuple[torch.Tensor, dict]:
+    """Eq. ``training_loss`` (module docstring) for one prediction; ``flow`` (N, 3) the ground truth (mm),
+    ``radius`` (N,) the moving radii (point weights). Returns the loss and its terms (floats, mm^2)."""
+    terms = {}
+    total = flow.new_zeros(())
+    for level, weight in enumerate(LEVEL_WEIGHTS[:len(pred.flows)]):
+        idx = pred.index[level]
+        term = _weighted_sq(pred.flows[level], flow[idx], radius[idx])
+        terms[f"level{level}"] = float(term.detach())
+        total = total + weight * term
+    spline = _weighted_sq(pred.spline, flow, radius)
+    terms["spline"] = float(spline.detach())
+    reg = (pred.theta ** 2).sum(1).mean() + (pred.flows[0] ** 2).sum(1).mean()
+    terms["reg"] = float(reg.detach())
+    total = total + LEVEL_WEIGHTS[0] * spline + REG_WEIGHT * reg
+    return total, terms
+
+
+def endpoint_errors(model: DrobotNet, pairs: list[TrainingPair]) -> dict[str, float]:
+    """Mean end-point error (mm, unweighted, over every moving point of every pair) of the ``spline`` and ``raw``
+    models and of the identity, in eval mode."""
+    was_training = model.training
+    model.eval()
+    device = next(model.parameters()).device
+    errs: dict[str, list[float]] = {"spline": [], "raw": [], "identity": []}
+    with torch.no_grad():
+        for pair in pairs:
+            x, rx, y, ry, flow = _tensors(pair, device)
+            pred = model(x, rx, y, ry)
+            errs["spline"].append(float((pred.spline - flow).norm(dim=1).mean()))
+            errs["raw"].append(float((pred.flows[0] - flow).norm(dim=1).mean()))
+            errs["identity"].append(float(flow.norm(dim=1).mean()))
+    model.train(was_training)
+    return {k: float(np.mean(v)) for k, v in errs.items()}
+
+
+def validation_pairs(config: TrainConfig) -> list[TrainingPair]:
+    """The run's validation pairs (seeds :func:`~.data.validation_seeds`), generated once."""
+    shared = None if config.shared is None else load_shared_tree(
+        str(Path(config.shared) / "data" / "synthetic_vessel_pair"))
+    data = DataConfig(**{**asdict(config.data), "n_points": config.network_config().n_points})
+    return [make_pair(s, data, shared) for s in validation_seeds(config.n_validation)]
+
+
+def _learning_rate(config: TrainConfig, step: int) -> float:
+    """Cosine decay from ``lr`` to ``lr_final`` over the run."""
+    total = max(1, config.epochs * config.steps_per_epoch)
+    t = min(1.0, step / total)
+    return config.lr_final + 0.5 * (config.lr - config.lr_final) * (1.0 + math.cos(math.pi * t))
+
+
+def _save(path: Path, payload: dict) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(payload, tmp)
+    os.replace(tmp, path)
+
+
+def train(config: TrainConfig, out: Path, *, resume: bool = False, progress: Callable[[int, int, str], None] | None
+          = None, device: str = "cpu") -> dict:
+    """Train (or, ``resume``, continue from ``out/last.pt``) and return the log.
+
+    Writes ``out/last.pt`` (model, optimiser, step, log, configs) after every epoch, ``out/best.pt`` (model and
+    its validation error) when the spline model's validation error improves, and ``out/log.jsonl`` (one line per
+    epoch: epoch, step, mean loss and terms, validation errors, wall time). ``progress(step, total, text)`` is
+    called after every step.
+    """
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    dev = torch.device(device)
+    net_cfg = config.network_config()
+    torch.manual_seed(config.seed)
+    model = DrobotNet(net_cfg).to(dev)
+    optim = torch.optim.Adam(model.parameters(), lr=config.lr)
+    step, history, best = 0, [], math.inf
+    last = out / "last.pt"
+    if resume:
+        if not last.exists():
+            raise FileNotFoundError(f"resume: no checkpoint {last}")
+        state = torch.load(last, map_location=dev, weights_only=True)
+        if state["network"] != net_cfg.to_dict():
+            raise ValueError(f"resume: the checkpoint {last} is of another architecture")
+        model.load_state_dict(state["model"])
+        optim.load_state_dict(state["optimizer"])
+        step, history, best = int(state["step"]), list(json.loads(state["log"])), float(state["best"])
+    data = DataConfig(**{**asdict(config.data), "n_points": net_cfg.n_points})
+    shared = None if config.shared is None else load_shared_tree(
+        str(Path(config.shared) / "data" / "synthetic_vessel_pair"))
+    val = validation_pairs(config)
+    total = config.epochs * config.steps_per_epoch
+    model.train()
+    t_run = time.perf_counter()
+    while step < total:
+        t_epoch = time.perf_counter()
+        sums: dict[str, float] = {}
+        n = 0
+        for _ in range(config.steps_per_epoch):
+            if step >= total:
+                break
+            pair = make_pair(config.seed * SEED_STRIDE + step, data, shared)
+            x, rx, y, ry, flow = _tensors(pair, dev)
+            for group in optim.param_groups:
+                group["lr"] = _learning_rate(config, step)
+            pred = model(x, rx, y, ry)
+            loss, terms = training_loss(pred, flow, rx)
+            optim.zero_grad()
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
+            optim.step()
+            step += 1
+            n += 1
+            for k, v in {"loss": float(loss.detach()), **terms}.items():
+                sums[k] = sums.get(k, 0.0) + v
+            if progress is not None:
+                progress(step, total, f"loss {float(loss):.2f}")
+        errors = endpoint_errors(model, val)
+        entry = {"epoch": len(history) + 1, "step": step, **{k: v / max(n, 1) for k, v in sums.items()},
+                 "val_epe_spline_mm": errors["spline"], "val_epe_raw_mm": errors["raw"],
+                 "val_epe_identity_mm": errors["identity"], "epoch_s": time.perf_counter() - t_epoch,
+                 "run_s": time.perf_counter() - t_run}
+        history.append(entry)
+        with open(out / "log.jsonl", "a") as fh:
+            fh.write(json.dumps(entry) + "\n")
+        log.info("epoch %d: loss %.3f, validation EPE spline %.3f raw %.3f mm (identity %.3f)", entry["epoch"],
+                 entry["loss"], errors["spline"], errors["raw"], errors["identity"])
+        payload = {"model": model.state_dict(), "optimizer": optim.state_dict(), "step": step,
+                   "log": json.dumps(history), "best": min(best, errors["spline"]),
+                   "network": net_cfg.to_dict(), "train": json.dumps(config.to_dict())}
+        if errors["spline"] < best:
+            best = errors["spline"]
+            _save(out / "best.pt", {"model": model.state_dict(), "network": net_cfg.to_dict(), "step": step,
+                                    "validation": json.dumps(errors), "train": json.dumps(config.to_dict())})
+        _save(last, payload)
+    return {"history": history, "best_val_epe_spline_mm": best}
+
+
+# ------------------------------------------------------------------------------------------- command line
+def add_train_arguments(parser) -> None:
+    """The options of ``robotslicer train`` (``--seed``, ``--device``, ``--threads`` are the common ones)."""
+    defaults = TrainConfig()
+    parser.add_argument("--network", choices=tuple(CONFIGS), default=defaults.network,
+                        help="architecture: cpu (4,096 points, 1,024 control points) or gpu (the paper's 60k "
+                             "points, 8,192 control points)")
+    parser.add_argument("--out", default="drobot_training", help="checkpoint and log folder")
+    parser.add_argument("--epochs", type=int, default=defaults.epochs)
+    parser.add_argument("--steps-per-epoch", type=int, default=defaults.steps_per_epoch)
+    parser.add_argument("--lr", type=float, default=defaults.lr, help="initial Adam learning rate (cosine decay)")
+    parser.add_argument("--validation-pairs", type=int, default=defaults.n_validation)
+    parser.add_argument("--shared", default=None,
+                        help="shared data folder whose data/synthetic_vessel_pair source tree is a base tree "
+                             "(default $ROBOTSLICER_SHARED, else grown trees only)")
+    parser.add_argument("--resume", action="store_true", help="continue from OUT/last.pt with its configuration")
+    parser.add_argument("--export", default=None, metavar="FILE",
+                        help="after training, write OUT/best.pt as a weights file (with its SHA-256 record)")
+
+
+def run_train_command(args, reporter) -> str:
+    """``robotslicer train``: train, then optionally export; returns a JSON summary."""
+    out = Path(args.out)
+    if args.resume:
+        last = out / "last.pt"
+        if not last.exists():
+            raise FileNotFoundError(f"--resume: no checkpoint {last}")
+        config = TrainConfig.from_dict(json.loads(torch.load(last, map_location="cpu", weights_only=True)["train"]))
+    else:
+        shared = args.shared or os.environ.get("ROBOTSLICER_SHARED")
+        if shared is not None and not (Path(shared) / "data" / "synthetic_vessel_pair").is_dir():
+            raise FileNotFoundError(f"--shared: no data/synthetic_vessel_pair in {shared}")
+        for name in ("epochs", "steps_per_epoch", "validation_pairs"):
+            if getattr(args, name) < 1:
+                raise ValueError(f"--{name.replace('_', '-')}: must be >= 1, got {getattr(args, name)}")
+        if (out / "last.pt").exists():
+            raise ValueError(f"--out: {out} already holds a run (last.pt); pass --resume or another folder")
+        config = TrainConfig(network=args.network, epochs=args.epochs, steps_per_epoch=args.steps_per_epoch,
+                             lr=args.lr, n_validation=args.validation_pairs, seed=args.seed or 0,
+                             shared=None if shared is None else str(Path(shared).resolve()))
+    device = "cpu" if args.device in (None, "auto") and not torch.cuda.is_available() else (
+        "cuda" if args.device in (None, "auto") else args.device)
+    total = config.epochs * config.steps_per_epoch
+    with reporter.stage("training", total=total) as stage:
+        done = {"step": 0}
+        if args.resume:
+            done["step"] = int(torch.load(out / "last.pt", map_location="cpu", weights_only=True)["step"])
+            stage.advance(done["step"])
+
+        def progress(step: int, total: int, text: str) -> None:
+            stage.advance(step - done["step"])
+            done["step"] = step
+
+        result = train(config, out, resume=args.resume, progress=progress, device=device)
+    summary = {"out": str(out), "epochs": len(result["history"]),
+               "best_val_epe_spline_mm": result["best_val_epe_spline_mm"],
+               "last": result["history"][-1] if result["history"] else None}
+    if args.export:
+        from .weights import export_weights
+
+        summary["export"] = export_weights(out / "best.pt", Path(args.export))
+    return json.dumps(summary, indent=2)
