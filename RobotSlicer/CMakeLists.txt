@@ -16,6 +16,12 @@ set(MODULE_PYTHON_SCRIPTS
   Logic/config.py
   Logic/demo.py
   Logic/density.py
+  Logic/drobot/__init__.py
+  Logic/drobot/data.py
+  Logic/drobot/inference.py
+  Logic/drobot/network.py
+  Logic/drobot/training.py
+  Logic/drobot/weights.py
   Logic/evaluation.py
   Logic/features.py
   Logic/grids.py
@@ -65,6 +71,8 @@ set(MODULE_PYTHON_SCRIPTS
 
 set(MODULE_PYTHON_RESOURCES
   Resources/Icons/RobotSlicer.png
+  Resources/drobot_cpu.json
+  Resources/drobot_cpu.pt
   Resources/UI/RobotSlicer.ui
   Resources/requirements.txt
   )

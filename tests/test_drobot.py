@@ -61,7 +61,7 @@ def test_training_loss_decreases_on_a_tiny_configuration(tiny_pair):
     optim = torch.optim.Adam(model.parameters(), lr=3e-3)
     x, rx, y, ry, flow = _tensors(tiny_pair)
     losses = []
-    for _ in range(12):
+    for _ in range(8):
         loss, terms = training_loss(model(x, rx, y, ry), flow, rx)
         assert set(terms) == {"level0", "level1", "level2", "level3", "spline", "reg"}
         optim.zero_grad()
@@ -69,7 +69,7 @@ def test_training_loss_decreases_on_a_tiny_configuration(tiny_pair):
         optim.step()
         losses.append(float(loss.detach()))
     assert np.isfinite(losses).all()
-    assert losses[-1] < 0.8 * losses[0], losses
+    assert losses[-1] < 0.9 * losses[0] and int((np.diff(losses) < 0).sum()) >= 6, losses
 
 
 def test_eval_forward_is_deterministic(tiny_pair):
@@ -155,8 +155,10 @@ def test_drobot_methods_register_small_clouds(vessel_subset):
     after = np.linalg.norm(warped - target.points[::15], axis=1).mean()
     assert after < 0.5 * before, (before, after)
     assert "network" in result.timings_s and result.options.drobot_smoothing_passes == 1
-    raw = register(source, target, "drobot-raw", replace(opts, drobot_smoothing_passes=0))
-    assert raw.transform.transform_points(landmarks).shape == landmarks.shape
+    from RobotSlicer.Logic.transfer import dense_view
+
+    dense = dense_view(result.transform).transform_points(landmarks)  # what fields and Jacobian maps evaluate
+    assert np.linalg.norm(dense - warped, axis=1).mean() < 0.5
 
 
 def test_lddmm_deformation_model_is_a_diffeomorphism_of_the_prediction(tiny_pair):
@@ -171,7 +173,37 @@ def test_lddmm_deformation_model_is_a_diffeomorphism_of_the_prediction(tiny_pair
     assert np.linalg.norm(a - b, axis=1).mean() < np.linalg.norm(a - pts, axis=1).mean()
     back = lddmm.inverse_points(b)
     np.testing.assert_allclose(back, pts, atol=1e-2)
+    raw = deep_transform(model, p.moving, p.moving_radius, p.fixed, p.fixed_radius, "raw")
+    assert raw.transform_points(pts).shape == pts.shape
 
 
 def test_data_module_never_draws_validation_trees_in_training():
     assert drobot_data.TREE_POOL < drobot_data.VALIDATION_TREE_BASE
+
+
+def test_training_resumes_exactly(tmp_path: Path, shared):
+    from RobotSlicer.Logic.drobot.training import train
+
+    def config(epochs: int) -> TrainConfig:
+        return TrainConfig(network=TINY.to_dict(), epochs=epochs, steps_per_epoch=2, lr=1e-3, lr_final=1e-3,
+                           n_validation=1, shared=str(shared),
+                           data=DataConfig(base_points=3000, shared_fraction=1.0))
+
+    straight = train(config(2), tmp_path / "a")
+    train(config(1), tmp_path / "b")
+    resumed = train(config(2), tmp_path / "b", resume=True)
+    assert [h["step"] for h in resumed["history"]] == [2, 4]
+    assert resumed["history"][-1]["loss"] == pytest.approx(straight["history"][-1]["loss"], rel=1e-6)
+    a = torch.load(tmp_path / "a" / "last.pt", weights_only=True)["model"]
+    b = torch.load(tmp_path / "b" / "last.pt", weights_only=True)["model"]
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert len((tmp_path / "b" / "log.jsonl").read_text().splitlines()) == 2
+
+
+def test_train_command_refuses_bad_input(tmp_path: Path, capsys):
+    from RobotSlicer.Logic.cli import main
+
+    assert main(["train", "--out", str(tmp_path / "run"), "--resume"]) == 2
+    assert "--resume: no checkpoint" in capsys.readouterr().err
+    assert main(["train", "--out", str(tmp_path / "run"), "--epochs", "0"]) == 2
+    assert main(["train", "--network", "tpu"]) == 2

@@ -62,7 +62,7 @@ from .transfer import (
 
 WARPED_LANDMARK_SUFFIXES = (".fcsv", ".mrk.json", ".csv")
 #: Methods whose report carries the ``quality`` object and a ``jacobian.nrrd`` (smooth deformations).
-SMOOTH_METHODS = ("srobot-spline", "srobot-lddmm", "density")
+SMOOTH_METHODS = ("srobot-spline", "srobot-lddmm", "density", "drobot-spline", "drobot-lddmm")
 #: Distributions whose versions every report records.
 VERSIONED = ("robotslicer", "numpy", "scipy", "torch", "pykeops", "geomloss", "SimpleITK", "vtk", "scikit-image")
 

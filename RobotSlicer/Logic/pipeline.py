@@ -29,6 +29,12 @@ Methods (paper's lung hyperparameters, mm):
   hold the same vessels: a vessel present in one tree only costs its own mass in the L1 loss, it does not pull the
   rest of the tree towards it as a balanced matching does.
 
+- ``drobot-raw``, ``drobot-spline``, ``drobot-lddmm``: D-RobOT (paper Sec. 3.2, :mod:`~RobotSlicer.Logic.drobot`):
+  the affine RobOT pre-alignment of ``density`` (on ``density_prealign_points`` points), the trained network
+  (``drobot_weights``: a weights record, None: the shipped one) on samples of the pre-aligned clouds with the
+  deformation model of the method's name, then ``drobot_smoothing_passes`` (the paper: 2) rounds of the
+  post-processing below, as ``density`` stores them.
+
 ``smoothing_passes`` > 0 appends the D-RobOT post-processing to ``srobot-spline`` and ``srobot-lddmm``: a RobOT
 matching of the warped moving points (unbalanced, ``smoothing_reach`` = 10 mm as the paper) smoothed by the
 vessel-preserving anisotropic spline (``s_local`` mm), composed with the transform; the paper applies it twice.
@@ -84,7 +90,8 @@ from .ot import MATCHING_BACKENDS, Potentials, RobotMatching
 from .projection import nearest_neighbour_matching
 
 BACKENDS = ("auto", *MATCHING_BACKENDS)
-METHODS = ("nn", "robot-raw", "robot-rigid", "robot-affine", "srobot-spline", "srobot-lddmm", "density")
+METHODS = ("nn", "robot-raw", "robot-rigid", "robot-affine", "srobot-spline", "srobot-lddmm", "density",
+           "drobot-raw", "drobot-spline", "drobot-lddmm")
 
 Progress = Callable[[str], None]
 
@@ -114,6 +121,8 @@ class RegistrationOptions:
     (:meth:`~RobotSlicer.Logic.models.AnisotropicSplineTransform.sampled`).
     ``features``: geometric features in the cost of every RobOT matching (:mod:`~RobotSlicer.Logic.features`;
     default off): ``|x - y|^2 / 2 + s_r^2 (log-radius difference)^2 / 2 + s_d^2 sin^2(angle)`` mm^2.
+    ``drobot_weights``: the D-RobOT weights record (:mod:`~RobotSlicer.Logic.drobot.weights`; None: the shipped
+    one); ``drobot_smoothing_passes``: the D-RobOT post-processing rounds (the paper: 2).
     """
 
     blur: float | None = None
@@ -141,6 +150,8 @@ class RegistrationOptions:
     s_local: float = 8.0
     smoothing_reach: float | None = 10.0
     features: FeatureOptions = field(default_factory=FeatureOptions)
+    drobot_weights: str | None = None
+    drobot_smoothing_passes: int = 2
     device: str = "auto"
 
     def __post_init__(self) -> None:
@@ -165,7 +176,7 @@ class RegistrationOptions:
             value = getattr(self, name)
             if value is not None and (isinstance(value, bool) or int(value) < 1):
                 raise ValueError(f"{name}: must be an integer >= 1 or None, got {value!r}")
-        for name in ("smoothing_passes", "density_smoothing_passes"):
+        for name in ("smoothing_passes", "density_smoothing_passes", "drobot_smoothing_passes"):
             value = getattr(self, name)
             if isinstance(value, bool) or int(value) < 0:
                 raise ValueError(f"{name}: must be an integer >= 0, got {value!r}")
@@ -188,6 +199,7 @@ class RegistrationOptions:
             "density_smoothing_centres": self.density_smoothing_centres,
             "smoothing_passes": self.smoothing_passes, "s_local_mm": self.s_local,
             "smoothing_reach_mm": self.smoothing_reach, "features": self.features.describe(),
+            "drobot_weights": self.drobot_weights, "drobot_smoothing_passes": self.drobot_smoothing_passes,
             "device": str(resolve_device(self.device)),
         }
 
@@ -456,6 +468,10 @@ def register(moving: VesselCloud, fixed: VesselCloud, method: str = "srobot-spli
         transform = run.linear("affine", fit_affine)
     elif method == "density":
         transform = _density(run, moving, fixed, options, user_blur, progress)
+    elif method.startswith("drobot-"):
+        from .drobot.inference import drobot_register
+
+        transform = drobot_register(run, moving, fixed, method.removeprefix("drobot-"), user_blur)
     elif method == "srobot-lddmm":
         prealign = run.linear("affine", fit_affine)
         transform = run.smooth(prealign.then(run.lddmm(prealign._apply(run.x))))

@@ -44,7 +44,7 @@ class Parameter:
 #: ``robotslicer register --method`` / ``--preset`` / ``--backend`` choices (the library's tables need torch to
 #: import; a test checks that these agree with the command's).
 METHOD_CHOICES = ("auto", "nn", "robot-raw", "robot-rigid", "robot-affine", "srobot-spline", "srobot-lddmm",
-                  "density")
+                  "density", "drobot-raw", "drobot-spline", "drobot-lddmm")
 PRESET_CHOICES = ("lung", "lung-fast")
 BACKEND_CHOICES = ("auto", "tensorized", "online", "multiscale", "sparse")
 DEVICE_CHOICES = ("auto", "cpu", "cuda")

@@ -12,7 +12,9 @@ network in eval mode and turns its output into a :class:`~RobotSlicer.Logic.mode
 - ``lddmm``: the diffeomorphism of Eq. ``shooting`` on the same control points whose geodesic fits the spline's
   displacements at the sampled moving points (radius weights, regularisation ``lddmm_reg``): the first-order
   momentum :func:`~RobotSlicer.Logic.lddmm.linearized_momentum` (``lddmm_iterations = 0``, the default: one linear
-  solve), or that many L-BFGS evaluations of :func:`~RobotSlicer.Logic.lddmm.fit_lddmm` from it (minutes on a CPU).
+  solve), or that many L-BFGS evaluations of :func:`~RobotSlicer.Logic.lddmm.fit_lddmm` from it (minutes on a CPU);
+  the geodesic is integrated by RK4 in ``lddmm_steps`` steps (default 3, against 5 in
+  :class:`~RobotSlicer.Logic.lddmm.LddmmFitOptions`: the post-processing flows every point of the cloud).
   The shipped network is trained with the spline model; this is its projection on diffeomorphisms, not a network
   trained through the shooting.
 """
@@ -30,7 +32,7 @@ import numpy as np
 import torch
 
 from ..cloud import VesselCloud
-from ..lddmm import LddmmFitOptions, LddmmTransform, fit_lddmm, linearized_momentum
+from ..lddmm import Integrator, LddmmFitOptions, LddmmTransform, fit_lddmm, linearized_momentum
 from ..models import NearestNeighbourTransform, SplineTransform, Transform
 from .network import DrobotNet, Prediction
 from .weights import DEFAULT_RECORD, load_network
@@ -83,7 +85,7 @@ def predict(model: DrobotNet, moving: np.ndarray, moving_radius: np.ndarray | No
 
 def deep_transform(model: DrobotNet, moving: np.ndarray, moving_radius: np.ndarray | None, fixed: np.ndarray,
                    fixed_radius: np.ndarray | None, deformation: str = "spline", *, seed: int = 0,
-                   lddmm_iterations: int = 0, lddmm_reg: float = 0.1) -> Transform:
+                   lddmm_iterations: int = 0, lddmm_reg: float = 0.1, lddmm_steps: int = 3) -> Transform:
     """The network's deformation of the (pre-aligned) moving cloud as a Transform (module docstring)."""
     if deformation not in DEFORMATION_MODELS:
         raise ValueError(f"deformation: expected one of {DEFORMATION_MODELS}, got {deformation!r}")
@@ -95,11 +97,12 @@ def deep_transform(model: DrobotNet, moving: np.ndarray, moving_radius: np.ndarr
     if deformation == "spline":
         return spline
     kernel = model.config.kernel
+    integrator = Integrator("rk4", int(lddmm_steps))
     if int(lddmm_iterations) == 0:
         w = rx / rx.sum()
         momentum = linearized_momentum(x, pred.spline, w, pred.control, kernel, float(lddmm_reg))
-        return LddmmTransform(pred.control, momentum, kernel=kernel, integrator=LddmmFitOptions().integrator)
-    options = LddmmFitOptions(regularization=lddmm_reg, iterations=int(lddmm_iterations))
+        return LddmmTransform(pred.control, momentum, kernel=kernel, integrator=integrator)
+    options = LddmmFitOptions(regularization=lddmm_reg, iterations=int(lddmm_iterations), integrator=integrator)
     return fit_lddmm(x, pred.spline, rx, control=pred.control, kernel=kernel, options=options)
 
 

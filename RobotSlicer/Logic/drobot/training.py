@@ -47,10 +47,11 @@ SEED_STRIDE = 1_000_000
 
 @dataclass
 class TrainConfig:
-    """A training run. ``network``: ``"cpu"`` or ``"gpu"`` (:data:`~.network.CONFIGS`); ``shared``: the shared
+    """A training run. ``network``: ``"cpu"`` or ``"gpu"`` (:data:`~.network.CONFIGS`) or a
+    :class:`~.network.NetworkConfig` as a dict; ``shared``: the shared
     data folder (its ``data/synthetic_vessel_pair`` source tree is one of the base trees; None: grown trees only)."""
 
-    network: str = "cpu"
+    network: str | dict = "cpu"
     epochs: int = 40
     steps_per_epoch: int = 50
     lr: float = 1e-3
@@ -73,6 +74,8 @@ class TrainConfig:
         self.network_config()
 
     def network_config(self) -> NetworkConfig:
+        if isinstance(self.network, dict):
+            return NetworkConfig.from_dict(self.network)
         if self.network not in CONFIGS:
             raise ValueError(f"network: expected one of {tuple(CONFIGS)}, got {self.network!r}")
         return CONFIGS[self.network]
@@ -182,6 +185,8 @@ def train(config: TrainConfig, out: Path, *, resume: bool = False, progress: Cal
         model.load_state_dict(state["model"])
         optim.load_state_dict(state["optimizer"])
         step, history, best = int(state["step"]), list(json.loads(state["log"])), float(state["best"])
+        if json.loads(state["train"])["epochs"] != config.epochs:
+            log.info("resume: the run's length changes to %d epochs", config.epochs)
     data = DataConfig(**{**asdict(config.data), "n_points": net_cfg.n_points})
     shared = None if config.shared is None else load_shared_tree(
         str(Path(config.shared) / "data" / "synthetic_vessel_pair"))
@@ -241,7 +246,9 @@ def add_train_arguments(parser) -> None:
                         help="architecture: cpu (4,096 points, 1,024 control points) or gpu (the paper's 60k "
                              "points, 8,192 control points)")
     parser.add_argument("--out", default="drobot_training", help="checkpoint and log folder")
-    parser.add_argument("--epochs", type=int, default=defaults.epochs)
+    parser.add_argument("--epochs", type=int, default=None,
+                        help=f"epochs of the run (default {defaults.epochs}); with --resume: a new length, the "
+                             "cosine learning-rate schedule is recomputed for it from the step reached")
     parser.add_argument("--steps-per-epoch", type=int, default=defaults.steps_per_epoch)
     parser.add_argument("--lr", type=float, default=defaults.lr, help="initial Adam learning rate (cosine decay)")
     parser.add_argument("--validation-pairs", type=int, default=defaults.n_validation)
@@ -261,10 +268,14 @@ def run_train_command(args, reporter) -> str:
         if not last.exists():
             raise FileNotFoundError(f"--resume: no checkpoint {last}")
         config = TrainConfig.from_dict(json.loads(torch.load(last, map_location="cpu", weights_only=True)["train"]))
+        if args.epochs is not None:
+            config = TrainConfig.from_dict({**config.to_dict(), "epochs": args.epochs})
     else:
         shared = args.shared or os.environ.get("ROBOTSLICER_SHARED")
         if shared is not None and not (Path(shared) / "data" / "synthetic_vessel_pair").is_dir():
             raise FileNotFoundError(f"--shared: no data/synthetic_vessel_pair in {shared}")
+        if args.epochs is None:
+            args.epochs = TrainConfig().epochs
         for name in ("epochs", "steps_per_epoch", "validation_pairs"):
             if getattr(args, name) < 1:
                 raise ValueError(f"--{name.replace('_', '-')}: must be >= 1, got {getattr(args, name)}")

@@ -1,0 +1,175 @@
+"""D-RobOT ablation (paper Tab. ``ablation``): pre-alignment, network, post-processing, deformation model.
+
+Datasets (``--datasets``):
+
+- ``heldout``: ``--pairs`` synthetic pairs of :func:`RobotSlicer.Logic.drobot.data.make_pair` with seeds that no
+  training run draws (validation seed base + 1000 + k, grown or shared-tree bases as in training), *without* the
+  training's pre-alignment stand-in, ``--points`` points per cloud; 300 seeded moving points as landmarks, their
+  ground-truth positions as the fixed landmarks;
+- ``shared-pair``: the shared synthetic vessel pair (30k points, point i <-> point i), 300 seeded landmarks as
+  ``bench/real_lung.py``;
+- ``copd1``: the real DIR-Lab copd1 pair (``data/copd1_vessels``, 300 expert landmarks; evaluation only: nothing
+  is chosen from it).
+
+Rows, for each dataset, all with the ``lung`` preset's registration options and the shipped weights:
+``affine`` (the D-RobOT pre-alignment alone), ``affine + post`` (pre-alignment and the two post-processing
+passes, no network: what the network adds is the difference to the ``drobot-*`` rows), ``net spline`` without
+pre-alignment, ``affine + net {raw, spline, lddmm}`` without post-processing, the three ``drobot-*`` methods
+(pre-alignment, network, post-processing x 2; the methods of ``robotslicer register``), and ``srobot-spline``
+(``--no-srobot`` skips it). One pre-alignment per pair is shared by the rows that use it; each row's time adds the
+pre-alignment's. Columns: mean / median / p75 / p95 TRE (mm; held-out: averaged per pair, then over pairs, and
+pooled percentiles) and the time per pair (s, this machine).
+
+Run from the repository root, one thread::
+
+    ROBOTSLICER_SHARED=../shared .venv/bin/python bench/drobot.py --threads 1 [--datasets heldout,shared-pair,copd1]
+        [--pairs 3] [--points 20000] [--json out.json]
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+if __name__ == "__main__":
+    for i, arg in enumerate(sys.argv):
+        if arg == "--threads" and i + 1 < len(sys.argv):
+            for name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+                os.environ[name] = sys.argv[i + 1]
+
+import argparse  # noqa: E402
+import dataclasses  # noqa: E402
+import json  # noqa: E402
+import platform  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from RobotSlicer.Logic.cloud import VesselCloud  # noqa: E402
+from RobotSlicer.Logic.config import build_config  # noqa: E402
+from RobotSlicer.Logic.drobot.data import VALIDATION_SEED_BASE, DataConfig, load_shared_tree, make_pair  # noqa: E402
+from RobotSlicer.Logic.drobot.inference import drobot_deform, drobot_prealign  # noqa: E402
+from RobotSlicer.Logic.pipeline import RegistrationOptions, _Run, register  # noqa: E402
+
+DATASETS = ("heldout", "shared-pair", "copd1")
+#: Held-out pairs start here: beyond every validation pair a training run uses.
+HELDOUT_OFFSET = 1000
+
+
+def heldout_cases(shared: Path, n_pairs: int, n_points: int) -> list[tuple]:
+    tree = load_shared_tree(str(shared / "data" / "synthetic_vessel_pair"))
+    cfg = DataConfig(n_points=n_points, base_points=max(16_000, int(1.3 * n_points)), prealign=False)
+    cases = []
+    for k in range(n_pairs):
+        seed = VALIDATION_SEED_BASE + HELDOUT_OFFSET + k
+        pair = make_pair(seed, cfg, tree)
+        idx = np.sort(np.random.default_rng(k).choice(n_points, size=300, replace=False))
+        cases.append((f"heldout {seed} ({pair.kind})", VesselCloud(pair.moving, radius=pair.moving_radius),
+                      VesselCloud(pair.fixed, radius=pair.fixed_radius), pair.moving[idx],
+                      pair.moving[idx] + pair.flow[idx]))
+    return cases
+
+
+def shared_case(shared: Path) -> tuple:
+    from RobotSlicer.Logic.demo import load_synthetic_pair
+
+    source, target = load_synthetic_pair(shared / "data" / "synthetic_vessel_pair")
+    idx = np.sort(np.random.default_rng(0).choice(len(source), size=300, replace=False))
+    return ("shared-pair", source, target, source.points[idx], target.points[idx])
+
+
+def copd1_case(shared: Path) -> tuple:
+    from RobotSlicer.Logic import io
+
+    folder = shared / "data" / "copd1_vessels"
+    moving = io.read_cloud(folder / "copd1_exhale_vessels.vtk", "copd1 exhale")
+    fixed = io.read_cloud(folder / "copd1_inhale_vessels.vtk", "copd1 inhale")
+    _, lm_m = io.read_landmarks(folder / "copd1_exhale_landmarks.csv", "copd1 exhale landmarks")
+    _, lm_f = io.read_landmarks(folder / "copd1_inhale_landmarks.csv", "copd1 inhale landmarks")
+    return ("copd1", moving, fixed, lm_m, lm_f)
+
+
+def _timed(fn):
+    start = time.perf_counter()
+    out = fn()
+    return out, time.perf_counter() - start
+
+
+def ablation(case: tuple, options: RegistrationOptions, srobot: bool) -> list[dict]:
+    """Every row of the module docstring on one case: ``{"row", "errors" (per landmark, mm), "seconds"}``."""
+    name, moving, fixed, lm_m, lm_f = case
+    rows = []
+
+    def add(row: str, transform, seconds: float) -> None:
+        warped = transform.transform_points(np.asarray(lm_m, dtype=np.float64))
+        rows.append({"row": row, "errors": np.linalg.norm(warped - lm_f, axis=1), "seconds": seconds})
+        print(f"  {name}: {row}: {rows[-1]['errors'].mean():.2f} mm, {seconds:.1f} s", flush=True)
+
+    run = _Run(moving, fixed, dataclasses.replace(options), None)
+    prealign, t_pre = _timed(lambda: drobot_prealign(run, moving, fixed, options.blur))
+    add("affine", prealign, t_pre)
+    post, t = _timed(lambda: run.smooth(prealign, 2, options.density_smoothing_centres, sampled=True))
+    add("affine + post", post, t_pre + t)
+    deep, t = _timed(lambda: drobot_deform(run, None, moving, fixed, "spline", passes=0))
+    add("net spline (no affine)", deep, t)
+    for model in ("raw", "spline", "lddmm"):
+        deep, t = _timed(lambda model=model: drobot_deform(run, prealign, moving, fixed, model, passes=0))
+        add(f"affine + net {model}", deep, t_pre + t)
+    for model in ("raw", "spline", "lddmm"):
+        result = register(moving, fixed, f"drobot-{model}", options)
+        add(f"drobot-{model}", result.transform, result.timings_s["total"])
+    if srobot:
+        result = register(moving, fixed, "srobot-spline", options)
+        add("srobot-spline", result.transform, result.timings_s["total"])
+    return rows
+
+
+def table(title: str, per_case: list[list[dict]]) -> str:
+    lines = [f"### {title}", "", "| row | mean | median | p75 | p95 | s per pair |", "|---|---|---|---|---|---|"]
+    for k, first in enumerate(per_case[0]):
+        errs = [rows[k]["errors"] for rows in per_case]
+        median, p75, p95 = np.percentile(np.concatenate(errs), [50, 75, 95])
+        mean = float(np.mean([e.mean() for e in errs]))
+        secs = float(np.mean([rows[k]["seconds"] for rows in per_case]))
+        lines.append(f"| {first['row']} | {mean:.2f} | {median:.2f} | {p75:.2f} | {p95:.2f} | {secs:.1f} |")
+    return "\n".join(lines)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--datasets", default=",".join(DATASETS))
+    parser.add_argument("--pairs", type=int, default=3)
+    parser.add_argument("--points", type=int, default=20_000)
+    parser.add_argument("--no-srobot", action="store_true")
+    parser.add_argument("--json", default=None)
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    shared = Path(os.environ.get("ROBOTSLICER_SHARED", Path(__file__).resolve().parents[2] / "shared"))
+    options = build_config("lung", []).registration
+    names = [d for d in args.datasets.split(",") if d]
+    unknown = set(names) - set(DATASETS)
+    if unknown:
+        raise SystemExit(f"--datasets: unknown {sorted(unknown)}; expected some of {DATASETS}")
+    print(f"# D-RobOT ablation ({platform.processor() or platform.machine()}, {args.threads} thread(s), "
+          f"torch {torch.__version__})", flush=True)
+    out, tables = {}, []
+    for dataset in names:
+        cases = {"heldout": lambda: heldout_cases(shared, args.pairs, args.points),
+                 "shared-pair": lambda: [shared_case(shared)], "copd1": lambda: [copd1_case(shared)]}[dataset]()
+        initial = [float(np.linalg.norm(c[3] - c[4], axis=1).mean()) for c in cases]
+        per_case = [ablation(c, options, not args.no_srobot) for c in cases]
+        title = f"{dataset} ({len(cases)} pair(s), initial mean TRE {np.mean(initial):.2f} mm)"
+        tables.append(table(title, per_case))
+        print(tables[-1], flush=True)
+        out[dataset] = [[{"row": r["row"], "mean": float(r["errors"].mean()), "seconds": r["seconds"]}
+                         for r in rows] for rows in per_case]
+    print("\n\n".join(tables))
+    if args.json:
+        Path(args.json).write_text(json.dumps(out, indent=2))
+
+
+if __name__ == "__main__":
+    main()
