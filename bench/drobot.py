@@ -6,10 +6,10 @@ Datasets (``--datasets``):
   training run draws (validation seed base + 1000 + k, grown or shared-tree bases as in training), *without* the
   training's pre-alignment stand-in, ``--points`` points per cloud; 300 seeded moving points as landmarks, their
   ground-truth positions as the fixed landmarks;
-- ``shared-pair``: the shared synthetic vessel pair (30k points, point i <-> point i), 300 seeded landmarks as
-  ``bench/real_lung.py``;
-- ``copd1``: the real DIR-Lab copd1 pair (``data/copd1_vessels``, 300 expert landmarks; evaluation only: nothing
-  is chosen from it).
+- ``shared-pair``: the shared synthetic vessel pair (30k points, point i <-> point i), the 300 seeded landmarks
+  of ``bench/real_lung.py`` (seed 0);
+- ``copd1``: the real DIR-Lab copd1 pair (``data/copd1_vessels``, 300 expert landmarks, read by
+  ``bench/real_lung.py``; evaluation only: nothing is chosen from it).
 
 Rows, for each dataset, all with the ``lung`` preset's registration options and the shipped weights:
 ``affine`` (the D-RobOT pre-alignment alone), ``affine + post`` (pre-alignment and the two post-processing
@@ -53,6 +53,9 @@ from RobotSlicer.Logic.drobot.data import VALIDATION_SEED_BASE, DataConfig, load
 from RobotSlicer.Logic.drobot.inference import drobot_deform, drobot_prealign  # noqa: E402
 from RobotSlicer.Logic.pipeline import RegistrationOptions, _Run, register  # noqa: E402
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from real_lung import load_copd1, load_shared_pair  # noqa: E402
+
 DATASETS = ("heldout", "shared-pair", "copd1")
 #: Held-out pairs start here: beyond every validation pair a training run uses.
 HELDOUT_OFFSET = 1000
@@ -73,22 +76,13 @@ def heldout_cases(shared: Path, n_pairs: int, n_points: int) -> list[tuple]:
 
 
 def shared_case(shared: Path) -> tuple:
-    from RobotSlicer.Logic.demo import load_synthetic_pair
-
-    source, target = load_synthetic_pair(shared / "data" / "synthetic_vessel_pair")
-    idx = np.sort(np.random.default_rng(0).choice(len(source), size=300, replace=False))
-    return ("shared-pair", source, target, source.points[idx], target.points[idx])
+    case = load_shared_pair(shared, seed=0, n_landmarks=300)
+    return (case.name, case.moving, case.fixed, case.landmarks_moving, case.landmarks_fixed)
 
 
 def copd1_case(shared: Path) -> tuple:
-    from RobotSlicer.Logic import io
-
-    folder = shared / "data" / "copd1_vessels"
-    moving = io.read_cloud(folder / "copd1_exhale_vessels.vtk", "copd1 exhale")
-    fixed = io.read_cloud(folder / "copd1_inhale_vessels.vtk", "copd1 inhale")
-    _, lm_m = io.read_landmarks(folder / "copd1_exhale_landmarks.csv", "copd1 exhale landmarks")
-    _, lm_f = io.read_landmarks(folder / "copd1_inhale_landmarks.csv", "copd1 inhale landmarks")
-    return ("copd1", moving, fixed, lm_m, lm_f)
+    case = load_copd1(shared)
+    return (case.name, case.moving, case.fixed, case.landmarks_moving, case.landmarks_fixed)
 
 
 def _timed(fn):
