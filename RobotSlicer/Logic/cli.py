@@ -13,6 +13,9 @@ of two landmark files; ``robotslicer evaluate --dirlab-folder F [--results R]``:
 
 ``robotslicer demo [--out DIR]``: a synthetic exhale / inhale CT pair with landmarks, registered end to end.
 
+``robotslicer train [--network cpu|gpu] --out DIR [--resume] [--export FILE]``: train the D-RobOT network on
+synthetic pairs (:mod:`RobotSlicer.Logic.drobot.training`).
+
 Parameters come from a preset (``--preset lung``), a JSON/YAML file (``--config``), then flags (``--blur``,
 ``--param registration.lddmm.iterations=50``, ...): :mod:`RobotSlicer.Logic.config`. Every command takes
 ``--quiet``, ``--verbose``, ``--log-json`` (JSON lines on stderr, :mod:`RobotSlicer.Logic.progress`), ``--device``,

@@ -193,7 +193,7 @@ def train(config: TrainConfig, out: Path, *, resume: bool = False, progress: Cal
     val = validation_pairs(config)
     total = config.epochs * config.steps_per_epoch
     model.train()
-    t_run = time.perf_counter()
+    t_run = time.perf_counter() - (history[-1]["run_s"] if history else 0.0)  # run_s counts resumed runs whole
     while step < total:
         t_epoch = time.perf_counter()
         sums: dict[str, float] = {}
@@ -216,7 +216,7 @@ def train(config: TrainConfig, out: Path, *, resume: bool = False, progress: Cal
             for k, v in {"loss": float(loss.detach()), **terms}.items():
                 sums[k] = sums.get(k, 0.0) + v
             if progress is not None:
-                progress(step, total, f"loss {float(loss):.2f}")
+                progress(step, total, f"loss {float(loss.detach()):.2f}")
         errors = endpoint_errors(model, val)
         entry = {"epoch": len(history) + 1, "step": step, **{k: v / max(n, 1) for k, v in sums.items()},
                  "val_epe_spline_mm": errors["spline"], "val_epe_raw_mm": errors["raw"],
