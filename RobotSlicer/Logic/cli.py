@@ -13,6 +13,9 @@ of two landmark files; ``robotslicer evaluate --dirlab-folder F [--results R]``:
 
 ``robotslicer demo [--out DIR]``: a synthetic exhale / inhale CT pair with landmarks, registered end to end.
 
+``robotslicer train [--network cpu|gpu] --out DIR [--resume] [--export FILE]``: train the D-RobOT network on
+synthetic pairs (:mod:`RobotSlicer.Logic.drobot.training`).
+
 Parameters come from a preset (``--preset lung``), a JSON/YAML file (``--config``), then flags (``--blur``,
 ``--param registration.lddmm.iterations=50``, ...): :mod:`RobotSlicer.Logic.config`. Every command takes
 ``--quiet``, ``--verbose``, ``--log-json`` (JSON lines on stderr, :mod:`RobotSlicer.Logic.progress`), ``--device``,
@@ -178,6 +181,12 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--scale", type=float, default=1.0, help="lung size factor (1 = adult)")
     _job_arguments(demo)
     _common_arguments(demo, top=False)
+
+    from .drobot.training import add_train_arguments
+
+    train = sub.add_parser("train", help="train the D-RobOT network on synthetic pairs (seeded, resumable)")
+    add_train_arguments(train)
+    _common_arguments(train, top=False)
     return parser
 
 
@@ -340,8 +349,15 @@ def input_error_line(exc: BaseException) -> str:
     return f"{flag}: {text}"
 
 
+def _train(args: argparse.Namespace) -> tuple[int, str]:
+    from .drobot.training import run_train_command
+
+    return 0, run_train_command(args, _reporter(args))
+
+
 #: Each command returns its exit code and its result, printed on stdout.
-COMMANDS = {"register": _register, "batch": _batch, "evaluate": _evaluate, "extract": _extract, "demo": _demo}
+COMMANDS = {"register": _register, "batch": _batch, "evaluate": _evaluate, "extract": _extract, "demo": _demo,
+            "train": _train}
 
 
 def _interrupted(signum, frame):

@@ -323,7 +323,7 @@ class SampledTransform(Transform):
                  prior: float = 0.0) -> None:
         self.grids, self.low, self.high = grids, low, high
         if not prior >= 0.0:
-            raise ValueError(f"prior: must be >= 0, got {prior!r}")
+            raise InputError(f"prior: must be >= 0, got {prior!r}")
         self.prior = float(prior)
 
     def sums(self, points: np.ndarray) -> np.ndarray:
@@ -404,7 +404,7 @@ class AnisotropicSplineTransform(Transform):
                                  torch.as_tensor(self.values[:, 3]), MultiGaussianKernel([sigma]))
         out = spline.sampled()
         if not prior >= 0.0:
-            raise ValueError(f"prior: must be >= 0, got {prior!r}")
+            raise InputError(f"prior: must be >= 0, got {prior!r}")
         out.prior = float(prior) * float(np.median(out.sums(self.centers)[:, 3])) if prior > 0 else 0.0
         return out
 

@@ -29,6 +29,12 @@ Methods (paper's lung hyperparameters, mm):
   hold the same vessels: a vessel present in one tree only costs its own mass in the L1 loss, it does not pull the
   rest of the tree towards it as a balanced matching does.
 
+- ``drobot-raw``, ``drobot-spline``, ``drobot-lddmm``: D-RobOT (paper Sec. 3.2, :mod:`~RobotSlicer.Logic.drobot`):
+  the affine RobOT pre-alignment of ``density`` (on ``density_prealign_points`` points), the trained network
+  (``drobot_weights``: a weights record, None: the shipped one) on samples of the pre-aligned clouds with the
+  deformation model of the method's name, then ``drobot_smoothing_passes`` (the paper: 2) rounds of the
+  post-processing below, as ``density`` stores them.
+
 ``smoothing_passes`` > 0 appends the D-RobOT post-processing to ``srobot-spline`` and ``srobot-lddmm``: a RobOT
 matching of the warped moving points (unbalanced, ``smoothing_reach`` = 10 mm as the paper) smoothed by the
 vessel-preserving anisotropic spline (``s_local`` mm), composed with the transform; the paper applies it twice.
@@ -85,7 +91,8 @@ from .ot import MATCHING_BACKENDS, Potentials, RobotMatching
 from .projection import nearest_neighbour_matching
 
 BACKENDS = ("auto", *MATCHING_BACKENDS)
-METHODS = ("nn", "robot-raw", "robot-rigid", "robot-affine", "srobot-spline", "srobot-lddmm", "density")
+METHODS = ("nn", "robot-raw", "robot-rigid", "robot-affine", "srobot-spline", "srobot-lddmm", "density",
+           "drobot-raw", "drobot-spline", "drobot-lddmm")
 
 Progress = Callable[[str], None]
 
@@ -117,6 +124,8 @@ class RegistrationOptions:
     the matched vessels instead of jumping between distant ones; 0: none).
     ``features``: geometric features in the cost of every RobOT matching (:mod:`~RobotSlicer.Logic.features`;
     default off): ``|x - y|^2 / 2 + s_r^2 (log-radius difference)^2 / 2 + s_d^2 sin^2(angle)`` mm^2.
+    ``drobot_weights``: the D-RobOT weights record (:mod:`~RobotSlicer.Logic.drobot.weights`; None: the shipped
+    one); ``drobot_smoothing_passes``: the D-RobOT post-processing rounds (the paper: 2).
     """
 
     blur: float | None = None
@@ -145,6 +154,8 @@ class RegistrationOptions:
     s_local: float = 8.0
     smoothing_reach: float | None = 10.0
     features: FeatureOptions = field(default_factory=FeatureOptions)
+    drobot_weights: str | None = None
+    drobot_smoothing_passes: int = 2
     device: str = "auto"
 
     def __post_init__(self) -> None:
@@ -163,7 +174,7 @@ class RegistrationOptions:
         check_positive(self.tol, "tol")
         check_positive(self.s_local, "s_local")
         if not self.density_smoothing_prior >= 0.0:
-            raise ValueError(f"density_smoothing_prior: must be >= 0, got {self.density_smoothing_prior!r}")
+            raise InputError(f"density_smoothing_prior: must be >= 0, got {self.density_smoothing_prior!r}")
         for name in ("max_iter", "iterations", "lddmm_control"):
             if isinstance(getattr(self, name), bool) or int(getattr(self, name)) < 1:
                 raise InputError(f"{name}: must be an integer >= 1, got {getattr(self, name)!r}")
@@ -171,7 +182,7 @@ class RegistrationOptions:
             value = getattr(self, name)
             if value is not None and (isinstance(value, bool) or int(value) < 1):
                 raise InputError(f"{name}: must be an integer >= 1 or None, got {value!r}")
-        for name in ("smoothing_passes", "density_smoothing_passes"):
+        for name in ("smoothing_passes", "density_smoothing_passes", "drobot_smoothing_passes"):
             value = getattr(self, name)
             if isinstance(value, bool) or int(value) < 0:
                 raise InputError(f"{name}: must be an integer >= 0, got {value!r}")
@@ -195,6 +206,7 @@ class RegistrationOptions:
             "density_smoothing_prior": self.density_smoothing_prior,
             "smoothing_passes": self.smoothing_passes, "s_local_mm": self.s_local,
             "smoothing_reach_mm": self.smoothing_reach, "features": self.features.describe(),
+            "drobot_weights": self.drobot_weights, "drobot_smoothing_passes": self.drobot_smoothing_passes,
             "device": str(resolve_device(self.device)),
         }
 
@@ -465,6 +477,10 @@ def register(moving: VesselCloud, fixed: VesselCloud, method: str = "srobot-spli
         transform = run.linear("affine", fit_affine)
     elif method == "density":
         transform = _density(run, moving, fixed, options, user_blur, progress)
+    elif method.startswith("drobot-"):
+        from .drobot.inference import drobot_register
+
+        transform = drobot_register(run, moving, fixed, method.removeprefix("drobot-"), user_blur)
     elif method == "srobot-lddmm":
         prealign = run.linear("affine", fit_affine)
         transform = run.smooth(prealign.then(run.lddmm(prealign._apply(run.x))))
