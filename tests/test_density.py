@@ -229,3 +229,23 @@ def test_zero_displacement_prior_fades_the_correction_between_distant_vessels():
     assert jac0 < 0.15 and jac > 0.35
     with pytest.raises(ValueError, match="prior"):
         spline.sampled(prior=-1.0)
+
+
+def test_sample_in_thread_batches_equals_one_batch(monkeypatch):
+    """The points split into one batch per thread give the values and gradients of a single batch."""
+    from RobotSlicer.Logic import grids
+
+    grid = Grid(np.zeros(3), np.array([60.0, 50.0, 70.0]), 5.0)
+    gen = torch.Generator().manual_seed(0)
+    field = torch.randn(3, *grid.shape, generator=gen, requires_grad=True)
+    points = (torch.rand(1001, 3, generator=gen) * torch.tensor([70.0, 60.0, 80.0]) - 5.0).requires_grad_()
+    results = []
+    for batch_points, threads in ((10**9, 1), (300, 3)):
+        monkeypatch.setattr(grids, "SAMPLE_BATCH_POINTS", batch_points)
+        monkeypatch.setattr(torch, "get_num_threads", lambda threads=threads: threads)
+        field.grad = points.grad = None
+        values = sample(field, grid, points)
+        (values * torch.tensor([1.0, -2.0, 3.0])).sum().backward()
+        results.append((values.detach(), field.grad.clone(), points.grad.clone()))
+    for one, split in zip(*results, strict=True):
+        assert torch.allclose(one, split, atol=1e-5)

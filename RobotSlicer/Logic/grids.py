@@ -40,11 +40,29 @@ class Grid:
         return torch.stack(torch.meshgrid(*axes, indexing="ij"), dim=-1)
 
 
+#: Fewest points per batch of :func:`sample` on CPU: below it the points are sampled in one batch.
+SAMPLE_BATCH_POINTS = 20000
+
+
 def sample(field: torch.Tensor, grid: Grid, points: torch.Tensor) -> torch.Tensor:
-    """Trilinear values (N, C) of ``field`` (C, *grid.shape) at world ``points`` (N, 3); border values outside."""
-    coords = grid.normalised(points).reshape(1, -1, 1, 1, 3).to(field.dtype)
-    out = F.grid_sample(field[None], coords, mode="bilinear", padding_mode="border", align_corners=True)
-    return out.reshape(field.shape[0], -1).T
+    """Trilinear values (N, C) of ``field`` (C, *grid.shape) at world ``points`` (N, 3); border values outside.
+
+    On CPU the points are split into one batch per torch thread (at least :data:`SAMPLE_BATCH_POINTS` each) over
+    copies of the field: torch's 3D ``grid_sample`` runs its batches in parallel, not the points
+    of one batch. The values are the same.
+    """
+    n = points.shape[0]
+    batches = 1
+    if field.device.type == "cpu":
+        batches = max(1, min(torch.get_num_threads(), n // SAMPLE_BATCH_POINTS))
+    per = -(-n // batches)
+    coords = grid.normalised(points).to(field.dtype)
+    if batches > 1 and per * batches != n:
+        coords = torch.cat([coords, coords[-1:].expand(per * batches - n, 3)])
+    coords = coords.reshape(batches, per, 1, 1, 3)
+    source = field[None] if batches == 1 else field[None].expand(batches, *field.shape).contiguous()
+    out = F.grid_sample(source, coords, mode="bilinear", padding_mode="border", align_corners=True)
+    return out.reshape(batches, field.shape[0], per).permute(0, 2, 1).reshape(batches * per, field.shape[0])[:n]
 
 
 def splat(points: torch.Tensor, masses: torch.Tensor, grid: Grid) -> torch.Tensor:
