@@ -104,6 +104,13 @@ def test_small_clouds_and_missing_radius(caplog):
     assert "no radius" in caplog.text and "repeated" in caplog.text
 
 
+@pytest.fixture(scope="module")
+def shared(data) -> Path:
+    """The folder holding ``data/synthetic_vessel_pair`` (the training's ``shared`` root): the shared copy or
+    ``tests``, whose ``data/`` holds the repository's copy."""
+    return data("synthetic_vessel_pair").parent.parent
+
+
 # ------------------------------------------------------------------------------------------- shipped weights
 def test_shipped_model_reproduces_its_validation_error(shared):
     model, record = load_network(expected=CPU_CONFIG)
