@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from .arrays import as_tensor, check_points, check_weights, like_input, reference_tensor
+from .arrays import as_tensor, check_non_negative, check_points, check_weights, like_input, reference_tensor
 from .errors import InputError
 from .kernels import LUNG_KERNEL, MultiGaussianKernel, nadaraya_watson, vessel_covariances
 
@@ -322,9 +322,7 @@ class SampledTransform(Transform):
     def __init__(self, grids: list[tuple[np.ndarray, float, np.ndarray]], low: np.ndarray, high: np.ndarray,
                  prior: float = 0.0) -> None:
         self.grids, self.low, self.high = grids, low, high
-        if not prior >= 0.0:
-            raise InputError(f"prior: must be >= 0, got {prior!r}")
-        self.prior = float(prior)
+        self.prior = check_non_negative(prior, "prior")
 
     def sums(self, points: np.ndarray) -> np.ndarray:
         """The interpolated kernel sums ``(num, den)``, (N, 4), at (N, 3) points (mm)."""
@@ -398,14 +396,14 @@ class AnisotropicSplineTransform(Transform):
         displacement smoothed over ``sigma``; between vessels it interpolates isotropically instead of along the
         vessels.
         """
+        fraction = check_non_negative(prior, "prior")
         sums = nadaraya_watson(self.centers, self.centers, self.values, self.covariances)
         disp = sums[:, :3] / np.maximum(sums[:, 3:], np.finfo(np.float64).tiny)
         spline = SplineTransform(torch.as_tensor(self.centers), torch.as_tensor(disp),
                                  torch.as_tensor(self.values[:, 3]), MultiGaussianKernel([sigma]))
         out = spline.sampled()
-        if not prior >= 0.0:
-            raise InputError(f"prior: must be >= 0, got {prior!r}")
-        out.prior = float(prior) * float(np.median(out.sums(self.centers)[:, 3])) if prior > 0 else 0.0
+        if fraction > 0:
+            out.prior = fraction * float(np.median(out.sums(self.centers)[:, 3]))
         return out
 
     def parameters(self) -> dict:

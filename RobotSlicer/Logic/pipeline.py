@@ -71,7 +71,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from .arrays import check_positive, resolve_device
+from .arrays import check_non_negative, check_positive, resolve_device
 from .cloud import VesselCloud
 from .density import DensityOptions, as_velocity, fit_density
 from .errors import InputError
@@ -173,8 +173,7 @@ class RegistrationOptions:
                     check_positive(value, name)
         check_positive(self.tol, "tol")
         check_positive(self.s_local, "s_local")
-        if not self.density_smoothing_prior >= 0.0:
-            raise InputError(f"density_smoothing_prior: must be >= 0, got {self.density_smoothing_prior!r}")
+        check_non_negative(self.density_smoothing_prior, "density_smoothing_prior")
         for name in ("max_iter", "iterations", "lddmm_control"):
             if isinstance(getattr(self, name), bool) or int(getattr(self, name)) < 1:
                 raise InputError(f"{name}: must be an integer >= 1, got {getattr(self, name)!r}")
