@@ -411,18 +411,26 @@ class _Run:
         return self.passes(transform, "smoothing", (opts.smoothing_reach,) * n, fit)
 
 
-def _density(run: _Run, moving: VesselCloud, fixed: VesselCloud, options: RegistrationOptions, blur: float | None,
-             progress: Progress | None) -> Transform:
-    """The ``density`` method: affine pre-alignment on a subsample (at ``blur``, None: that subsample's sampling
-    distance), density alignment, post-processing."""
-    n = options.density_prealign_points
-    if options.max_points is not None:
-        n = options.max_points if n is None else min(n, options.max_points)
-    sub = _Run(moving, fixed, dataclasses.replace(options, max_points=n, blur=blur), progress)
+def prealign_affine(run: _Run, moving: VesselCloud, fixed: VesselCloud, blur: float | None) -> Transform:
+    """The affine RobOT pre-alignment of the ``density`` and ``drobot-*`` methods on ``density_prealign_points``
+    points per cloud (at most ``max_points``), at ``blur`` (None: that subsample's sampling distance); its matchings
+    and timings (``prealign ...``) are added to ``run``'s."""
+    opts = run.options
+    n = opts.density_prealign_points
+    if opts.max_points is not None:
+        n = opts.max_points if n is None else min(n, opts.max_points)
+    sub = _Run(moving, fixed, dataclasses.replace(opts, max_points=n, blur=blur), run.progress)
     prealign = sub.linear("affine", fit_affine)
     run.matchings.extend(sub.matchings)
     for stage, seconds in sub.timings.items():
         run.timings[f"prealign {stage}"] = seconds
+    return prealign
+
+
+def _density(run: _Run, moving: VesselCloud, fixed: VesselCloud, blur: float | None) -> Transform:
+    """The ``density`` method: :func:`prealign_affine`, density alignment, post-processing."""
+    options = run.options
+    prealign = prealign_affine(run, moving, fixed, blur)
     start = time.perf_counter()
     run.progress("density alignment")
     log: list[dict] = []
@@ -475,7 +483,7 @@ def register(moving: VesselCloud, fixed: VesselCloud, method: str = "srobot-spli
     elif method == "robot-affine":
         transform = run.linear("affine", fit_affine)
     elif method == "density":
-        transform = _density(run, moving, fixed, options, user_blur, progress)
+        transform = _density(run, moving, fixed, user_blur)
     elif method.startswith("drobot-"):
         from .drobot.inference import drobot_register
 

@@ -21,7 +21,6 @@ network in eval mode and turns its output into a :class:`~RobotSlicer.Logic.mode
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 import logging
 import time
@@ -113,22 +112,11 @@ def _cached_network(record: str, device: str) -> DrobotNet:
 
 
 def drobot_prealign(run: _Run, moving: VesselCloud, fixed: VesselCloud, blur: float | None) -> Transform:
-    """Step 1 of D-RobOT on a prepared run: the affine RobOT pre-alignment of ``density`` on
-    ``density_prealign_points`` points per cloud (at ``blur``; None: that subsample's sampling distance); its
-    matchings and timings (``prealign ...``) are added to the run's."""
-    from ..models import fit_affine
-    from ..pipeline import _Run as Run
+    """Step 1 of D-RobOT on a prepared run: the affine RobOT pre-alignment of ``density``
+    (:func:`~RobotSlicer.Logic.pipeline.prealign_affine`)."""
+    from ..pipeline import prealign_affine
 
-    opts = run.options
-    n = opts.density_prealign_points
-    if opts.max_points is not None:
-        n = opts.max_points if n is None else min(n, opts.max_points)
-    sub = Run(moving, fixed, dataclasses.replace(opts, max_points=n, blur=blur), run.progress)
-    prealign = sub.linear("affine", fit_affine)
-    run.matchings.extend(sub.matchings)
-    for stage, seconds in sub.timings.items():
-        run.timings[f"prealign {stage}"] = seconds
-    return prealign
+    return prealign_affine(run, moving, fixed, blur)
 
 
 def drobot_deform(run: _Run, prealign: Transform | None, moving: VesselCloud, fixed: VesselCloud,
