@@ -8,35 +8,39 @@ set(MODULE_NAME RobotSlicer)
 set(MODULE_PYTHON_SCRIPTS
   RobotSlicer.py
   Logic/__init__.py
+  Logic/app/__init__.py
+  Logic/app/batch.py
+  Logic/app/cli.py
+  Logic/app/config.py
+  Logic/app/demo.py
+  Logic/app/job.py
   Logic/arrays.py
   Logic/backends.py
-  Logic/batch.py
-  Logic/cli.py
   Logic/cloud.py
-  Logic/config.py
-  Logic/demo.py
-  Logic/density.py
-  Logic/errors.py
   Logic/drobot/__init__.py
   Logic/drobot/data.py
   Logic/drobot/inference.py
   Logic/drobot/network.py
   Logic/drobot/training.py
   Logic/drobot/weights.py
-  Logic/evaluation.py
-  Logic/features.py
-  Logic/grids.py
+  Logic/errors.py
   Logic/io/__init__.py
   Logic/io/clouds.py
   Logic/io/files.py
   Logic/io/landmarks.py
   Logic/io/transforms.py
   Logic/io/volumes.py
-  Logic/job.py
   Logic/kernels.py
-  Logic/lddmm.py
-  Logic/models.py
-  Logic/ot.py
+  Logic/ot/__init__.py
+  Logic/ot/features.py
+  Logic/ot/matching.py
+  Logic/ot/projection.py
+  Logic/ot/sparse.py
+  Logic/ot/support_index.py
+  Logic/outputs/__init__.py
+  Logic/outputs/evaluation.py
+  Logic/outputs/report_figure.py
+  Logic/outputs/transfer.py
   Logic/particles/__init__.py
   Logic/particles/centerlines.py
   Logic/particles/extract.py
@@ -44,12 +48,10 @@ set(MODULE_PYTHON_SCRIPTS
   Logic/particles/resample.py
   Logic/particles/scores.py
   Logic/particles/vesselness.py
-  Logic/pipeline.py
   Logic/progress.py
-  Logic/projection.py
-  Logic/report_figure.py
-  Logic/sparse_ot.py
-  Logic/support_index.py
+  Logic/registration/__init__.py
+  Logic/registration/density.py
+  Logic/registration/pipeline.py
   Logic/synthetic/__init__.py
   Logic/synthetic/__main__.py
   Logic/synthetic/augmentation.py
@@ -60,7 +62,13 @@ set(MODULE_PYTHON_SCRIPTS
   Logic/synthetic/picture.py
   Logic/synthetic/toy.py
   Logic/synthetic/trees.py
-  Logic/transfer.py
+  Logic/transforms/__init__.py
+  Logic/transforms/base.py
+  Logic/transforms/grids.py
+  Logic/transforms/lddmm.py
+  Logic/transforms/linear.py
+  Logic/transforms/nearest.py
+  Logic/transforms/spline.py
   Scripts/register.py
   Scripts/worker.py
   SlicerBridge/__init__.py

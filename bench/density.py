@@ -34,18 +34,18 @@ from scipy.spatial import cKDTree
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from RobotSlicer.Logic.app.demo import load_synthetic_pair  # noqa: E402
 from RobotSlicer.Logic.cloud import VesselCloud  # noqa: E402
-from RobotSlicer.Logic.demo import load_synthetic_pair  # noqa: E402
-from RobotSlicer.Logic.density import DensityLevel, DensityOptions, fit_density  # noqa: E402
-from RobotSlicer.Logic.evaluation import tre_stats  # noqa: E402
-from RobotSlicer.Logic.pipeline import RegistrationOptions, _Run, register  # noqa: E402
+from RobotSlicer.Logic.outputs.evaluation import tre_stats  # noqa: E402
+from RobotSlicer.Logic.outputs.transfer import quality  # noqa: E402
+from RobotSlicer.Logic.registration.density import DensityLevel, DensityOptions, fit_density  # noqa: E402
+from RobotSlicer.Logic.registration.pipeline import RegistrationOptions, _Run, register  # noqa: E402
 from RobotSlicer.Logic.synthetic.augmentation import (  # noqa: E402
     global_deformation,
     local_deformation,
     voxel_grid_resample,
 )
 from RobotSlicer.Logic.synthetic.breathing import BreathingMotion  # noqa: E402
-from RobotSlicer.Logic.transfer import quality  # noqa: E402
 
 SHARED = Path(os.environ.get("ROBOTSLICER_SHARED", REPO.parent / "shared"))
 

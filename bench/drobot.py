@@ -47,11 +47,11 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
+from RobotSlicer.Logic.app.config import build_config  # noqa: E402
 from RobotSlicer.Logic.cloud import VesselCloud  # noqa: E402
-from RobotSlicer.Logic.config import build_config  # noqa: E402
 from RobotSlicer.Logic.drobot.data import VALIDATION_SEED_BASE, DataConfig, load_shared_tree, make_pair  # noqa: E402
 from RobotSlicer.Logic.drobot.inference import drobot_deform, drobot_prealign  # noqa: E402
-from RobotSlicer.Logic.pipeline import RegistrationOptions, _Run, register  # noqa: E402
+from RobotSlicer.Logic.registration.pipeline import RegistrationOptions, _Run, register  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from real_lung import load_copd1, load_shared_pair  # noqa: E402

@@ -1,7 +1,7 @@
 """Geometric features in the RobOT cost on the synthetic sets of bench/density.py (never on copd1's landmarks).
 
 For each set (``shared``, ``inconsistent``) and each feature setting ``radius,direction`` (mm-equivalents, see
-:mod:`RobotSlicer.Logic.features`; ``0,0`` = off):
+:mod:`RobotSlicer.Logic.ot.features`; ``0,0`` = off):
 
 - (a) ``srobot-spline`` at ``--max-points`` (features in every matching: affine pre-alignment and spline passes);
 - (b) the density method's post-processing pass: one ``fit_density`` (library defaults, from a RobOT affine on
@@ -34,10 +34,10 @@ sys.path.insert(0, str(REPO / "bench"))
 from density import SETS, SHARED  # noqa: E402
 
 from RobotSlicer.Logic import backends  # noqa: E402
-from RobotSlicer.Logic.density import fit_density  # noqa: E402
-from RobotSlicer.Logic.evaluation import tre_stats  # noqa: E402
-from RobotSlicer.Logic.features import FeatureOptions  # noqa: E402
-from RobotSlicer.Logic.pipeline import RegistrationOptions, _Run, register  # noqa: E402
+from RobotSlicer.Logic.ot.features import FeatureOptions  # noqa: E402
+from RobotSlicer.Logic.outputs.evaluation import tre_stats  # noqa: E402
+from RobotSlicer.Logic.registration.density import fit_density  # noqa: E402
+from RobotSlicer.Logic.registration.pipeline import RegistrationOptions, _Run, register  # noqa: E402
 
 
 def main() -> None:

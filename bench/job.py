@@ -31,9 +31,9 @@ import numpy as np
 os.environ["ROBOTSLICER_CACHE"] = tempfile.mkdtemp(prefix="robotslicer-bench-cache-")
 
 from RobotSlicer.Logic import io  # noqa: E402
-from RobotSlicer.Logic.config import PRESETS, build_config  # noqa: E402
-from RobotSlicer.Logic.demo import load_synthetic_pair  # noqa: E402
-from RobotSlicer.Logic.job import JobInputs, run_job  # noqa: E402
+from RobotSlicer.Logic.app.config import PRESETS, build_config  # noqa: E402
+from RobotSlicer.Logic.app.demo import load_synthetic_pair  # noqa: E402
+from RobotSlicer.Logic.app.job import JobInputs, run_job  # noqa: E402
 from RobotSlicer.Logic.progress import Reporter  # noqa: E402
 from RobotSlicer.Logic.synthetic import voxel_grid_resample  # noqa: E402
 

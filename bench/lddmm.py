@@ -2,7 +2,7 @@
 
 What is measured
 ----------------
-:func:`RobotSlicer.Logic.pipeline.register` with ``srobot-spline`` and ``srobot-lddmm`` (affine pre-alignment
+:func:`RobotSlicer.Logic.registration.register` with ``srobot-spline`` and ``srobot-lddmm`` (affine pre-alignment
 included in both; the pipeline's default options unless given: lung kernel 3/6/9 mm; LDDMM on 1,000 farthest-point
 control points, a 4,000-point data term, RK4 with 5 steps, 10 L-BFGS evaluations from the first-order momentum,
 refitted at the reaches of ``lddmm_reaches``),
@@ -47,14 +47,14 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from robot_matching import default_shared, make_pair  # noqa: E402 (the bench folder is not a package)
 
+from RobotSlicer.Logic.app.demo import load_synthetic_pair  # noqa: E402
 from RobotSlicer.Logic.cloud import VesselCloud  # noqa: E402
-from RobotSlicer.Logic.demo import load_synthetic_pair  # noqa: E402
 from RobotSlicer.Logic.kernels import MultiGaussianKernel  # noqa: E402
-from RobotSlicer.Logic.lddmm import LddmmFitOptions, fit_lddmm  # noqa: E402
-from RobotSlicer.Logic.models import ComposedTransform, fit_spline  # noqa: E402
-from RobotSlicer.Logic.ot import RobotMatching  # noqa: E402
-from RobotSlicer.Logic.pipeline import RegistrationOptions, register  # noqa: E402
+from RobotSlicer.Logic.ot.matching import RobotMatching  # noqa: E402
+from RobotSlicer.Logic.registration.pipeline import RegistrationOptions, register  # noqa: E402
 from RobotSlicer.Logic.synthetic.toy import cube_points, sphere_points  # noqa: E402
+from RobotSlicer.Logic.transforms import ComposedTransform, fit_spline  # noqa: E402
+from RobotSlicer.Logic.transforms.lddmm import LddmmFitOptions, fit_lddmm  # noqa: E402
 
 PAPER_GPU_S = {"srobot-spline": 2.77, "srobot-lddmm": 42.3}
 

@@ -15,8 +15,8 @@ Datasets (``--datasets``, default all three):
   :func:`~RobotSlicer.Logic.particles.extract_particles` (lung masks segmented from the CT, as ``robotslicer demo``;
   default particle parameters; the particle cache is used, the extraction time is printed, not tabulated).
 
-Methods (``--methods``, default every name of :data:`RobotSlicer.Logic.pipeline.METHODS`): each is
-:func:`RobotSlicer.Logic.pipeline.register` with the ``lung`` preset's registration options (``--max-points``: the
+Methods (``--methods``, default every name of :data:`RobotSlicer.Logic.registration.pipeline.METHODS`): each is
+:func:`RobotSlicer.Logic.registration.register` with the ``lung`` preset's registration options (``--max-points``: the
 matchings use a seeded subset of at most that many points of each cloud; default all), as ``robotslicer register``.
 
 Peers (``--peers``, default all five), in the same table; ``--max-points`` applies to the ICPs as well:
@@ -33,11 +33,11 @@ Peers (``--peers``, default all five), in the same table; ``--max-points`` appli
 - ``icp-rigid``: Open3D ``registration_icp``, point to point, from the centroid alignment, at correspondence
   distances 20, 10 then 5 mm (the reaches of the ``srobot-spline`` passes), at most 50 iterations each.
 - ``icp-affine``: Open3D has no affine ICP: the same loop written here with scipy's cKDTree (nearest fixed point of
-  each moving point within the distance) and the library's :func:`~RobotSlicer.Logic.models.fit_affine`.
+  each moving point within the distance) and the library's :func:`~RobotSlicer.Logic.transforms.fit_affine`.
 
 Columns: TRE (mm) of phi(moving landmarks) against the fixed landmarks: mean, median, p75, p95, share under 2 and
-5 mm (:func:`RobotSlicer.Logic.evaluation.tre_summary`); ``jac min`` and ``folded`` (share of voxels with det D phi
-<= 0) from :func:`RobotSlicer.Logic.transfer.quality` over the moving cloud's box at the ``lung`` preset's
+5 mm (:func:`RobotSlicer.Logic.outputs.evaluation.tre_summary`); ``jac min`` and ``folded`` (share of voxels with det
+D phi <= 0) from :func:`RobotSlicer.Logic.outputs.transfer.quality` over the moving cloud's box at the ``lung`` preset's
 ``quality_spacing`` (8 mm), splines sampled as the register job does (only for transforms with a Jacobian: not for
 ``nn`` / ``robot-raw``, whose nearest-neighbour extension is piecewise constant); wall time per stage (the
 ``timings_s`` of the registration result: matching, fit, ...; for the peers their own step) and the total, in s;
@@ -90,8 +90,8 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from RobotSlicer.Logic.cloud import VesselCloud  # noqa: E402
-from RobotSlicer.Logic.evaluation import tre_summary  # noqa: E402
-from RobotSlicer.Logic.models import (  # noqa: E402
+from RobotSlicer.Logic.outputs.evaluation import tre_summary  # noqa: E402
+from RobotSlicer.Logic.transforms import (  # noqa: E402
     AffineTransform,
     ComposedTransform,
     NearestNeighbourTransform,
@@ -214,7 +214,7 @@ def icp_affine(moving: np.ndarray, fixed: np.ndarray, distances: tuple[float, ..
                iterations: int = ICP_ITERATIONS, settle_mm: float = 0.05) -> AffineTransform:
     """Affine ICP of ``moving`` onto ``fixed`` ((N, 3) mm): from the centroid alignment, per correspondence distance,
     nearest fixed point of each warped moving point (cKDTree), pairs closer than the distance fitted by
-    :func:`~RobotSlicer.Logic.models.fit_affine`, until no point moves by ``settle_mm`` or after ``iterations``."""
+    :func:`~RobotSlicer.Logic.transforms.fit_affine`, until no point moves by ``settle_mm`` or after ``iterations``."""
     from scipy.spatial import cKDTree
 
     tree = cKDTree(fixed)
@@ -272,7 +272,7 @@ def load_copd1(shared: Path) -> Case:
 
 
 def load_shared_pair(shared: Path, seed: int, n_landmarks: int) -> Case:
-    from RobotSlicer.Logic.demo import load_synthetic_pair
+    from RobotSlicer.Logic.app.demo import load_synthetic_pair
 
     source, target = load_synthetic_pair(shared / "data" / "synthetic_vessel_pair")
     idx = np.sort(np.random.default_rng(seed).choice(len(source), size=min(n_landmarks, len(source)),
@@ -328,7 +328,7 @@ def has_jacobian(transform: Transform) -> bool:
 def evaluate(case: Case, method: str, transform: Transform, timings: dict, points: str,
              quality_spacing: float) -> Row:
     """TRE of ``transform`` on the case's landmarks and the register job's quality summary."""
-    from RobotSlicer.Logic.transfer import dense_view, quality
+    from RobotSlicer.Logic.outputs.transfer import dense_view, quality
 
     warped = np.asarray(transform.transform_points(np.asarray(case.landmarks_moving, dtype=np.float64)))
     row = Row(case.name, method, tre_summary(warped, case.landmarks_fixed), timings_s=timings, points=points)
@@ -340,7 +340,7 @@ def evaluate(case: Case, method: str, transform: Transform, timings: dict, point
 
 
 def run_method(case: Case, method: str, options, quality_spacing: float) -> Row:
-    from RobotSlicer.Logic.pipeline import register
+    from RobotSlicer.Logic.registration.pipeline import register
 
     result = register(case.moving, case.fixed, method, options)
     n = options.max_points
@@ -431,8 +431,8 @@ def _names(text: str | None, known: tuple[str, ...], what: str) -> tuple[str, ..
 
 
 def main(argv: list[str] | None = None) -> int:
-    from RobotSlicer.Logic.config import AUTO_METHOD, build_config
-    from RobotSlicer.Logic.pipeline import METHODS
+    from RobotSlicer.Logic.app.config import AUTO_METHOD, build_config
+    from RobotSlicer.Logic.registration.pipeline import METHODS
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--datasets", help=f"comma-separated among {', '.join(DATASETS)} (default all)")

@@ -9,18 +9,18 @@ iterations at ``eps = blur^2`` and the matching ``(v, w)`` -- on float32 CPU tor
 - ``tensorized``: dense (row-chunked) torch; run only where N x M <= 1e8 pairs, else "skip (does not fit)";
 - ``online``: KeOps reductions, O(N + M) memory;
 - ``multiscale``: GeomLoss multiscale warm start, then KeOps;
-- ``sparse``: the truncated multiscale Sinkhorn of :mod:`RobotSlicer.Logic.sparse_ot` (scipy, CPU).
+- ``sparse``: the truncated multiscale Sinkhorn of :mod:`RobotSlicer.Logic.ot.sparse` (scipy, CPU).
 
 and two baselines at the same size:
 
 - ``POT``: ``ot.sinkhorn(method="sinkhorn_log")`` (POT's torch backend, float32) on the dense N x M cost
   ``|x_i - y_j|^2 / 2`` with ``reg = blur^2`` from a cold start, then ``v = P y / P 1 - x`` from the explicit plan.
   The timing includes building the cost and the matching. Run up to 10k points, else "skip".
-- ``NN``: :func:`RobotSlicer.Logic.projection.nearest_neighbour_matching` (scipy cKDTree, tree build included).
+- ``NN``: :func:`RobotSlicer.Logic.ot.projection.nearest_neighbour_matching` (scipy cKDTree, tree build included).
 
 Data: the shared synthetic lung vessel pair (``<shared>/data/synthetic_vessel_pair``, 30,000 points each, read in mm
-by :func:`RobotSlicer.Logic.demo.load_synthetic_pair`; source = moving, target = fixed, point i of one corresponds to
-point i of the other). Smaller sizes take one seeded random subset of indices (the same indices in both clouds, so
+by :func:`RobotSlicer.Logic.app.demo.load_synthetic_pair`; source = moving, target = fixed, point i of one corresponds
+to point i of the other). Smaller sizes take one seeded random subset of indices (the same indices in both clouds, so
 the correspondence is kept); larger sizes add copies of every point with a seeded Gaussian jitter (``--jitter``,
 default 0.5 mm per coordinate, independent in the two clouds; the radius is copied too), then take a seeded subset
 if the size is not a multiple of 30,000. These denser clouds have more pairs per point within a few blur: at blur
@@ -44,7 +44,7 @@ Sinkhorn iterations are capped by ``--max-iter`` (``--peer-max-iter`` for the te
 backends when given: 0 times GeomLoss's own epsilon-scaling, the potentials GeomLoss returns, without the layer's
 convergence loop -- the cheapest the peers can be; on these clouds at blur 1 mm they then stop at residuals of
 0.1-0.5) and stop at ``--tol`` on the relative L1 marginal violation of the
-plan (:func:`RobotSlicer.Logic.ot.marginal_residual`); the table prints the residual reached and whether it met
+plan (:func:`RobotSlicer.Logic.ot.matching.marginal_residual`); the table prints the residual reached and whether it met
 ``tol``, so that the reader sees how converged each timing is. The matchings are compared with a reference: the RobOT
 row with the smallest residual at that size.
 
@@ -101,8 +101,8 @@ def make_pair(shared: Path, size: int, seed: int, jitter: float, growth: str = "
     """Source (moving) and target (fixed) clouds of ``size`` points in mm, point i corresponding to point i; above
     the pair's size, jittered copies of every point (``growth="jitter"``) or translated copies of the pair
     (``"tile"``)."""
+    from RobotSlicer.Logic.app.demo import load_synthetic_pair
     from RobotSlicer.Logic.cloud import VesselCloud
-    from RobotSlicer.Logic.demo import load_synthetic_pair
 
     source, target = load_synthetic_pair(shared / "data" / "synthetic_vessel_pair")
     rng = np.random.default_rng(seed)
@@ -178,7 +178,7 @@ def _tensors(source: Any, target: Any) -> dict[str, Any]:
 
 
 def _run_robot(method: str, data: dict[str, Any], args: argparse.Namespace) -> tuple[Any, dict[str, Any]]:
-    from RobotSlicer.Logic.ot import RobotMatching
+    from RobotSlicer.Logic.ot.matching import RobotMatching
 
     layer = RobotMatching(blur=args.blur, reach=None, backend=method, normalize=True, tol=args.tol,
                           max_iter=_max_iter(method, args))
@@ -215,7 +215,7 @@ def _run_pot(data: dict[str, Any], args: argparse.Namespace) -> tuple[Any, dict[
 
 
 def _run_nn(data: dict[str, Any]) -> tuple[Any, dict[str, Any]]:
-    from RobotSlicer.Logic.projection import nearest_neighbour_matching
+    from RobotSlicer.Logic.ot.projection import nearest_neighbour_matching
 
     v, _ = nearest_neighbour_matching(data["x"], data["y"], alpha=data["alpha"])
     return v, {"backend": "scipy cKDTree"}

@@ -49,7 +49,7 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     torch.set_num_threads(args.threads)
-    from RobotSlicer.Logic.demo import load_synthetic_pair
+    from RobotSlicer.Logic.app.demo import load_synthetic_pair
     from RobotSlicer.Logic.synthetic.augmentation import AugmentationParameters, augment_pair
     from RobotSlicer.Logic.synthetic.pair import make_breathing_pair, write_breathing_pair
     from RobotSlicer.Logic.synthetic.trees import grow_tree

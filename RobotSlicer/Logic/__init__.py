@@ -5,7 +5,9 @@ Coordinates are world mm in LPS; phi maps moving (exhale) points to fixed (inhal
 
 from .cloud import VesselCloud
 from .kernels import LUNG_KERNEL, GaussianKernel, MultiGaussianKernel
-from .models import (
+from .ot import MatchingResult, Potentials, RobotMatching, nearest_neighbour_matching, robot_matching
+from .registration import METHODS, RegistrationOptions, RegistrationResult, register
+from .transforms import (
     AffineTransform,
     ComposedTransform,
     NearestNeighbourTransform,
@@ -16,9 +18,6 @@ from .models import (
     fit_rigid,
     fit_spline,
 )
-from .ot import MatchingResult, Potentials, RobotMatching, robot_matching
-from .pipeline import METHODS, RegistrationOptions, RegistrationResult, register
-from .projection import nearest_neighbour_matching
 
 __all__ = [
     "LUNG_KERNEL", "METHODS", "AffineTransform", "ComposedTransform", "GaussianKernel", "MatchingResult",

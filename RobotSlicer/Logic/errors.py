@@ -4,7 +4,7 @@ Every check of a value, a file or a combination of arguments that the caller gav
 message that starts with the argument's name, ``"blur: must be a positive finite number, got -1.0"``. Any other
 exception (``ValueError`` included) is a bug or an environment failure. The ``robotslicer`` command maps an
 ``InputError`` to exit code 2 and one line naming its flag, anything else to exit code 1 with the traceback
-(:mod:`RobotSlicer.Logic.cli`).
+(:mod:`RobotSlicer.Logic.app.cli`).
 """
 
 from __future__ import annotations

@@ -3,7 +3,7 @@
 A job is a sequence of named, timed **stages** (``extract moving``, ``registration``, ``transfer`` ...). A
 :class:`Reporter` shows each stage as a tqdm bar on stderr (off with ``--quiet`` or ``--log-json``, and when stderr is
 not a terminal), logs its start and end, adds its duration to ``timings_s``, and turns the library's progress messages
-(the ``progress`` callbacks of :func:`~RobotSlicer.Logic.pipeline.register` and
+(the ``progress`` callbacks of :func:`~RobotSlicer.Logic.registration.pipeline.register` and
 :func:`~RobotSlicer.Logic.particles.extract_particles`) into log records.
 
 ``robotslicer --log-json`` writes one JSON object per line on stderr, the protocol of the Slicer worker process:
@@ -31,7 +31,7 @@ from dataclasses import dataclass, field
 from tqdm import tqdm
 
 LOGGER = logging.getLogger("robotslicer")
-#: The library's module loggers (``RobotSlicer.Logic.ot`` ...), routed like :data:`LOGGER`.
+#: The library's module loggers (``RobotSlicer.Logic.ot.matching`` ...), routed like :data:`LOGGER`.
 LIBRARY_LOGGER = logging.getLogger("RobotSlicer")
 #: Extra fields a log record may carry into its JSON line.
 JSON_FIELDS = ("event", "stage", "status", "seconds", "fraction", "exit_code", "traceback")

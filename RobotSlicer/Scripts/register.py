@@ -2,7 +2,7 @@
 
 ``Slicer --no-main-window --python-script RobotSlicer/Scripts/register.py -- OPTIONS [--mrb scene.mrb]``
 
-OPTIONS are exactly those of ``robotslicer register`` (parsed by :func:`RobotSlicer.Logic.cli.build_parser`):
+OPTIONS are exactly those of ``robotslicer register`` (parsed by :func:`RobotSlicer.Logic.app.cli.build_parser`):
 ``--moving``, ``--fixed``, ``--out`` and the rest. The registration runs in the module's worker process, as from the
 GUI, and writes ``--out`` as the command does; then the fixed and moving clouds (model nodes coloured by radius),
 (or CT volumes), the landmarks, the transform (ITK displacement field, "from parent") with the moving cloud or CT
@@ -63,7 +63,8 @@ def main(argv: list[str]) -> int:
         return 2
     logic = module.RobotSlicerLogic()
     logic.ensureDependencies(confirm=False)
-    from RobotSlicer.Logic import cli, io
+    from RobotSlicer.Logic import io
+    from RobotSlicer.Logic.app import cli
     from RobotSlicer.Logic.io.files import full_suffix
 
     try:

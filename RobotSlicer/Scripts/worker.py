@@ -62,6 +62,6 @@ if __name__ == "__main__":
             importlib.import_module(name)
         except ImportError:  # the command reports its missing dependencies itself
             pass
-    from RobotSlicer.Logic.cli import main
+    from RobotSlicer.Logic.app.cli import main
 
     sys.exit(main(["--log-json", *sys.argv[1:]]))

@@ -4,7 +4,7 @@ The module keeps its settings in a parameter node (``parameterNodeWrapper``) so 
 the ``.ui`` file binds each widget to a field through its ``SlicerParameterName`` property. Every scalar field that
 reaches the registration is one :class:`Parameter` here, with the ``robotslicer register`` / ``extract`` option it
 is passed as, so the GUI, the headless script and the command line share one set of arguments
-(:func:`RobotSlicer.Logic.cli.build_parser`). Units are those of the command line: mm for ``blur``, ``reach`` and
+(:func:`RobotSlicer.Logic.app.cli.build_parser`). Units are those of the command line: mm for ``blur``, ``reach`` and
 spacings.
 
 This module needs only the standard library: the Slicer module declares its parameter node from these tables before
@@ -134,7 +134,7 @@ def headless_arguments(argv: Sequence[str]) -> tuple[str | None, list[str]]:
     """Split the headless script's arguments into ``--mrb SCENE.mrb`` and the ``robotslicer register`` options.
 
     Slicer passes what follows ``--python-script register.py``, with or without a ``--`` separator. The rest is
-    left to :func:`RobotSlicer.Logic.cli.build_parser`, so the script takes exactly the command's options.
+    left to :func:`RobotSlicer.Logic.app.cli.build_parser`, so the script takes exactly the command's options.
     """
     argv = list(argv)
     if argv[:1] == ["--"]:

@@ -39,8 +39,8 @@ from pathlib import Path
 import numpy as np
 
 from ..cloud import VesselCloud
-from ..models import fit_affine
 from ..synthetic import AugmentationParameters, BreathingMotion, LungPair, augment_pair, grow_tree
+from ..transforms import fit_affine
 
 #: First validation seed; training seeds are below it.
 VALIDATION_SEED_BASE = 1_000_000_000
@@ -86,7 +86,7 @@ class TrainingPair:
 @functools.lru_cache(maxsize=4)
 def load_shared_tree(folder: str) -> VesselCloud:
     """The source cloud of the shared synthetic pair (mm, radius in mm)."""
-    from ..demo import load_synthetic_pair
+    from ..app.demo import load_synthetic_pair
 
     return load_synthetic_pair(Path(folder))[0]
 

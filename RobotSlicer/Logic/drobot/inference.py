@@ -1,20 +1,20 @@
 r"""A trained D-RobOT network as a transform (step 2 of D-RobOT, between the RobOT pre-alignment and post-processing).
 
 :func:`deep_transform` samples ``levels[0]`` points of each (pre-aligned) cloud (:func:`sample_cloud`), runs the
-network in eval mode and turns its output into a :class:`~RobotSlicer.Logic.models.Transform` of the moving space
+network in eval mode and turns its output into a :class:`~RobotSlicer.Logic.transforms.Transform` of the moving space
 (mm, LPS), for one of the deformation models:
 
 - ``raw``: the level-0 flow ``Delta x_i`` at the sampled moving points, extended to any point by its nearest sampled
-  point (:class:`~RobotSlicer.Logic.models.NearestNeighbourTransform`: exact at the samples, piecewise constant
+  point (:class:`~RobotSlicer.Logic.transforms.NearestNeighbourTransform`: exact at the samples, piecewise constant
   elsewhere, no Jacobian);
 - ``spline``: ``x + sum_l k(x, c_l) Delta c_l / sum_l k(x, c_l)`` on the ``C`` control points
-  (:class:`~RobotSlicer.Logic.models.SplineTransform`, the lung multi-Gaussian kernel);
+  (:class:`~RobotSlicer.Logic.transforms.SplineTransform`, the lung multi-Gaussian kernel);
 - ``lddmm``: the diffeomorphism of Eq. ``shooting`` on the same control points whose geodesic fits the spline's
   displacements at the sampled moving points (radius weights, regularisation ``lddmm_reg``): the first-order
-  momentum :func:`~RobotSlicer.Logic.lddmm.linearized_momentum` (``lddmm_iterations = 0``, the default: one linear
-  solve), or that many L-BFGS evaluations of :func:`~RobotSlicer.Logic.lddmm.fit_lddmm` from it (minutes on a CPU);
-  the geodesic is integrated by RK4 in ``lddmm_steps`` steps (default 3, against 5 in
-  :class:`~RobotSlicer.Logic.lddmm.LddmmFitOptions`: the post-processing flows every point of the cloud).
+  momentum :func:`~RobotSlicer.Logic.transforms.lddmm.linearized_momentum` (``lddmm_iterations = 0``, the default: one
+  linear solve), or that many L-BFGS evaluations of :func:`~RobotSlicer.Logic.transforms.lddmm.fit_lddmm` from it
+  (minutes on a CPU); the geodesic is integrated by RK4 in ``lddmm_steps`` steps (default 3, against 5 in
+  :class:`~RobotSlicer.Logic.transforms.lddmm.LddmmFitOptions`: the post-processing flows every point of the cloud).
   The shipped network is trained with the spline model; this is its projection on diffeomorphisms, not a network
   trained through the shooting.
 """
@@ -32,13 +32,13 @@ import torch
 
 from ..cloud import VesselCloud
 from ..errors import InputError
-from ..lddmm import Integrator, LddmmFitOptions, LddmmTransform, fit_lddmm, linearized_momentum
-from ..models import NearestNeighbourTransform, SplineTransform, Transform
+from ..transforms import NearestNeighbourTransform, SplineTransform, Transform
+from ..transforms.lddmm import Integrator, LddmmFitOptions, LddmmTransform, fit_lddmm, linearized_momentum
 from .network import DrobotNet, Prediction
 from .weights import DEFAULT_RECORD, load_network
 
 if TYPE_CHECKING:
-    from ..pipeline import _Run
+    from ..registration.pipeline import _Run
 
 log = logging.getLogger(__name__)
 
@@ -113,8 +113,8 @@ def _cached_network(record: str, device: str) -> DrobotNet:
 
 def drobot_prealign(run: _Run, moving: VesselCloud, fixed: VesselCloud, blur: float | None) -> Transform:
     """Step 1 of D-RobOT on a prepared run: the affine RobOT pre-alignment of ``density``
-    (:func:`~RobotSlicer.Logic.pipeline.prealign_affine`)."""
-    from ..pipeline import prealign_affine
+    (:func:`~RobotSlicer.Logic.registration.pipeline.prealign_affine`)."""
+    from ..registration.pipeline import prealign_affine
 
     return prealign_affine(run, moving, fixed, blur)
 
@@ -143,6 +143,6 @@ def drobot_deform(run: _Run, prealign: Transform | None, moving: VesselCloud, fi
 
 def drobot_register(run: _Run, moving: VesselCloud, fixed: VesselCloud, deformation: str,
                     blur: float | None) -> Transform:
-    """The ``drobot-*`` methods of :func:`~RobotSlicer.Logic.pipeline.register`: :func:`drobot_prealign`, then
+    """The ``drobot-*`` methods of :func:`~RobotSlicer.Logic.registration.register`: :func:`drobot_prealign`, then
     :func:`drobot_deform`."""
     return drobot_deform(run, drobot_prealign(run, moving, fixed, blur), moving, fixed, deformation)

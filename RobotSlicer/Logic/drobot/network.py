@@ -28,7 +28,7 @@ A small multiscale point network in the spirit of the paper's modified PointPWC-
 
          Morph(Delta c, x) = x + sum_l k(x, c_l) Delta c_l / sum_l k(x, c_l)
 
-     (the library's :class:`~RobotSlicer.Logic.models.SplineTransform` with unit weights; normalised, so that the
+     (the library's :class:`~RobotSlicer.Logic.transforms.SplineTransform` with unit weights; normalised, so that the
      field does not depend on the local density of control points);
    - ``lddmm``: see :mod:`.inference` (the spline's displacements at the level-0 points are projected on a geodesic
      of the same kernel and control points).

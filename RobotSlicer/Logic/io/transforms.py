@@ -28,7 +28,7 @@ import SimpleITK as sitk  # noqa: N813 (the library's own spelling)
 import torch
 
 from ..errors import InputError
-from ..models import AffineTransform, Transform
+from ..transforms import AffineTransform, Transform
 from .files import atomic_output, error_message, existing_file, full_suffix, log
 from .volumes import ImageGeometry, read_image
 

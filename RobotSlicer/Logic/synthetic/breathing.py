@@ -35,7 +35,7 @@ from scipy.optimize import brentq
 
 from ..arrays import check_non_negative
 from ..errors import InputError
-from ..models import Transform
+from ..transforms import Transform
 from .grid import VolumeGrid
 from .trees import LungPair
 
@@ -211,7 +211,7 @@ class BreathingMotion:
 
 
 class BreathingTransform(Transform):
-    """A :class:`BreathingMotion` as a library :class:`~RobotSlicer.Logic.models.Transform` (exhale -> inhale):
+    """A :class:`BreathingMotion` as a library :class:`~RobotSlicer.Logic.transforms.Transform` (exhale -> inhale):
     the ground-truth phi of a synthetic pair, to compose with or compare against registration results."""
 
     def __init__(self, motion: BreathingMotion) -> None:

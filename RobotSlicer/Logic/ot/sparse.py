@@ -1,0 +1,907 @@
+r"""Truncated multiscale Sinkhorn: the sparse CPU backend of the RobOT matching layer.
+
+At the blur scales that matter for lung vessels (about the sampling distance, 1 mm) the entropic plan of
+Eq. ``trans_plan``, ``pi_ij = alpha_i beta_j exp[(f_i + g_j - C_ij) / eps]`` with ``C_ij = |p_i - q_j|^2 / 2``, is
+extremely sparse. This module solves the unbalanced problem of Eq. ``unbalanced_Sinkhorn`` on the pairs that carry
+mass only, in the spirit of Schmitzer's stabilised sparse scaling (SIAM J. Sci. Comput. 2019):
+
+**Truncation.** With the log-masses folded into the potentials, ``f'_i = f_i + eps log alpha_i`` and
+``g'_j = g_j + eps log beta_j`` (masses normalised to 1), a pair is kept when::
+
+    C_ij - f'_i - g'_j <= (truncation + slack + log max(N, M)) * eps                    (support)
+
+so that every dropped term weighs less than ``exp(-(truncation + slack))`` times a uniform share of its row
+(``exp(-22) = 2.8e-10``). The support is found exactly, by lifted KD-tree queries
+(:mod:`RobotSlicer.Logic.ot.support_index`).
+
+**Stabilised scaling.** The potentials ``(f^b, g^b)`` the support was built with are absorbed into the kernel
+``K_ij = exp[(f^b_i + g^b_j - C_ij) / eps]`` (a scipy CSR matrix), and the Sinkhorn updates act on scaling vectors,
+``f = f^b + eps log u``, ``g = g^b + eps log v``, with ``lambda = 1 / (1 + eps / rho)`` (1 when balanced)::
+
+    f_i <- lambda f^b_i - lambda eps log sum_j K_ij beta_j v_j
+    g_j <- lambda g^b_j - lambda eps log sum_i K_ij alpha_i u_i
+
+which is the log-domain update of :mod:`RobotSlicer.Logic.ot.matching` restricted to the support. The support stays
+valid while every pair outside it still satisfies ``C - f - g > truncation * eps``; since those pairs had
+``C - f^b - g^b > (truncation + slack) eps^b`` when it was built, it is enough that
+``max(f - f^b) + max(g - g^b) <= (truncation + slack) eps^b - truncation * eps``, checked after every iteration
+(O(N + M)); once it fails by more than ``LAG * eps`` (and when the iterations end, as soon as it fails) the rows and
+columns that moved are queried again and their new pairs added (:meth:`_Level.update`), so that the iterations never
+run on a support that misses heavy pairs of the plan. (Checking only when the iterations ended let the truncated
+problem drift: vessel pieces cut off from the mass they must exchange had f rise and g fall by thousands of eps
+over 200 iterations, 20k vessel points at blur 1 mm; the update then met gaps of -3,000 eps, lowering those rows
+left whole columns with kernel entries that underflow to 0, and the next g-update took log 0.)
+
+**Multiscale epsilon-scaling.** Levels ``sigma_l = blur 2^l`` from about the diameter down: on each, both clouds are
+replaced by the mass-weighted centroids of a regular grid of cell ``2 sigma_l`` (few points, few pairs) and solved at
+``eps = sigma_l^2``; the potentials move to the next finer level by one Sinkhorn update at the finer eps against
+the coarse measures, evaluated at the finer points (:func:`_refine`). At ``eps = blur^2``
+the full clouds iterate until the marginal residual of :func:`RobotSlicer.Logic.ot.matching.marginal_residual` is below
+``tol``.
+
+**Acceleration.** Balanced Sinkhorn at small eps converges slowly: on lung vessel clouds at blur 1 mm the residual
+decays from 7.5e-3 to only 4.7e-3 between iterations 200 and 2,000 (10k points; weakly coupled vessel pieces
+exchange mass through exponentially small kernel entries; over-relaxation with a fixed omega in (1, 2) barely
+helps). The iterations are therefore Anderson-accelerated (:class:`Anderson`): about 40-70 iterations per level
+reach 1e-3.
+
+**Cell corrections.** Anderson too stalls where mass must travel between weakly coupled pieces of the clouds. On the
+first 5,000 points of the shared pair, the moving cloud's left lung holds 9.9e-4 more of the mass than the fixed
+cloud's, and that mass can only cross on pairs of 74 mm and more (C > 2,700 eps at blur 1 mm). The residual is at
+least twice the error of the net flow between the lungs, a mode that Sinkhorn's local updates move by a fraction of
+about (flow between the lungs) / (mass of a lung) ~ 1e-3 per iteration: the residual sat at 1.5e-3 and 1.1e-3 on
+the levels of sigma 4 and 2 (83 iterations, and 100: the cap), and at 1.35e-3 on the full clouds for hundreds of
+iterations (600-700 in all, with the support updates' exact timing).
+The same clouds with the lungs' masses made equal converge in 52, with twice the imbalance in 78; the first 2,000
+points (imbalance 5.2e-4 < tol / 2) in 79, but in 831 once made equal (then a flow that the coarse levels set up must
+be undone), 84 with twice the imbalance. When balanced iterations did not
+halve their residual over ``STALL`` iterations, the potentials are therefore corrected by the shifts, constant on
+the cells of a grid of ``CELL`` sigma, that maximise the dual objective over that subspace
+(:meth:`_Level.cell_correction`): a small concave problem on the plan summed over the cells, solved by Newton
+(:func:`cell_scaling`) -- a two-level (aggregation) correction of the modes that the local updates hardly move.
+Fine (coarse) iterations on the first 2,000, 3,000, 5,000, 8,000, 10,000, 20,000 points: 79 (151) 70 (152)
+687 (217) 66 (123) 58 (171) 69 (134) -> 79 (151) 70 (152) 45 (202) 66 (123) 56 (171) 69 (134) with 0 0 2 0 1 0
+corrections (first 5,000 points: 1.2-1.35 -> 0.4 s); the 10k-60k bench clouds do not stall (50 50 53, unchanged).
+On the first 5,000 points the corrections fire on the coarse levels, and the full clouds, refined from converged
+potentials, then need none (with ``STALL`` 20, the six variants of the lungs' masses above took 43-75 fine
+iterations).
+
+**Memory order.** Both clouds are solved sorted along a Z-order curve (:func:`spatial_order`) and the results
+mapped back: the kernel's columns of a row, and the rows of a column, are then neighbours in memory, which keeps the
+gathers of the sparse products and of the support builds in cache (the shared pair with its jittered copies lists
+every point twice, 30,000 apart). The stored pairs are kept in canonical CSR order by a two-pass counting sort
+(:func:`_csr_order`).
+
+A problem whose support is not sparse (blur comparable to the clouds, see ``max_pairs_per_point``) raises
+:class:`SparseUnavailableError`; the matching layer then falls back to an exact backend.
+
+Everything here runs in float64 numpy without autograd; the differentiable reductions on the final support are the
+torch functions at the end of the module.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse
+import scipy.sparse.linalg
+import torch
+
+from .support_index import BlockIndex, cell_index, indexed_pairs, joined
+
+log = logging.getLogger(__name__)
+
+#: Pairs with ``C - f' - g' > TRUNCATION * eps`` are dropped (relative weight below exp(-14) = 8e-7).
+TRUNCATION = 14.0
+#: Extra margin, in units of eps, with which a support is built so that it survives small potential updates
+#: (60k vessel points, blur 1 mm: 2 4 6 8 12 -> 10.3 12.7 11.1 8.5 9.6 s, 3 or 2 fine supports of 2.9-4.9M pairs).
+SLACK = 8.0
+#: Extra margin, in units of eps, of the fixed points kept near each cube of moving points by the support's query
+#: index (:class:`BlockIndex`), which serves the later updates until the potentials moved by more (60k vessel
+#: points, blur 1 mm, 7 fine updates: 60 100 150 -> 2 0 0 index rebuilds, updates 1.5 0.9 0.8 s, with larger trees).
+INDEX_SLACK = 100.0
+#: Above this many kept pairs per point the plan is "not sparse": use an exact backend.
+MAX_PAIRS_PER_POINT = 500
+#: ... or more than this fraction of all N x M pairs.
+DENSE_FRACTION = 0.25
+#: During the iterations the support is updated once the potentials exceed its validity bound by LAG * eps: the
+#: pairs it misses then still have C - f' - g' > (TRUNCATION - LAG) eps (at most a uniform share of their row);
+#: when the iterations end the bound itself must hold (60k vessel points, blur 1 mm: 0 4 8 14 30 -> 52 14 11 7 5
+#: fine updates, 53 fine iterations, 14.2 8.2 9.9 7.5 8.0 s; 20k: 64 13 8 6 3 updates, 64 66 63 69 91 iterations).
+LAG = 14.0
+#: Rows or columns whose smallest gap is below -OVERSHOOT eps have their potential lowered (stale restarts).
+OVERSHOOT = 100.0
+#: Potentials are re-absorbed into the kernel when they moved by more than ABSORB * eps (checked before each
+#: half-step: an extrapolated f can jump), so that the scalings ``exp((f - f^b) / eps)`` stay far from float64
+#: overflow (e^709); each absorption costs a pass over all pairs and merges the pending ones (60k vessel points,
+#: blur 1 mm: 30 -> 100, fine absorptions of ~80 ms each 5 -> 1, sparse_potentials 4.90 -> 4.47 s in one process;
+#: without the check before the g-update the demo's first matchings overflowed and fell back to KeOps).
+ABSORB = 100.0
+#: The extrapolation to a finer level sums over the coarse pairs with gap below EXTEND * eps (weight > 2e-9).
+EXTEND = 20.0
+#: Iterates kept by the Anderson acceleration of the Sinkhorn iterations (0: plain Sinkhorn).
+MEMORY = 8
+#: The acceleration restarts when the marginal residual exceeds this factor times the best one reached.
+RESTART = 2.0
+#: Most Sinkhorn iterations per coarse level.
+COARSE_ITER = 100
+#: Balanced iterations whose residual did not halve over the last STALL iterations get a cell correction
+#: (:meth:`_Level.cell_correction`; fine iterations on the first 2,000 / 5,000 points of the shared pair: 10 20 30 40
+#: -> 58/48 66/43 82/44 79/45; with 10 it fires on the 60k bench clouds too, 53 -> 55 fine and 106 -> 117 coarse
+#: iterations. A correction costs about as much as 4-8 fine iterations (0.2-0.4 s on 10k-20k points), and at 20 or
+#: 30 it also fired on problems that converge anyway: on the first 2,000 / 3,000 / 8,000 / 10,000 / 20,000 points
+#: 20 30 40 -> 3/1/1/3/2, 2/0/1/1/1 and 0/0/0/1/0 corrections, with about the same iteration counts).
+STALL = 40
+#: Edge of the cells of that correction, in units of the level's sigma (first 5,000 points: 2 4 8 16 -> 94 43 109
+#: 466 fine iterations: the potentials must ramp across a lung, which cells of a few sigma follow; constant shifts
+#: on larger cells misplace the mass at their borders).
+CELL = 4.0
+#: Trust region of a cell correction: largest shift of a cell's potential, in units of eps, so that the kernel of
+#: the pairs a support update then adds stays far from overflow (first 5,000 points: 4 8 14 30 60 -> 225 115 59 43 43
+#: fine iterations; unbounded, shifts of 500 eps overflowed it at sigma 2).
+CELL_SHIFT = 30.0
+#: Newton iterations of a cell correction, and the relative tolerance and most iterations of the conjugate gradients
+#: of each Newton step (inexact Newton: 5, 1e-2, 100 or 10, 1e-4, 500 give the same iteration counts within 2; the
+#: first costs 0.4 s on the 7,430 x 7,487 cells of the first 20,000 points, the time of about 4 fine iterations).
+NEWTON_ITER = 5
+CG_TOL = 1e-2
+CG_ITER = 100
+
+
+class SparseUnavailableError(RuntimeError):
+    """No trustworthy sparse answer: the truncated plan would hold too many pairs, or the iterations broke down
+    numerically. The matching layer then runs the problem on an exact (dense) backend."""
+
+
+@dataclass
+class Support:
+    """The kept pairs ``(rows[k], cols[k])`` of an N x M plan, sorted by row (CSR order), as int64 torch tensors, and
+    (from :func:`sparse_potentials`) the plan ``pi_ij`` of Eq. ``trans_plan`` on them at the potentials returned,
+    which gives the matching without gradients in one sparse product (:func:`plan_matching`): its row masses
+    ``mass`` (float64, (N,)) and ``weights = pi_ij / mass_i`` (float64 scipy CSR; rows of 0 where no pair is kept),
+    kept apart so that rows of vanishing mass still have their averages."""
+
+    rows: torch.Tensor
+    cols: torch.Tensor
+    n: int
+    m: int
+    mass: np.ndarray | None = None
+    weights: scipy.sparse.csr_matrix | None = None
+
+    def transpose(self) -> Support:
+        """The same pairs seen from the other cloud (sorted by column; without the plan's rows)."""
+        order = torch.argsort(self.cols, stable=True)
+        return Support(rows=self.cols[order], cols=self.rows[order], n=self.m, m=self.n)
+
+    def to(self, device: torch.device) -> Support:
+        return Support(rows=self.rows.to(device), cols=self.cols.to(device), n=self.n, m=self.m, mass=self.mass,
+                       weights=self.weights)
+
+
+# ----------------------------------------------------------------------------------------------------- helpers
+def _indptr(rows: np.ndarray, n: int) -> np.ndarray:
+    """CSR row pointers of pairs sorted by row."""
+    return np.concatenate([[0], np.cumsum(np.bincount(rows, minlength=n))])
+
+
+def _counting_sort(keys: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray]:
+    """The stable permutation that sorts ``keys`` (integers in ``[0, size)``) and the start of each key's run
+    (``size + 1`` offsets): one counting sort, scipy's CSR -> CSC conversion of the matrix with one entry per key
+    (which lists the entries of each column by increasing row). A comparison sort of 4M keys costs ~4x more."""
+    count = len(keys)
+    index = np.int32 if max(count, size) < 2**31 - 1 else np.int64
+    one_per_row = scipy.sparse.csr_matrix((np.ones(count, bool), keys.astype(index, copy=False),
+                                           np.arange(count + 1, dtype=index)), shape=(count, size))
+    by_key = one_per_row.tocsc()
+    return by_key.indices, by_key.indptr
+
+
+def _csr_order(i: np.ndarray, j: np.ndarray, n: int, m: int) -> tuple[np.ndarray, np.ndarray]:
+    """The permutation that sorts the pairs ``(i, j)`` by row, then column (a two-pass radix sort of
+    :func:`_counting_sort`), and the CSR row pointers of the sorted pairs."""
+    by_col = _counting_sort(j, m)[0]
+    by_row, indptr = _counting_sort(i[by_col], n)
+    return by_col[by_row], indptr
+
+
+def _member(sorted_keys: np.ndarray, keys: np.ndarray) -> np.ndarray:
+    """Whether each of ``keys`` is in ``sorted_keys`` (increasing)."""
+    if not sorted_keys.size:
+        return np.zeros(keys.shape, bool)
+    return sorted_keys[np.minimum(np.searchsorted(sorted_keys, keys), sorted_keys.size - 1)] == keys
+
+
+def spatial_order(points: np.ndarray, bits: int = 10) -> np.ndarray:
+    """The permutation that sorts ``points`` (N, D) along the Z-order (Morton) curve of the grid of ``2^bits`` cells
+    per axis spanning their bounding box: points close in space end up close in memory, so that the gathers of the
+    sparse mat-vecs (``K v`` reads ``v`` at the columns of each row) and of the support builds stay in cache."""
+    bits = min(bits, 62 // max(points.shape[1], 1))  # the interleaved code fits an int64
+    extent = float(np.ptp(points, axis=0).max()) if len(points) else 0.0
+    scale = (2**bits - 1) / extent if extent > 0 else 0.0
+    cell = ((points - points.min(0)) * scale).astype(np.int64)  # 0 .. 2^bits - 1 on each axis
+    code = np.zeros(len(points), np.int64)
+    for bit in range(bits):
+        for axis in range(points.shape[1]):
+            code |= ((cell[:, axis] >> bit) & 1) << (bit * points.shape[1] + axis)
+    return np.argsort(code, kind="stable")
+
+
+@dataclass
+class Grid:
+    """One level of the multiscale hierarchy: mass-weighted centroids of the points in each grid cell.
+
+    ``points`` (L, D) centroids, ``mass`` (L,) summed masses, ``parent`` (N,) the cell of each finer point.
+    """
+
+    points: np.ndarray
+    mass: np.ndarray
+    parent: np.ndarray
+
+
+def grid_clusters(points: np.ndarray, mass: np.ndarray, cell: float, origin: np.ndarray) -> Grid:
+    """Cluster ``points`` (with masses) on the regular grid of spacing ``cell`` anchored at ``origin``.
+
+    Cells are nested when ``cell`` halves, so that every cell of a finer level has one parent. Centroids are
+    mass-weighted (plain means in cells of zero mass).
+    """
+    parent = cell_index(points, origin, cell)
+    total = np.bincount(parent, weights=mass)
+    w = np.where(total[parent] > 0, mass, 1.0)
+    norm = np.bincount(parent, weights=w)
+    centroids = np.stack([np.bincount(parent, weights=w * points[:, d]) for d in range(points.shape[1])], 1)
+    return Grid(points=centroids / norm[:, None], mass=total, parent=parent)
+
+
+# ------------------------------------------------------------------------------------------------------ solver
+class _Level:
+    """The truncated kernel of one (moving level, fixed level) pair and its Sinkhorn iterations (float64 numpy)."""
+
+    def __init__(self, p: np.ndarray, q: np.ndarray, a: np.ndarray, b: np.ndarray, rho: float | None,
+                 truncation: float, max_pairs: int) -> None:
+        self.p, self.q, self.a, self.b, self.rho = p, q, a, b, rho
+        self.truncation, self.max_pairs = truncation, max_pairs
+        # log-masses of the truncation test: pi_ij / alpha_i = exp(-gap_ij / eps) / alpha_i with
+        # gap = C - f - eps log alpha - g - eps log beta; log(max(N, M)) makes the test relative to a uniform share
+        self.log_a = np.log(np.maximum(a / a.sum(), 1e-300))
+        self.log_b = np.log(np.maximum(b / b.sum(), 1e-300))
+        self.log_size = math.log(max(len(a), len(b)))
+        self.rebuilds = self.updates = self.index_builds = self.cell_corrections = 0
+        self._cells: dict[float, tuple[np.ndarray, np.ndarray]] = {}  # cell of each point, by eps
+
+    # ------------------------------------------------------------------ kernel
+    def build(self, f: np.ndarray, g: np.ndarray, eps: float) -> tuple[np.ndarray, np.ndarray]:
+        """Build the support from ``(f, g)`` with margin ``(truncation + SLACK) eps`` and absorb the potentials.
+
+        Returns the potentials the support was built for: ``(f, g)``, raised where a row or column was empty and
+        lowered where they overshoot (:meth:`_lower_overshoot`).
+        """
+        t0 = time.perf_counter()
+        n, m = len(self.p), len(self.q)
+        margin = (self.truncation + SLACK) * eps
+        self.index, i, j, gap = indexed_pairs(self.p, self.q, f + eps * self.log_a, g + eps * self.log_b,
+                                              margin + eps * self.log_size, INDEX_SLACK * eps)
+        fp, gq = self.index.fp0, self.index.gq0
+        f, g = fp - eps * self.log_a, gq - eps * self.log_b
+        if i.size > self.max_pairs:
+            raise SparseUnavailableError(f"{i.size} pairs at blur {math.sqrt(eps):.3g} (limit {self.max_pairs})")
+        f, g = self._set_pairs(i, j, gap, f, g, eps)
+        self.built_margin = margin
+        self.f_built, self.g_built = f.copy(), g.copy()
+        self.absorb(f, g, eps)
+        self.rebuilds += 1
+        log.debug("sparse: support %d x %d -> %d pairs at sigma %.3g in %.3f s", n, m, i.size, math.sqrt(eps),
+                  time.perf_counter() - t0)
+        return f, g
+
+    def _set_pairs(self, i: np.ndarray, j: np.ndarray, gap: np.ndarray, f: np.ndarray, g: np.ndarray, eps: float
+                   ) -> tuple[np.ndarray, np.ndarray]:
+        """Store the pairs ``(i, j)`` (no duplicates; ``gap``: ``C - f' - g'`` at ``(f, g)``) and their costs in
+        canonical CSR order (by row, then column: :func:`_csr_order`); returns
+        ``(f, g)`` lowered where they overshoot (:meth:`_lower_overshoot`)."""
+        order, self.indptr = _csr_order(i, j, len(self.p), len(self.q))
+        self.cols, gap = j[order].astype(self.indptr.dtype), gap[order]
+        self.rows = np.repeat(np.arange(len(self.p), dtype=self.cols.dtype), np.diff(self.indptr))
+        self.keys = self.rows.astype(np.int64) * len(self.q) + self.cols  # increasing: the CSR order
+        self.pending = (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0))
+        self.cost = gap + (f + eps * self.log_a)[self.rows] + (g + eps * self.log_b)[self.cols]
+        return self._lower_overshoot(f, g, gap, eps)
+
+    def update(self, f: np.ndarray, g: np.ndarray, eps: float) -> tuple[np.ndarray, np.ndarray] | None:
+        """Make the support valid for ``(f, g)`` again by re-querying only the rows and columns that moved.
+
+        With ``df = f - f^b``, ``dg = g - g^b`` and the budget ``b = margin - truncation * eps`` of
+        :meth:`valid_for`, a pair outside the support can only have fallen below the truncation if ``df_i > t_f``
+        or ``dg_j > t_g``, for any split ``t_f + t_g = b`` (the one, among 65, with the fewest such rows and columns;
+        it follows the gauge of balanced OT). Those rows (against all columns) and columns
+        (against the other rows) are queried again with the full margin at ``(f, g)``, on the KD-trees of the
+        support's :class:`BlockIndex` (:meth:`_query_moved`), and the pairs found that are
+        not stored yet are inserted (the pairs already stored stay: a superset is harmless, and no row or column
+        can become empty). Their references become ``f``, ``g``, the others ``min(f^b + s, f)``,
+        ``min(g^b - s, g)`` with ``s = t_f - b / 2`` (only sums ``f^b_i + g^b_j`` matter), so that :meth:`valid_for`
+        holds and stays a sufficient test for every pair. The kernel keeps its absorbed potentials: only the new
+        pairs are evaluated, so that an update costs the queries plus one pass of copies over the stored pairs.
+        Returns ``(f, g)``, lowered where they overshoot on the new pairs (:meth:`_lower_overshoot`, which keeps
+        the test sufficient), or None (nothing changed) when the support would exceed its size limit: the caller
+        then rebuilds it.
+        """
+        t0 = time.perf_counter()
+        df, dg = f - self.f_built, g - self.g_built
+        budget = self.built_margin - self.truncation * eps
+        split = np.linspace(budget - dg.max(), df.max(), 65)
+        moved = (len(df) - np.searchsorted(np.sort(df), split, side="right")
+                 + len(dg) - np.searchsorted(np.sort(dg), budget - split, side="right"))
+        t_f = split[int(np.argmin(moved))]
+        moved_rows, moved_cols = df > t_f, dg > budget - t_f
+        fp, gq = f + eps * self.log_a, g + eps * self.log_b
+        bound = self.built_margin + eps * self.log_size
+        rows_a, cols_b = np.flatnonzero(moved_rows), np.flatnonzero(moved_cols)
+        i, j, gap = self._query_moved(rows_a, cols_b, moved_rows, fp, gq, bound, eps)
+        key = i * len(self.q) + j
+        order = np.argsort(key)
+        key, i, j, gap = key[order], i[order], j[order], gap[order]
+        new = ~(_member(self.keys, key) | _member(self.pending[0], key))
+        if self.keys.size + self.pending[0].size + int(new.sum()) > self.max_pairs:
+            return None
+        f_low, g_low = self._insert(i[new], j[new], gap[new], f, g, eps)
+        shift = t_f - 0.5 * budget
+        self.f_built = np.where(moved_rows, f, np.minimum(self.f_built + shift, f))
+        self.g_built = np.where(moved_cols, g, np.minimum(self.g_built - shift, g))
+        self.updates += 1
+        log.debug("sparse: support updated on %d rows and %d columns -> %d pairs (%d new) at sigma %.3g in %.3f s",
+                  rows_a.size, cols_b.size, self.keys.size + self.pending[0].size, int(new.sum()), math.sqrt(eps),
+                  time.perf_counter() - t0)
+        return f_low, g_low
+
+    def _query_moved(self, rows: np.ndarray, cols: np.ndarray, moved_rows: np.ndarray, fp: np.ndarray,
+                     gq: np.ndarray, bound: float, eps: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(i, j, gap)`` of the pairs with ``gap <= bound`` of the moved ``rows`` (with all columns) and of the
+        moved ``cols`` with the rows that did not move, from the support's :class:`BlockIndex` (rebuilt at the
+        current potentials once they moved by more than its slack)."""
+        for fresh in (False, True):
+            if fresh:
+                self.index = BlockIndex(self.p, self.q, fp, gq, bound, INDEX_SLACK * eps)
+                self.index_builds += 1
+            by_rows = self.index.query_rows(rows, fp, gq)
+            by_cols = self.index.query_cols(cols, fp, gq, ~moved_rows)
+            if by_rows is not None and by_cols is not None:
+                return joined([by_rows, by_cols])
+        raise RuntimeError("sparse support: a fresh query index exceeded its slack")
+
+    def _insert(self, i: np.ndarray, j: np.ndarray, gap: np.ndarray, f: np.ndarray, g: np.ndarray, eps: float
+                ) -> tuple[np.ndarray, np.ndarray]:
+        """Add the pairs ``(i, j)`` (not stored yet) with their gaps at ``(f, g)`` to the pending pairs, which the
+        mat-vecs add to the stored ones until :meth:`merge` moves them into the CSR arrays (inserting into the
+        arrays of millions of pairs at every update cost ~0.05 s each time on 60k points); returns ``(f, g)``
+        lowered where they overshoot on the new pairs (:meth:`_lower_overshoot`). The kernel of the new pairs is
+        taken at the absorbed potentials ``(f^b, g^b)`` like the stored ones, so that the scalings
+        ``exp((f - f^b) / eps)`` stay valid for all of them."""
+        fp, gq = f + eps * self.log_a, g + eps * self.log_b
+        cost = gap + fp[i] + gq[j]
+        key, rows, cols, costs = (np.concatenate(pair) for pair in zip(self.pending, (i * len(self.q) + j, i, j, cost),
+                                                                          strict=True))
+        order = np.argsort(key)
+        self._set_pending(key[order], rows[order], cols[order], costs[order])
+        return self._lower_overshoot(f, g, gap, eps, i, j)
+
+    def _set_pending(self, key: np.ndarray, rows: np.ndarray, cols: np.ndarray, cost: np.ndarray) -> None:
+        """Pending pairs (sorted by key ``i M + j``) and their kernel at the absorbed potentials, CSR."""
+        self.pending = (key, rows, cols, cost)
+        indptr = _indptr(rows, len(self.p))
+        values = np.exp((self.fb[rows] + self.gb[cols] - cost) / self.eps) if key.size else np.zeros(0)
+        self.pending_kernel = scipy.sparse.csr_matrix((values, cols, indptr), shape=(len(self.p), len(self.q)))
+
+    def merge(self) -> None:
+        """Insert the pending pairs into the stored CSR arrays (canonical order kept: by row, then column)."""
+        key, i, j, cost = self.pending
+        if not key.size:
+            return
+        at = np.searchsorted(self.keys, key)
+        self.indptr = self.indptr + self.pending_kernel.indptr.astype(self.indptr.dtype)
+        self.keys = np.insert(self.keys, at, key)
+        self.rows = np.insert(self.rows, at, i.astype(self.rows.dtype))
+        self.cols = np.insert(self.cols, at, j.astype(self.cols.dtype))
+        self.cost = np.insert(self.cost, at, cost)
+        self._set_kernel(np.insert(self.kernel.data, at, self.pending_kernel.data))
+        self._set_pending(*(np.zeros(0, a.dtype) for a in self.pending))
+
+    def _lower_overshoot(self, f: np.ndarray, g: np.ndarray, gap: np.ndarray, eps: float,
+                         rows: np.ndarray | None = None, cols: np.ndarray | None = None
+                         ) -> tuple[np.ndarray, np.ndarray]:
+        """Lower the potential of rows (then columns) whose smallest gap is below ``-OVERSHOOT * eps`` to make it 0.
+
+        Stale potentials (a restart after the points moved) can put ``f_i + g_j`` far above ``C_ij``, which would
+        overflow the kernel. The pair of smallest gap is in the support, so the minimum is exact; lowering a potential
+        only raises gaps, so the support stays a valid superset. ``gap``: ``C - f - eps log alpha - g - eps log beta``
+        on the support (CSR order), or on the pairs ``(rows, cols)`` only (the new pairs of :meth:`update`; the
+        stored ones had their gaps brought back above 0 by the Sinkhorn updates).
+        """
+        rows, cols = (self.rows, self.cols) if rows is None else (rows, cols)
+        # only the pairs below the threshold can lower a potential (lowering a row only raises its gaps)
+        low = np.flatnonzero(gap < -OVERSHOOT * eps)
+        if not low.size:
+            return f, g
+        rows, cols, gap = rows[low], cols[low], gap[low]
+        row_min = np.zeros(len(f))
+        np.minimum.at(row_min, rows, gap)
+        f = f + row_min
+        gap = gap - row_min[rows]
+        col_min = np.zeros(len(g))
+        np.minimum.at(col_min, cols, np.where(gap < -OVERSHOOT * eps, gap, 0.0))
+        return f, g + col_min
+
+    def absorb(self, f: np.ndarray, g: np.ndarray, eps: float) -> None:
+        """Set the kernel ``K_ij = exp[(f_i + g_j - C_ij) / eps]`` on the support (scalings back to 1)."""
+        self.merge()
+        self.fb, self.gb, self.eps = f.copy(), g.copy(), eps
+        self._set_kernel(np.exp((f[self.rows] + g[self.cols] - self.cost) / eps))
+
+    def _set_kernel(self, values: np.ndarray) -> None:
+        """The kernel: CSR with the stored pairs' structure."""
+        self.kernel = scipy.sparse.csr_matrix((values, self.cols, self.indptr), shape=(len(self.p), len(self.q)))
+
+    def valid_for(self, f: np.ndarray, g: np.ndarray, eps: float, lag: float = 0.0) -> bool:
+        """Whether every pair outside the support has ``C - f - g > truncation * eps - lag`` (see module
+        docstring)."""
+        drift = float((f - self.f_built).max() + (g - self.g_built).max())
+        return drift <= self.built_margin - self.truncation * eps + lag
+
+    # -------------------------------------------------------------- iterations
+    def row_scaling(self, f: np.ndarray) -> np.ndarray:
+        """``alpha_i u_i = alpha_i exp((f_i - f^b_i) / eps)``."""
+        return self.a * np.exp((f - self.fb) / self.eps)
+
+    def col_scaling(self, g: np.ndarray) -> np.ndarray:
+        """``beta_j v_j = beta_j exp((g_j - g^b_j) / eps)``."""
+        return self.b * np.exp((g - self.gb) / self.eps)
+
+    def row_sums(self, g: np.ndarray) -> np.ndarray:
+        """``sum_j K_ij beta_j exp((g_j - g^b_j) / eps)``: the row marginal up to the factor ``alpha_i u_i``."""
+        scaled = self.col_scaling(g)
+        sums = self.kernel @ scaled
+        return sums + self.pending_kernel @ scaled if self.pending[0].size else sums
+
+    def col_sums(self, f: np.ndarray) -> np.ndarray:
+        """``sum_i K_ij alpha_i exp((f_i - f^b_i) / eps)``: the column marginal up to the factor ``beta_j v_j``."""
+        scaled = self.row_scaling(f)
+        sums = self.kernel.T @ scaled
+        return sums + self.pending_kernel.T @ scaled if self.pending[0].size else sums
+
+    def residual(self, f: np.ndarray, sums: np.ndarray) -> float:
+        """:func:`RobotSlicer.Logic.ot.matching.marginal_residual` of the truncated plan."""
+        row = self.row_scaling(f) * sums
+        target = self.a if self.rho is None else self.a * np.exp(-f / self.rho)
+        return float(np.abs(row - target).sum() / self.a.sum())
+
+    def solve(self, f: np.ndarray, g: np.ndarray, eps: float, tol: float, max_iter: int, memory: int
+              ) -> tuple[np.ndarray, np.ndarray, float, int]:
+        """Sinkhorn iterations at ``eps`` from ``(f, g)`` until the residual is <= ``tol`` or ``max_iter``.
+
+        The support is built from the starting potentials and checked after every iteration; once the potentials
+        exceed its validity bound by ``LAG * eps`` -- when the iterations end, as soon as they exceed it -- it is
+        updated (:meth:`update`; rebuilt when that would exceed the size limit), at most once per iteration, so that
+        the potentials returned are always those of a valid support.
+        The iterations are accelerated by :class:`Anderson` with ``memory`` past iterates (0: plain Sinkhorn); an
+        update only adds pairs below the margin, which leaves the fixed-point map of the iterations unchanged up to
+        their tiny weights, so the history is kept (a rebuild resets it). Balanced iterations whose residual did not
+        halve over the last ``STALL`` ones get a cell correction (:meth:`cell_correction`; not with ``memory`` 0,
+        plain Sinkhorn), which restarts the acceleration.
+        """
+        f, g = self.build(f, g, eps)
+        lam = 1.0 if self.rho is None else 1.0 / (1.0 + eps / self.rho)
+        it = 0
+        accel = Anderson(np.sqrt(self.a / self.a.sum()), memory)
+        history: list[float] = []  # residuals since the start or the last cell correction
+        while True:
+            self.rebase(f, g, eps)
+            sums = self.row_sums(g)
+            residual = self.residual(f, sums)
+            if not math.isfinite(residual):
+                raise SparseUnavailableError(f"non-finite marginal residual after {it} iterations at blur "
+                                             f"{math.sqrt(eps):.3g}")
+            done = residual <= tol or it >= max_iter
+            if not self.valid_for(f, g, eps, 0.0 if done else LAG * eps):
+                # the potentials left the support's validity bound: update (or rebuild) it, go on with the new one
+                updated = self.update(f, g, eps)
+                if updated is None:
+                    updated = self.build(f, g, eps)
+                    accel.reset()
+                f, g = updated
+                continue
+            if done:
+                break
+            history.append(residual)
+            if memory and self.rho is None and len(history) > STALL and residual > 0.5 * history[-1 - STALL]:
+                f, g = self.cell_correction(f, g, eps)
+                # the g-update of an iteration: the stopping test measures the rows only, the columns must be exact
+                g = self.g_update(f, g, eps, lam)
+                history = []
+                accel.reset()
+                continue
+            f = accel.step(f, lam * (self.fb - eps * np.log(sums)), residual)
+            g = self.g_update(f, g, eps, lam)
+            it += 1
+        self.merge()  # the pairs added by the updates join the CSR arrays read by the next level and the matching
+        return f, g, residual, it
+
+    def rebase(self, f: np.ndarray, g: np.ndarray, eps: float) -> None:
+        """Absorb ``(f, g)`` into the kernel once either moved by more than ``ABSORB * eps`` from the absorbed
+        potentials, so that the scalings ``exp((f - f^b) / eps)`` of the next sums stay far from overflow."""
+        if max(np.abs(f - self.fb).max(), np.abs(g - self.gb).max()) > ABSORB * eps:
+            self.absorb(f, g, eps)
+
+    def g_update(self, f: np.ndarray, g: np.ndarray, eps: float, lam: float) -> np.ndarray:
+        """``g_j <- lambda g^b_j - lambda eps log sum_i K_ij alpha_i u_i`` at ``f``, rebased first: an extrapolated
+        or corrected ``f`` can jump by hundreds of eps (the demo's first matchings overflowed without it)."""
+        self.rebase(f, g, eps)
+        return lam * (self.gb - eps * np.log(self.col_sums(f)))
+
+    def cell_correction(self, f: np.ndarray, g: np.ndarray, eps: float) -> tuple[np.ndarray, np.ndarray]:
+        r"""Balanced potentials corrected by the best shifts that are constant on the cells of a grid of edge
+        ``CELL * sqrt(eps)``: ``f_i + eps x_{k(i)}``, ``g_j + eps y_{l(j)}`` with ``(x, y)`` from
+        :func:`cell_scaling` on the plan summed over the cells, ``P_kl = sum_{i in k, j in l} pi_ij``.
+
+        Along such shifts the (truncated) dual objective of the level is, up to a constant,
+        ``eps [sum_k A_k x_k + sum_l B_l y_l - sum_kl P_kl exp(x_k + y_l)]`` (``A``, ``B``: the masses of the
+        cells): the correction maximises the dual over this subspace exactly -- a two-level (aggregation)
+        correction of the modes that Sinkhorn's local updates hardly move, the mass that must travel between
+        weakly coupled pieces of the clouds (see the module docstring).
+        """
+        cells = self._cells.get(eps)
+        if cells is None:
+            origin = np.minimum(self.p.min(0), self.q.min(0))
+            cells = self._cells[eps] = (cell_index(self.p, origin, CELL * math.sqrt(eps)),
+                                        cell_index(self.q, origin, CELL * math.sqrt(eps)))
+        rows, cols = cells
+        n_rows, n_cols = int(rows.max()) + 1, int(cols.max()) + 1
+        self.merge()  # the pending pairs of the support updates into the kernel read here
+        # pi_ij = alpha_i u_i K_ij beta_j v_j, summed over the cells: P = R diag(alpha u) K diag(beta v) C
+        scaled_rows = scipy.sparse.csr_matrix((self.row_scaling(f), (rows, np.arange(len(f)))), shape=(n_rows, len(f)))
+        scaled_cols = scipy.sparse.csr_matrix((self.col_scaling(g), (np.arange(len(g)), cols)), shape=(len(g), n_cols))
+        plan = (scaled_rows @ self.kernel @ scaled_cols).tocoo()
+        x, y = cell_scaling(plan.row, plan.col, plan.data, np.bincount(rows, self.a, n_rows),
+                            np.bincount(cols, self.b, n_cols), CELL_SHIFT)
+        self.cell_corrections += 1
+        log.debug("sparse: cell correction on %d x %d cells at sigma %.3g, shifts up to %.3g eps", n_rows, n_cols,
+                  math.sqrt(eps), max(np.abs(x).max(), np.abs(y).max()))
+        return f + eps * x[rows], g + eps * y[cols]
+
+
+def cell_scaling(i: np.ndarray, j: np.ndarray, plan: np.ndarray, a: np.ndarray, b: np.ndarray, bound: float
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    r"""Scalings ``(x, y)`` of a small sparse plan towards the marginals ``(a, b)``, by damped Newton ascent on::
+
+        Phi(x, y) = sum_k a_k x_k + sum_l b_l y_l - sum_kl P_kl exp(x_k + y_l),        |x|, |y| <= bound
+
+    (``P_kl = plan`` at the pairs ``(i, j)``; ``b`` is rescaled to the total of ``a``, so that the constant shift
+    ``(x + c, y - c)`` of balanced OT leaves ``Phi`` unchanged). ``grad Phi = (a - r, b - c)`` with ``r``, ``c`` the
+    marginals of ``P_kl exp(x_k + y_l)``, and the Newton system ``[[diag r, M], [M^T, diag c]] d = grad`` is solved
+    on its Schur complement ``(diag r - M diag(1/c) M^T) d_x`` (a graph Laplacian, null vector 1) by Jacobi-
+    preconditioned conjugate gradients. Newton -- unlike Sinkhorn's alternating updates, which move a mode of
+    curvature ``mu`` by a fraction ``mu`` per iteration -- solves the weakly coupled modes of ``P`` in one step.
+    Steps are backtracked (Armijo) so that ``Phi`` increases, and end at the box ``bound`` (a trust region: the
+    plan is truncated, the pairs it misses must stay negligible). Stops early, with the shifts reached so far, when a
+    row or column of ``P`` carries no mass or a step is not finite.
+    """
+    n_a, n_b = len(a), len(b)
+    b = b * (a.sum() / b.sum())
+    x, y = np.zeros(n_a), np.zeros(n_b)
+
+    def objective(x: np.ndarray, y: np.ndarray) -> float:
+        return float(a @ x + b @ y - (plan * np.exp(x[i] + y[j])).sum())
+
+    value = objective(x, y)
+    for _ in range(NEWTON_ITER):
+        weight = plan * np.exp(x[i] + y[j])
+        r, c = np.bincount(i, weight, n_a), np.bincount(j, weight, n_b)
+        if not (r.min() > 0 and c.min() > 0):
+            break
+        grad = np.concatenate([a - r, b - c])
+        m = scipy.sparse.csr_matrix((weight, (i, j)), shape=(n_a, n_b))
+        schur = (scipy.sparse.diags(r) - m @ scipy.sparse.diags(1.0 / c) @ m.T).tocsr()
+        diag = schur.diagonal()  # 0 (to rounding) on a row cell whose columns serve no other: any step fits it
+        d_x = scipy.sparse.linalg.cg(schur, grad[:n_a] - m @ (grad[n_a:] / c), rtol=CG_TOL, maxiter=CG_ITER,
+                                     M=scipy.sparse.diags(1.0 / np.where(diag > 1e-9 * r, diag, r)))[0]
+        step = np.concatenate([d_x, (grad[n_a:] - m.T @ d_x) / c])
+        if not np.isfinite(step).all():
+            break
+        now = np.concatenate([x, y])
+        room = np.where(step > 0, bound - now, -bound - now)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t_box = float(np.min(np.where(step != 0, room / step, np.inf)))
+        t, slope = min(1.0, t_box), float(grad @ step)
+        while t > 1e-6 and objective(x + t * step[:n_a], y + t * step[n_a:]) < value + 1e-4 * t * slope:
+            t /= 2
+        if t <= 1e-6 or slope <= 0:
+            break
+        x, y = x + t * step[:n_a], y + t * step[n_a:]
+        value = objective(x, y)
+        if t >= t_box:
+            break
+    return x, y
+
+
+class Anderson:
+    r"""Safeguarded Anderson acceleration (type II, Walker and Ni 2011) of the Sinkhorn fixed point ``f = T(f)``.
+
+    ``T(f) = F(G(f))`` is one full Sinkhorn iteration (the g-update, then the f-update). With the last ``memory``
+    differences of the iterates and of their residuals ``r_k = T(f_k) - f_k``, the next iterate is::
+
+        f_{k+1} = T(f_k) - sum_l gamma_l (Delta T)_l,    gamma = argmin || r_k - Delta R gamma ||_w
+
+    (``w = sqrt(alpha)``: the residual in mm^2 weighted by the mass of each point). Safeguard: when the marginal
+    residual grows above ``RESTART`` times the best one reached since the last restart, the history is dropped and
+    the plain Sinkhorn step ``T(f_k)`` is taken, so that a bad extrapolation costs one iteration.
+    """
+
+    def __init__(self, weight: np.ndarray, memory: int) -> None:
+        self.weight, self.memory = weight, memory
+        # ring buffers of the last ``memory`` differences, one column each (Fortran order: a column is contiguous);
+        # the column order does not matter to the least-squares fit, so nothing is ever shifted or re-stacked
+        self.d_res = np.zeros((len(weight), memory), order="F")
+        self.d_t = np.zeros((len(weight), memory), order="F")
+        self.reset()
+
+    def reset(self) -> None:
+        self.f_prev = self.t_prev = None
+        self.count = self.head = 0
+        self.best = math.inf
+
+    def step(self, f: np.ndarray, t: np.ndarray, residual: float) -> np.ndarray:
+        """The next iterate from ``f_k``, ``T(f_k)`` and the marginal residual of ``f_k``."""
+        if self.memory == 0:
+            return t
+        if residual > RESTART * self.best:
+            self.reset()
+        self.best = min(self.best, residual)
+        res = (t - f) * self.weight
+        if self.f_prev is not None:
+            np.subtract(res, self.res_prev, out=self.d_res[:, self.head])
+            np.subtract(t, self.t_prev, out=self.d_t[:, self.head])
+            self.head = (self.head + 1) % self.memory
+            self.count = min(self.count + 1, self.memory)
+        self.f_prev, self.t_prev, self.res_prev = f, t, res
+        if not self.count:
+            return t
+        gamma = np.linalg.lstsq(self.d_res[:, : self.count], res, rcond=1e-10)[0]
+        return t - self.d_t[:, : self.count] @ gamma
+
+
+@dataclass
+class SparseSolution:
+    """Converged potentials (float64 numpy), the final support and diagnostics of :func:`sparse_potentials`:
+    ``rebuilds`` full support builds, ``updates`` partial ones (:meth:`_Level.update`) and ``corrections`` cell
+    corrections of stalled iterations (:meth:`_Level.cell_correction`), all levels together."""
+
+    f: np.ndarray
+    g: np.ndarray
+    support: Support
+    residual: float
+    iterations: int
+    rebuilds: int
+    updates: int
+    levels: int
+    corrections: int = 0
+
+
+def sparse_potentials(
+    p: np.ndarray,
+    q: np.ndarray,
+    alpha: np.ndarray,
+    beta: np.ndarray,
+    *,
+    blur: float,
+    reach: float | None,
+    tol: float,
+    max_iter: int,
+    truncation: float = TRUNCATION,
+    max_pairs_per_point: int = MAX_PAIRS_PER_POINT,
+    memory: int = MEMORY,
+    coarse_iter: int = COARSE_ITER,
+) -> SparseSolution:
+    r"""Potentials of Eq. ``unbalanced_Sinkhorn`` at ``eps = blur^2`` by truncated multiscale Sinkhorn.
+
+    Parameters
+    ----------
+    p, q : (N, D), (M, D) float64
+        Features (mm), centred. ``alpha``, ``beta``: (N,), (M,) masses.
+    blur, reach : float, float or None
+        sigma and tau (mm); eps = blur^2, rho = reach^2.
+    tol, max_iter
+        Stop the iterations at the target eps when the marginal residual is <= ``tol`` or after ``max_iter``.
+    truncation : float
+        Pairs with ``C - f' - g' > truncation * eps`` are dropped.
+    max_pairs_per_point : int
+        Raise :class:`SparseUnavailableError` when a support exceeds this many pairs per point.
+    memory : int
+        Iterates kept by the Anderson acceleration of the Sinkhorn iterations (:class:`Anderson`); 0 for plain
+        Sinkhorn (without the cell corrections of :meth:`_Level.cell_correction` either).
+    coarse_iter : int
+        Most Sinkhorn iterations on each coarse level (each stops earlier at ``tol``).
+
+    Levels: sigma_l = blur 2^l on grids of cell 2 sigma_l, coarsest first, each solved at eps_l = sigma_l^2 from
+    the potentials of the level above; then the full clouds at eps = blur^2.
+    """
+    rho = None if reach is None else reach * reach
+    n, m = len(p), len(q)
+    # solved with both clouds in Z-order: neighbours in space are neighbours in memory (see spatial_order)
+    order_p, order_q = spatial_order(p), spatial_order(q)
+    p, q, alpha, beta = p[order_p], q[order_q], alpha[order_p], beta[order_q]
+    # not sparse: more pairs per point than allowed, or a good part of all pairs (a dense backend is then better)
+    fine = _Level(p, q, alpha, beta, rho, truncation, int(min(max_pairs_per_point * (n + m), DENSE_FRACTION * n * m)))
+    levels, rebuilds, updates, corrections, it_coarse = 1, 0, 0, 0, 0
+    both = np.vstack([p, q])
+    lo = both.min(0)
+    diameter = max(float(np.linalg.norm(both.max(0) - lo)), blur)
+    level, grids = None, None
+    f = g = np.zeros(0)
+    for lv in range(max(1, math.ceil(math.log2(diameter / blur)) - 1), 0, -1):
+        sigma = blur * 2.0**lv
+        gp, gq = grid_clusters(p, alpha, 2 * sigma, lo), grid_clusters(q, beta, 2 * sigma, lo)
+        new = _Level(gp.points, gq.points, gp.mass, gq.mass, rho, truncation, len(gp.points) * len(gq.points))
+        if level is None:
+            f, g = np.zeros(len(gp.points)), np.zeros(len(gq.points))
+        else:
+            f, g = _refine(level, f, g, grids, (gp, gq), p, q, sigma * sigma)
+        f, g, res, its = new.solve(f, g, sigma * sigma, tol, coarse_iter, memory)
+        log.debug("sparse: level sigma %.3g: %d x %d points, %d iterations, residual %.3g", sigma,
+                  len(gp.points), len(gq.points), its, res)
+        it_coarse += its
+        rebuilds, updates, corrections = (rebuilds + new.rebuilds, updates + new.updates,
+                                          corrections + new.cell_corrections)
+        levels += 1
+        level, grids = new, (gp, gq)
+    eps = blur * blur
+    f, g = _refine(level, f, g, grids, (None, None), p, q, eps)
+    del level, grids  # the coarse kernels go before the fine support is built (peak memory)
+    f, g, residual, it = fine.solve(f, g, eps, tol, max_iter, memory)
+    rebuilds, updates, corrections = (rebuilds + fine.rebuilds, updates + fine.updates,
+                                      corrections + fine.cell_corrections)
+    log.debug("sparse: %d levels, %d coarse + %d fine iterations, %d fine support updates, %d cell corrections, "
+              "residual %.3g", levels, it_coarse, it, fine.updates, corrections, residual)
+    # Final support: the pairs within ``truncation`` of the final potentials (what the matching sums over).
+    gap = fine.cost - (f + eps * fine.log_a)[fine.rows] - (g + eps * fine.log_b)[fine.cols]
+    keep = gap <= (truncation + fine.log_size) * eps
+    rows, cols, gap = order_p[fine.rows[keep]], order_q[fine.cols[keep]], gap[keep]
+    del fine, keep  # its pairs, kernel and query index (~60 bytes per stored pair) before the plan is built
+    support = _support_with_plan(rows, cols, gap, n, m, eps, float(alpha.sum() * beta.sum()))
+    f_out, g_out = np.empty(n), np.empty(m)
+    f_out[order_p], g_out[order_q] = f, g
+    return SparseSolution(f=f_out, g=g_out, support=support, residual=residual, iterations=it, rebuilds=rebuilds,
+                          updates=updates, levels=levels, corrections=corrections)
+
+
+def _support_with_plan(rows: np.ndarray, cols: np.ndarray, gap: np.ndarray, n: int, m: int, eps: float,
+                       total: float) -> Support:
+    """The :class:`Support` of the pairs ``(rows, cols)`` (no duplicates, any order) with the plan on them:
+    ``pi_ij = alpha_i beta_j exp((f_i + g_j - C_ij) / eps) = |alpha| |beta| exp(-gap_ij / eps)`` (``gap`` with the
+    log-masses in, ``total = |alpha| |beta|``), each row summed from its smallest gap so that no row underflows."""
+    order, indptr = _counting_sort(rows, n)  # grouped by row
+    rows, cols, gap = rows[order], cols[order], gap[order]
+    least = np.full(n, np.inf)
+    nonempty = np.flatnonzero(np.diff(indptr))
+    if nonempty.size:
+        least[nonempty] = np.minimum.reduceat(gap, indptr[nonempty])
+    scaled = np.exp(-(gap - least[rows]) / eps)
+    sums = np.bincount(rows, scaled, minlength=n)
+    mass = np.zeros(n)
+    has = sums > 0
+    mass[has] = total * np.exp(-least[has] / eps) * sums[has]
+    weights = scipy.sparse.csr_matrix((scaled / sums[rows], cols, indptr), shape=(n, m))
+    return Support(rows=torch.from_numpy(rows.astype(np.int64)), cols=torch.from_numpy(cols.astype(np.int64)), n=n,
+                   m=m, mass=mass, weights=weights)
+
+
+def _refine(level: _Level, f: np.ndarray, g: np.ndarray, coarse: tuple[Grid, Grid],
+            finer: tuple[Grid | None, Grid | None], p: np.ndarray, q: np.ndarray, eps: float
+            ) -> tuple[np.ndarray, np.ndarray]:
+    r"""Potentials on the next finer level (grid, or the points for ``None``) at its ``eps``: one Sinkhorn
+    iteration at ``eps`` on the coarse measures, evaluated at the finer points::
+
+        f(x) = -lambda eps LSE_J [log beta_J + (g_J - |x - q_J|^2 / 2) / eps]
+        g(y) = -lambda eps LSE_I [log alpha_I + (f^*_I - |p_I - y|^2 / 2) / eps],  f^*_I = f(p_I)
+
+    over the coarse cells that carry mass for the coarse cell of ``x`` (or ``y``): gap below ``EXTEND`` times the
+    coarse eps, and at least the pair of smallest gap. Taking the finer ``eps`` matters: the potentials carry terms
+    of the order of ``eps log(mass)``, and extrapolating at the coarse one leaves ``f + g`` about 24 eps too high on
+    60k-point vessel clouds (plan masses of e^24 at the start, and a support 2.6 times larger than needed).
+    """
+    lam = 1.0 if level.rho is None else 1.0 / (1.0 + eps / level.rho)
+    gap = level.cost - (f + level.eps * level.log_a)[level.rows] - (g + level.eps * level.log_b)[level.cols]
+    col_min = np.full(len(level.q), np.inf)
+    np.minimum.at(col_min, level.cols, gap)
+    # every coarse cell keeps at least its best pair (unbalanced OT: a cell may carry hardly any mass)
+    keep = ((gap <= EXTEND * level.eps) | (gap <= np.minimum.reduceat(gap, level.indptr[:-1])[level.rows])
+            | (gap <= col_min[level.cols]))
+    shape = (len(level.p), len(level.q))
+    kept_rows = level.rows[keep]  # CSR order
+    rows_csr = scipy.sparse.csr_matrix((np.ones(kept_rows.size), level.cols[keep], _indptr(kept_rows, shape[0])),
+                                       shape)
+    cols_csr = rows_csr.T.tocsr()
+    f_coarse = _softmin(level.p, np.arange(len(level.p)), rows_csr, level.q, level.b, g, eps, lam)
+    out = []
+    for grid, fine_grid, pts, pairs, other_pts, other_mass, other_pot in (
+            (coarse[0], finer[0], p, rows_csr, level.q, level.b, g),
+            (coarse[1], finer[1], q, cols_csr, level.p, level.a, f_coarse)):
+        parent = grid.parent
+        if fine_grid is not None:  # the coarse cell of each finer centroid: that of any of its points
+            first = np.zeros(len(fine_grid.points), np.int64)
+            first[fine_grid.parent] = np.arange(len(fine_grid.parent))
+            parent = grid.parent[first]
+        out.append(_softmin(pts if fine_grid is None else fine_grid.points, parent, pairs, other_pts, other_mass,
+                            other_pot, eps, lam))
+    return out[0], out[1]
+
+
+def _softmin(points: np.ndarray, parent: np.ndarray, pairs: scipy.sparse.csr_matrix, other_pts: np.ndarray,
+             other_mass: np.ndarray, other_pot: np.ndarray, eps: float, lam: float) -> np.ndarray:
+    """``-lam eps LSE_J [log m_J + (h_J - |x_k - y_J|^2 / 2) / eps]`` for each point ``x_k``, over the ``J`` of row
+    ``parent[k]`` of ``pairs`` (``m``, ``h``, ``y``: ``other_mass``, ``other_pot``, ``other_pts``)."""
+    start, count = pairs.indptr[parent], np.diff(pairs.indptr)[parent]
+    seg = np.concatenate([[0], np.cumsum(count)])
+    k = np.repeat(np.arange(len(points)), count)
+    partner = pairs.indices[np.arange(seg[-1]) + np.repeat(start - seg[:-1], count)]
+    diff = points[k] - other_pts[partner]
+    offset = np.log(np.maximum(other_mass, 1e-300)) * eps + other_pot  # per coarse point, gathered once per pair
+    logit = (offset[partner] - 0.5 * np.einsum("kd,kd->k", diff, diff)) / eps
+    top = np.maximum.reduceat(logit, seg[:-1])
+    return -lam * eps * (top + np.log(np.add.reduceat(np.exp(logit - top[k]), seg[:-1])))
+
+
+# ------------------------------------------------------------------------- differentiable reductions (torch)
+def _logits(support: Support, p: torch.Tensor, q: torch.Tensor, h: torch.Tensor, eps: float) -> torch.Tensor:
+    diff = p[support.rows] - q[support.cols]
+    return h[support.cols] - (diff * diff).sum(-1) / (2 * eps)
+
+
+def logsumexp_cost(support: Support, p: torch.Tensor, q: torch.Tensor, h: torch.Tensor, eps: float) -> torch.Tensor:
+    """``LSE_{j in support(i)} [h_j - |p_i - q_j|^2 / (2 eps)]``, shape (N,): :func:`backends.logsumexp_cost` on
+    the kept pairs (rows without pairs give -inf). Differentiable in ``p``, ``q`` and ``h``."""
+    return _row_logsumexp(support, _logits(support, p, q, h, eps))
+
+
+def _row_logsumexp(support: Support, t: torch.Tensor) -> torch.Tensor:
+    """``LSE_{j in support(i)} t_ij`` for the logits ``t`` of the kept pairs, shape (N,)."""
+    shift = torch.full((support.n,), -math.inf, dtype=t.dtype, device=t.device)
+    shift = shift.scatter_reduce(0, support.rows, t.detach(), reduce="amax", include_self=True)
+    safe = torch.where(torch.isfinite(shift), shift, torch.zeros_like(shift))
+    sums = torch.zeros(support.n, dtype=t.dtype, device=t.device).index_add(0, support.rows,
+                                                                           torch.exp(t - safe[support.rows]))
+    return safe + torch.log(sums)
+
+
+def softmax_matching(support: Support, p: torch.Tensor, q: torch.Tensor, h: torch.Tensor, eps: float,
+                     values: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``lse_i`` of :func:`logsumexp_cost` and the softmax average
+    ``sum_{j in support(i)} exp(h_j - |p_i - q_j|^2 / (2 eps) - lse_i) values_j``, shape (N, K), from one
+    evaluation of the logits (they cost ~0.1 s on the 2.6M pairs of 60k vessel points). Differentiable."""
+    t = _logits(support, p, q, h, eps)
+    lse = _row_logsumexp(support, t)
+    weight = torch.exp(t - lse[support.rows])
+    out = torch.zeros(support.n, values.shape[1], dtype=values.dtype, device=values.device)
+    return lse, out.index_add(0, support.rows, weight[:, None] * values[support.cols])
+
+
+def plan_matching(support: Support, values: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Without gradients, from the plan stored on the support: the row masses ``w_i = sum_j pi_ij`` and the
+    averages ``sum_j pi_ij values_j / w_i`` (the barycentres of Eq. ``robot_matching`` for ``values = y``; 0 on rows
+    without pairs, as :func:`softmax_matching`), in the dtype and on the device of ``values`` (one sparse product
+    instead of the logits of every kept pair: 60k vessel points, 2.6M pairs, ~0.3 s less)."""
+    average = support.weights @ values.detach().double().cpu().numpy()
+    return (torch.as_tensor(support.mass, dtype=values.dtype, device=values.device),
+            torch.as_tensor(average, dtype=values.dtype, device=values.device))
+
+
+def argmax_cost(support: Support, p: torch.Tensor, q: torch.Tensor, h: torch.Tensor, eps: float) -> torch.Tensor:
+    """``argmax_{j in support(i)} [h_j - |p_i - q_j|^2 / (2 eps)]``, shape (N,), int64."""
+    with torch.no_grad():
+        t = _logits(support, p, q, h, eps)
+        best = torch.full((support.n,), -math.inf, dtype=t.dtype, device=t.device)
+        best = best.scatter_reduce(0, support.rows, t, reduce="amax", include_self=True)
+        hit = t >= best[support.rows]
+        idx = torch.zeros(support.n, dtype=torch.int64, device=t.device)
+        idx[support.rows[hit]] = support.cols[hit]
+        return idx

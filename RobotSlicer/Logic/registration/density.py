@@ -1,0 +1,192 @@
+r"""Density alignment of two vessel clouds: a diffeomorphic grid velocity fitted on splatted densities.
+
+Both clouds become densities on a common fixed-space grid: each point's mass (radius-proportional, normalised to
+sum 1 per cloud) is splatted trilinearly (differentiable in the point positions) and the grid is smoothed by a
+Gaussian of width ``sigma`` mm::
+
+    D_f = G_sigma * sum_j beta_j delta_{y_j},        D_m(phi) = G_sigma * sum_i alpha_i delta_{phi(x_i)}
+
+``D_m`` is the push-forward of the moving measure, so mass is conserved however the lung expands (no Jacobian
+factor is needed). The map is ``phi = exp(v) o A``: an affine start ``A`` (the RobOT affine pre-alignment), then
+the exponential of a stationary velocity field ``v`` on a control grid of spacing ``h`` mm, integrated by scaling
+and squaring (``u_0 = v / 2^K``, ``u_{k+1} = u_k + u_k o (id + u_k)``, trilinear interpolation), so ``exp(v)`` is a
+diffeomorphism whenever ``v / 2^K`` is small against ``h``. The loss is the L1 (or squared L2) difference of the two
+densities, summed over the grid and scaled by ``1 / max(D_f)``.
+
+Coarse to fine: each level ``(sigma, h, s, steps)`` adds its own velocity ``v_l = G_s * theta_l`` (``theta_l`` on
+the control grid, smoothed by a Gaussian of width ``s`` mm: the regularisation) to the frozen sum of the previous
+levels, and runs ``steps`` Adam steps of ``lr * h`` mm on ``theta_l``. Large density blurs and stiff fields first
+carry the gross motion; fine ones then align individual vessels.
+
+The result is a :class:`~RobotSlicer.Logic.transforms.grids.GridTransform`: ``phi(x) = A x + u(A x)`` with
+``u = exp(v) - id`` sampled on the control grid (trilinear inside, border values outside), and its inverse
+``phi^{-1} = A^{-1} o exp(-v)``.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from ..arrays import check_positive, check_weights
+from ..errors import InputError
+from ..transforms import Transform
+from ..transforms.grids import Grid, GridTransform, blur, sample, splat
+
+
+@dataclass(frozen=True)
+class DensityLevel:
+    """One coarse-to-fine level (mm): density blur ``sigma``, control spacing ``spacing``, velocity smoothing
+    ``smoothing`` and the number of Adam ``steps``."""
+
+    sigma: float
+    spacing: float
+    smoothing: float
+    steps: int
+
+    def __post_init__(self) -> None:
+        for name in ("sigma", "spacing", "smoothing"):
+            check_positive(getattr(self, name), f"density level {name}")
+        if isinstance(self.steps, bool) or int(self.steps) < 1:
+            raise InputError(f"density level steps: must be an integer >= 1, got {self.steps!r}")
+
+
+@dataclass(frozen=True)
+class DensityOptions:
+    """Options of :func:`fit_density` (lengths in mm).
+
+    ``levels``: the coarse-to-fine schedule; ``lr``: Adam's step in units of each level's control spacing;
+    ``loss``: ``"l1"`` or ``"l2"``; ``margin``: the grid extends this far beyond both clouds; ``squarings``: K of
+    the scaling and squaring; ``voxel``: the density grid's voxel, as a fraction of each level's ``sigma``, and at
+    least ``min_voxel`` mm.
+    """
+
+    levels: tuple[DensityLevel, ...] = (
+        DensityLevel(sigma=8.0, spacing=8.0, smoothing=24.0, steps=60),
+        DensityLevel(sigma=5.0, spacing=6.0, smoothing=16.0, steps=60),
+        DensityLevel(sigma=3.0, spacing=6.0, smoothing=10.0, steps=60),
+    )
+    lr: float = 0.05
+    loss: str = "l1"
+    margin: float = 10.0
+    squarings: int = 4
+    voxel: float = 0.6
+    min_voxel: float = 2.5
+
+    def __post_init__(self) -> None:
+        if not self.levels:
+            raise InputError("density levels: at least one level is needed")
+        levels = tuple(lvl if isinstance(lvl, DensityLevel) else DensityLevel(**lvl) if isinstance(lvl, dict)
+                       else DensityLevel(*lvl) for lvl in self.levels)
+        object.__setattr__(self, "levels", levels)
+        check_positive(self.lr, "density lr")
+        check_positive(self.margin, "density margin")
+        check_positive(self.voxel, "density voxel")
+        check_positive(self.min_voxel, "density min_voxel")
+        if self.loss not in ("l1", "l2"):
+            raise InputError(f"density loss: expected 'l1' or 'l2', got {self.loss!r}")
+        if isinstance(self.squarings, bool) or int(self.squarings) < 0:
+            raise InputError(f"density squarings: must be an integer >= 0, got {self.squarings!r}")
+
+
+def exponential(velocity: torch.Tensor, grid: Grid, squarings: int) -> torch.Tensor:
+    """``exp(v) - id`` on ``grid`` by scaling and squaring: ``u <- v / 2^K``, then K times ``u <- u + u o (id + u)``."""
+    u = velocity / (2.0 ** squarings)
+    if squarings == 0:
+        return u
+    nodes = grid.nodes(velocity.dtype, velocity.device).reshape(-1, 3)
+    for _ in range(squarings):
+        moved = nodes + u.reshape(3, -1).T
+        u = u + sample(u, grid, moved).T.reshape(u.shape)
+    return u
+
+
+# ----------------------------------------------------------------------------------------------- the fit
+
+
+def as_velocity(transform: Transform, low: np.ndarray, high: np.ndarray, spacing: float = 3.0,
+                squarings: int = 6) -> GridTransform:
+    """A diffeomorphic stand-in for a small correction ``phi = id + u`` (the post-processing spline): ``u``
+    sampled on the grid spanning ``low``-``high`` mm at ``spacing`` mm, taken as a stationary velocity and
+    exponentiated, ``exp(u) = id + u + O(|u| |Du|)``. Where ``u`` varies faster than the grid can fold (nearby
+    vessels matched in different directions), ``exp(u)`` stays invertible."""
+    grid = Grid(low, high, spacing)
+    nodes = grid.nodes(torch.float64, torch.device("cpu")).reshape(-1, 3)
+    with torch.no_grad():
+        u = (transform._apply(nodes) - nodes).T.reshape(3, *grid.shape).float()
+    return GridTransform(None, exponential(u, grid, squarings), grid, exponential(-u, grid, squarings))
+
+
+def _masses(masses: torch.Tensor | None, n: int, name: str, ref: torch.Tensor) -> torch.Tensor:
+    """The masses of ``n`` points normalised to sum 1 (None: uniform), checked by
+    :func:`~RobotSlicer.Logic.arrays.check_weights`."""
+    if masses is None:
+        return torch.full((n,), 1.0 / n, dtype=ref.dtype, device=ref.device)
+    m = check_weights(torch.as_tensor(masses, dtype=ref.dtype, device=ref.device), name, n)
+    return m / m.sum()
+
+
+def fit_density(x: torch.Tensor, y: torch.Tensor, alpha: torch.Tensor | None = None,
+                beta: torch.Tensor | None = None, *, start: Transform | None = None,
+                options: DensityOptions | None = None, log: list | None = None) -> GridTransform:
+    """Fit ``phi = exp(v) o start`` so that the splatted density of ``phi(x)`` matches that of ``y`` (module
+    docstring). ``x`` (N, 3) moving and ``y`` (M, 3) fixed points in mm; ``alpha``/``beta`` their masses (None:
+    uniform); ``log``: if a list, one dict per level is appended (loss at start and end, steps, seconds)."""
+    opts = options or DensityOptions()
+    x = torch.as_tensor(x, dtype=torch.float32)
+    y = torch.as_tensor(y, dtype=torch.float32)
+    if x.ndim != 2 or x.shape[1] != 3 or y.ndim != 2 or y.shape[1] != 3:
+        raise InputError("x, y: expected (N, 3) point arrays")
+    a = _masses(alpha, x.shape[0], "alpha", x)
+    b = _masses(beta, y.shape[0], "beta", y)
+    with torch.no_grad():
+        x0 = x if start is None else start._apply(x.double()).float()
+    both = torch.cat([x0, y]).detach().cpu().numpy()
+    low, high = both.min(0) - opts.margin, both.max(0) + opts.margin
+    control: Grid | None = None
+    velocity: torch.Tensor | None = None
+    for lvl in opts.levels:
+        t0 = time.perf_counter()
+        grid = Grid(low, high, lvl.spacing)
+        frozen = torch.zeros((3, *grid.shape), dtype=torch.float32)
+        if velocity is not None and control is not None:
+            with torch.no_grad():  # the previous levels' velocity, resampled on this level's control grid
+                frozen = sample(velocity, control, grid.nodes(torch.float32, x.device).reshape(-1, 3)).T
+                frozen = frozen.reshape(3, *grid.shape)
+        control = grid
+        dgrid = Grid(low, high, max(opts.voxel * lvl.sigma, opts.min_voxel))
+        sig = lvl.sigma / dgrid.spacing
+        with torch.no_grad():
+            target = blur(splat(y, b, dgrid)[None], sig)[0]
+            scale = 1.0 / float(target.max())
+        theta = torch.zeros((3, *control.shape), dtype=torch.float32, requires_grad=True)
+        optimizer = torch.optim.Adam([theta], lr=opts.lr * lvl.spacing)
+        first = last = math.nan
+        for step in range(int(lvl.steps)):
+            optimizer.zero_grad()
+            v = frozen + blur(theta, lvl.smoothing / control.spacing)
+            u = exponential(v, control, opts.squarings)
+            moved = x0 + sample(u, control, x0)
+            diff = (blur(splat(moved, a, dgrid)[None], sig)[0] - target) * scale
+            loss = diff.abs().sum() if opts.loss == "l1" else (diff * diff).sum()
+            loss.backward()
+            optimizer.step()
+            last = float(loss.detach())
+            if step == 0:
+                first = last
+        with torch.no_grad():
+            velocity = frozen + blur(theta.detach(), lvl.smoothing / control.spacing)
+        if log is not None:
+            log.append({"sigma_mm": lvl.sigma, "spacing_mm": lvl.spacing, "smoothing_mm": lvl.smoothing,
+                        "steps": int(lvl.steps), "loss_first": first, "loss_last": last,
+                        "density_grid": list(dgrid.shape), "control_grid": list(control.shape),
+                        "seconds": time.perf_counter() - t0})
+    assert velocity is not None and control is not None
+    with torch.no_grad():
+        u = exponential(velocity, control, opts.squarings)
+        u_inverse = exponential(-velocity, control, opts.squarings)
+    return GridTransform(start, u, control, u_inverse)

@@ -1,0 +1,507 @@
+"""Registration methods and their orchestration: moving (exhale) vessel cloud -> fixed (inhale) vessel cloud.
+
+Each method returns a transform phi mapping moving points (mm, LPS) to fixed space, with the effective parameters,
+per-stage timings and the diagnostics of every RobOT matching it solved.
+
+Methods (paper's lung hyperparameters, mm):
+
+- ``nn``: nearest-neighbour projection, the baseline of the paper's ablations.
+- ``robot-raw``: the RobOT matching ``x_i + v_i`` itself (no regularisation).
+- ``robot-rigid``: S-RobOT rigid (Eq. ``rigid``), re-matched until the transform settles.
+- ``robot-affine``: S-RobOT affine (Eq. ``affine``), re-matched likewise; the paper's pre-alignment
+  (blur 1 mm, balanced OT, radius-proportional masses).
+- ``srobot-spline``: affine pre-alignment, then passes of RobOT + Nadaraya--Watson spline (Eq. ``spline``) with the
+  lung multi-Gaussian kernel (3, 6, 9 mm; 0.2, 0.3, 0.5), one pass per reach of ``spline_reaches``, each matching
+  the points warped by the previous passes and composing its spline with them.
+- ``srobot-lddmm``: affine pre-alignment, then LDDMM (Eq. ``shooting``, same kernel): one RobOT matching and one
+  momentum fit per blur of ``blur_schedule`` (multiples of ``blur``, largest first: coarse to fine, each fit
+  warm-started from the previous one; default one blur) at ``reach``, then one matching and one momentum refit per
+  reach of ``lddmm_reaches`` (the unbalanced refinements below; each refit starts from the previous momentum, so
+  the result stays one geodesic, not a composition). For CPU budgets the data term uses a seeded subsample of
+  ``lddmm_fit_points`` matched points and the momentum lives on ``lddmm_control`` of them (farthest point
+  sampling). On 10,000 points of the shared vessel pair a 4/2/1 schedule took 7x the time of one blur and fitted
+  worse (mean error 7.9 vs 7.5 mm, random control points).
+
+- ``density``: density alignment (:mod:`~RobotSlicer.Logic.registration.density`): an affine RobOT pre-alignment on a
+  seeded subsample of ``density_prealign_points`` points per cloud, then a diffeomorphic velocity field fitted coarse to
+  fine on the splatted, Gaussian-smoothed radius-weighted densities of the two clouds (``density`` options), then
+  ``density_smoothing_passes`` rounds of the D-RobOT post-processing below. Densities do not need the two trees to
+  hold the same vessels: a vessel present in one tree only costs its own mass in the L1 loss, it does not pull the
+  rest of the tree towards it as a balanced matching does.
+
+- ``drobot-raw``, ``drobot-spline``, ``drobot-lddmm``: D-RobOT (paper Sec. 3.2, :mod:`~RobotSlicer.Logic.drobot`):
+  the affine RobOT pre-alignment of ``density`` (on ``density_prealign_points`` points), the trained network
+  (``drobot_weights``: a weights record, None: the shipped one) on samples of the pre-aligned clouds with the
+  deformation model of the method's name, then ``drobot_smoothing_passes`` (the paper: 2) rounds of the
+  post-processing below, as ``density`` stores them.
+
+``smoothing_passes`` > 0 appends the D-RobOT post-processing to ``srobot-spline`` and ``srobot-lddmm``: a RobOT
+matching of the warped moving points (unbalanced, ``smoothing_reach`` = 10 mm as the paper) smoothed by the
+vessel-preserving anisotropic spline (``s_local`` mm), composed with the transform; the paper applies it twice.
+
+**Why unbalanced refinements.** Balanced OT moves all the mass of one cloud onto the other, so any difference in the
+clouds' mass *distribution* becomes displacement. Two CT extractions never carry the same mass where the lung
+changed volume: at inhale a vessel is longer (more particles) and wider (larger radius), so the inhale cloud is
+heavier where the lung expands most. Balanced matchings then pull the exhale mass towards the lung base: on the
+``robotslicer demo`` CT pair (particles extracted from both CTs, 300 landmarks) balanced affine + one balanced spline
+left a mean error of 1.94 mm with a global bias of (0.0, 1.1, 0.7) mm, against 0.13 mm through the true centerlines.
+The paper's robust answer is a finite reach tau (Eq. ``unbalanced_Sinkhorn``): mass may be created or destroyed at a
+cost ``rho = tau^2`` instead of being transported. A small reach cannot follow large residuals, so the reach
+shrinks as the registration closes in: the affine model settles balanced (``reach``), then goes on with
+``refine_reach`` = 10 mm; the spline passes use 20, 10 and 5 mm. Measured by ``bench/job.py`` (idle 2-core CPU,
+one balanced spline before -> this schedule): demo CT particles 1.94 -> 0.44 mm, the same pair through its true
+centerlines 0.13 -> 0.11 mm, the shared synthetic vessel pair 5.84 -> 5.16 mm; registration of the demo CT's
+44k / 50k particles 22 -> 57 s (13 matchings instead of 6, and two more spline evaluations). The LDDMM refits
+use the same 20, 10 and 5 mm after its balanced fit: on all 30k points of the shared pair (1-core CPU under load,
+then 500 control points and 2,000 fit points) 6.00 -> 5.58 mm mean error, registration 102 -> 296 s; with the
+default 1,000 control points and 4,000 fit points 5.16 mm in 326 s (srobot-spline: 5.12 mm in 74 s); with 2,000
+and 8,000, 4.85 mm (p95 13.7 vs the spline's 14.8) in 1,264 s. The shared pair's true field varies fast (2.6 mm
+between points 4 mm apart): with 500 controls (~20 mm apart) even a fit to the true displacements is 6.2 mm off on
+average, 4.2 mm with 1,000. Where time allows (a GPU), raise ``lddmm_control`` (the paper: 4k-8k).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from ..arrays import check_non_negative, check_positive, resolve_device
+from ..cloud import VesselCloud
+from ..errors import InputError
+from ..kernels import LUNG_KERNEL, MultiGaussianKernel
+from ..ot.features import FeatureOptions, point_features
+from ..ot.matching import MATCHING_BACKENDS, Potentials, RobotMatching
+from ..ot.projection import nearest_neighbour_matching
+from ..transforms import (
+    AffineTransform,
+    NearestNeighbourTransform,
+    Transform,
+    fit_affine,
+    fit_anisotropic_spline,
+    fit_rigid,
+    fit_spline,
+)
+from ..transforms.lddmm import LddmmFitOptions, LddmmTransform, fit_lddmm
+from .density import DensityOptions, as_velocity, fit_density
+
+BACKENDS = ("auto", *MATCHING_BACKENDS)
+METHODS = ("nn", "robot-raw", "robot-rigid", "robot-affine", "srobot-spline", "srobot-lddmm", "density",
+           "drobot-raw", "drobot-spline", "drobot-lddmm")
+
+Progress = Callable[[str], None]
+
+#: Margin (mm) of the grid of a sampled post-processing spline beyond its matched points.
+SAMPLED_MARGIN = 10.0
+
+
+@dataclass
+class RegistrationOptions:
+    """Effective parameters of a registration (mm).
+
+    ``blur``/``reach``: RobOT scales of the pre-alignment, ``robot-raw`` and the LDDMM matchings (``reach=None``:
+    balanced). ``blur=None`` follows the paper's heuristic, blur = average sampling distance: the mean
+    nearest-neighbour distance of the moving points used for matching, at least 1 mm (about 1 mm for 60k-point
+    lungs, the paper's value). ``iterations``: most re-matchings of the rigid and affine models; they stop earlier
+    when no moving point moves by more than ``settle_mm`` between two rounds; ``refine_reach`` (None: none): once
+    settled, the rigid and affine models go on matching at this reach, as many rounds again. ``spline_reaches``: one
+    ``srobot-spline`` pass per entry, each at that reach (None: balanced); ``lddmm_reaches``: likewise one LDDMM
+    momentum refit per entry (may be empty); see the module docstring for all three.
+    ``max_points``: the matching uses a seeded random subset of at most this many points of each cloud (None: all);
+    the transform is applied to every point. ``kernel``: the spline and LDDMM kernel. ``lddmm``: the momentum
+    solver; ``lddmm_control`` control points and ``lddmm_fit_points`` data points (None: all) for the LDDMM fit;
+    ``blur_schedule``: factors of ``blur`` for its coarse-to-fine matchings. ``density``: the density alignment's
+    options; ``density_prealign_points``: points per cloud of its affine pre-alignment (None: all);
+    ``density_smoothing_passes``: its rounds of post-processing (``smoothing_reach``, ``s_local``), each spline
+    on ``density_smoothing_centres`` matched points and stored sampled
+    (:meth:`~RobotSlicer.Logic.transforms.AnisotropicSplineTransform.sampled`) with a zero-displacement prior of
+    ``density_smoothing_prior`` times the median kernel mass at its centres (the correction fades to zero away from
+    the matched vessels instead of jumping between distant ones; 0: none).
+    ``features``: geometric features in the cost of every RobOT matching (:mod:`~RobotSlicer.Logic.ot.features`;
+    default off): ``|x - y|^2 / 2 + s_r^2 (log-radius difference)^2 / 2 + s_d^2 sin^2(angle)`` mm^2.
+    ``drobot_weights``: the D-RobOT weights record (:mod:`~RobotSlicer.Logic.drobot.weights`; None: the shipped
+    one); ``drobot_smoothing_passes``: the D-RobOT post-processing rounds (the paper: 2).
+    """
+
+    blur: float | None = None
+    reach: float | None = None
+    backend: str = "auto"
+    tol: float = 1e-3
+    max_iter: int = 200
+    iterations: int = 5
+    settle_mm: float = 0.05
+    refine_reach: float | None = 10.0
+    spline_reaches: tuple[float | None, ...] = (20.0, 10.0, 5.0)
+    max_points: int | None = None
+    seed: int = 0
+    kernel: MultiGaussianKernel = LUNG_KERNEL
+    lddmm: LddmmFitOptions = field(default_factory=LddmmFitOptions)
+    lddmm_control: int = 1000
+    lddmm_fit_points: int | None = 4000
+    blur_schedule: tuple[float, ...] = (1.0,)
+    lddmm_reaches: tuple[float | None, ...] = (20.0, 10.0, 5.0)
+    smoothing_passes: int = 0
+    density: DensityOptions = field(default_factory=DensityOptions)
+    density_prealign_points: int | None = 5000
+    density_smoothing_passes: int = 1
+    density_smoothing_centres: int | None = 10000
+    density_smoothing_prior: float = 0.03
+    s_local: float = 8.0
+    smoothing_reach: float | None = 10.0
+    features: FeatureOptions = field(default_factory=FeatureOptions)
+    drobot_weights: str | None = None
+    drobot_smoothing_passes: int = 2
+    device: str = "auto"
+
+    def __post_init__(self) -> None:
+        for name in ("blur", "reach", "refine_reach", "smoothing_reach"):
+            value = getattr(self, name)
+            if value is not None:
+                check_positive(value, name)
+        for name in ("spline_reaches", "lddmm_reaches"):
+            reaches = getattr(self, name)
+            if not isinstance(reaches, tuple) or (name == "spline_reaches" and not reaches):
+                raise InputError(f"{name}: expected a {'non-empty ' if name == 'spline_reaches' else ''}tuple of "
+                                 f"reaches (mm or None), got {reaches!r}")
+            for value in reaches:
+                if value is not None:
+                    check_positive(value, name)
+        check_positive(self.tol, "tol")
+        check_positive(self.s_local, "s_local")
+        check_non_negative(self.density_smoothing_prior, "density_smoothing_prior")
+        for name in ("max_iter", "iterations", "lddmm_control"):
+            if isinstance(getattr(self, name), bool) or int(getattr(self, name)) < 1:
+                raise InputError(f"{name}: must be an integer >= 1, got {getattr(self, name)!r}")
+        for name in ("max_points", "lddmm_fit_points", "density_prealign_points", "density_smoothing_centres"):
+            value = getattr(self, name)
+            if value is not None and (isinstance(value, bool) or int(value) < 1):
+                raise InputError(f"{name}: must be an integer >= 1 or None, got {value!r}")
+        for name in ("smoothing_passes", "density_smoothing_passes", "drobot_smoothing_passes"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or int(value) < 0:
+                raise InputError(f"{name}: must be an integer >= 0, got {value!r}")
+        if self.backend not in BACKENDS:
+            raise InputError(f"backend: expected one of {BACKENDS}, got {self.backend!r}")
+        resolve_device(self.device)
+
+    def describe(self) -> dict:
+        return {
+            "blur_mm": self.blur, "reach_mm": self.reach, "backend": self.backend, "sinkhorn_tol": self.tol,
+            "sinkhorn_max_iter": self.max_iter, "model_iterations": self.iterations, "settle_mm": self.settle_mm,
+            "refine_reach_mm": self.refine_reach, "spline_reaches_mm": list(self.spline_reaches),
+            "max_points": self.max_points, "seed": self.seed, "spline_kernel": self.kernel.describe(),
+            "lddmm": {"regularization": self.lddmm.regularization, "optimizer": self.lddmm.optimizer,
+                      "iterations": self.lddmm.iterations, "integrator": self.lddmm.integrator.describe(),
+                      "control_points": self.lddmm_control, "fit_points": self.lddmm_fit_points,
+                      "blur_schedule": list(self.blur_schedule), "reaches_mm": list(self.lddmm_reaches)},
+            "density": to_plain(self.density), "density_prealign_points": self.density_prealign_points,
+            "density_smoothing_passes": self.density_smoothing_passes,
+            "density_smoothing_centres": self.density_smoothing_centres,
+            "density_smoothing_prior": self.density_smoothing_prior,
+            "smoothing_passes": self.smoothing_passes, "s_local_mm": self.s_local,
+            "smoothing_reach_mm": self.smoothing_reach, "features": self.features.describe(),
+            "drobot_weights": self.drobot_weights, "drobot_smoothing_passes": self.drobot_smoothing_passes,
+            "device": str(resolve_device(self.device)),
+        }
+
+
+@dataclass
+class RegistrationResult:
+    """A fitted transform (moving -> fixed) with what it took to get it."""
+
+    method: str
+    transform: Transform
+    options: RegistrationOptions
+    timings_s: dict[str, float] = field(default_factory=dict)
+    matchings: list[dict] = field(default_factory=list)
+
+
+class _Run:
+    """State of one registration: the clouds (as float32 tensors), the timer and the matching log."""
+
+    def __init__(self, moving: VesselCloud, fixed: VesselCloud, options: RegistrationOptions,
+                 progress: Progress | None) -> None:
+        self.options = options
+        self.progress = progress or (lambda message: None)
+        mov = moving.subsample(options.max_points, options.seed)
+        fix = fixed.subsample(options.max_points, options.seed + 1)
+        device = resolve_device(options.device)
+        self.x = torch.as_tensor(mov.points, dtype=torch.float32, device=device)
+        self.y = torch.as_tensor(fix.points, dtype=torch.float32, device=device)
+        self.alpha = torch.as_tensor(mov.masses(), dtype=torch.float32, device=device)
+        self.beta = torch.as_tensor(fix.masses(), dtype=torch.float32, device=device)
+        self.timings: dict[str, float] = {}
+        self.radius_x, self.radius_y = mov.radius, fix.radius
+        self.q: torch.Tensor | None = None
+        if options.features.enabled:
+            start = time.perf_counter()
+            self.q = self.features(fix.points, self.radius_y)
+            self.timed("features", start)
+        self.matchings: list[dict] = []
+        self.previous: Potentials | None = None
+        if options.blur is None:
+            options.blur = max(1.0, sampling_distance(mov.points))
+        self.use(options.blur, options.reach)
+
+    def use(self, blur: float, reach: float | None) -> None:
+        """Match at these scales from now on (the potentials of other scales are no warm start)."""
+        opts = self.options
+        if self.previous is not None and (self.layer.blur, self.layer.reach) == (blur, reach):
+            return
+        self.layer = RobotMatching(blur=blur, reach=reach, backend=opts.backend, normalize=True, tol=opts.tol,
+                                   max_iter=opts.max_iter)
+        self.previous = None
+
+    def features(self, points: np.ndarray | torch.Tensor, radius: np.ndarray | None) -> torch.Tensor:
+        """The feature vectors of :func:`~RobotSlicer.Logic.ot.features.point_features` as a tensor like ``x``."""
+        if isinstance(points, torch.Tensor):
+            points = points.detach().double().cpu().numpy()
+        feats = point_features(points, radius, self.options.features)
+        return torch.as_tensor(feats, dtype=self.x.dtype, device=self.x.device)
+
+    def timed(self, stage: str, start: float) -> None:
+        self.timings[stage] = self.timings.get(stage, 0.0) + time.perf_counter() - start
+
+    def match(self, stage: str, x: torch.Tensor, alpha: torch.Tensor | None = None,
+              fixed: torch.Tensor | None = None, rows: torch.Tensor | None = None
+              ) -> tuple[torch.Tensor, torch.Tensor]:
+        """RobOT matching of the (already transformed) moving points ``x`` onto the fixed cloud.
+
+        Each matching starts from the potentials of the previous one: the moving points only moved a little.
+        ``alpha``: the masses of ``x`` when it is a subset of the moving points, ``rows`` its indices (for the
+        features); ``fixed``: indices of a subset of the fixed points to match onto (default: all).
+
+        With ``features`` on, the features of the moving points are recomputed here from the warped points ``x``
+        (their radius is kept): the local direction of a vessel turns with the deformation (the affine alone shears
+        and stretches it), and the PCA of the warped points is what the fixed points' PCA is compared with, computed
+        the same way on point sets of the same density. A subset of fixed points gets the PCA of that subset.
+        """
+        p = q = None
+        if self.q is not None:
+            start = time.perf_counter()
+            radius_x = self.radius_x
+            if radius_x is not None and rows is not None:
+                radius_x = radius_x[np.asarray(rows.cpu())]
+            p = self.features(x, radius_x)
+            if fixed is None:
+                q = self.q
+            else:
+                index = np.asarray(fixed.cpu())
+                q = self.features(self.y[fixed], None if self.radius_y is None else self.radius_y[index])
+            self.timed("features", start)
+        start = time.perf_counter()
+        y, beta = (self.y, self.beta) if fixed is None else (self.y[fixed], self.beta[fixed])
+        result = self.layer.match(x, y, alpha=self.alpha if alpha is None else alpha, beta=beta, p=p, q=q,
+                                  init=self.previous)
+        pot = self.previous = result.potentials
+        self.matchings.append({"stage": stage, "backend": pot.backend, "sinkhorn_iterations": pot.iterations,
+                               "marginal_residual": pot.residual, "converged": pot.converged})
+        self.timed("matching", start)
+        return result.v, result.w
+
+    def linear(self, stage: str, fit: Callable[..., AffineTransform]) -> AffineTransform:
+        """Alternate RobOT matching and a closed-form fit (from the original points) until the model settles, at
+        ``reach``, then likewise at ``refine_reach`` (when set)."""
+        opts = self.options
+        transform: AffineTransform | None = None
+        x_cur = self.x
+        rounds = [(stage, opts.reach)] + ([] if opts.refine_reach is None else [(f"{stage} refine", opts.refine_reach)])
+        for name, reach in rounds:
+            self.use(float(opts.blur), reach)
+            for k in range(max(1, opts.iterations)):
+                self.progress(f"{name}: matching round {k + 1}")
+                v, w = self.match(name, x_cur)
+                start = time.perf_counter()
+                transform = fit(self.x, x_cur + v - self.x, w)
+                x_new = transform._apply(self.x)
+                moved = float((x_new - x_cur).norm(dim=1).max())
+                x_cur = x_new
+                self.timed("fit", start)
+                if k > 0 and moved < opts.settle_mm:
+                    break
+        assert transform is not None
+        return transform
+
+    def passes(self, transform: Transform, stage: str, reaches: tuple[float | None, ...],
+               fit: Callable[[torch.Tensor, torch.Tensor, torch.Tensor], Transform]) -> Transform:
+        """One pass per reach: RobOT matching of the points warped by ``transform`` at that reach (blur ``blur``),
+        ``fit(x, v, w)`` of the matching, composed after ``transform``. The warped points are carried from pass to
+        pass (each pass evaluates its own fit once, not the whole chain)."""
+        if not reaches:
+            return transform
+        start = time.perf_counter()
+        with torch.no_grad():
+            x_cur = transform._apply(self.x)
+        self.timed("fit", start)
+        for k, reach in enumerate(reaches):
+            self.use(float(self.options.blur), reach)
+            self.progress(f"{stage}: pass {k + 1}")
+            v, w = self.match(f"{stage} {k + 1}", x_cur)
+            start = time.perf_counter()
+            step = fit(x_cur, v, w)
+            transform = transform.then(step)
+            if k + 1 < len(reaches):
+                with torch.no_grad():
+                    x_cur = step._apply(x_cur)
+            self.timed("fit", start)
+        return transform
+
+    def lddmm(self, x: torch.Tensor) -> LddmmTransform:
+        """Coarse-to-fine LDDMM S-RobOT from the (pre-aligned) moving points ``x``: for each blur of the schedule (at
+        ``reach``), then for each reach of ``lddmm_reaches`` (at ``blur``), match ``phi(x)`` and refit the momentum
+        to ``x -> phi(x) + v`` from the previous fit.
+
+        The data term holds the ``lddmm_fit_points`` first points of a seeded order of the moving points. At blur
+        ``factor * blur`` the matching uses the first ``max(fit points, N / factor^3)`` of them and the same share
+        of a seeded order of the fixed points: the sampling follows the blur (the paper's blur = sampling
+        distance), and a coarse blur does not meet a dense plan on the full clouds.
+        """
+        opts = self.options
+        if not opts.blur_schedule:
+            raise InputError("blur_schedule: at least one blur factor is needed")
+        stages = [(check_positive(f, "blur_schedule"), opts.reach) for f in opts.blur_schedule]
+        stages += [(1.0, r) for r in opts.lddmm_reaches]
+        n, m = x.shape[0], self.y.shape[0]
+        n_fit = n if opts.lddmm_fit_points is None else min(n, int(opts.lddmm_fit_points))
+        moving_order = torch.as_tensor(np.random.default_rng(opts.seed).permutation(n), device=x.device)
+        fixed_order = torch.as_tensor(np.random.default_rng(opts.seed + 1).permutation(m), device=x.device)
+        x_fit = x[moving_order[:n_fit]]
+        transform: LddmmTransform | None = None
+        for factor, reach in stages:
+            blur = factor * float(opts.blur)
+            share = max(n_fit, math.ceil(n / factor**3)) / n
+            level = moving_order[:math.ceil(share * n)]
+            stage = f"lddmm blur {blur:.3g}" + ("" if reach is None else f" reach {reach:g}")
+            self.progress(f"{stage}: matching")
+            self.use(blur, reach)
+            with torch.no_grad():
+                x_cur = x[level] if transform is None else transform._apply(x[level])
+            v, w = self.match(stage, x_cur, self.alpha[level],
+                              fixed_order[:math.ceil(share * m)], rows=level)
+            start = time.perf_counter()
+            transform = fit_lddmm(x_fit, (x_cur + v)[:n_fit] - x_fit, w[:n_fit], n_control=opts.lddmm_control,
+                                  seed=opts.seed, kernel=opts.kernel, options=opts.lddmm, init=transform)
+            self.timed("fit", start)
+        assert transform is not None
+        return transform
+
+
+    def smooth(self, transform: Transform, passes: int | None = None, centres: int | None = None,
+               sampled: bool = False, prior: float = 0.0) -> Transform:
+        """``passes`` (default ``smoothing_passes``) rounds of RobOT matching (``smoothing_reach``) +
+        vessel-preserving anisotropic spline after ``transform``, on ``centres`` matched points (None: all), each
+        spline stored exact or, ``sampled``, as the exponential of its sampled field
+        (:func:`~RobotSlicer.Logic.registration.density.as_velocity`) over the matched points' box plus
+        :data:`SAMPLED_MARGIN`, with the zero-displacement ``prior`` of
+        :meth:`~RobotSlicer.Logic.transforms.AnisotropicSplineTransform.sampled`."""
+        opts = self.options
+        n = int(opts.smoothing_passes if passes is None else passes)
+
+        def fit(x: torch.Tensor, v: torch.Tensor, w: torch.Tensor) -> Transform:
+            spline = fit_anisotropic_spline(x, v, w, s_local=opts.s_local, seed=opts.seed, n_centres=centres)
+            if not sampled:
+                return spline
+            pts = x.detach().cpu().double().numpy()
+            return as_velocity(spline.sampled(prior=prior), pts.min(0) - SAMPLED_MARGIN, pts.max(0) + SAMPLED_MARGIN)
+
+        return self.passes(transform, "smoothing", (opts.smoothing_reach,) * n, fit)
+
+
+def prealign_affine(run: _Run, moving: VesselCloud, fixed: VesselCloud, blur: float | None) -> Transform:
+    """The affine RobOT pre-alignment of the ``density`` and ``drobot-*`` methods on ``density_prealign_points``
+    points per cloud (at most ``max_points``), at ``blur`` (None: that subsample's sampling distance); its matchings
+    and timings (``prealign ...``) are added to ``run``'s."""
+    opts = run.options
+    n = opts.density_prealign_points
+    if opts.max_points is not None:
+        n = opts.max_points if n is None else min(n, opts.max_points)
+    sub = _Run(moving, fixed, dataclasses.replace(opts, max_points=n, blur=blur), run.progress)
+    prealign = sub.linear("affine", fit_affine)
+    run.matchings.extend(sub.matchings)
+    for stage, seconds in sub.timings.items():
+        run.timings[f"prealign {stage}"] = seconds
+    return prealign
+
+
+def _density(run: _Run, moving: VesselCloud, fixed: VesselCloud, blur: float | None) -> Transform:
+    """The ``density`` method: :func:`prealign_affine`, density alignment, post-processing."""
+    options = run.options
+    prealign = prealign_affine(run, moving, fixed, blur)
+    start = time.perf_counter()
+    run.progress("density alignment")
+    log: list[dict] = []
+    transform = fit_density(run.x, run.y, run.alpha, run.beta, start=prealign, options=options.density, log=log)
+    run.timed("density", start)
+    run.matchings.extend({"stage": f"density sigma {lvl['sigma_mm']:g}", **lvl} for lvl in log)
+    return run.smooth(transform, options.density_smoothing_passes, options.density_smoothing_centres, sampled=True,
+                      prior=options.density_smoothing_prior)
+
+
+def to_plain(value: object) -> object:
+    """A dataclass tree as plain JSON-able data (tuples become lists)."""
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return {f.name: to_plain(getattr(value, f.name)) for f in dataclasses.fields(value)}
+    if isinstance(value, tuple | list):
+        return [to_plain(v) for v in value]
+    return value
+
+
+def sampling_distance(points: np.ndarray) -> float:
+    """Mean distance from each point to its nearest other point (mm), from scipy's cKDTree."""
+    from scipy.spatial import cKDTree
+
+    if len(points) < 2:
+        raise InputError("points: at least two points are needed to estimate the sampling distance")
+    d, _ = cKDTree(points).query(points, k=2)
+    return float(d[:, 1].mean())
+
+
+def register(moving: VesselCloud, fixed: VesselCloud, method: str = "srobot-spline",
+             options: RegistrationOptions | None = None, progress: Progress | None = None) -> RegistrationResult:
+    """Register the moving (exhale) cloud onto the fixed (inhale) cloud with ``method`` (see module docstring)."""
+    if method not in METHODS:
+        raise InputError(f"method: expected one of {METHODS}, got {method!r}")
+    options = dataclasses.replace(options) if options is not None else RegistrationOptions()
+    t0 = time.perf_counter()
+    user_blur = options.blur
+    run = _Run(moving, fixed, options, progress)
+    transform: Transform
+    if method == "nn":
+        start = time.perf_counter()
+        v, _ = nearest_neighbour_matching(run.x, run.y)
+        run.timed("matching", start)
+        transform = NearestNeighbourTransform(run.x, v)
+    elif method == "robot-raw":
+        v, _ = run.match("raw", run.x)
+        transform = NearestNeighbourTransform(run.x, v)
+    elif method == "robot-rigid":
+        transform = run.linear("rigid", fit_rigid)
+    elif method == "robot-affine":
+        transform = run.linear("affine", fit_affine)
+    elif method == "density":
+        transform = _density(run, moving, fixed, user_blur)
+    elif method.startswith("drobot-"):
+        from ..drobot.inference import drobot_register
+
+        transform = drobot_register(run, moving, fixed, method.removeprefix("drobot-"), user_blur)
+    elif method == "srobot-lddmm":
+        prealign = run.linear("affine", fit_affine)
+        transform = run.smooth(prealign.then(run.lddmm(prealign._apply(run.x))))
+    else:
+        prealign = run.linear("affine", fit_affine)
+        transform = run.passes(prealign, "spline", options.spline_reaches,
+                               lambda x, v, w: fit_spline(x, v, w, kernel=options.kernel))
+        transform = run.smooth(transform)
+    run.timings["total"] = time.perf_counter() - t0
+    return RegistrationResult(method, transform, options, run.timings, run.matchings)
+
+
+def warp_cloud(transform: Transform, cloud: VesselCloud) -> VesselCloud:
+    """The moving cloud mapped by ``transform`` (per-point arrays kept)."""
+    points = transform.transform_points(torch.as_tensor(cloud.points, dtype=torch.float64))
+    return VesselCloud(np.asarray(points.cpu()), cloud.radius, cloud.weights, dict(cloud.arrays))

@@ -1,0 +1,242 @@
+r"""The spline S-RobOT models of paper Sec. 3.1: kernel interpolation of a weighted matching.
+
+- :func:`fit_spline` -- Eq. ``spline``, Nadaraya--Watson interpolation with a (multi-)Gaussian kernel.
+- :func:`fit_anisotropic_spline` -- the paper's vessel-preserving post-processing spline (Suppl.: anisotropic
+  kernels elongated along the local vessel direction).
+- :class:`SampledTransform` -- a spline evaluated on a regular grid and interpolated trilinearly, for dense fields.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+import torch
+
+from ..arrays import as_tensor, check_non_negative, check_points, check_weights, reference_tensor
+from ..errors import InputError
+from ..kernels import LUNG_KERNEL, MultiGaussianKernel, nadaraya_watson, vessel_covariances
+from .base import Transform
+
+
+class SplineTransform(Transform):
+    r"""Nadaraya--Watson spline of Eq. ``spline``::
+
+        phi(x) = x + sum_i w_i k(x_i, x) v_i / sum_i w_i k(x_i, x)
+
+    ``control_points`` x_i (mm), ``displacements`` v_i (mm), ``weights`` w_i, ``kernel`` k. Where the kernel mass
+    ``sum_i w_i k(x_i, x)`` underflows (points farther than about 10 kernel widths from every weighted control
+    point), the displacement is zero: such points are left in place.
+    """
+
+    def __init__(self, control_points: torch.Tensor, displacements: torch.Tensor, weights: torch.Tensor,
+                 kernel: MultiGaussianKernel, backend: str = "auto") -> None:
+        self.control_points = control_points.detach()
+        self.displacements = displacements.detach()
+        self.weights = weights.detach()
+        self.kernel = kernel
+        self.backend = backend
+
+    def _device_dtype(self, points: Any) -> tuple[torch.device, torch.dtype]:
+        return self.control_points.device, self.control_points.dtype
+
+    def displacement(self, points: torch.Tensor) -> torch.Tensor:
+        """``phi(x) - x`` at (N, 3) points (mm)."""
+        c = self.control_points
+        values = torch.cat([self.weights[:, None] * self.displacements, self.weights[:, None]], dim=1)
+        sums = self.kernel.weighted_sum(points.to(c.device, c.dtype), c, values, self.backend)
+        mass = sums[:, 3:]
+        tiny = torch.finfo(c.dtype).tiny * 1e3
+        return torch.where(mass > tiny, sums[:, :3] / mass.clamp_min(tiny), torch.zeros_like(sums[:, :3]))
+
+    def _apply(self, points: torch.Tensor) -> torch.Tensor:
+        return points + self.displacement(points).to(points.dtype)
+
+    def parameters(self) -> dict:
+        return {"type": "spline", "kernel": self.kernel.describe(), "n_control_points": int(self.weights.shape[0])}
+
+    def sampled(self, resolution: float = 0.5, margin: float = 2.0) -> SampledTransform:
+        r"""This spline as a :class:`SampledTransform`, for dense grids (fields, Jacobians).
+
+        The numerator and denominator of Eq. ``spline`` are Gaussian convolutions of the control points' masses
+        ``(w_i v_i, w_i)``: for each kernel scale ``sigma_s`` they are splatted (trilinear) on a grid of spacing
+        ``resolution * sigma_s`` over the control points' box plus ``margin * max(sigma)`` mm, filtered by scipy's
+        separable Gaussian filter (zero beyond the box, which holds every control point: the sums are complete),
+        and interpolated (trilinear) back; points outside the box take the value at the nearest box point. Splat and
+        interpolation blur each scale by about ``resolution^2 / 3`` of its variance: on the shared 30k-point vessel
+        pair (27 mm mean displacement) the sampled displacement is within 0.13 mm (median) and 0.28 mm (95 %) of
+        the exact one near the tree at ``resolution = 0.5``. Cost O(box volume / sigma^3) instead of
+        O(N_points x N_controls).
+        """
+        from scipy.ndimage import gaussian_filter
+
+        c = self.control_points.detach().cpu().double().numpy()
+        values = torch.cat([self.weights[:, None] * self.displacements, self.weights[:, None]], dim=1)
+        values = values.detach().cpu().double().numpy()
+        pad = margin * max(self.kernel.sigmas)
+        low, high = c.min(0) - pad, c.max(0) + pad
+        grids = []
+        for sigma, a in zip(self.kernel.sigmas, self.kernel.weights, strict=True):
+            h = resolution * sigma
+            size = np.ceil((high - low) / h).astype(int) + 2
+            sums = _splat(c, values, low, h, size)
+            scale = a * (2.0 * math.pi * sigma * sigma) ** 1.5 / h**3  # gaussian_filter's kernels sum to 1
+            for k in range(sums.shape[-1]):
+                sums[..., k] = scale * gaussian_filter(sums[..., k], sigma / h, mode="constant", truncate=10.0)
+            grids.append((low, h, sums))
+        return SampledTransform(grids, low, high)
+
+
+def _splat(points: np.ndarray, values: np.ndarray, origin: np.ndarray, h: float, size: np.ndarray) -> np.ndarray:
+    """Trilinear splat of ``values`` (N, K) at ``points`` (N, 3) on the grid ``origin + h (i, j, k)``."""
+    grid = np.zeros((*size, values.shape[1]))
+    t = (points - origin) / h
+    base = np.floor(t).astype(int)
+    frac = t - base
+    inside = np.all((base >= 0) & (base < size - 1), axis=1)
+    base, frac, vals = base[inside], frac[inside], values[inside]
+    for corner in np.ndindex(2, 2, 2):
+        off = np.asarray(corner)
+        weight = np.prod(np.where(off == 1, frac, 1.0 - frac), axis=1)
+        idx = base + off
+        np.add.at(grid, (idx[:, 0], idx[:, 1], idx[:, 2]), weight[:, None] * vals)
+    return grid
+
+
+class SampledTransform(Transform):
+    """``phi(x) = x + num(x) / (den(x) + prior)`` from the sampled kernel sums of :meth:`SplineTransform.sampled`
+    (trilinear between grid nodes; zero displacement where the kernel mass is zero). Defined on the box it was
+    sampled for; points outside it take the value at the nearest box point.
+
+    ``prior`` >= 0 is the mass of a zero-displacement observation present everywhere (0: the plain
+    Nadaraya--Watson ratio): where the control points' kernel mass ``den`` is large against it the displacement is
+    unchanged, where it is small (far from every control point) the displacement fades smoothly to zero instead of
+    taking the value of the closest control point, whose jumps between distant control points can fold the map.
+    """
+
+    def __init__(self, grids: list[tuple[np.ndarray, float, np.ndarray]], low: np.ndarray, high: np.ndarray,
+                 prior: float = 0.0) -> None:
+        self.grids, self.low, self.high = grids, low, high
+        self.prior = check_non_negative(prior, "prior")
+
+    def sums(self, points: np.ndarray) -> np.ndarray:
+        """The interpolated kernel sums ``(num, den)``, (N, 4), at (N, 3) points (mm)."""
+        from scipy.ndimage import map_coordinates
+
+        x = np.clip(points, self.low, self.high)
+        sums = np.zeros((len(x), self.grids[0][2].shape[-1]))
+        for origin, h, grid in self.grids:
+            coords = ((x - origin) / h).T
+            for k in range(grid.shape[-1]):
+                sums[:, k] += map_coordinates(grid[..., k], coords, order=1, mode="nearest")
+        return sums
+
+    def _apply(self, points: torch.Tensor) -> torch.Tensor:
+        sums = self.sums(points.detach().cpu().double().numpy())
+        mass = sums[:, 3:] + self.prior
+        disp = np.where(mass > 1e-300, sums[:, :3] / np.maximum(mass, 1e-300), 0.0)
+        return points + torch.as_tensor(disp, dtype=points.dtype, device=points.device)
+
+    def parameters(self) -> dict:
+        return {"type": "sampled spline", "prior_mass": self.prior,
+                "grids": [{"spacing_mm": h, "size": list(g.shape[:3])} for _, h, g in self.grids]}
+
+
+def fit_spline(x: Any, v: Any, w: Any = None, *, kernel: MultiGaussianKernel = LUNG_KERNEL,
+               backend: str = "auto") -> SplineTransform:
+    """Spline S-RobOT (Eq. ``spline``) on the matching ``(x_i, v_i, w_i)``; default kernel: the paper's lung kernel."""
+    device, dtype = reference_tensor(x)
+    xt = check_points(as_tensor(x, "x", device, dtype), "x", dim=3)
+    vt = check_points(as_tensor(v, "v", device, dtype), "v", dim=3)
+    if vt.shape[0] != xt.shape[0]:
+        raise InputError(f"v: expected {xt.shape[0]} displacements (one per point), got {vt.shape[0]}")
+    wt = torch.ones(xt.shape[0], dtype=dtype, device=device) if w is None else check_weights(
+        as_tensor(w, "w", device, dtype), "w", xt.shape[0]
+    )
+    return SplineTransform(xt, vt, wt / wt.max(), kernel, backend)
+
+
+class AnisotropicSplineTransform(Transform):
+    r"""Nadaraya--Watson spline with the vessel-preserving anisotropic kernel (Suppl. A.2 step 2.7)::
+
+        phi(x) = x + sum_i w_i k_{Sigma_i}(x_i, x) v_i / sum_i w_i k_{Sigma_i}(x_i, x),
+        k_{Sigma}(x_i, x) = exp(-(x - x_i)^T Sigma^{-1} (x - x_i) / 2)
+
+    ``covariances`` Sigma_i (N, 3, 3) mm^2: elongated along the vessel through x_i, so that points of one vessel
+    move together. Sums are pruned and normalised as in :func:`~RobotSlicer.Logic.kernels.nadaraya_watson` (far
+    from every centre, a point takes the displacement of its closest centre in the Mahalanobis sense).
+    """
+
+    def __init__(self, centers: np.ndarray, displacements: np.ndarray, weights: np.ndarray,
+                 covariances: np.ndarray, s_local: float) -> None:
+        self.centers = np.asarray(centers, dtype=np.float64)
+        self.values = np.concatenate([weights[:, None] * displacements, weights[:, None]], axis=1)
+        self.covariances = np.asarray(covariances, dtype=np.float64)
+        self.s_local = float(s_local)
+
+    def _apply(self, points: torch.Tensor) -> torch.Tensor:
+        sums = nadaraya_watson(points.detach().cpu().double().numpy(), self.centers, self.values, self.covariances)
+        disp = sums[:, :3] / np.maximum(sums[:, 3:], np.finfo(np.float64).tiny)
+        return points + torch.as_tensor(disp, dtype=points.dtype, device=points.device)
+
+    def sampled(self, sigma: float = 3.0, prior: float = 0.0) -> SampledTransform:
+        r"""A sampled stand-in for dense grids (fields, Jacobians): the isotropic Nadaraya--Watson spline of width
+        ``sigma`` mm through this spline's exact displacements at its own centres, sampled as
+        :meth:`SplineTransform.sampled`; ``prior``: the mass of its zero-displacement prior
+        (:class:`SampledTransform`) as a fraction of the median kernel mass at the centres (0: none), so that the
+        displacement fades to zero where the centres' kernel mass falls well below its typical value on the tree.
+
+        The exact sum costs every centre for every voxel far from the tree (where the normalised kernels are all
+        small), minutes for a 60k-centre lung on a 4 mm field grid. At the centres the stand-in is the exact
+        displacement smoothed over ``sigma``; between vessels it interpolates isotropically instead of along the
+        vessels.
+        """
+        fraction = check_non_negative(prior, "prior")
+        sums = nadaraya_watson(self.centers, self.centers, self.values, self.covariances)
+        disp = sums[:, :3] / np.maximum(sums[:, 3:], np.finfo(np.float64).tiny)
+        spline = SplineTransform(torch.as_tensor(self.centers), torch.as_tensor(disp),
+                                 torch.as_tensor(self.values[:, 3]), MultiGaussianKernel([sigma]))
+        out = spline.sampled()
+        if fraction > 0:
+            out.prior = fraction * float(np.median(out.sums(self.centers)[:, 3]))
+        return out
+
+    def parameters(self) -> dict:
+        return {"type": "anisotropic spline", "kernel": "vessel-preserving (Suppl. A.2 step 2)",
+                "s_local_mm": self.s_local, "n_control_points": int(self.centers.shape[0])}
+
+
+def fit_anisotropic_spline(x: Any, v: Any, w: Any = None, *, s_local: float = 8.0, n_windows: int = 2000,
+                           window_sigma: float = 2.0, eigenvalue_min: float = 0.2,
+                           seed: int = 0, n_centres: int | None = None) -> AnisotropicSplineTransform:
+    """Vessel-preserving smoothing of a matching ``(x_i, v_i, w_i)`` (D-RobOT post-processing, ``s_local = 8`` mm).
+
+    The kernel covariances (two passes of local covariance windows, eigenvalue floor, scale ``s_local``; see
+    :func:`~RobotSlicer.Logic.kernels.vessel_covariances`) are estimated at ``n_windows`` seeded moving points;
+    every matched point takes the covariance of its nearest window centre (cKDTree). ``n_centres``: the spline's
+    centres are a seeded subset of that many matched points (None: all); its cost per evaluated point grows with
+    the number of centres within a few kernel widths.
+    """
+    from scipy.spatial import cKDTree
+
+    xt = check_points(as_tensor(x, "x", torch.device("cpu"), torch.float64), "x", dim=3).numpy()
+    vt = check_points(as_tensor(v, "v", torch.device("cpu"), torch.float64), "v", dim=3).numpy()
+    if vt.shape != xt.shape:
+        raise InputError(f"v: expected {xt.shape[0]} displacements (one per point), got {vt.shape[0]}")
+    wt = np.ones(len(xt)) if w is None else check_weights(
+        as_tensor(w, "w", torch.device("cpu"), torch.float64), "w", len(xt)).numpy()
+    if int(n_windows) < 1:
+        raise InputError(f"n_windows: must be >= 1, got {n_windows}")
+    pick = np.random.default_rng(seed).choice(len(xt), size=min(int(n_windows), len(xt)), replace=False)
+    sigma = vessel_covariances(xt, xt[pick], wt, s_local=s_local, eigenvalue_min=eigenvalue_min,
+                               window_sigma=window_sigma)
+    keep = np.arange(len(xt))
+    if n_centres is not None:
+        if isinstance(n_centres, bool) or int(n_centres) < 1:
+            raise InputError(f"n_centres: must be an integer >= 1 or None, got {n_centres!r}")
+        if int(n_centres) < len(xt):
+            keep = np.sort(np.random.default_rng(seed + 1).choice(len(xt), size=int(n_centres), replace=False))
+    nearest = cKDTree(xt[pick]).query(xt[keep])[1]
+    return AnisotropicSplineTransform(xt[keep], vt[keep], wt[keep] / wt.max(), sigma[nearest], s_local)
+

@@ -1,0 +1,55 @@
+"""The library's exception for bad input and the command line's mapping of it to a flag."""
+
+from __future__ import annotations
+
+import pickle
+
+import pytest
+
+from RobotSlicer.Logic import RegistrationOptions
+from RobotSlicer.Logic.app.cli import flag_of, input_error_line
+from RobotSlicer.Logic.app.config import build_config, parse_assignment
+from RobotSlicer.Logic.errors import InputError, leading_name
+
+
+def test_input_error_is_a_value_error_carrying_the_parameter_its_message_names():
+    exc = InputError("blur: must be a positive finite number, got -1")
+    assert isinstance(exc, ValueError) and exc.parameter == "blur"
+    assert InputError("x, y: expected (N, 3) point arrays").parameter == "x, y"
+    assert InputError("--moving: no such file: a.vtk").parameter == "--moving"
+    assert InputError("the file is empty").parameter is None
+    assert InputError("anything", "registration.blur").parameter == "registration.blur"
+
+
+def test_input_error_keeps_its_parameter_through_pickle():  # batch workers run in other processes
+    exc = pickle.loads(pickle.dumps(InputError("odd message", "blur")))
+    assert type(exc) is InputError and str(exc) == "odd message" and exc.parameter == "blur"
+
+
+def test_library_checks_raise_input_error():
+    with pytest.raises(InputError) as info:
+        RegistrationOptions(blur=-1.0)
+    assert info.value.parameter == "blur"
+
+
+def test_configuration_errors_name_the_nested_parameter_and_its_flag():
+    with pytest.raises(InputError) as info:
+        build_config("lung", [parse_assignment("registration.blur=-1")])
+    assert info.value.parameter == "config.registration.blur"
+    assert input_error_line(info.value) == "--blur: must be a positive finite number, got -1"
+    assert leading_name("config.registration: blur: must be") == "config.registration"
+
+
+@pytest.mark.parametrize(
+    ("parameter", "flag"),
+    [("config.registration.blur", "--blur"), ("config.outputs.field_spacing", "--field-spacing"),
+     ("config.registration.lddmm_control", "registration.lddmm_control"), ("--moving", "--moving"),
+     ("points", None), (None, None)],
+)
+def test_flag_of_a_parameter(parameter, flag):
+    assert flag_of(parameter) == flag
+
+
+def test_a_line_without_a_flag_is_the_message_itself():
+    assert input_error_line(InputError("x, y: the plan is too large\nmore")) == "x, y: the plan is too large"
+    assert input_error_line(FileNotFoundError("--fixed: no such file: b.vtk")) == "--fixed: no such file: b.vtk"

@@ -1,0 +1,216 @@
+"""D-RobOT: the network, its training loss, the shipped weights and the drobot-* methods (fast: tiny configurations,
+small clouds; one thread)."""
+
+from __future__ import annotations
+
+import json
+import logging
+import shutil
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from RobotSlicer.Logic.drobot import data as drobot_data
+from RobotSlicer.Logic.drobot.data import DataConfig, make_pair, validation_seeds
+from RobotSlicer.Logic.drobot.inference import deep_transform, sample_cloud
+from RobotSlicer.Logic.drobot.network import CPU_CONFIG, GPU_CONFIG, DrobotNet, NetworkConfig
+from RobotSlicer.Logic.drobot.training import TrainConfig, endpoint_errors, training_loss, validation_pairs
+from RobotSlicer.Logic.drobot.weights import DEFAULT_RECORD, load_network, read_record
+
+TINY = NetworkConfig(levels=(256, 64, 32, 16), channels=(8, 8, 12, 12), k_feature=8, k_cost=8, hidden=16)
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="module")
+def tiny_pair(vessel_pair):
+    source = vessel_pair[0]
+    return make_pair(3, DataConfig(n_points=TINY.n_points, base_points=3000, shared_fraction=1.0), source)
+
+
+def _tensors(pair):
+    return [torch.as_tensor(a, dtype=torch.float32)
+            for a in (pair.moving, pair.moving_radius, pair.fixed, pair.fixed_radius, pair.flow)]
+
+
+def test_pairs_are_seeded_and_validation_seeds_are_disjoint(vessel_pair):
+    cfg = DataConfig(n_points=200, base_points=2000, shared_fraction=1.0)
+    a, b = make_pair(5, cfg, vessel_pair[0]), make_pair(5, cfg, vessel_pair[0])
+    np.testing.assert_array_equal(a.moving, b.moving)
+    np.testing.assert_array_equal(a.flow, b.flow)
+    assert a.moving.shape == a.fixed.shape == a.flow.shape == (200, 3)
+    assert not np.allclose(a.moving, make_pair(6, cfg, vessel_pair[0]).moving)
+    run = TrainConfig(epochs=999, steps_per_epoch=1000, seed=998)
+    assert run.seed * 1_000_000 + run.epochs * run.steps_per_epoch < min(validation_seeds(4))
+    with pytest.raises(ValueError, match="validation seeds"):
+        TrainConfig(seed=999, epochs=1000, steps_per_epoch=1000)
+
+
+def test_training_loss_decreases_on_a_tiny_configuration(tiny_pair):
+    torch.manual_seed(0)
+    model = DrobotNet(TINY)
+    optim = torch.optim.Adam(model.parameters(), lr=3e-3)
+    x, rx, y, ry, flow = _tensors(tiny_pair)
+    losses = []
+    for _ in range(8):
+        loss, terms = training_loss(model(x, rx, y, ry), flow, rx)
+        assert set(terms) == {"level0", "level1", "level2", "level3", "spline", "reg"}
+        optim.zero_grad()
+        loss.backward()
+        optim.step()
+        losses.append(float(loss.detach()))
+    assert np.isfinite(losses).all()
+    assert losses[-1] < 0.9 * losses[0] and int((np.diff(losses) < 0).sum()) >= 6, losses
+
+
+def test_eval_forward_is_deterministic(tiny_pair):
+    torch.manual_seed(1)
+    model = DrobotNet(TINY).eval()
+    x, rx, y, ry, _ = _tensors(tiny_pair)
+    with torch.no_grad():
+        a, b = model(x, rx, y, ry), model(x, rx, y, ry)
+    assert torch.equal(a.spline, b.spline) and torch.equal(a.flows[0], b.flows[0])
+    assert a.control.shape == (TINY.n_control, 3) and a.theta.shape == (TINY.n_control, 3)
+
+
+def test_configurations_and_wrong_point_counts():
+    assert (CPU_CONFIG.n_points, CPU_CONFIG.n_control) == (4096, 1024)
+    assert (GPU_CONFIG.n_points, GPU_CONFIG.n_control) == (60_000, 8192)
+    assert NetworkConfig.from_dict(json.loads(json.dumps(GPU_CONFIG.to_dict()))) == GPU_CONFIG
+    with pytest.raises(ValueError, match="decreasing"):
+        NetworkConfig(levels=(64, 128, 16, 8))
+    model = DrobotNet(TINY)
+    pts = torch.randn(100, 3)
+    with pytest.raises(ValueError, match="exactly 256 points"):
+        model(pts, torch.ones(100), pts, torch.ones(100))
+
+
+def test_small_clouds_and_missing_radius(caplog):
+    rng = np.random.default_rng(0)
+    with pytest.raises(ValueError, match="moving: 50 points, fewer than the 64"):
+        sample_cloud(rng.normal(size=(50, 3)), None, 256, 64, 0, "moving")
+    with caplog.at_level(logging.WARNING):
+        pts, radius = sample_cloud(rng.normal(size=(100, 3)), None, 256, 64, 0, "fixed")
+    assert pts.shape == (256, 3) and np.all(radius == 1.0)
+    assert "no radius" in caplog.text and "repeated" in caplog.text
+
+
+@pytest.fixture(scope="module")
+def shared(data) -> Path:
+    """The folder holding ``data/synthetic_vessel_pair`` (the training's ``shared`` root): the shared copy or
+    ``tests``, whose ``data/`` holds the repository's copy."""
+    return data("synthetic_vessel_pair").parent.parent
+
+
+# ------------------------------------------------------------------------------------------- shipped weights
+def test_shipped_model_reproduces_its_validation_error(shared):
+    model, record = load_network(expected=CPU_CONFIG)
+    run = TrainConfig.from_dict(record["training"])
+    run = replace(run, shared=str(shared), n_validation=record["training"]["n_validation"])
+    errors = endpoint_errors(model, validation_pairs(run))
+    for name in ("spline", "raw"):
+        assert errors[name] == pytest.approx(record["validation"][name], rel=0.05), (name, errors)
+    assert errors["spline"] < errors["identity"]
+
+
+def test_corrupted_missing_or_mismatched_weights_are_refused(tmp_path: Path):
+    record = read_record()
+    weights = DEFAULT_RECORD.parent / record["weights"]
+    rec_copy, w_copy = tmp_path / DEFAULT_RECORD.name, tmp_path / record["weights"]
+    shutil.copy(DEFAULT_RECORD, rec_copy)
+    blob = bytearray(weights.read_bytes())
+    blob[len(blob) // 2] ^= 0xFF
+    w_copy.write_bytes(bytes(blob))
+    with pytest.raises(ValueError, match=rf"{w_copy.name}: SHA-256 .* does not match"):
+        load_network(rec_copy)
+    w_copy.unlink()
+    with pytest.raises(FileNotFoundError, match=rf"{w_copy.name} is missing"):
+        load_network(rec_copy)
+    shutil.copy(weights, w_copy)
+    with pytest.raises(ValueError, match="is not the expected"):
+        load_network(rec_copy, expected=TINY)
+    other = dict(record, network=TINY.to_dict())
+    rec_copy.write_text(json.dumps(other))
+    with pytest.raises(ValueError, match="architecture differs"):
+        load_network(rec_copy)
+    with pytest.raises(FileNotFoundError, match="record .* is missing"):
+        load_network(tmp_path / "absent.json")
+
+
+def test_drobot_methods_register_small_clouds(vessel_subset):
+    from RobotSlicer.Logic.registration.pipeline import METHODS, RegistrationOptions, register
+    from RobotSlicer.Logic.transforms import Transform
+
+    assert {"drobot-raw", "drobot-spline", "drobot-lddmm"} <= set(METHODS)
+    source, target = vessel_subset
+    landmarks = source.points[::15]
+    before = np.linalg.norm(landmarks - target.points[::15], axis=1).mean()
+    opts = RegistrationOptions(drobot_smoothing_passes=1)
+    result = register(source, target, "drobot-spline", opts)
+    assert isinstance(result.transform, Transform)
+    warped = result.transform.transform_points(landmarks)
+    assert warped.shape == landmarks.shape
+    after = np.linalg.norm(warped - target.points[::15], axis=1).mean()
+    assert after < 0.5 * before, (before, after)
+    assert "network" in result.timings_s and result.options.drobot_smoothing_passes == 1
+    from RobotSlicer.Logic.outputs.transfer import dense_view
+
+    dense = dense_view(result.transform).transform_points(landmarks)  # what fields and Jacobian maps evaluate
+    assert np.linalg.norm(dense - warped, axis=1).mean() < 0.5
+
+
+def test_lddmm_deformation_model_is_a_diffeomorphism_of_the_prediction(tiny_pair):
+    torch.manual_seed(2)
+    model = DrobotNet(TINY).eval()
+    p = tiny_pair
+    spline = deep_transform(model, p.moving, p.moving_radius, p.fixed, p.fixed_radius, "spline")
+    lddmm = deep_transform(model, p.moving, p.moving_radius, p.fixed, p.fixed_radius, "lddmm")
+    pts = p.moving[:50]
+    a, b = spline.transform_points(pts), lddmm.transform_points(pts)
+    assert np.abs(a - pts).max() > 0.1  # the gated soft correspondences move points from the start
+    assert np.linalg.norm(a - b, axis=1).mean() < np.linalg.norm(a - pts, axis=1).mean()
+    back = lddmm.inverse_points(b)
+    np.testing.assert_allclose(back, pts, atol=1e-2)
+    raw = deep_transform(model, p.moving, p.moving_radius, p.fixed, p.fixed_radius, "raw")
+    assert raw.transform_points(pts).shape == pts.shape
+
+
+def test_data_module_never_draws_validation_trees_in_training():
+    assert drobot_data.TREE_POOL < drobot_data.VALIDATION_TREE_BASE
+
+
+def test_training_resumes_exactly(tmp_path: Path, shared):
+    from RobotSlicer.Logic.drobot.training import train
+
+    def config(epochs: int) -> TrainConfig:
+        return TrainConfig(network=TINY.to_dict(), epochs=epochs, steps_per_epoch=2, lr=1e-3, lr_final=1e-3,
+                           n_validation=1, shared=str(shared),
+                           data=DataConfig(base_points=3000, shared_fraction=1.0))
+
+    straight = train(config(2), tmp_path / "a")
+    train(config(1), tmp_path / "b")
+    resumed = train(config(2), tmp_path / "b", resume=True)
+    assert [h["step"] for h in resumed["history"]] == [2, 4]
+    assert resumed["history"][-1]["loss"] == pytest.approx(straight["history"][-1]["loss"], rel=1e-6)
+    a = torch.load(tmp_path / "a" / "last.pt", weights_only=True)["model"]
+    b = torch.load(tmp_path / "b" / "last.pt", weights_only=True)["model"]
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert len((tmp_path / "b" / "log.jsonl").read_text().splitlines()) == 2
+
+
+def test_train_command_refuses_bad_input(tmp_path: Path, capsys):
+    from RobotSlicer.Logic.app.cli import main
+
+    assert main(["train", "--out", str(tmp_path / "run"), "--resume"]) == 2
+    assert "--resume: no checkpoint" in capsys.readouterr().err
+    assert main(["train", "--out", str(tmp_path / "run"), "--epochs", "0"]) == 2
+    assert main(["train", "--network", "tpu"]) == 2

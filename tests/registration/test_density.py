@@ -1,0 +1,251 @@
+"""Density alignment (``RobotSlicer.Logic.registration.density``): its grid operations against independent answers,
+the fit on a known smooth deformation of a vessel tree, the transform through fields that SimpleITK reads, bad input."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import SimpleITK as sitk  # noqa: N813
+import torch
+from scipy.linalg import expm
+from scipy.ndimage import gaussian_filter
+
+from RobotSlicer.Logic import RegistrationOptions, VesselCloud, io, register
+from RobotSlicer.Logic.outputs.transfer import bounding_geometry, displacement_field, quality
+from RobotSlicer.Logic.registration.density import DensityLevel, DensityOptions, exponential, fit_density
+from RobotSlicer.Logic.synthetic import LungPair, grow_tree
+from RobotSlicer.Logic.transforms.grids import Grid, GridTransform, blur, sample, splat
+
+LUNGS = LungPair.default(0.6)
+TREE = grow_tree(LUNGS, hilum_radius=4.2, terminal_radius=0.5, seed=3).centerline(1.5)
+
+#: A small, fast schedule for tests (the defaults are for 60k-point lungs).
+FAST = DensityOptions(levels=(DensityLevel(8.0, 8.0, 24.0, 40), DensityLevel(4.0, 6.0, 12.0, 40)), min_voxel=2.0)
+
+
+def bump(points: np.ndarray, centre: np.ndarray, amplitude: np.ndarray, width: float = 40.0) -> np.ndarray:
+    """A smooth, invertible test motion: a Gaussian bump translation ``x + a exp(-|x - c|^2 / 2 w^2)``."""
+    d2 = ((points - centre) ** 2).sum(1, keepdims=True)
+    return points + amplitude * np.exp(-0.5 * d2 / width**2)
+
+
+def test_splat_keeps_mass_and_first_moment():
+    """Trilinear splatting conserves each point's mass and its position (the barycentre of its 8 weights)."""
+    grid = Grid(np.zeros(3), np.array([20.0, 30.0, 40.0]), 2.5)
+    pts = torch.tensor([[3.3, 7.1, 12.9], [10.0, 10.0, 10.0]], dtype=torch.float64)
+    mass = torch.tensor([0.25, 0.75], dtype=torch.float64)
+    for p, m in zip(pts, mass, strict=True):
+        d = splat(p[None], m[None], grid)
+        nodes = grid.nodes(torch.float64, torch.device("cpu"))
+        assert float(d.sum()) == pytest.approx(float(m))
+        assert torch.allclose((d[..., None] * nodes).sum((0, 1, 2)) / d.sum(), p, atol=1e-12)
+    # differentiable in the positions: moving a point along +L shifts mass to higher i
+    x = pts.clone().requires_grad_(True)
+    first_moment = (splat(x, mass, grid) * grid.nodes(torch.float64, torch.device("cpu"))[..., 0]).sum()
+    first_moment.backward()
+    assert torch.allclose(x.grad[:, 0], mass)
+
+
+def test_blur_equals_scipy_gaussian_filter():
+    rng = np.random.default_rng(0)
+    vol = rng.random((17, 23, 19))
+    ours = blur(torch.as_tensor(vol)[None], 1.7)[0].numpy()
+    ref = gaussian_filter(vol, 1.7, mode="constant", truncate=3.0)
+    assert np.abs(ours - ref).max() < 1e-3 * vol.max()
+
+
+def test_sample_is_trilinear_in_lps_axes():
+    """A field linear in (L, P, S) is reproduced exactly: the axes of grid_sample are not swapped."""
+    grid = Grid(np.array([-10.0, 5.0, 20.0]), np.array([30.0, 45.0, 70.0]), 4.0)
+    nodes = grid.nodes(torch.float64, torch.device("cpu"))
+    field = torch.stack([nodes[..., 0], 2 * nodes[..., 1], -3 * nodes[..., 2]])
+    pts = torch.tensor([[1.3, 17.9, 33.3], [25.0, 40.1, 61.7]], dtype=torch.float64)
+    expected = torch.stack([pts[:, 0], 2 * pts[:, 1], -3 * pts[:, 2]], dim=1)
+    assert torch.allclose(sample(field, grid, pts), expected, atol=1e-9)
+
+
+def test_exponential_of_a_linear_velocity_is_the_matrix_exponential():
+    """exp(v) for v(x) = B (x - c) is the flow x -> c + expm(B) (x - c) (scaling and squaring, interior nodes)."""
+    grid = Grid(np.zeros(3), np.full(3, 100.0), 2.0)
+    nodes = grid.nodes(torch.float64, torch.device("cpu"))
+    b = np.array([[0.05, 0.02, 0.0], [-0.02, 0.03, 0.01], [0.0, 0.01, -0.04]])
+    c = np.full(3, 50.0)
+    v = torch.einsum("ij,...j->i...", torch.as_tensor(b), nodes - torch.as_tensor(c))
+    u = exponential(v, grid, squarings=8)
+    inner = ((nodes - 50.0).abs() < 15.0).all(-1)
+    pts = nodes[inner].numpy()
+    expected = c + (pts - c) @ expm(b).T - pts
+    assert np.abs(u.permute(1, 2, 3, 0)[inner].numpy() - expected).max() < 0.02
+
+
+def test_fit_density_recovers_a_smooth_deformation_of_a_vessel_tree():
+    """A bump motion of up to 14 mm of a synthetic tree, both trees independently resampled: the mean error falls
+    from over 5 mm to below 1.5 mm, without folds."""
+    rng = np.random.default_rng(0)
+    pts = TREE.points
+    centre = pts.mean(0) + np.array([20.0, 0.0, -10.0])
+    amplitude = np.array([6.0, -8.0, 10.0])
+    moving = pts[rng.choice(len(pts), len(pts) * 3 // 4, replace=False)]
+    fixed = bump(pts, centre, amplitude)[rng.choice(len(pts), len(pts) * 3 // 4, replace=False)]
+    check = pts[rng.choice(len(pts), 300, replace=False)]
+    truth = bump(check, centre, amplitude)
+    before = np.linalg.norm(check - truth, axis=1).mean()
+    log: list[dict] = []
+    phi = fit_density(torch.as_tensor(moving), torch.as_tensor(fixed), options=FAST, log=log)
+    after = np.linalg.norm(phi.transform_points(check) - truth, axis=1)
+    assert before > 5.0
+    assert after.mean() < 1.5 and np.median(after) < 1.2
+    assert [entry["sigma_mm"] for entry in log] == [8.0, 4.0]
+    assert all(entry["loss_last"] < entry["loss_first"] for entry in log)
+    q = quality(phi, moving, spacing=6.0)
+    assert q["jacobian_min"] > 0 and q["folded_fraction"] == 0.0
+    assert q["inverse_consistency_p95_mm"] < 0.2  # phi^-1 = A^-1 o exp(-v)
+
+
+def test_density_transform_through_an_itk_field_read_by_simpleitk(tmp_path):
+    """The written field maps phi(x) back to x in SimpleITK (resampling convention): sign and axes are right."""
+    grid = Grid(np.array([-50.0, -50.0, -50.0]), np.array([50.0, 50.0, 50.0]), 5.0)
+    nodes = grid.nodes(torch.float64, torch.device("cpu"))
+    shift = torch.tensor([3.0, -2.0, 5.0], dtype=torch.float64)
+    u = (shift[:, None, None, None] * torch.exp(-(nodes**2).sum(-1) / (2 * 30.0**2))).float()
+    phi = GridTransform(None, u, grid)
+    x = np.array([[0.0, 0.0, 0.0], [10.0, -5.0, 8.0], [-20.0, 15.0, -3.0]])
+    y = phi.transform_points(x)
+    assert np.allclose(y[0], x[0] + shift.numpy(), atol=1e-4)  # the bump's centre moves by +shift
+    geometry = bounding_geometry(np.concatenate([x, y]), 2.0, margin=20.0)
+    io.write_transform(tmp_path / "t.h5", displacement_field(phi, geometry))
+    itk = sitk.ReadTransform(str(tmp_path / "t.h5"))
+    back = np.array([itk.TransformPoint(tuple(float(c) for c in p)) for p in y])
+    assert np.abs(back - x).max() < 0.1
+
+
+def test_density_method_registers_and_reports():
+    """``register(..., "density")`` on a small breathing-like pair: error falls, stages timed, transform composed
+    (affine pre-alignment, density field, post-processing)."""
+    rng = np.random.default_rng(1)
+    pts = TREE.points
+    centre = pts.mean(0)
+    motion = lambda p: bump(1.03 * (p - centre) + centre + np.array([2.0, -3.0, 4.0]), centre,  # noqa: E731
+                            np.array([0.0, -5.0, -8.0]), 50.0)
+    moving = VesselCloud(pts[rng.choice(len(pts), 4000, replace=False)], radius=None)
+    fixed = VesselCloud(motion(pts[rng.choice(len(pts), 4000, replace=False)]))
+    options = RegistrationOptions(density=FAST, density_prealign_points=2000, density_smoothing_passes=1)
+    result = register(moving, fixed, "density", options)
+    check = pts[rng.choice(len(pts), 200, replace=False)]
+    before = np.linalg.norm(check - motion(check), axis=1).mean()
+    after = np.linalg.norm(result.transform.transform_points(check) - motion(check), axis=1).mean()
+    assert before > 5.0 and after < 1.5
+    assert {"prealign matching", "density", "matching", "fit"} <= set(result.timings_s)
+    assert any(m["stage"].startswith("density sigma") for m in result.matchings)
+    assert result.options.describe()["density"]["levels"][0]["sigma"] == 8.0
+
+
+@pytest.mark.parametrize(("kwargs", "message"), [
+    ({"alpha": torch.ones(5)}, "alpha: expected 10 weights"),
+    ({"beta": torch.tensor([1.0] * 11 + [float("nan")])}, "beta: weights must be finite"),
+])
+def test_fit_density_refuses_bad_masses(kwargs, message):
+    x, y = torch.rand(10, 3) * 50, torch.rand(12, 3) * 50
+    with pytest.raises(ValueError, match=message):
+        fit_density(x, y, options=FAST, **kwargs)
+
+
+@pytest.mark.parametrize(("make", "message"), [
+    (lambda: DensityOptions(levels=()), "at least one level"),
+    (lambda: DensityOptions(loss="l3"), "density loss"),
+    (lambda: DensityLevel(0.0, 4.0, 8.0, 10), "density level sigma"),
+    (lambda: DensityLevel(4.0, 4.0, 8.0, 0), "density level steps"),
+    (lambda: RegistrationOptions(density_smoothing_passes=-1), "density_smoothing_passes"),
+])
+def test_density_options_refuse_bad_values(make, message):
+    with pytest.raises(ValueError, match=message):
+        make()
+
+
+def test_anisotropic_spline_on_a_subset_of_centres_and_its_sampled_stand_in():
+    """The post-processing spline on 1/4 of the matched points, and its sampled stand-in (what the density method
+    stores): both reproduce a smooth matching on the tree within a fraction of a mm."""
+    from RobotSlicer.Logic.transforms import SampledTransform, fit_anisotropic_spline
+
+    x = TREE.points
+    c = x.mean(0)
+    v = 3.0 * np.stack([np.sin((x[:, 0] - c[0]) / 30), np.cos((x[:, 1] - c[1]) / 40),
+                        np.sin((x[:, 2] - c[2]) / 25)], axis=1)
+    full = fit_anisotropic_spline(x, v)
+    sub = fit_anisotropic_spline(x, v, n_centres=len(x) // 4)
+    assert sub.centers.shape[0] == len(x) // 4
+    stand_in = sub.sampled()
+    assert isinstance(stand_in, SampledTransform)
+    q = x[np.random.default_rng(0).choice(len(x), 500, replace=False)]
+    exact = full.transform_points(q)
+    for approx in (sub.transform_points(q), stand_in.transform_points(q)):
+        err = np.linalg.norm(approx - exact, axis=1)
+        assert np.median(err) < 0.15 and np.percentile(err, 95) < 0.4
+    with pytest.raises(ValueError, match="n_centres"):
+        fit_anisotropic_spline(x, v, n_centres=0)
+
+
+def test_as_velocity_is_a_diffeomorphic_stand_in_for_a_small_correction():
+    """exp(u) of a small smooth correction equals id + u to first order, and its stored inverse undoes it."""
+    from RobotSlicer.Logic.registration.density import as_velocity
+
+    grid = Grid(np.zeros(3), np.full(3, 60.0), 3.0)
+    truth = GridTransform(None, torch.zeros(3, *grid.shape), grid)
+    nodes = grid.nodes(torch.float64, torch.device("cpu"))
+    truth.displacement = (0.5 * torch.sin(nodes / 15.0)).permute(3, 0, 1, 2).float()
+    stand_in = as_velocity(truth, np.zeros(3), np.full(3, 60.0), spacing=3.0)
+    x = torch.rand(200, 3, dtype=torch.float64) * 40 + 10
+    assert (stand_in.transform_points(x) - truth.transform_points(x)).norm(dim=1).max() < 0.05
+    assert (stand_in.inverse_points(stand_in.transform_points(x)) - x).norm(dim=1).max() < 0.05
+
+
+def test_zero_displacement_prior_fades_the_correction_between_distant_vessels():
+    """Two vessels 30 mm apart matched 5 mm towards each other, a third still one 40 mm away: the plain
+    Nadaraya--Watson stand-in keeps +5 mm 12 mm from the first vessel and drops from +5 to -5 mm within a few mm
+    halfway between the two (the exponential of the post-processing barely stays unfolded); with the prior the
+    correction fades to zero away from the vessels, compresses far less, and keeps the displacement on them."""
+    from RobotSlicer.Logic.registration.density import as_velocity
+    from RobotSlicer.Logic.transforms import fit_anisotropic_spline
+
+    t = np.linspace(-40.0, 40.0, 161)
+    a = np.stack([np.zeros_like(t), np.zeros_like(t), t], axis=1)
+    x = np.concatenate([a, a + [30.0, 0.0, 0.0], a - [40.0, 0.0, 0.0]])
+    v = np.select([x[:, :1] < -20.0, x[:, :1] < 15.0], [0.0, 1.0], -1.0) * np.array([5.0, 0.0, 0.0])
+    spline = fit_anisotropic_spline(x, v, n_windows=100)
+    line = torch.as_tensor(np.stack([np.linspace(-20, 50, 701), np.zeros(701), np.zeros(701)], axis=1))
+    region = np.concatenate([x, x + [0, 10, 0], x - [0, 10, 0]])
+    result = {}
+    for prior in (0.0, 0.03):
+        stand_in = spline.sampled(prior=prior)
+        u = (stand_in.transform_points(line) - line)[:, 0].numpy()
+        moving = v[:, 0] != 0
+        on_vessels = (stand_in.transform_points(x[moving]) - x[moving])[:, 0] * np.sign(v[moving, 0])
+        q = quality(as_velocity(stand_in, x.min(0) - 10, x.max(0) + 10), region, spacing=2.0, margin=10)
+        result[prior] = (np.gradient(u[200:], 0.1).min(), u[80], on_vessels.min(), q["jacobian_min"])
+    (slope0, far0, on0, jac0), (slope, far, on, jac) = result[0.0], result[0.03]
+    assert far0 > 4.9 and abs(far) < 0.25  # 12 mm from the first vessel, 28 mm from the still one
+    assert slope0 < -5.0 and slope > -2.0
+    assert on0 > 4.99 and on > 4.5
+    assert jac0 < 0.15 and jac > 0.35
+    with pytest.raises(ValueError, match="prior"):
+        spline.sampled(prior=-1.0)
+
+
+def test_sample_in_thread_batches_equals_one_batch(monkeypatch):
+    """The points split into one batch per thread give the values and gradients of a single batch."""
+    from RobotSlicer.Logic.transforms import grids
+
+    grid = Grid(np.zeros(3), np.array([60.0, 50.0, 70.0]), 5.0)
+    gen = torch.Generator().manual_seed(0)
+    field = torch.randn(3, *grid.shape, generator=gen, requires_grad=True)
+    points = (torch.rand(1001, 3, generator=gen) * torch.tensor([70.0, 60.0, 80.0]) - 5.0).requires_grad_()
+    results = []
+    for batch_points, threads in ((10**9, 1), (300, 3)):
+        monkeypatch.setattr(grids, "SAMPLE_BATCH_POINTS", batch_points)
+        monkeypatch.setattr(torch, "get_num_threads", lambda threads=threads: threads)
+        field.grad = points.grad = None
+        values = sample(field, grid, points)
+        (values * torch.tensor([1.0, -2.0, 3.0])).sum().backward()
+        results.append((values.detach(), field.grad.clone(), points.grad.clone()))
+    for one, split in zip(*results, strict=True):
+        assert torch.allclose(one, split, atol=1e-5)
