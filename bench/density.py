@@ -39,7 +39,7 @@ from RobotSlicer.Logic.cloud import VesselCloud  # noqa: E402
 from RobotSlicer.Logic.outputs.evaluation import tre_stats  # noqa: E402
 from RobotSlicer.Logic.outputs.transfer import quality  # noqa: E402
 from RobotSlicer.Logic.registration.density import DensityLevel, DensityOptions, fit_density  # noqa: E402
-from RobotSlicer.Logic.registration.pipeline import RegistrationOptions, _Run, register  # noqa: E402
+from RobotSlicer.Logic.registration.pipeline import RegistrationOptions, Run, register  # noqa: E402
 from RobotSlicer.Logic.synthetic.augmentation import (  # noqa: E402
     global_deformation,
     local_deformation,
@@ -159,7 +159,7 @@ def main() -> None:
                                     torch.as_tensor(moving.masses()), torch.as_tensor(fixed.masses()),
                                     start=affine, options=options)
             row(f"density {label}", transform, time.perf_counter() - t0)
-            run = _Run(moving, fixed, RegistrationOptions(), None)
+            run = Run(moving, fixed, RegistrationOptions(), None)
             for k in range(args.passes):
                 t0 = time.perf_counter()
                 if args.exact_post:

@@ -37,7 +37,7 @@ from RobotSlicer.Logic import backends  # noqa: E402
 from RobotSlicer.Logic.ot.features import FeatureOptions  # noqa: E402
 from RobotSlicer.Logic.outputs.evaluation import tre_stats  # noqa: E402
 from RobotSlicer.Logic.registration.density import fit_density  # noqa: E402
-from RobotSlicer.Logic.registration.pipeline import RegistrationOptions, _Run, register  # noqa: E402
+from RobotSlicer.Logic.registration.pipeline import RegistrationOptions, Run, register  # noqa: E402
 
 
 def main() -> None:
@@ -88,7 +88,7 @@ def main() -> None:
             row("density fit (no post-processing)", None, dense, time.perf_counter() - t0)
             for feats in settings:
                 t0 = time.perf_counter()
-                transform = _Run(moving, fixed, RegistrationOptions(features=feats), None).smooth(dense, 1)
+                transform = Run(moving, fixed, RegistrationOptions(features=feats), None).smooth(dense, 1)
                 row("+ post-processing pass", feats, transform, time.perf_counter() - t0)
 
 

@@ -20,7 +20,7 @@ from RobotSlicer.Logic.ot.features import (
     radius_feature,
 )
 from RobotSlicer.Logic.ot.matching import RobotMatching
-from RobotSlicer.Logic.registration.pipeline import RegistrationOptions, _Run, register
+from RobotSlicer.Logic.registration.pipeline import RegistrationOptions, Run, register
 
 ON = FeatureOptions(radius=2.0, direction=3.0)
 
@@ -50,8 +50,8 @@ def test_features_of_particles_equal_those_of_the_bare_cloud(vessel_subset):
     assert np.array_equal(a[:, :3], source.points)
     # and so does the registration run, which subsamples and computes them on the matched points
     opts = RegistrationOptions(features=ON, max_points=1000)
-    q_particles = _Run(particles, particles, opts, None).q
-    q_bare = _Run(bare, bare, RegistrationOptions(features=ON, max_points=1000), None).q
+    q_particles = Run(particles, particles, opts, None).q
+    q_bare = Run(bare, bare, RegistrationOptions(features=ON, max_points=1000), None).q
     assert torch.equal(q_particles, q_bare)
 
 

@@ -642,7 +642,7 @@ def test_item1_slicer_module_discovery_finds_only_robotslicer_py(tmp_path):
                           "print(c.__file__, RobotSlicer.__file__)"], capture_output=True, text=True, cwd=REPO,
                          env={k: v for k, v in os.environ.items() if k != "PYTHONPATH"}, timeout=120)
     assert run.returncode == 0, run.stderr
-    assert run.stdout.split() == [str(MODULE / "Logic" / "cli.py"), "None"]
+    assert run.stdout.split() == [str(MODULE / "Logic" / "app" / "cli.py"), "None"]
 
 
 #: A worker stand-in: reports a stage, then works until SIGTERM, whose handler does the cleanup (records it) and exits

@@ -58,12 +58,10 @@ from ..outputs.transfer import (
 )
 from ..particles.extract import check_mask
 from ..progress import Reporter
-from ..registration.pipeline import register, warp_cloud
+from ..registration.pipeline import SMOOTH_METHODS, register, warp_cloud
 from .config import JobConfig, to_dict
 
 WARPED_LANDMARK_SUFFIXES = (".fcsv", ".mrk.json", ".csv")
-#: Methods whose report carries the ``quality`` object and a ``jacobian.nrrd`` (smooth deformations).
-SMOOTH_METHODS = ("srobot-spline", "srobot-lddmm", "density", "drobot-spline", "drobot-lddmm")
 #: Distributions whose versions every report records.
 VERSIONED = ("robotslicer", "numpy", "scipy", "torch", "pykeops", "geomloss", "SimpleITK", "vtk", "scikit-image")
 

@@ -38,7 +38,7 @@ from .network import DrobotNet, Prediction
 from .weights import DEFAULT_RECORD, load_network
 
 if TYPE_CHECKING:
-    from ..registration.pipeline import _Run
+    from ..registration.pipeline import Run
 
 log = logging.getLogger(__name__)
 
@@ -111,7 +111,7 @@ def _cached_network(record: str, device: str) -> DrobotNet:
     return load_network(record, device=device)[0]
 
 
-def drobot_prealign(run: _Run, moving: VesselCloud, fixed: VesselCloud, blur: float | None) -> Transform:
+def drobot_prealign(run: Run, moving: VesselCloud, fixed: VesselCloud, blur: float | None) -> Transform:
     """Step 1 of D-RobOT on a prepared run: the affine RobOT pre-alignment of ``density``
     (:func:`~RobotSlicer.Logic.registration.pipeline.prealign_affine`)."""
     from ..registration.pipeline import prealign_affine
@@ -119,7 +119,7 @@ def drobot_prealign(run: _Run, moving: VesselCloud, fixed: VesselCloud, blur: fl
     return prealign_affine(run, moving, fixed, blur)
 
 
-def drobot_deform(run: _Run, prealign: Transform | None, moving: VesselCloud, fixed: VesselCloud,
+def drobot_deform(run: Run, prealign: Transform | None, moving: VesselCloud, fixed: VesselCloud,
                   deformation: str, passes: int | None = None) -> Transform:
     """Steps 2 and 3 of D-RobOT after ``prealign`` (None: the identity): the network (``drobot_weights``) with
     ``deformation`` on the pre-aligned moving cloud and the fixed cloud, then ``passes`` (default
@@ -141,7 +141,7 @@ def drobot_deform(run: _Run, prealign: Transform | None, moving: VesselCloud, fi
     return run.smooth(transform, n, opts.density_smoothing_centres, sampled=True) if n else transform
 
 
-def drobot_register(run: _Run, moving: VesselCloud, fixed: VesselCloud, deformation: str,
+def drobot_register(run: Run, moving: VesselCloud, fixed: VesselCloud, deformation: str,
                     blur: float | None) -> Transform:
     """The ``drobot-*`` methods of :func:`~RobotSlicer.Logic.registration.register`: :func:`drobot_prealign`, then
     :func:`drobot_deform`."""

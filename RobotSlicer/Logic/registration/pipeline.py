@@ -1,63 +1,24 @@
-"""Registration methods and their orchestration: moving (exhale) vessel cloud -> fixed (inhale) vessel cloud.
+"""Registration: a moving (exhale) vessel cloud and a fixed (inhale) one in, a transform phi out.
 
-Each method returns a transform phi mapping moving points (mm, LPS) to fixed space, with the effective parameters,
-per-stage timings and the diagnostics of every RobOT matching it solved.
-
-Methods (paper's lung hyperparameters, mm):
-
-- ``nn``: nearest-neighbour projection, the baseline of the paper's ablations.
-- ``robot-raw``: the RobOT matching ``x_i + v_i`` itself (no regularisation).
-- ``robot-rigid``: S-RobOT rigid (Eq. ``rigid``), re-matched until the transform settles.
-- ``robot-affine``: S-RobOT affine (Eq. ``affine``), re-matched likewise; the paper's pre-alignment
-  (blur 1 mm, balanced OT, radius-proportional masses).
-- ``srobot-spline``: affine pre-alignment, then passes of RobOT + Nadaraya--Watson spline (Eq. ``spline``) with the
-  lung multi-Gaussian kernel (3, 6, 9 mm; 0.2, 0.3, 0.5), one pass per reach of ``spline_reaches``, each matching
-  the points warped by the previous passes and composing its spline with them.
-- ``srobot-lddmm``: affine pre-alignment, then LDDMM (Eq. ``shooting``, same kernel): one RobOT matching and one
-  momentum fit per blur of ``blur_schedule`` (multiples of ``blur``, largest first: coarse to fine, each fit
-  warm-started from the previous one; default one blur) at ``reach``, then one matching and one momentum refit per
-  reach of ``lddmm_reaches`` (the unbalanced refinements below; each refit starts from the previous momentum, so
-  the result stays one geodesic, not a composition). For CPU budgets the data term uses a seeded subsample of
-  ``lddmm_fit_points`` matched points and the momentum lives on ``lddmm_control`` of them (farthest point
-  sampling). On 10,000 points of the shared vessel pair a 4/2/1 schedule took 7x the time of one blur and fitted
-  worse (mean error 7.9 vs 7.5 mm, random control points).
-
-- ``density``: density alignment (:mod:`~RobotSlicer.Logic.registration.density`): an affine RobOT pre-alignment on a
-  seeded subsample of ``density_prealign_points`` points per cloud, then a diffeomorphic velocity field fitted coarse to
-  fine on the splatted, Gaussian-smoothed radius-weighted densities of the two clouds (``density`` options), then
-  ``density_smoothing_passes`` rounds of the D-RobOT post-processing below. Densities do not need the two trees to
-  hold the same vessels: a vessel present in one tree only costs its own mass in the L1 loss, it does not pull the
-  rest of the tree towards it as a balanced matching does.
-
-- ``drobot-raw``, ``drobot-spline``, ``drobot-lddmm``: D-RobOT (paper Sec. 3.2, :mod:`~RobotSlicer.Logic.drobot`):
-  the affine RobOT pre-alignment of ``density`` (on ``density_prealign_points`` points), the trained network
-  (``drobot_weights``: a weights record, None: the shipped one) on samples of the pre-aligned clouds with the
-  deformation model of the method's name, then ``drobot_smoothing_passes`` (the paper: 2) rounds of the
-  post-processing below, as ``density`` stores them.
-
-``smoothing_passes`` > 0 appends the D-RobOT post-processing to ``srobot-spline`` and ``srobot-lddmm``: a RobOT
-matching of the warped moving points (unbalanced, ``smoothing_reach`` = 10 mm as the paper) smoothed by the
-vessel-preserving anisotropic spline (``s_local`` mm), composed with the transform; the paper applies it twice.
+phi maps moving points (mm, LPS) to fixed space. :func:`register` runs one method of the registry
+:data:`REGISTRY` (a :class:`Method` per name: ``nn``, ``robot-raw``, ``robot-rigid``, ``robot-affine``,
+``srobot-spline``, ``srobot-lddmm``, ``density``, ``drobot-raw``, ``drobot-spline``, ``drobot-lddmm``; each class
+docstring states its steps) on a :class:`Run`: the subsampled clouds as tensors, the options, the timer, the log of
+every RobOT matching, and the building blocks the methods share -- :meth:`Run.match` (one RobOT matching of the
+warped moving points), :meth:`Run.linear` (rigid / affine models re-matched until they settle),
+:meth:`Run.passes` (one matching + fit per reach, composed), :meth:`Run.lddmm` (coarse-to-fine momentum fits) and
+:meth:`Run.smooth` (the paper's post-processing: a matching at ``smoothing_reach`` = 10 mm smoothed by the
+vessel-preserving anisotropic spline, composed with the transform; the paper applies it twice).
 
 **Why unbalanced refinements.** Balanced OT moves all the mass of one cloud onto the other, so any difference in the
 clouds' mass *distribution* becomes displacement. Two CT extractions never carry the same mass where the lung
 changed volume: at inhale a vessel is longer (more particles) and wider (larger radius), so the inhale cloud is
-heavier where the lung expands most. Balanced matchings then pull the exhale mass towards the lung base: on the
-``robotslicer demo`` CT pair (particles extracted from both CTs, 300 landmarks) balanced affine + one balanced spline
-left a mean error of 1.94 mm with a global bias of (0.0, 1.1, 0.7) mm, against 0.13 mm through the true centerlines.
-The paper's robust answer is a finite reach tau (Eq. ``unbalanced_Sinkhorn``): mass may be created or destroyed at a
+heavier where the lung expands most, and balanced matchings pull the exhale mass towards the lung base. The
+paper's robust answer is a finite reach tau (Eq. ``unbalanced_Sinkhorn``): mass may be created or destroyed at a
 cost ``rho = tau^2`` instead of being transported. A small reach cannot follow large residuals, so the reach
-shrinks as the registration closes in: the affine model settles balanced (``reach``), then goes on with
-``refine_reach`` = 10 mm; the spline passes use 20, 10 and 5 mm. Measured by ``bench/job.py`` (idle 2-core CPU,
-one balanced spline before -> this schedule): demo CT particles 1.94 -> 0.44 mm, the same pair through its true
-centerlines 0.13 -> 0.11 mm, the shared synthetic vessel pair 5.84 -> 5.16 mm; registration of the demo CT's
-44k / 50k particles 22 -> 57 s (13 matchings instead of 6, and two more spline evaluations). The LDDMM refits
-use the same 20, 10 and 5 mm after its balanced fit: on all 30k points of the shared pair (1-core CPU under load,
-then 500 control points and 2,000 fit points) 6.00 -> 5.58 mm mean error, registration 102 -> 296 s; with the
-default 1,000 control points and 4,000 fit points 5.16 mm in 326 s (srobot-spline: 5.12 mm in 74 s); with 2,000
-and 8,000, 4.85 mm (p95 13.7 vs the spline's 14.8) in 1,264 s. The shared pair's true field varies fast (2.6 mm
-between points 4 mm apart): with 500 controls (~20 mm apart) even a fit to the true displacements is 6.2 mm off on
-average, 4.2 mm with 1,000. Where time allows (a GPU), raise ``lddmm_control`` (the paper: 4k-8k).
+shrinks as the registration closes in: the affine model settles balanced (``reach``), then goes on at
+``refine_reach``; the spline passes and the LDDMM refits use ``spline_reaches`` / ``lddmm_reaches`` (20, 10, 5 mm).
+``bench/job.py`` and ``bench/lddmm.py`` measure these schedules.
 """
 
 from __future__ import annotations
@@ -91,8 +52,6 @@ from ..transforms.lddmm import LddmmFitOptions, LddmmTransform, fit_lddmm
 from .density import DensityOptions, as_velocity, fit_density
 
 BACKENDS = ("auto", *MATCHING_BACKENDS)
-METHODS = ("nn", "robot-raw", "robot-rigid", "robot-affine", "srobot-spline", "srobot-lddmm", "density",
-           "drobot-raw", "drobot-spline", "drobot-lddmm")
 
 Progress = Callable[[str], None]
 
@@ -221,7 +180,7 @@ class RegistrationResult:
     matchings: list[dict] = field(default_factory=list)
 
 
-class _Run:
+class Run:
     """State of one registration: the clouds (as float32 tensors), the timer and the matching log."""
 
     def __init__(self, moving: VesselCloud, fixed: VesselCloud, options: RegistrationOptions,
@@ -412,7 +371,7 @@ class _Run:
         return self.passes(transform, "smoothing", (opts.smoothing_reach,) * n, fit)
 
 
-def prealign_affine(run: _Run, moving: VesselCloud, fixed: VesselCloud, blur: float | None) -> Transform:
+def prealign_affine(run: Run, moving: VesselCloud, fixed: VesselCloud, blur: float | None) -> Transform:
     """The affine RobOT pre-alignment of the ``density`` and ``drobot-*`` methods on ``density_prealign_points``
     points per cloud (at most ``max_points``), at ``blur`` (None: that subsample's sampling distance); its matchings
     and timings (``prealign ...``) are added to ``run``'s."""
@@ -420,26 +379,12 @@ def prealign_affine(run: _Run, moving: VesselCloud, fixed: VesselCloud, blur: fl
     n = opts.density_prealign_points
     if opts.max_points is not None:
         n = opts.max_points if n is None else min(n, opts.max_points)
-    sub = _Run(moving, fixed, dataclasses.replace(opts, max_points=n, blur=blur), run.progress)
+    sub = Run(moving, fixed, dataclasses.replace(opts, max_points=n, blur=blur), run.progress)
     prealign = sub.linear("affine", fit_affine)
     run.matchings.extend(sub.matchings)
     for stage, seconds in sub.timings.items():
         run.timings[f"prealign {stage}"] = seconds
     return prealign
-
-
-def _density(run: _Run, moving: VesselCloud, fixed: VesselCloud, blur: float | None) -> Transform:
-    """The ``density`` method: :func:`prealign_affine`, density alignment, post-processing."""
-    options = run.options
-    prealign = prealign_affine(run, moving, fixed, blur)
-    start = time.perf_counter()
-    run.progress("density alignment")
-    log: list[dict] = []
-    transform = fit_density(run.x, run.y, run.alpha, run.beta, start=prealign, options=options.density, log=log)
-    run.timed("density", start)
-    run.matchings.extend({"stage": f"density sigma {lvl['sigma_mm']:g}", **lvl} for lvl in log)
-    return run.smooth(transform, options.density_smoothing_passes, options.density_smoothing_centres, sampled=True,
-                      prior=options.density_smoothing_prior)
 
 
 def to_plain(value: object) -> object:
@@ -461,42 +406,143 @@ def sampling_distance(points: np.ndarray) -> float:
     return float(d[:, 1].mean())
 
 
+class Method:
+    """A registration method of the registry :data:`REGISTRY`: ``name`` is what ``register(method=...)``, the
+    ``--method`` flag and ``config.json`` take; :meth:`transform` builds phi from a prepared :class:`Run`.
+
+    ``smooth``: the method's phi is a smooth deformation (its report carries the Jacobian quality and map);
+    False for the linear models and for the raw matchings, which are piecewise constant."""
+
+    name: str = ""
+    smooth: bool = False
+
+    def transform(self, run: Run, moving: VesselCloud, fixed: VesselCloud, blur: float | None) -> Transform:
+        """phi for the clouds of ``run`` (``moving`` / ``fixed``: the whole clouds, for methods that subsample them
+        their own way; ``blur``: the blur the caller gave, None for the sampling distance)."""
+        raise NotImplementedError
+
+
+class NearestNeighbour(Method):
+    """``nn``: each moving point moves to its nearest fixed point, the baseline of the paper's ablations."""
+
+    name = "nn"
+
+    def transform(self, run: Run, moving: VesselCloud, fixed: VesselCloud, blur: float | None) -> Transform:
+        start = time.perf_counter()
+        v, _ = nearest_neighbour_matching(run.x, run.y)
+        run.timed("matching", start)
+        return NearestNeighbourTransform(run.x, v)
+
+
+class RobotRaw(Method):
+    """``robot-raw``: the RobOT matching ``x_i + v_i`` itself, no regularisation (at ``blur``, ``reach``)."""
+
+    name = "robot-raw"
+
+    def transform(self, run: Run, moving: VesselCloud, fixed: VesselCloud, blur: float | None) -> Transform:
+        v, _ = run.match("raw", run.x)
+        return NearestNeighbourTransform(run.x, v)
+
+
+class RobotRigid(Method):
+    """``robot-rigid``: S-RobOT rigid (Eq. ``rigid``), re-matched until it settles (:meth:`Run.linear`)."""
+
+    name = "robot-rigid"
+
+    def transform(self, run: Run, moving: VesselCloud, fixed: VesselCloud, blur: float | None) -> Transform:
+        return run.linear("rigid", fit_rigid)
+
+
+class RobotAffine(Method):
+    """``robot-affine``: S-RobOT affine (Eq. ``affine``), re-matched until it settles; the paper's pre-alignment."""
+
+    name = "robot-affine"
+
+    def transform(self, run: Run, moving: VesselCloud, fixed: VesselCloud, blur: float | None) -> Transform:
+        return run.linear("affine", fit_affine)
+
+
+class SrobotSpline(Method):
+    """``srobot-spline``: affine pre-alignment, one RobOT + Nadaraya--Watson spline pass (Eq. ``spline``, ``kernel``)
+    per reach of ``spline_reaches``, then ``smoothing_passes`` rounds of post-processing."""
+
+    name = "srobot-spline"
+    smooth = True
+
+    def transform(self, run: Run, moving: VesselCloud, fixed: VesselCloud, blur: float | None) -> Transform:
+        opts = run.options
+        phi = run.passes(run.linear("affine", fit_affine), "spline", opts.spline_reaches,
+                         lambda x, v, w: fit_spline(x, v, w, kernel=opts.kernel))
+        return run.smooth(phi)
+
+
+class SrobotLddmm(Method):
+    """``srobot-lddmm``: affine pre-alignment, coarse-to-fine LDDMM (Eq. ``shooting``, :meth:`Run.lddmm`), then
+    ``smoothing_passes`` rounds of post-processing."""
+
+    name = "srobot-lddmm"
+    smooth = True
+
+    def transform(self, run: Run, moving: VesselCloud, fixed: VesselCloud, blur: float | None) -> Transform:
+        prealign = run.linear("affine", fit_affine)
+        return run.smooth(prealign.then(run.lddmm(prealign._apply(run.x))))
+
+
+class Density(Method):
+    """``density``: :func:`prealign_affine`, density alignment (:func:`~.density.fit_density`), then
+    ``density_smoothing_passes`` rounds of sampled post-processing."""
+
+    name = "density"
+    smooth = True
+
+    def transform(self, run: Run, moving: VesselCloud, fixed: VesselCloud, blur: float | None) -> Transform:
+        options = run.options
+        prealign = prealign_affine(run, moving, fixed, blur)
+        start = time.perf_counter()
+        run.progress("density alignment")
+        log: list[dict] = []
+        phi = fit_density(run.x, run.y, run.alpha, run.beta, start=prealign, options=options.density, log=log)
+        run.timed("density", start)
+        run.matchings.extend({"stage": f"density sigma {lvl['sigma_mm']:g}", **lvl} for lvl in log)
+        return run.smooth(phi, options.density_smoothing_passes, options.density_smoothing_centres, sampled=True,
+                          prior=options.density_smoothing_prior)
+
+
+class Drobot(Method):
+    """``drobot-<model>``: D-RobOT (:func:`~RobotSlicer.Logic.drobot.inference.drobot_register`) with the
+    deformation model ``raw``, ``spline`` or ``lddmm``."""
+
+    def __init__(self, model: str) -> None:
+        self.model = model
+        self.name = f"drobot-{model}"
+        self.smooth = model != "raw"
+
+    def transform(self, run: Run, moving: VesselCloud, fixed: VesselCloud, blur: float | None) -> Transform:
+        from ..drobot.inference import drobot_register
+
+        return drobot_register(run, moving, fixed, self.model, blur)
+
+
+#: The registration methods by name, in the order the command line and the Slicer module list them.
+REGISTRY: dict[str, Method] = {m.name: m for m in (
+    NearestNeighbour(), RobotRaw(), RobotRigid(), RobotAffine(), SrobotSpline(), SrobotLddmm(), Density(),
+    Drobot("raw"), Drobot("spline"), Drobot("lddmm"))}
+METHODS = tuple(REGISTRY)
+#: Methods whose transform is a smooth deformation (their report carries the Jacobian quality).
+SMOOTH_METHODS = tuple(name for name, m in REGISTRY.items() if m.smooth)
+
+
 def register(moving: VesselCloud, fixed: VesselCloud, method: str = "srobot-spline",
              options: RegistrationOptions | None = None, progress: Progress | None = None) -> RegistrationResult:
-    """Register the moving (exhale) cloud onto the fixed (inhale) cloud with ``method`` (see module docstring)."""
-    if method not in METHODS:
+    """Register the moving (exhale) cloud onto the fixed (inhale) cloud with ``method`` (a name of
+    :data:`REGISTRY`): phi maps moving points (mm, LPS) to fixed space."""
+    if method not in REGISTRY:
         raise InputError(f"method: expected one of {METHODS}, got {method!r}")
     options = dataclasses.replace(options) if options is not None else RegistrationOptions()
     t0 = time.perf_counter()
     user_blur = options.blur
-    run = _Run(moving, fixed, options, progress)
-    transform: Transform
-    if method == "nn":
-        start = time.perf_counter()
-        v, _ = nearest_neighbour_matching(run.x, run.y)
-        run.timed("matching", start)
-        transform = NearestNeighbourTransform(run.x, v)
-    elif method == "robot-raw":
-        v, _ = run.match("raw", run.x)
-        transform = NearestNeighbourTransform(run.x, v)
-    elif method == "robot-rigid":
-        transform = run.linear("rigid", fit_rigid)
-    elif method == "robot-affine":
-        transform = run.linear("affine", fit_affine)
-    elif method == "density":
-        transform = _density(run, moving, fixed, user_blur)
-    elif method.startswith("drobot-"):
-        from ..drobot.inference import drobot_register
-
-        transform = drobot_register(run, moving, fixed, method.removeprefix("drobot-"), user_blur)
-    elif method == "srobot-lddmm":
-        prealign = run.linear("affine", fit_affine)
-        transform = run.smooth(prealign.then(run.lddmm(prealign._apply(run.x))))
-    else:
-        prealign = run.linear("affine", fit_affine)
-        transform = run.passes(prealign, "spline", options.spline_reaches,
-                               lambda x, v, w: fit_spline(x, v, w, kernel=options.kernel))
-        transform = run.smooth(transform)
+    run = Run(moving, fixed, options, progress)
+    transform = REGISTRY[method].transform(run, moving, fixed, user_blur)
     run.timings["total"] = time.perf_counter() - t0
     return RegistrationResult(method, transform, options, run.timings, run.matchings)
 
