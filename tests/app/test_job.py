@@ -190,7 +190,11 @@ def test_default_method_is_resolved_and_recorded(cloud_pair, tmp_path):
     config = json.loads((out / "config.json").read_text())
     assert report["requested_method"] == "auto" and report["method"] == config["resolved_method"]
     assert report["method"] == "density"
-    assert config["registration"]["max_iter"] == 50 and report["parameters"]["sinkhorn_max_iter"] == 50
+    assert config["registration"]["max_iter"] == 50 and report["parameters"]["max_iter"] == 50
+    # report.json names the options as config.json does; only what the run resolved differs
+    assert set(report["parameters"]) == set(config["registration"])
+    changed = {k for k in config["registration"] if report["parameters"][k] != config["registration"][k]}
+    assert changed <= {"blur", "device"} and report["parameters"]["blur"] > 0
     assert [level["steps"] for level in config["registration"]["density"]["levels"]] == [15, 15]
 
 

@@ -157,7 +157,7 @@ def test_registration_options_carry_features_through_config_and_describe():
     assert saved["registration"]["features"] == {"radius": 2.0, "direction": 3.0, "neighbours": 8}
     saved.pop("method")
     assert build_config("lung", [saved]).registration == config.registration
-    assert config.registration.describe()["features"] == {"radius_mm": 2.0, "direction_mm": 3.0, "neighbours": 8}
+    assert config.registration.describe()["features"] == saved["registration"]["features"]
     assert not RegistrationOptions().features.enabled  # default off
     with pytest.raises(ValueError, match="features.direction"):
         merged(RegistrationOptions(), {"features": {"direction": -2.0}})

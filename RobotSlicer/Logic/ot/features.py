@@ -68,9 +68,6 @@ class FeatureOptions:
         """D of the feature vectors: 3 + 1 (radius) + 5 (direction)."""
         return 3 + (self.radius > 0) + 5 * (self.direction > 0)
 
-    def describe(self) -> dict:
-        return {"radius_mm": self.radius, "direction_mm": self.direction, "neighbours": self.neighbours}
-
 
 def local_directions(points: np.ndarray, neighbours: int = 8) -> np.ndarray:
     """(N, 3) unit vectors: the principal axis of the covariance of each point's ``neighbours`` nearest points

@@ -149,24 +149,13 @@ class RegistrationOptions:
         resolve_device(self.device)
 
     def describe(self) -> dict:
-        return {
-            "blur_mm": self.blur, "reach_mm": self.reach, "backend": self.backend, "sinkhorn_tol": self.tol,
-            "sinkhorn_max_iter": self.max_iter, "model_iterations": self.iterations, "settle_mm": self.settle_mm,
-            "refine_reach_mm": self.refine_reach, "spline_reaches_mm": list(self.spline_reaches),
-            "max_points": self.max_points, "seed": self.seed, "spline_kernel": self.kernel.describe(),
-            "lddmm": {"regularization": self.lddmm.regularization, "optimizer": self.lddmm.optimizer,
-                      "iterations": self.lddmm.iterations, "integrator": self.lddmm.integrator.describe(),
-                      "control_points": self.lddmm_control, "fit_points": self.lddmm_fit_points,
-                      "blur_schedule": list(self.blur_schedule), "reaches_mm": list(self.lddmm_reaches)},
-            "density": to_plain(self.density), "density_prealign_points": self.density_prealign_points,
-            "density_smoothing_passes": self.density_smoothing_passes,
-            "density_smoothing_centres": self.density_smoothing_centres,
-            "density_smoothing_prior": self.density_smoothing_prior,
-            "smoothing_passes": self.smoothing_passes, "s_local_mm": self.s_local,
-            "smoothing_reach_mm": self.smoothing_reach, "features": self.features.describe(),
-            "drobot_weights": self.drobot_weights, "drobot_smoothing_passes": self.drobot_smoothing_passes,
-            "device": str(resolve_device(self.device)),
-        }
+        """The options as ``config.json``'s ``registration`` object names them (:func:`to_plain`: field names,
+        nested options as objects), ``blur`` as resolved by the run and ``device`` as the device used: what
+        ``report.json`` records as ``parameters``."""
+        plain = to_plain(self)
+        assert isinstance(plain, dict)
+        plain["device"] = str(resolve_device(self.device))
+        return plain
 
 
 @dataclass
