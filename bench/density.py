@@ -11,7 +11,8 @@ tree, a different lung from DIR-Lab copd1):
 
 For each set: the RobOT affine start (cached per run), then ``fit_density`` with the library's options and with
 each ``--schedule`` / ``--option`` variant, then the D-RobOT post-processing passes as the ``density`` method runs
-them (sampled, with its zero-displacement prior; ``--exact-post`` for the exact anisotropic spline); the table
+them (sampled, with its zero-displacement prior; ``--exact-post`` for the exact anisotropic spline) and its
+spline passes (``density_spline_reaches``, sampled and exponentiated; not with ``--exact-post``); the table
 gives the TRE after every stage, the Jacobian minimum and folded share on the 8 mm quality grid, and its time.
 
     ROBOTSLICER_SHARED=../shared .venv/bin/python bench/density.py [--sets shared,inconsistent] [--passes 1]
@@ -39,13 +40,19 @@ from RobotSlicer.Logic.cloud import VesselCloud  # noqa: E402
 from RobotSlicer.Logic.outputs.evaluation import tre_stats  # noqa: E402
 from RobotSlicer.Logic.outputs.transfer import quality  # noqa: E402
 from RobotSlicer.Logic.registration.density import DensityLevel, DensityOptions, fit_density  # noqa: E402
-from RobotSlicer.Logic.registration.pipeline import RegistrationOptions, Run, register  # noqa: E402
+from RobotSlicer.Logic.registration.pipeline import (  # noqa: E402
+    RegistrationOptions,
+    Run,
+    register,
+    sampled_velocity,
+)
 from RobotSlicer.Logic.synthetic.augmentation import (  # noqa: E402
     global_deformation,
     local_deformation,
     voxel_grid_resample,
 )
 from RobotSlicer.Logic.synthetic.breathing import BreathingMotion  # noqa: E402
+from RobotSlicer.Logic.transforms import fit_spline  # noqa: E402
 
 SHARED = Path(os.environ.get("ROBOTSLICER_SHARED", REPO.parent / "shared"))
 
@@ -169,6 +176,13 @@ def main() -> None:
                                            prior=defaults.density_smoothing_prior)
                 row(f"+ post-processing pass {k + 1}{' (exact)' if args.exact_post else ''}", transform,
                     time.perf_counter() - t0, jacobian=not args.exact_post)
+            if defaults.density_spline_reaches and not args.exact_post:
+                t0 = time.perf_counter()
+                transform = run.passes(transform, "spline", defaults.density_spline_reaches,
+                                       lambda x, v, w: sampled_velocity(fit_spline(x, v, w, kernel=defaults.kernel),
+                                                                        x, defaults.density_smoothing_prior))
+                reaches = ", ".join(f"{r:g}" for r in defaults.density_spline_reaches)
+                row(f"+ spline passes (reach {reaches})", transform, time.perf_counter() - t0)
 
 
 if __name__ == "__main__":

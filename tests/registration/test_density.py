@@ -3,6 +3,8 @@ the fit on a known smooth deformation of a vessel tree, the transform through fi
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import SimpleITK as sitk  # noqa: N813
@@ -138,6 +140,17 @@ def test_density_method_registers_and_reports():
     assert {"prealign matching", "density", "matching", "fit"} <= set(result.timings_s)
     assert any(m["stage"].startswith("density sigma") for m in result.matchings)
     assert result.options.describe()["density"]["levels"][0]["sigma"] == 8.0
+    # after the density field: the post-processing pass, then one spline pass per density_spline_reaches entry,
+    # every correction an exponential of a sampled field (a GridTransform with its own inverse)
+    stages = [m["stage"] for m in result.matchings]
+    assert stages[-3:] == ["smoothing 1", "spline 1", "spline 2"]
+    factors = result.transform.transforms
+    assert [type(f).__name__ for f in factors[-3:]] == ["GridTransform"] * 3
+    back = result.transform.inverse_points(result.transform.transform_points(check))
+    assert np.abs(back - check).max() < 0.05
+    fewer = register(moving, fixed, "density", dataclasses.replace(options, density_spline_reaches=()))
+    assert [m["stage"] for m in fewer.matchings][-1] == "smoothing 1"
+    assert len(fewer.transform.transforms) == len(factors) - 2
 
 
 @pytest.mark.parametrize(("kwargs", "message"), [

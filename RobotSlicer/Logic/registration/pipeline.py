@@ -41,7 +41,9 @@ from ..ot.matching import MATCHING_BACKENDS, Potentials, RobotMatching
 from ..ot.projection import nearest_neighbour_matching
 from ..transforms import (
     AffineTransform,
+    AnisotropicSplineTransform,
     NearestNeighbourTransform,
+    SplineTransform,
     Transform,
     fit_affine,
     fit_anisotropic_spline,
@@ -80,7 +82,9 @@ class RegistrationOptions:
     on ``density_smoothing_centres`` matched points and stored sampled
     (:meth:`~RobotSlicer.Logic.transforms.AnisotropicSplineTransform.sampled`) with a zero-displacement prior of
     ``density_smoothing_prior`` times the median kernel mass at its centres (the correction fades to zero away from
-    the matched vessels instead of jumping between distant ones; 0: none).
+    the matched vessels instead of jumping between distant ones; 0: none); ``density_spline_reaches``: then one
+    RobOT + lung-kernel spline pass per reach (as ``srobot-spline``'s), each stored as the exponential of its
+    sampled field with the same prior.
     ``features``: geometric features in the cost of every RobOT matching (:mod:`~RobotSlicer.Logic.ot.features`;
     default off): ``|x - y|^2 / 2 + s_r^2 (log-radius difference)^2 / 2 + s_d^2 sin^2(angle)`` mm^2.
     ``drobot_weights``: the D-RobOT weights record (:mod:`~RobotSlicer.Logic.drobot.weights`; None: the shipped
@@ -110,6 +114,7 @@ class RegistrationOptions:
     density_smoothing_passes: int = 1
     density_smoothing_centres: int | None = 10000
     density_smoothing_prior: float = 0.03
+    density_spline_reaches: tuple[float | None, ...] = (10.0, 5.0)
     s_local: float = 8.0
     smoothing_reach: float | None = 10.0
     features: FeatureOptions = field(default_factory=FeatureOptions)
@@ -122,7 +127,7 @@ class RegistrationOptions:
             value = getattr(self, name)
             if value is not None:
                 check_positive(value, name)
-        for name in ("spline_reaches", "lddmm_reaches"):
+        for name in ("spline_reaches", "lddmm_reaches", "density_spline_reaches"):
             reaches = getattr(self, name)
             if not isinstance(reaches, tuple) or (name == "spline_reaches" and not reaches):
                 raise InputError(f"{name}: expected a {'non-empty ' if name == 'spline_reaches' else ''}tuple of "
@@ -354,10 +359,19 @@ class Run:
             spline = fit_anisotropic_spline(x, v, w, s_local=opts.s_local, seed=opts.seed, n_centres=centres)
             if not sampled:
                 return spline
-            pts = x.detach().cpu().double().numpy()
-            return as_velocity(spline.sampled(prior=prior), pts.min(0) - SAMPLED_MARGIN, pts.max(0) + SAMPLED_MARGIN)
+            return sampled_velocity(spline, x, prior)
 
         return self.passes(transform, "smoothing", (opts.smoothing_reach,) * n, fit)
+
+
+def sampled_velocity(spline: SplineTransform | AnisotropicSplineTransform, x: torch.Tensor,
+                     prior: float) -> Transform:
+    """A correction spline fitted at the points ``x`` as a diffeomorphism: its sampled stand-in (with the
+    zero-displacement ``prior``, a fraction of the median kernel mass at its centres) over the box of ``x`` plus
+    :data:`SAMPLED_MARGIN` mm, taken as a stationary velocity and exponentiated
+    (:func:`~RobotSlicer.Logic.registration.density.as_velocity`)."""
+    pts = x.detach().cpu().double().numpy()
+    return as_velocity(spline.sampled(prior=prior), pts.min(0) - SAMPLED_MARGIN, pts.max(0) + SAMPLED_MARGIN)
 
 
 def prealign_affine(run: Run, moving: VesselCloud, fixed: VesselCloud, blur: float | None) -> Transform:
@@ -479,7 +493,9 @@ class SrobotLddmm(Method):
 
 class Density(Method):
     """``density``: :func:`prealign_affine`, density alignment (:func:`~.density.fit_density`), then
-    ``density_smoothing_passes`` rounds of sampled post-processing."""
+    ``density_smoothing_passes`` rounds of sampled post-processing, then one RobOT + lung-kernel spline pass per
+    reach of ``density_spline_reaches``; every correction after the density fit is stored as the exponential of its
+    sampled field (:func:`sampled_velocity`), so phi stays a diffeomorphism."""
 
     name = "density"
     smooth = True
@@ -493,8 +509,11 @@ class Density(Method):
         phi = fit_density(run.x, run.y, run.alpha, run.beta, start=prealign, options=options.density, log=log)
         run.timed("density", start)
         run.matchings.extend({"stage": f"density sigma {lvl['sigma_mm']:g}", **lvl} for lvl in log)
-        return run.smooth(phi, options.density_smoothing_passes, options.density_smoothing_centres, sampled=True,
-                          prior=options.density_smoothing_prior)
+        phi = run.smooth(phi, options.density_smoothing_passes, options.density_smoothing_centres, sampled=True,
+                         prior=options.density_smoothing_prior)
+        return run.passes(phi, "spline", options.density_spline_reaches,
+                          lambda x, v, w: sampled_velocity(fit_spline(x, v, w, kernel=options.kernel), x,
+                                                           options.density_smoothing_prior))
 
 
 class Drobot(Method):

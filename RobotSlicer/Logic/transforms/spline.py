@@ -56,8 +56,10 @@ class SplineTransform(Transform):
     def parameters(self) -> dict:
         return {"type": "spline", "kernel": self.kernel.describe(), "n_control_points": int(self.weights.shape[0])}
 
-    def sampled(self, resolution: float = 0.5, margin: float = 2.0) -> SampledTransform:
-        r"""This spline as a :class:`SampledTransform`, for dense grids (fields, Jacobians).
+    def sampled(self, resolution: float = 0.5, margin: float = 2.0, prior: float = 0.0) -> SampledTransform:
+        r"""This spline as a :class:`SampledTransform`, for dense grids (fields, Jacobians); ``prior``: the mass of its
+        zero-displacement prior as a fraction of the median kernel mass ``den`` at the control points (0: none), so
+        that the displacement fades to zero where the kernel mass falls well below its typical value on the tree.
 
         The numerator and denominator of Eq. ``spline`` are Gaussian convolutions of the control points' masses
         ``(w_i v_i, w_i)``: for each kernel scale ``sigma_s`` they are splatted (trilinear) on a grid of spacing
@@ -71,6 +73,7 @@ class SplineTransform(Transform):
         """
         from scipy.ndimage import gaussian_filter
 
+        fraction = check_non_negative(prior, "prior")
         c = self.control_points.detach().cpu().double().numpy()
         values = torch.cat([self.weights[:, None] * self.displacements, self.weights[:, None]], dim=1)
         values = values.detach().cpu().double().numpy()
@@ -85,7 +88,10 @@ class SplineTransform(Transform):
             for k in range(sums.shape[-1]):
                 sums[..., k] = scale * gaussian_filter(sums[..., k], sigma / h, mode="constant", truncate=10.0)
             grids.append((low, h, sums))
-        return SampledTransform(grids, low, high)
+        out = SampledTransform(grids, low, high)
+        if fraction > 0:
+            out.prior = fraction * float(np.median(out.sums(c)[:, 3]))
+        return out
 
 
 def _splat(points: np.ndarray, values: np.ndarray, origin: np.ndarray, h: float, size: np.ndarray) -> np.ndarray:
@@ -183,24 +189,18 @@ class AnisotropicSplineTransform(Transform):
     def sampled(self, sigma: float = 3.0, prior: float = 0.0) -> SampledTransform:
         r"""A sampled stand-in for dense grids (fields, Jacobians): the isotropic Nadaraya--Watson spline of width
         ``sigma`` mm through this spline's exact displacements at its own centres, sampled as
-        :meth:`SplineTransform.sampled`; ``prior``: the mass of its zero-displacement prior
-        (:class:`SampledTransform`) as a fraction of the median kernel mass at the centres (0: none), so that the
-        displacement fades to zero where the centres' kernel mass falls well below its typical value on the tree.
+        :meth:`SplineTransform.sampled` (with its zero-displacement ``prior``).
 
         The exact sum costs every centre for every voxel far from the tree (where the normalised kernels are all
         small), minutes for a 60k-centre lung on a 4 mm field grid. At the centres the stand-in is the exact
         displacement smoothed over ``sigma``; between vessels it interpolates isotropically instead of along the
         vessels.
         """
-        fraction = check_non_negative(prior, "prior")
         sums = nadaraya_watson(self.centers, self.centers, self.values, self.covariances)
         disp = sums[:, :3] / np.maximum(sums[:, 3:], np.finfo(np.float64).tiny)
         spline = SplineTransform(torch.as_tensor(self.centers), torch.as_tensor(disp),
                                  torch.as_tensor(self.values[:, 3]), MultiGaussianKernel([sigma]))
-        out = spline.sampled()
-        if fraction > 0:
-            out.prior = fraction * float(np.median(out.sums(self.centers)[:, 3]))
-        return out
+        return spline.sampled(prior=prior)
 
     def parameters(self) -> dict:
         return {"type": "anisotropic spline", "kernel": "vessel-preserving (Suppl. A.2 step 2)",
