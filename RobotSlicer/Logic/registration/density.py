@@ -67,13 +67,13 @@ class DensityOptions:
 
     levels: tuple[DensityLevel, ...] = (
         DensityLevel(sigma=8.0, spacing=8.0, smoothing=24.0, steps=60),
-        DensityLevel(sigma=5.0, spacing=6.0, smoothing=16.0, steps=60),
-        DensityLevel(sigma=3.0, spacing=6.0, smoothing=10.0, steps=60),
+        DensityLevel(sigma=5.0, spacing=8.0, smoothing=16.0, steps=60),
+        DensityLevel(sigma=3.0, spacing=8.0, smoothing=10.0, steps=60),
     )
     lr: float = 0.05
     loss: str = "l1"
     margin: float = 10.0
-    squarings: int = 4
+    squarings: int = 3
     voxel: float = 0.6
     min_voxel: float = 2.5
 
