@@ -4,7 +4,8 @@ Top row: the fixed (inhale) tree in grey under the moving (exhale) tree in orang
 the warped moving tree phi(moving). Views are projections of the world LPS coordinates (mm): axial (L right,
 anterior up: radiological display), coronal (L right, superior up) and sagittal (anterior left, superior up).
 Landmarks, when given, are drawn at their fixed position, coloured by their error before (top) and after (bottom)
-on one colour scale, so that the two rows compare directly.
+on one colour scale, so that the two rows compare directly. The trees are drawn as projections of every point on
+a 1 mm pixel grid (opacity grows with the number of points per pixel), not as one marker per point.
 """
 
 from __future__ import annotations
@@ -19,14 +20,28 @@ from ..io import atomic_output
 #: (name, horizontal axis, vertical axis, flip vertical): LPS axis indices of each view.
 VIEWS = (("axial", 0, 1, True), ("coronal", 0, 2, False), ("sagittal", 1, 2, False))
 AXIS_NAMES = ("L (mm)", "P (mm)", "S (mm)")
-MAX_DRAWN = 30000
+#: Pixel of the projected trees (mm) and the number of points per pixel that makes a pixel 63 % opaque.
+PIXEL_MM = 1.0
+POINTS_PER_OPAQUE_PIXEL = 2.0
+FIXED_RGB = np.array([0.55, 0.55, 0.55])
+MOVING_RGB = np.array([1.0, 0.5, 0.05])
 
 
-def _thin(points: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """At most :data:`MAX_DRAWN` of ``points`` (a seeded subset), for a figure that draws in seconds."""
-    if len(points) <= MAX_DRAWN:
-        return points
-    return points[rng.choice(len(points), MAX_DRAWN, replace=False)]
+def _projection(points: np.ndarray, h: int, v: int, edges: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+    """Opacity ``1 - exp(-n / POINTS_PER_OPAQUE_PIXEL)`` of the ``n`` points projected on each pixel, indexed
+    ``[vertical, horizontal]``."""
+    counts, _, _ = np.histogram2d(points[:, v], points[:, h], bins=(edges[1], edges[0]))
+    return 1.0 - np.exp(-counts / POINTS_PER_OPAQUE_PIXEL)
+
+
+def _trees_image(fixed: np.ndarray, shown: np.ndarray, h: int, v: int, edges: tuple[np.ndarray, np.ndarray]
+                 ) -> np.ndarray:
+    """RGB image of the fixed tree (grey) under the shown tree (orange) on white, every point counted (a
+    projection, not a sample of the points)."""
+    a_fixed = _projection(fixed, h, v, edges)[..., None]
+    a_shown = _projection(shown, h, v, edges)[..., None]
+    under = (1.0 - a_fixed) * 1.0 + a_fixed * FIXED_RGB
+    return (1.0 - a_shown) * under + a_shown * MOVING_RGB
 
 
 def write_report_figure(path: str | os.PathLike, moving: np.ndarray, fixed: np.ndarray, warped: np.ndarray,
@@ -41,22 +56,27 @@ def write_report_figure(path: str | os.PathLike, moving: np.ndarray, fixed: np.n
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.patches import Patch
 
-    rng = np.random.default_rng(0)
-    fixed_d, moving_d, warped_d = (_thin(np.asarray(p, dtype=np.float64), rng) for p in (fixed, moving, warped))
-    fig, axes = plt.subplots(2, 3, figsize=(15, 9.5), constrained_layout=True)
+    fixed_d, moving_d, warped_d = (np.asarray(p, dtype=np.float64) for p in (fixed, moving, warped))
+    # a fixed layout: matplotlib's constrained layout costs a second full draw of the figure
+    fig, axes = plt.subplots(2, 3, figsize=(15, 9.5))
+    fig.subplots_adjust(left=0.05, right=0.86, bottom=0.06, top=0.92, wspace=0.28, hspace=0.25)
     errors = None
     if landmarks is not None:
         lm_moving, lm_warped, lm_fixed = (np.asarray(a, dtype=np.float64) for a in landmarks)
         errors = (np.linalg.norm(lm_moving - lm_fixed, axis=1), np.linalg.norm(lm_warped - lm_fixed, axis=1))
         vmax = float(np.percentile(errors[0], 99)) or 1.0
+    everything = np.concatenate([fixed_d, moving_d, warped_d])
+    low, high = everything.min(0) - 2.0, everything.max(0) + 2.0
     rows = (("before", moving_d, "moving (exhale)"), ("after", warped_d, "phi(moving)"))
     scatter = None
     for r, (when, shown, label) in enumerate(rows):
         for c, (view, h, v, flip) in enumerate(VIEWS):
             ax = axes[r, c]
-            ax.scatter(fixed_d[:, h], fixed_d[:, v], s=0.3, c="0.55", alpha=0.5, linewidths=0, label="fixed (inhale)")
-            ax.scatter(shown[:, h], shown[:, v], s=0.3, c="tab:orange", alpha=0.5, linewidths=0, label=label)
+            edges = (np.arange(low[h], high[h] + PIXEL_MM, PIXEL_MM), np.arange(low[v], high[v] + PIXEL_MM, PIXEL_MM))
+            ax.imshow(_trees_image(fixed_d, shown, h, v, edges), origin="lower", interpolation="nearest",
+                      extent=(edges[0][0], edges[0][-1], edges[1][0], edges[1][-1]))
             if errors is not None:
                 scatter = ax.scatter(lm_fixed[:, h], lm_fixed[:, v], s=9, c=errors[r], cmap="viridis", vmin=0,
                                      vmax=vmax, edgecolors="k", linewidths=0.2)
@@ -68,9 +88,10 @@ def write_report_figure(path: str | os.PathLike, moving: np.ndarray, fixed: np.n
             summary = "" if errors is None else f", landmark error mean {errors[r].mean():.2f} mm"
             ax.set_title(f"{view}, {when}{summary}", fontsize=10)
             if c == 0:
-                ax.legend(loc="lower left", markerscale=12, fontsize=8, framealpha=0.8)
+                handles = [Patch(color=FIXED_RGB, label="fixed (inhale)"), Patch(color=MOVING_RGB, label=label)]
+                ax.legend(handles=handles, loc="lower left", fontsize=8, framealpha=0.8)
     if scatter is not None:
-        fig.colorbar(scatter, ax=axes, shrink=0.6, label="landmark error (mm)")
+        fig.colorbar(scatter, cax=fig.add_axes((0.89, 0.25, 0.015, 0.5)), label="landmark error (mm)")
     fig.suptitle(f"{title}  (world LPS mm)" if title else "world LPS mm")
     target = Path(path)
     with atomic_output(target) as tmp:
