@@ -61,7 +61,36 @@ def cip_vessel_radius(scale: np.ndarray, spacing_mm: np.ndarray | float) -> np.n
 
 
 def read_cloud(path: str | os.PathLike, name: str = "path") -> VesselCloud:
-    """Read a vessel cloud (mm) from ``.vtk`` / ``.vtp`` polydata, ``.csv`` or ``.npz``; points returned in LPS."""
+    """Read a vessel cloud (mm) from ``.vtk`` / ``.vtp`` polydata, ``.csv`` or ``.npz``; points returned in LPS.
+
+    Parameters
+    ----------
+    path : path-like
+        The file. Its coordinate system is the one it states (a field, header or column names, as
+        :func:`write_cloud` writes them); a file that states none is read as LPS, with a warning.
+    name : str
+        The argument name used in error messages (e.g. ``--moving``).
+
+    Returns
+    -------
+    VesselCloud
+        Points (N, 3) in mm, LPS; radius and weights when the file has them; every other per-point array.
+
+    Raises
+    ------
+    InputError
+        A missing file, an unsupported format or unreadable content (the message names ``name``).
+
+    Examples
+    --------
+    >>> import tempfile, pathlib, numpy as np
+    >>> from RobotSlicer.Logic import VesselCloud
+    >>> path = pathlib.Path(tempfile.mkdtemp()) / "tree.vtk"
+    >>> _ = write_cloud(path, VesselCloud(np.array([[1.0, 2.0, 3.0]]), radius=np.array([0.8])), "RAS")
+    >>> cloud = read_cloud(path)
+    >>> cloud.points.tolist(), cloud.radius.tolist()
+    ([[1.0, 2.0, 3.0]], [0.8])
+    """
     p = existing_file(path, name)
     suffix = full_suffix(p)
     readers = {".vtk": _read_vtk, ".vtp": _read_vtp, ".csv": _read_csv, ".npz": _read_npz}
@@ -76,7 +105,19 @@ def read_cloud(path: str | os.PathLike, name: str = "path") -> VesselCloud:
 def write_cloud(path: str | os.PathLike, cloud: VesselCloud, coordinate_system: str = "LPS") -> Path:
     """Write ``cloud`` (LPS inside) as ``.vtk`` (binary), ``.vtp``, ``.csv`` or ``.npz`` in ``coordinate_system``.
 
-    The file states the system it is written in; all per-point arrays are written.
+    Parameters
+    ----------
+    path : path-like
+        The file; its suffix picks the format. Written atomically: no partial file is left on failure.
+    cloud : VesselCloud
+        Points in mm, LPS, with their per-point arrays (all are written).
+    coordinate_system : str
+        ``"LPS"`` or ``"RAS"`` (the first two axes negated); the file states which.
+
+    Returns
+    -------
+    Path
+        The written file (see :func:`read_cloud` for an example).
     """
     target = Path(path)
     suffix = full_suffix(target)

@@ -523,6 +523,24 @@ def robot_matching(
         Confidence weights ``sum_j pi_ij``.
 
     Numpy input gives numpy output; torch input gives torch output on the same device, differentiable.
+
+    References
+    ----------
+    Shen, Feydy et al., "Accurate Point Cloud Registration with Robust Optimal Transport", NeurIPS 2021;
+    Feydy et al., "Interpolating between Optimal Transport and MMD using Sinkhorn Divergences", AISTATS 2019.
+
+    Examples
+    --------
+    A cloud and its copy 1 mm to the left (balanced, uniform masses): every point is matched 1 mm to the left,
+    to within the blur.
+
+    >>> import numpy as np
+    >>> x = np.random.default_rng(0).uniform(0.0, 30.0, (200, 3))
+    >>> v, w = robot_matching(x, x + [1.0, 0.0, 0.0], blur=0.5)
+    >>> np.round(v.mean(axis=0), 3).tolist(), bool(np.abs(v - [1.0, 0.0, 0.0]).max() < 0.5)
+    ([1.0, 0.0, 0.0], True)
+    >>> round(float(w.sum()), 6)
+    1.0
     """
     layer = RobotMatching(blur=blur, reach=reach, backend=backend, normalize=normalize, tol=tol, max_iter=max_iter)
     result = layer.match(x, y, alpha=alpha, beta=beta, p=p, q=q)

@@ -134,8 +134,41 @@ def fit_density(x: torch.Tensor, y: torch.Tensor, alpha: torch.Tensor | None = N
                 beta: torch.Tensor | None = None, *, start: Transform | None = None,
                 options: DensityOptions | None = None, log: list | None = None) -> GridTransform:
     """Fit ``phi = exp(v) o start`` so that the splatted density of ``phi(x)`` matches that of ``y`` (module
-    docstring). ``x`` (N, 3) moving and ``y`` (M, 3) fixed points in mm; ``alpha``/``beta`` their masses (None:
-    uniform); ``log``: if a list, one dict per level is appended (loss at start and end, steps, seconds)."""
+    docstring).
+
+    Parameters
+    ----------
+    x, y : (N, 3), (M, 3) tensors
+        Moving and fixed points (mm, LPS).
+    alpha, beta : (N,), (M,) tensors, optional
+        Non-negative point masses, normalised to sum 1 (None: uniform).
+    start : Transform, optional
+        The affine start ``A`` (None: identity).
+    options : DensityOptions, optional
+        The coarse-to-fine levels and the optimiser.
+    log : list, optional
+        If given, one dict per level is appended (loss at start and end, steps, grid shapes, seconds).
+
+    Returns
+    -------
+    GridTransform
+        ``phi(x) = A x + u(A x)`` with ``u = exp(v) - id`` on the last level's control grid, and its inverse.
+
+    References
+    ----------
+    Heinrich, "Fast Forward" (MIDL 2025): density alignment of vessel clouds by splatting and smoothing.
+
+    Examples
+    --------
+    >>> import torch
+    >>> _ = torch.manual_seed(0)
+    >>> x = torch.rand(2000, 3) * 40.0
+    >>> options = DensityOptions(levels=(DensityLevel(sigma=4.0, spacing=8.0, smoothing=12.0, steps=40),))
+    >>> phi = fit_density(x, x + torch.tensor([0.0, 0.0, 3.0]), options=options)
+    >>> shift = phi.transform_points(x) - x
+    >>> bool((shift[:, 2].mean() - 3.0).abs() < 1.0 and shift[:, :2].abs().mean() < 0.5)
+    True
+    """
     opts = options or DensityOptions()
     x = torch.as_tensor(x, dtype=torch.float32)
     y = torch.as_tensor(y, dtype=torch.float32)

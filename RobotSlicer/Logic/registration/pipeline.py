@@ -542,8 +542,49 @@ SMOOTH_METHODS = tuple(name for name, m in REGISTRY.items() if m.smooth)
 
 def register(moving: VesselCloud, fixed: VesselCloud, method: str = "srobot-spline",
              options: RegistrationOptions | None = None, progress: Progress | None = None) -> RegistrationResult:
-    """Register the moving (exhale) cloud onto the fixed (inhale) cloud with ``method`` (a name of
-    :data:`REGISTRY`): phi maps moving points (mm, LPS) to fixed space."""
+    """Register the moving (exhale) cloud onto the fixed (inhale) cloud: phi maps moving points to fixed space.
+
+    Parameters
+    ----------
+    moving, fixed : VesselCloud
+        The exhale and inhale vessel clouds, points in mm (LPS), radius-proportional masses when they have a radius.
+    method : str
+        A name of :data:`REGISTRY` (see :data:`METHODS`); each :class:`Method` subclass documents its steps.
+    options : RegistrationOptions, optional
+        Scales (mm), schedules and solver settings; default the paper's lung values. A copy is used: ``blur=None``
+        is resolved there to the sampling distance.
+    progress : callable, optional
+        Called with a short message at each step.
+
+    Returns
+    -------
+    RegistrationResult
+        ``transform`` (phi, a :class:`~RobotSlicer.Logic.transforms.Transform`: ``transform_points`` maps (N, 3)
+        moving points in mm to fixed space, ``inverse_points`` back), the effective ``options``, ``timings_s`` per
+        stage and the diagnostics of every RobOT matching.
+
+    Raises
+    ------
+    InputError
+        An unknown method, or bad options or clouds (the message names the argument).
+
+    References
+    ----------
+    Shen, Feydy et al., "Accurate Point Cloud Registration with Robust Optimal Transport", NeurIPS 2021.
+
+    Examples
+    --------
+    A translated copy of a cloud, registered with the affine S-RobOT model:
+
+    >>> import numpy as np
+    >>> from RobotSlicer.Logic import VesselCloud, register
+    >>> x = np.random.default_rng(0).uniform(0.0, 60.0, (400, 3))
+    >>> result = register(VesselCloud(x), VesselCloud(x + [3.0, -2.0, 1.0]), "robot-affine")
+    >>> type(result.transform).__name__
+    'AffineTransform'
+    >>> bool(np.abs(result.transform.transform_points(x) - (x + [3.0, -2.0, 1.0])).max() < 2.5)
+    True
+    """
     if method not in REGISTRY:
         raise InputError(f"method: expected one of {METHODS}, got {method!r}")
     options = dataclasses.replace(options) if options is not None else RegistrationOptions()

@@ -92,6 +92,37 @@ def fit_rigid(x: Any, v: Any, w: Any = None, *, scale: bool = False) -> RigidTra
 
     ``U S V^T`` is the SVD of ``X^T W Y``; ``D = diag(1, 1, sign det(U V^T))`` excludes reflections (Kabsch). With
     ``scale=True`` the isotropic scale of Umeyama, ``s = tr(S D) / sum_i w_i |X_i|^2``, is fitted too.
+
+    Parameters
+    ----------
+    x : (N, 3) array or tensor
+        Moving points (mm).
+    v : (N, 3) array or tensor
+        Their desired displacements (mm): the fit maps ``x_i`` near ``x_i + v_i``.
+    w : (N,) optional
+        Non-negative weights (default 1); ``X``, ``Y`` are the points centred on their weighted means ``x_c``,
+        ``x_c + v_c``.
+    scale : bool
+        Also fit an isotropic scale.
+
+    Returns
+    -------
+    RigidTransform
+        ``phi(x) = s R x + t`` (column vectors), ``R`` a rotation.
+
+    References
+    ----------
+    Kabsch, Acta Cryst. A32 (1976); Umeyama, IEEE TPAMI 13(4) (1991).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> x = np.random.default_rng(0).normal(size=(50, 3))
+    >>> c, s = np.cos(0.5), np.sin(0.5)
+    >>> rotation = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    >>> phi = fit_rigid(x, x @ rotation.T + [1.0, 2.0, 3.0] - x)
+    >>> bool(np.allclose(phi.matrix.numpy(), rotation)), np.round(phi.translation.numpy(), 6).tolist()
+    (True, [1.0, 2.0, 3.0])
     """
     xc, yc, wt, x_c, v_c = _weighted_frames(x, v, w)
     u, sv, vh = torch.linalg.svd(xc.T @ (wt[:, None] * yc))
@@ -106,7 +137,33 @@ def fit_rigid(x: Any, v: Any, w: Any = None, *, scale: bool = False) -> RigidTra
 def fit_affine(x: Any, v: Any, w: Any = None) -> AffineTransform:
     r"""Weighted affine fit of Eq. ``affine``: ``x -> (x - x_c) (X^T W X)^{-1} (X^T W Y) + x_c + v_c``.
 
-    Raises ``ValueError`` when the weighted moving points do not span 3D (``X^T W X`` singular).
+    Parameters
+    ----------
+    x : (N, 3) array or tensor
+        Moving points (mm).
+    v : (N, 3) array or tensor
+        Their desired displacements (mm).
+    w : (N,) optional
+        Non-negative weights (default 1); ``X``, ``Y`` are the points centred on their weighted means.
+
+    Returns
+    -------
+    AffineTransform
+        ``phi(x) = A x + t`` (column vectors), the weighted least-squares fit of ``x_i -> x_i + v_i``.
+
+    Raises
+    ------
+    InputError
+        The weighted moving points do not span 3D (``X^T W X`` singular).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> x = np.random.default_rng(0).normal(size=(50, 3))
+    >>> a = np.array([[1.1, 0.1, 0.0], [0.0, 0.9, 0.0], [0.0, 0.0, 1.0]])
+    >>> phi = fit_affine(x, x @ a.T + [3.0, -2.0, 1.0] - x)
+    >>> bool(np.allclose(phi.matrix.numpy(), a)), np.round(phi.translation.numpy(), 6).tolist()
+    (True, [3.0, -2.0, 1.0])
     """
     xc, yc, wt, x_c, v_c = _weighted_frames(x, v, w)
     gram = xc.T @ (wt[:, None] * xc)

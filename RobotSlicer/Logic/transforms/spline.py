@@ -151,7 +151,36 @@ class SampledTransform(Transform):
 
 def fit_spline(x: Any, v: Any, w: Any = None, *, kernel: MultiGaussianKernel = LUNG_KERNEL,
                backend: str = "auto") -> SplineTransform:
-    """Spline S-RobOT (Eq. ``spline``) on the matching ``(x_i, v_i, w_i)``; default kernel: the paper's lung kernel."""
+    r"""Spline S-RobOT (Eq. ``spline``) on the matching ``(x_i, v_i, w_i)``::
+
+        phi(x) = x + sum_i w_i k(x_i, x) v_i / sum_i w_i k(x_i, x)
+
+    Parameters
+    ----------
+    x : (N, 3) array or tensor
+        Moving points (mm), the spline's control points.
+    v : (N, 3) array or tensor
+        Their displacements (mm).
+    w : (N,) optional
+        Non-negative weights (default 1), normalised to a maximum of 1.
+    kernel : MultiGaussianKernel
+        ``k``; default the paper's lung kernel (sigmas 3, 6, 9 mm; weights 0.2, 0.3, 0.5).
+    backend : str
+        Kernel-sum backend (``auto``, ``keops``, ``torch``, ``truncated``).
+
+    Returns
+    -------
+    SplineTransform
+        phi, exact at every point; ``.sampled()`` gives its grid stand-in for dense fields.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> x = np.random.default_rng(0).uniform(0.0, 60.0, (400, 3))
+    >>> phi = fit_spline(x, np.tile([0.0, 0.0, 2.0], (400, 1)))  # every point 2 mm superior
+    >>> np.round(phi.transform_points(np.array([[30.0, 30.0, 30.0]])), 6).tolist()
+    [[30.0, 30.0, 32.0]]
+    """
     device, dtype = reference_tensor(x)
     xt = check_points(as_tensor(x, "x", device, dtype), "x", dim=3)
     vt = check_points(as_tensor(v, "v", device, dtype), "v", dim=3)
