@@ -13,7 +13,7 @@ signature and two implementations:
   which keeps each block for the backward pass (O(N x M) memory): small problems only.
 
 Gaussian sums have a third implementation, ``"truncated"`` (:func:`truncated_gaussian_sum`): only the pairs closer
-than ``TRUNCATION`` kernel deviations, found by spatial blocks. On a 2-core CPU, 44k x 44k vessel points with the
+than ``TRUNCATION_SIGMAS`` kernel deviations, found by spatial blocks. On a 2-core CPU, 44k x 44k vessel points with the
 lung kernel: 36-60 s with KeOps, a few seconds truncated. ``"auto"`` uses it on CPU for large sums that need no
 gradient (spline and LDDMM evaluation at points).
 
@@ -37,7 +37,7 @@ log = logging.getLogger(__name__)
 #: Number of (i, j) pairs a torch block holds at once (times the feature dimension for squared distances).
 BLOCK_ELEMENTS = 1 << 24
 
-BACKENDS = ("keops", "torch")
+REDUCTION_BACKENDS = ("keops", "torch")
 
 
 @functools.lru_cache(maxsize=1)
@@ -63,8 +63,8 @@ def resolve(backend: str) -> str:
     """Map ``"auto"`` to ``"keops"`` when it works here, else ``"torch"``; validate explicit names."""
     if backend == "auto":
         return "keops" if keops_available() else "torch"
-    if backend not in BACKENDS:
-        raise InputError(f"backend: expected one of {('auto',) + BACKENDS}, got {backend!r}")
+    if backend not in REDUCTION_BACKENDS:
+        raise InputError(f"backend: expected one of {('auto',) + REDUCTION_BACKENDS}, got {backend!r}")
     if backend == "keops" and not keops_available():
         raise InputError("backend: 'keops' was requested but KeOps cannot compile on this machine")
     return backend
@@ -228,8 +228,8 @@ _FLOOR_TERM = 1.001 * math.exp(EXPONENT_FLOOR)
 TORCH_MAX_PAIRS = 1_000_000
 
 #: Truncation radius of :func:`truncated_gaussian_sum`, in kernel deviations: a dropped term weighs at most
-#: ``exp(-TRUNCATION^2 / 2) = 1.5e-8`` of a term at distance 0.
-TRUNCATION = 6.0
+#: ``exp(-TRUNCATION_SIGMAS^2 / 2) = 1.5e-8`` of a term at distance 0.
+TRUNCATION_SIGMAS = 6.0
 
 #: Points per spatial block of :func:`truncated_gaussian_sum`.
 TRUNCATED_BLOCK = 128
@@ -250,12 +250,13 @@ def spatial_blocks(points: np.ndarray, size: int) -> Iterator[tuple[np.ndarray, 
 
 def truncated_gaussian_sum(x: torch.Tensor, c: torch.Tensor, values: torch.Tensor, sigmas: Sequence[float],
                            coefficients: Sequence[float]) -> torch.Tensor:
-    r""":func:`gaussian_sum` without the pairs farther than ``TRUNCATION`` deviations of each scale, shape (N, K).
+    r""":func:`gaussian_sum` without the pairs farther than ``TRUNCATION_SIGMAS`` deviations of each scale,
+    shape (N, K).
 
     The points ``x`` are cut into :func:`spatial_blocks` of ``TRUNCATED_BLOCK`` of centre ``o`` and radius ``r``;
-    a block meets the centres within ``r + TRUNCATION max(sigma)``
-    of ``o`` (one ball query), sorted by their distance to ``o``, and scale ``sigma_s`` only the prefix of them
-    within ``r + TRUNCATION sigma_s``: every other centre lies farther than ``TRUNCATION sigma_s`` from every point
+    a block meets the centres within ``r + TRUNCATION_SIGMAS max(sigma)`` of ``o`` (one ball query), sorted by their
+    distance to ``o``, and scale ``sigma_s`` only the prefix of them within ``r + TRUNCATION_SIGMAS sigma_s``: every
+    other centre lies farther than ``TRUNCATION_SIGMAS sigma_s`` from every point
     of the block. Each block is dense torch on coordinates relative to ``o``. Exact up to those terms; points
     farther than the radius from every centre get 0 (KeOps would return the float32 underflow of their terms).
     """
@@ -263,7 +264,7 @@ def truncated_gaussian_sum(x: torch.Tensor, c: torch.Tensor, values: torch.Tenso
 
     xs = x.detach().cpu().double().numpy()
     cs = c.detach().cpu().double().numpy()
-    reaches = TRUNCATION * np.asarray(sigmas, dtype=np.float64)
+    reaches = TRUNCATION_SIGMAS * np.asarray(sigmas, dtype=np.float64)
     centres = cKDTree(cs)
     out = torch.zeros(x.shape[0], values.shape[1], dtype=values.dtype, device=values.device)
     for rows, o, radius in spatial_blocks(xs, TRUNCATED_BLOCK):
