@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import Any
 
 from ..errors import InputError
+from ..kernels import LUNG_KERNEL
 from ..particles import ParticleParameters
 from ..registration.pipeline import METHODS, RegistrationOptions, to_plain
 
@@ -87,12 +88,12 @@ class JobConfig:
 #: in a hurry.
 PRESETS: dict[str, dict[str, Any]] = {
     "lung": {
-        "registration": {"blur": None, "reach": None, "kernel": {"sigmas": [3.0, 6.0, 9.0], "weights": [0.2, 0.3, 0.5]},
+        "registration": {"blur": None, "reach": None, "kernel": to_plain(LUNG_KERNEL),
                          "smoothing_passes": 0, "smoothing_reach": 10.0, "s_local": 8.0, "max_points": None},
         "particles": {"spacing_mm": 1.0, "count": None},
     },
     "lung-fast": {
-        "registration": {"blur": None, "reach": None, "kernel": {"sigmas": [3.0, 6.0, 9.0], "weights": [0.2, 0.3, 0.5]},
+        "registration": {"blur": None, "reach": None, "kernel": to_plain(LUNG_KERNEL),
                          "smoothing_passes": 0, "max_points": 20000},
         "particles": {"spacing_mm": 1.5, "count": None},
     },
