@@ -96,18 +96,22 @@ class SplineTransform(Transform):
 
 def _splat(points: np.ndarray, values: np.ndarray, origin: np.ndarray, h: float, size: np.ndarray) -> np.ndarray:
     """Trilinear splat of ``values`` (N, K) at ``points`` (N, 3) on the grid ``origin + h (i, j, k)``."""
-    grid = np.zeros((*size, values.shape[1]))
+    size = np.asarray(size)
+    n_nodes = int(np.prod(size))
     t = (points - origin) / h
-    base = np.floor(t).astype(int)
+    base = np.floor(t).astype(np.int64)
     frac = t - base
     inside = np.all((base >= 0) & (base < size - 1), axis=1)
     base, frac, vals = base[inside], frac[inside], values[inside]
+    grid = np.zeros((n_nodes, values.shape[1]))
     for corner in np.ndindex(2, 2, 2):
         off = np.asarray(corner)
         weight = np.prod(np.where(off == 1, frac, 1.0 - frac), axis=1)
         idx = base + off
-        np.add.at(grid, (idx[:, 0], idx[:, 1], idx[:, 2]), weight[:, None] * vals)
-    return grid
+        flat = (idx[:, 0] * size[1] + idx[:, 1]) * size[2] + idx[:, 2]
+        for k in range(values.shape[1]):
+            grid[:, k] += np.bincount(flat, weights=weight * vals[:, k], minlength=n_nodes)
+    return grid.reshape(*size, values.shape[1])
 
 
 class SampledTransform(Transform):
