@@ -79,13 +79,11 @@ class JobConfig:
 #: lung vascular trees" and the D-RobOT hyperparameters): affine pre-alignment with blur = the sampling distance
 #: (about 1 mm at 60k points) and balanced OT, vessel radii as point masses; spline and LDDMM with the multi-Gaussian
 #: lung kernel (3, 6, 9 mm; weights 0.2, 0.3, 0.5); particles every 1 mm along the centerlines (about 60k per lung
-#: pair). The paper's post-processing (reach 10 mm, vessel-preserving kernel of scale s_local = 8 mm, applied twice)
-#: is ``smoothing_passes = 2``, off by default for time: on all 30k points of the shared vessel pair it lowered the
-#: srobot-spline mean error (then one balanced spline pass, before the unbalanced refinements of
-#: :mod:`~RobotSlicer.Logic.registration.pipeline`) from 5.70 to 4.38 mm (median 4.52 -> 2.33, p95 13.3 -> 14.3 mm)
-#: but took 4x the registration time on a 2-core CPU, and its anisotropic kernel makes the dense outputs slow
-#: (bench/lddmm.py). ``lung-fast``: the same on at most 20k points per cloud and coarser particles (1.5 mm), for a CPU
-#: in a hurry.
+#: pair). The paper's post-processing of the S-RobOT methods (reach 10 mm, vessel-preserving kernel of scale
+#: s_local = 8 mm, applied twice) is ``smoothing_passes = 2``, off in the presets for time (its effect and cost:
+#: bench/lddmm.py); ``density`` and ``drobot-*`` run their own post-processing (``density_smoothing_passes``,
+#: ``drobot_smoothing_passes``). ``lung-fast``: the same on at most 20k points per cloud and coarser particles
+#: (1.5 mm), for a CPU in a hurry.
 PRESETS: dict[str, dict[str, Any]] = {
     "lung": {
         "registration": {"blur": None, "reach": None, "kernel": to_plain(LUNG_KERNEL),
