@@ -30,6 +30,13 @@ extent plus 100 mm): N grows at a fixed sampling density, the pairs per point st
 interact), which shows how the time scales with N alone. Masses: ``VesselCloud.masses()`` (proportional to the
 vessel radius).
 
+Real pair (``--pairs copd1``): DIR-Lab copd1 as released in PVT1010 (``<shared>/data/copd1_vessels``, 60,000 exhale
+particles = moving, 60,000 inhale particles = fixed, radius in mm; read its README), skipped with a message when the
+folder is absent. Each size takes a seeded random subset of each cloud (drawn independently: the two trees are not
+the same vessels, there is no correspondence), so that 10k, 30k and 60k show how the solver scales on real trees,
+whose plan is less sparse than that of the bench clouds (the inhale tree reaches further into the periphery, mass
+travels further). Its ``GT err`` is "-"; sizes above 60,000 are skipped.
+
 How
 ---
 Every case (size x method) runs in a fresh Python process (this file with ``--worker``), one after another, so that
@@ -56,6 +63,7 @@ Run from the repository root::
 
     .venv/bin/python bench/robot_matching.py                     # 10k, 30k, 60k: slow on CPU
     .venv/bin/python bench/robot_matching.py --sizes 2000 --max-iter 50
+    .venv/bin/python bench/robot_matching.py --backends sparse --baselines nn --threads 1   # bench + real pair
 """
 
 from __future__ import annotations
@@ -92,6 +100,14 @@ DENSE_MAX_PAIRS = 100_000_000
 POT_MAX_POINTS = 10_000
 #: Points per cloud of the warm-up call.
 WARMUP_POINTS = 256
+#: Clouds of the benchmark, in table order: the bench clouds (shared synthetic pair) and the real copd1 pair.
+PAIRS = ("bench", "copd1")
+#: Folder of the real pair under ``<shared>/data`` and its moving (exhale) and fixed (inhale) clouds.
+REAL_FOLDER = "copd1_vessels"
+REAL_FILES = ("copd1_exhale_vessels.vtk", "copd1_inhale_vessels.vtk")
+REAL_POINTS = 60_000
+TITLES = {"bench": "bench clouds (shared synthetic lung vessel pair, larger sizes as --growth)",
+          "copd1": "real pair copd1 (exhale -> inhale, seeded subsets of each tree)"}
 LABELS = {"tensorized": "tensorized", "online": "online", "multiscale": "multiscale", "sparse": "sparse",
           "pot": "POT", "nn": "NN"}
 
@@ -125,6 +141,34 @@ def make_pair(shared: Path, size: int, seed: int, jitter: float, growth: str = "
         index = np.sort(rng.choice(copies * n, size=size, replace=False))
         clouds = [c.subset(index) for c in clouds]
     return clouds[0], clouds[1]
+
+
+def make_real_pair(shared: Path, size: int, seed: int) -> tuple[Any, Any]:
+    """The real copd1 pair (exhale = moving, inhale = fixed, mm), each cloud reduced to a seeded random subset of
+    ``size`` points (independent draws; the whole cloud at or above its size)."""
+    from RobotSlicer.Logic import io
+
+    folder = shared / "data" / REAL_FOLDER
+    clouds = [io.read_cloud(folder / name, f"copd1 {name}") for name in REAL_FILES]
+    rng = np.random.default_rng(seed)
+    return tuple(c if size >= len(c) else c.subset(np.sort(rng.choice(len(c), size=size, replace=False)))
+                 for c in clouds)
+
+
+def real_pair_missing(shared: Path) -> str | None:
+    """Why the real pair cannot run (a message naming the folder), or None when its files are there."""
+    folder = shared / "data" / REAL_FOLDER
+    missing = [name for name in REAL_FILES if not (folder / name).is_file()]
+    if missing:
+        return f"real pair skipped: {', '.join(missing)} not found in {folder} (set ROBOTSLICER_SHARED)"
+    return None
+
+
+def load_pair(args: argparse.Namespace, pair: str, size: int) -> tuple[Any, Any]:
+    """Moving and fixed clouds of ``pair`` at ``size`` points (see the module docstring)."""
+    if pair == "copd1":
+        return make_real_pair(args.shared, size, args.seed)
+    return make_pair(args.shared, size, args.seed, args.jitter, args.growth)
 
 
 # ------------------------------------------------------------------------------------------------------ memory
@@ -236,9 +280,10 @@ def worker(args: argparse.Namespace) -> int:
     logging_setup()
     if args.threads:
         torch.set_num_threads(args.threads)
-    source, target = make_pair(args.shared, args.worker_size, args.seed, args.jitter, args.growth)
+    source, target = load_pair(args, args.worker_pair, args.worker_size)
     data = _tensors(source, target)
-    small = np.sort(np.random.default_rng(args.seed + 1).choice(len(source), size=min(WARMUP_POINTS, len(source)),
+    small = np.sort(np.random.default_rng(args.seed + 1).choice(min(len(source), len(target)),
+                                                                size=min(WARMUP_POINTS, len(source), len(target)),
                                                                 replace=False))
     warm_data = _tensors(source.subset(small), target.subset(small))
     t0 = time.perf_counter()
@@ -251,7 +296,9 @@ def worker(args: argparse.Namespace) -> int:
         v, info = _run_method(args.worker_method, data, args)
         seconds = time.perf_counter() - t0
     v = v.detach().double().numpy()
-    gt_err = float(np.linalg.norm(source.points + v - target.points, axis=1).mean())
+    # the real pair has no point-to-point correspondence
+    gt_err = (float(np.linalg.norm(source.points + v - target.points, axis=1).mean())
+              if args.worker_pair == "bench" else None)
     out = Path(args.worker_out)
     np.save(out.with_suffix(".npy"), v)
     info.update(seconds=seconds, warmup_s=warmup_s, peak_mb=mem.rise_mb, proc_mb=_maxrss_kb() / 1024,
@@ -271,15 +318,16 @@ def logging_setup() -> None:
 class Row:
     size: int
     method: str
+    pair: str = "bench"
     status: str = "ok"  # ok | skip (...) | timeout | error
     info: dict[str, Any] = field(default_factory=dict)
     v: np.ndarray | None = None
     error: str = ""
 
 
-def run_case(size: int, method: str, args: argparse.Namespace, tmp: Path) -> Row:
-    out = tmp / f"{method}_{size}.json"
-    cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", "--worker-size", str(size),
+def run_case(pair: str, size: int, method: str, args: argparse.Namespace, tmp: Path) -> Row:
+    out = tmp / f"{pair}_{method}_{size}.json"
+    cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", "--worker-pair", pair, "--worker-size", str(size),
            "--worker-method", method, "--worker-out", str(out), "--shared", str(args.shared), "--tol", str(args.tol),
            "--max-iter", str(args.max_iter), "--blur", str(args.blur), "--seed", str(args.seed),
            "--jitter", str(args.jitter), "--growth", args.growth]
@@ -289,22 +337,22 @@ def run_case(size: int, method: str, args: argparse.Namespace, tmp: Path) -> Row
     if args.threads:
         cmd += ["--threads", str(args.threads)]
         env.update(OMP_NUM_THREADS=str(args.threads), MKL_NUM_THREADS=str(args.threads))
-    print(f"[bench] N=M={size} {LABELS[method]} ...", file=sys.stderr, flush=True)
+    print(f"[bench] {pair} N=M={size} {LABELS[method]} ...", file=sys.stderr, flush=True)
     t0 = time.perf_counter()
     try:
         proc = subprocess.run(cmd, capture_output=True, text=True, timeout=args.timeout, cwd=REPO_ROOT,
                               env=env)
     except subprocess.TimeoutExpired:
         print(f"[bench]   timeout after {args.timeout:g} s", file=sys.stderr, flush=True)
-        return Row(size, method, status="timeout")
+        return Row(size, method, pair, status="timeout")
     if proc.returncode != 0 or not out.exists():
         tail = "\n".join((proc.stderr or proc.stdout).strip().splitlines()[-5:])
         print(f"[bench]   error (exit {proc.returncode}):\n{tail}", file=sys.stderr, flush=True)
-        return Row(size, method, status="error", error=tail)
+        return Row(size, method, pair, status="error", error=tail)
     info = json.loads(out.read_text())
     print(f"[bench]   {info['seconds']:.2f} s (case wall {time.perf_counter() - t0:.1f} s)", file=sys.stderr,
           flush=True)
-    return Row(size, method, info=info, v=np.load(out.with_suffix(".npy")))
+    return Row(size, method, pair, info=info, v=np.load(out.with_suffix(".npy")))
 
 
 def machine_line(threads: str) -> str:
@@ -362,8 +410,20 @@ def table_rows(rows: list[Row]) -> list[list[str]]:
             ratio = _fmt(i["seconds"] / fastest, ".2f") if fastest else "-"
             cells.append([f"{size:,}", label, _fmt(i["seconds"], ".2f"), ratio, _fmt(i["warmup_s"], ".2f"),
                           _fmt(i["peak_mb"], ".0f"), _fmt(i["proc_mb"], ".0f"), iters, residual, conv, rel, mean,
-                          _fmt(i["gt_err_mm"], ".2f")])
+                          "-" if i["gt_err_mm"] is None else _fmt(i["gt_err_mm"], ".2f")])
     return cells
+
+
+def growth_line(rows: list[Row]) -> str:
+    """The time ratio between successive sizes of each method (``growth 10,000 -> 30,000 x2.81, ...``)."""
+    parts = []
+    for method in dict.fromkeys(r.method for r in rows):
+        timed = [r for r in rows if r.method == method and r.status == "ok"]
+        steps = [f"{a.size:,} -> {b.size:,} x{b.info['seconds'] / a.info['seconds']:.2f}"
+                 for a, b in zip(timed[:-1], timed[1:], strict=True) if a.info["seconds"] > 0]
+        if steps:
+            parts.append(f"{LABELS[method]}: {', '.join(steps)}")
+    return "Growth of the time between sizes: " + ("; ".join(parts) if parts else "-")
 
 
 HEADER = ["N=M", "method [reduction+warm start]", "time s", "x fastest RobOT", "warm-up s", "peak +MB", "proc MB",
@@ -399,7 +459,7 @@ def notes(args: argparse.Namespace, rows: list[Row]) -> str:
         "relative L1 marginal violation of the plan (RobOT: ot.marginal_residual); conv: residual <= tol.",
         "- max rel |dv| = max_i |v_i - v_ref_i| / max_i |v_ref_i| and mean |dv| = mean_i |v_i - v_ref_i| (mm), where "
         "ref is the RobOT row with the smallest residual at that size. GT err: mean_i |x_i + v_i - y_i| over the "
-        "known correspondence of the synthetic pair.",
+        "known correspondence of the synthetic pair (none on the real pair: '-').",
     ]
     errors = [r for r in rows if r.status == "error"]
     text += [f"- error N={r.size} {LABELS[r.method]}: {r.error.splitlines()[-1] if r.error else '?'}" for r in errors]
@@ -441,7 +501,11 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--growth", choices=("jitter", "tile"), default="jitter",
                         help="sizes above the pair's 30k points: jittered duplicates (denser clouds) or translated "
                              "copies of the pair side by side (same density)")
+    parser.add_argument("--pairs", default=",".join(PAIRS),
+                        help="clouds, comma-separated: bench (the shared synthetic pair, as --growth) and copd1 (the "
+                             "real pair, seeded subsets; skipped with a message when its folder is absent)")
     parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("--worker-pair", default="bench", help=argparse.SUPPRESS)
     parser.add_argument("--worker-size", type=int, help=argparse.SUPPRESS)
     parser.add_argument("--worker-method", help=argparse.SUPPRESS)
     parser.add_argument("--worker-out", help=argparse.SUPPRESS)
@@ -458,7 +522,12 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                 parser.error(f"--baselines: unknown baseline {name!r}; choose from {BASELINES}")
         if not args.sizes or min(args.sizes) < 1:
             parser.error("--sizes: give positive integers")
-    if not (args.shared / "data" / "synthetic_vessel_pair").is_dir():
+        args.pairs = [p.strip() for p in args.pairs.split(",") if p.strip()]
+        for name in args.pairs:
+            if name not in PAIRS:
+                parser.error(f"--pairs: unknown pair {name!r}; choose from {PAIRS}")
+    if "bench" in (args.pairs if not args.worker else [args.worker_pair]) and not (
+            args.shared / "data" / "synthetic_vessel_pair").is_dir():
         parser.error(f"--shared: {args.shared}/data/synthetic_vessel_pair not found")
     return args
 
@@ -467,25 +536,40 @@ def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     if args.worker:
         return worker(args)
+    pairs = list(args.pairs)
+    skipped = real_pair_missing(args.shared) if "copd1" in pairs else None
+    if skipped:
+        print(f"[bench] {skipped}", file=sys.stderr, flush=True)
+        pairs.remove("copd1")
     rows: list[Row] = []
     with tempfile.TemporaryDirectory(prefix="robot_bench_") as tmp:
-        for size in args.sizes:
-            for method in [*args.backends, *args.baselines]:
-                if method == "tensorized" and size * size > DENSE_MAX_PAIRS:
-                    rows.append(Row(size, method, status="skip (does not fit)"))
-                elif method == "pot" and (size > POT_MAX_POINTS or size * size > DENSE_MAX_PAIRS):
-                    rows.append(Row(size, method, status="skip"))
-                else:
-                    rows.append(run_case(size, method, args, Path(tmp)))
-    print()
-    print("RobOT matching benchmark: potentials + matching, synthetic lung vessel pair (moving -> fixed), mm")
+        for pair in pairs:
+            for size in args.sizes:
+                for method in [*args.backends, *args.baselines]:
+                    if method == "tensorized" and size * size > DENSE_MAX_PAIRS:
+                        rows.append(Row(size, method, pair, status="skip (does not fit)"))
+                    elif method == "pot" and (size > POT_MAX_POINTS or size * size > DENSE_MAX_PAIRS):
+                        rows.append(Row(size, method, pair, status="skip"))
+                    elif pair == "copd1" and size > REAL_POINTS:
+                        rows.append(Row(size, method, pair, status=f"skip (> {REAL_POINTS // 1000}k)"))
+                    else:
+                        rows.append(run_case(pair, size, method, args, Path(tmp)))
     used = sorted({str(r.info["threads"]) for r in rows if r.status == "ok"})
     omp = "OMP_NUM_THREADS=" + (str(args.threads) if args.threads else os.environ.get("OMP_NUM_THREADS", "unset"))
-    print(machine_line(f"torch {'/'.join(used) or 'default'}, {omp}"))
     print()
-    print(render(table_rows(rows)))
+    print(machine_line(f"torch {'/'.join(used) or 'default'}, {omp}"))
+    for pair in pairs:
+        group = [r for r in rows if r.pair == pair]
+        print()
+        print(f"RobOT matching benchmark: potentials + matching, {TITLES[pair]} (moving -> fixed), mm")
+        print()
+        print(render(table_rows(group)))
+        print()
+        print(growth_line(group))
     print()
     print(notes(args, rows))
+    if skipped:
+        print(f"- {skipped}")
     return 0
 
 
