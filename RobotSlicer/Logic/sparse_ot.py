@@ -97,6 +97,10 @@ log = logging.getLogger(__name__)
 
 #: Pairs with ``C - f' - g' > TRUNCATION * eps`` are dropped (relative weight below exp(-14) = 8e-7).
 TRUNCATION = 14.0
+#: The same on the coarse levels (relative weight below exp(-5) = 7e-3), which only give the next level its
+#: starting potentials: the full clouds at the target eps keep TRUNCATION, so the potentials returned are those of
+#: the same truncated problem; the coarse supports of vessel clouds hold 60-130 pairs per point at TRUNCATION.
+COARSE_TRUNCATION = 5.0
 #: Extra margin, in units of eps, with which a support is built so that it survives small potential updates
 #: (60k vessel points, blur 1 mm: 2 4 6 8 12 -> 10.3 12.7 11.1 8.5 9.6 s, 3 or 2 fine supports of 2.9-4.9M pairs).
 SLACK = 8.0
@@ -127,6 +131,9 @@ EXTEND = 20.0
 MEMORY = 8
 #: The acceleration restarts when the marginal residual exceeds this factor times the best one reached.
 RESTART = 2.0
+#: Eigenvalues of the acceleration's Gram matrix below this fraction of the largest are dropped (its entries are
+#: rounded to about 1e-16 of the largest; 1e-14 ~ singular values of the differences below 1e-7 of the largest).
+GRAM_CUTOFF = 1e-14
 #: Most Sinkhorn iterations per coarse level.
 COARSE_ITER = 100
 #: Balanced iterations whose residual did not halve over the last STALL iterations get a cell correction
@@ -306,6 +313,7 @@ class _Level:
         self.cols, gap = j[order].astype(self.indptr.dtype), gap[order]
         self.rows = np.repeat(np.arange(len(self.p), dtype=self.cols.dtype), np.diff(self.indptr))
         self.keys = self.rows.astype(np.int64) * len(self.q) + self.cols  # increasing: the CSR order
+        self._set_transpose()
         self.pending = (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0))
         self.cost = gap + (f + eps * self.log_a)[self.rows] + (g + eps * self.log_b)[self.cols]
         return self._lower_overshoot(f, g, gap, eps)
@@ -405,6 +413,7 @@ class _Level:
         self.rows = np.insert(self.rows, at, i.astype(self.rows.dtype))
         self.cols = np.insert(self.cols, at, j.astype(self.cols.dtype))
         self.cost = np.insert(self.cost, at, cost)
+        self._set_transpose()
         self._set_kernel(np.insert(self.kernel.data, at, self.pending_kernel.data))
         self._set_pending(*(np.zeros(0, a.dtype) for a in self.pending))
 
@@ -439,9 +448,19 @@ class _Level:
         self.fb, self.gb, self.eps = f.copy(), g.copy(), eps
         self._set_kernel(np.exp((f[self.rows] + g[self.cols] - self.cost) / eps))
 
+    def _set_transpose(self) -> None:
+        """The stored pairs in column order (by column, then row): the permutation ``by_col`` of the CSR order, the
+        rows in that order and the column pointers, the structure of the transposed kernel."""
+        self.by_col, self.indptr_t = _counting_sort(self.cols, len(self.q))
+        self.rows_t = self.rows[self.by_col]
+
     def _set_kernel(self, values: np.ndarray) -> None:
-        """The kernel: CSR with the stored pairs' structure."""
+        """The kernel: CSR with the stored pairs' structure, and its transpose as a CSR matrix of its own (the
+        column sums of :meth:`col_sums` are then a gather per fixed point, as the row sums are: scipy's product with
+        the transposed view scatters into the output and costs about three times as much)."""
         self.kernel = scipy.sparse.csr_matrix((values, self.cols, self.indptr), shape=(len(self.p), len(self.q)))
+        self.kernel_t = scipy.sparse.csr_matrix((values[self.by_col], self.rows_t, self.indptr_t),
+                                                shape=(len(self.q), len(self.p)))
 
     def valid_for(self, f: np.ndarray, g: np.ndarray, eps: float, lag: float = 0.0) -> bool:
         """Whether every pair outside the support has ``C - f - g > truncation * eps - lag`` (see module
@@ -467,7 +486,7 @@ class _Level:
     def col_sums(self, f: np.ndarray) -> np.ndarray:
         """``sum_i K_ij alpha_i exp((f_i - f^b_i) / eps)``: the column marginal up to the factor ``beta_j v_j``."""
         scaled = self.row_scaling(f)
-        sums = self.kernel.T @ scaled
+        sums = self.kernel_t @ scaled
         return sums + self.pending_kernel.T @ scaled if self.pending[0].size else sums
 
     def residual(self, f: np.ndarray, sums: np.ndarray) -> float:
@@ -632,9 +651,13 @@ class Anderson:
 
         f_{k+1} = T(f_k) - sum_l gamma_l (Delta T)_l,    gamma = argmin || r_k - Delta R gamma ||_w
 
-    (``w = sqrt(alpha)``: the residual in mm^2 weighted by the mass of each point). Safeguard: when the marginal
-    residual grows above ``RESTART`` times the best one reached since the last restart, the history is dropped and
-    the plain Sinkhorn step ``T(f_k)`` is taken, so that a bad extrapolation costs one iteration.
+    (``w = sqrt(alpha)``: the residual in mm^2 weighted by the mass of each point). The least-squares problem is
+    solved on its normal equations, ``(Delta R^T Delta R) gamma = Delta R^T r_k``, with the Gram matrix kept up to
+    date one column per iteration (``memory`` dot products instead of a factorisation of the N x memory matrix) and
+    solved by its eigendecomposition, dropping the eigenvalues below ``GRAM_CUTOFF`` times the largest (directions
+    that the rounding of the Gram matrix cannot resolve). Safeguard: when the marginal residual grows above
+    ``RESTART`` times the best one reached since the last restart, the history is dropped and the plain Sinkhorn
+    step ``T(f_k)`` is taken, so that a bad extrapolation costs one iteration.
     """
 
     def __init__(self, weight: np.ndarray, memory: int) -> None:
@@ -643,6 +666,7 @@ class Anderson:
         # the column order does not matter to the least-squares fit, so nothing is ever shifted or re-stacked
         self.d_res = np.zeros((len(weight), memory), order="F")
         self.d_t = np.zeros((len(weight), memory), order="F")
+        self.gram = np.zeros((memory, memory))  # d_res^T d_res on the columns filled so far
         self.reset()
 
     def reset(self) -> None:
@@ -659,15 +683,24 @@ class Anderson:
         self.best = min(self.best, residual)
         res = (t - f) * self.weight
         if self.f_prev is not None:
-            np.subtract(res, self.res_prev, out=self.d_res[:, self.head])
-            np.subtract(t, self.t_prev, out=self.d_t[:, self.head])
-            self.head = (self.head + 1) % self.memory
-            self.count = min(self.count + 1, self.memory)
+            col = self.head
+            np.subtract(res, self.res_prev, out=self.d_res[:, col])
+            np.subtract(t, self.t_prev, out=self.d_t[:, col])
+            self.count = min(self.count + 1, self.memory)  # the filled columns are 0 .. count - 1
+            self.gram[col, : self.count] = self.gram[: self.count, col] = (
+                self.d_res[:, : self.count].T @ self.d_res[:, col])
+            self.head = (col + 1) % self.memory
         self.f_prev, self.t_prev, self.res_prev = f, t, res
         if not self.count:
             return t
-        gamma = np.linalg.lstsq(self.d_res[:, : self.count], res, rcond=1e-10)[0]
-        return t - self.d_t[:, : self.count] @ gamma
+        k = self.count
+        values, vectors = np.linalg.eigh(self.gram[:k, :k])
+        keep = values > GRAM_CUTOFF * max(float(values[-1]), 0.0)
+        if not keep.any():
+            return t
+        vectors = vectors[:, keep]
+        gamma = vectors @ ((vectors.T @ (self.d_res[:, :k].T @ res)) / values[keep])
+        return t - self.d_t[:, :k] @ gamma
 
 
 @dataclass
@@ -713,7 +746,8 @@ def sparse_potentials(
     tol, max_iter
         Stop the iterations at the target eps when the marginal residual is <= ``tol`` or after ``max_iter``.
     truncation : float
-        Pairs with ``C - f' - g' > truncation * eps`` are dropped.
+        Pairs with ``C - f' - g' > truncation * eps`` are dropped (on the coarse levels: above
+        ``min(truncation, COARSE_TRUNCATION) * eps``).
     max_pairs_per_point : int
         Raise :class:`SparseUnavailableError` when a support exceeds this many pairs per point.
     memory : int
@@ -741,7 +775,8 @@ def sparse_potentials(
     for lv in range(max(1, math.ceil(math.log2(diameter / blur)) - 1), 0, -1):
         sigma = blur * 2.0**lv
         gp, gq = grid_clusters(p, alpha, 2 * sigma, lo), grid_clusters(q, beta, 2 * sigma, lo)
-        new = _Level(gp.points, gq.points, gp.mass, gq.mass, rho, truncation, len(gp.points) * len(gq.points))
+        new = _Level(gp.points, gq.points, gp.mass, gq.mass, rho, min(truncation, COARSE_TRUNCATION),
+                     len(gp.points) * len(gq.points))
         if level is None:
             f, g = np.zeros(len(gp.points)), np.zeros(len(gq.points))
         else:

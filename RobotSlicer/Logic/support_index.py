@@ -19,10 +19,17 @@ updates of the iterations query the moved rows and columns at new potentials aga
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
+from typing import TypeVar
 
 import numpy as np
+import torch
 from scipy.spatial import cKDTree
+
+T = TypeVar("T")
+R = TypeVar("R")
 
 #: Edge (feature units, mm) of the cubes of moving points queried separately for the support, and the fewest points
 #: for which the moving cloud is split at all (see :func:`truncated_pairs`).
@@ -41,6 +48,16 @@ SPLIT_MIN_POINTS = 1024
 #: pairs per point is cheaper with larger leaves than scipy's 16 (60k vessel points, blur 1 mm, fine support of
 #: 4.1M pairs: 16 32 64 128 256 -> 2.2 1.7 1.5 1.4 1.5 s).
 LEAFSIZE = 64
+
+
+def _map(fn: Callable[[T], R], items: Sequence[T]) -> list[R]:
+    """``[fn(x) for x in items]``, on ``torch.get_num_threads()`` threads when that is more than one: the cubes are
+    independent, and scipy's KD-tree builds and queries release the GIL."""
+    workers = min(torch.get_num_threads(), len(items))
+    if workers <= 1:
+        return [fn(x) for x in items]
+    with ThreadPoolExecutor(workers) as pool:
+        return list(pool.map(fn, items))
 
 
 def _affine_change_of_variables(p: np.ndarray, q: np.ndarray, fp: np.ndarray, gq: np.ndarray
@@ -73,11 +90,17 @@ def _affine_change_of_variables(p: np.ndarray, q: np.ndarray, fp: np.ndarray, gq
     ev, vec = np.linalg.eigh(np.eye(d) - s_mat)
     ev = np.maximum(ev, 0.05)
     s_mat = np.eye(d) - (vec * ev) @ vec.T
-    root, root_inv, a_inv = (vec * np.sqrt(ev)) @ vec.T, (vec / np.sqrt(ev)) @ vec.T, (vec / ev) @ vec.T
+    root, root_inv = (vec * np.sqrt(ev)) @ vec.T, (vec / np.sqrt(ev)) @ vec.T
     qw = q + w
-    f_t = fp - p @ w - 0.5 * np.einsum("nd,de,ne->n", p, s_mat, p)
-    g_t = gq + 0.5 * np.einsum("nd,de,ne->n", qw, a_inv, qw) - 0.5 * np.einsum("nd,nd->n", q, q)
-    return p @ root, qw @ root_inv, f_t, g_t
+    qh = qw @ root_inv  # |q^|^2 = (q + w)^T A^{-1} (q + w)
+    f_t = fp - p @ w - 0.5 * _rowdot(p @ s_mat, p)
+    g_t = gq + 0.5 * (_rowdot(qh, qh) - _rowdot(q, q))
+    return p @ root, qh, f_t, g_t
+
+
+def _rowdot(u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """``sum_d u_nd v_nd`` for each row n."""
+    return np.einsum("nd,nd->n", u, v)
 
 
 def _lift(p: np.ndarray, pot: np.ndarray, side: int) -> tuple[np.ndarray, float]:
@@ -205,7 +228,7 @@ class BlockIndex:
                           g0=bg, tight=tight, top_tight=top_tight, tree_tight=cKDTree(lifted_q, leafsize=LEAFSIZE))]
 
         top = [order[a:b] for a, b in zip(starts[:-1], starts[1:], strict=True)]
-        self.cubes = [c for rows in top for c in cube(rows)]
+        self.cubes = [c for part in _map(cube, top) for c in part]
         for k, c in enumerate(self.cubes):
             self.label[c.rows] = k
             self.local[c.rows] = np.arange(len(c.rows))
@@ -219,7 +242,7 @@ class BlockIndex:
             found = c.tree_p.sparse_distance_matrix(c.tree_tight, radius, output_type="ndarray")
             return c.rows[found["i"]], c.cand[c.tight[found["j"]]], 0.5 * found["v"] ** 2 - c.top_p - c.top_tight
 
-        return joined([pairs_of(c) for c in self.cubes])
+        return joined(_map(pairs_of, self.cubes))
 
     def query_rows(self, rows: np.ndarray, fp: np.ndarray, gq: np.ndarray
              ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
@@ -279,8 +302,8 @@ class BlockIndex:
 def _box_bound(q: np.ndarray, g: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     """``|q_j - box|^2 / 2 - g_j`` for the box ``[lo, hi]``: minus the largest potential of the moving points in the
     box, a lower bound of the gaps ``|p_i - q_j|^2 / 2 - f_i - g_j`` of every pair with ``p_i`` in it."""
-    near = q - np.clip(q, lo, hi)
-    return 0.5 * np.einsum("md,md->m", near, near) - g
+    near = np.maximum(q - hi, 0.0) + np.minimum(q - lo, 0.0)  # q minus its closest point of the box
+    return 0.5 * _rowdot(near, near) - g
 
 
 def joined(parts: list[tuple[np.ndarray, np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
