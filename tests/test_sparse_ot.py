@@ -335,3 +335,48 @@ def test_matching_sequence_of_moving_points_converges_on_the_sparse_backend(vess
     fresh = layer.match(x, y, alpha=a, beta=b)
     assert float((fresh.v - result.v).norm(dim=1).max()) <= 1e-4
 
+
+
+@pytest.fixture(scope="module")
+def real_head(data):
+    """The first 3,000 points of the real pair copd1 (PVT1010: exhale = moving, inhale = fixed, mm) and their radius
+    masses normalised to 1: real trees, which do not hold the same vessels (the folder stays in the shared data)."""
+    from RobotSlicer.Logic import io
+
+    folder = data("copd1_vessels")
+    clouds = [io.read_cloud(folder / f"copd1_{phase}_vessels.vtk") for phase in ("exhale", "inhale")]
+    (x, a), (y, b) = ((c.points[:3000], c.masses()[:3000]) for c in clouds)
+    return x, y, a / a.sum(), b / b.sum()
+
+
+@pytest.mark.parametrize("reach", [None, 5.0, 10.0])
+def test_sparse_potentials_are_a_fixed_point_of_the_exact_sinkhorn_map_on_the_real_pair(real_head, reach):
+    # blur 1 mm, tol 1e-3 (the bench's and the registrations' setting), balanced and at the reaches of the unbalanced
+    # refinements. A dense solve is no reference here: balanced, plain Sinkhorn stalls above tol; unbalanced, it
+    # takes 3-10 minutes on this CPU. So the sparse answer is checked against the exact reductions over all 9M pairs
+    # at its own potentials: the exact Sinkhorn updates of its potentials move them by a small fraction of eps, the
+    # plan of all pairs meets the optimality conditions to tol, and the matching over all pairs is the sparse one
+    # (what the truncation drops weighs nothing)
+    x, y, a, b = (torch.tensor(v) for v in real_head)
+    layer = RobotMatching(blur=1.0, reach=reach, backend="sparse", tol=1e-3, max_iter=1000)
+    got = layer.match(x, y, alpha=a, beta=b)
+    pot = got.potentials
+    assert pot.converged and pot.backend == "sparse+sparse"
+    assert pot.support.rows.numel() < 0.02 * len(x) * len(y)
+    s = layer.shapes(x, y, a, b)
+    lam = 1.0 if reach is None else 1.0 / (1.0 + 1.0 / reach**2)  # eps = 1 mm^2
+    h = s.beta.log() + pot.g
+    lse = backends.logsumexp_cost(s.p, s.q, h, 1.0, "torch")  # over all fixed points
+    col_lse = backends.logsumexp_cost(s.q, s.p, s.alpha.log() + pot.f, 1.0, "torch")
+    assert float((-lam * lse - pot.f).abs().max()) <= 0.05  # mm^2, i.e. 0.05 eps
+    assert ot.marginal_residual(s.alpha, pot.f, lse, 1.0, layer.rho) <= 1.5e-3
+    # columns: the g-update ends every iteration, so they hold to rounding -- except, unbalanced, on the fixed
+    # points that carry almost none of their mass (nothing moving within reach), whose few kept pairs miss part of
+    # a sum that weighs nothing in the plan
+    assert ot.marginal_residual(s.beta, pot.g, col_lse, 1.0, layer.rho) <= 1e-5
+    heavy = s.beta * torch.exp(pot.g + col_lse) >= ot.LIGHT_ROW * s.beta
+    assert float((-lam * col_lse - pot.g)[heavy].abs().max()) <= 1e-3
+    assert (reach is None) == bool(heavy.all())
+    exact = backends.softmax_average(s.p, s.q, h, 1.0, lse, s.y, "torch")
+    assert float((got.v - (exact - x)).norm(dim=1).max()) <= 1e-3  # mm
+    assert bool(((got.w - s.alpha * torch.exp(pot.f + lse)).abs() <= 1e-5 * s.alpha).all())  # of each row's mass

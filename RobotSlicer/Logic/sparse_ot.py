@@ -91,7 +91,7 @@ import scipy.sparse
 import scipy.sparse.linalg
 import torch
 
-from .support_index import BlockIndex, cell_index, indexed_pairs, joined
+from .support_index import BLOCK, BlockIndex, cell_index, indexed_pairs, joined, parallel_map
 
 log = logging.getLogger(__name__)
 
@@ -265,12 +265,15 @@ def grid_clusters(points: np.ndarray, mass: np.ndarray, cell: float, origin: np.
 
 # ------------------------------------------------------------------------------------------------------ solver
 class _Level:
-    """The truncated kernel of one (moving level, fixed level) pair and its Sinkhorn iterations (float64 numpy)."""
+    """The truncated kernel of one (moving level, fixed level) pair and its Sinkhorn iterations (float64 numpy).
+
+    ``block``: the edge (feature units) of the cubes of the support's query index (:class:`BlockIndex`).
+    """
 
     def __init__(self, p: np.ndarray, q: np.ndarray, a: np.ndarray, b: np.ndarray, rho: float | None,
-                 truncation: float, max_pairs: int) -> None:
+                 truncation: float, max_pairs: int, block: float = BLOCK) -> None:
         self.p, self.q, self.a, self.b, self.rho = p, q, a, b, rho
-        self.truncation, self.max_pairs = truncation, max_pairs
+        self.truncation, self.max_pairs, self.block = truncation, max_pairs, block
         # log-masses of the truncation test: pi_ij / alpha_i = exp(-gap_ij / eps) / alpha_i with
         # gap = C - f - eps log alpha - g - eps log beta; log(max(N, M)) makes the test relative to a uniform share
         self.log_a = np.log(np.maximum(a / a.sum(), 1e-300))
@@ -290,7 +293,7 @@ class _Level:
         n, m = len(self.p), len(self.q)
         margin = (self.truncation + SLACK) * eps
         self.index, i, j, gap = indexed_pairs(self.p, self.q, f + eps * self.log_a, g + eps * self.log_b,
-                                              margin + eps * self.log_size, INDEX_SLACK * eps)
+                                              margin + eps * self.log_size, INDEX_SLACK * eps, self.block)
         fp, gq = self.index.fp0, self.index.gq0
         f, g = fp - eps * self.log_a, gq - eps * self.log_b
         if i.size > self.max_pairs:
@@ -371,7 +374,7 @@ class _Level:
         current potentials once they moved by more than its slack)."""
         for fresh in (False, True):
             if fresh:
-                self.index = BlockIndex(self.p, self.q, fp, gq, bound, INDEX_SLACK * eps)
+                self.index = BlockIndex(self.p, self.q, fp, gq, bound, INDEX_SLACK * eps, self.block)
                 self.index_builds += 1
             by_rows = self.index.query_rows(rows, fp, gq)
             by_cols = self.index.query_cols(cols, fp, gq, ~moved_rows)
@@ -416,6 +419,14 @@ class _Level:
         self._set_transpose()
         self._set_kernel(np.insert(self.kernel.data, at, self.pending_kernel.data))
         self._set_pending(*(np.zeros(0, a.dtype) for a in self.pending))
+
+    def all_pairs(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Rows, columns and costs of every pair of the support, the stored ones (CSR order) then the pending ones."""
+        key, i, j, cost = self.pending
+        if not key.size:
+            return self.rows, self.cols, self.cost
+        return (np.concatenate([self.rows, i.astype(self.rows.dtype)]),
+                np.concatenate([self.cols, j.astype(self.cols.dtype)]), np.concatenate([self.cost, cost]))
 
     def _lower_overshoot(self, f: np.ndarray, g: np.ndarray, gap: np.ndarray, eps: float,
                          rows: np.ndarray | None = None, cols: np.ndarray | None = None
@@ -507,7 +518,8 @@ class _Level:
         update only adds pairs below the margin, which leaves the fixed-point map of the iterations unchanged up to
         their tiny weights, so the history is kept (a rebuild resets it). Balanced iterations whose residual did not
         halve over the last ``STALL`` ones get a cell correction (:meth:`cell_correction`; not with ``memory`` 0,
-        plain Sinkhorn), which restarts the acceleration.
+        plain Sinkhorn), which restarts the acceleration. The pairs added by the updates may still be pending on
+        return (:meth:`all_pairs` lists them all; :meth:`merge` moves them into the CSR arrays).
         """
         f, g = self.build(f, g, eps)
         lam = 1.0 if self.rho is None else 1.0 / (1.0 + eps / self.rho)
@@ -543,7 +555,6 @@ class _Level:
             f = accel.step(f, lam * (self.fb - eps * np.log(sums)), residual)
             g = self.g_update(f, g, eps, lam)
             it += 1
-        self.merge()  # the pairs added by the updates join the CSR arrays read by the next level and the matching
         return f, g, residual, it
 
     def rebase(self, f: np.ndarray, g: np.ndarray, eps: float) -> None:
@@ -687,8 +698,8 @@ class Anderson:
             np.subtract(res, self.res_prev, out=self.d_res[:, col])
             np.subtract(t, self.t_prev, out=self.d_t[:, col])
             self.count = min(self.count + 1, self.memory)  # the filled columns are 0 .. count - 1
-            self.gram[col, : self.count] = self.gram[: self.count, col] = (
-                self.d_res[:, : self.count].T @ self.d_res[:, col])
+            self.gram[col, : self.count] = self.gram[: self.count, col] = _columns_dot(self.d_res[:, : self.count],
+                                                                                        self.d_res[:, col])
             self.head = (col + 1) % self.memory
         self.f_prev, self.t_prev, self.res_prev = f, t, res
         if not self.count:
@@ -699,8 +710,14 @@ class Anderson:
         if not keep.any():
             return t
         vectors = vectors[:, keep]
-        gamma = vectors @ ((vectors.T @ (self.d_res[:, :k].T @ res)) / values[keep])
-        return t - self.d_t[:, :k] @ gamma
+        gamma = vectors @ ((vectors.T @ _columns_dot(self.d_res[:, :k], res)) / values[keep])
+        return t - np.einsum("nk,k->n", self.d_t[:, :k], gamma)
+
+
+def _columns_dot(columns: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """``columns^T v`` for an (N, k) matrix of a few columns, in numpy's own loop: a multithreaded BLAS call of this
+    size costs more in thread hand-offs than the products themselves when the cores are shared."""
+    return np.einsum("nk,n->k", columns, v)
 
 
 @dataclass
@@ -775,8 +792,9 @@ def sparse_potentials(
     for lv in range(max(1, math.ceil(math.log2(diameter / blur)) - 1), 0, -1):
         sigma = blur * 2.0**lv
         gp, gq = grid_clusters(p, alpha, 2 * sigma, lo), grid_clusters(q, beta, 2 * sigma, lo)
+        # cubes of the query index in proportion to sigma: the bound grows as sigma^2, the centroids thin out
         new = _Level(gp.points, gq.points, gp.mass, gq.mass, rho, min(truncation, COARSE_TRUNCATION),
-                     len(gp.points) * len(gq.points))
+                     len(gp.points) * len(gq.points), BLOCK * 2.0**lv)
         if level is None:
             f, g = np.zeros(len(gp.points)), np.zeros(len(gq.points))
         else:
@@ -798,9 +816,10 @@ def sparse_potentials(
     log.debug("sparse: %d levels, %d coarse + %d fine iterations, %d fine support updates, %d cell corrections, "
               "residual %.3g", levels, it_coarse, it, fine.updates, corrections, residual)
     # Final support: the pairs within ``truncation`` of the final potentials (what the matching sums over).
-    gap = fine.cost - (f + eps * fine.log_a)[fine.rows] - (g + eps * fine.log_b)[fine.cols]
+    pair_rows, pair_cols, cost = fine.all_pairs()
+    gap = cost - (f + eps * fine.log_a)[pair_rows] - (g + eps * fine.log_b)[pair_cols]
     keep = gap <= (truncation + fine.log_size) * eps
-    rows, cols, gap = order_p[fine.rows[keep]], order_q[fine.cols[keep]], gap[keep]
+    rows, cols, gap = order_p[pair_rows[keep]], order_q[pair_cols[keep]], gap[keep]
     del fine, keep  # its pairs, kernel and query index (~60 bytes per stored pair) before the plan is built
     support = _support_with_plan(rows, cols, gap, n, m, eps, float(alpha.sum() * beta.sum()))
     f_out, g_out = np.empty(n), np.empty(m)
@@ -844,6 +863,7 @@ def _refine(level: _Level, f: np.ndarray, g: np.ndarray, coarse: tuple[Grid, Gri
     of the order of ``eps log(mass)``, and extrapolating at the coarse one leaves ``f + g`` about 24 eps too high on
     60k-point vessel clouds (plan masses of e^24 at the start, and a support 2.6 times larger than needed).
     """
+    level.merge()  # the pairs added by its support updates join the CSR arrays read here
     lam = 1.0 if level.rho is None else 1.0 / (1.0 + eps / level.rho)
     gap = level.cost - (f + level.eps * level.log_a)[level.rows] - (g + level.eps * level.log_b)[level.cols]
     col_min = np.full(len(level.q), np.inf)
@@ -857,18 +877,20 @@ def _refine(level: _Level, f: np.ndarray, g: np.ndarray, coarse: tuple[Grid, Gri
                                        shape)
     cols_csr = rows_csr.T.tocsr()
     f_coarse = _softmin(level.p, np.arange(len(level.p)), rows_csr, level.q, level.b, g, eps, lam)
-    out = []
-    for grid, fine_grid, pts, pairs, other_pts, other_mass, other_pot in (
-            (coarse[0], finer[0], p, rows_csr, level.q, level.b, g),
-            (coarse[1], finer[1], q, cols_csr, level.p, level.a, f_coarse)):
+
+    def side(args: tuple) -> np.ndarray:
+        grid, fine_grid, pts, pairs, other_pts, other_mass, other_pot = args
         parent = grid.parent
         if fine_grid is not None:  # the coarse cell of each finer centroid: that of any of its points
             first = np.zeros(len(fine_grid.points), np.int64)
             first[fine_grid.parent] = np.arange(len(fine_grid.parent))
             parent = grid.parent[first]
-        out.append(_softmin(pts if fine_grid is None else fine_grid.points, parent, pairs, other_pts, other_mass,
-                            other_pot, eps, lam))
-    return out[0], out[1]
+        return _softmin(pts if fine_grid is None else fine_grid.points, parent, pairs, other_pts, other_mass,
+                        other_pot, eps, lam)
+
+    f_fine, g_fine = parallel_map(side, [(coarse[0], finer[0], p, rows_csr, level.q, level.b, g),
+                                         (coarse[1], finer[1], q, cols_csr, level.p, level.a, f_coarse)])
+    return f_fine, g_fine
 
 
 def _softmin(points: np.ndarray, parent: np.ndarray, pairs: scipy.sparse.csr_matrix, other_pts: np.ndarray,

@@ -50,9 +50,9 @@ SPLIT_MIN_POINTS = 1024
 LEAFSIZE = 64
 
 
-def _map(fn: Callable[[T], R], items: Sequence[T]) -> list[R]:
-    """``[fn(x) for x in items]``, on ``torch.get_num_threads()`` threads when that is more than one: the cubes are
-    independent, and scipy's KD-tree builds and queries release the GIL."""
+def parallel_map(fn: Callable[[T], R], items: Sequence[T]) -> list[R]:
+    """``[fn(x) for x in items]``, on ``torch.get_num_threads()`` threads when that is more than one, for independent
+    items whose work releases the GIL (scipy's KD-tree builds and queries, numpy's loops over large arrays)."""
     workers = min(torch.get_num_threads(), len(items))
     if workers <= 1:
         return [fn(x) for x in items]
@@ -228,7 +228,7 @@ class BlockIndex:
                           g0=bg, tight=tight, top_tight=top_tight, tree_tight=cKDTree(lifted_q, leafsize=LEAFSIZE))]
 
         top = [order[a:b] for a, b in zip(starts[:-1], starts[1:], strict=True)]
-        self.cubes = [c for part in _map(cube, top) for c in part]
+        self.cubes = [c for part in parallel_map(cube, top) for c in part]
         for k, c in enumerate(self.cubes):
             self.label[c.rows] = k
             self.local[c.rows] = np.arange(len(c.rows))
@@ -242,7 +242,7 @@ class BlockIndex:
             found = c.tree_p.sparse_distance_matrix(c.tree_tight, radius, output_type="ndarray")
             return c.rows[found["i"]], c.cand[c.tight[found["j"]]], 0.5 * found["v"] ** 2 - c.top_p - c.top_tight
 
-        return joined(_map(pairs_of, self.cubes))
+        return joined(parallel_map(pairs_of, self.cubes))
 
     def query_rows(self, rows: np.ndarray, fp: np.ndarray, gq: np.ndarray
              ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
@@ -265,7 +265,7 @@ class BlockIndex:
             found = cKDTree(lifted, leafsize=LEAFSIZE).sparse_distance_matrix(tree_q, radius, output_type="ndarray")
             return self._exact(sel[found["i"]], c.cand[found["j"]], fp, gq)
 
-        return joined([rows_of(sel) for sel in np.split(rows[order], np.flatnonzero(np.diff(label[order])) + 1)])
+        return joined(parallel_map(rows_of, np.split(rows[order], np.flatnonzero(np.diff(label[order])) + 1)))
 
     def query_cols(self, cols: np.ndarray, fp: np.ndarray, gq: np.ndarray, allowed: np.ndarray
              ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
@@ -288,7 +288,7 @@ class BlockIndex:
             keep = allowed[i]
             return i[keep], j[keep], gap[keep]
 
-        return joined([cols_of(c) for c in self.cubes if wanted[c.cand].any()])
+        return joined(parallel_map(cols_of, [c for c in self.cubes if wanted[c.cand].any()]))
 
     def _exact(self, i: np.ndarray, j: np.ndarray, fp: np.ndarray, gq: np.ndarray
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
