@@ -65,8 +65,9 @@ def _affine_change_of_variables(p: np.ndarray, q: np.ndarray, fp: np.ndarray, gq
     r"""Move the quadratic trend of ``fp`` into the positions, exactly: returns ``(p^, q^, f~, g~)`` with
     ``|p_i - q_j|^2 / 2 - fp_i - gq_j = |p^_i - q^_j|^2 / 2 - f~_i - g~_j`` for all pairs.
 
-    With the least-squares fit ``fp ~ c + <w, p> + p^T S p / 2`` and ``A = I - S`` (symmetric, eigenvalues
-    floored at 0.05; ``x -> A x - w`` is the affine part of the barycentric map), ``L = A^{1/2}``:
+    With the least-squares fit ``fp ~ c + <w, p> + p^T S p / 2`` (:func:`_quadratic_fit`) and ``A = I - S``
+    (symmetric, eigenvalues floored at 0.05; ``x -> A x - w`` is the affine part of the barycentric map),
+    ``L = A^{1/2}``:
     ``p^ = L p``, ``q^ = L^{-1} (q + w)``, ``f~ = fp - <w, p> - p^T S p / 2`` and
     ``g~ = gq + (q + w)^T A^{-1} (q + w) / 2 - |q|^2 / 2``. The lifted coordinates then only carry the non-affine
     part of the potentials, which keeps the KD-tree query tight.
@@ -81,21 +82,42 @@ def _affine_change_of_variables(p: np.ndarray, q: np.ndarray, fp: np.ndarray, gq
         ph, qh, f_t, g_t = _affine_change_of_variables(p[:, :3], q[:, :3], fp, gq)
         return np.hstack([ph, p[:, 3:]]), np.hstack([qh, q[:, 3:]]), f_t, g_t
     d = p.shape[1]
-    iu = np.triu_indices(d, 1)
-    design = np.hstack([np.ones((len(p), 1)), p, 0.5 * p**2, p[:, iu[0]] * p[:, iu[1]]])
-    coef = np.linalg.lstsq(design, fp, rcond=None)[0]
-    w = coef[1 : d + 1]
-    s_mat = np.diag(coef[d + 1 : 2 * d + 1])
-    s_mat[iu] = s_mat[iu[::-1]] = coef[2 * d + 1 :]
+    w, s_mat = _quadratic_fit(p, fp)
     ev, vec = np.linalg.eigh(np.eye(d) - s_mat)
     ev = np.maximum(ev, 0.05)
     s_mat = np.eye(d) - (vec * ev) @ vec.T
     root, root_inv = (vec * np.sqrt(ev)) @ vec.T, (vec / np.sqrt(ev)) @ vec.T
-    qw = q + w
-    qh = qw @ root_inv  # |q^|^2 = (q + w)^T A^{-1} (q + w)
-    f_t = fp - p @ w - 0.5 * _rowdot(p @ s_mat, p)
+    qh = _times(q + w, root_inv)  # |q^|^2 = (q + w)^T A^{-1} (q + w)
+    f_t = fp - _times(p, w) - 0.5 * _rowdot(_times(p, s_mat), p)
     g_t = gq + 0.5 * (_rowdot(qh, qh) - _rowdot(q, q))
-    return p @ root, qh, f_t, g_t
+    return _times(p, root), qh, f_t, g_t
+
+
+def _quadratic_fit(p: np.ndarray, fp: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    r"""``(w, S)`` of the least-squares fit ``fp ~ c + <w, p> + p^T S p / 2`` (S symmetric), from its normal
+    equations in the standardised coordinates ``u = (p - m) / s`` (m the mean, s the largest extent), where they are
+    well conditioned, with a ridge of 1e-10 of their trace (a cube of few or coplanar points has no unique fit):
+    ``S = S_u / s^2`` and ``w = w_u / s - S m``. The products run in numpy's own loops: a multithreaded BLAS call
+    on a few hundred rows, as the cubes have, costs more in thread hand-offs than the fit itself."""
+    d = p.shape[1]
+    iu = np.triu_indices(d, 1)
+    mean = p.mean(0)
+    scale = max(float(np.ptp(p, axis=0).max()), 1e-12)
+    u = (p - mean) / scale
+    design = np.hstack([np.ones((len(u), 1)), u, 0.5 * u**2, u[:, iu[0]] * u[:, iu[1]]])
+    gram = np.einsum("ni,nj->ij", design, design)
+    gram[np.diag_indices_from(gram)] += 1e-10 * max(float(np.trace(gram)), 1e-300)
+    coef = np.linalg.solve(gram, np.einsum("ni,n->i", design, fp))
+    s_mat = np.diag(coef[d + 1 : 2 * d + 1])
+    s_mat[iu] = s_mat[iu[::-1]] = coef[2 * d + 1 :]
+    s_mat /= scale**2
+    return coef[1 : d + 1] / scale - s_mat @ mean, s_mat
+
+
+def _times(u: np.ndarray, m: np.ndarray) -> np.ndarray:
+    """``u @ m`` for (N, D) points and a (D, D) matrix or (D,) vector, in numpy's own loop (see
+    :func:`_quadratic_fit`)."""
+    return np.einsum("nd,d...->n...", u, m)
 
 
 def _rowdot(u: np.ndarray, v: np.ndarray) -> np.ndarray:
