@@ -19,10 +19,17 @@ updates of the iterations query the moved rows and columns at new potentials aga
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
+from typing import TypeVar
 
 import numpy as np
+import torch
 from scipy.spatial import cKDTree
+
+T = TypeVar("T")
+R = TypeVar("R")
 
 #: Edge (feature units, mm) of the cubes of moving points queried separately for the support, and the fewest points
 #: for which the moving cloud is split at all (see :func:`truncated_pairs`).
@@ -43,13 +50,24 @@ SPLIT_MIN_POINTS = 1024
 LEAFSIZE = 64
 
 
+def parallel_map(fn: Callable[[T], R], items: Sequence[T]) -> list[R]:
+    """``[fn(x) for x in items]``, on ``torch.get_num_threads()`` threads when that is more than one, for independent
+    items whose work releases the GIL (scipy's KD-tree builds and queries, numpy's loops over large arrays)."""
+    workers = min(torch.get_num_threads(), len(items))
+    if workers <= 1:
+        return [fn(x) for x in items]
+    with ThreadPoolExecutor(workers) as pool:
+        return list(pool.map(fn, items))
+
+
 def _affine_change_of_variables(p: np.ndarray, q: np.ndarray, fp: np.ndarray, gq: np.ndarray
                                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     r"""Move the quadratic trend of ``fp`` into the positions, exactly: returns ``(p^, q^, f~, g~)`` with
     ``|p_i - q_j|^2 / 2 - fp_i - gq_j = |p^_i - q^_j|^2 / 2 - f~_i - g~_j`` for all pairs.
 
-    With the least-squares fit ``fp ~ c + <w, p> + p^T S p / 2`` and ``A = I - S`` (symmetric, eigenvalues
-    floored at 0.05; ``x -> A x - w`` is the affine part of the barycentric map), ``L = A^{1/2}``:
+    With the least-squares fit ``fp ~ c + <w, p> + p^T S p / 2`` (:func:`_quadratic_fit`) and ``A = I - S``
+    (symmetric, eigenvalues floored at 0.05; ``x -> A x - w`` is the affine part of the barycentric map),
+    ``L = A^{1/2}``:
     ``p^ = L p``, ``q^ = L^{-1} (q + w)``, ``f~ = fp - <w, p> - p^T S p / 2`` and
     ``g~ = gq + (q + w)^T A^{-1} (q + w) / 2 - |q|^2 / 2``. The lifted coordinates then only carry the non-affine
     part of the potentials, which keeps the KD-tree query tight.
@@ -64,20 +82,47 @@ def _affine_change_of_variables(p: np.ndarray, q: np.ndarray, fp: np.ndarray, gq
         ph, qh, f_t, g_t = _affine_change_of_variables(p[:, :3], q[:, :3], fp, gq)
         return np.hstack([ph, p[:, 3:]]), np.hstack([qh, q[:, 3:]]), f_t, g_t
     d = p.shape[1]
-    iu = np.triu_indices(d, 1)
-    design = np.hstack([np.ones((len(p), 1)), p, 0.5 * p**2, p[:, iu[0]] * p[:, iu[1]]])
-    coef = np.linalg.lstsq(design, fp, rcond=None)[0]
-    w = coef[1 : d + 1]
-    s_mat = np.diag(coef[d + 1 : 2 * d + 1])
-    s_mat[iu] = s_mat[iu[::-1]] = coef[2 * d + 1 :]
+    w, s_mat = _quadratic_fit(p, fp)
     ev, vec = np.linalg.eigh(np.eye(d) - s_mat)
     ev = np.maximum(ev, 0.05)
     s_mat = np.eye(d) - (vec * ev) @ vec.T
-    root, root_inv, a_inv = (vec * np.sqrt(ev)) @ vec.T, (vec / np.sqrt(ev)) @ vec.T, (vec / ev) @ vec.T
-    qw = q + w
-    f_t = fp - p @ w - 0.5 * np.einsum("nd,de,ne->n", p, s_mat, p)
-    g_t = gq + 0.5 * np.einsum("nd,de,ne->n", qw, a_inv, qw) - 0.5 * np.einsum("nd,nd->n", q, q)
-    return p @ root, qw @ root_inv, f_t, g_t
+    root, root_inv = (vec * np.sqrt(ev)) @ vec.T, (vec / np.sqrt(ev)) @ vec.T
+    qh = _times(q + w, root_inv)  # |q^|^2 = (q + w)^T A^{-1} (q + w)
+    f_t = fp - _times(p, w) - 0.5 * _rowdot(_times(p, s_mat), p)
+    g_t = gq + 0.5 * (_rowdot(qh, qh) - _rowdot(q, q))
+    return _times(p, root), qh, f_t, g_t
+
+
+def _quadratic_fit(p: np.ndarray, fp: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    r"""``(w, S)`` of the least-squares fit ``fp ~ c + <w, p> + p^T S p / 2`` (S symmetric), from its normal
+    equations in the standardised coordinates ``u = (p - m) / s`` (m the mean, s the largest extent), where they are
+    well conditioned, with a ridge of 1e-10 of their trace (a cube of few or coplanar points has no unique fit):
+    ``S = S_u / s^2`` and ``w = w_u / s - S m``. The products run in numpy's own loops: a multithreaded BLAS call
+    on a few hundred rows, as the cubes have, costs more in thread hand-offs than the fit itself."""
+    d = p.shape[1]
+    iu = np.triu_indices(d, 1)
+    mean = p.mean(0)
+    scale = max(float(np.ptp(p, axis=0).max()), 1e-12)
+    u = (p - mean) / scale
+    design = np.hstack([np.ones((len(u), 1)), u, 0.5 * u**2, u[:, iu[0]] * u[:, iu[1]]])
+    gram = np.einsum("ni,nj->ij", design, design)
+    gram[np.diag_indices_from(gram)] += 1e-10 * max(float(np.trace(gram)), 1e-300)
+    coef = np.linalg.solve(gram, np.einsum("ni,n->i", design, fp))
+    s_mat = np.diag(coef[d + 1 : 2 * d + 1])
+    s_mat[iu] = s_mat[iu[::-1]] = coef[2 * d + 1 :]
+    s_mat /= scale**2
+    return coef[1 : d + 1] / scale - s_mat @ mean, s_mat
+
+
+def _times(u: np.ndarray, m: np.ndarray) -> np.ndarray:
+    """``u @ m`` for (N, D) points and a (D, D) matrix or (D,) vector, in numpy's own loop (see
+    :func:`_quadratic_fit`)."""
+    return np.einsum("nd,d...->n...", u, m)
+
+
+def _rowdot(u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """``sum_d u_nd v_nd`` for each row n."""
+    return np.einsum("nd,nd->n", u, v)
 
 
 def _lift(p: np.ndarray, pot: np.ndarray, side: int) -> tuple[np.ndarray, float]:
@@ -205,7 +250,7 @@ class BlockIndex:
                           g0=bg, tight=tight, top_tight=top_tight, tree_tight=cKDTree(lifted_q, leafsize=LEAFSIZE))]
 
         top = [order[a:b] for a, b in zip(starts[:-1], starts[1:], strict=True)]
-        self.cubes = [c for rows in top for c in cube(rows)]
+        self.cubes = [c for part in parallel_map(cube, top) for c in part]
         for k, c in enumerate(self.cubes):
             self.label[c.rows] = k
             self.local[c.rows] = np.arange(len(c.rows))
@@ -219,7 +264,7 @@ class BlockIndex:
             found = c.tree_p.sparse_distance_matrix(c.tree_tight, radius, output_type="ndarray")
             return c.rows[found["i"]], c.cand[c.tight[found["j"]]], 0.5 * found["v"] ** 2 - c.top_p - c.top_tight
 
-        return joined([pairs_of(c) for c in self.cubes])
+        return joined(parallel_map(pairs_of, self.cubes))
 
     def query_rows(self, rows: np.ndarray, fp: np.ndarray, gq: np.ndarray
              ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
@@ -242,7 +287,7 @@ class BlockIndex:
             found = cKDTree(lifted, leafsize=LEAFSIZE).sparse_distance_matrix(tree_q, radius, output_type="ndarray")
             return self._exact(sel[found["i"]], c.cand[found["j"]], fp, gq)
 
-        return joined([rows_of(sel) for sel in np.split(rows[order], np.flatnonzero(np.diff(label[order])) + 1)])
+        return joined(parallel_map(rows_of, np.split(rows[order], np.flatnonzero(np.diff(label[order])) + 1)))
 
     def query_cols(self, cols: np.ndarray, fp: np.ndarray, gq: np.ndarray, allowed: np.ndarray
              ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
@@ -265,7 +310,7 @@ class BlockIndex:
             keep = allowed[i]
             return i[keep], j[keep], gap[keep]
 
-        return joined([cols_of(c) for c in self.cubes if wanted[c.cand].any()])
+        return joined(parallel_map(cols_of, [c for c in self.cubes if wanted[c.cand].any()]))
 
     def _exact(self, i: np.ndarray, j: np.ndarray, fp: np.ndarray, gq: np.ndarray
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -279,8 +324,8 @@ class BlockIndex:
 def _box_bound(q: np.ndarray, g: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     """``|q_j - box|^2 / 2 - g_j`` for the box ``[lo, hi]``: minus the largest potential of the moving points in the
     box, a lower bound of the gaps ``|p_i - q_j|^2 / 2 - f_i - g_j`` of every pair with ``p_i`` in it."""
-    near = q - np.clip(q, lo, hi)
-    return 0.5 * np.einsum("md,md->m", near, near) - g
+    near = np.maximum(q - hi, 0.0) + np.minimum(q - lo, 0.0)  # q minus its closest point of the box
+    return 0.5 * _rowdot(near, near) - g
 
 
 def joined(parts: list[tuple[np.ndarray, np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
