@@ -162,6 +162,9 @@ def test_drobot_methods_register_small_clouds(vessel_subset):
     after = np.linalg.norm(warped - target.points[::15], axis=1).mean()
     assert after < 0.5 * before, (before, after)
     assert "network" in result.timings_s and result.options.drobot_smoothing_passes == 1
+    # the network's spline and the post-processing pass are stored as exponentials of sampled fields (no fold)
+    kinds = [type(t).__name__ for t in result.transform.transforms]
+    assert kinds == ["AffineTransform", "GridTransform", "GridTransform"], kinds
     from RobotSlicer.Logic.outputs.transfer import dense_view
 
     dense = dense_view(result.transform).transform_points(landmarks)  # what fields and Jacobian maps evaluate

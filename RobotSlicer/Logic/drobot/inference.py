@@ -124,7 +124,10 @@ def drobot_deform(run: Run, prealign: Transform | None, moving: VesselCloud, fix
     """Steps 2 and 3 of D-RobOT after ``prealign`` (None: the identity): the network (``drobot_weights``) with
     ``deformation`` on the pre-aligned moving cloud and the fixed cloud, then ``passes`` (default
     ``drobot_smoothing_passes``) rounds of RobOT + anisotropic spline post-processing (``smoothing_reach``,
-    ``s_local``; splines on ``density_smoothing_centres`` matched points, stored sampled)."""
+    ``s_local``; splines on ``density_smoothing_centres`` matched points). The ``spline`` model and every
+    post-processing spline are stored as the exponential of their sampled field with the zero-displacement prior
+    ``density_smoothing_prior`` (:func:`~RobotSlicer.Logic.registration.pipeline.sampled_velocity`), as ``density``
+    stores its corrections: a diffeomorphism, where the exact spline of the network's control points can fold."""
     opts = run.options
     start = time.perf_counter()
     run.progress(f"D-RobOT network ({deformation})")
@@ -135,10 +138,16 @@ def drobot_deform(run: Run, prealign: Transform | None, moving: VesselCloud, fix
         with torch.no_grad():
             aligned = prealign._apply(torch.as_tensor(moving.points, dtype=torch.float64)).numpy()
     deep = deep_transform(model, aligned, moving.radius, fixed.points, fixed.radius, deformation, seed=opts.seed)
+    if deformation == "spline":  # the network's spline as a diffeomorphism, as the corrections after it
+        from ..registration.pipeline import sampled_velocity
+
+        deep = sampled_velocity(deep, torch.as_tensor(aligned), opts.density_smoothing_prior)
     run.timed("network", start)
     transform = deep if prealign is None else prealign.then(deep)
     n = opts.drobot_smoothing_passes if passes is None else passes
-    return run.smooth(transform, n, opts.density_smoothing_centres, sampled=True) if n else transform
+    if not n:
+        return transform
+    return run.smooth(transform, n, opts.density_smoothing_centres, sampled=True, prior=opts.density_smoothing_prior)
 
 
 def drobot_register(run: Run, moving: VesselCloud, fixed: VesselCloud, deformation: str,
