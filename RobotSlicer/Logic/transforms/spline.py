@@ -19,6 +19,10 @@ from ..errors import InputError
 from ..kernels import LUNG_KERNEL, MultiGaussianKernel, nadaraya_watson, vessel_covariances
 from .base import Transform
 
+#: Truncation (kernel widths) of the Gaussian filters of :meth:`SplineTransform.sampled`, without and with a prior.
+SAMPLED_TRUNCATION = 10.0
+SAMPLED_TRUNCATION_PRIOR = 5.0
+
 
 class SplineTransform(Transform):
     r"""Nadaraya--Watson spline of Eq. ``spline``::
@@ -65,7 +69,11 @@ class SplineTransform(Transform):
         ``(w_i v_i, w_i)``: for each kernel scale ``sigma_s`` they are splatted (trilinear) on a grid of spacing
         ``resolution * sigma_s`` over the control points' box plus ``margin * max(sigma)`` mm, filtered by scipy's
         separable Gaussian filter (zero beyond the box, which holds every control point: the sums are complete),
-        and interpolated (trilinear) back; points outside the box take the value at the nearest box point. Splat and
+        and interpolated (trilinear) back; points outside the box take the value at the nearest box point. The
+        filters are truncated at :data:`SAMPLED_TRUNCATION` kernel widths, so that far from every control point the
+        ratio still takes the nearest ones' displacement; with a ``prior`` at :data:`SAMPLED_TRUNCATION_PRIOR`: the
+        terms beyond weigh below ``exp(-12.5) = 4e-6`` of a control point's peak, negligible against the prior,
+        and the displacement there fades to zero anyway. Splat and
         interpolation blur each scale by about ``resolution^2 / 3`` of its variance: on the shared 30k-point vessel
         pair (27 mm mean displacement) the sampled displacement is within 0.13 mm (median) and 0.28 mm (95 %) of
         the exact one near the tree at ``resolution = 0.5``. Cost O(box volume / sigma^3) instead of
@@ -74,6 +82,7 @@ class SplineTransform(Transform):
         from scipy.ndimage import gaussian_filter
 
         fraction = check_non_negative(prior, "prior")
+        truncate = SAMPLED_TRUNCATION_PRIOR if fraction > 0 else SAMPLED_TRUNCATION
         c = self.control_points.detach().cpu().double().numpy()
         values = torch.cat([self.weights[:, None] * self.displacements, self.weights[:, None]], dim=1)
         values = values.detach().cpu().double().numpy()
@@ -86,7 +95,7 @@ class SplineTransform(Transform):
             sums = _splat(c, values, low, h, size)
             scale = a * (2.0 * math.pi * sigma * sigma) ** 1.5 / h**3  # gaussian_filter's kernels sum to 1
             for k in range(sums.shape[-1]):
-                sums[..., k] = scale * gaussian_filter(sums[..., k], sigma / h, mode="constant", truncate=10.0)
+                sums[..., k] = scale * gaussian_filter(sums[..., k], sigma / h, mode="constant", truncate=truncate)
             grids.append((low, h, sums))
         out = SampledTransform(grids, low, high)
         if fraction > 0:
