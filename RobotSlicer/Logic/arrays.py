@@ -6,7 +6,9 @@ into torch tensors on one device and dtype, and reject bad input with a ``ValueE
 
 from __future__ import annotations
 
-from typing import Any
+from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
+from typing import Any, TypeVar
 
 import numpy as np
 import torch
@@ -14,6 +16,8 @@ import torch
 from .errors import InputError
 
 ArrayLike = np.ndarray | torch.Tensor
+T = TypeVar("T")
+R = TypeVar("R")
 
 
 def default_device() -> torch.device:
@@ -117,3 +121,13 @@ def like_input(t: torch.Tensor, reference: Any) -> ArrayLike:
     if isinstance(reference, torch.Tensor):
         return t
     return t.detach().cpu().numpy()
+
+
+def parallel_map(fn: Callable[[T], R], items: Sequence[T]) -> list[R]:
+    """``[fn(x) for x in items]``, on ``torch.get_num_threads()`` threads when that is more than one, for independent
+    items whose work releases the GIL (scipy's KD-tree builds and queries, numpy's loops over large arrays)."""
+    workers = min(torch.get_num_threads(), len(items))
+    if workers <= 1:
+        return [fn(x) for x in items]
+    with ThreadPoolExecutor(workers) as pool:
+        return list(pool.map(fn, items))

@@ -91,7 +91,8 @@ import scipy.sparse
 import scipy.sparse.linalg
 import torch
 
-from .support_index import BLOCK, BlockIndex, cell_index, indexed_pairs, joined, parallel_map
+from ..arrays import parallel_map
+from .support_index import BLOCK, BlockIndex, cell_index, indexed_pairs, joined
 
 log = logging.getLogger(__name__)
 

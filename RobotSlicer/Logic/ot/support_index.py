@@ -19,17 +19,12 @@ updates of the iterations query the moved rows and columns at new potentials aga
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Sequence
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
-from typing import TypeVar
 
 import numpy as np
-import torch
 from scipy.spatial import cKDTree
 
-T = TypeVar("T")
-R = TypeVar("R")
+from ..arrays import parallel_map
 
 #: Edge (feature units, mm) of the cubes of moving points queried separately for the support, and the fewest points
 #: for which the moving cloud is split at all (see :func:`truncated_pairs`).
@@ -48,16 +43,6 @@ SPLIT_MIN_POINTS = 1024
 #: pairs per point is cheaper with larger leaves than scipy's 16 (60k vessel points, blur 1 mm, fine support of
 #: 4.1M pairs: 16 32 64 128 256 -> 2.2 1.7 1.5 1.4 1.5 s).
 LEAFSIZE = 64
-
-
-def parallel_map(fn: Callable[[T], R], items: Sequence[T]) -> list[R]:
-    """``[fn(x) for x in items]``, on ``torch.get_num_threads()`` threads when that is more than one, for independent
-    items whose work releases the GIL (scipy's KD-tree builds and queries, numpy's loops over large arrays)."""
-    workers = min(torch.get_num_threads(), len(items))
-    if workers <= 1:
-        return [fn(x) for x in items]
-    with ThreadPoolExecutor(workers) as pool:
-        return list(pool.map(fn, items))
 
 
 def _affine_change_of_variables(p: np.ndarray, q: np.ndarray, fp: np.ndarray, gq: np.ndarray

@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from ..arrays import as_tensor, check_non_negative, check_points, check_weights, reference_tensor
+from ..arrays import as_tensor, check_non_negative, check_points, check_weights, parallel_map, reference_tensor
 from ..errors import InputError
 from ..kernels import LUNG_KERNEL, MultiGaussianKernel, nadaraya_watson, vessel_covariances
 from .base import Transform
@@ -94,9 +94,12 @@ class SplineTransform(Transform):
             size = np.ceil((high - low) / h).astype(int) + 2
             sums = _splat(c, values, low, h, size)
             scale = a * (2.0 * math.pi * sigma * sigma) ** 1.5 / h**3  # gaussian_filter's kernels sum to 1
-            for k in range(sums.shape[-1]):
-                sums[..., k] = scale * gaussian_filter(sums[..., k], sigma / h, mode="constant", truncate=truncate)
-            grids.append((low, h, sums))
+
+            def smoothed(k: int, sums: np.ndarray = sums, sigma: float = sigma, h: float = h) -> np.ndarray:
+                return gaussian_filter(sums[..., k], sigma / h, mode="constant", truncate=truncate)
+
+            channels = parallel_map(smoothed, range(sums.shape[-1]))  # scipy's filters release the GIL
+            grids.append((low, h, scale * np.stack(channels, axis=-1)))
         out = SampledTransform(grids, low, high)
         if fraction > 0:
             out.prior = fraction * float(np.median(out.sums(c)[:, 3]))
@@ -144,12 +147,13 @@ class SampledTransform(Transform):
         from scipy.ndimage import map_coordinates
 
         x = np.clip(points, self.low, self.high)
-        sums = np.zeros((len(x), self.grids[0][2].shape[-1]))
-        for origin, h, grid in self.grids:
-            coords = ((x - origin) / h).T
-            for k in range(grid.shape[-1]):
-                sums[:, k] += map_coordinates(grid[..., k], coords, order=1, mode="nearest")
-        return sums
+        coords = [((x - origin) / h).T for origin, h, _ in self.grids]
+
+        def channel(k: int) -> np.ndarray:
+            return sum(map_coordinates(grid[..., k], c, order=1, mode="nearest")
+                       for c, (_, _, grid) in zip(coords, self.grids, strict=True))
+
+        return np.stack(parallel_map(channel, range(self.grids[0][2].shape[-1])), axis=1)  # scipy releases the GIL
 
     def _apply(self, points: torch.Tensor) -> torch.Tensor:
         sums = self.sums(points.detach().cpu().double().numpy())
