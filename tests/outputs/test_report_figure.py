@@ -21,7 +21,7 @@ def test_trees_image_draws_the_shown_tree_over_the_fixed_one_on_white():
     edges = (np.arange(0.0, 4.0), np.arange(0.0, 2.0))
     fixed = np.array([[0.5, 0.0, 0.5]] * 50 + [[1.5, 0.0, 0.5]] * 50)
     shown = np.array([[1.5, 0.0, 0.5]] * 50)
-    image = _trees_image(fixed, shown, 0, 2, edges)
+    image = _trees_image(_projection(fixed, 0, 2, edges), shown, 0, 2, edges)
     assert np.allclose(image[0, 0], FIXED_RGB, atol=1e-6)
     assert np.allclose(image[0, 1], MOVING_RGB, atol=1e-6)
     assert np.allclose(image[0, 2], 1.0)

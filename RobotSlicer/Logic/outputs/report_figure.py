@@ -34,11 +34,11 @@ def _projection(points: np.ndarray, h: int, v: int, edges: tuple[np.ndarray, np.
     return 1.0 - np.exp(-counts / POINTS_PER_OPAQUE_PIXEL)
 
 
-def _trees_image(fixed: np.ndarray, shown: np.ndarray, h: int, v: int, edges: tuple[np.ndarray, np.ndarray]
+def _trees_image(a_fixed: np.ndarray, shown: np.ndarray, h: int, v: int, edges: tuple[np.ndarray, np.ndarray]
                  ) -> np.ndarray:
-    """RGB image of the fixed tree (grey) under the shown tree (orange) on white, every point counted (a
-    projection, not a sample of the points)."""
-    a_fixed = _projection(fixed, h, v, edges)[..., None]
+    """RGB image of the fixed tree (grey, its :func:`_projection` ``a_fixed``) under the shown tree (orange) on
+    white, every point counted (a projection, not a sample of the points)."""
+    a_fixed = a_fixed[..., None]
     a_shown = _projection(shown, h, v, edges)[..., None]
     under = (1.0 - a_fixed) * 1.0 + a_fixed * FIXED_RGB
     return (1.0 - a_shown) * under + a_shown * MOVING_RGB
@@ -71,11 +71,15 @@ def write_report_figure(path: str | os.PathLike, moving: np.ndarray, fixed: np.n
     low, high = everything.min(0) - 2.0, everything.max(0) + 2.0
     rows = (("before", moving_d, "moving (exhale)"), ("after", warped_d, "phi(moving)"))
     scatter = None
+    # per view: its pixel grid and the fixed tree's projection, drawn under both rows
+    grids = [(np.arange(low[h], high[h] + PIXEL_MM, PIXEL_MM), np.arange(low[v], high[v] + PIXEL_MM, PIXEL_MM))
+             for _, h, v, _ in VIEWS]
+    fixed_alpha = [_projection(fixed_d, h, v, edges) for (_, h, v, _), edges in zip(VIEWS, grids, strict=True)]
     for r, (when, shown, label) in enumerate(rows):
         for c, (view, h, v, flip) in enumerate(VIEWS):
             ax = axes[r, c]
-            edges = (np.arange(low[h], high[h] + PIXEL_MM, PIXEL_MM), np.arange(low[v], high[v] + PIXEL_MM, PIXEL_MM))
-            ax.imshow(_trees_image(fixed_d, shown, h, v, edges), origin="lower", interpolation="nearest",
+            edges = grids[c]
+            ax.imshow(_trees_image(fixed_alpha[c], shown, h, v, edges), origin="lower", interpolation="nearest",
                       extent=(edges[0][0], edges[0][-1], edges[1][0], edges[1][-1]))
             if errors is not None:
                 scatter = ax.scatter(lm_fixed[:, h], lm_fixed[:, v], s=9, c=errors[r], cmap="viridis", vmin=0,

@@ -343,7 +343,6 @@ class Run:
         assert transform is not None
         return transform
 
-
     def smooth(self, transform: Transform, passes: int | None = None, centres: int | None = None,
                sampled: bool = False, prior: float = 0.0) -> Transform:
         """``passes`` (default ``smoothing_passes``) rounds of RobOT matching (``smoothing_reach``) +
