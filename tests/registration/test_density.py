@@ -56,6 +56,21 @@ def test_blur_equals_scipy_gaussian_filter():
     assert np.abs(ours - ref).max() < 1e-3 * vol.max()
 
 
+def test_splat_and_blur_gradients_equal_finite_differences():
+    """The hand-written adjoints of splat (points and masses) and blur agree with torch.autograd.gradcheck,
+    corners outside the grid included."""
+    rng = np.random.default_rng(1)
+    grid = Grid(np.zeros(3), np.array([6.0, 5.0, 7.0]), 1.0)
+    # inside, and within one cell of the low and high faces (some corners fall outside)
+    pts = np.concatenate([rng.uniform(0.2, 5.8, (12, 3)), [[-0.5, 2.3, 3.1], [2.2, 5.4, 7.6]]])
+    x = torch.tensor(pts, requires_grad=True)
+    m = torch.tensor(rng.uniform(0.5, 2.0, (len(pts), 2)), requires_grad=True)
+    weights = torch.as_tensor(rng.standard_normal((2, *grid.shape)))
+    assert torch.autograd.gradcheck(lambda a, b: (splat(a, b, grid) * weights).sum(), (x, m))
+    vol = torch.tensor(rng.random((2, 7, 6, 8)), requires_grad=True)
+    assert torch.autograd.gradcheck(lambda v: blur(v, 1.3), (vol,))
+
+
 def test_sample_is_trilinear_in_lps_axes():
     """A field linear in (L, P, S) is reproduced exactly: the axes of grid_sample are not swapped."""
     grid = Grid(np.array([-10.0, 5.0, 20.0]), np.array([30.0, 45.0, 70.0]), 4.0)

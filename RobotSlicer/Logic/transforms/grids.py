@@ -26,6 +26,15 @@ class Grid:
         self.origin = np.asarray(low, dtype=np.float64)
         self.shape = tuple(int(n) for n in np.ceil((np.asarray(high) - self.origin) / self.spacing).astype(int) + 1)
 
+    @classmethod
+    def from_shape(cls, origin: np.ndarray, spacing: float, shape: tuple[int, ...] | np.ndarray) -> Grid:
+        """The grid of ``shape`` nodes from ``origin`` at ``spacing`` mm."""
+        grid = cls.__new__(cls)
+        grid.spacing = float(spacing)
+        grid.origin = np.asarray(origin, dtype=np.float64)
+        grid.shape = tuple(int(n) for n in shape)
+        return grid
+
     def normalised(self, points: torch.Tensor) -> torch.Tensor:
         """``grid_sample`` coordinates (align_corners=True) of (N, 3) world points, last axis reversed (W, H, D)."""
         origin = torch.as_tensor(self.origin, dtype=points.dtype, device=points.device)
@@ -65,50 +74,122 @@ def sample(field: torch.Tensor, grid: Grid, points: torch.Tensor) -> torch.Tenso
     return out.reshape(batches, field.shape[0], per).permute(0, 2, 1).reshape(batches * per, field.shape[0])[:n]
 
 
-def splat(points: torch.Tensor, masses: torch.Tensor, grid: Grid) -> torch.Tensor:
-    """Trilinear splat ``sum_i m_i delta_{x_i}`` on ``grid`` (differentiable in ``points`` and ``masses``).
-
-    Points outside the grid lose their mass (the grid's margin keeps the clouds inside).
-    """
+def _trilinear(points: torch.Tensor, grid: Grid) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The cell corners of (N, 3) world ``points`` on ``grid``, corner ``(a, b, c)`` (0: lower node, 1: upper, along
+    L, P, S) in row ``4 a + 2 b + c``: flat node indices (8, N), trilinear weights (8, N) (zero at corners outside
+    the grid) and their derivatives (3, 8, N) along the grid axes (per grid unit). Corner-major layout: every
+    operation runs on contiguous rows of N."""
     origin = torch.as_tensor(grid.origin, dtype=points.dtype, device=points.device)
-    t = (points - origin) / grid.spacing
-    base = torch.floor(t.detach())
+    t = ((points - origin) / grid.spacing).T.contiguous()  # (3, N)
+    base = torch.floor(t)
     frac = t - base
     base = base.long()
-    shape = torch.as_tensor(grid.shape, device=points.device)
-    out = torch.zeros(math.prod(grid.shape), dtype=points.dtype, device=points.device)
-    for corner in ((0, 0, 0), (0, 0, 1), (0, 1, 0), (0, 1, 1), (1, 0, 0), (1, 0, 1), (1, 1, 0), (1, 1, 1)):
-        off = torch.as_tensor(corner, device=points.device)
-        idx = base + off
-        inside = ((idx >= 0) & (idx < shape)).all(dim=1)
-        w = torch.where(off.bool(), frac, 1.0 - frac).prod(dim=1) * masses * inside
-        flat = (idx[:, 0].clamp(0, grid.shape[0] - 1) * grid.shape[1] + idx[:, 1].clamp(0, grid.shape[1] - 1)) \
-            * grid.shape[2] + idx[:, 2].clamp(0, grid.shape[2] - 1)
-        out = out.index_add(0, flat, w)
-    return out.reshape(grid.shape)
+    nodes, factors, signs = [], [], []
+    for axis, n in enumerate(grid.shape):
+        lower, upper = base[axis], base[axis] + 1
+        in_lower = ((lower >= 0) & (lower < n)).to(points.dtype)
+        in_upper = ((upper >= 0) & (upper < n)).to(points.dtype)
+        nodes.append((lower.clamp(0, n - 1), upper.clamp(0, n - 1)))
+        factors.append(((1.0 - frac[axis]) * in_lower, frac[axis] * in_upper))
+        signs.append((-in_lower, in_upper))
+    corners = [(a, b, c) for a in (0, 1) for b in (0, 1) for c in (0, 1)]
+    flat = torch.stack([(nodes[0][a] * grid.shape[1] + nodes[1][b]) * grid.shape[2] + nodes[2][c]
+                        for a, b, c in corners])
+    f, d = factors, signs
+    weights = torch.stack([f[0][a] * f[1][b] * f[2][c] for a, b, c in corners])
+    derivative = torch.stack([torch.stack([d[0][a] * f[1][b] * f[2][c] for a, b, c in corners]),
+                              torch.stack([f[0][a] * d[1][b] * f[2][c] for a, b, c in corners]),
+                              torch.stack([f[0][a] * f[1][b] * d[2][c] for a, b, c in corners])])
+    return flat, weights, derivative
 
 
-def gaussian_matrix(n: int, sigma_voxels: float, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
-    """The (n, n) matrix of a 1D Gaussian filter of standard deviation ``sigma_voxels``, truncated at 3 sigma,
-    with zero padding: row i holds the normalised kernel centred on i (weights beyond the ends are lost)."""
+class _Splat(torch.autograd.Function):
+    """``splat`` with its adjoint written out: the gradient of ``<splat(x, v), G>`` is ``G(x_i)`` (trilinear) for
+    the values ``v_i`` and ``v_i . grad G(x_i)`` (the gradient of the trilinear interpolant) for the points, both
+    from the same 8 corners: one gather instead of autograd's graph of per-corner products."""
+
+    @staticmethod
+    def forward(ctx, points: torch.Tensor, values: torch.Tensor, grid: Grid) -> torch.Tensor:  # noqa: ANN001
+        flat, weights, derivative = _trilinear(points.detach(), grid)
+        v = values.detach().T  # (K, N)
+        out = torch.zeros((v.shape[0], math.prod(grid.shape)), dtype=values.dtype, device=values.device)
+        out.index_add_(1, flat.reshape(-1), (weights[None] * v[:, None, :]).reshape(v.shape[0], -1))
+        ctx.save_for_backward(values, flat, weights, derivative)
+        ctx.grid = grid
+        return out.reshape(v.shape[0], *grid.shape)
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor) -> tuple[torch.Tensor | None, torch.Tensor | None, None]:  # noqa: ANN001
+        values, flat, weights, derivative = ctx.saved_tensors
+        g = grad.reshape(grad.shape[0], -1)[:, flat]  # (K, 8, N): the adjoint's values at the 8 corners
+        grad_points = grad_values = None
+        if ctx.needs_input_grad[0]:
+            gv = (g * values.T[:, None, :]).sum(dim=0)  # (8, N)
+            grad_points = (derivative * gv).sum(dim=1).T / ctx.grid.spacing
+        if ctx.needs_input_grad[1]:
+            grad_values = (g * weights).sum(dim=1).T
+        return grad_points, grad_values, None
+
+
+def splat(points: torch.Tensor, masses: torch.Tensor, grid: Grid) -> torch.Tensor:
+    """Trilinear splat ``sum_i m_i delta_{x_i}`` on ``grid``, differentiable in ``points`` and ``masses``: (N,)
+    masses give a ``grid.shape`` array, (N, K) values a (K, *grid.shape) one.
+
+    Each point's mass goes to the 8 nodes of its cell with the trilinear weights; corners outside the grid lose
+    theirs (the grid's margin keeps the clouds inside).
+    """
+    values = masses[:, None] if masses.ndim == 1 else masses
+    out = _Splat.apply(points, values.to(points.dtype), grid)
+    return out[0] if masses.ndim == 1 else out
+
+
+def gaussian_taps(sigma_voxels: float, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+    """The normalised 1D Gaussian filter of standard deviation ``sigma_voxels``, truncated at 3 sigma
+    (``2 r + 1`` taps, ``r = max(1, ceil(3 sigma))``)."""
     radius = max(1, int(math.ceil(3.0 * sigma_voxels)))
     offsets = torch.arange(-radius, radius + 1, dtype=dtype, device=device)
-    norm = torch.exp(-0.5 * (offsets / sigma_voxels) ** 2).sum()
-    i = torch.arange(n, dtype=dtype, device=device)
-    d = i[:, None] - i[None, :]
-    return torch.exp(-0.5 * (d / sigma_voxels) ** 2) * (d.abs() <= radius) / norm
+    taps = torch.exp(-0.5 * (offsets / sigma_voxels) ** 2)
+    return taps / taps.sum()
+
+
+def _filter(volume: torch.Tensor, taps: torch.Tensor) -> torch.Tensor:
+    """``taps`` applied along each spatial axis of (C, D, H, W) ``volume`` with zero padding: per axis, the sum of
+    the volume's shifted copies weighted by the taps (one pass per tap over contiguous memory)."""
+    radius = (taps.shape[0] - 1) // 2
+    out = volume
+    for axis in (1, 2, 3):
+        n = out.shape[axis]
+        pad = [0] * 6
+        pad[2 * (3 - axis)] = pad[2 * (3 - axis) + 1] = radius  # F.pad lists the last axis first
+        padded = F.pad(out, pad)
+        acc = torch.zeros_like(out)
+        for i, tap in enumerate(taps.tolist()):
+            acc.add_(padded.narrow(axis, i, n), alpha=tap)
+        out = acc
+    return out
+
+
+class _Blur(torch.autograd.Function):
+    """:func:`blur` with its adjoint: the zero-padded symmetric filter is self-adjoint, so the gradient is the same
+    filter applied to the incoming gradient."""
+
+    @staticmethod
+    def forward(ctx, volume: torch.Tensor, taps: torch.Tensor) -> torch.Tensor:  # noqa: ANN001
+        ctx.save_for_backward(taps)
+        return _filter(volume.detach(), taps)
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor) -> tuple[torch.Tensor, None]:  # noqa: ANN001
+        (taps,) = ctx.saved_tensors
+        return _filter(grad, taps), None
 
 
 def blur(volume: torch.Tensor, sigma_voxels: float) -> torch.Tensor:
-    """Separable Gaussian smoothing of (C, D, H, W) channels (zero padding: mass near the border leaks out), one
-    matrix product per axis (faster than a grouped convolution on CPU at these kernel widths)."""
+    """Separable Gaussian smoothing of (C, D, H, W) channels: :func:`gaussian_taps` along each axis, zero padding
+    (mass near the border leaks out); differentiable (self-adjoint)."""
     if sigma_voxels <= 0:
         return volume
-    out = volume
-    for axis in (1, 2, 3):
-        m = gaussian_matrix(volume.shape[axis], sigma_voxels, volume.dtype, volume.device)
-        out = torch.movedim(torch.tensordot(out, m, dims=([axis], [1])), -1, axis)
-    return out
+    return _Blur.apply(volume, gaussian_taps(sigma_voxels, volume.dtype, volume.device))
 
 
 class GridTransform(Transform):

@@ -18,6 +18,7 @@ from ..arrays import as_tensor, check_non_negative, check_points, check_weights,
 from ..errors import InputError
 from ..kernels import LUNG_KERNEL, MultiGaussianKernel, nadaraya_watson, vessel_covariances
 from .base import Transform
+from .grids import Grid, splat
 
 #: Truncation (kernel widths) of the Gaussian filters of :meth:`SplineTransform.sampled`, without and with a prior.
 SAMPLED_TRUNCATION = 10.0
@@ -83,47 +84,28 @@ class SplineTransform(Transform):
 
         fraction = check_non_negative(prior, "prior")
         truncate = SAMPLED_TRUNCATION_PRIOR if fraction > 0 else SAMPLED_TRUNCATION
-        c = self.control_points.detach().cpu().double().numpy()
+        c = self.control_points.detach().cpu().double()
         values = torch.cat([self.weights[:, None] * self.displacements, self.weights[:, None]], dim=1)
-        values = values.detach().cpu().double().numpy()
+        values = values.detach().cpu().double()
         pad = margin * max(self.kernel.sigmas)
-        low, high = c.min(0) - pad, c.max(0) + pad
+        low, high = c.min(0).values.numpy() - pad, c.max(0).values.numpy() + pad
         grids = []
         for sigma, a in zip(self.kernel.sigmas, self.kernel.weights, strict=True):
             h = resolution * sigma
             size = np.ceil((high - low) / h).astype(int) + 2
-            sums = _splat(c, values, low, h, size)
+            grid = Grid.from_shape(low, h, size)
+            sums = splat(c, values, grid).numpy()  # (4, *size)
             scale = a * (2.0 * math.pi * sigma * sigma) ** 1.5 / h**3  # gaussian_filter's kernels sum to 1
 
             def smoothed(k: int, sums: np.ndarray = sums, sigma: float = sigma, h: float = h) -> np.ndarray:
-                return gaussian_filter(sums[..., k], sigma / h, mode="constant", truncate=truncate)
+                return gaussian_filter(sums[k], sigma / h, mode="constant", truncate=truncate)
 
-            channels = parallel_map(smoothed, range(sums.shape[-1]))  # scipy's filters release the GIL
-            grids.append((low, h, scale * np.stack(channels, axis=-1)))
+            channels = parallel_map(smoothed, range(sums.shape[0]))  # scipy's filters release the GIL
+            grids.append((low, h, scale * np.stack(channels)))
         out = SampledTransform(grids, low, high)
         if fraction > 0:
-            out.prior = fraction * float(np.median(out.sums(c)[:, 3]))
+            out.prior = fraction * float(np.median(out.sums(c.numpy())[:, 3]))
         return out
-
-
-def _splat(points: np.ndarray, values: np.ndarray, origin: np.ndarray, h: float, size: np.ndarray) -> np.ndarray:
-    """Trilinear splat of ``values`` (N, K) at ``points`` (N, 3) on the grid ``origin + h (i, j, k)``."""
-    size = np.asarray(size)
-    n_nodes = int(np.prod(size))
-    t = (points - origin) / h
-    base = np.floor(t).astype(np.int64)
-    frac = t - base
-    inside = np.all((base >= 0) & (base < size - 1), axis=1)
-    base, frac, vals = base[inside], frac[inside], values[inside]
-    grid = np.zeros((n_nodes, values.shape[1]))
-    for corner in np.ndindex(2, 2, 2):
-        off = np.asarray(corner)
-        weight = np.prod(np.where(off == 1, frac, 1.0 - frac), axis=1)
-        idx = base + off
-        flat = (idx[:, 0] * size[1] + idx[:, 1]) * size[2] + idx[:, 2]
-        for k in range(values.shape[1]):
-            grid[:, k] += np.bincount(flat, weights=weight * vals[:, k], minlength=n_nodes)
-    return grid.reshape(*size, values.shape[1])
 
 
 class SampledTransform(Transform):
@@ -150,10 +132,10 @@ class SampledTransform(Transform):
         coords = [((x - origin) / h).T for origin, h, _ in self.grids]
 
         def channel(k: int) -> np.ndarray:
-            return sum(map_coordinates(grid[..., k], c, order=1, mode="nearest")
+            return sum(map_coordinates(grid[k], c, order=1, mode="nearest")
                        for c, (_, _, grid) in zip(coords, self.grids, strict=True))
 
-        return np.stack(parallel_map(channel, range(self.grids[0][2].shape[-1])), axis=1)  # scipy releases the GIL
+        return np.stack(parallel_map(channel, range(self.grids[0][2].shape[0])), axis=1)  # scipy releases the GIL
 
     def _apply(self, points: torch.Tensor) -> torch.Tensor:
         sums = self.sums(points.detach().cpu().double().numpy())
@@ -163,7 +145,7 @@ class SampledTransform(Transform):
 
     def parameters(self) -> dict:
         return {"type": "sampled spline", "prior_mass": self.prior,
-                "grids": [{"spacing_mm": h, "size": list(g.shape[:3])} for _, h, g in self.grids]}
+                "grids": [{"spacing_mm": h, "size": list(g.shape[1:])} for _, h, g in self.grids]}
 
 
 def fit_spline(x: Any, v: Any, w: Any = None, *, kernel: MultiGaussianKernel = LUNG_KERNEL,
