@@ -19,6 +19,16 @@ Methods (``--methods``, default every name of :data:`RobotSlicer.Logic.registrat
 :func:`RobotSlicer.Logic.registration.register` with the ``lung`` preset's registration options (``--max-points``: the
 matchings use a seeded subset of at most that many points of each cloud; default all), as ``robotslicer register``.
 
+Variants (``--variants``, default all; ``none``: none), each a method of the list with some registration options
+changed (:data:`VARIANTS`), in the same table:
+
+- ``srobot-spline+features`` / ``density+features``: the geometric features in every RobOT matching (radius and
+  local direction at 2 mm-equivalents each, ``features.radius = features.direction = 2``);
+- ``srobot-spline+post``: the paper's post-processing, ``smoothing_passes = 2`` (reach 10 mm, vessel-preserving
+  anisotropic spline, twice; off in the preset);
+- ``density-no-post``: the density fit alone after its affine pre-alignment (no post-processing pass, no spline
+  passes); ``density+post2``: two post-processing passes instead of one.
+
 Peers (``--peers``, default all five), in the same table; ``--max-points`` applies to the ICPs as well:
 
 - ``cpd-affine``, ``cpd-nonrigid``, ``cpd-affine+nonrigid`` (the affine, then the non-rigid from it): Coherent Point
@@ -48,6 +58,7 @@ Run from the repository root (one thread: the machine is shared)::
 
     ROBOTSLICER_SHARED=../shared .venv/bin/python bench/real_lung.py --threads 1 \
         [--datasets copd1,shared-pair,synthetic-ct] [--methods nn,robot-affine] [--peers cpd-affine,icp-rigid] \
+        [--variants srobot-spline+post,density-no-post] \
         [--max-points 20000] [--cpd-points 3000] [--ct-size 256,256,121] [--seed 0] [--markdown] [--json out.json]
 
 The optional peers come with the ``bench`` extra (``pip install -e ".[bench]"``); a peer whose package is missing
@@ -109,6 +120,15 @@ CPD_OUTLIERS = 0.1
 CPD_BETA = 2.0
 CPD_LAMBDA = 3.0
 DIRLAB_FOV_MM = (512 * 0.625, 512 * 0.625, 121 * 2.5)
+_FEATURES = {"features": {"radius": 2.0, "direction": 2.0}}
+#: Variant name -> (method, changes to the ``lung`` preset's registration options, in config.json's names).
+VARIANTS: dict[str, tuple[str, dict]] = {
+    "srobot-spline+features": ("srobot-spline", _FEATURES),
+    "srobot-spline+post": ("srobot-spline", {"smoothing_passes": 2}),
+    "density+features": ("density", _FEATURES),
+    "density-no-post": ("density", {"density_smoothing_passes": 0, "density_spline_reaches": []}),
+    "density+post2": ("density", {"density_smoothing_passes": 2}),
+}
 
 
 # ----------------------------------------------------------------------------------------------------------- peers
@@ -339,13 +359,14 @@ def evaluate(case: Case, method: str, transform: Transform, timings: dict, point
     return row
 
 
-def run_method(case: Case, method: str, options, quality_spacing: float) -> Row:
+def run_method(case: Case, method: str, options, quality_spacing: float, label: str | None = None) -> Row:
+    """``method`` with ``options`` on the case; the row is named ``label`` (a variant's name) or the method."""
     from RobotSlicer.Logic.registration.pipeline import register
 
     result = register(case.moving, case.fixed, method, options)
     n = options.max_points
     points = f"{min(len(case.moving), n or len(case.moving))}/{min(len(case.fixed), n or len(case.fixed))}"
-    return evaluate(case, method, result.transform, dict(result.timings_s), points, quality_spacing)
+    return evaluate(case, label or method, result.transform, dict(result.timings_s), points, quality_spacing)
 
 
 def run_peer(case: Case, peer: str, max_points: int | None, cpd_points: int, seed: int,
@@ -431,12 +452,13 @@ def _names(text: str | None, known: tuple[str, ...], what: str) -> tuple[str, ..
 
 
 def main(argv: list[str] | None = None) -> int:
-    from RobotSlicer.Logic.app.config import AUTO_METHOD, build_config
+    from RobotSlicer.Logic.app.config import AUTO_METHOD, build_config, merged
     from RobotSlicer.Logic.registration.pipeline import METHODS
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--datasets", help=f"comma-separated among {', '.join(DATASETS)} (default all)")
     parser.add_argument("--methods", help=f"comma-separated among {', '.join(METHODS)} (default all; 'none': none)")
+    parser.add_argument("--variants", help=f"comma-separated among {', '.join(VARIANTS)} (default all; 'none': none)")
     parser.add_argument("--peers", help=f"comma-separated among {', '.join(PEERS)} (default all; 'none': none)")
     parser.add_argument("--max-points", type=int, default=None,
                         help="matching subset per cloud for the methods and the ICPs (default all points)")
@@ -454,6 +476,7 @@ def main(argv: list[str] | None = None) -> int:
     datasets = _names(args.datasets, DATASETS, "datasets")
     methods = () if args.methods == "none" else _names(args.methods, tuple(METHODS), "methods")
     peers = () if args.peers == "none" else _names(args.peers, PEERS, "peers")
+    variants = () if args.variants == "none" else _names(args.variants, tuple(VARIANTS), "variants")
     ct_size = tuple(int(n) for n in args.ct_size.split(","))
     config = build_config("lung", [{"registration": {"max_points": args.max_points, "seed": args.seed}}])
     spacing = config.outputs.quality_spacing
@@ -483,6 +506,9 @@ def main(argv: list[str] | None = None) -> int:
         rows.append(Row(case.name, "initial", tre_summary(case.landmarks_moving, case.landmarks_fixed),
                         points=f"{len(case.moving)}/{len(case.fixed)}"))
         jobs = [(m, functools.partial(run_method, case, m, config.registration, spacing)) for m in methods]
+        jobs += [(v, functools.partial(run_method, case, VARIANTS[v][0],
+                                       merged(config.registration, VARIANTS[v][1], "registration"), spacing, v))
+                 for v in variants]
         jobs += [(p, functools.partial(run_peer, case, p, args.max_points, args.cpd_points, args.seed, spacing))
                  for p in peers if p not in skipped]
         for name, job in jobs:

@@ -101,3 +101,17 @@ def test_tre_summary_adds_p95_and_shares_to_tre_stats():
     assert stats["under_2mm"] == pytest.approx(0.25) and stats["under_5mm"] == pytest.approx(0.75)
     assert stats["p95"] == pytest.approx(np.percentile([1, 3, 4, 6], 95))
     assert set(tre_summary(a, b, (1.5,))) >= {"p95", "under_1.5mm"}
+
+
+def test_variants_are_valid_options_of_registered_methods(real_lung):
+    """Every variant names a registered method and changes the preset only where it says."""
+    from RobotSlicer.Logic.app.config import build_config, merged
+    from RobotSlicer.Logic.registration.pipeline import METHODS
+
+    base = build_config("lung").registration
+    for name, (method, changes) in real_lung.VARIANTS.items():
+        assert method in METHODS and name.startswith(method)
+        options = merged(base, changes, "registration")
+        changed = {k for k in vars(base) if getattr(options, k) != getattr(base, k)}
+        assert changed == set(changes), name
+    assert real_lung.VARIANTS["density-no-post"][1]["density_spline_reaches"] == []
