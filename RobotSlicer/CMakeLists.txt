@@ -69,6 +69,7 @@ set(MODULE_PYTHON_SCRIPTS
   Logic/transforms/linear.py
   Logic/transforms/nearest.py
   Logic/transforms/spline.py
+  Logic/transforms/velocity.py
   Scripts/register.py
   Scripts/worker.py
   SlicerBridge/__init__.py

@@ -40,19 +40,14 @@ from RobotSlicer.Logic.cloud import VesselCloud  # noqa: E402
 from RobotSlicer.Logic.outputs.evaluation import tre_stats  # noqa: E402
 from RobotSlicer.Logic.outputs.transfer import quality  # noqa: E402
 from RobotSlicer.Logic.registration.density import DensityLevel, DensityOptions, fit_density  # noqa: E402
-from RobotSlicer.Logic.registration.pipeline import (  # noqa: E402
-    RegistrationOptions,
-    Run,
-    register,
-    sampled_velocity,
-)
+from RobotSlicer.Logic.registration.pipeline import RegistrationOptions, Run, register  # noqa: E402
 from RobotSlicer.Logic.synthetic.augmentation import (  # noqa: E402
     global_deformation,
     local_deformation,
     voxel_grid_resample,
 )
 from RobotSlicer.Logic.synthetic.breathing import BreathingMotion  # noqa: E402
-from RobotSlicer.Logic.transforms import fit_spline  # noqa: E402
+from RobotSlicer.Logic.transforms import fit_spline, sampled_velocity  # noqa: E402
 
 SHARED = Path(os.environ.get("ROBOTSLICER_SHARED", REPO.parent / "shared"))
 

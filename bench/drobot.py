@@ -50,8 +50,8 @@ import torch  # noqa: E402
 from RobotSlicer.Logic.app.config import build_config  # noqa: E402
 from RobotSlicer.Logic.cloud import VesselCloud  # noqa: E402
 from RobotSlicer.Logic.drobot.data import VALIDATION_SEED_BASE, DataConfig, load_shared_tree, make_pair  # noqa: E402
-from RobotSlicer.Logic.drobot.inference import drobot_deform, drobot_prealign  # noqa: E402
-from RobotSlicer.Logic.registration.pipeline import RegistrationOptions, Run, register  # noqa: E402
+from RobotSlicer.Logic.drobot.inference import drobot_deform  # noqa: E402
+from RobotSlicer.Logic.registration.pipeline import RegistrationOptions, Run, prealign_affine, register  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from real_lung import load_copd1, load_shared_pair  # noqa: E402
@@ -102,7 +102,7 @@ def ablation(case: tuple, options: RegistrationOptions, srobot: bool) -> list[di
         print(f"  {name}: {row}: {rows[-1]['errors'].mean():.2f} mm, {seconds:.1f} s", flush=True)
 
     run = Run(moving, fixed, dataclasses.replace(options), None)
-    prealign, t_pre = _timed(lambda: drobot_prealign(run, moving, fixed, options.blur))
+    prealign, t_pre = _timed(lambda: prealign_affine(run, moving, fixed, options.blur))
     add("affine", prealign, t_pre)
     post, t = _timed(lambda: run.smooth(prealign, 2, options.density_smoothing_centres, sampled=True))
     add("affine + post", post, t_pre + t)

@@ -1,5 +1,6 @@
-"""Density alignment (``RobotSlicer.Logic.registration.density``): its grid operations against independent answers,
-the fit on a known smooth deformation of a vessel tree, the transform through fields that SimpleITK reads, bad input."""
+"""Density alignment (``RobotSlicer.Logic.registration.density``): its grid operations (``transforms.grids``,
+``transforms.velocity``) against independent answers, the fit on a known smooth deformation of a vessel tree, the
+transform through fields that SimpleITK reads, bad input."""
 
 from __future__ import annotations
 
@@ -14,9 +15,10 @@ from scipy.ndimage import gaussian_filter
 
 from RobotSlicer.Logic import RegistrationOptions, VesselCloud, io, register
 from RobotSlicer.Logic.outputs.transfer import bounding_geometry, displacement_field, quality
-from RobotSlicer.Logic.registration.density import DensityLevel, DensityOptions, exponential, fit_density
+from RobotSlicer.Logic.registration.density import DensityLevel, DensityOptions, fit_density
 from RobotSlicer.Logic.synthetic import LungPair, grow_tree
 from RobotSlicer.Logic.transforms.grids import Grid, GridTransform, blur, sample, splat
+from RobotSlicer.Logic.transforms.velocity import as_velocity, exponential
 
 LUNGS = LungPair.default(0.6)
 TREE = grow_tree(LUNGS, hilum_radius=4.2, terminal_radius=0.5, seed=3).centerline(1.5)
@@ -200,8 +202,6 @@ def test_anisotropic_spline_on_a_subset_of_centres_and_its_sampled_stand_in():
 
 def test_as_velocity_is_a_diffeomorphic_stand_in_for_a_small_correction():
     """exp(u) of a small smooth correction equals id + u to first order, and its stored inverse undoes it."""
-    from RobotSlicer.Logic.registration.density import as_velocity
-
     grid = Grid(np.zeros(3), np.full(3, 60.0), 3.0)
     truth = GridTransform(None, torch.zeros(3, *grid.shape), grid)
     nodes = grid.nodes(torch.float64, torch.device("cpu"))
@@ -217,7 +217,6 @@ def test_zero_displacement_prior_fades_the_correction_between_distant_vessels():
     Nadaraya--Watson stand-in keeps +5 mm 12 mm from the first vessel and drops from +5 to -5 mm within a few mm
     halfway between the two (the exponential of the post-processing barely stays unfolded); with the prior the
     correction fades to zero away from the vessels, compresses far less, and keeps the displacement on them."""
-    from RobotSlicer.Logic.registration.density import as_velocity
     from RobotSlicer.Logic.transforms import fit_anisotropic_spline
 
     t = np.linspace(-40.0, 40.0, 161)

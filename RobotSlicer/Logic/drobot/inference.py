@@ -32,7 +32,7 @@ import torch
 
 from ..cloud import VesselCloud
 from ..errors import InputError
-from ..transforms import NearestNeighbourTransform, SplineTransform, Transform
+from ..transforms import NearestNeighbourTransform, SplineTransform, Transform, sampled_velocity
 from ..transforms.lddmm import Integrator, LddmmFitOptions, LddmmTransform, fit_lddmm, linearized_momentum
 from .network import DrobotNet, Prediction
 from .weights import DEFAULT_RECORD, load_network
@@ -111,14 +111,6 @@ def _cached_network(record: str, device: str) -> DrobotNet:
     return load_network(record, device=device)[0]
 
 
-def drobot_prealign(run: Run, moving: VesselCloud, fixed: VesselCloud, blur: float | None) -> Transform:
-    """Step 1 of D-RobOT on a prepared run: the affine RobOT pre-alignment of ``density``
-    (:func:`~RobotSlicer.Logic.registration.pipeline.prealign_affine`)."""
-    from ..registration.pipeline import prealign_affine
-
-    return prealign_affine(run, moving, fixed, blur)
-
-
 def drobot_deform(run: Run, prealign: Transform | None, moving: VesselCloud, fixed: VesselCloud,
                   deformation: str, passes: int | None = None) -> Transform:
     """Steps 2 and 3 of D-RobOT after ``prealign`` (None: the identity): the network (``drobot_weights``) with
@@ -126,7 +118,7 @@ def drobot_deform(run: Run, prealign: Transform | None, moving: VesselCloud, fix
     ``drobot_smoothing_passes``) rounds of RobOT + anisotropic spline post-processing (``smoothing_reach``,
     ``s_local``; splines on ``density_smoothing_centres`` matched points). The ``spline`` model and every
     post-processing spline are stored as the exponential of their sampled field with the zero-displacement prior
-    ``density_smoothing_prior`` (:func:`~RobotSlicer.Logic.registration.pipeline.sampled_velocity`), as ``density``
+    ``density_smoothing_prior`` (:func:`~RobotSlicer.Logic.transforms.velocity.sampled_velocity`), as ``density``
     stores its corrections: a diffeomorphism, where the exact spline of the network's control points can fold."""
     opts = run.options
     start = time.perf_counter()
@@ -139,8 +131,6 @@ def drobot_deform(run: Run, prealign: Transform | None, moving: VesselCloud, fix
             aligned = prealign._apply(torch.as_tensor(moving.points, dtype=torch.float64)).numpy()
     deep = deep_transform(model, aligned, moving.radius, fixed.points, fixed.radius, deformation, seed=opts.seed)
     if deformation == "spline":  # the network's spline as a diffeomorphism, as the corrections after it
-        from ..registration.pipeline import sampled_velocity
-
         deep = sampled_velocity(deep, torch.as_tensor(aligned), opts.density_smoothing_prior)
     run.timed("network", start)
     transform = deep if prealign is None else prealign.then(deep)
@@ -148,10 +138,3 @@ def drobot_deform(run: Run, prealign: Transform | None, moving: VesselCloud, fix
     if not n:
         return transform
     return run.smooth(transform, n, opts.density_smoothing_centres, sampled=True, prior=opts.density_smoothing_prior)
-
-
-def drobot_register(run: Run, moving: VesselCloud, fixed: VesselCloud, deformation: str,
-                    blur: float | None) -> Transform:
-    """The ``drobot-*`` methods of :func:`~RobotSlicer.Logic.registration.register`: :func:`drobot_prealign`, then
-    :func:`drobot_deform`."""
-    return drobot_deform(run, drobot_prealign(run, moving, fixed, blur), moving, fixed, deformation)

@@ -9,9 +9,10 @@ Gaussian of width ``sigma`` mm::
 ``D_m`` is the push-forward of the moving measure, so mass is conserved however the lung expands (no Jacobian
 factor is needed). The map is ``phi = exp(v) o A``: an affine start ``A`` (the RobOT affine pre-alignment), then
 the exponential of a stationary velocity field ``v`` on a control grid of spacing ``h`` mm, integrated by scaling
-and squaring (``u_0 = v / 2^K``, ``u_{k+1} = u_k + u_k o (id + u_k)``, trilinear interpolation), so ``exp(v)`` is a
-diffeomorphism whenever ``v / 2^K`` is small against ``h``. The loss is the L1 (or squared L2) difference of the two
-densities, summed over the grid and scaled by ``1 / max(D_f)``.
+and squaring (:func:`~RobotSlicer.Logic.transforms.velocity.exponential`: ``u_0 = v / 2^K``,
+``u_{k+1} = u_k + u_k o (id + u_k)``, trilinear interpolation), so ``exp(v)`` is a diffeomorphism whenever
+``v / 2^K`` is small against ``h``. The loss is the L1 (or squared L2) difference of the two densities, summed over
+the grid and scaled by ``1 / max(D_f)``.
 
 Coarse to fine: each level ``(sigma, h, s, steps)`` adds its own velocity ``v_l = G_s * theta_l`` (``theta_l`` on
 the control grid, smoothed by a Gaussian of width ``s`` mm: the regularisation) to the frozen sum of the previous
@@ -29,13 +30,13 @@ import math
 import time
 from dataclasses import dataclass
 
-import numpy as np
 import torch
 
 from ..arrays import check_positive, check_weights
 from ..errors import InputError
 from ..transforms import Transform
 from ..transforms.grids import Grid, GridTransform, blur, sample, splat
+from ..transforms.velocity import exponential
 
 
 @dataclass(frozen=True)
@@ -93,32 +94,7 @@ class DensityOptions:
             raise InputError(f"density squarings: must be an integer >= 0, got {self.squarings!r}")
 
 
-def exponential(velocity: torch.Tensor, grid: Grid, squarings: int) -> torch.Tensor:
-    """``exp(v) - id`` on ``grid`` by scaling and squaring: ``u <- v / 2^K``, then K times ``u <- u + u o (id + u)``."""
-    u = velocity / (2.0 ** squarings)
-    if squarings == 0:
-        return u
-    nodes = grid.nodes(velocity.dtype, velocity.device).reshape(-1, 3)
-    for _ in range(squarings):
-        moved = nodes + u.reshape(3, -1).T
-        u = u + sample(u, grid, moved).T.reshape(u.shape)
-    return u
-
-
 # ----------------------------------------------------------------------------------------------- the fit
-
-
-def as_velocity(transform: Transform, low: np.ndarray, high: np.ndarray, spacing: float = 3.0,
-                squarings: int = 6) -> GridTransform:
-    """A diffeomorphic stand-in for a small correction ``phi = id + u`` (the post-processing spline): ``u``
-    sampled on the grid spanning ``low``-``high`` mm at ``spacing`` mm, taken as a stationary velocity and
-    exponentiated, ``exp(u) = id + u + O(|u| |Du|)``. Where ``u`` varies faster than the grid can fold (nearby
-    vessels matched in different directions), ``exp(u)`` stays invertible."""
-    grid = Grid(low, high, spacing)
-    nodes = grid.nodes(torch.float64, torch.device("cpu")).reshape(-1, 3)
-    with torch.no_grad():
-        u = (transform._apply(nodes) - nodes).T.reshape(3, *grid.shape).float()
-    return GridTransform(None, exponential(u, grid, squarings), grid, exponential(-u, grid, squarings))
 
 
 def _masses(masses: torch.Tensor | None, n: int, name: str, ref: torch.Tensor) -> torch.Tensor:

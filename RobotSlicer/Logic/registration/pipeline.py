@@ -34,6 +34,7 @@ import torch
 
 from ..arrays import check_non_negative, check_positive, resolve_device
 from ..cloud import VesselCloud
+from ..drobot.inference import drobot_deform
 from ..errors import InputError
 from ..kernels import LUNG_KERNEL, MultiGaussianKernel
 from ..ot.features import FeatureOptions, point_features
@@ -41,24 +42,20 @@ from ..ot.matching import MATCHING_BACKENDS, Potentials, RobotMatching
 from ..ot.projection import nearest_neighbour_matching
 from ..transforms import (
     AffineTransform,
-    AnisotropicSplineTransform,
     NearestNeighbourTransform,
-    SplineTransform,
     Transform,
     fit_affine,
     fit_anisotropic_spline,
     fit_rigid,
     fit_spline,
+    sampled_velocity,
 )
 from ..transforms.lddmm import LddmmFitOptions, LddmmTransform, fit_lddmm
-from .density import DensityOptions, as_velocity, fit_density
+from .density import DensityOptions, fit_density
 
 BACKENDS = ("auto", *MATCHING_BACKENDS)
 
 Progress = Callable[[str], None]
-
-#: Margin (mm) of the grid of a sampled post-processing spline beyond its matched points.
-SAMPLED_MARGIN = 10.0
 
 
 @dataclass
@@ -348,8 +345,8 @@ class Run:
         """``passes`` (default ``smoothing_passes``) rounds of RobOT matching (``smoothing_reach``) +
         vessel-preserving anisotropic spline after ``transform``, on ``centres`` matched points (None: all), each
         spline stored exact or, ``sampled``, as the exponential of its sampled field
-        (:func:`~RobotSlicer.Logic.registration.density.as_velocity`) over the matched points' box plus
-        :data:`SAMPLED_MARGIN`, with the zero-displacement ``prior`` of
+        (:func:`~RobotSlicer.Logic.transforms.velocity.sampled_velocity`) over the matched points' box plus
+        :data:`~RobotSlicer.Logic.transforms.velocity.SAMPLED_MARGIN`, with the zero-displacement ``prior`` of
         :meth:`~RobotSlicer.Logic.transforms.AnisotropicSplineTransform.sampled`."""
         opts = self.options
         n = int(opts.smoothing_passes if passes is None else passes)
@@ -361,16 +358,6 @@ class Run:
             return sampled_velocity(spline, x, prior)
 
         return self.passes(transform, "smoothing", (opts.smoothing_reach,) * n, fit)
-
-
-def sampled_velocity(spline: SplineTransform | AnisotropicSplineTransform, x: torch.Tensor,
-                     prior: float) -> Transform:
-    """A correction spline fitted at the points ``x`` as a diffeomorphism: its sampled stand-in (with the
-    zero-displacement ``prior``, a fraction of the median kernel mass at its centres) over the box of ``x`` plus
-    :data:`SAMPLED_MARGIN` mm, taken as a stationary velocity and exponentiated
-    (:func:`~RobotSlicer.Logic.registration.density.as_velocity`)."""
-    pts = x.detach().cpu().double().numpy()
-    return as_velocity(spline.sampled(prior=prior), pts.min(0) - SAMPLED_MARGIN, pts.max(0) + SAMPLED_MARGIN)
 
 
 def prealign_affine(run: Run, moving: VesselCloud, fixed: VesselCloud, blur: float | None) -> Transform:
@@ -494,7 +481,7 @@ class Density(Method):
     """``density``: :func:`prealign_affine`, density alignment (:func:`~.density.fit_density`), then
     ``density_smoothing_passes`` rounds of sampled post-processing, then one RobOT + lung-kernel spline pass per
     reach of ``density_spline_reaches``; every correction after the density fit is stored as the exponential of its
-    sampled field (:func:`sampled_velocity`), so phi stays a diffeomorphism."""
+    sampled field (:func:`~RobotSlicer.Logic.transforms.velocity.sampled_velocity`), so phi stays a diffeomorphism."""
 
     name = "density"
     smooth = True
@@ -516,8 +503,9 @@ class Density(Method):
 
 
 class Drobot(Method):
-    """``drobot-<model>``: D-RobOT (:func:`~RobotSlicer.Logic.drobot.inference.drobot_register`) with the
-    deformation model ``raw``, ``spline`` or ``lddmm``."""
+    """``drobot-<model>``: D-RobOT with the deformation model ``raw``, ``spline`` or ``lddmm``:
+    :func:`prealign_affine` (step 1), then the network and the post-processing
+    (:func:`~RobotSlicer.Logic.drobot.inference.drobot_deform`, steps 2 and 3)."""
 
     def __init__(self, model: str) -> None:
         self.model = model
@@ -525,9 +513,7 @@ class Drobot(Method):
         self.smooth = model != "raw"
 
     def transform(self, run: Run, moving: VesselCloud, fixed: VesselCloud, blur: float | None) -> Transform:
-        from ..drobot.inference import drobot_register
-
-        return drobot_register(run, moving, fixed, self.model, blur)
+        return drobot_deform(run, prealign_affine(run, moving, fixed, blur), moving, fixed, self.model)
 
 
 #: The registration methods by name, in the order the command line and the Slicer module list them.

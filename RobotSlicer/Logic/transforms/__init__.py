@@ -6,15 +6,18 @@
 - :mod:`.nearest` -- the raw matching extended by nearest neighbour.
 - :mod:`.lddmm` -- geodesic shooting of control-point momenta (LDDMM) and its fit.
 - :mod:`.grids` -- regular grids: splatting, separable Gaussian blur, trilinear sampling, dense displacement fields.
+- :mod:`.velocity` -- stationary velocity fields on grids: the exponential by scaling and squaring, and the
+  diffeomorphic stand-in of a small correction (a post-processing spline).
 """
 
 from .base import ComposedTransform, Transform
 from .linear import AffineTransform, RigidTransform, fit_affine, fit_rigid
 from .nearest import NearestNeighbourTransform
 from .spline import AnisotropicSplineTransform, SampledTransform, SplineTransform, fit_anisotropic_spline, fit_spline
+from .velocity import SAMPLED_MARGIN, as_velocity, exponential, sampled_velocity
 
 __all__ = [
-    "AffineTransform", "AnisotropicSplineTransform", "ComposedTransform", "NearestNeighbourTransform",
-    "RigidTransform", "SampledTransform", "SplineTransform", "Transform", "fit_affine", "fit_anisotropic_spline",
-    "fit_rigid", "fit_spline",
+    "SAMPLED_MARGIN", "AffineTransform", "AnisotropicSplineTransform", "ComposedTransform",
+    "NearestNeighbourTransform", "RigidTransform", "SampledTransform", "SplineTransform", "Transform", "as_velocity",
+    "exponential", "fit_affine", "fit_anisotropic_spline", "fit_rigid", "fit_spline", "sampled_velocity",
 ]

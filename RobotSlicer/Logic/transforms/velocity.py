@@ -1,0 +1,55 @@
+r"""Stationary velocity fields on grids: their exponential, and diffeomorphic stand-ins for small corrections.
+
+A velocity ``v`` (3, *grid.shape) mm on a :class:`~.grids.Grid` generates the diffeomorphism ``exp(v)``, the flow
+of ``v`` at time 1. :func:`exponential` integrates it by scaling and squaring (``u_0 = v / 2^K``,
+``u_{k+1} = u_k + u_k o (id + u_k)``, trilinear interpolation), so ``exp(v) = id + u_K`` is a diffeomorphism
+whenever ``v / 2^K`` is small against the grid spacing, and ``exp(-v)`` is its inverse.
+:func:`as_velocity` and :func:`sampled_velocity` turn a small correction ``id + u`` (a post-processing spline) into
+``exp(u)``, which agrees with it to first order and stays invertible where ``u`` itself would fold.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from .base import Transform
+from .grids import Grid, GridTransform, sample
+from .spline import AnisotropicSplineTransform, SplineTransform
+
+#: Margin (mm) of the grid of a sampled post-processing spline beyond its matched points.
+SAMPLED_MARGIN = 10.0
+
+
+def exponential(velocity: torch.Tensor, grid: Grid, squarings: int) -> torch.Tensor:
+    """``exp(v) - id`` on ``grid`` by scaling and squaring: ``u <- v / 2^K``, then K times ``u <- u + u o (id + u)``."""
+    u = velocity / (2.0 ** squarings)
+    if squarings == 0:
+        return u
+    nodes = grid.nodes(velocity.dtype, velocity.device).reshape(-1, 3)
+    for _ in range(squarings):
+        moved = nodes + u.reshape(3, -1).T
+        u = u + sample(u, grid, moved).T.reshape(u.shape)
+    return u
+
+
+def as_velocity(transform: Transform, low: np.ndarray, high: np.ndarray, spacing: float = 3.0,
+                squarings: int = 6) -> GridTransform:
+    """A diffeomorphic stand-in for a small correction ``phi = id + u`` (the post-processing spline): ``u``
+    sampled on the grid spanning ``low``-``high`` mm at ``spacing`` mm, taken as a stationary velocity and
+    exponentiated, ``exp(u) = id + u + O(|u| |Du|)``. Where ``u`` varies faster than the grid can fold (nearby
+    vessels matched in different directions), ``exp(u)`` stays invertible."""
+    grid = Grid(low, high, spacing)
+    nodes = grid.nodes(torch.float64, torch.device("cpu")).reshape(-1, 3)
+    with torch.no_grad():
+        u = (transform._apply(nodes) - nodes).T.reshape(3, *grid.shape).float()
+    return GridTransform(None, exponential(u, grid, squarings), grid, exponential(-u, grid, squarings))
+
+
+def sampled_velocity(spline: SplineTransform | AnisotropicSplineTransform, x: torch.Tensor,
+                     prior: float) -> Transform:
+    """A correction spline fitted at the points ``x`` as a diffeomorphism: its sampled stand-in (with the
+    zero-displacement ``prior``, a fraction of the median kernel mass at its centres) over the box of ``x`` plus
+    :data:`SAMPLED_MARGIN` mm, taken as a stationary velocity and exponentiated (:func:`as_velocity`)."""
+    pts = x.detach().cpu().double().numpy()
+    return as_velocity(spline.sampled(prior=prior), pts.min(0) - SAMPLED_MARGIN, pts.max(0) + SAMPLED_MARGIN)
