@@ -10,8 +10,8 @@ import pytest
 from RobotSlicer.Logic import backends
 
 #: Modules whose public functions carry numpydoc Examples.
-MODULES = ("registration.pipeline", "registration.density", "transforms.linear", "transforms.spline", "io.clouds",
-           "ot.matching")
+MODULES = ("registration.pipeline", "registration.density", "transforms.linear", "transforms.spline",
+           "transforms.lddmm", "io.clouds", "ot.matching", "particles.extract", "outputs.transfer")
 
 
 @pytest.mark.parametrize("name", MODULES)

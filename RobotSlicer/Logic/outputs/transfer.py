@@ -79,16 +79,69 @@ def _is_linear(transform: Transform) -> bool:
 
 def displacement_field(transform: Transform, geometry: ImageGeometry, *, exact: bool | None = None,
                        iterations: int = 50, tolerance: float = 0.01, slab: int = 16) -> DisplacementField:
-    r"""``u(y) = phi^{-1}(y) - y`` at the voxel centres of the fixed ``geometry`` (ITK resampling convention).
+    r"""Sample ``phi`` as the ITK displacement field ``u(y) = phi^{-1}(y) - y`` on a fixed-space grid.
 
-    ``exact=True``: ``phi^{-1}`` of every voxel centre by the transform's own inverse (closed form for rigid and
-    affine chains; otherwise the fixed-point iteration of :meth:`Transform._invert`, which evaluates ``phi`` a few
-    to a hundred times per voxel). ``exact=False``: ``phi`` is evaluated once per voxel, as the forward field
-    ``f(x) = phi(x) - x`` on the same grid, which ITK's ``InvertDisplacementFieldImageFilter`` inverts on the grid
-    (fixed point ``u(y) = -f(y + u(y))`` with trilinear ``f``, until the largest residual is below ``tolerance``
-    mm or after ``iterations`` rounds), with the splines of the chain sampled (:func:`dense_view`): the field
-    then carries the trilinear interpolation error of ``f`` at the grid spacing, as any sampled field does.
-    Default (None): exact for rigid / affine chains, on the grid otherwise.
+    ``phi`` maps moving (exhale) points to fixed (inhale) points; the field stores, at every voxel centre ``y`` of
+    the fixed ``geometry``, the vector (LPS, mm) to the moving point that lands there: the ITK resampling
+    convention, what :func:`~RobotSlicer.Logic.io.write_transform` stores, :func:`warp_volume` resamples with and
+    3D Slicer loads as a "from parent" transform. Between voxel centres the field is trilinear; beyond the grid it
+    is zero (:class:`~RobotSlicer.Logic.io.DisplacementField`).
+
+    Two ways to get ``phi^{-1}``:
+
+    - ``exact=True``: the transform's own inverse at every voxel centre (closed form for rigid and affine chains;
+      otherwise the fixed-point iteration of :meth:`Transform._invert`, which evaluates ``phi`` a few to a hundred
+      times per voxel).
+    - ``exact=False``: ``phi`` is evaluated once per voxel, as the forward field ``f(x) = phi(x) - x`` on the same
+      grid with the splines of the chain sampled (:func:`dense_view`), and ITK's ``InvertDisplacementField``
+      inverts it on the grid: the fixed point ``u(y) = -f(y + u(y))`` with trilinear ``f``, until the largest
+      residual is below ``tolerance`` mm or after ``iterations`` rounds. The field then carries the trilinear
+      interpolation error of ``f`` at the grid spacing, and is unreliable at voxels whose ``phi^{-1}(y)`` falls
+      outside the grid (where ``f`` is unknown): the grid should cover the region of interest plus the largest
+      displacement.
+
+    Parameters
+    ----------
+    transform : Transform
+        ``phi``, moving -> fixed (mm, LPS): any model or composition.
+    geometry : ImageGeometry
+        The fixed-space grid (the fixed CT's, or :func:`bounding_geometry` / :func:`resampled_geometry`).
+    exact : bool, optional
+        As above; None (default): exact for rigid / affine chains, on the grid otherwise.
+    iterations : int
+        Most rounds of the grid inversion (``exact=False``).
+    tolerance : float
+        Largest residual (mm) at which the grid inversion stops; its mean tolerance is a tenth of it.
+    slab : int
+        Slices of the grid evaluated at once (memory for ``slab`` slices of points).
+
+    Returns
+    -------
+    DisplacementField
+        ``geometry`` and the vectors ``u`` (k, j, i, 3), float64, LPS mm.
+
+    Raises
+    ------
+    InputError
+        (a ``ValueError``) if ``tolerance`` is not positive (``exact=False``) or ``u`` is not finite.
+
+    Examples
+    --------
+    A translation by +4 mm along L is stored as -4 mm at every voxel:
+
+    >>> import numpy as np
+    >>> from RobotSlicer.Logic.io import ImageGeometry
+    >>> from RobotSlicer.Logic.transforms import AffineTransform
+    >>> grid = ImageGeometry((20, 20, 20), (2.0, 2.0, 2.0), (0.0, 0.0, 0.0))
+    >>> phi = AffineTransform(np.eye(3), [4.0, 0.0, 0.0])
+    >>> displacement_field(phi, grid).vectors[10, 10, 10].tolist()
+    [-4.0, 0.0, 0.0]
+
+    On the grid, the inversion is exact except where ``phi^{-1}(y)`` leaves the grid (the first 4 mm along L):
+
+    >>> u = displacement_field(phi, grid, exact=False).vectors
+    >>> bool(np.allclose(u[:, :, 2:], [-4.0, 0.0, 0.0], atol=0.01)), bool(np.allclose(u[:, :, 0], [-4.0, 0.0, 0.0]))
+    (True, False)
     """
     if exact if exact is not None else _is_linear(transform):
         return DisplacementField.from_inverse(lambda y: _map(transform, y, inverse=True), geometry)
@@ -111,9 +164,53 @@ def displacement_field(transform: Transform, geometry: ImageGeometry, *, exact: 
 
 def warp_volume(moving: Volume, field: DisplacementField, geometry: ImageGeometry | None = None,
                 default_value: float = -1024.0, interpolator: int = sitk.sitkLinear) -> Volume:
-    """The moving volume seen in fixed space, ``warped(y) = moving(y + u(y))``, resampled by SimpleITK on
-    ``geometry`` (default: the field's grid; the field is interpolated linearly in between, zero beyond it).
-    ``default_value`` fills voxels that map outside the moving volume (HU of air by default)."""
+    """Resample the moving (exhale) volume into fixed space through a displacement field (ITK convention).
+
+    The output voxel at fixed-space point ``y`` (its centre, mm LPS) takes the moving volume at the point
+    ``y + u(y)``, which is ``phi^{-1}(y)`` for the field of :func:`displacement_field`::
+
+        warped(y) = moving(y + u(y)) = moving(phi^{-1}(y))
+
+    so the moving content lands where ``phi`` sends it: a translation ``phi(x) = x + t`` moves the image content
+    by ``+t``. This is ``sitk.Resample`` with a ``DisplacementFieldTransform`` of the field: ``u`` is interpolated
+    linearly between the field's voxel centres and is zero beyond the field's grid; the moving volume is read
+    with ``interpolator`` in its own geometry (origin, spacing, direction), and points that fall outside it take
+    ``default_value``. The output keeps the moving volume's pixel type.
+
+    Parameters
+    ----------
+    moving : Volume
+        The moving volume (e.g. the exhale CT, HU) with its geometry.
+    field : DisplacementField
+        ``u(y) = phi^{-1}(y) - y`` on a fixed-space grid (:func:`displacement_field`, or
+        :func:`~RobotSlicer.Logic.io.read_transform`).
+    geometry : ImageGeometry, optional
+        The output grid (e.g. the fixed CT's); None: the field's grid.
+    default_value : float
+        The value of output voxels whose ``y + u(y)`` lies outside the moving volume (default -1024, air in HU).
+    interpolator : int
+        A SimpleITK interpolator (default ``sitk.sitkLinear``; ``sitk.sitkNearestNeighbor`` for label maps).
+
+    Returns
+    -------
+    Volume
+        The warped volume on ``geometry`` (array ``[k, j, i]``, the moving volume's dtype).
+
+    Examples
+    --------
+    A block at L = 10-14 mm, moved by +4 mm along L (2 mm voxels: two voxels to the right):
+
+    >>> import numpy as np
+    >>> from RobotSlicer.Logic.io import ImageGeometry, Volume
+    >>> from RobotSlicer.Logic.transforms import AffineTransform
+    >>> grid = ImageGeometry((20, 20, 20), (2.0, 2.0, 2.0), (0.0, 0.0, 0.0))
+    >>> array = np.zeros((20, 20, 20), np.int16)
+    >>> array[8:12, 8:12, 5:8] = 100
+    >>> field = displacement_field(AffineTransform(np.eye(3), [4.0, 0.0, 0.0]), grid)
+    >>> warped = warp_volume(Volume(array, grid), field, default_value=0.0)
+    >>> np.flatnonzero(array[10, 10]).tolist(), np.flatnonzero(warped.array[10, 10]).tolist()
+    ([5, 6, 7], [7, 8, 9])
+    """
     target = geometry or field.geometry
     reference = sitk.Image([int(n) for n in target.size], sitk.sitkUInt8)
     target.apply_to(reference)

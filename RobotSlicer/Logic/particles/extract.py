@@ -14,10 +14,10 @@ r"""CT -> vessel particles: the whole extraction, its parameters, input checks a
 5. radius-weighted voxel-grid resampling to ``spacing_mm`` or ``count`` (:mod:`.resample`).
 
 The result is a :class:`~RobotSlicer.Logic.cloud.VesselCloud` in world LPS mm with ``radius`` (mm), ``weights``
-(summed radius of the merged particles), and arrays named as the Chest Imaging Platform's particles: ``hevec0``
-(unit vessel direction), ``h0 >= h1 >= h2`` (scale-normalised Hessian eigenvalues, HU; ``h0`` ~ 0 along the vessel),
-``val`` (vesselness in [0, 1]), ``scale`` (the selected scale in voxels of the geometric-mean spacing), plus ``lung``
-(0 right, 1 left, as :meth:`~RobotSlicer.Logic.synthetic.VesselTree.centerline`).
+(the summed radius x centerline length of the merged particles, mm^2), and arrays named as the Chest Imaging
+Platform's particles: ``hevec0`` (unit vessel direction), ``h0 >= h1 >= h2`` (scale-normalised Hessian eigenvalues,
+HU; ``h0`` ~ 0 along the vessel), ``val`` (vesselness in [0, 1]), ``scale`` (the selected scale in voxels of the
+geometric-mean spacing), plus ``lung`` (0 right, 1 left, as :meth:`~RobotSlicer.Logic.synthetic.VesselTree.centerline`).
 
 **Cache.** The cloud is stored in ``cache_dir`` under the SHA-256 of the CT array bytes, its dtype and geometry, the
 mask (bytes and geometry, or "segmented"), the parameters and :data:`CACHE_VERSION`; the same input never runs
@@ -246,26 +246,70 @@ def extract_particles(ct: Volume, mask: Volume | np.ndarray | None = None,
                       parameters: ParticleParameters | None = None, *,
                       cache_dir: str | os.PathLike | None = DEFAULT_CACHE,
                       progress: Progress | None = None) -> VesselCloud:
-    """Vessel particles of a chest CT (HU) as a :class:`VesselCloud` in world LPS mm (module docstring).
+    r"""Vessel particles of a chest CT: points on the vessel centerlines, in world LPS mm, with their radii.
+
+    The steps of the module docstring run on the lungs' bounding box: the lung mask (``mask``, else
+    :func:`.lungmask.segment_lungs`); the CT outside the lungs flattened to the median lung HU; multiscale Frangi
+    vesselness of bright tubes over the scales ``sigmas_mm`` (:mod:`.vesselness`,
+    ``V = (1 - exp(-R_A^2 / 2 alpha^2)) exp(-R_B^2 / 2 beta^2) (1 - exp(-S^2 / 2 c^2))``); ridge non-maximum
+    suppression, sub-voxel centerlines and the radius ``r = sqrt(2 (s^2 - p^2) / s)`` from the variance ``s`` of
+    the strongest scale and the variance ``p`` of the scanner blur (:mod:`.centerlines`); removal of lung-boundary
+    and airway-wall responses; particles at most ``step_mm`` apart along each centerline voxel's chord, each of
+    mass radius x the chord length it stands for (mm^2); the mass-weighted voxel-grid resampling to
+    ``spacing_mm`` or ``count`` (:mod:`.resample`). Array indices become world coordinates through the CT's
+    geometry (origin, spacing, any orthonormal direction), so the cloud lies where the scanner put the vessels
+    whatever the voxel order.
+
+    Deterministic: the same CT, mask and parameters give the same cloud, which is stored in ``cache_dir`` under
+    the SHA-256 of all of them (:func:`cache_key`) and read back instead of recomputed.
 
     Parameters
     ----------
     ct : Volume
-        The CT, HU, with its geometry (any orthonormal direction).
+        The CT in Hounsfield units (air near -1000 HU), with its geometry (mm, LPS, any orthonormal direction);
+        any real dtype, computed in float32.
     mask : Volume or ndarray, optional
-        Lung mask (non-zero inside) on the CT grid; segmented from the CT when None.
-    parameters : ParticleParameters
-        Extraction parameters (default: :class:`ParticleParameters`).
+        Lung mask, non-zero inside: a Volume on the CT's geometry, or an array of the CT array's shape
+        (``[k, j, i]``). None: segmented from the CT.
+    parameters : ParticleParameters, optional
+        Scales, Frangi constants, thresholds and the resampling target (default :class:`ParticleParameters`:
+        particles resampled at 1 mm).
     cache_dir : path or None
-        Cache folder (default :data:`DEFAULT_CACHE`); None disables the cache.
-    progress : callable
-        Called with the name of each finished step.
+        Cache folder (default :data:`DEFAULT_CACHE`); None disables the cache. Empty clouds are not cached.
+    progress : callable, optional
+        Called with the name of each finished step (``"lung mask"``, one per vesselness scale, ``"centerlines"``,
+        ``"particles"``; ``"cache"`` on a cache hit).
+
+    Returns
+    -------
+    VesselCloud
+        ``points`` (N, 3) float64 mm LPS; ``radius`` (N,) mm; ``weights`` (N,) the summed masses of the merged
+        particles (mm^2: radius x centerline length); ``arrays`` named as the Chest Imaging Platform's particles:
+        ``hevec0`` (unit vessel direction, LPS), ``h0``, ``h1``, ``h2`` (scale-normalised Hessian eigenvalues, HU),
+        ``val`` (vesselness in [0, 1]), ``scale`` (voxels of the geometric-mean spacing) and ``lung`` (0 right,
+        1 left). Empty (N = 0, with a logged warning) when no vessel survives the thresholds.
 
     Raises
     ------
     InputError
-        (a ``ValueError``) naming the argument: not a 3D volume, not HU, mask empty or not on the CT grid, no lung
-        found.
+        (a ``ValueError``) naming the argument: ``ct`` not a 3D :class:`Volume` of at least 5 voxels per axis,
+        not finite, or not in HU; ``mask`` empty, or not on the CT's grid; ``ct`` with no lung found when the
+        mask is segmented.
+
+    Examples
+    --------
+    A vessel of radius 2.5 mm along S through a block of lung (1 mm voxels):
+
+    >>> import numpy as np
+    >>> from RobotSlicer.Logic.io import ImageGeometry, Volume
+    >>> k, j, i = np.mgrid[:40, :40, :40]
+    >>> tube = (i - 20.0) ** 2 + (j - 20.0) ** 2 <= 2.5 ** 2
+    >>> ct = Volume(np.where(tube, 40.0, -850.0), ImageGeometry((40, 40, 40), (1.0, 1.0, 1.0), (0.0, 0.0, 0.0)))
+    >>> mask = np.zeros((40, 40, 40), bool)
+    >>> mask[2:-2, 2:-2, 2:-2] = True
+    >>> cloud = extract_particles(ct, mask, ParticleParameters(spacing_mm=2.0), cache_dir=None)
+    >>> bool(np.abs(cloud.points[:, :2] - 20.0).max() < 0.5), bool(abs(np.median(cloud.radius) - 2.5) < 0.5)
+    (True, True)
     """
     p = ParticleParameters() if parameters is None else parameters
     hu = check_ct(ct)

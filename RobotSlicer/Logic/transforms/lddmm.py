@@ -284,15 +284,72 @@ def linearized_momentum(x: torch.Tensor, v: torch.Tensor, w: torch.Tensor, q: to
 def fit_lddmm(x: Any, v: Any, w: Any = None, *, control: Any = None, n_control: int = 1000, seed: int = 0,
               kernel: MultiGaussianKernel = LUNG_KERNEL, options: LddmmFitOptions | None = None,
               backend: str = "auto", init: LddmmTransform | None = None) -> LddmmTransform:
-    r"""LDDMM S-RobOT: the momentum of Eq. ``shooting`` for the matching ``(x_i, v_i, w_i)``::
+    r"""Fit an LDDMM diffeomorphism to a matching: the momentum of Eq. ``shooting`` for ``(x_i, v_i, w_i)``.
+
+    The matching asks that each moving point ``x_i`` land on ``x_i + v_i`` (mm, LPS; for S-RobOT the RobOT
+    matching of the moving cloud). The fit is the geodesic of the module docstring whose endpoint map best meets
+    it, at a kinetic-energy cost::
 
         p* = argmin_p  lambda_reg <p, K_q p> / C + sum_i w_i |x_i + v_i - Morph(p, x_i)|^2   (sum_i w_i = 1)
 
-    Control points ``q``: ``control`` (C, 3) if given, else ``n_control`` of the moving points by
-    :func:`farthest_point_sampling` (seeded): an even cover of the cloud.
-    Starting momentum: the first-order solution :func:`linearized_momentum`; with ``init`` (a previous fit, whose
-    control points are kept: coarse-to-fine annealing), its momentum plus the first-order correction of its residual
-    ``x_i + v_i - init(x_i)`` when that lowers the objective.
+    with ``q`` the ``C`` control points, ``K_q`` the kernel matrix of ``kernel`` on them and ``lambda_reg`` =
+    ``options.regularization`` (both terms in mm^2). ``Morph(p, .)`` is the time-1 flow of a smooth velocity
+    field, so the result is a diffeomorphism whatever the data; its inverse integrates the same geodesic
+    backwards (:meth:`LddmmTransform.inverse_points`).
+
+    Control points: ``control`` if given, else ``n_control`` of the moving points by :func:`farthest_point_sampling`
+    (seeded): an even cover of the cloud. Starting momentum: the first-order solution :func:`linearized_momentum`
+    (a kernel ridge regression); with ``init`` (a previous fit, whose control points are kept: coarse-to-fine
+    annealing), its momentum plus the first-order correction of its residual ``x_i + v_i - init(x_i)`` when that
+    lowers the objective. Then ``options.iterations`` L-BFGS evaluations (strong-Wolfe line search) or Adam steps,
+    with gradients through the integrator. Computed in the dtype and on the device of ``x``.
+
+    Parameters
+    ----------
+    x, v : (N, 3) array-like
+        Moving points and their matched displacements (mm, LPS).
+    w : (N,) array-like, optional
+        Non-negative weights of the points (normalised to sum 1; None: uniform), e.g. RobOT's confidence.
+    control : (C, 3) array-like, optional
+        The control points ``q`` (mm); None: farthest-point samples of ``x``. Ignored with ``init``.
+    n_control : int
+        ``C`` when ``control`` is None (at most N).
+    seed : int
+        The first farthest-point sample.
+    kernel : MultiGaussianKernel
+        The kernel ``k`` of the geodesic (default the lung multi-Gaussian kernel, sigma 3, 6, 9 mm).
+    options : LddmmFitOptions, optional
+        ``lambda_reg``, the optimiser, its iterations and the time integrator of the shooting.
+    backend : str
+        Backend of every kernel sum (``"auto"``: the choice of :func:`~RobotSlicer.Logic.backends.choose`).
+    init : LddmmTransform, optional
+        A previous fit to start from (its control points and momentum).
+
+    Returns
+    -------
+    LddmmTransform
+        ``phi = Morph(p*, .)`` with the control points ``q``, the momentum ``p*``, ``kernel``, ``backend`` and the
+        integrator of ``options``.
+
+    Raises
+    ------
+    InputError
+        (a ``ValueError``) naming the argument: ``x``, ``v`` or ``control`` not (., 3) finite points, ``v`` not one
+        displacement per point, ``w`` negative, of the wrong length or summing to zero, ``n_control`` < 1.
+
+    Examples
+    --------
+    A 2 mm translation along L of 200 points in a 30 mm cube, fitted on 40 control points:
+
+    >>> import torch
+    >>> _ = torch.manual_seed(0)
+    >>> x = torch.rand(200, 3) * 30.0
+    >>> v = torch.tensor([2.0, 0.0, 0.0]).expand(200, 3)
+    >>> phi = fit_lddmm(x, v, n_control=40, options=LddmmFitOptions(iterations=5))
+    >>> bool((phi.transform_points(x) - (x + v)).norm(dim=1).mean() < 0.3)
+    True
+    >>> bool((phi.inverse_points(phi.transform_points(x)) - x).norm(dim=1).max() < 1e-3)
+    True
     """
     opts = options or LddmmFitOptions()
     device, dtype = reference_tensor(x)
