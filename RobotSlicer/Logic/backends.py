@@ -9,13 +9,13 @@ signature and two implementations:
 - ``"torch"``: dense torch, processed by blocks of rows so that at most ``block_elements`` pairs are held at once.
   Exact same formulas; used for small problems, on machines where KeOps cannot compile, and for Gaussian sums with
   gradients on CPU: :class:`_BlockGaussianSum` recomputes its blocks in a hand-written backward (O(block) memory;
-  6x faster than KeOps on CPU for an LDDMM shooting). The log-sum-exp and soft-max blocks are plain autograd,
-  which keeps each block for the backward pass (O(N x M) memory): small problems only.
+  on CPU faster than KeOps's generic backward for an LDDMM shooting). The log-sum-exp and soft-max blocks are plain
+  autograd, which keeps each block for the backward pass (O(N x M) memory): small problems only.
 
 Gaussian sums have a third implementation, ``"truncated"`` (:func:`truncated_gaussian_sum`): only the pairs closer
-than ``TRUNCATION_SIGMAS`` kernel deviations, found by spatial blocks. On a 2-core CPU, 44k x 44k vessel points with the
-lung kernel: 36-60 s with KeOps, a few seconds truncated. ``"auto"`` uses it on CPU for large sums that need no
-gradient (spline and LDDMM evaluation at points).
+than ``TRUNCATION_SIGMAS`` kernel deviations, found by spatial blocks: its cost grows with the pairs within that
+radius, not with N x M. ``"auto"`` uses it on CPU for large sums that need no gradient (spline and LDDMM evaluation
+at points).
 
 :func:`keops_available` compiles one tiny kernel the first time it is called, logs the outcome, and remembers it.
 """
@@ -220,7 +220,7 @@ class _BlockGaussianSum(torch.autograd.Function):
 
 
 #: Kernel terms with an exponent below this are set to 0 without calling exp on it (exp(-80) = 1.8e-35: nothing
-#: beside a term near 1; float32 exp of underflowing exponents is ~6x slower on CPU).
+#: beside a term near 1; float32 exp of underflowing exponents is slow on CPU, subnormal arithmetic).
 EXPONENT_FLOOR = -80.0
 _FLOOR_TERM = 1.001 * math.exp(EXPONENT_FLOOR)
 
@@ -288,8 +288,7 @@ def truncated_gaussian_sum(x: torch.Tensor, c: torch.Tensor, values: torch.Tenso
 def choose(pairs: int, backend: str = "auto", *, device: torch.device | None = None, grad: bool = False) -> str:
     """Reduction backend for a kernel sum over ``pairs`` (i, j) pairs: small or KeOps-less problems use torch; large
     sums on CPU use ``"truncated"`` without gradients (``grad``), the torch blocks of :class:`_BlockGaussianSum`
-    with them (an LDDMM shooting of 4,000 points on 1,000 control points, forward + backward on one core: KeOps 54 s,
-    truncated 32 s, torch blocks 8.6 s); KeOps on GPU."""
+    with them (the blocks' hand-written backward beats KeOps's on CPU); KeOps on GPU."""
     if backend == "auto":
         if pairs <= TORCH_MAX_PAIRS:
             return "torch"

@@ -77,9 +77,9 @@ class JobConfig:
 
 #: Presets as nested overrides of the defaults. ``lung``: the paper's lung experiments in mm (Suppl. "Experiments on
 #: lung vascular trees" and the D-RobOT hyperparameters): affine pre-alignment with blur = the sampling distance
-#: (about 1 mm at 60k points) and balanced OT, vessel radii as point masses; spline and LDDMM with the multi-Gaussian
-#: lung kernel (3, 6, 9 mm; weights 0.2, 0.3, 0.5); particles every 1 mm along the centerlines (about 60k per lung
-#: pair). The paper's post-processing of the S-RobOT methods (reach 10 mm, vessel-preserving kernel of scale
+#: (about the particle spacing) and balanced OT, vessel radii as point masses; spline and LDDMM with the
+#: multi-Gaussian lung kernel (3, 6, 9 mm; weights 0.2, 0.3, 0.5); particles every 1 mm along the centerlines. The
+#: paper's post-processing of the S-RobOT methods (reach 10 mm, vessel-preserving kernel of scale
 #: s_local = 8 mm, applied twice) is ``smoothing_passes = 2``, off in the presets for time (its effect and cost:
 #: bench/lddmm.py); ``density`` and ``drobot-*`` run their own post-processing (``density_smoothing_passes``,
 #: ``drobot_smoothing_passes``). ``lung-fast``: the same on at most 20k points per cloud and coarser particles

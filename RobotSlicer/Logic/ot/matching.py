@@ -51,8 +51,9 @@ MATCHING_BACKENDS = {
 }
 #: Largest N x M for which the tensorized GeomLoss warm start and "auto" -> "tensorized" are used.
 TENSORIZED_MAX_PAIRS = 10_000_000
-#: On CPU, "auto" -> "sparse" above this N x M: 2,000 x 2,000 vessel points at blur 4.7 mm converge in 0.35 s
-#: there against 89 s for 200 tensorized iterations (2-core CPU, shared).
+#: On CPU, "auto" -> "sparse" above this N x M (500 x 500 points): beyond it the truncated multiscale solver, whose
+#: cost grows with the kept pairs, beats dense iterations, whose cost grows with N x M per iteration and whose
+#: iteration count grows as the blur shrinks (bench/robot_matching.py compares them).
 CPU_TENSORIZED_MAX_PAIRS = 250_000
 #: Above this N x M, "auto" prefers the multiscale warm start (balanced, D <= 3) over the online one.
 MULTISCALE_MIN_PAIRS = 400_000_000
@@ -417,11 +418,10 @@ class RobotMatching:
 
         The sparse support keeps the pairs above ``exp(-TRUNCATION)`` times a uniform share of the whole plan, which
         is that fraction of a row that carries its mass; the barycentre of a row that carries almost none of it (an
-        outlier of unbalanced OT) then rests on its few heaviest pairs only (2,000 vessel points, blur 0.5 mm, reach
-        5 mm: 25 rows of ``w_i < 1e-4 alpha_i`` off by up to 55 mm, p99 of the error over all rows 0.10 mm; every
-        row above 1e-4 within 0.05 mm). Those rows get the reductions of Eq. ``robot_matching`` over all fixed points,
-        on the exact backend (KeOps, else chunked torch): none in balanced OT, the outliers otherwise (the 60k bench
-        clouds at blur 1 mm, reach 5 mm: 2,221 rows, 3.7 %).
+        outlier of unbalanced OT) then rests on its few heaviest pairs only, and can be off by many mm. Those rows get
+        the reductions of Eq. ``robot_matching`` over all fixed points, on the exact backend (KeOps, else chunked
+        torch): none in balanced OT, the outliers of unbalanced OT otherwise (a few percent of the rows at small
+        reach).
         """
         light = torch.nonzero(w < LIGHT_ROW * s.alpha).view(-1)
         if not light.numel():

@@ -1,82 +1,79 @@
 r"""Truncated multiscale Sinkhorn: the sparse CPU backend of the RobOT matching layer.
 
-At the blur scales that matter for lung vessels (about the sampling distance, 1 mm) the entropic plan of
-Eq. ``trans_plan``, ``pi_ij = alpha_i beta_j exp[(f_i + g_j - C_ij) / eps]`` with ``C_ij = |p_i - q_j|^2 / 2``, is
-extremely sparse. This module solves the unbalanced problem of Eq. ``unbalanced_Sinkhorn`` on the pairs that carry
-mass only, in the spirit of Schmitzer's stabilised sparse scaling (SIAM J. Sci. Comput. 2019):
+At the blur scales used for lung vessels (about the sampling distance) the entropic plan of Eq. ``trans_plan``,
+``pi_ij = alpha_i beta_j exp[(f_i + g_j - C_ij) / eps]`` with ``C_ij = |p_i - q_j|^2 / 2``, is extremely sparse:
+each point exchanges mass with the few points within a few ``sigma`` of it. This module solves the unbalanced
+problem of Eq. ``unbalanced_Sinkhorn`` on the pairs that can carry mass only, in the spirit of Schmitzer's
+stabilised sparse scaling (SIAM J. Sci. Comput. 2019). Everything below is float64 numpy without autograd; the
+differentiable reductions on the final support are the torch functions at the end of the module.
 
-**Truncation.** With the log-masses folded into the potentials, ``f'_i = f_i + eps log alpha_i`` and
-``g'_j = g_j + eps log beta_j`` (masses normalised to 1), a pair is kept when::
+**Truncation (the support).** With the log-masses folded into the potentials, ``f'_i = f_i + eps log alpha_i`` and
+``g'_j = g_j + eps log beta_j`` (masses normalised to 1), the *gap* of a pair is ``gap_ij = C_ij - f'_i - g'_j``
+and the plan is ``pi_ij = |alpha| |beta| exp(-gap_ij / eps)``. A support built at ``(f, g)`` keeps every pair
+with::
 
     C_ij - f'_i - g'_j <= (truncation + slack + log max(N, M)) * eps                    (support)
 
-so that every dropped term weighs less than ``exp(-(truncation + slack))`` times a uniform share of its row
-(``exp(-22) = 2.8e-10``). The support is found exactly, by lifted KD-tree queries
-(:mod:`RobotSlicer.Logic.ot.support_index`).
+so that every dropped pair weighs less than ``exp(-(truncation + slack))`` times a uniform share
+``|alpha| |beta| / max(N, M)`` of the plan. The support is found exactly (no pair within the bound is missed), by
+lifted KD-tree queries (:mod:`RobotSlicer.Logic.ot.support_index`). The iterations solve the problem restricted to
+the support; the final support handed to the matching keeps the pairs within ``truncation`` (no slack) of the
+final potentials.
 
-**Stabilised scaling.** The potentials ``(f^b, g^b)`` the support was built with are absorbed into the kernel
-``K_ij = exp[(f^b_i + g^b_j - C_ij) / eps]`` (a scipy CSR matrix), and the Sinkhorn updates act on scaling vectors,
-``f = f^b + eps log u``, ``g = g^b + eps log v``, with ``lambda = 1 / (1 + eps / rho)`` (1 when balanced)::
+**Stabilised scaling.** The potentials ``(f^b, g^b)`` of the last absorption are folded into the kernel
+``K_ij = exp[(f^b_i + g^b_j - C_ij) / eps]`` (a scipy CSR matrix and its transpose), and the Sinkhorn updates act
+on scaling vectors, ``f = f^b + eps log u``, ``g = g^b + eps log v``, with ``lambda = 1 / (1 + eps / rho)`` (1 when
+balanced)::
 
     f_i <- lambda f^b_i - lambda eps log sum_j K_ij beta_j v_j
     g_j <- lambda g^b_j - lambda eps log sum_i K_ij alpha_i u_i
 
-which is the log-domain update of :mod:`RobotSlicer.Logic.ot.matching` restricted to the support. The support stays
-valid while every pair outside it still satisfies ``C - f - g > truncation * eps``; since those pairs had
-``C - f^b - g^b > (truncation + slack) eps^b`` when it was built, it is enough that
-``max(f - f^b) + max(g - g^b) <= (truncation + slack) eps^b - truncation * eps``, checked after every iteration
-(O(N + M)); once it fails by more than ``LAG * eps`` (and when the iterations end, as soon as it fails) the rows and
-columns that moved are queried again and their new pairs added (:meth:`_Level.update`), so that the iterations never
-run on a support that misses heavy pairs of the plan. (Checking only when the iterations ended let the truncated
-problem drift: vessel pieces cut off from the mass they must exchange had f rise and g fall by thousands of eps
-over 200 iterations, 20k vessel points at blur 1 mm; the update then met gaps of -3,000 eps, lowering those rows
-left whole columns with kernel entries that underflow to 0, and the next g-update took log 0.)
+which is the log-domain update of :mod:`RobotSlicer.Logic.ot.matching` restricted to the support. The potentials
+are re-absorbed whenever they move by more than ``ABSORB * eps``, so that the scalings stay far from overflow.
+
+**Validity of the support (invariant).** The support stays exact for the truncated problem while every pair
+outside it still has a gap above ``truncation * eps``. Those pairs had a gap above ``(truncation + slack) eps^b``
+when it was built, so it is enough that::
+
+    max(f - f^b) + max(g - g^b) <= (truncation + slack) eps^b - truncation * eps       (validity)
+
+checked after every iteration in O(N + M) (:meth:`_Level.valid_for`, with ``f^b, g^b`` the references of the
+support, which :meth:`_Level.update` keeps sufficient). During the iterations the support is updated once the test
+fails by more than ``LAG * eps``; when the iterations end it must hold exactly, so the potentials returned are those
+of a support that misses no pair above the truncation. An update re-queries only the rows and columns that moved
+and adds their new pairs; it never removes pairs, so no row or column becomes empty. Checking at every iteration
+matters: a truncated problem left to iterate on a stale support can drift far from the full one (pieces of the
+clouds cut off from the mass they must exchange), until kernel entries underflow.
 
 **Multiscale epsilon-scaling.** Levels ``sigma_l = blur 2^l`` from about the diameter down: on each, both clouds are
-replaced by the mass-weighted centroids of a regular grid of cell ``2 sigma_l`` (few points, few pairs) and solved at
-``eps = sigma_l^2``; the potentials move to the next finer level by one Sinkhorn update at the finer eps against
-the coarse measures, evaluated at the finer points (:func:`_refine`). At ``eps = blur^2``
-the full clouds iterate until the marginal residual of :func:`RobotSlicer.Logic.ot.matching.marginal_residual` is below
-``tol``.
+replaced by the mass-weighted centroids of a regular grid of cell ``2 sigma_l`` (few points, few pairs) and solved
+at ``eps = sigma_l^2`` with the looser ``COARSE_TRUNCATION`` (they only provide starting potentials); the potentials
+move to the next finer level by one Sinkhorn update at the finer ``eps`` against the coarse measures, evaluated at
+the finer points (:func:`_refine`). At ``eps = blur^2`` the full clouds iterate until the marginal residual of
+:func:`RobotSlicer.Logic.ot.matching.marginal_residual` is below ``tol``.
 
-**Acceleration.** Balanced Sinkhorn at small eps converges slowly: on lung vessel clouds at blur 1 mm the residual
-decays from 7.5e-3 to only 4.7e-3 between iterations 200 and 2,000 (10k points; weakly coupled vessel pieces
-exchange mass through exponentially small kernel entries; over-relaxation with a fixed omega in (1, 2) barely
-helps). The iterations are therefore Anderson-accelerated (:class:`Anderson`): about 40-70 iterations per level
-reach 1e-3.
+**Acceleration.** Balanced Sinkhorn at small ``eps`` converges slowly: weakly coupled pieces of the clouds exchange
+mass through exponentially small kernel entries, and over-relaxation with a fixed omega in (1, 2) does not remove
+that. The iterations are therefore Anderson-accelerated (:class:`Anderson`, with a restart safeguard).
 
-**Cell corrections.** Anderson too stalls where mass must travel between weakly coupled pieces of the clouds. On the
-first 5,000 points of the shared pair, the moving cloud's left lung holds 9.9e-4 more of the mass than the fixed
-cloud's, and that mass can only cross on pairs of 74 mm and more (C > 2,700 eps at blur 1 mm). The residual is at
-least twice the error of the net flow between the lungs, a mode that Sinkhorn's local updates move by a fraction of
-about (flow between the lungs) / (mass of a lung) ~ 1e-3 per iteration: the residual sat at 1.5e-3 and 1.1e-3 on
-the levels of sigma 4 and 2 (83 iterations, and 100: the cap), and at 1.35e-3 on the full clouds for hundreds of
-iterations (600-700 in all, with the support updates' exact timing).
-The same clouds with the lungs' masses made equal converge in 52, with twice the imbalance in 78; the first 2,000
-points (imbalance 5.2e-4 < tol / 2) in 79, but in 831 once made equal (then a flow that the coarse levels set up must
-be undone), 84 with twice the imbalance. When balanced iterations did not
-halve their residual over ``STALL`` iterations, the potentials are therefore corrected by the shifts, constant on
-the cells of a grid of ``CELL`` sigma, that maximise the dual objective over that subspace
+**Cell corrections.** Anderson too stalls where mass must travel between weakly coupled pieces of the clouds (e.g.
+a small mass imbalance between the two lungs, which can cross only on pairs far apart in units of ``eps``): that
+mode moves by a fraction of about (flow between the pieces) / (mass of a piece) per iteration. When balanced
+iterations do not halve their residual over ``STALL`` iterations, the potentials are corrected by the shifts,
+constant on the cells of a grid of ``CELL`` sigma, that maximise the dual objective over that subspace
 (:meth:`_Level.cell_correction`): a small concave problem on the plan summed over the cells, solved by Newton
-(:func:`cell_scaling`) -- a two-level (aggregation) correction of the modes that the local updates hardly move.
-Fine (coarse) iterations on the first 2,000, 3,000, 5,000, 8,000, 10,000, 20,000 points: 79 (151) 70 (152)
-687 (217) 66 (123) 58 (171) 69 (134) -> 79 (151) 70 (152) 45 (202) 66 (123) 56 (171) 69 (134) with 0 0 2 0 1 0
-corrections (first 5,000 points: 1.2-1.35 -> 0.4 s); the 10k-60k bench clouds do not stall (50 50 53, unchanged).
-On the first 5,000 points the corrections fire on the coarse levels, and the full clouds, refined from converged
-potentials, then need none (with ``STALL`` 20, the six variants of the lungs' masses above took 43-75 fine
-iterations).
+(:func:`cell_scaling`) -- a two-level (aggregation) correction of the modes that the local updates hardly move. The
+correction does not change the fixed point, only how fast it is reached; shifts are bounded by ``CELL_SHIFT * eps``.
 
 **Memory order.** Both clouds are solved sorted along a Z-order curve (:func:`spatial_order`) and the results
 mapped back: the kernel's columns of a row, and the rows of a column, are then neighbours in memory, which keeps the
-gathers of the sparse products and of the support builds in cache (the shared pair with its jittered copies lists
-every point twice, 30,000 apart). The stored pairs are kept in canonical CSR order by a two-pass counting sort
-(:func:`_csr_order`).
+gathers of the sparse products and of the support builds in cache. The stored pairs are kept in canonical CSR order
+(by row, then column) by a two-pass counting sort (:func:`_csr_order`), so the result does not depend on the order
+in which pairs were found.
 
-A problem whose support is not sparse (blur comparable to the clouds, see ``max_pairs_per_point``) raises
-:class:`SparseUnavailableError`; the matching layer then falls back to an exact backend.
-
-Everything here runs in float64 numpy without autograd; the differentiable reductions on the final support are the
-torch functions at the end of the module.
+A problem whose support is not sparse (blur comparable to the clouds: more than ``max_pairs_per_point`` pairs per
+point or ``DENSE_FRACTION`` of all pairs) raises :class:`SparseUnavailableError`; the matching layer then falls back
+to an exact backend.
 """
 
 from __future__ import annotations
@@ -96,65 +93,72 @@ from .support_index import BLOCK, BlockIndex, cell_index, indexed_pairs, joined
 
 log = logging.getLogger(__name__)
 
-#: Pairs with ``C - f' - g' > TRUNCATION * eps`` are dropped (relative weight below exp(-14) = 8e-7).
+#: Pairs with ``C - f' - g' > TRUNCATION * eps`` are dropped: each weighs less than exp(-14) = 8e-7 of a uniform
+#: share of the plan, far below any useful ``tol``. Larger values keep more pairs (the support's radius grows as
+#: ``sqrt(TRUNCATION + SLACK + log N)``, its number of pairs as the cube of that); below about 7 a dropped pair may
+#: weigh 1e-3 of a uniform share, the order of a typical ``tol``.
 TRUNCATION = 14.0
 #: The same on the coarse levels (relative weight below exp(-5) = 7e-3), which only give the next level its
 #: starting potentials: the full clouds at the target eps keep TRUNCATION, so the potentials returned are those of
-#: the same truncated problem; the coarse supports of vessel clouds hold 60-130 pairs per point at TRUNCATION.
+#: the same truncated problem whatever this value; it trades the coarse levels' cost against the quality of the
+#: start (between about 3 and TRUNCATION).
 COARSE_TRUNCATION = 5.0
-#: Extra margin, in units of eps, with which a support is built so that it survives small potential updates
-#: (60k vessel points, blur 1 mm: 2 4 6 8 12 -> 10.3 12.7 11.1 8.5 9.6 s, 3 or 2 fine supports of 2.9-4.9M pairs).
+#: Extra margin, in units of eps, with which a support is built, so that it stays valid while the potentials move
+#: by up to this much (the validity test of the module docstring). Any value >= 0 gives the same answer: larger
+#: ones mean a larger support (more work per iteration), smaller ones more support updates.
 SLACK = 8.0
 #: Extra margin, in units of eps, of the fixed points kept near each cube of moving points by the support's query
-#: index (:class:`BlockIndex`), which serves the later updates until the potentials moved by more (60k vessel
-#: points, blur 1 mm, 7 fine updates: 60 100 150 -> 2 0 0 index rebuilds, updates 1.5 0.9 0.8 s, with larger trees).
+#: index (:class:`BlockIndex`): the index serves the later support updates until the potentials move by more, then
+#: it is rebuilt. Correctness does not depend on it; larger values mean larger KD-trees and fewer rebuilds.
 INDEX_SLACK = 100.0
-#: Above this many kept pairs per point the plan is "not sparse": use an exact backend.
+#: Above this many kept pairs per point the plan is "not sparse": use an exact backend (the support's memory and
+#: the sparse products' cost then exceed those of a dense or KeOps reduction).
 MAX_PAIRS_PER_POINT = 500
 #: ... or more than this fraction of all N x M pairs.
 DENSE_FRACTION = 0.25
 #: During the iterations the support is updated once the potentials exceed its validity bound by LAG * eps: the
-#: pairs it misses then still have C - f' - g' > (TRUNCATION - LAG) eps (at most a uniform share of their row);
-#: when the iterations end the bound itself must hold (60k vessel points, blur 1 mm: 0 4 8 14 30 -> 52 14 11 7 5
-#: fine updates, 53 fine iterations, 14.2 8.2 9.9 7.5 8.0 s; 20k: 64 13 8 6 3 updates, 64 66 63 69 91 iterations).
+#: pairs it misses then still have ``C - f' - g' > (TRUNCATION - LAG) eps``, at most a uniform share of the plan,
+#: as long as LAG <= TRUNCATION; when the iterations end the bound itself must hold. Between 0 (update at every
+#: violation) and TRUNCATION: larger values mean fewer updates, on a support less exact in the meantime.
 LAG = 14.0
-#: Rows or columns whose smallest gap is below -OVERSHOOT eps have their potential lowered (stale restarts).
+#: Rows or columns whose smallest gap is below -OVERSHOOT eps have their potential lowered (stale restarts): their
+#: kernel entries would exceed e^OVERSHOOT, which stays far from float64 overflow (e^709) together with the
+#: scalings' e^ABSORB, and no converged plan has a gap that low.
 OVERSHOOT = 100.0
 #: Potentials are re-absorbed into the kernel when they moved by more than ABSORB * eps (checked before each
 #: half-step: an extrapolated f can jump), so that the scalings ``exp((f - f^b) / eps)`` stay far from float64
-#: overflow (e^709); each absorption costs a pass over all pairs and merges the pending ones (60k vessel points,
-#: blur 1 mm: 30 -> 100, fine absorptions of ~80 ms each 5 -> 1, sparse_potentials 4.90 -> 4.47 s in one process;
-#: without the check before the g-update the demo's first matchings overflowed and fell back to KeOps).
+#: overflow (e^709). Each absorption costs a pass over all pairs and merges the pending ones; smaller values
+#: absorb more often, values near 700 risk overflow.
 ABSORB = 100.0
-#: The extrapolation to a finer level sums over the coarse pairs with gap below EXTEND * eps (weight > 2e-9).
+#: The extrapolation to a finer level sums over the coarse pairs with gap below EXTEND * eps (the pairs left out
+#: weigh less than exp(-20) = 2e-9 of a uniform share; each coarse cell also keeps its best pair).
 EXTEND = 20.0
-#: Iterates kept by the Anderson acceleration of the Sinkhorn iterations (0: plain Sinkhorn).
+#: Iterates kept by the Anderson acceleration of the Sinkhorn iterations (0: plain Sinkhorn). A few to ten: each
+#: one costs two (N,) columns of memory and dot products per iteration, and long histories make the least-squares
+#: problem ill-conditioned.
 MEMORY = 8
-#: The acceleration restarts when the marginal residual exceeds this factor times the best one reached.
+#: The acceleration restarts when the marginal residual exceeds this factor times the best one reached (> 1: a
+#: bad extrapolation then costs one iteration).
 RESTART = 2.0
 #: Eigenvalues of the acceleration's Gram matrix below this fraction of the largest are dropped (its entries are
 #: rounded to about 1e-16 of the largest; 1e-14 ~ singular values of the differences below 1e-7 of the largest).
 GRAM_CUTOFF = 1e-14
-#: Most Sinkhorn iterations per coarse level.
+#: Most Sinkhorn iterations per coarse level (each also stops at ``tol``; a coarse level only gives a start).
 COARSE_ITER = 100
 #: Balanced iterations whose residual did not halve over the last STALL iterations get a cell correction
-#: (:meth:`_Level.cell_correction`; fine iterations on the first 2,000 / 5,000 points of the shared pair: 10 20 30 40
-#: -> 58/48 66/43 82/44 79/45; with 10 it fires on the 60k bench clouds too, 53 -> 55 fine and 106 -> 117 coarse
-#: iterations. A correction costs about as much as 4-8 fine iterations (0.2-0.4 s on 10k-20k points), and at 20 or
-#: 30 it also fired on problems that converge anyway: on the first 2,000 / 3,000 / 8,000 / 10,000 / 20,000 points
-#: 20 30 40 -> 3/1/1/3/2, 2/0/1/1/1 and 0/0/0/1/0 corrections, with about the same iteration counts).
+#: (:meth:`_Level.cell_correction`). A correction costs a few fine iterations; small values fire it on problems
+#: that would converge anyway, large ones wait longer on a stalled one. The fixed point does not depend on it.
 STALL = 40
-#: Edge of the cells of that correction, in units of the level's sigma (first 5,000 points: 2 4 8 16 -> 94 43 109
-#: 466 fine iterations: the potentials must ramp across a lung, which cells of a few sigma follow; constant shifts
-#: on larger cells misplace the mass at their borders).
+#: Edge of the cells of that correction, in units of the level's sigma: the corrected potentials are piecewise
+#: constant shifts, which must follow the potentials' ramps across a lung (cells of a few sigma); constant shifts
+#: on larger cells misplace the mass at their borders, smaller cells make the Newton problem larger.
 CELL = 4.0
 #: Trust region of a cell correction: largest shift of a cell's potential, in units of eps, so that the kernel of
-#: the pairs a support update then adds stays far from overflow (first 5,000 points: 4 8 14 30 60 -> 225 115 59 43 43
-#: fine iterations; unbounded, shifts of 500 eps overflowed it at sigma 2).
+#: the pairs a support update then adds stays far from overflow (well below ABSORB).
 CELL_SHIFT = 30.0
 #: Newton iterations of a cell correction, and the relative tolerance and most iterations of the conjugate gradients
-#: of each Newton step (inexact Newton: 5, 1e-2, 100 or 10, 1e-4, 500 give the same iteration counts within 2; the
-#: first costs 0.4 s on the 7,430 x 7,487 cells of the first 20,000 points, the time of about 4 fine iterations).
+#: of each Newton step (inexact Newton: the correction is a better start for the Sinkhorn iterations that follow,
+#: not an answer, so a loose solve is enough).
 NEWTON_ITER = 5
 CG_TOL = 1e-2
 CG_ITER = 100
@@ -199,7 +203,8 @@ def _indptr(rows: np.ndarray, n: int) -> np.ndarray:
 def _counting_sort(keys: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray]:
     """The stable permutation that sorts ``keys`` (integers in ``[0, size)``) and the start of each key's run
     (``size + 1`` offsets): one counting sort, scipy's CSR -> CSC conversion of the matrix with one entry per key
-    (which lists the entries of each column by increasing row). A comparison sort of 4M keys costs ~4x more."""
+    (which lists the entries of each column by increasing row): O(n + size), where a comparison sort is
+    O(n log n)."""
     count = len(keys)
     index = np.int32 if max(count, size) < 2**31 - 1 else np.int64
     one_per_row = scipy.sparse.csr_matrix((np.ones(count, bool), keys.astype(index, copy=False),
@@ -386,8 +391,8 @@ class _Level:
     def _insert(self, i: np.ndarray, j: np.ndarray, gap: np.ndarray, f: np.ndarray, g: np.ndarray, eps: float
                 ) -> tuple[np.ndarray, np.ndarray]:
         """Add the pairs ``(i, j)`` (not stored yet) with their gaps at ``(f, g)`` to the pending pairs, which the
-        mat-vecs add to the stored ones until :meth:`merge` moves them into the CSR arrays (inserting into the
-        arrays of millions of pairs at every update cost ~0.05 s each time on 60k points); returns ``(f, g)``
+        mat-vecs add to the stored ones until :meth:`merge` moves them into the CSR arrays (an insertion into the
+        arrays of all stored pairs at every update would copy them all each time); returns ``(f, g)``
         lowered where they overshoot on the new pairs (:meth:`_lower_overshoot`). The kernel of the new pairs is
         taken at the absorbed potentials ``(f^b, g^b)`` like the stored ones, so that the scalings
         ``exp((f - f^b) / eps)`` stay valid for all of them."""
@@ -469,7 +474,7 @@ class _Level:
     def _set_kernel(self, values: np.ndarray) -> None:
         """The kernel: CSR with the stored pairs' structure, and its transpose as a CSR matrix of its own (the
         column sums of :meth:`col_sums` are then a gather per fixed point, as the row sums are: scipy's product with
-        the transposed view scatters into the output and costs about three times as much)."""
+        the transposed view scatters into the output, which is slower)."""
         self.kernel = scipy.sparse.csr_matrix((values, self.cols, self.indptr), shape=(len(self.p), len(self.q)))
         self.kernel_t = scipy.sparse.csr_matrix((values[self.by_col], self.rows_t, self.indptr_t),
                                                 shape=(len(self.q), len(self.p)))
@@ -566,7 +571,7 @@ class _Level:
 
     def g_update(self, f: np.ndarray, g: np.ndarray, eps: float, lam: float) -> np.ndarray:
         """``g_j <- lambda g^b_j - lambda eps log sum_i K_ij alpha_i u_i`` at ``f``, rebased first: an extrapolated
-        or corrected ``f`` can jump by hundreds of eps (the demo's first matchings overflowed without it)."""
+        or corrected ``f`` can jump by hundreds of eps, and the scalings ``exp((f - f^b) / eps)`` would overflow."""
         self.rebase(f, g, eps)
         return lam * (self.gb - eps * np.log(self.col_sums(f)))
 
@@ -821,7 +826,7 @@ def sparse_potentials(
     gap = cost - (f + eps * fine.log_a)[pair_rows] - (g + eps * fine.log_b)[pair_cols]
     keep = gap <= (truncation + fine.log_size) * eps
     rows, cols, gap = order_p[pair_rows[keep]], order_q[pair_cols[keep]], gap[keep]
-    del fine, keep  # its pairs, kernel and query index (~60 bytes per stored pair) before the plan is built
+    del fine, keep  # its pairs, kernel and query index (several arrays per stored pair) before the plan is built
     support = _support_with_plan(rows, cols, gap, n, m, eps, float(alpha.sum() * beta.sum()))
     f_out, g_out = np.empty(n), np.empty(m)
     f_out[order_p], g_out[order_q] = f, g
@@ -861,8 +866,8 @@ def _refine(level: _Level, f: np.ndarray, g: np.ndarray, coarse: tuple[Grid, Gri
 
     over the coarse cells that carry mass for the coarse cell of ``x`` (or ``y``): gap below ``EXTEND`` times the
     coarse eps, and at least the pair of smallest gap. Taking the finer ``eps`` matters: the potentials carry terms
-    of the order of ``eps log(mass)``, and extrapolating at the coarse one leaves ``f + g`` about 24 eps too high on
-    60k-point vessel clouds (plan masses of e^24 at the start, and a support 2.6 times larger than needed).
+    of the order of ``eps log(mass)``, and extrapolating at the coarse one leaves ``f + g`` many finer eps too high
+    (plan masses far above the marginals at the start, and a support larger than needed).
     """
     level.merge()  # the pairs added by its support updates join the CSR arrays read here
     lam = 1.0 if level.rho is None else 1.0 / (1.0 + eps / level.rho)
@@ -935,7 +940,7 @@ def softmax_matching(support: Support, p: torch.Tensor, q: torch.Tensor, h: torc
                      values: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """``lse_i`` of :func:`logsumexp_cost` and the softmax average
     ``sum_{j in support(i)} exp(h_j - |p_i - q_j|^2 / (2 eps) - lse_i) values_j``, shape (N, K), from one
-    evaluation of the logits (they cost ~0.1 s on the 2.6M pairs of 60k vessel points). Differentiable."""
+    evaluation of the logits (their cost dominates on large supports). Differentiable."""
     t = _logits(support, p, q, h, eps)
     lse = _row_logsumexp(support, t)
     weight = torch.exp(t - lse[support.rows])
@@ -947,7 +952,7 @@ def plan_matching(support: Support, values: torch.Tensor) -> tuple[torch.Tensor,
     """Without gradients, from the plan stored on the support: the row masses ``w_i = sum_j pi_ij`` and the
     averages ``sum_j pi_ij values_j / w_i`` (the barycentres of Eq. ``robot_matching`` for ``values = y``; 0 on rows
     without pairs, as :func:`softmax_matching`), in the dtype and on the device of ``values`` (one sparse product
-    instead of the logits of every kept pair: 60k vessel points, 2.6M pairs, ~0.3 s less)."""
+    instead of the logits of every kept pair)."""
     average = support.weights @ values.detach().double().cpu().numpy()
     return (torch.as_tensor(support.mass, dtype=values.dtype, device=values.device),
             torch.as_tensor(average, dtype=values.dtype, device=values.device))

@@ -32,16 +32,14 @@ BLOCK = 40.0
 BLOCK_MIN_POINTS = 5000
 #: A cube of the support query whose potential, after its own quadratic fit, still spreads over more than
 #: SPLIT_SPREAD times the bound is halved along every axis (when it holds at least SPLIT_MIN_POINTS moving points):
-#: lifted coordinates spread that widely make the KD-trees visit tens of times more pairs than they return (60k
-#: vessel points, blur 1 mm, 40 mm cubes: spreads of 108 mm^2 (median) to 328 (p90) for a bound of 33; the full
-#: query 1.1-1.5 -> 0.5 s, the index 0.5-0.7 -> 0.9-1.1 s at 256 points). Each part costs its own fit and trees, so
-#: small cubes are left whole (sparse_potentials, 30k / 60k points, medians in one process: SPLIT_MIN_POINTS 256
-#: 2.02 / 5.53 s, 1024 1.86 / 5.13 s, 2048 1.98 / 5.44 s, 4096 1.94 / 5.83 s; SPLIT_SPREAD 4 instead of 2: no gain).
+#: lifted coordinates spread that widely make the KD-trees visit many more pairs than they return. Each part costs
+#: its own fit and trees, so small cubes are left whole. Both only trade time: the pairs found are exactly the same
+#: for any values (SPLIT_SPREAD > 1; SPLIT_MIN_POINTS from a few hundred to a few thousand).
 SPLIT_SPREAD = 2.0
 SPLIT_MIN_POINTS = 1024
 #: Points per leaf of the KD-trees of the support queries: the dual-tree search of a fixed radius that holds tens of
-#: pairs per point is cheaper with larger leaves than scipy's 16 (60k vessel points, blur 1 mm, fine support of
-#: 4.1M pairs: 16 32 64 128 256 -> 2.2 1.7 1.5 1.4 1.5 s).
+#: pairs per point is cheaper with leaves larger than scipy's default of 16 (fewer nodes visited per pair found);
+#: the pairs are the same for any leaf size.
 LEAFSIZE = 64
 
 
@@ -60,7 +58,7 @@ def _affine_change_of_variables(p: np.ndarray, q: np.ndarray, fp: np.ndarray, gq
     With features (D > 3: positions first, then feature coordinates) the fit and the change of variables act on the
     positions only, the feature coordinates pass through unchanged -- still exact, since the cost is the sum of the
     two parts. A fit in all D coordinates is degenerate there (the squares of the direction embedding of
-    :mod:`~RobotSlicer.Logic.ot.features` sum to a constant, like the fit's constant term) and made 3,000-point affine
+    :mod:`~RobotSlicer.Logic.ot.features` sum to a constant, like the fit's constant term), which can make affine
     re-matchings with features diverge; the features span a few mm, so their trend in the lifted coordinates is small.
     """
     if p.shape[1] > 3:
@@ -175,8 +173,8 @@ class BlockIndex:
     r"""Lifted KD-trees of the support query (support), built once for reference potentials ``(fp0, gq0)``: they
     give all its pairs (:meth:`pairs`), then those of any moving or fixed points at later potentials
     (:meth:`query_rows`, :meth:`query_cols`: the support updates of :meth:`_Level.update`, which query a few hundred
-    scattered points; one query of them all had lifted radii of ~80 mm and built a tree of every point of the other
-    cloud each time).
+    scattered points; a single query of such scattered points would have large lifted radii and would need a tree
+    of every point of the other cloud each time).
 
     The moving points are split into cubes of edge ``block`` (feature units; one cube when there are fewer than
     ``BLOCK_MIN_POINTS``), each with its own affine change of variables (:func:`_affine_change_of_variables`): a
@@ -185,7 +183,7 @@ class BlockIndex:
     with ``|q^_j - box|^2 / 2 - g~0_j <= bound + max f~0 + slack`` in the global variables, then in its own (exact in
     any variables, since ``gap_ij >= |q^_j - box|^2 / 2 - f~_i - g~_j``); it holds a tree of its moving points
     lifted at ``f~0`` and trees of its fixed points lifted at ``g~0``: of those within ``bound`` for :meth:`pairs`
-    (the slack's extra points made the full query ~0.5 s slower on 60k vessel points), of all for the row queries.
+    (the slack's extra points would only slow the full query down), of all for the row queries.
     At potentials ``(fp, gq)`` the gaps change by ``-(dfp_i + dgq_j)``, so the points not kept stay above ``bound``
     while ``dfp_i + dgq_j <= slack`` (else the queries return None), and a point lifted at the new potentials is
     queried against the stored tree of the other side with the radius widened by the largest change on that side:

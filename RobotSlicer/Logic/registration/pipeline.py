@@ -64,12 +64,13 @@ class RegistrationOptions:
 
     ``blur``/``reach``: RobOT scales of the pre-alignment, ``robot-raw`` and the LDDMM matchings (``reach=None``:
     balanced). ``blur=None`` follows the paper's heuristic, blur = average sampling distance: the mean
-    nearest-neighbour distance of the moving points used for matching, at least 1 mm (about 1 mm for 60k-point
-    lungs, the paper's value). ``iterations``: most re-matchings of the rigid and affine models; they stop earlier
-    when no moving point moves by more than ``settle_mm`` between two rounds; ``refine_reach`` (None: none): once
-    settled, the rigid and affine models go on matching at this reach, as many rounds again. ``spline_reaches``: one
-    ``srobot-spline`` pass per entry, each at that reach (None: balanced); ``lddmm_reaches``: likewise one LDDMM
-    momentum refit per entry (may be empty); see the module docstring for all three.
+    nearest-neighbour distance of the moving points used for matching, at least 1 mm (about the particle spacing:
+    1 mm for the default particles, the paper's value). ``iterations``: most re-matchings of the rigid and affine
+    models; they stop earlier when no moving point moves by more than ``settle_mm`` between two rounds;
+    ``refine_reach`` (None: none): once settled, the rigid and affine models go on matching at this reach, as many
+    rounds again. ``spline_reaches``: one ``srobot-spline`` pass per entry, each at that reach (None: balanced);
+    ``lddmm_reaches``: likewise one LDDMM momentum refit per entry (may be empty); see the module docstring for all
+    three.
     ``max_points``: the matching uses a seeded random subset of at most this many points of each cloud (None: all);
     the transform is applied to every point. ``kernel``: the spline and LDDMM kernel. ``lddmm``: the momentum
     solver; ``lddmm_control`` control points and ``lddmm_fit_points`` data points (None: all) for the LDDMM fit;
