@@ -61,7 +61,7 @@ a small mass imbalance between the two lungs, which can cross only on pairs far 
 mode moves by a fraction of about (flow between the pieces) / (mass of a piece) per iteration. When balanced
 iterations do not halve their residual over ``STALL`` iterations, the potentials are corrected by the shifts,
 constant on the cells of a grid of ``CELL`` sigma, that maximise the dual objective over that subspace
-(:meth:`_Level.cell_correction`): a small concave problem on the plan summed over the cells, solved by Newton
+(:meth:`_Sinkhorn.cell_correction`): a small concave problem on the plan summed over the cells, solved by Newton
 (:func:`cell_scaling`) -- a two-level (aggregation) correction of the modes that the local updates hardly move. The
 correction does not change the fixed point, only how fast it is reached; shifts are bounded by ``CELL_SHIFT * eps``.
 
@@ -146,7 +146,7 @@ GRAM_CUTOFF = 1e-14
 #: Most Sinkhorn iterations per coarse level (each also stops at ``tol``; a coarse level only gives a start).
 COARSE_ITER = 100
 #: Balanced iterations whose residual did not halve over the last STALL iterations get a cell correction
-#: (:meth:`_Level.cell_correction`). A correction costs a few fine iterations; small values fire it on problems
+#: (:meth:`_Sinkhorn.cell_correction`). A correction costs a few fine iterations; small values fire it on problems
 #: that would converge anyway, large ones wait longer on a stalled one. The fixed point does not depend on it.
 STALL = 40
 #: Edge of the cells of that correction, in units of the level's sigma: the corrected potentials are piecewise
@@ -271,22 +271,28 @@ def grid_clusters(points: np.ndarray, mass: np.ndarray, cell: float, origin: np.
 
 # ------------------------------------------------------------------------------------------------------ solver
 class _Level:
-    """The truncated kernel of one (moving level, fixed level) pair and its Sinkhorn iterations (float64 numpy).
+    """The truncated kernel of one (moving level, fixed level) pair (float64 numpy): the data the iterations of
+    :class:`_Sinkhorn` run on.
 
-    ``block``: the edge (feature units) of the cubes of the support's query index (:class:`BlockIndex`).
+    It holds the support (the stored pairs in canonical CSR order, their costs, the column-order permutation, and
+    the pending pairs of the support updates), the kernel at the absorbed potentials ``(f^b, g^b)`` with its
+    transpose, the references of the validity test (:meth:`valid_for`), and the query index that finds new pairs.
+    Its operations keep the invariant of the module docstring: :meth:`build` and :meth:`update` make the support
+    valid for given potentials, :meth:`absorb` / :meth:`rebase` fold potentials into the kernel, and
+    :meth:`row_sums` / :meth:`col_sums` are the sparse products of the Sinkhorn updates. No solver policy lives
+    here. ``block``: the edge (feature units) of the cubes of the support's query index (:class:`BlockIndex`).
     """
 
-    def __init__(self, p: np.ndarray, q: np.ndarray, a: np.ndarray, b: np.ndarray, rho: float | None,
-                 truncation: float, max_pairs: int, block: float = BLOCK) -> None:
-        self.p, self.q, self.a, self.b, self.rho = p, q, a, b, rho
+    def __init__(self, p: np.ndarray, q: np.ndarray, a: np.ndarray, b: np.ndarray, truncation: float,
+                 max_pairs: int, block: float = BLOCK) -> None:
+        self.p, self.q, self.a, self.b = p, q, a, b
         self.truncation, self.max_pairs, self.block = truncation, max_pairs, block
         # log-masses of the truncation test: pi_ij / alpha_i = exp(-gap_ij / eps) / alpha_i with
         # gap = C - f - eps log alpha - g - eps log beta; log(max(N, M)) makes the test relative to a uniform share
         self.log_a = np.log(np.maximum(a / a.sum(), 1e-300))
         self.log_b = np.log(np.maximum(b / b.sum(), 1e-300))
         self.log_size = math.log(max(len(a), len(b)))
-        self.rebuilds = self.updates = self.index_builds = self.cell_corrections = 0
-        self._cells: dict[float, tuple[np.ndarray, np.ndarray]] = {}  # cell of each point, by eps
+        self.rebuilds = self.updates = self.index_builds = 0
 
     # ------------------------------------------------------------------ kernel
     def build(self, f: np.ndarray, g: np.ndarray, eps: float) -> tuple[np.ndarray, np.ndarray]:
@@ -485,7 +491,7 @@ class _Level:
         drift = float((f - self.f_built).max() + (g - self.g_built).max())
         return drift <= self.built_margin - self.truncation * eps + lag
 
-    # -------------------------------------------------------------- iterations
+    # ---------------------------------------------------------------- products
     def row_scaling(self, f: np.ndarray) -> np.ndarray:
         """``alpha_i u_i = alpha_i exp((f_i - f^b_i) / eps)``."""
         return self.a * np.exp((f - self.fb) / self.eps)
@@ -506,11 +512,41 @@ class _Level:
         sums = self.kernel_t @ scaled
         return sums + self.pending_kernel.T @ scaled if self.pending[0].size else sums
 
+    def rebase(self, f: np.ndarray, g: np.ndarray, eps: float) -> None:
+        """Absorb ``(f, g)`` into the kernel once either moved by more than ``ABSORB * eps`` from the absorbed
+        potentials, so that the scalings ``exp((f - f^b) / eps)`` of the next sums stay far from overflow."""
+        if max(np.abs(f - self.fb).max(), np.abs(g - self.gb).max()) > ABSORB * eps:
+            self.absorb(f, g, eps)
+
+    def cell_plan(self, f: np.ndarray, g: np.ndarray, rows: np.ndarray, cols: np.ndarray, n_rows: int,
+                  n_cols: int) -> scipy.sparse.coo_matrix:
+        """The plan ``pi_ij = alpha_i u_i K_ij beta_j v_j`` at ``(f, g)`` summed over cells of the points:
+        ``P_kl = sum_{i: rows_i = k, j: cols_j = l} pi_ij`` (``n_rows`` x ``n_cols``, every pair of the support,
+        the pending ones merged first)."""
+        self.merge()  # the pending pairs of the support updates into the kernel read here
+        # P = R diag(alpha u) K diag(beta v) C
+        scaled_rows = scipy.sparse.csr_matrix((self.row_scaling(f), (rows, np.arange(len(f)))), shape=(n_rows, len(f)))
+        scaled_cols = scipy.sparse.csr_matrix((self.col_scaling(g), (np.arange(len(g)), cols)), shape=(len(g), n_cols))
+        return (scaled_rows @ self.kernel @ scaled_cols).tocoo()
+
+
+class _Sinkhorn:
+    """The Sinkhorn iterations of one level, on its truncated kernel (:class:`_Level`), and the policy around them:
+    when to update or rebuild the support (``LAG``), the :class:`Anderson` acceleration and its restarts, the
+    detection of stalled balanced iterations (``STALL``) and their cell corrections (``CELL``, ``CELL_SHIFT``).
+    ``rho``: ``tau^2`` (None: balanced)."""
+
+    def __init__(self, level: _Level, rho: float | None) -> None:
+        self.level, self.rho = level, rho
+        self.cell_corrections = 0
+        self._cells: dict[float, tuple[np.ndarray, np.ndarray]] = {}  # cell of each point, by eps
+
     def residual(self, f: np.ndarray, sums: np.ndarray) -> float:
         """:func:`RobotSlicer.Logic.ot.matching.marginal_residual` of the truncated plan."""
-        row = self.row_scaling(f) * sums
-        target = self.a if self.rho is None else self.a * np.exp(-f / self.rho)
-        return float(np.abs(row - target).sum() / self.a.sum())
+        level = self.level
+        row = level.row_scaling(f) * sums
+        target = level.a if self.rho is None else level.a * np.exp(-f / self.rho)
+        return float(np.abs(row - target).sum() / level.a.sum())
 
     def solve(self, f: np.ndarray, g: np.ndarray, eps: float, tol: float, max_iter: int, memory: int
               ) -> tuple[np.ndarray, np.ndarray, float, int]:
@@ -518,33 +554,34 @@ class _Level:
 
         The support is built from the starting potentials and checked after every iteration; once the potentials
         exceed its validity bound by ``LAG * eps`` -- when the iterations end, as soon as they exceed it -- it is
-        updated (:meth:`update`; rebuilt when that would exceed the size limit), at most once per iteration, so that
-        the potentials returned are always those of a valid support.
+        updated (:meth:`_Level.update`; rebuilt when that would exceed the size limit), at most once per
+        iteration, so that the potentials returned are always those of a valid support.
         The iterations are accelerated by :class:`Anderson` with ``memory`` past iterates (0: plain Sinkhorn); an
         update only adds pairs below the margin, which leaves the fixed-point map of the iterations unchanged up to
         their tiny weights, so the history is kept (a rebuild resets it). Balanced iterations whose residual did not
         halve over the last ``STALL`` ones get a cell correction (:meth:`cell_correction`; not with ``memory`` 0,
         plain Sinkhorn), which restarts the acceleration. The pairs added by the updates may still be pending on
-        return (:meth:`all_pairs` lists them all; :meth:`merge` moves them into the CSR arrays).
+        return (:meth:`_Level.all_pairs` lists them all; :meth:`_Level.merge` moves them into the CSR arrays).
         """
-        f, g = self.build(f, g, eps)
+        level = self.level
+        f, g = level.build(f, g, eps)
         lam = 1.0 if self.rho is None else 1.0 / (1.0 + eps / self.rho)
         it = 0
-        accel = Anderson(np.sqrt(self.a / self.a.sum()), memory)
+        accel = Anderson(np.sqrt(level.a / level.a.sum()), memory)
         history: list[float] = []  # residuals since the start or the last cell correction
         while True:
-            self.rebase(f, g, eps)
-            sums = self.row_sums(g)
+            level.rebase(f, g, eps)
+            sums = level.row_sums(g)
             residual = self.residual(f, sums)
             if not math.isfinite(residual):
                 raise SparseUnavailableError(f"non-finite marginal residual after {it} iterations at blur "
                                              f"{math.sqrt(eps):.3g}")
             done = residual <= tol or it >= max_iter
-            if not self.valid_for(f, g, eps, 0.0 if done else LAG * eps):
+            if not level.valid_for(f, g, eps, 0.0 if done else LAG * eps):
                 # the potentials left the support's validity bound: update (or rebuild) it, go on with the new one
-                updated = self.update(f, g, eps)
+                updated = level.update(f, g, eps)
                 if updated is None:
-                    updated = self.build(f, g, eps)
+                    updated = level.build(f, g, eps)
                     accel.reset()
                 f, g = updated
                 continue
@@ -558,22 +595,16 @@ class _Level:
                 history = []
                 accel.reset()
                 continue
-            f = accel.step(f, lam * (self.fb - eps * np.log(sums)), residual)
+            f = accel.step(f, lam * (level.fb - eps * np.log(sums)), residual)
             g = self.g_update(f, g, eps, lam)
             it += 1
         return f, g, residual, it
 
-    def rebase(self, f: np.ndarray, g: np.ndarray, eps: float) -> None:
-        """Absorb ``(f, g)`` into the kernel once either moved by more than ``ABSORB * eps`` from the absorbed
-        potentials, so that the scalings ``exp((f - f^b) / eps)`` of the next sums stay far from overflow."""
-        if max(np.abs(f - self.fb).max(), np.abs(g - self.gb).max()) > ABSORB * eps:
-            self.absorb(f, g, eps)
-
     def g_update(self, f: np.ndarray, g: np.ndarray, eps: float, lam: float) -> np.ndarray:
         """``g_j <- lambda g^b_j - lambda eps log sum_i K_ij alpha_i u_i`` at ``f``, rebased first: an extrapolated
         or corrected ``f`` can jump by hundreds of eps, and the scalings ``exp((f - f^b) / eps)`` would overflow."""
-        self.rebase(f, g, eps)
-        return lam * (self.gb - eps * np.log(self.col_sums(f)))
+        self.level.rebase(f, g, eps)
+        return lam * (self.level.gb - eps * np.log(self.level.col_sums(f)))
 
     def cell_correction(self, f: np.ndarray, g: np.ndarray, eps: float) -> tuple[np.ndarray, np.ndarray]:
         r"""Balanced potentials corrected by the best shifts that are constant on the cells of a grid of edge
@@ -586,20 +617,17 @@ class _Level:
         correction of the modes that Sinkhorn's local updates hardly move, the mass that must travel between
         weakly coupled pieces of the clouds (see the module docstring).
         """
+        level = self.level
         cells = self._cells.get(eps)
         if cells is None:
-            origin = np.minimum(self.p.min(0), self.q.min(0))
-            cells = self._cells[eps] = (cell_index(self.p, origin, CELL * math.sqrt(eps)),
-                                        cell_index(self.q, origin, CELL * math.sqrt(eps)))
+            origin = np.minimum(level.p.min(0), level.q.min(0))
+            cells = self._cells[eps] = (cell_index(level.p, origin, CELL * math.sqrt(eps)),
+                                        cell_index(level.q, origin, CELL * math.sqrt(eps)))
         rows, cols = cells
         n_rows, n_cols = int(rows.max()) + 1, int(cols.max()) + 1
-        self.merge()  # the pending pairs of the support updates into the kernel read here
-        # pi_ij = alpha_i u_i K_ij beta_j v_j, summed over the cells: P = R diag(alpha u) K diag(beta v) C
-        scaled_rows = scipy.sparse.csr_matrix((self.row_scaling(f), (rows, np.arange(len(f)))), shape=(n_rows, len(f)))
-        scaled_cols = scipy.sparse.csr_matrix((self.col_scaling(g), (np.arange(len(g)), cols)), shape=(len(g), n_cols))
-        plan = (scaled_rows @ self.kernel @ scaled_cols).tocoo()
-        x, y = cell_scaling(plan.row, plan.col, plan.data, np.bincount(rows, self.a, n_rows),
-                            np.bincount(cols, self.b, n_cols), CELL_SHIFT)
+        plan = level.cell_plan(f, g, rows, cols, n_rows, n_cols)
+        x, y = cell_scaling(plan.row, plan.col, plan.data, np.bincount(rows, level.a, n_rows),
+                            np.bincount(cols, level.b, n_cols), CELL_SHIFT)
         self.cell_corrections += 1
         log.debug("sparse: cell correction on %d x %d cells at sigma %.3g, shifts up to %.3g eps", n_rows, n_cols,
                   math.sqrt(eps), max(np.abs(x).max(), np.abs(y).max()))
@@ -730,7 +758,7 @@ def _columns_dot(columns: np.ndarray, v: np.ndarray) -> np.ndarray:
 class SparseSolution:
     """Converged potentials (float64 numpy), the final support and diagnostics of :func:`sparse_potentials`:
     ``rebuilds`` full support builds, ``updates`` partial ones (:meth:`_Level.update`) and ``corrections`` cell
-    corrections of stalled iterations (:meth:`_Level.cell_correction`), all levels together."""
+    corrections of stalled iterations (:meth:`_Sinkhorn.cell_correction`), all levels together."""
 
     f: np.ndarray
     g: np.ndarray
@@ -775,7 +803,7 @@ def sparse_potentials(
         Raise :class:`SparseUnavailableError` when a support exceeds this many pairs per point.
     memory : int
         Iterates kept by the Anderson acceleration of the Sinkhorn iterations (:class:`Anderson`); 0 for plain
-        Sinkhorn (without the cell corrections of :meth:`_Level.cell_correction` either).
+        Sinkhorn (without the cell corrections of :meth:`_Sinkhorn.cell_correction` either).
     coarse_iter : int
         Most Sinkhorn iterations on each coarse level (each stops earlier at ``tol``).
 
@@ -788,7 +816,7 @@ def sparse_potentials(
     order_p, order_q = spatial_order(p), spatial_order(q)
     p, q, alpha, beta = p[order_p], q[order_q], alpha[order_p], beta[order_q]
     # not sparse: more pairs per point than allowed, or a good part of all pairs (a dense backend is then better)
-    fine = _Level(p, q, alpha, beta, rho, truncation, int(min(max_pairs_per_point * (n + m), DENSE_FRACTION * n * m)))
+    fine = _Level(p, q, alpha, beta, truncation, int(min(max_pairs_per_point * (n + m), DENSE_FRACTION * n * m)))
     levels, rebuilds, updates, corrections, it_coarse = 1, 0, 0, 0, 0
     both = np.vstack([p, q])
     lo = both.min(0)
@@ -799,26 +827,29 @@ def sparse_potentials(
         sigma = blur * 2.0**lv
         gp, gq = grid_clusters(p, alpha, 2 * sigma, lo), grid_clusters(q, beta, 2 * sigma, lo)
         # cubes of the query index in proportion to sigma: the bound grows as sigma^2, the centroids thin out
-        new = _Level(gp.points, gq.points, gp.mass, gq.mass, rho, min(truncation, COARSE_TRUNCATION),
+        new = _Level(gp.points, gq.points, gp.mass, gq.mass, min(truncation, COARSE_TRUNCATION),
                      len(gp.points) * len(gq.points), BLOCK * 2.0**lv)
         if level is None:
             f, g = np.zeros(len(gp.points)), np.zeros(len(gq.points))
         else:
-            f, g = _refine(level, f, g, grids, (gp, gq), p, q, sigma * sigma)
-        f, g, res, its = new.solve(f, g, sigma * sigma, tol, coarse_iter, memory)
+            f, g = _refine(level, rho, f, g, grids, (gp, gq), p, q, sigma * sigma)
+        solver = _Sinkhorn(new, rho)
+        f, g, res, its = solver.solve(f, g, sigma * sigma, tol, coarse_iter, memory)
         log.debug("sparse: level sigma %.3g: %d x %d points, %d iterations, residual %.3g", sigma,
                   len(gp.points), len(gq.points), its, res)
         it_coarse += its
         rebuilds, updates, corrections = (rebuilds + new.rebuilds, updates + new.updates,
-                                          corrections + new.cell_corrections)
+                                          corrections + solver.cell_corrections)
         levels += 1
         level, grids = new, (gp, gq)
+        del solver  # it holds the previous level: freed as soon as the next one is built
     eps = blur * blur
-    f, g = _refine(level, f, g, grids, (None, None), p, q, eps)
+    f, g = _refine(level, rho, f, g, grids, (None, None), p, q, eps)
     del level, grids  # the coarse kernels go before the fine support is built (peak memory)
-    f, g, residual, it = fine.solve(f, g, eps, tol, max_iter, memory)
+    solver = _Sinkhorn(fine, rho)
+    f, g, residual, it = solver.solve(f, g, eps, tol, max_iter, memory)
     rebuilds, updates, corrections = (rebuilds + fine.rebuilds, updates + fine.updates,
-                                      corrections + fine.cell_corrections)
+                                      corrections + solver.cell_corrections)
     log.debug("sparse: %d levels, %d coarse + %d fine iterations, %d fine support updates, %d cell corrections, "
               "residual %.3g", levels, it_coarse, it, fine.updates, corrections, residual)
     # Final support: the pairs within ``truncation`` of the final potentials (what the matching sums over).
@@ -826,7 +857,7 @@ def sparse_potentials(
     gap = cost - (f + eps * fine.log_a)[pair_rows] - (g + eps * fine.log_b)[pair_cols]
     keep = gap <= (truncation + fine.log_size) * eps
     rows, cols, gap = order_p[pair_rows[keep]], order_q[pair_cols[keep]], gap[keep]
-    del fine, keep  # its pairs, kernel and query index (several arrays per stored pair) before the plan is built
+    del fine, solver, keep  # its pairs, kernel and query index (several arrays per stored pair) before the plan
     support = _support_with_plan(rows, cols, gap, n, m, eps, float(alpha.sum() * beta.sum()))
     f_out, g_out = np.empty(n), np.empty(m)
     f_out[order_p], g_out[order_q] = f, g
@@ -855,11 +886,12 @@ def _support_with_plan(rows: np.ndarray, cols: np.ndarray, gap: np.ndarray, n: i
                    m=m, mass=mass, weights=weights)
 
 
-def _refine(level: _Level, f: np.ndarray, g: np.ndarray, coarse: tuple[Grid, Grid],
+def _refine(level: _Level, rho: float | None, f: np.ndarray, g: np.ndarray, coarse: tuple[Grid, Grid],
             finer: tuple[Grid | None, Grid | None], p: np.ndarray, q: np.ndarray, eps: float
             ) -> tuple[np.ndarray, np.ndarray]:
     r"""Potentials on the next finer level (grid, or the points for ``None``) at its ``eps``: one Sinkhorn
-    iteration at ``eps`` on the coarse measures, evaluated at the finer points::
+    iteration at ``eps`` (reach ``rho = tau^2``; None: balanced) on the coarse measures of ``level``, evaluated at
+    the finer points::
 
         f(x) = -lambda eps LSE_J [log beta_J + (g_J - |x - q_J|^2 / 2) / eps]
         g(y) = -lambda eps LSE_I [log alpha_I + (f^*_I - |p_I - y|^2 / 2) / eps],  f^*_I = f(p_I)
@@ -870,7 +902,7 @@ def _refine(level: _Level, f: np.ndarray, g: np.ndarray, coarse: tuple[Grid, Gri
     (plan masses far above the marginals at the start, and a support larger than needed).
     """
     level.merge()  # the pairs added by its support updates join the CSR arrays read here
-    lam = 1.0 if level.rho is None else 1.0 / (1.0 + eps / level.rho)
+    lam = 1.0 if rho is None else 1.0 / (1.0 + eps / rho)
     gap = level.cost - (f + level.eps * level.log_a)[level.rows] - (g + level.eps * level.log_b)[level.cols]
     col_min = np.full(len(level.q), np.inf)
     np.minimum.at(col_min, level.cols, gap)
