@@ -13,9 +13,11 @@ signature and two implementations:
   autograd, which keeps each block for the backward pass (O(N x M) memory): small problems only.
 
 Gaussian sums have a third implementation, ``"truncated"`` (:func:`truncated_gaussian_sum`): only the pairs closer
-than ``TRUNCATION_SIGMAS`` kernel deviations, found by spatial blocks: its cost grows with the pairs within that
-radius, not with N x M. ``"auto"`` uses it on CPU for large sums that need no gradient (spline and LDDMM evaluation
-at points).
+than ``TRUNCATION_SIGMAS`` kernel deviations, found by spatial blocks (each dropped term weighs at most
+``exp(-TRUNCATION_SIGMAS^2 / 2)`` of the kernel peak): its cost grows with the pairs within that radius, not with
+N x M. With gradients its blocks are :class:`_BlockGaussianSum` sub-blocks (same formulas, same recomputing
+backward). ``"auto"`` uses it on CPU for large sums, with or without gradients (LDDMM shooting and fitting, spline
+and LDDMM evaluation at points); ``"torch"`` stays the exact dense path.
 
 :func:`keops_available` compiles one tiny kernel the first time it is called, logs the outcome, and remembers it.
 """
@@ -248,33 +250,62 @@ def spatial_blocks(points: np.ndarray, size: int) -> Iterator[tuple[np.ndarray, 
         yield rows, centre, float(np.sqrt(((points[rows] - centre) ** 2).sum(1).max()))
 
 
-def truncated_gaussian_sum(x: torch.Tensor, c: torch.Tensor, values: torch.Tensor, sigmas: Sequence[float],
-                           coefficients: Sequence[float]) -> torch.Tensor:
-    r""":func:`gaussian_sum` without the pairs farther than ``TRUNCATION_SIGMAS`` deviations of each scale,
-    shape (N, K).
-
-    The points ``x`` are cut into :func:`spatial_blocks` of ``TRUNCATED_BLOCK`` of centre ``o`` and radius ``r``;
-    a block meets the centres within ``r + TRUNCATION_SIGMAS max(sigma)`` of ``o`` (one ball query), sorted by their
-    distance to ``o``, and scale ``sigma_s`` only the prefix of them within ``r + TRUNCATION_SIGMAS sigma_s``: every
-    other centre lies farther than ``TRUNCATION_SIGMAS sigma_s`` from every point
-    of the block. Each block is dense torch on coordinates relative to ``o``. Exact up to those terms; points
-    farther than the radius from every centre get 0 (KeOps would return the float32 underflow of their terms).
-    """
+def _truncated_neighbours(x: torch.Tensor, c: torch.Tensor, reaches: np.ndarray
+                          ) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
+    """For each :func:`spatial_blocks` block of ``x`` (centre ``o``): ``(rows, o, near, counts)``, ``near`` the
+    centres ``c_j`` within ``max(reaches)`` of the block's bounding box sorted by that distance, and ``counts[s]``
+    how many of them lie within ``reaches[s]`` of the box (every other centre is farther than ``reaches[s]`` from
+    every point of the block). Recomputed at each call: the centres move during a shooting."""
     from scipy.spatial import cKDTree
 
     xs = x.detach().cpu().double().numpy()
     cs = c.detach().cpu().double().numpy()
-    reaches = TRUNCATION_SIGMAS * np.asarray(sigmas, dtype=np.float64)
     centres = cKDTree(cs)
-    out = torch.zeros(x.shape[0], values.shape[1], dtype=values.dtype, device=values.device)
     for rows, o, radius in spatial_blocks(xs, TRUNCATED_BLOCK):
         near = np.asarray(centres.query_ball_point(o, radius + reaches.max()), dtype=np.int64)
+        lo, hi = xs[rows].min(axis=0), xs[rows].max(axis=0)
+        distance = np.linalg.norm(np.maximum(np.maximum(lo - cs[near], cs[near] - hi), 0.0), axis=1)
+        by_distance = np.argsort(distance)
+        counts = np.searchsorted(distance[by_distance], reaches, side="right")
+        yield rows, o, near[by_distance[:counts.max(initial=0)]], counts
+
+
+def truncated_gaussian_sum(x: torch.Tensor, c: torch.Tensor, values: torch.Tensor, sigmas: Sequence[float],
+                           coefficients: Sequence[float]) -> torch.Tensor:
+    r""":func:`gaussian_sum` without the pairs farther than ``TRUNCATION_SIGMAS`` deviations, shape (N, K);
+    differentiable in ``x``, ``c`` and ``values``.
+
+    The points ``x`` are cut into :func:`spatial_blocks` of ``TRUNCATED_BLOCK`` of centre ``o`` and radius ``r``;
+    a block meets the centres within ``r + TRUNCATION_SIGMAS max(sigma)`` of ``o`` (one ball query, redone at each
+    call), sorted by their distance to ``o``: every other centre lies farther than ``TRUNCATION_SIGMAS max(sigma)``
+    from every point of the block. Each block is dense torch on coordinates relative to ``o``.
+
+    Without gradients, scale ``sigma_s`` only sums the prefix of the centres within
+    ``r + TRUNCATION_SIGMAS sigma_s``; with them, each block is one :class:`_BlockGaussianSum` over its centres
+    (all scales, the same formulas and recomputing backward as the dense path) and autograd gathers the blocks.
+
+    Bound: a dropped term ``a_s exp(-d^2 / (2 sigma_s^2)) v_j`` (or its derivative) has ``d >= TRUNCATION_SIGMAS
+    sigma_s``, so it weighs at most ``exp(-TRUNCATION_SIGMAS^2 / 2)`` of the same term at ``d = 0`` (with
+    gradients, ``d >= TRUNCATION_SIGMAS max(sigma)`` for every scale). Otherwise exact; points farther than the
+    radius from every centre get 0 (KeOps would return the float32 underflow of their terms).
+    """
+    reaches = TRUNCATION_SIGMAS * np.asarray(sigmas, dtype=np.float64)
+    blocks = _truncated_neighbours(x, c, reaches)
+    if torch.is_grad_enabled() and any(t.requires_grad for t in (x, c, values)):
+        parts, order = [], []
+        for rows, o, near, _ in blocks:
+            origin = torch.as_tensor(o, dtype=x.dtype, device=x.device)
+            rows_t = torch.as_tensor(rows, device=x.device)
+            near_t = torch.as_tensor(near, device=c.device)
+            order.append(rows_t)
+            parts.append(_BlockGaussianSum.apply(x[rows_t] - origin, c[near_t] - origin.to(c.device),
+                                                 values[near_t], tuple(sigmas), tuple(coefficients)))
+        out = torch.cat(parts)
+        return out.new_zeros(out.shape).index_copy(0, torch.cat(order), out)
+    out = torch.zeros(x.shape[0], values.shape[1], dtype=values.dtype, device=values.device)
+    for rows, o, near, counts in blocks:
         if near.size == 0:
             continue
-        distance = np.linalg.norm(cs[near] - o, axis=1)
-        by_distance = np.argsort(distance)
-        near = near[by_distance]
-        counts = np.searchsorted(distance[by_distance], radius + reaches, side="right")
         origin = torch.as_tensor(o, dtype=x.dtype, device=x.device)
         rows_t = torch.as_tensor(rows, device=x.device)
         near_t = torch.as_tensor(near, device=c.device)
@@ -287,12 +318,13 @@ def truncated_gaussian_sum(x: torch.Tensor, c: torch.Tensor, values: torch.Tenso
 
 def choose(pairs: int, backend: str = "auto", *, device: torch.device | None = None, grad: bool = False) -> str:
     """Reduction backend for a kernel sum over ``pairs`` (i, j) pairs: small or KeOps-less problems use torch; large
-    sums on CPU use ``"truncated"`` without gradients (``grad``), the torch blocks of :class:`_BlockGaussianSum`
-    with them (the blocks' hand-written backward beats KeOps's on CPU); KeOps on GPU."""
+    sums on CPU use ``"truncated"`` (with or without gradients, ``grad``: its blocks are :class:`_BlockGaussianSum`
+    sub-blocks, whose hand-written backward beats KeOps's on CPU); KeOps on GPU. ``"torch"`` stays the exact dense
+    path."""
     if backend == "auto":
         if pairs <= TORCH_MAX_PAIRS:
             return "torch"
         if device is not None and device.type == "cpu":
-            return "torch" if grad else "truncated"
+            return "truncated"
         return "keops" if keops_available() else "torch"
     return backend if backend == "truncated" else resolve(backend)

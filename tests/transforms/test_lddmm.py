@@ -231,6 +231,20 @@ def test_toy_sphere_to_cube_lddmm_spline_raw():
 
 
 # ------------------------------------------------------------------------------------ pipeline and CLI
+def test_lddmm_fit_with_the_truncated_backend_matches_the_dense_one(vessel_subset):
+    """fit_lddmm through the truncated kernel sums (gradients included) lands on the dense fit: same momentum,
+    same map at the points (float64, vessel points in mm, breathing-like displacements)."""
+    x = torch.as_tensor(vessel_subset[0].points[:800], dtype=torch.float64)
+    v = torch.as_tensor(vessel_subset[1].points[:800], dtype=torch.float64) - x
+    fits = {b: fit_lddmm(x, v, n_control=120, options=LddmmFitOptions(iterations=4, integrator=Integrator("rk4", 3)),
+                         backend=b) for b in ("torch", "truncated")}
+    scale = float(fits["torch"].momentum.abs().max())
+    np.testing.assert_allclose(fits["truncated"].momentum.numpy(), fits["torch"].momentum.numpy(), rtol=0,
+                               atol=1e-6 * scale)
+    np.testing.assert_allclose(fits["truncated"].transform_points(x).numpy(),
+                               fits["torch"].transform_points(x).numpy(), rtol=0, atol=1e-6)
+
+
 def test_srobot_lddmm_and_anisotropic_smoothing_on_vessels(vessel_subset):
     """Small sizes for speed (600 matched points, 150 control points); the paper-size comparison is bench/lddmm.py."""
     source, target = vessel_subset

@@ -87,9 +87,9 @@ def test_spline_equals_nadaraya_watson_formula_on_new_points(cloud):
         np.testing.assert_allclose(phi(query), expected, rtol=1e-9, atol=1e-9)
 
 
-def test_truncated_gaussian_sum_equals_the_dense_one_and_auto_uses_it_without_gradients(vessel_subset):
+def test_truncated_gaussian_sum_equals_the_dense_one_and_auto_uses_it_on_cpu(vessel_subset):
     """The CPU truncated kernel sum (pairs within 6 deviations, by spatial blocks) against dense torch on vessel
-    points in mm; "auto" picks it on CPU for large sums that need no gradient, never when one is needed."""
+    points in mm; "auto" picks it on CPU for large sums, with or without gradients."""
     x = torch.as_tensor(vessel_subset[0].points, dtype=torch.float64)
     c = torch.as_tensor(vessel_subset[1].points, dtype=torch.float64)
     values = torch.cat([torch.sin(c / 17.0) * 10.0, torch.rand(len(c), 1, dtype=torch.float64)], dim=1)
@@ -99,11 +99,43 @@ def test_truncated_gaussian_sum_equals_the_dense_one_and_auto_uses_it_without_gr
     np.testing.assert_allclose(truncated.numpy(), dense.numpy(), rtol=1e-6, atol=1e-8 * float(dense.abs().max()))
     cpu = torch.device("cpu")
     assert backends.choose(10**8, device=cpu) == "truncated"
-    assert backends.choose(10**8, device=cpu, grad=True) == "torch"
+    assert backends.choose(10**8, device=cpu, grad=True) == "truncated"
+    assert backends.choose(10**8, "torch", device=cpu, grad=True) == "torch"  # the exact dense path, on request
     assert backends.choose(10**4, device=cpu) == "torch"
     phi = fit_spline(x, values[:, :3], values[:, 3], kernel=LUNG_KERNEL, backend="truncated")
     np.testing.assert_allclose(phi(x[:200]), fit_spline(x, values[:, :3], values[:, 3], kernel=LUNG_KERNEL,
                                                         backend="torch")(x[:200]), atol=1e-6)
+
+
+def clusters(rng: np.random.Generator, n: int, centres: list[list[float]]) -> torch.Tensor:
+    """``n`` float64 points around each of ``centres`` (mm), 4 mm deviation."""
+    return torch.as_tensor(np.concatenate([rng.normal(size=(n, 3)) * 4.0 + np.asarray(o) for o in centres]))
+
+
+def test_truncated_gaussian_sum_gradients_equal_the_dense_ones_on_far_apart_clusters():
+    """With gradients, the truncated sum (a dense :class:`_BlockGaussianSum` per spatial block over the centres
+    within 6 max(sigma) of it) gives the dense sum and its gradients in the points, the centres and the values:
+    clusters 30, 60, 90 and 200 mm apart, so that whole cluster pairs are dropped (beyond 54 mm), kept (30 mm)
+    or straddle the cutoff; a dropped term weighs at most exp(-18) = 1.5e-8 of the kernel peak."""
+    rng = np.random.default_rng(3)
+    centres = [[0, 0, 0], [30, 0, 0], [0, 60, 0], [0, 0, 90], [200, 0, 0]]
+    x, c = clusters(rng, 300, centres), clusters(rng, 120, centres)
+    values = torch.as_tensor(rng.normal(size=(len(c), 4)))
+    weights = torch.as_tensor(rng.normal(size=(len(x), 4)))
+    results = []
+    for backend in ("torch", "truncated"):
+        inputs = [t.clone().requires_grad_(True) for t in (x, c, values)]
+        out = backends.gaussian_sum(*inputs, LUNG_KERNEL.sigmas, LUNG_KERNEL.weights, backend)
+        (out * weights).sum().backward()
+        results.append([out.detach(), *(t.grad for t in inputs)])
+    for dense, truncated in zip(*results, strict=True):
+        np.testing.assert_allclose(truncated.numpy(), dense.numpy(), rtol=0,
+                                   atol=2e-8 * float(dense.abs().max()))
+    small = [t.clone().requires_grad_(True) for t in (clusters(rng, 6, [[0, 0, 0], [25, 0, 0], [80, 0, 0]]),
+                                                      clusters(rng, 4, [[0, 0, 0], [25, 0, 0], [80, 0, 0]]),
+                                                      torch.as_tensor(rng.normal(size=(12, 2))))]
+    assert torch.autograd.gradcheck(
+        lambda a, b, v: backends.gaussian_sum(a, b, v, (3.0, 6.0), (0.4, 0.6), "truncated"), small)
 
 
 def test_block_gaussian_sum_gradients_match_autograd_and_finite_differences(vessel_subset):

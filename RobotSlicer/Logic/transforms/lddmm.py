@@ -16,7 +16,8 @@ integrates the same system backwards in time, from ``(q(1), p(1), y)`` at t = 1 
 reversible), up to the error of the integrator.
 
 Every kernel product is a :meth:`~RobotSlicer.Logic.kernels.MultiGaussianKernel.weighted_sum` (KeOps on GPU; on
-CPU torch row blocks with a recomputing backward, or the truncated sum without gradients: ``backends.choose``); the
+CPU the truncated sum over spatial blocks for large sums, torch row blocks with a recomputing backward for small
+ones: ``backends.choose``); the
 integrators (Euler, RK4, torchdiffeq's Dormand--Prince ``dopri5``) are plain torch, so gradients flow from the
 shot points back to the momentum and the control points (D-RobOT trains through :func:`shoot`).
 
