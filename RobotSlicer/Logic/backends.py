@@ -184,7 +184,8 @@ def _gaussian_blocks(x: torch.Tensor, c: torch.Tensor, sigmas: tuple[float, ...]
 class _BlockGaussianSum(torch.autograd.Function):
     r"""Dense torch multi-Gaussian sum ``S = K(x, c) V`` in row blocks, with a hand-written backward that recomputes
     the blocks instead of storing them (autograd through the blocks would hold every (N, M) intermediate: GBs for
-    an LDDMM shooting). With ``G = dL/dS`` and ``A_ij = K'_ij <G_i, V_j>``::
+    an LDDMM shooting); with ``keep`` (small sub-blocks of the truncated sum) the forward keeps ``K`` and ``K'``
+    for the backward instead. With ``G = dL/dS`` and ``A_ij = K'_ij <G_i, V_j>``::
 
         dL/dV = K^T G,   dL/dx_i = sum_j A_ij c_j - x_i sum_j A_ij,   dL/dc_j = sum_i A_ij x_i - c_j sum_i A_ij.
 
@@ -192,12 +193,17 @@ class _BlockGaussianSum(torch.autograd.Function):
     """
 
     @staticmethod
-    def forward(ctx, x, c, values, sigmas, coefficients):  # type: ignore[override]
+    def forward(ctx, x, c, values, sigmas, coefficients, keep=False):  # type: ignore[override]
         ctx.save_for_backward(x, c, values)
         ctx.scales = (sigmas, coefficients)
+        slope = keep and (ctx.needs_input_grad[0] or ctx.needs_input_grad[1])
+        kept = []
         out = values.new_empty((x.shape[0], values.shape[1]))
-        for rows, k, _ in _gaussian_blocks(x, c, sigmas, coefficients, slope=False):
+        for rows, k, k_slope in _gaussian_blocks(x, c, sigmas, coefficients, slope=slope):
             out[rows] = k @ values
+            if keep:
+                kept.append((rows, k, k_slope))
+        ctx.kept = kept if keep else None
         return out
 
     @staticmethod
@@ -208,17 +214,18 @@ class _BlockGaussianSum(torch.autograd.Function):
         gx = torch.zeros_like(x) if need_x else None
         gc = torch.zeros_like(c) if need_c else None
         gv = torch.zeros_like(values) if need_v else None
-        for rows, k, k_slope in _gaussian_blocks(x, c, *ctx.scales, slope=need_x or need_c):
+        kept = ctx.kept
+        for rows, k, k_slope in kept or _gaussian_blocks(x, c, *ctx.scales, slope=need_x or need_c):
             g = grad[rows]
             if gv is not None:
                 gv += k.T @ g
             if k_slope is not None:
-                a = k_slope.mul_(g @ values.T)
+                a = k_slope * (g @ values.T) if kept else k_slope.mul_(g @ values.T)
                 if gx is not None:
                     gx[rows] = a @ c - x[rows] * a.sum(1, keepdim=True)
                 if gc is not None:
                     gc += a.T @ x[rows] - c * a.sum(0)[:, None]
-        return gx, gc, gv, None, None
+        return gx, gc, gv, None, None, None
 
 
 #: Kernel terms with an exponent below this are set to 0 without calling exp on it (exp(-80) = 1.8e-35: nothing
@@ -228,6 +235,9 @@ _FLOOR_TERM = 1.001 * math.exp(EXPONENT_FLOOR)
 
 #: Up to this many (i, j) pairs, "auto" kernel sums use dense torch blocks (no KeOps compile needed).
 TORCH_MAX_PAIRS = 1_000_000
+
+#: Above this many (i, j) pairs, "auto" kernel sums on CPU use the truncated sum (with or without gradients).
+CPU_TRUNCATED_MIN_PAIRS = 250_000
 
 #: Truncation radius of :func:`truncated_gaussian_sum`, in kernel deviations: a dropped term weighs at most
 #: ``exp(-TRUNCATION_SIGMAS^2 / 2) = 1.5e-8`` of a term at distance 0.
@@ -251,23 +261,38 @@ def spatial_blocks(points: np.ndarray, size: int) -> Iterator[tuple[np.ndarray, 
 
 
 def _truncated_neighbours(x: torch.Tensor, c: torch.Tensor, reaches: np.ndarray
-                          ) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
-    """For each :func:`spatial_blocks` block of ``x`` (centre ``o``): ``(rows, o, near, counts)``, ``near`` the
-    centres ``c_j`` within ``max(reaches)`` of the block's bounding box sorted by that distance, and ``counts[s]``
-    how many of them lie within ``reaches[s]`` of the box (every other centre is farther than ``reaches[s]`` from
-    every point of the block). Recomputed at each call: the centres move during a shooting."""
+                          ) -> tuple[np.ndarray, list[tuple[int, int, np.ndarray, np.ndarray, np.ndarray]]]:
+    """Blocks of ``TRUNCATED_BLOCK`` consecutive points of ``x`` in k-d tree leaf order (the order of
+    :func:`spatial_blocks`): returns ``(order, blocks)`` with, for each block ``order[start:stop]``, ``(start, stop,
+    o, near, counts)``: ``o`` the centre of its bounding box, ``near`` the centres ``c_j`` within ``max(reaches)``
+    of that box sorted by that distance, and ``counts[s]`` how many of them lie within ``reaches[s]`` of it (every
+    other centre is farther than ``reaches[s]`` from every point of the block). Recomputed at each call: the
+    centres move during a shooting. Box-to-centre distances are computed for chunks of blocks at once."""
     from scipy.spatial import cKDTree
 
     xs = x.detach().cpu().double().numpy()
     cs = c.detach().cpu().double().numpy()
-    centres = cKDTree(cs)
-    for rows, o, radius in spatial_blocks(xs, TRUNCATED_BLOCK):
-        near = np.asarray(centres.query_ball_point(o, radius + reaches.max()), dtype=np.int64)
-        lo, hi = xs[rows].min(axis=0), xs[rows].max(axis=0)
-        distance = np.linalg.norm(np.maximum(np.maximum(lo - cs[near], cs[near] - hi), 0.0), axis=1)
-        by_distance = np.argsort(distance)
-        counts = np.searchsorted(distance[by_distance], reaches, side="right")
-        yield rows, o, near[by_distance[:counts.max(initial=0)]], counts
+    order = cKDTree(xs, leafsize=64).indices
+    starts = np.arange(0, len(order), TRUNCATED_BLOCK)
+    lo = np.minimum.reduceat(xs[order], starts, axis=0)
+    hi = np.maximum.reduceat(xs[order], starts, axis=0)
+    blocks = []
+    chunk = max(1, (1 << 22) // max(1, 3 * len(cs)))
+    for b0 in range(0, len(starts), chunk):
+        box_lo, box_hi = lo[b0:b0 + chunk, None, :], hi[b0:b0 + chunk, None, :]
+        distance = np.sqrt((np.maximum(np.maximum(box_lo - cs[None], cs[None] - box_hi), 0.0) ** 2).sum(-1))
+        counts = (distance[:, :, None] <= reaches).sum(1)
+        by_distance = np.argsort(distance, axis=1, kind="stable")
+        for k, b in enumerate(range(b0, min(b0 + chunk, len(starts)))):
+            stop = min(int(starts[b]) + TRUNCATED_BLOCK, len(order))
+            blocks.append((int(starts[b]), stop, (lo[b] + hi[b]) / 2, by_distance[k, :counts[k].max(initial=0)],
+                           counts[k]))
+    return order, blocks
+
+
+#: With gradients, :func:`truncated_gaussian_sum` keeps its kernel blocks for the backward pass (instead of
+#: recomputing them) when they hold at most this many (i, j) pairs in all.
+TRUNCATED_KEPT_PAIRS = 1 << 23
 
 
 def truncated_gaussian_sum(x: torch.Tensor, c: torch.Tensor, values: torch.Tensor, sigmas: Sequence[float],
@@ -275,56 +300,65 @@ def truncated_gaussian_sum(x: torch.Tensor, c: torch.Tensor, values: torch.Tenso
     r""":func:`gaussian_sum` without the pairs farther than ``TRUNCATION_SIGMAS`` deviations, shape (N, K);
     differentiable in ``x``, ``c`` and ``values``.
 
-    The points ``x`` are cut into :func:`spatial_blocks` of ``TRUNCATED_BLOCK`` of centre ``o`` and radius ``r``;
-    a block meets the centres within ``r + TRUNCATION_SIGMAS max(sigma)`` of ``o`` (one ball query, redone at each
-    call), sorted by their distance to ``o``: every other centre lies farther than ``TRUNCATION_SIGMAS max(sigma)``
-    from every point of the block. Each block is dense torch on coordinates relative to ``o``.
+    The points ``x`` are cut into spatially coherent blocks of ``TRUNCATED_BLOCK`` (k-d tree leaf order, as
+    :func:`spatial_blocks`); a block meets the centres within ``TRUNCATION_SIGMAS max(sigma)`` of its bounding box
+    (redone at each call), sorted by that distance: every other centre lies farther than
+    ``TRUNCATION_SIGMAS max(sigma)`` from every point of the block. Each block is dense torch on coordinates
+    relative to its box centre.
 
-    Without gradients, scale ``sigma_s`` only sums the prefix of the centres within
-    ``r + TRUNCATION_SIGMAS sigma_s``; with them, each block is one :class:`_BlockGaussianSum` over its centres
-    (all scales, the same formulas and recomputing backward as the dense path) and autograd gathers the blocks.
+    Without gradients, scale ``sigma_s`` only sums the prefix of the centres within ``TRUNCATION_SIGMAS sigma_s``
+    of the box; with them, each block is one :class:`_BlockGaussianSum` over its centres (all scales: the same
+    formulas as the dense path, blocks kept for the backward up to ``TRUNCATED_KEPT_PAIRS`` pairs in all, else
+    recomputed) and autograd gathers the blocks.
 
-    Bound: a dropped term ``a_s exp(-d^2 / (2 sigma_s^2)) v_j`` (or its derivative) has ``d >= TRUNCATION_SIGMAS
-    sigma_s``, so it weighs at most ``exp(-TRUNCATION_SIGMAS^2 / 2)`` of the same term at ``d = 0`` (with
-    gradients, ``d >= TRUNCATION_SIGMAS max(sigma)`` for every scale). Otherwise exact; points farther than the
-    radius from every centre get 0 (KeOps would return the float32 underflow of their terms).
+    Bound: a dropped term ``a_s exp(-d^2 / (2 sigma_s^2)) v_j`` (or its derivative in ``x``, ``c``) has
+    ``d >= TRUNCATION_SIGMAS sigma_s``, so it weighs at most ``exp(-TRUNCATION_SIGMAS^2 / 2)`` of the same term
+    at ``d = 0``. Otherwise the terms are those of the dense path (exponents floored at ``EXPONENT_FLOOR``);
+    points farther than the radius from every centre get 0 (KeOps would return the float32 underflow of their
+    terms).
     """
+    if x.shape[0] == 0 or c.shape[0] == 0:
+        return _BlockGaussianSum.apply(x, c, values, tuple(sigmas), tuple(coefficients))
     reaches = TRUNCATION_SIGMAS * np.asarray(sigmas, dtype=np.float64)
-    blocks = _truncated_neighbours(x, c, reaches)
+    order, blocks = _truncated_neighbours(x, c, reaches)
+    order_t = torch.as_tensor(order, device=x.device)
+    xp = x[order_t]
+    parts = []
     if torch.is_grad_enabled() and any(t.requires_grad for t in (x, c, values)):
-        parts, order = [], []
-        for rows, o, near, _ in blocks:
+        keep = sum((stop - start) * len(near) for start, stop, _, near, _ in blocks) <= TRUNCATED_KEPT_PAIRS
+        for start, stop, o, near, _ in blocks:
             origin = torch.as_tensor(o, dtype=x.dtype, device=x.device)
-            rows_t = torch.as_tensor(rows, device=x.device)
             near_t = torch.as_tensor(near, device=c.device)
-            order.append(rows_t)
-            parts.append(_BlockGaussianSum.apply(x[rows_t] - origin, c[near_t] - origin.to(c.device),
-                                                 values[near_t], tuple(sigmas), tuple(coefficients)))
+            parts.append(_BlockGaussianSum.apply(xp[start:stop] - origin, c[near_t] - origin.to(c.device),
+                                                 values[near_t], tuple(sigmas), tuple(coefficients), keep))
         out = torch.cat(parts)
-        return out.new_zeros(out.shape).index_copy(0, torch.cat(order), out)
-    out = torch.zeros(x.shape[0], values.shape[1], dtype=values.dtype, device=values.device)
-    for rows, o, near, counts in blocks:
+        return out.new_zeros(out.shape).index_copy(0, order_t, out)
+    for start, stop, o, near, counts in blocks:
+        part = values.new_zeros((stop - start, values.shape[1]))
+        parts.append(part)
         if near.size == 0:
             continue
         origin = torch.as_tensor(o, dtype=x.dtype, device=x.device)
-        rows_t = torch.as_tensor(rows, device=x.device)
         near_t = torch.as_tensor(near, device=c.device)
-        d2 = _sqdist_block(x[rows_t] - origin, c[near_t] - origin.to(c.device)).to(values.dtype)
+        d2 = _sqdist_block(xp[start:stop] - origin, c[near_t] - origin.to(c.device)).to(values.dtype)
         block = values[near_t]
-        out[rows_t] = sum(a * torch.exp(-d2[:, :n] / (2.0 * s * s)) @ block[:n]
-                          for s, a, n in zip(sigmas, coefficients, counts, strict=True))
-    return out
+        for s, a, n in zip(sigmas, coefficients, counts, strict=True):
+            e = torch.exp((d2[:, :n] * (-0.5 / (s * s))).clamp_(min=EXPONENT_FLOOR))
+            torch.nn.functional.threshold(e, _FLOOR_TERM, 0.0, inplace=True)
+            part.addmm_(e, block[:n], alpha=a)
+    out = torch.cat(parts)
+    return out.new_empty(out.shape).index_copy_(0, order_t, out)
 
 
 def choose(pairs: int, backend: str = "auto", *, device: torch.device | None = None, grad: bool = False) -> str:
-    """Reduction backend for a kernel sum over ``pairs`` (i, j) pairs: small or KeOps-less problems use torch; large
-    sums on CPU use ``"truncated"`` (with or without gradients, ``grad``: its blocks are :class:`_BlockGaussianSum`
-    sub-blocks, whose hand-written backward beats KeOps's on CPU); KeOps on GPU. ``"torch"`` stays the exact dense
-    path."""
+    """Reduction backend for a kernel sum over ``pairs`` (i, j) pairs: on CPU ``"truncated"`` above
+    ``CPU_TRUNCATED_MIN_PAIRS`` (with or without gradients, ``grad``: its blocks are :class:`_BlockGaussianSum`
+    sub-blocks, whose hand-written backward beats KeOps's on CPU); otherwise small or KeOps-less problems use
+    torch, large ones KeOps. ``"torch"`` stays the exact dense path."""
     if backend == "auto":
+        if device is not None and device.type == "cpu" and pairs > CPU_TRUNCATED_MIN_PAIRS:
+            return "truncated"
         if pairs <= TORCH_MAX_PAIRS:
             return "torch"
-        if device is not None and device.type == "cpu":
-            return "truncated"
         return "keops" if keops_available() else "torch"
     return backend if backend == "truncated" else resolve(backend)

@@ -282,6 +282,20 @@ def linearized_momentum(x: torch.Tensor, v: torch.Tensor, w: torch.Tensor, q: to
     return torch.linalg.solve(normal, rhs).to(q.dtype).contiguous()
 
 
+def _split_on_controls(x: torch.Tensor, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``(free, same_control, back)``: the rows of ``x`` that are no control point, the control point equal to each
+    other row, and the permutation such that ``cat([x[free], q[same_control]])[back] == x``. A point that starts
+    on a control point stays on it along the geodesic (same velocity field), so :func:`fit_lddmm` shoots only
+    ``x[free]`` and reads the others off ``q(1)``."""
+    from scipy.spatial import cKDTree
+
+    _, nearest = cKDTree(q.detach().cpu().double().numpy()).query(x.detach().cpu().double().numpy())
+    nearest = torch.as_tensor(nearest, device=x.device)
+    same = (x == q[nearest]).all(dim=1)
+    rows = torch.cat([torch.nonzero(~same).view(-1), torch.nonzero(same).view(-1)])
+    return rows[: int((~same).sum())], nearest[same], torch.argsort(rows)
+
+
 def fit_lddmm(x: Any, v: Any, w: Any = None, *, control: Any = None, n_control: int = 1000, seed: int = 0,
               kernel: MultiGaussianKernel = LUNG_KERNEL, options: LddmmFitOptions | None = None,
               backend: str = "auto", init: LddmmTransform | None = None) -> LddmmTransform:
@@ -364,13 +378,16 @@ def fit_lddmm(x: Any, v: Any, w: Any = None, *, control: Any = None, n_control: 
     target = xt + vt
 
     def objective(mom: torch.Tensor) -> torch.Tensor:
-        _, _, x1 = shoot(q, mom, xt, kernel=kernel, integrator=opts.integrator, backend=backend)
+        # the points that are control points follow the control points' trajectory: shoot only the others
+        q1, _, x1 = shoot(q, mom, xt[free], kernel=kernel, integrator=opts.integrator, backend=backend)
+        x1 = torch.cat([x1, q1[same_control]])[back]
         fidelity = (wt * ((target - x1) ** 2).sum(1)).sum()
         return opts.regularization * 2.0 * hamiltonian(q, mom, kernel, backend) / n_c + fidelity
 
     if init is not None:
         q = init.control_points.to(device, dtype)
         n_c = q.shape[0]
+        free, same_control, back = _split_on_controls(xt, q)
         p0 = init.momentum.to(device, dtype)
         with torch.no_grad():  # add the first-order correction of the residual, if it lowers the objective
             corrected = p0 + linearized_momentum(xt, target - init._apply(xt), wt, q, kernel, opts.regularization)
@@ -384,6 +401,7 @@ def fit_lddmm(x: Any, v: Any, w: Any = None, *, control: Any = None, n_control: 
                 raise InputError(f"n_control: must be >= 1, got {n_control}")
             q = xt[torch.as_tensor(farthest_point_sampling(xt, n_control, seed), device=device)]
         n_c = q.shape[0]
+        free, same_control, back = _split_on_controls(xt, q)
         p0 = linearized_momentum(xt, vt, wt, q, kernel, opts.regularization)
     momentum = p0.clone().requires_grad_(True)
 
