@@ -37,6 +37,7 @@ from RobotSlicer.Logic.transforms.lddmm import (
     shoot,
 )
 from RobotSlicer.Logic.transforms.lddmm import _momentum_force as momentum_force
+from RobotSlicer.Logic.transforms.lddmm import _split_on_controls as split_on_controls
 
 #: A lung-scale breathing motion (mm, LPS): 20 mm diaphragm descent, 6 mm anterior and 4 mm lateral expansion.
 MOTION = BreathingMotion(diaphragm_mm=20.0, anterior_mm=6.0, lateral_mm=4.0, z_base=-60.0, z_apex=60.0,
@@ -231,6 +232,19 @@ def test_toy_sphere_to_cube_lddmm_spline_raw():
 
 
 # ------------------------------------------------------------------------------------ pipeline and CLI
+def test_points_on_control_points_are_read_off_the_control_trajectory():
+    """fit_lddmm shoots only the data points that are no control point: the split puts the points back in order,
+    and a point that starts on a control point ends where that control point ends."""
+    x = torch.as_tensor(lung_points(60, 3))
+    q = x[[5, 17, 40]].clone()
+    free, same, back = split_on_controls(x, q)
+    assert free.numel() == 57 and same.tolist() == [0, 1, 2]
+    torch.testing.assert_close(torch.cat([x[free], q[same]])[back], x, rtol=0, atol=0)
+    p = torch.as_tensor(np.random.default_rng(4).normal(size=(3, 3))) * 5.0
+    q1, _, x1 = shoot(q, p, x, backend="torch")
+    torch.testing.assert_close(x1[[5, 17, 40]], q1, rtol=1e-12, atol=1e-12)
+
+
 def test_lddmm_fit_with_the_truncated_backend_matches_the_dense_one(vessel_subset):
     """fit_lddmm through the truncated kernel sums (gradients included) lands on the dense fit: same momentum,
     same map at the points (float64, vessel points in mm, breathing-like displacements)."""

@@ -17,9 +17,9 @@ reversible), up to the error of the integrator.
 
 Every kernel product is a :meth:`~RobotSlicer.Logic.kernels.MultiGaussianKernel.weighted_sum` (KeOps on GPU; on
 CPU the truncated sum over spatial blocks for large sums, torch row blocks with a recomputing backward for small
-ones: ``backends.choose``); the
-integrators (Euler, RK4, torchdiffeq's Dormand--Prince ``dopri5``) are plain torch, so gradients flow from the
-shot points back to the momentum and the control points (D-RobOT trains through :func:`shoot`).
+ones: ``backends.choose``); the integrators (Euler, RK4, torchdiffeq's Dormand--Prince ``dopri5``) are plain
+torch, so gradients flow from the shot points back to the momentum and the control points (D-RobOT trains through
+:func:`shoot`).
 
 :func:`fit_lddmm` solves Eq. ``shooting`` (Eq. ``morph_optimization`` with ``Reg = <p, K p>``) for a RobOT
 matching with L-BFGS or Adam.
