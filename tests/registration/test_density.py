@@ -17,7 +17,7 @@ from RobotSlicer.Logic import RegistrationOptions, VesselCloud, io, register
 from RobotSlicer.Logic.outputs.transfer import bounding_geometry, displacement_field, quality
 from RobotSlicer.Logic.registration.density import DensityLevel, DensityOptions, fit_density
 from RobotSlicer.Logic.synthetic import LungPair, grow_tree
-from RobotSlicer.Logic.transforms.grids import Grid, GridTransform, blur, sample, splat
+from RobotSlicer.Logic.transforms.grids import Grid, GridTransform, TrilinearSampler, blur, sample, splat
 from RobotSlicer.Logic.transforms.velocity import as_velocity, exponential
 
 LUNGS = LungPair.default(0.6)
@@ -81,6 +81,26 @@ def test_sample_is_trilinear_in_lps_axes():
     pts = torch.tensor([[1.3, 17.9, 33.3], [25.0, 40.1, 61.7]], dtype=torch.float64)
     expected = torch.stack([pts[:, 0], 2 * pts[:, 1], -3 * pts[:, 2]], dim=1)
     assert torch.allclose(sample(field, grid, pts), expected, atol=1e-9)
+
+
+def test_fixed_point_sampler_equals_sample_in_values_and_gradient():
+    """TrilinearSampler (the sparse matrix of the corner weights) gives sample()'s values and field gradient, points
+    outside the grid (border values) and on its faces included; gradcheck of its adjoint."""
+    rng = np.random.default_rng(2)
+    grid = Grid(np.array([-4.0, 1.0, 2.0]), np.array([20.0, 17.0, 30.0]), 3.0)
+    pts = np.concatenate([rng.uniform([-4.0, 1.0, 2.0], [20.0, 17.0, 30.0], (40, 3)),
+                          [[-9.0, 5.0, 6.0], [25.0, 30.0, -3.0], [-4.0, 1.0, 2.0], [20.0, 19.0, 32.0]]])
+    points = torch.as_tensor(pts)
+    sampler = TrilinearSampler(grid, points)
+    field = torch.tensor(rng.standard_normal((3, *grid.shape)), requires_grad=True)
+    probe = torch.as_tensor(rng.standard_normal((len(pts), 3)))
+    ours = sampler(field)
+    reference = sample(field, grid, points)
+    assert torch.allclose(ours, reference, atol=1e-12)
+    (g_ours,) = torch.autograd.grad((ours * probe).sum(), field)
+    (g_ref,) = torch.autograd.grad((reference * probe).sum(), field)
+    assert torch.allclose(g_ours, g_ref, atol=1e-12)
+    assert torch.autograd.gradcheck(sampler, (field,))
 
 
 def test_exponential_of_a_linear_velocity_is_the_matrix_exponential():

@@ -35,7 +35,7 @@ import torch
 from ..arrays import check_positive, check_weights
 from ..errors import InputError
 from ..transforms import Transform
-from ..transforms.grids import Grid, GridTransform, blur, sample, splat
+from ..transforms.grids import Grid, GridTransform, TrilinearSampler, blur, sample, splat
 from ..transforms.velocity import exponential
 
 
@@ -172,6 +172,7 @@ def fit_density(x: torch.Tensor, y: torch.Tensor, alpha: torch.Tensor | None = N
         with torch.no_grad():
             target = blur(splat(y, b, dgrid)[None], sig)[0]
             scale = 1.0 / float(target.max())
+        at_points = TrilinearSampler(control, x0)  # x0 -> u(x0) on this level's control grid
         theta = torch.zeros((3, *control.shape), dtype=torch.float32, requires_grad=True)
         optimizer = torch.optim.Adam([theta], lr=opts.lr * lvl.spacing)
         first = last = math.nan
@@ -179,7 +180,7 @@ def fit_density(x: torch.Tensor, y: torch.Tensor, alpha: torch.Tensor | None = N
             optimizer.zero_grad()
             v = frozen + blur(theta, lvl.smoothing / control.spacing)
             u = exponential(v, control, opts.squarings)
-            moved = x0 + sample(u, control, x0)
+            moved = x0 + at_points(u)
             diff = (blur(splat(moved, a, dgrid)[None], sig)[0] - target) * scale
             loss = diff.abs().sum() if opts.loss == "l1" else (diff * diff).sum()
             loss.backward()

@@ -9,6 +9,7 @@ the 8 nodes around each point with the trilinear weights, so it conserves mass a
 from __future__ import annotations
 
 import math
+import warnings
 
 import numpy as np
 import torch
@@ -74,33 +75,82 @@ def sample(field: torch.Tensor, grid: Grid, points: torch.Tensor) -> torch.Tenso
     return out.reshape(batches, field.shape[0], per).permute(0, 2, 1).reshape(batches * per, field.shape[0])[:n]
 
 
-def _trilinear(points: torch.Tensor, grid: Grid) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def _corners(points: torch.Tensor, grid: Grid, border: bool = False
+             ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """The cell corners of (N, 3) world ``points`` on ``grid``, corner ``(a, b, c)`` (0: lower node, 1: upper, along
-    L, P, S) in row ``4 a + 2 b + c``: flat node indices (8, N), trilinear weights (8, N) (zero at corners outside
-    the grid) and their derivatives (3, 8, N) along the grid axes (per grid unit). Corner-major layout: every
-    operation runs on contiguous rows of N."""
+    L, P, S) in row ``4 a + 2 b + c``: flat node indices (8, N) (increasing along each row's corners), trilinear
+    weights (8, N), and per axis the two factors (3, 2, N) whose products are the weights and their derivatives
+    (3, 2, N) per grid unit (:func:`_weight_derivatives`). Corner-major layout: every operation runs on contiguous
+    rows of N.
+
+    ``border=False`` (splatting): corners outside the grid weigh zero. ``border=True`` (sampling): coordinates are
+    first clamped to the grid, so points outside take the value at the nearest border point and the derivative of
+    a clamped coordinate is zero (``grid_sample``'s ``padding_mode="border"``)."""
     origin = torch.as_tensor(grid.origin, dtype=points.dtype, device=points.device)
-    t = ((points - origin) / grid.spacing).T.contiguous()  # (3, N)
+    size = torch.as_tensor(grid.shape, device=points.device)[:, None]
+    t = ((points - origin) / grid.spacing).T  # (3, N)
+    slope = torch.ones_like(t)
+    if border:
+        top = (size - 1).to(points.dtype)
+        slope = ((t >= 0) & (t <= top)).to(points.dtype)
+        t = torch.minimum(t.clamp_min(0.0), top)
     base = torch.floor(t)
     frac = t - base
-    base = base.long()
-    nodes, factors, signs = [], [], []
-    for axis, n in enumerate(grid.shape):
-        lower, upper = base[axis], base[axis] + 1
-        in_lower = ((lower >= 0) & (lower < n)).to(points.dtype)
-        in_upper = ((upper >= 0) & (upper < n)).to(points.dtype)
-        nodes.append((lower.clamp(0, n - 1), upper.clamp(0, n - 1)))
-        factors.append(((1.0 - frac[axis]) * in_lower, frac[axis] * in_upper))
-        signs.append((-in_lower, in_upper))
-    corners = [(a, b, c) for a in (0, 1) for b in (0, 1) for c in (0, 1)]
-    flat = torch.stack([(nodes[0][a] * grid.shape[1] + nodes[1][b]) * grid.shape[2] + nodes[2][c]
-                        for a, b, c in corners])
-    f, d = factors, signs
-    weights = torch.stack([f[0][a] * f[1][b] * f[2][c] for a, b, c in corners])
-    derivative = torch.stack([torch.stack([d[0][a] * f[1][b] * f[2][c] for a, b, c in corners]),
-                              torch.stack([f[0][a] * d[1][b] * f[2][c] for a, b, c in corners]),
-                              torch.stack([f[0][a] * f[1][b] * d[2][c] for a, b, c in corners])])
-    return flat, weights, derivative
+    lower = base.long()
+    index = torch.stack([lower, lower + 1], dim=1)  # (3, 2, N)
+    inside = ((index >= 0) & (index < size[:, :, None])).to(points.dtype)
+    factors = torch.stack([1.0 - frac, frac], dim=1) * inside
+    slopes = torch.stack([-slope, slope], dim=1) * inside
+    index = torch.minimum(index.clamp_min(0), size[:, :, None] - 1)
+    s1, s2 = grid.shape[1], grid.shape[2]
+    flat = (index[0][:, None, None] * (s1 * s2) + index[1][None, :, None] * s2 + index[2][None, None, :]).reshape(8, -1)
+    weights = (factors[0][:, None, None] * factors[1][None, :, None] * factors[2][None, None, :]).reshape(8, -1)
+    return flat, weights, factors, slopes
+
+
+def _weight_derivatives(factors: torch.Tensor, slopes: torch.Tensor) -> torch.Tensor:
+    """The derivatives (3, 8, N) of the trilinear weights of :func:`_corners` along the grid axes (per grid unit)."""
+    f, d = factors, slopes
+    return torch.stack([(d[0][:, None, None] * f[1][None, :, None] * f[2][None, None, :]).reshape(8, -1),
+                        (f[0][:, None, None] * d[1][None, :, None] * f[2][None, None, :]).reshape(8, -1),
+                        (f[0][:, None, None] * f[1][None, :, None] * d[2][None, None, :]).reshape(8, -1)])
+
+
+class TrilinearSampler:
+    """Trilinear sampling (border values outside, as :func:`sample`) at fixed world ``points`` (N, 3) on ``grid``,
+    as the sparse (N, nodes) matrix ``S`` of the 8 corner weights of each point: sampling a field ``F`` (C, *shape)
+    is ``S F^T``, and its gradient in ``F`` is ``S^T G``, two sparse-dense products (both matrices are built once).
+    For fields that change while the points stay put: the data points of a fit. Differentiable in the field only.
+    """
+
+    def __init__(self, grid: Grid, points: torch.Tensor) -> None:
+        flat, weights, _, _ = _corners(points.detach(), grid, border=True)
+        n, nodes = points.shape[0], math.prod(grid.shape)
+        rows = torch.arange(n, device=points.device).repeat(8)
+        with warnings.catch_warnings():  # torch flags its sparse CSR layout as beta; these products are plain
+            warnings.simplefilter("ignore", UserWarning)
+            coo = torch.sparse_coo_tensor(torch.stack([rows, flat.reshape(-1)]), weights.reshape(-1), (n, nodes),
+                                          check_invariants=False)
+            self.matrix = coo.coalesce().to_sparse_csr()
+            self.adjoint = coo.t().coalesce().to_sparse_csr()
+        self.grid = grid
+
+    def __call__(self, field: torch.Tensor) -> torch.Tensor:
+        """The values (N, C) of ``field`` (C, *grid.shape) at the points."""
+        return _FixedSample.apply(field, self)
+
+
+class _FixedSample(torch.autograd.Function):
+    """``S F^T`` of :class:`TrilinearSampler`, with the adjoint ``S^T G`` as its gradient."""
+
+    @staticmethod
+    def forward(ctx, field: torch.Tensor, sampler: TrilinearSampler) -> torch.Tensor:  # noqa: ANN001
+        ctx.sampler, ctx.shape = sampler, field.shape
+        return sampler.matrix @ field.detach().reshape(field.shape[0], -1).T
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor) -> tuple[torch.Tensor, None]:  # noqa: ANN001
+        return (ctx.sampler.adjoint @ grad).T.reshape(ctx.shape), None
 
 
 class _Splat(torch.autograd.Function):
@@ -110,22 +160,22 @@ class _Splat(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, points: torch.Tensor, values: torch.Tensor, grid: Grid) -> torch.Tensor:  # noqa: ANN001
-        flat, weights, derivative = _trilinear(points.detach(), grid)
+        flat, weights, factors, slopes = _corners(points.detach(), grid)
         v = values.detach().T  # (K, N)
         out = torch.zeros((v.shape[0], math.prod(grid.shape)), dtype=values.dtype, device=values.device)
         out.index_add_(1, flat.reshape(-1), (weights[None] * v[:, None, :]).reshape(v.shape[0], -1))
-        ctx.save_for_backward(values, flat, weights, derivative)
+        ctx.save_for_backward(values, flat, weights, factors, slopes)
         ctx.grid = grid
         return out.reshape(v.shape[0], *grid.shape)
 
     @staticmethod
     def backward(ctx, grad: torch.Tensor) -> tuple[torch.Tensor | None, torch.Tensor | None, None]:  # noqa: ANN001
-        values, flat, weights, derivative = ctx.saved_tensors
+        values, flat, weights, factors, slopes = ctx.saved_tensors
         g = grad.reshape(grad.shape[0], -1)[:, flat]  # (K, 8, N): the adjoint's values at the 8 corners
         grad_points = grad_values = None
         if ctx.needs_input_grad[0]:
             gv = (g * values.T[:, None, :]).sum(dim=0)  # (8, N)
-            grad_points = (derivative * gv).sum(dim=1).T / ctx.grid.spacing
+            grad_points = (_weight_derivatives(factors, slopes) * gv).sum(dim=1).T / ctx.grid.spacing
         if ctx.needs_input_grad[1]:
             grad_values = (g * weights).sum(dim=1).T
         return grad_points, grad_values, None
