@@ -51,7 +51,7 @@ class Grid:
 
 
 #: Fewest points per batch of :func:`sample` on CPU: below it the points are sampled in one batch.
-SAMPLE_BATCH_POINTS = 20000
+SAMPLE_BATCH_POINTS = 10000
 
 
 def sample(field: torch.Tensor, grid: Grid, points: torch.Tensor) -> torch.Tensor:
@@ -203,18 +203,18 @@ def gaussian_taps(sigma_voxels: float, dtype: torch.dtype, device: torch.device)
 
 
 def _filter(volume: torch.Tensor, taps: torch.Tensor) -> torch.Tensor:
-    """``taps`` applied along each spatial axis of (C, D, H, W) ``volume`` with zero padding: per axis, the sum of
-    the volume's shifted copies weighted by the taps (one pass per tap over contiguous memory)."""
+    """``taps`` applied along each spatial axis of (C, D, H, W) ``volume`` with zero padding: per axis and tap, the
+    volume shifted by the tap's offset, weighted and added to the overlapping part of the output (one pass per tap
+    over contiguous memory, no padded copy)."""
     radius = (taps.shape[0] - 1) // 2
     out = volume
     for axis in (1, 2, 3):
         n = out.shape[axis]
-        pad = [0] * 6
-        pad[2 * (3 - axis)] = pad[2 * (3 - axis) + 1] = radius  # F.pad lists the last axis first
-        padded = F.pad(out, pad)
-        acc = torch.zeros_like(out)
-        for i, tap in enumerate(taps.tolist()):
-            acc.add_(padded.narrow(axis, i, n), alpha=tap)
+        acc = out * float(taps[radius])
+        for offset in range(1, min(radius, n - 1) + 1):
+            tap = float(taps[radius + offset])  # symmetric: the same weight at -offset
+            acc.narrow(axis, 0, n - offset).add_(out.narrow(axis, offset, n - offset), alpha=tap)
+            acc.narrow(axis, offset, n - offset).add_(out.narrow(axis, 0, n - offset), alpha=tap)
         out = acc
     return out
 
