@@ -386,22 +386,21 @@ def fit_lddmm(x: Any, v: Any, w: Any = None, *, control: Any = None, n_control: 
 
     if init is not None:
         q = init.control_points.to(device, dtype)
-        n_c = q.shape[0]
-        free, same_control, back = _split_on_controls(xt, q)
+    elif control is not None:
+        q = check_points(as_tensor(control, "control", device, dtype), "control", dim=3).detach()
+    else:
+        if int(n_control) < 1:
+            raise InputError(f"n_control: must be >= 1, got {n_control}")
+        q = xt[torch.as_tensor(farthest_point_sampling(xt, n_control, seed), device=device)]
+    n_c = q.shape[0]
+    free, same_control, back = _split_on_controls(xt, q)
+    if init is not None:
         p0 = init.momentum.to(device, dtype)
         with torch.no_grad():  # add the first-order correction of the residual, if it lowers the objective
             corrected = p0 + linearized_momentum(xt, target - init._apply(xt), wt, q, kernel, opts.regularization)
             if float(objective(corrected)) < float(objective(p0)):
                 p0 = corrected
     else:
-        if control is not None:
-            q = check_points(as_tensor(control, "control", device, dtype), "control", dim=3).detach()
-        else:
-            if int(n_control) < 1:
-                raise InputError(f"n_control: must be >= 1, got {n_control}")
-            q = xt[torch.as_tensor(farthest_point_sampling(xt, n_control, seed), device=device)]
-        n_c = q.shape[0]
-        free, same_control, back = _split_on_controls(xt, q)
         p0 = linearized_momentum(xt, vt, wt, q, kernel, opts.regularization)
     momentum = p0.clone().requires_grad_(True)
 
