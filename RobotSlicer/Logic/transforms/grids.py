@@ -163,7 +163,9 @@ class _Splat(torch.autograd.Function):
         flat, weights, factors, slopes = _corners(points.detach(), grid)
         v = values.detach().T  # (K, N)
         out = torch.zeros((v.shape[0], math.prod(grid.shape)), dtype=values.dtype, device=values.device)
-        out.index_add_(1, flat.reshape(-1), (weights[None] * v[:, None, :]).reshape(v.shape[0], -1))
+        index = flat.reshape(-1)
+        for k in range(v.shape[0]):  # one flat scatter per channel (torch's fastest CPU scatter)
+            out[k].scatter_add_(0, index, (weights * v[k]).reshape(-1))
         ctx.save_for_backward(values, flat, weights, factors, slopes)
         ctx.grid = grid
         return out.reshape(v.shape[0], *grid.shape)
@@ -171,7 +173,8 @@ class _Splat(torch.autograd.Function):
     @staticmethod
     def backward(ctx, grad: torch.Tensor) -> tuple[torch.Tensor | None, torch.Tensor | None, None]:  # noqa: ANN001
         values, flat, weights, factors, slopes = ctx.saved_tensors
-        g = grad.reshape(grad.shape[0], -1)[:, flat]  # (K, 8, N): the adjoint's values at the 8 corners
+        g = grad.reshape(grad.shape[0], -1).index_select(1, flat.reshape(-1)).reshape(grad.shape[0], *flat.shape)
+        # g: (K, 8, N), the adjoint's values at the 8 corners
         grad_points = grad_values = None
         if ctx.needs_input_grad[0]:
             gv = (g * values.T[:, None, :]).sum(dim=0)  # (8, N)
