@@ -51,6 +51,7 @@ set(MODULE_PYTHON_SCRIPTS
   Logic/progress.py
   Logic/registration/__init__.py
   Logic/registration/density.py
+  Logic/registration/options.py
   Logic/registration/pipeline.py
   Logic/synthetic/__init__.py
   Logic/synthetic/__main__.py

@@ -12,7 +12,7 @@ tree, a different lung from DIR-Lab copd1):
 For each set: the RobOT affine start (cached per run), then ``fit_density`` with the library's options and with
 each ``--schedule`` / ``--option`` variant, then the D-RobOT post-processing passes as the ``density`` method runs
 them (sampled, with its zero-displacement prior; ``--exact-post`` for the exact anisotropic spline) and its
-spline passes (``density_spline_reaches``, sampled and exponentiated; not with ``--exact-post``); the table
+spline passes (``density.spline_reaches``, sampled and exponentiated; not with ``--exact-post``); the table
 gives the TRE after every stage, the Jacobian minimum and folded share on the 8 mm quality grid, and its time.
 
     ROBOTSLICER_SHARED=../shared .venv/bin/python bench/density.py [--sets shared,inconsistent] [--passes 1]
@@ -116,7 +116,7 @@ def main() -> None:
                         help="name=value name=value: a variant of DensityOptions (e.g. 'squarings=4 min_voxel=3')")
     parser.add_argument("--passes", type=int, default=1, help="post-processing passes after each fit")
     parser.add_argument("--exact-post", action="store_true", help="exact anisotropic post-processing spline")
-    parser.add_argument("--prealign-points", type=int, default=RegistrationOptions().density_prealign_points)
+    parser.add_argument("--prealign-points", type=int, default=RegistrationOptions().prealign_points)
     parser.add_argument("--threads", type=int, default=2)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
@@ -167,16 +167,16 @@ def main() -> None:
                 if args.exact_post:
                     transform = run.smooth(transform, 1)
                 else:
-                    transform = run.smooth(transform, 1, defaults.density_smoothing_centres, sampled=True,
-                                           prior=defaults.density_smoothing_prior)
+                    transform = run.smooth(transform, 1, defaults.post_centres, sampled=True,
+                                           prior=defaults.post_prior)
                 row(f"+ post-processing pass {k + 1}{' (exact)' if args.exact_post else ''}", transform,
                     time.perf_counter() - t0, jacobian=not args.exact_post)
-            if defaults.density_spline_reaches and not args.exact_post:
+            if defaults.density.spline_reaches and not args.exact_post:
                 t0 = time.perf_counter()
-                transform = run.passes(transform, "spline", defaults.density_spline_reaches,
+                transform = run.passes(transform, "spline", defaults.density.spline_reaches,
                                        lambda x, v, w: sampled_velocity(fit_spline(x, v, w, kernel=defaults.kernel),
-                                                                        x, defaults.density_smoothing_prior))
-                reaches = ", ".join(f"{r:g}" for r in defaults.density_spline_reaches)
+                                                                        x, defaults.post_prior))
+                reaches = ", ".join(f"{r:g}" for r in defaults.density.spline_reaches)
                 row(f"+ spline passes (reach {reaches})", transform, time.perf_counter() - t0)
 
 

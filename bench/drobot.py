@@ -104,7 +104,7 @@ def ablation(case: tuple, options: RegistrationOptions, srobot: bool) -> list[di
     run = Run(moving, fixed, dataclasses.replace(options), None)
     prealign, t_pre = _timed(lambda: prealign_affine(run, moving, fixed, options.blur))
     add("affine", prealign, t_pre)
-    post, t = _timed(lambda: run.smooth(prealign, 2, options.density_smoothing_centres, sampled=True))
+    post, t = _timed(lambda: run.smooth(prealign, 2, options.post_centres, sampled=True))
     add("affine + post", post, t_pre + t)
     deep, t = _timed(lambda: drobot_deform(run, None, moving, fixed, "spline", passes=0))
     add("net spline (no affine)", deep, t)

@@ -5,7 +5,7 @@ What is measured
 :func:`RobotSlicer.Logic.registration.register` with ``srobot-spline`` and ``srobot-lddmm`` (affine pre-alignment
 included in both; the pipeline's default options unless given: lung kernel 3/6/9 mm; LDDMM on 1,000 farthest-point
 control points, a 4,000-point data term, RK4 with 5 steps, 10 L-BFGS evaluations from the first-order momentum,
-refitted at the reaches of ``lddmm_reaches``),
+refitted at the reaches of ``lddmm.reaches``),
 followed by ``--smoothing-passes`` (default 2, as the paper) vessel-preserving post-processing passes (unbalanced
 RobOT, reach 10 mm, then the anisotropic spline with s_local = 8 mm). One row per stage of the same run: the model
 alone, after pass 1, after pass 2; ``time s`` is the registration time until that stage ended.
@@ -91,12 +91,12 @@ def bench_options(args: argparse.Namespace, **changes: object) -> RegistrationOp
     defaults = RegistrationOptions()
     solver = {name: value for name, value in (("iterations", args.lddmm_iterations),
                                               ("regularization", args.lddmm_regularization)) if value is not None}
-    lddmm = dataclasses.replace(defaults.lddmm, **solver)
-    return dataclasses.replace(
-        defaults, seed=args.seed, smoothing_passes=args.smoothing_passes, lddmm=lddmm,
-        lddmm_control=args.lddmm_control or defaults.lddmm_control,
-        lddmm_fit_points=args.lddmm_fit_points or defaults.lddmm_fit_points,
-        blur_schedule=tuple(args.blur_schedule or defaults.blur_schedule), **changes)
+    lddmm = dataclasses.replace(
+        defaults.lddmm, **solver, control=args.lddmm_control or defaults.lddmm.control,
+        fit_points=args.lddmm_fit_points or defaults.lddmm.fit_points,
+        blur_schedule=tuple(args.blur_schedule or defaults.lddmm.blur_schedule))
+    return dataclasses.replace(defaults, seed=args.seed, smoothing_passes=args.smoothing_passes, lddmm=lddmm,
+                               **changes)
 
 
 def print_rows(points: str, rows: list[dict], paper: bool) -> None:

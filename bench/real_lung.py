@@ -126,8 +126,8 @@ VARIANTS: dict[str, tuple[str, dict]] = {
     "srobot-spline+features": ("srobot-spline", _FEATURES),
     "srobot-spline+post": ("srobot-spline", {"smoothing_passes": 2}),
     "density+features": ("density", _FEATURES),
-    "density-no-post": ("density", {"density_smoothing_passes": 0, "density_spline_reaches": []}),
-    "density+post2": ("density", {"density_smoothing_passes": 2}),
+    "density-no-post": ("density", {"density": {"smoothing_passes": 0, "spline_reaches": []}}),
+    "density+post2": ("density", {"density": {"smoothing_passes": 2}}),
 }
 
 

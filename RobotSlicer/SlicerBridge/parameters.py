@@ -72,7 +72,7 @@ REGISTER_PARAMETERS: tuple[Parameter, ...] = (
     Parameter("kernelScales", str, "", "--param", unset="", key="registration.kernel.sigmas",
               help="scales of the multi-Gaussian spline / LDDMM kernel, mm, comma-separated; empty: the preset's"),
     Parameter("controlPoints", int, 0, "--param", unset=0, minimum=0, maximum=100_000,
-              key="registration.lddmm_control", help="LDDMM control points; 0: the preset's"),
+              key="registration.lddmm.control", help="LDDMM control points; 0: the preset's"),
     Parameter("device", str, "auto", "--device", unset="auto", choices=DEVICE_CHOICES,
               help="where to compute: auto (CUDA when present), cpu or cuda"),
 )

@@ -43,7 +43,7 @@ def test_configuration_errors_name_the_nested_parameter_and_its_flag():
 @pytest.mark.parametrize(
     ("parameter", "flag"),
     [("config.registration.blur", "--blur"), ("config.outputs.field_spacing", "--field-spacing"),
-     ("config.registration.lddmm_control", "registration.lddmm_control"), ("--moving", "--moving"),
+     ("config.registration.lddmm.control", "registration.lddmm.control"), ("--moving", "--moving"),
      ("points", None), (None, None)],
 )
 def test_flag_of_a_parameter(parameter, flag):

@@ -220,6 +220,8 @@ def test_yaml_config_and_command_line_layers(cloud_pair, tmp_path):
         ({"--method": "bogus"}, "--method"),
         ({"--config": "bad.yaml"}, "--config"),
         ({"--param": "registration.blurr=1"}, "registration.blurr: unknown parameter"),
+        ({"--param": "registration.density_spline_reaches=[10]"},
+         "registration.density_spline_reaches: renamed; use registration.density.spline_reaches"),
         ({"--field-spacing": "0"}, "--field-spacing"),
         ({"--blur": "-1"}, "--blur"),
         ({"--moving-landmarks": "nan.csv"}, "--moving-landmarks"),
@@ -266,7 +268,7 @@ def test_internal_error_exits_1_with_a_traceback(cloud_pair, tmp_path, monkeypat
     [
         ("registration.blur=-1", "--blur: must be a positive finite number, got -1"),
         ("registration.max_points=0", "--max-points: must be an integer >= 1 or None, got 0"),
-        ("registration.lddmm_control=0", "registration.lddmm_control: must be an integer >= 1, got 0"),
+        ("registration.lddmm.control=0", "registration.lddmm.control: must be an integer >= 1, got 0"),
     ],
 )
 def test_library_input_error_exits_2_naming_the_flag(cloud_pair, tmp_path, param, line, capsys):

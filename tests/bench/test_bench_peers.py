@@ -114,4 +114,4 @@ def test_variants_are_valid_options_of_registered_methods(real_lung):
         options = merged(base, changes, "registration")
         changed = {k for k in vars(base) if getattr(options, k) != getattr(base, k)}
         assert changed == set(changes), name
-    assert real_lung.VARIANTS["density-no-post"][1]["density_spline_reaches"] == []
+    assert real_lung.VARIANTS["density-no-post"][1]["density"]["spline_reaches"] == []

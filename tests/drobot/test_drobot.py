@@ -19,6 +19,7 @@ from RobotSlicer.Logic.drobot.inference import deep_transform, sample_cloud
 from RobotSlicer.Logic.drobot.network import CPU_CONFIG, GPU_CONFIG, DrobotNet, NetworkConfig
 from RobotSlicer.Logic.drobot.training import TrainConfig, endpoint_errors, training_loss, validation_pairs
 from RobotSlicer.Logic.drobot.weights import DEFAULT_RECORD, load_network, read_record
+from RobotSlicer.Logic.registration import DrobotOptions
 
 TINY = NetworkConfig(levels=(256, 64, 32, 16), channels=(8, 8, 12, 12), k_feature=8, k_cost=8, hidden=16)
 
@@ -154,14 +155,14 @@ def test_drobot_methods_register_small_clouds(vessel_subset):
     source, target = vessel_subset
     landmarks = source.points[::15]
     before = np.linalg.norm(landmarks - target.points[::15], axis=1).mean()
-    opts = RegistrationOptions(drobot_smoothing_passes=1)
+    opts = RegistrationOptions(drobot=DrobotOptions(smoothing_passes=1))
     result = register(source, target, "drobot-spline", opts)
     assert isinstance(result.transform, Transform)
     warped = result.transform.transform_points(landmarks)
     assert warped.shape == landmarks.shape
     after = np.linalg.norm(warped - target.points[::15], axis=1).mean()
     assert after < 0.5 * before, (before, after)
-    assert "network" in result.timings_s and result.options.drobot_smoothing_passes == 1
+    assert "network" in result.timings_s and result.options.drobot.smoothing_passes == 1
     # the network's spline and the post-processing pass are stored as exponentials of sampled fields (no fold)
     kinds = [type(t).__name__ for t in result.transform.transforms]
     assert kinds == ["AffineTransform", "GridTransform", "GridTransform"], kinds

@@ -168,11 +168,11 @@ def test_registration_options_carry_features_through_config_and_describe():
 @pytest.mark.parametrize("method", ["srobot-spline", "density"])
 def test_registration_with_features_recovers_the_deformation(vessel_subset, no_keops, method):
     source, target = vessel_subset
-    opts = RegistrationOptions(features=ON, spline_reaches=(10.0,), iterations=2, density_prealign_points=1000)
+    opts = RegistrationOptions(features=ON, spline_reaches=(10.0,), iterations=2, prealign_points=1000)
     if method == "density":
         from RobotSlicer.Logic.registration.density import DensityLevel, DensityOptions
 
-        opts = RegistrationOptions(features=ON, iterations=2, density_prealign_points=1000,
+        opts = RegistrationOptions(features=ON, iterations=2, prealign_points=1000,
                                    density=DensityOptions(levels=(DensityLevel(8.0, 8.0, 24.0, 20),)))
     result = register(source, target, method, opts)
     warped = np.asarray(result.transform.transform_points(torch.as_tensor(source.points)))

@@ -15,6 +15,7 @@ from scipy.ndimage import gaussian_filter
 
 from RobotSlicer.Logic import RegistrationOptions, VesselCloud, io, register
 from RobotSlicer.Logic.outputs.transfer import bounding_geometry, displacement_field, quality
+from RobotSlicer.Logic.registration import DensityMethodOptions
 from RobotSlicer.Logic.registration.density import DensityLevel, DensityOptions, fit_density
 from RobotSlicer.Logic.synthetic import LungPair, grow_tree
 from RobotSlicer.Logic.transforms.grids import Grid, GridTransform, TrilinearSampler, blur, sample, splat
@@ -168,7 +169,8 @@ def test_density_method_registers_and_reports():
                             np.array([0.0, -5.0, -8.0]), 50.0)
     moving = VesselCloud(pts[rng.choice(len(pts), 4000, replace=False)], radius=None)
     fixed = VesselCloud(motion(pts[rng.choice(len(pts), 4000, replace=False)]))
-    options = RegistrationOptions(density=FAST, density_prealign_points=2000, density_smoothing_passes=1)
+    density = DensityMethodOptions(**dataclasses.asdict(FAST) | {"levels": FAST.levels}, smoothing_passes=1)
+    options = RegistrationOptions(density=density, prealign_points=2000)
     result = register(moving, fixed, "density", options)
     check = pts[rng.choice(len(pts), 200, replace=False)]
     before = np.linalg.norm(check - motion(check), axis=1).mean()
@@ -177,7 +179,7 @@ def test_density_method_registers_and_reports():
     assert {"prealign matching", "density", "matching", "fit"} <= set(result.timings_s)
     assert any(m["stage"].startswith("density sigma") for m in result.matchings)
     assert result.options.describe()["density"]["levels"][0]["sigma"] == 8.0
-    # after the density field: the post-processing pass, then one spline pass per density_spline_reaches entry,
+    # after the density field: the post-processing pass, then one spline pass per density.spline_reaches entry,
     # every correction an exponential of a sampled field (a GridTransform with its own inverse)
     stages = [m["stage"] for m in result.matchings]
     assert stages[-3:] == ["smoothing 1", "spline 1", "spline 2"]
@@ -185,7 +187,8 @@ def test_density_method_registers_and_reports():
     assert [type(f).__name__ for f in factors[-3:]] == ["GridTransform"] * 3
     back = result.transform.inverse_points(result.transform.transform_points(check))
     assert np.abs(back - check).max() < 0.05
-    fewer = register(moving, fixed, "density", dataclasses.replace(options, density_spline_reaches=()))
+    fewer = register(moving, fixed, "density",
+                     dataclasses.replace(options, density=dataclasses.replace(density, spline_reaches=())))
     assert [m["stage"] for m in fewer.matchings][-1] == "smoothing 1"
     assert len(fewer.transform.transforms) == len(factors) - 2
 
@@ -205,7 +208,7 @@ def test_fit_density_refuses_bad_masses(kwargs, message):
     (lambda: DensityOptions(loss="l3"), "density loss"),
     (lambda: DensityLevel(0.0, 4.0, 8.0, 10), "density level sigma"),
     (lambda: DensityLevel(4.0, 4.0, 8.0, 0), "density level steps"),
-    (lambda: RegistrationOptions(density_smoothing_passes=-1), "density_smoothing_passes"),
+    (lambda: RegistrationOptions(density=DensityMethodOptions(smoothing_passes=-1)), "smoothing_passes"),
 ])
 def test_density_options_refuse_bad_values(make, message):
     with pytest.raises(ValueError, match=message):

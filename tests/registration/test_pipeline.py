@@ -16,6 +16,7 @@ from scipy.spatial.transform import Rotation
 from RobotSlicer.Logic import RegistrationOptions, VesselCloud, io, register
 from RobotSlicer.Logic.app.cli import main
 from RobotSlicer.Logic.outputs.evaluation import snap_to_voxel
+from RobotSlicer.Logic.registration import LddmmOptions
 from RobotSlicer.Logic.synthetic import make_breathing_pair
 
 
@@ -55,7 +56,7 @@ def test_rigid_robot_with_reach_rejects_outliers_and_balanced_does_worse(vessel_
 def test_unbalanced_refinements_remove_the_bias_of_an_inhale_mass_excess(method):
     """Where the lung expands, an inhale CT shows longer, wider vessels: its particles weigh more (radius x length
     ~ det(D phi)^(2/3)). Balanced OT turns that mass excess into displacement; the default schedule (balanced affine,
-    then refine_reach and the spline_reaches passes or the lddmm_reaches refits) does not. Synthetic breathing pair,
+    then refine_reach and the spline_reaches passes or the lddmm.reaches refits) does not. Synthetic breathing pair,
     true motion known; independent 4,000-point samplings of the two centerlines (LDDMM on 200 control points)."""
     pair = make_breathing_pair(0, volumes=False)
     rng = np.random.default_rng(0)
@@ -67,9 +68,10 @@ def test_unbalanced_refinements_remove_the_bias_of_an_inhale_mass_excess(method)
     fixed = VesselCloud(inhale.points[j], radius=inhale.radius[j] * det ** (1 / 3),
                         weights=inhale.radius[j] * det ** (2 / 3))
     errors = {}
-    small = RegistrationOptions(lddmm_control=200, lddmm_fit_points=1000)
-    for name, options in (("balanced", dataclasses.replace(small, refine_reach=None, spline_reaches=(None,),
-                                                           lddmm_reaches=())),
+    small = RegistrationOptions(lddmm=LddmmOptions(control=200, fit_points=1000))
+    balanced = dataclasses.replace(small, refine_reach=None, spline_reaches=(None,),
+                                   lddmm=dataclasses.replace(small.lddmm, reaches=()))
+    for name, options in (("balanced", balanced),
                           ("default", small)):
         result = register(moving, fixed, method, options)
         errors[name] = result.transform(pair.exhale_landmarks) - pair.inhale_landmarks

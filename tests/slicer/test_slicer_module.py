@@ -281,7 +281,7 @@ def test_parameter_node_values_become_the_commands_configuration():
     r = c.registration
     assert (c.preset, c.method, r.blur, r.reach, r.backend, r.max_points, r.seed, r.smoothing_passes) == (
         "lung-fast", "srobot-lddmm", 2.5, 30.0, "sparse", 5000, 7, 2)
-    assert tuple(r.kernel.sigmas) == (2.0, 4.0, 8.0) and r.lddmm_control == 500
+    assert tuple(r.kernel.sigmas) == (2.0, 4.0, 8.0) and r.lddmm.control == 500
     assert c.outputs.field_spacing == 2.0
     with pytest.raises(ValueError, match="kernelScales"):
         bridge.register_arguments({"kernelScales": "3, six"}, moving="m", fixed="f", out="o")

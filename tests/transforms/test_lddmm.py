@@ -23,7 +23,7 @@ from RobotSlicer.Logic.outputs.transfer import (
     quality,
     warp_volume,
 )
-from RobotSlicer.Logic.registration.pipeline import RegistrationOptions, register
+from RobotSlicer.Logic.registration import LddmmOptions, RegistrationOptions, register
 from RobotSlicer.Logic.synthetic.breathing import BreathingMotion, BreathingTransform
 from RobotSlicer.Logic.synthetic.toy import cube_points, sphere_points
 from RobotSlicer.Logic.transforms import AffineTransform, Transform, fit_spline
@@ -265,9 +265,9 @@ def test_srobot_lddmm_and_anisotropic_smoothing_on_vessels(vessel_subset):
     initial = np.linalg.norm(source.points - target.points, axis=1).mean()
     errors, results = {}, {}
     for name, method, passes in (("lddmm", "srobot-lddmm", 0), ("spline+smoothing", "srobot-spline", 2)):
-        options = RegistrationOptions(max_points=600, iterations=2, max_iter=60, lddmm_control=150,
-                                      lddmm_fit_points=400, blur_schedule=(2.0, 1.0),
-                                      lddmm=LddmmFitOptions(iterations=4), smoothing_passes=passes)
+        options = RegistrationOptions(max_points=600, iterations=2, max_iter=60, smoothing_passes=passes,
+                                      lddmm=LddmmOptions(iterations=4, control=150, fit_points=400,
+                                                         blur_schedule=(2.0, 1.0)))
         results[name] = register(source, target, method, options)
         warped = results[name].transform.transform_points(source.points)
         errors[name] = float(np.linalg.norm(warped - target.points, axis=1).mean())
@@ -276,8 +276,8 @@ def test_srobot_lddmm_and_anisotropic_smoothing_on_vessels(vessel_subset):
     passes = len(results["spline+smoothing"].options.spline_reaches)
     assert kinds == ["affine", *["spline"] * passes, "anisotropic spline", "anisotropic spline"]
     assert [t["type"] for t in results["lddmm"].transform.parameters()["transforms"]] == ["affine", "lddmm"]
-    blur = results["lddmm"].options.blur  # coarse to fine: 2 x blur, then blur, then one refit per lddmm_reaches
-    reaches = results["lddmm"].options.lddmm_reaches
+    blur = results["lddmm"].options.blur  # coarse to fine: 2 x blur, then blur, then one refit per lddmm.reaches
+    reaches = results["lddmm"].options.lddmm.reaches
     assert [m["stage"] for m in results["lddmm"].matchings if m["stage"].startswith("lddmm")] == [
         f"lddmm blur {2 * blur:.3g}", f"lddmm blur {blur:.3g}",
         *[f"lddmm blur {blur:.3g} reach {r:g}" for r in reaches]]
@@ -332,7 +332,11 @@ def test_bad_input_raises_clear_errors():
         LddmmTransform(np.zeros((5, 3)), np.zeros((4, 3)))
     with pytest.raises(ValueError, match="optimizer"):
         LddmmFitOptions(optimizer="sgd")
-    with pytest.raises(ValueError, match="lddmm_reaches"):
-        RegistrationOptions(lddmm_reaches=(10.0, -5.0))
+    with pytest.raises(ValueError, match="reaches"):
+        LddmmOptions(reaches=(10.0, -5.0))
+    with pytest.raises(ValueError, match="lddmm: expected LddmmOptions"):
+        RegistrationOptions(lddmm=Integrator())
+    upgraded = RegistrationOptions(lddmm=LddmmFitOptions(iterations=3)).lddmm  # the method's defaults for the rest
+    assert isinstance(upgraded, LddmmOptions) and upgraded.iterations == 3 and upgraded.control == 1000
     with pytest.raises(ValueError, match="spline_reaches: expected a non-empty"):
         RegistrationOptions(spline_reaches=())

@@ -15,6 +15,7 @@ reproduces the job.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import json
 import numbers
@@ -24,9 +25,9 @@ from pathlib import Path
 from typing import Any
 
 from ..errors import InputError
-from ..kernels import LUNG_KERNEL
 from ..particles import ParticleParameters
-from ..registration.pipeline import METHODS, RegistrationOptions, to_plain
+from ..registration.options import RegistrationOptions, to_plain
+from ..registration.pipeline import METHODS
 
 #: The method ``auto`` resolves to: the most accurate method available (see the README's accuracy table).
 AUTO_METHOD = "density"
@@ -75,26 +76,19 @@ class JobConfig:
         return AUTO_METHOD if self.method == "auto" else self.method
 
 
-#: Presets as nested overrides of the defaults. ``lung``: the paper's lung experiments in mm (Suppl. "Experiments on
-#: lung vascular trees" and the D-RobOT hyperparameters): affine pre-alignment with blur = the sampling distance
+#: Presets as job configurations. ``lung`` (the defaults): the paper's lung experiments in mm (Suppl. "Experiments
+#: on lung vascular trees" and the D-RobOT hyperparameters): affine pre-alignment with blur = the sampling distance
 #: (about the particle spacing) and balanced OT, vessel radii as point masses; spline and LDDMM with the
 #: multi-Gaussian lung kernel (3, 6, 9 mm; weights 0.2, 0.3, 0.5); particles every 1 mm along the centerlines. The
 #: paper's post-processing of the S-RobOT methods (reach 10 mm, vessel-preserving kernel of scale
 #: s_local = 8 mm, applied twice) is ``smoothing_passes = 2``, off in the presets for time (its effect and cost:
-#: bench/lddmm.py); ``density`` and ``drobot-*`` run their own post-processing (``density_smoothing_passes``,
-#: ``drobot_smoothing_passes``). ``lung-fast``: the same on at most 20k points per cloud and coarser particles
-#: (1.5 mm), for a CPU in a hurry.
-PRESETS: dict[str, dict[str, Any]] = {
-    "lung": {
-        "registration": {"blur": None, "reach": None, "kernel": to_plain(LUNG_KERNEL),
-                         "smoothing_passes": 0, "smoothing_reach": 10.0, "s_local": 8.0, "max_points": None},
-        "particles": {"spacing_mm": 1.0, "count": None},
-    },
-    "lung-fast": {
-        "registration": {"blur": None, "reach": None, "kernel": to_plain(LUNG_KERNEL),
-                         "smoothing_passes": 0, "max_points": 20000},
-        "particles": {"spacing_mm": 1.5, "count": None},
-    },
+#: bench/lddmm.py); ``density`` and ``drobot-*`` run their own post-processing (``density.smoothing_passes``,
+#: ``drobot.smoothing_passes``). ``lung-fast``: the same on at most 20k points per cloud and coarser particles
+#: (1.5 mm), for a CPU in a hurry. :func:`build_config` starts from a copy.
+PRESETS: dict[str, JobConfig] = {
+    "lung": JobConfig(preset="lung"),
+    "lung-fast": JobConfig(preset="lung-fast", registration=RegistrationOptions(max_points=20000),
+                           particles=ParticleParameters(spacing_mm=1.5)),
 }
 
 
@@ -124,13 +118,18 @@ def _coerce(current: Any, value: Any, where: str) -> Any:
 
 
 def merged(obj: Any, changes: dict[str, Any], where: str = "config") -> Any:
-    """``obj`` (a dataclass) with the nested ``changes`` applied; unknown names are refused, naming them."""
+    """``obj`` (a dataclass) with the nested ``changes`` applied; unknown names are refused, naming them (a former
+    name, in the dataclass's ``RENAMED`` table, with its new one)."""
     if not isinstance(changes, dict):
         raise InputError(f"{where}: expected a mapping of parameters, got {changes!r}")
     names = {f.name for f in dataclasses.fields(obj)}
+    renamed = getattr(type(obj), "RENAMED", {})
     updates = {}
     for key, value in changes.items():
         path = f"{where}.{key}"
+        if key in renamed and key not in names:
+            new = f"{where}.{renamed[key]}".removeprefix("config.")
+            raise InputError(f"{path}: renamed; use {new}")
         if key not in names:
             raise InputError(f"{path}: unknown parameter; known: {', '.join(sorted(names))}")
         current = getattr(obj, key)
@@ -194,7 +193,7 @@ def build_config(preset: str = "lung", layers: list[dict[str, Any]] | tuple = ()
     """The configuration of ``preset`` with each layer of nested overrides applied in turn."""
     if preset not in PRESETS:
         raise InputError(f"--preset: expected one of {tuple(PRESETS)}, got {preset!r}")
-    config = merged(JobConfig(preset=preset), PRESETS[preset], "preset " + preset)
+    config = copy.deepcopy(PRESETS[preset])
     for layer in layers:
         layer = dict(layer)
         layer.pop("resolved_method", None)  # a record of what ``auto`` ran, in saved config.json files

@@ -113,17 +113,17 @@ def _cached_network(record: str, device: str) -> DrobotNet:
 
 def drobot_deform(run: Run, prealign: Transform | None, moving: VesselCloud, fixed: VesselCloud,
                   deformation: str, passes: int | None = None) -> Transform:
-    """Steps 2 and 3 of D-RobOT after ``prealign`` (None: the identity): the network (``drobot_weights``) with
+    """Steps 2 and 3 of D-RobOT after ``prealign`` (None: the identity): the network (``drobot.weights``) with
     ``deformation`` on the pre-aligned moving cloud and the fixed cloud, then ``passes`` (default
-    ``drobot_smoothing_passes``) rounds of RobOT + anisotropic spline post-processing (``smoothing_reach``,
-    ``s_local``; splines on ``density_smoothing_centres`` matched points). The ``spline`` model and every
+    ``drobot.smoothing_passes``) rounds of RobOT + anisotropic spline post-processing (``smoothing_reach``,
+    ``s_local``; splines on ``post_centres`` matched points). The ``spline`` model and every
     post-processing spline are stored as the exponential of their sampled field with the zero-displacement prior
-    ``density_smoothing_prior`` (:func:`~RobotSlicer.Logic.transforms.velocity.sampled_velocity`), as ``density``
+    ``post_prior`` (:func:`~RobotSlicer.Logic.transforms.velocity.sampled_velocity`), as ``density``
     stores its corrections: a diffeomorphism, where the exact spline of the network's control points can fold."""
     opts = run.options
     start = time.perf_counter()
     run.progress(f"D-RobOT network ({deformation})")
-    record = str(Path(opts.drobot_weights) if opts.drobot_weights is not None else DEFAULT_RECORD)
+    record = str(Path(opts.drobot.weights) if opts.drobot.weights is not None else DEFAULT_RECORD)
     model = _cached_network(record, str(run.x.device))
     aligned = moving.points
     if prealign is not None:
@@ -131,10 +131,10 @@ def drobot_deform(run: Run, prealign: Transform | None, moving: VesselCloud, fix
             aligned = prealign._apply(torch.as_tensor(moving.points, dtype=torch.float64)).numpy()
     deep = deep_transform(model, aligned, moving.radius, fixed.points, fixed.radius, deformation, seed=opts.seed)
     if deformation == "spline":  # the network's spline as a diffeomorphism, as the corrections after it
-        deep = sampled_velocity(deep, torch.as_tensor(aligned), opts.density_smoothing_prior)
+        deep = sampled_velocity(deep, torch.as_tensor(aligned), opts.post_prior)
     run.timed("network", start)
     transform = deep if prealign is None else prealign.then(deep)
-    n = opts.drobot_smoothing_passes if passes is None else passes
+    n = opts.drobot.smoothing_passes if passes is None else passes
     if not n:
         return transform
-    return run.smooth(transform, n, opts.density_smoothing_centres, sampled=True, prior=opts.density_smoothing_prior)
+    return run.smooth(transform, n, opts.post_centres, sampled=True, prior=opts.post_prior)

@@ -17,7 +17,7 @@ heavier where the lung expands most, and balanced matchings pull the exhale mass
 paper's robust answer is a finite reach tau (Eq. ``unbalanced_Sinkhorn``): mass may be created or destroyed at a
 cost ``rho = tau^2`` instead of being transported. A small reach cannot follow large residuals, so the reach
 shrinks as the registration closes in: the affine model settles balanced (``reach``), then goes on at
-``refine_reach``; the spline passes and the LDDMM refits use ``spline_reaches`` / ``lddmm_reaches`` (20, 10, 5 mm).
+``refine_reach``; the spline passes and the LDDMM refits use ``spline_reaches`` / ``lddmm.reaches`` (20, 10, 5 mm).
 ``bench/job.py`` and ``bench/lddmm.py`` measure these schedules.
 """
 
@@ -32,13 +32,12 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from ..arrays import check_non_negative, check_positive, resolve_device
+from ..arrays import resolve_device
 from ..cloud import VesselCloud
 from ..drobot.inference import drobot_deform
 from ..errors import InputError
-from ..kernels import LUNG_KERNEL, MultiGaussianKernel
-from ..ot.features import FeatureOptions, point_features
-from ..ot.matching import MATCHING_BACKENDS, Potentials, RobotMatching
+from ..ot.features import point_features
+from ..ot.matching import Potentials, RobotMatching
 from ..ot.projection import nearest_neighbour_matching
 from ..transforms import (
     AffineTransform,
@@ -50,115 +49,14 @@ from ..transforms import (
     fit_spline,
     sampled_velocity,
 )
-from ..transforms.lddmm import LddmmFitOptions, LddmmTransform, fit_lddmm
-from .density import DensityOptions, fit_density
+from ..transforms.lddmm import LddmmTransform, fit_lddmm
+from .density import fit_density
+from .options import BACKENDS, RegistrationOptions, to_plain
 
-BACKENDS = ("auto", *MATCHING_BACKENDS)
+__all__ = ["BACKENDS", "METHODS", "REGISTRY", "RegistrationOptions", "RegistrationResult", "register", "to_plain",
+           "warp_cloud"]
 
 Progress = Callable[[str], None]
-
-
-@dataclass
-class RegistrationOptions:
-    """Effective parameters of a registration (mm).
-
-    ``blur``/``reach``: RobOT scales of the pre-alignment, ``robot-raw`` and the LDDMM matchings (``reach=None``:
-    balanced). ``blur=None`` follows the paper's heuristic, blur = average sampling distance: the mean
-    nearest-neighbour distance of the moving points used for matching, at least 1 mm (about the particle spacing:
-    1 mm for the default particles, the paper's value). ``iterations``: most re-matchings of the rigid and affine
-    models; they stop earlier when no moving point moves by more than ``settle_mm`` between two rounds;
-    ``refine_reach`` (None: none): once settled, the rigid and affine models go on matching at this reach, as many
-    rounds again. ``spline_reaches``: one ``srobot-spline`` pass per entry, each at that reach (None: balanced);
-    ``lddmm_reaches``: likewise one LDDMM momentum refit per entry (may be empty); see the module docstring for all
-    three.
-    ``max_points``: the matching uses a seeded random subset of at most this many points of each cloud (None: all);
-    the transform is applied to every point. ``kernel``: the spline and LDDMM kernel. ``lddmm``: the momentum
-    solver; ``lddmm_control`` control points and ``lddmm_fit_points`` data points (None: all) for the LDDMM fit;
-    ``blur_schedule``: factors of ``blur`` for its coarse-to-fine matchings. ``density``: the density alignment's
-    options; ``density_prealign_points``: points per cloud of its affine pre-alignment (None: all);
-    ``density_smoothing_passes``: its rounds of post-processing (``smoothing_reach``, ``s_local``), each spline
-    on ``density_smoothing_centres`` matched points and stored sampled
-    (:meth:`~RobotSlicer.Logic.transforms.AnisotropicSplineTransform.sampled`) with a zero-displacement prior of
-    ``density_smoothing_prior`` times the median kernel mass at its centres (the correction fades to zero away from
-    the matched vessels instead of jumping between distant ones; 0: none); ``density_spline_reaches``: then one
-    RobOT + lung-kernel spline pass per reach (as ``srobot-spline``'s), each stored as the exponential of its
-    sampled field with the same prior.
-    ``features``: geometric features in the cost of every RobOT matching (:mod:`~RobotSlicer.Logic.ot.features`;
-    default off): ``|x - y|^2 / 2 + s_r^2 (log-radius difference)^2 / 2 + s_d^2 sin^2(angle)`` mm^2.
-    ``drobot_weights``: the D-RobOT weights record (:mod:`~RobotSlicer.Logic.drobot.weights`; None: the shipped
-    one); ``drobot_smoothing_passes``: the D-RobOT post-processing rounds (the paper: 2).
-    """
-
-    blur: float | None = None
-    reach: float | None = None
-    backend: str = "auto"
-    tol: float = 1e-3
-    max_iter: int = 200
-    iterations: int = 5
-    settle_mm: float = 0.05
-    refine_reach: float | None = 10.0
-    spline_reaches: tuple[float | None, ...] = (20.0, 10.0, 5.0)
-    max_points: int | None = None
-    seed: int = 0
-    kernel: MultiGaussianKernel = LUNG_KERNEL
-    lddmm: LddmmFitOptions = field(default_factory=LddmmFitOptions)
-    lddmm_control: int = 1000
-    lddmm_fit_points: int | None = 4000
-    blur_schedule: tuple[float, ...] = (1.0,)
-    lddmm_reaches: tuple[float | None, ...] = (20.0, 10.0, 5.0)
-    smoothing_passes: int = 0
-    density: DensityOptions = field(default_factory=DensityOptions)
-    density_prealign_points: int | None = 5000
-    density_smoothing_passes: int = 1
-    density_smoothing_centres: int | None = 10000
-    density_smoothing_prior: float = 0.03
-    density_spline_reaches: tuple[float | None, ...] = (10.0, 5.0)
-    s_local: float = 8.0
-    smoothing_reach: float | None = 10.0
-    features: FeatureOptions = field(default_factory=FeatureOptions)
-    drobot_weights: str | None = None
-    drobot_smoothing_passes: int = 2
-    device: str = "auto"
-
-    def __post_init__(self) -> None:
-        for name in ("blur", "reach", "refine_reach", "smoothing_reach"):
-            value = getattr(self, name)
-            if value is not None:
-                check_positive(value, name)
-        for name in ("spline_reaches", "lddmm_reaches", "density_spline_reaches"):
-            reaches = getattr(self, name)
-            if not isinstance(reaches, tuple) or (name == "spline_reaches" and not reaches):
-                raise InputError(f"{name}: expected a {'non-empty ' if name == 'spline_reaches' else ''}tuple of "
-                                 f"reaches (mm or None), got {reaches!r}")
-            for value in reaches:
-                if value is not None:
-                    check_positive(value, name)
-        check_positive(self.tol, "tol")
-        check_positive(self.s_local, "s_local")
-        check_non_negative(self.density_smoothing_prior, "density_smoothing_prior")
-        for name in ("max_iter", "iterations", "lddmm_control"):
-            if isinstance(getattr(self, name), bool) or int(getattr(self, name)) < 1:
-                raise InputError(f"{name}: must be an integer >= 1, got {getattr(self, name)!r}")
-        for name in ("max_points", "lddmm_fit_points", "density_prealign_points", "density_smoothing_centres"):
-            value = getattr(self, name)
-            if value is not None and (isinstance(value, bool) or int(value) < 1):
-                raise InputError(f"{name}: must be an integer >= 1 or None, got {value!r}")
-        for name in ("smoothing_passes", "density_smoothing_passes", "drobot_smoothing_passes"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or int(value) < 0:
-                raise InputError(f"{name}: must be an integer >= 0, got {value!r}")
-        if self.backend not in BACKENDS:
-            raise InputError(f"backend: expected one of {BACKENDS}, got {self.backend!r}")
-        resolve_device(self.device)
-
-    def describe(self) -> dict:
-        """The options as ``config.json``'s ``registration`` object names them (:func:`to_plain`: field names,
-        nested options as objects), ``blur`` as resolved by the run and ``device`` as the device used: what
-        ``report.json`` records as ``parameters``."""
-        plain = to_plain(self)
-        assert isinstance(plain, dict)
-        plain["device"] = str(resolve_device(self.device))
-        return plain
 
 
 @dataclass
@@ -303,22 +201,21 @@ class Run:
         return transform
 
     def lddmm(self, x: torch.Tensor) -> LddmmTransform:
-        """Coarse-to-fine LDDMM S-RobOT from the (pre-aligned) moving points ``x``: for each blur of the schedule (at
-        ``reach``), then for each reach of ``lddmm_reaches`` (at ``blur``), match ``phi(x)`` and refit the momentum
+        """Coarse-to-fine LDDMM S-RobOT from the (pre-aligned) moving points ``x``: for each factor of
+        ``lddmm.blur_schedule`` (at ``reach``), then for each reach of ``lddmm.reaches`` (at ``blur``), match
+        ``phi(x)`` and refit the momentum
         to ``x -> phi(x) + v`` from the previous fit.
 
-        The data term holds the ``lddmm_fit_points`` first points of a seeded order of the moving points. At blur
+        The data term holds the ``lddmm.fit_points`` first points of a seeded order of the moving points. At blur
         ``factor * blur`` the matching uses the first ``max(fit points, N / factor^3)`` of them and the same share
         of a seeded order of the fixed points: the sampling follows the blur (the paper's blur = sampling
         distance), and a coarse blur does not meet a dense plan on the full clouds.
         """
         opts = self.options
-        if not opts.blur_schedule:
-            raise InputError("blur_schedule: at least one blur factor is needed")
-        stages = [(check_positive(f, "blur_schedule"), opts.reach) for f in opts.blur_schedule]
-        stages += [(1.0, r) for r in opts.lddmm_reaches]
+        lddmm = opts.lddmm
+        stages = [(float(f), opts.reach) for f in lddmm.blur_schedule] + [(1.0, r) for r in lddmm.reaches]
         n, m = x.shape[0], self.y.shape[0]
-        n_fit = n if opts.lddmm_fit_points is None else min(n, int(opts.lddmm_fit_points))
+        n_fit = n if lddmm.fit_points is None else min(n, int(lddmm.fit_points))
         moving_order = torch.as_tensor(np.random.default_rng(opts.seed).permutation(n), device=x.device)
         fixed_order = torch.as_tensor(np.random.default_rng(opts.seed + 1).permutation(m), device=x.device)
         x_fit = x[moving_order[:n_fit]]
@@ -335,8 +232,8 @@ class Run:
             v, w = self.match(stage, x_cur, self.alpha[level],
                               fixed_order[:math.ceil(share * m)], rows=level)
             start = time.perf_counter()
-            transform = fit_lddmm(x_fit, (x_cur + v)[:n_fit] - x_fit, w[:n_fit], n_control=opts.lddmm_control,
-                                  seed=opts.seed, kernel=opts.kernel, options=opts.lddmm, init=transform)
+            transform = fit_lddmm(x_fit, (x_cur + v)[:n_fit] - x_fit, w[:n_fit], n_control=lddmm.control,
+                                  seed=opts.seed, kernel=opts.kernel, options=lddmm, init=transform)
             self.timed("fit", start)
         assert transform is not None
         return transform
@@ -362,11 +259,11 @@ class Run:
 
 
 def prealign_affine(run: Run, moving: VesselCloud, fixed: VesselCloud, blur: float | None) -> Transform:
-    """The affine RobOT pre-alignment of the ``density`` and ``drobot-*`` methods on ``density_prealign_points``
+    """The affine RobOT pre-alignment of the ``density`` and ``drobot-*`` methods on ``prealign_points``
     points per cloud (at most ``max_points``), at ``blur`` (None: that subsample's sampling distance); its matchings
     and timings (``prealign ...``) are added to ``run``'s."""
     opts = run.options
-    n = opts.density_prealign_points
+    n = opts.prealign_points
     if opts.max_points is not None:
         n = opts.max_points if n is None else min(n, opts.max_points)
     sub = Run(moving, fixed, dataclasses.replace(opts, max_points=n, blur=blur), run.progress)
@@ -375,15 +272,6 @@ def prealign_affine(run: Run, moving: VesselCloud, fixed: VesselCloud, blur: flo
     for stage, seconds in sub.timings.items():
         run.timings[f"prealign {stage}"] = seconds
     return prealign
-
-
-def to_plain(value: object) -> object:
-    """A dataclass tree as plain JSON-able data (tuples become lists)."""
-    if dataclasses.is_dataclass(value) and not isinstance(value, type):
-        return {f.name: to_plain(getattr(value, f.name)) for f in dataclasses.fields(value)}
-    if isinstance(value, tuple | list):
-        return [to_plain(v) for v in value]
-    return value
 
 
 def sampling_distance(points: np.ndarray) -> float:
@@ -480,8 +368,8 @@ class SrobotLddmm(Method):
 
 class Density(Method):
     """``density``: :func:`prealign_affine`, density alignment (:func:`~.density.fit_density`), then
-    ``density_smoothing_passes`` rounds of sampled post-processing, then one RobOT + lung-kernel spline pass per
-    reach of ``density_spline_reaches``; every correction after the density fit is stored as the exponential of its
+    ``density.smoothing_passes`` rounds of sampled post-processing, then one RobOT + lung-kernel spline pass per
+    reach of ``density.spline_reaches``; every correction after the density fit is stored as the exponential of its
     sampled field (:func:`~RobotSlicer.Logic.transforms.velocity.sampled_velocity`), so phi stays a diffeomorphism."""
 
     name = "density"
@@ -496,11 +384,11 @@ class Density(Method):
         phi = fit_density(run.x, run.y, run.alpha, run.beta, start=prealign, options=options.density, log=log)
         run.timed("density", start)
         run.matchings.extend({"stage": f"density sigma {lvl['sigma_mm']:g}", **lvl} for lvl in log)
-        phi = run.smooth(phi, options.density_smoothing_passes, options.density_smoothing_centres, sampled=True,
-                         prior=options.density_smoothing_prior)
-        return run.passes(phi, "spline", options.density_spline_reaches,
+        phi = run.smooth(phi, options.density.smoothing_passes, options.post_centres, sampled=True,
+                         prior=options.post_prior)
+        return run.passes(phi, "spline", options.density.spline_reaches,
                           lambda x, v, w: sampled_velocity(fit_spline(x, v, w, kernel=options.kernel), x,
-                                                           options.density_smoothing_prior))
+                                                           options.post_prior))
 
 
 class Drobot(Method):
