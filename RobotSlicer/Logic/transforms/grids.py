@@ -126,13 +126,14 @@ class TrilinearSampler:
     def __init__(self, grid: Grid, points: torch.Tensor) -> None:
         flat, weights, _, _ = _corners(points.detach(), grid, border=True)
         n, nodes = points.shape[0], math.prod(grid.shape)
-        rows = torch.arange(n, device=points.device).repeat(8)
+        rows = torch.arange(0, 8 * n + 1, 8, device=points.device)  # 8 corners a row, columns non-decreasing
         with warnings.catch_warnings():  # torch flags its sparse CSR layout as beta; these products are plain
             warnings.simplefilter("ignore", UserWarning)
-            coo = torch.sparse_coo_tensor(torch.stack([rows, flat.reshape(-1)]), weights.reshape(-1), (n, nodes),
-                                          check_invariants=False)
-            self.matrix = coo.coalesce().to_sparse_csr()
-            self.adjoint = coo.t().coalesce().to_sparse_csr()
+            self.matrix = torch.sparse_csr_tensor(rows, flat.T.reshape(-1), weights.T.reshape(-1), (n, nodes),
+                                                  check_invariants=False)
+            by_column = self.matrix.to_sparse_csc()  # S in CSC = S^T in CSR
+            self.adjoint = torch.sparse_csr_tensor(by_column.ccol_indices(), by_column.row_indices(),
+                                                   by_column.values(), (nodes, n), check_invariants=False)
         self.grid = grid
 
     def __call__(self, field: torch.Tensor) -> torch.Tensor:
