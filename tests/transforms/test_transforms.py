@@ -176,6 +176,93 @@ def test_sampled_spline_is_close_to_the_exact_one_near_the_controls(cloud):
     np.testing.assert_allclose(constant(query) - query, np.tile([[2.0, -1.0, 0.5]], (len(query), 1)), atol=1e-6)
 
 
+def _vessel_cloud(n: int = 1200, seed: int = 0) -> np.ndarray:
+    """``n`` points along 6 random straight vessels in a 60 mm cube (0.5 mm jitter), mm."""
+    rng = np.random.default_rng(seed)
+    ends = rng.uniform(0.0, 60.0, (6, 2, 3))
+    t = rng.uniform(0.0, 1.0, (n, 1))
+    k = rng.integers(0, 6, n)
+    return ends[k, 0] + t * (ends[k, 1] - ends[k, 0]) + rng.normal(scale=0.5, size=(n, 3))
+
+
+def test_spline_displacement_on_grid_nodes_is_the_kernel_ratio():
+    """The sampled spline read off a grid's own nodes (what the density corrections exponentiate) against the exact
+    kernel sums with the same prior definition (a fraction of the median exact ``den`` at the control points):
+    near the vessels within 0.002 mm (median) and 0.01 mm (max) of a 3 mm smooth field, closer than
+    :meth:`sampled` interpolated at those nodes; a constant field is reproduced without a prior."""
+    from RobotSlicer.Logic.transforms.grids import Grid
+
+    x = _vessel_cloud()
+    v = 3.0 * np.sin(x[:, [1, 2, 0]] / 12.0)
+    w = np.random.default_rng(1).uniform(0.2, 1.0, len(x))
+    phi = fit_spline(x, v, w, kernel=LUNG_KERNEL)
+    grid = Grid(x.min(0) - 10.0, x.max(0) + 10.0, 3.0)
+    nodes = grid.nodes(torch.float64, torch.device("cpu")).reshape(-1, 3)
+    c = phi.control_points
+    values = torch.cat([phi.weights[:, None] * phi.displacements, phi.weights[:, None]], dim=1)
+    near = np.flatnonzero(torch.cdist(nodes, c).min(dim=1).values.numpy() < 10.0)
+    exact = backends.gaussian_sum(nodes[near], c, values, LUNG_KERNEL.sigmas, LUNG_KERNEL.weights, "torch").numpy()
+    den_c = backends.gaussian_sum(c, c, values, LUNG_KERNEL.sigmas, LUNG_KERNEL.weights, "torch").numpy()[:, 3]
+    for prior in (0.0, 0.03):
+        truth = exact[:, :3] / (exact[:, 3:] + prior * np.median(den_c))
+        on_nodes = phi.displacement_on(grid, prior=prior)
+        assert on_nodes.shape == (3, *grid.shape) and on_nodes.dtype == torch.float32
+        error = np.linalg.norm(on_nodes.reshape(3, -1).T.numpy()[near] - truth, axis=1)
+        interpolated = (phi.sampled(prior=prior).transform_points(nodes[near]) - nodes[near]).numpy()
+        before = np.linalg.norm(interpolated - truth, axis=1)
+        assert np.median(error) < 0.002 and error.max() < 0.01, (prior, np.median(error), error.max())
+        assert np.median(error) < np.median(before) and error.max() < before.max()
+    constant = fit_spline(x, np.tile([[2.0, -1.0, 0.5]], (len(x), 1)), w, kernel=LUNG_KERNEL)
+    u = constant.displacement_on(grid).reshape(3, -1).T.numpy()
+    np.testing.assert_allclose(u[near], np.tile([[2.0, -1.0, 0.5]], (len(near), 1)), atol=1e-4)
+
+
+def test_displacement_on_a_grid_that_misses_control_points_keeps_their_mass():
+    """The sums are complete on any grid: on a grid covering only part of the control points the displacement is
+    the one read off a larger grid on the same lattice (the lattice is extended to hold them)."""
+    from RobotSlicer.Logic.transforms.grids import Grid
+
+    x = _vessel_cloud(seed=2)
+    phi = fit_spline(x, 2.0 * np.cos(x / 10.0), kernel=LUNG_KERNEL)
+    big = Grid(x.min(0) - 10.0, x.max(0) + 10.0, 3.0)
+    part = Grid.from_shape(big.origin + 3.0 * np.array([6, 4, 5]), 3.0, (10, 12, 8))
+    for prior in (0.0, 0.03):
+        whole = phi.displacement_on(big, prior=prior)[:, 6:16, 4:16, 5:13]
+        np.testing.assert_allclose(phi.displacement_on(part, prior=prior).numpy(), whole.numpy(), atol=1e-5)
+    with pytest.raises(ValueError, match="resolution"):
+        phi.displacement_on(big, resolution=0.0)
+
+
+def test_sampled_velocity_exponentiates_the_displacement_on_its_grid():
+    """``sampled_velocity`` of an anisotropic correction: the exponentials of its stand-in's displacement on the
+    3 mm grid over the points' box plus the margin; it agrees with the previous construction (``as_velocity`` of
+    the interpolated :meth:`sampled`) within 0.02 mm (median) and 0.1 mm (max) at the points, and its stored
+    inverse undoes it."""
+    from RobotSlicer.Logic.transforms import (
+        SAMPLED_MARGIN,
+        as_velocity,
+        exponential,
+        fit_anisotropic_spline,
+        sampled_velocity,
+    )
+    from RobotSlicer.Logic.transforms.grids import Grid
+
+    x = _vessel_cloud(seed=3)
+    v = 1.5 * np.sin(x[:, [2, 0, 1]] / 15.0)
+    spline = fit_anisotropic_spline(x, v, n_windows=200, n_centres=600)
+    phi = sampled_velocity(spline, torch.as_tensor(x), 0.03)
+    grid = Grid(x.min(0) - SAMPLED_MARGIN, x.max(0) + SAMPLED_MARGIN, 3.0)
+    assert phi.grid.shape == grid.shape and np.allclose(phi.grid.origin, grid.origin)
+    u = spline.displacement_on(grid, prior=0.03)
+    np.testing.assert_allclose(phi.displacement.numpy(), exponential(u, grid, 6).numpy(), atol=1e-6)
+    np.testing.assert_allclose(phi.inverse.numpy(), exponential(-u, grid, 6).numpy(), atol=1e-6)
+    before = as_velocity(spline.sampled(prior=0.03), x.min(0) - SAMPLED_MARGIN, x.max(0) + SAMPLED_MARGIN)
+    moved = phi.transform_points(x)
+    difference = np.linalg.norm(moved - before.transform_points(x), axis=1)
+    assert np.median(difference) < 0.02 and difference.max() < 0.1, difference
+    assert np.abs(phi.inverse_points(moved) - x).max() < 0.01
+
+
 def test_spline_reproduces_constant_field_and_leaves_far_points_in_place(cloud):
     v = np.tile([[2.0, -1.0, 0.5]], (len(cloud), 1))
     phi = fit_spline(torch.tensor(cloud, dtype=torch.float32), torch.tensor(v, dtype=torch.float32),

@@ -14,11 +14,19 @@ from typing import Any
 import numpy as np
 import torch
 
-from ..arrays import as_tensor, check_non_negative, check_points, check_weights, parallel_map, reference_tensor
+from ..arrays import (
+    as_tensor,
+    check_non_negative,
+    check_points,
+    check_positive,
+    check_weights,
+    parallel_map,
+    reference_tensor,
+)
 from ..errors import InputError
 from ..kernels import LUNG_KERNEL, MultiGaussianKernel, nadaraya_watson, vessel_covariances
 from .base import Transform
-from .grids import Grid, splat
+from .grids import Grid, sample, splat
 
 #: Truncation (kernel widths) of the Gaussian filters of :meth:`SplineTransform.sampled`, without and with a prior.
 SAMPLED_TRUNCATION = 10.0
@@ -61,6 +69,12 @@ class SplineTransform(Transform):
     def parameters(self) -> dict:
         return {"type": "spline", "kernel": self.kernel.describe(), "n_control_points": int(self.weights.shape[0])}
 
+    def _masses(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The control points (float64, CPU) and their masses ``(w_i v_i, w_i)``, (M, 4)."""
+        c = self.control_points.detach().cpu().double()
+        values = torch.cat([self.weights[:, None] * self.displacements, self.weights[:, None]], dim=1)
+        return c, values.detach().cpu().double()
+
     def sampled(self, resolution: float = 0.5, margin: float = 2.0, prior: float = 0.0) -> SampledTransform:
         r"""This spline as a :class:`SampledTransform`, for dense grids (fields, Jacobians); ``prior``: the mass of its
         zero-displacement prior as a fraction of the median kernel mass ``den`` at the control points (0: none), so
@@ -78,34 +92,102 @@ class SplineTransform(Transform):
         interpolation blur each scale by about ``resolution^2 / 3`` of its variance: on the shared 30k-point vessel
         pair (27 mm mean displacement) the sampled displacement is within 0.13 mm (median) and 0.28 mm (95 %) of
         the exact one near the tree at ``resolution = 0.5``. Cost O(box volume / sigma^3) instead of
-        O(N_points x N_controls).
+        O(N_points x N_controls). :meth:`displacement_on` evaluates the same ratio on the nodes of a given grid
+        without the interpolation and with the splat's blur compensated.
         """
-        from scipy.ndimage import gaussian_filter
-
         fraction = check_non_negative(prior, "prior")
         truncate = SAMPLED_TRUNCATION_PRIOR if fraction > 0 else SAMPLED_TRUNCATION
-        c = self.control_points.detach().cpu().double()
-        values = torch.cat([self.weights[:, None] * self.displacements, self.weights[:, None]], dim=1)
-        values = values.detach().cpu().double()
+        c, values = self._masses()
         pad = margin * max(self.kernel.sigmas)
         low, high = c.min(0).values.numpy() - pad, c.max(0).values.numpy() + pad
         grids = []
         for sigma, a in zip(self.kernel.sigmas, self.kernel.weights, strict=True):
             h = resolution * sigma
             size = np.ceil((high - low) / h).astype(int) + 2
-            grid = Grid.from_shape(low, h, size)
-            sums = splat(c, values, grid).numpy()  # (4, *size)
-            scale = a * (2.0 * math.pi * sigma * sigma) ** 1.5 / h**3  # gaussian_filter's kernels sum to 1
-
-            def smoothed(k: int, sums: np.ndarray = sums, sigma: float = sigma, h: float = h) -> np.ndarray:
-                return gaussian_filter(sums[k], sigma / h, mode="constant", truncate=truncate)
-
-            channels = parallel_map(smoothed, range(sums.shape[0]))  # scipy's filters release the GIL
-            grids.append((low, h, scale * np.stack(channels)))
+            sums = splat(c, values, Grid.from_shape(low, h, size)).numpy()  # (4, *size)
+            scale = a * (2.0 * math.pi * sigma * sigma) ** 1.5 / h**3  # the filters' taps sum to 1
+            grids.append((low, h, scale * _smoothed(sums, [sigma / h] * 4, int(truncate * sigma / h + 0.5), 1)))
         out = SampledTransform(grids, low, high)
         if fraction > 0:
             out.prior = fraction * float(np.median(out.sums(c.numpy())[:, 3]))
         return out
+
+    def displacement_on(self, grid: Grid, prior: float = 0.0, resolution: float = 0.5) -> torch.Tensor:
+        r"""The displacement ``num / (den + prior mass)`` of the sampled spline at the nodes of ``grid``,
+        (3, *grid.shape) float32 mm: :meth:`sampled`'s ratio (``prior`` a fraction of the median ``den`` at the
+        control points, the same truncations) evaluated on the grid's own nodes instead of interpolated there.
+
+        For each kernel scale ``sigma_s`` the masses ``(w_i v_i, w_i)`` are splatted (trilinear, float32) on the grid
+        refined ``m_s = ceil(spacing / (resolution * sigma_s))`` times (spacing ``h_s = spacing / m_s``; the lattice
+        is extended by whole cells to hold every control point, so the sums are complete on any grid), filtered
+        along each axis by a normalised sampled Gaussian (zero beyond the lattice, truncated at
+        :data:`SAMPLED_TRUNCATION_PRIOR` or :data:`SAMPLED_TRUNCATION` ``sigma_s``) and read every ``m_s``-th
+        node. A trilinear splat spreads a point's mass over a variance ``h_s^2 f (1 - f)`` per axis (``f`` its
+        offset in the cell), ``h_s^2 / 6`` on average, so the filter's variance is ``sigma_s^2 - h_s^2 / 6``
+        (floored at ``h_s^2 / 4``): the sums carry the kernel's variance on average, and the nodes carry no
+        interpolation error. The prior's ``den`` at the control points is the trilinear interpolation of ``den``
+        splatted on the unrefined lattice and filtered at variance ``sigma_s^2 - spacing^2 / 3`` (splat and
+        interpolation add ``spacing^2 / 6`` each; floored at ``spacing^2 / 4``).
+
+        Error against the exact kernel sums (with the exact ``den`` for the prior), on copd1's corrections on the
+        3 mm velocity grid at 20k nodes within 15 mm of the tree: lung kernel on 60k control points, 0.0013 mm
+        median and 0.012 mm max (:meth:`sampled` interpolated at the nodes: 0.015 and 0.23 mm); the ``sigma = 3``
+        mm stand-in of the anisotropic correction on 10k centres, 0.005 mm median and 0.24 mm max (:meth:`sampled`:
+        0.029 and 3.0 mm, its box clipping included).
+        """
+        fraction = check_non_negative(prior, "prior")
+        resolution = check_positive(resolution, "resolution")
+        truncate = SAMPLED_TRUNCATION_PRIOR if fraction > 0 else SAMPLED_TRUNCATION
+        c, values = self._masses()
+        spacing = grid.spacing
+        # the lattice extended by whole grid cells to hold every control point with a cell to spare
+        cp = c.numpy()
+        below = np.maximum(np.ceil((grid.origin - cp.min(0)) / spacing).astype(int) + 1, 0)
+        top = grid.origin + spacing * (np.asarray(grid.shape) - 1)
+        above = np.maximum(np.ceil((cp.max(0) - top) / spacing).astype(int) + 1, 0)
+        shape = np.asarray(grid.shape) + below + above
+        origin = grid.origin - spacing * below
+        crop = tuple(slice(int(b), int(b) + n) for b, n in zip(below, grid.shape, strict=True))
+        total = np.zeros((4, *grid.shape), dtype=np.float32)
+        coarse = Grid.from_shape(origin, spacing, shape)
+        mass = splat(c.float(), values[:, 3].float(), coarse).numpy()[None] if fraction > 0 else None
+        den_c = np.zeros(len(cp))
+        for sigma, a in zip(self.kernel.sigmas, self.kernel.weights, strict=True):
+            m = max(1, math.ceil(spacing / (resolution * sigma) - 1e-9))
+            h = spacing / m
+            sums = splat(c.float(), values.float(), Grid.from_shape(origin, h, (shape - 1) * m + 1)).numpy()
+            scale = a * (2.0 * math.pi * sigma * sigma) ** 1.5
+            width = math.sqrt(max(sigma * sigma - h * h / 6.0, h * h / 4.0)) / h
+            smoothed = _smoothed(sums, [width] * 4, int(truncate * sigma / h + 0.5), m)
+            total += scale / h**3 * smoothed[(slice(None), *crop)]
+            if mass is not None:  # den at the control points for the prior, from the unrefined lattice
+                width = math.sqrt(max(sigma * sigma - spacing * spacing / 3.0, spacing * spacing / 4.0)) / spacing
+                den = _smoothed(mass, [width], int(truncate * sigma / spacing + 0.5), 1)
+                den_c += scale / spacing**3 * sample(torch.from_numpy(den), coarse, c.float()).numpy()[:, 0]
+        den = total[3] + fraction * float(np.median(den_c))
+        tiny = np.finfo(np.float32).tiny
+        disp = np.where(den > tiny, total[:3] / np.maximum(den, tiny), 0.0).astype(np.float32)
+        return torch.from_numpy(disp)
+
+
+def _smoothed(sums: np.ndarray, widths: list[float], radius: int, stride: int) -> np.ndarray:
+    """Channel ``k`` of ``sums`` (K, *shape) convolved along each axis with the normalised sampled Gaussian of
+    ``widths[k]`` nodes, ``2 radius + 1`` taps, zero beyond the array, keeping every ``stride``-th node along each
+    axis (from the first: decimated after each axis, so the later axes filter the reduced array). scipy's filters
+    release the GIL: the channels run on the torch threads."""
+    from scipy.ndimage import gaussian_filter1d
+
+    keep = slice(None, None, stride)
+
+    def channel(k: int) -> np.ndarray:
+        out = sums[k]
+        for axis in range(3):
+            out = gaussian_filter1d(out, widths[k], axis=axis, mode="constant", radius=max(radius, 1))
+            if stride > 1:
+                out = np.ascontiguousarray(out[(slice(None),) * axis + (keep,)])
+        return out
+
+    return np.stack(parallel_map(channel, range(sums.shape[0])))
 
 
 class SampledTransform(Transform):
@@ -214,10 +296,9 @@ class AnisotropicSplineTransform(Transform):
         disp = sums[:, :3] / np.maximum(sums[:, 3:], np.finfo(np.float64).tiny)
         return points + torch.as_tensor(disp, dtype=points.dtype, device=points.device)
 
-    def sampled(self, sigma: float = 3.0, prior: float = 0.0) -> SampledTransform:
-        r"""A sampled stand-in for dense grids (fields, Jacobians): the isotropic Nadaraya--Watson spline of width
-        ``sigma`` mm through this spline's exact displacements at its own centres, sampled as
-        :meth:`SplineTransform.sampled` (with its zero-displacement ``prior``).
+    def stand_in(self, sigma: float = 3.0) -> SplineTransform:
+        r"""The isotropic Nadaraya--Watson spline of width ``sigma`` mm through this spline's exact displacements at
+        its own centres (weights ``w_i``), what dense grids sample instead of this spline.
 
         The exact sum costs every centre for every voxel far from the tree (where the normalised kernels are all
         small), minutes for a 60k-centre lung on a 4 mm field grid. At the centres the stand-in is the exact
@@ -226,9 +307,18 @@ class AnisotropicSplineTransform(Transform):
         """
         sums = nadaraya_watson(self.centers, self.centers, self.values, self.covariances)
         disp = sums[:, :3] / np.maximum(sums[:, 3:], np.finfo(np.float64).tiny)
-        spline = SplineTransform(torch.as_tensor(self.centers), torch.as_tensor(disp),
-                                 torch.as_tensor(self.values[:, 3]), MultiGaussianKernel([sigma]))
-        return spline.sampled(prior=prior)
+        return SplineTransform(torch.as_tensor(self.centers), torch.as_tensor(disp),
+                               torch.as_tensor(self.values[:, 3]), MultiGaussianKernel([sigma]))
+
+    def sampled(self, sigma: float = 3.0, prior: float = 0.0) -> SampledTransform:
+        """A sampled stand-in for dense grids (fields, Jacobians): :meth:`stand_in` sampled as
+        :meth:`SplineTransform.sampled` (with its zero-displacement ``prior``)."""
+        return self.stand_in(sigma).sampled(prior=prior)
+
+    def displacement_on(self, grid: Grid, prior: float = 0.0, sigma: float = 3.0) -> torch.Tensor:
+        """:meth:`stand_in`'s sampled displacement at the nodes of ``grid`` (:meth:`SplineTransform.displacement_on`,
+        with its zero-displacement ``prior``), (3, *grid.shape) float32 mm."""
+        return self.stand_in(sigma).displacement_on(grid, prior=prior)
 
     def parameters(self) -> dict:
         return {"type": "anisotropic spline", "kernel": "vessel-preserving (Suppl. A.2 step 2)",

@@ -19,6 +19,10 @@ from .spline import AnisotropicSplineTransform, SplineTransform
 
 #: Margin (mm) of the grid of a sampled post-processing spline beyond its matched points.
 SAMPLED_MARGIN = 10.0
+#: Spacing (mm) of the velocity grids of :func:`as_velocity` and :func:`sampled_velocity`.
+VELOCITY_SPACING = 3.0
+#: Squarings of the exponentials of :func:`as_velocity` and :func:`sampled_velocity` (``v / 64`` integrated).
+SQUARINGS = 6
 
 
 def exponential(velocity: torch.Tensor, grid: Grid, squarings: int) -> torch.Tensor:
@@ -33,8 +37,8 @@ def exponential(velocity: torch.Tensor, grid: Grid, squarings: int) -> torch.Ten
     return u
 
 
-def as_velocity(transform: Transform, low: np.ndarray, high: np.ndarray, spacing: float = 3.0,
-                squarings: int = 6) -> GridTransform:
+def as_velocity(transform: Transform, low: np.ndarray, high: np.ndarray, spacing: float = VELOCITY_SPACING,
+                squarings: int = SQUARINGS) -> GridTransform:
     """A diffeomorphic stand-in for a small correction ``phi = id + u`` (the post-processing spline): ``u``
     sampled on the grid spanning ``low``-``high`` mm at ``spacing`` mm, taken as a stationary velocity and
     exponentiated, ``exp(u) = id + u + O(|u| |Du|)``. Where ``u`` varies faster than the grid can fold (nearby
@@ -43,13 +47,23 @@ def as_velocity(transform: Transform, low: np.ndarray, high: np.ndarray, spacing
     nodes = grid.nodes(torch.float64, torch.device("cpu")).reshape(-1, 3)
     with torch.no_grad():
         u = (transform._apply(nodes) - nodes).T.reshape(3, *grid.shape).float()
-    return GridTransform(None, exponential(u, grid, squarings), grid, exponential(-u, grid, squarings))
+    return velocity_transform(u, grid, squarings)
+
+
+def velocity_transform(u: torch.Tensor, grid: Grid, squarings: int = SQUARINGS) -> GridTransform:
+    """``exp(u)`` of a velocity ``u`` (3, *grid.shape) mm as a :class:`~.grids.GridTransform`, with ``exp(-u)`` as
+    its stored inverse (:func:`exponential`, ``squarings`` squarings each)."""
+    with torch.no_grad():
+        return GridTransform(None, exponential(u, grid, squarings), grid, exponential(-u, grid, squarings))
 
 
 def sampled_velocity(spline: SplineTransform | AnisotropicSplineTransform, x: torch.Tensor,
                      prior: float) -> Transform:
-    """A correction spline fitted at the points ``x`` as a diffeomorphism: its sampled stand-in (with the
-    zero-displacement ``prior``, a fraction of the median kernel mass at its centres) over the box of ``x`` plus
-    :data:`SAMPLED_MARGIN` mm, taken as a stationary velocity and exponentiated (:func:`as_velocity`)."""
+    """A correction spline fitted at the points ``x`` as a diffeomorphism: its sampled displacement (with the
+    zero-displacement ``prior``, a fraction of the median kernel mass at its centres) at the nodes of the
+    :data:`VELOCITY_SPACING` mm grid over the box of ``x`` plus :data:`SAMPLED_MARGIN` mm
+    (:meth:`~.spline.SplineTransform.displacement_on`), taken as a stationary velocity and exponentiated
+    (:func:`velocity_transform`)."""
     pts = x.detach().cpu().double().numpy()
-    return as_velocity(spline.sampled(prior=prior), pts.min(0) - SAMPLED_MARGIN, pts.max(0) + SAMPLED_MARGIN)
+    grid = Grid(pts.min(0) - SAMPLED_MARGIN, pts.max(0) + SAMPLED_MARGIN, VELOCITY_SPACING)
+    return velocity_transform(spline.displacement_on(grid, prior=prior), grid)
