@@ -139,7 +139,7 @@ def _quadratic_form_coefficients(centers: np.ndarray, precisions: np.ndarray) ->
 
 
 def nadaraya_watson(points: np.ndarray, centers: np.ndarray, values: np.ndarray, covariances: np.ndarray,
-                    chunk: int = 1024, tail: float = 30.0) -> np.ndarray:
+                    chunk: int = 128, tail: float = 30.0) -> np.ndarray:
     r"""``sum_c k_c(x_c, x_i) v_c / sum_c k_c(x_c, x_i)`` with ``k_c = exp(-(x - x_c)^T Sigma_c^-1 (x - x_c) / 2)``.
 
     The sum runs over all ``C`` centers, normalised in the log domain (a point far from every center takes the
@@ -151,7 +151,8 @@ def nadaraya_watson(points: np.ndarray, centers: np.ndarray, values: np.ndarray,
     point's smallest ``m^2`` (from its 32 most promising centers).
 
     In each chunk the quadratic forms are one float32 matrix product ``m^2_ic = F(x_i - o) . theta_c`` with
-    coordinates relative to ``o``, so that the terms that matter (small ``m^2``) carry no cancellation.
+    coordinates relative to ``o``, so that the terms that matter (small ``m^2``) carry no cancellation. Small
+    chunks keep few centers active per chunk and the (chunk, active) blocks in cache.
     ``points`` (N, 3), ``centers`` (C, 3), ``values`` (C, K), ``covariances`` (C, 3, 3) mm^2; returns (N, K).
     """
     pts = np.asarray(points, dtype=np.float64)
