@@ -154,7 +154,7 @@ def _cloud(points: np.ndarray, arrays: dict[str, np.ndarray], spacing: np.ndarra
 
 # --------------------------------------------------------------------------------------------------- VTK
 def _from_polydata(polydata, system: str) -> VesselCloud:
-    from vtk.util.numpy_support import vtk_to_numpy
+    from vtkmodules.util.numpy_support import vtk_to_numpy
 
     if polydata is None or polydata.GetNumberOfPoints() == 0:
         raise InputError("the polydata holds no points")
@@ -178,24 +178,24 @@ def _space_in_header(header: str) -> str | None:
 @contextlib.contextmanager
 def _vtk_messages_as_errors() -> Iterator[None]:
     """Collect what VTK prints while reading; any error or warning (truncated, corrupt data) is a ValueError."""
-    import vtk
+    from vtkmodules.vtkCommonCore import vtkOutputWindow, vtkStringOutputWindow
 
-    window = vtk.vtkStringOutputWindow()
-    previous = vtk.vtkOutputWindow.GetInstance()
-    vtk.vtkOutputWindow.SetInstance(window)
+    window = vtkStringOutputWindow()
+    previous = vtkOutputWindow.GetInstance()
+    vtkOutputWindow.SetInstance(window)
     try:
         yield
     finally:
-        vtk.vtkOutputWindow.SetInstance(previous)
+        vtkOutputWindow.SetInstance(previous)
     messages = [line.strip() for line in window.GetOutput().splitlines() if line.strip()]
     if messages:
         raise InputError(f"VTK could not parse the file (truncated or corrupt?): {messages[-1]}")
 
 
 def _read_vtk(p: Path) -> VesselCloud:
-    import vtk
+    from vtkmodules.vtkIOLegacy import vtkPolyDataReader
 
-    reader = vtk.vtkPolyDataReader()
+    reader = vtkPolyDataReader()
     reader.SetFileName(str(p))
     reader.ReadAllScalarsOn()
     reader.ReadAllVectorsOn()
@@ -209,9 +209,9 @@ def _read_vtk(p: Path) -> VesselCloud:
 
 
 def _read_vtp(p: Path) -> VesselCloud:
-    import vtk
+    from vtkmodules.vtkIOXML import vtkXMLPolyDataReader
 
-    reader = vtk.vtkXMLPolyDataReader()
+    reader = vtkXMLPolyDataReader()
     if not reader.CanReadFile(str(p)):
         raise InputError("not a VTK XML polydata file")
     reader.SetFileName(str(p))
@@ -224,16 +224,17 @@ def _read_vtp(p: Path) -> VesselCloud:
 
 
 def _polydata(points: np.ndarray, per_point: dict[str, np.ndarray]):
-    import vtk
-    from vtk.util.numpy_support import numpy_to_vtk, numpy_to_vtkIdTypeArray
+    from vtkmodules.util.numpy_support import numpy_to_vtk, numpy_to_vtkIdTypeArray
+    from vtkmodules.vtkCommonCore import vtkPoints
+    from vtkmodules.vtkCommonDataModel import vtkCellArray, vtkPolyData
 
     n = points.shape[0]
-    vpoints = vtk.vtkPoints()
+    vpoints = vtkPoints()
     vpoints.SetData(numpy_to_vtk(np.ascontiguousarray(points, dtype=np.float64), deep=True))
-    cells = vtk.vtkCellArray()
+    cells = vtkCellArray()
     cells.SetData(numpy_to_vtkIdTypeArray(np.arange(n + 1, dtype=np.int64), deep=True),
                   numpy_to_vtkIdTypeArray(np.arange(n, dtype=np.int64), deep=True))
-    poly = vtk.vtkPolyData()
+    poly = vtkPolyData()
     poly.SetPoints(vpoints)
     poly.SetVerts(cells)
     for key, values in per_point.items():
@@ -244,9 +245,9 @@ def _polydata(points: np.ndarray, per_point: dict[str, np.ndarray]):
 
 
 def _write_vtk(path: Path, points: np.ndarray, per_point: dict[str, np.ndarray], system: str) -> None:
-    import vtk
+    from vtkmodules.vtkIOLegacy import vtkPolyDataWriter
 
-    writer = vtk.vtkPolyDataWriter()
+    writer = vtkPolyDataWriter()
     writer.SetFileName(str(path))
     writer.SetInputData(_polydata(points, per_point))
     writer.SetHeader(f"RobotSlicer vessel cloud, units mm, SPACE={system}")
@@ -256,14 +257,15 @@ def _write_vtk(path: Path, points: np.ndarray, per_point: dict[str, np.ndarray],
 
 
 def _write_vtp(path: Path, points: np.ndarray, per_point: dict[str, np.ndarray], system: str) -> None:
-    import vtk
+    from vtkmodules.vtkCommonCore import vtkStringArray
+    from vtkmodules.vtkIOXML import vtkXMLPolyDataWriter
 
     poly = _polydata(points, per_point)
-    space = vtk.vtkStringArray()
+    space = vtkStringArray()
     space.SetName("SPACE")
     space.InsertNextValue(system)
     poly.GetFieldData().AddArray(space)
-    writer = vtk.vtkXMLPolyDataWriter()
+    writer = vtkXMLPolyDataWriter()
     writer.SetFileName(str(path))
     writer.SetInputData(poly)
     writer.SetDataModeToBinary()
