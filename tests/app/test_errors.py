@@ -53,3 +53,24 @@ def test_flag_of_a_parameter(parameter, flag):
 def test_a_line_without_a_flag_is_the_message_itself():
     assert input_error_line(InputError("x, y: the plan is too large\nmore")) == "x, y: the plan is too large"
     assert input_error_line(FileNotFoundError("--fixed: no such file: b.vtk")) == "--fixed: no such file: b.vtk"
+
+
+def test_a_register_command_line_parses_without_the_training_code():
+    """``build_parser(argv)`` for a command line that is not ``train`` leaves the training code (its synthetic pairs,
+    scipy.optimize) unimported and parses exactly as the full parser does; ``train`` and ``--help`` get the
+    training options."""
+    import subprocess
+    import sys
+
+    argv = ["--threads", "1", "register", "--moving", "m.vtk", "--fixed", "f.vtk", "--out", "o", "--blur", "2"]
+    code = ("import sys; from RobotSlicer.Logic.app.cli import build_parser; "
+            f"args = build_parser({argv!r}).parse_args({argv!r}); "
+            "print(sorted(m for m in ('RobotSlicer.Logic.drobot.training', 'RobotSlicer.Logic.synthetic') "
+            "if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]"
+    from RobotSlicer.Logic.app.cli import build_parser
+
+    assert vars(build_parser(argv).parse_args(argv)) == vars(build_parser().parse_args(argv))
+    train = ["train", "--epochs", "2", "--out", "t"]
+    assert build_parser(train).parse_args(train).epochs == 2

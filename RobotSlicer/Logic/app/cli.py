@@ -122,8 +122,11 @@ def _geometry_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--fixed-image", help="volume the fixed .txt landmarks index; also the field's grid")
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """The argument parser of every command (also used by the Slicer module's headless script)."""
+def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
+    """The argument parser of every command (also used by the Slicer module's headless script). Given the
+    command line ``argv``, the ``train`` command's own options (which import the training code, its synthetic
+    pairs and their scipy modules) are added only when ``argv`` names ``train`` or asks for help: a parser for
+    any other command line parses it as the full parser does."""
     parser = _Parser(prog="robotslicer", description="Lung vessel-tree registration with robust optimal transport.")
     _common_arguments(parser, top=True)
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
@@ -182,11 +185,12 @@ def build_parser() -> argparse.ArgumentParser:
     _job_arguments(demo)
     _common_arguments(demo, top=False)
 
-    from ..drobot.training import add_train_arguments
-
     train = sub.add_parser("train", help="train the D-RobOT network on synthetic pairs (seeded, resumable)")
-    add_train_arguments(train)
-    _common_arguments(train, top=False)
+    if argv is None or {"train", "-h", "--help"} & set(argv):
+        from ..drobot.training import add_train_arguments
+
+        add_train_arguments(train)
+        _common_arguments(train, top=False)
     return parser
 
 
@@ -400,7 +404,7 @@ def main(argv: list[str] | None = None) -> int:
 
 def _run(argv: list[str], log_json: bool) -> int:
     try:
-        args = build_parser().parse_args(argv)
+        args = build_parser(argv).parse_args(argv)
         _check_numbers(args)
         if args.threads:
             import torch
