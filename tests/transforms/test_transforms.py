@@ -246,6 +246,7 @@ def test_sampled_velocity_exponentiates_the_displacement_on_its_grid():
         sampled_velocity,
     )
     from RobotSlicer.Logic.transforms.grids import Grid
+    from RobotSlicer.Logic.transforms.velocity import squarings_for
 
     x = _vessel_cloud(seed=3)
     v = 1.5 * np.sin(x[:, [2, 0, 1]] / 15.0)
@@ -254,13 +255,31 @@ def test_sampled_velocity_exponentiates_the_displacement_on_its_grid():
     grid = Grid(x.min(0) - SAMPLED_MARGIN, x.max(0) + SAMPLED_MARGIN, 3.0)
     assert phi.grid.shape == grid.shape and np.allclose(phi.grid.origin, grid.origin)
     u = spline.displacement_on(grid, prior=0.03)
-    np.testing.assert_allclose(phi.displacement.numpy(), exponential(u, grid, 6).numpy(), atol=1e-6)
-    np.testing.assert_allclose(phi.inverse.numpy(), exponential(-u, grid, 6).numpy(), atol=1e-6)
+    k = squarings_for(u, grid)
+    np.testing.assert_allclose(phi.displacement.numpy(), exponential(u, grid, k).numpy(), atol=1e-6)
+    np.testing.assert_allclose(phi.inverse.numpy(), exponential(-u, grid, k).numpy(), atol=1e-6)
     before = as_velocity(spline.sampled(prior=0.03), x.min(0) - SAMPLED_MARGIN, x.max(0) + SAMPLED_MARGIN)
     moved = phi.transform_points(x)
     difference = np.linalg.norm(moved - before.transform_points(x), axis=1)
     assert np.median(difference) < 0.02 and difference.max() < 0.1, difference
     assert np.abs(phi.inverse_points(moved) - x).max() < 0.01
+
+
+def test_squarings_follow_the_largest_velocity_and_cost_little_accuracy():
+    """``squarings_for``: the fewest squarings whose first step is at most an eighth of the spacing (1 to 6); on a
+    smooth 2 mm velocity the exponential with them is within 0.01 mm of the one with 6."""
+    from RobotSlicer.Logic.transforms.grids import Grid
+    from RobotSlicer.Logic.transforms.velocity import SQUARINGS, exponential, squarings_for
+
+    grid = Grid(np.zeros(3), np.full(3, 90.0), 3.0)
+    nodes = grid.nodes(torch.float32, torch.device("cpu")).permute(3, 0, 1, 2)
+    v = torch.sin(nodes / 20.0) * torch.tensor([2.0, -1.0, 1.0]).view(3, 1, 1, 1) / 3.0**0.5
+    largest = float(v.norm(dim=0).max())
+    k = squarings_for(v, grid)
+    assert largest / 2**k <= 3.0 / 8 < largest / 2 ** (k - 1)
+    assert (exponential(v, grid, k) - exponential(v, grid, SQUARINGS)).norm(dim=0).max() < 0.01
+    assert squarings_for(torch.zeros(3, 4, 4, 4), grid) == 1
+    assert squarings_for(100.0 * v, grid) == SQUARINGS
 
 
 def test_spline_reproduces_constant_field_and_leaves_far_points_in_place(cloud):

@@ -10,6 +10,8 @@ whenever ``v / 2^K`` is small against the grid spacing, and ``exp(-v)`` is its i
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import torch
 
@@ -21,8 +23,10 @@ from .spline import AnisotropicSplineTransform, SplineTransform
 SAMPLED_MARGIN = 10.0
 #: Spacing (mm) of the velocity grids of :func:`as_velocity` and :func:`sampled_velocity`.
 VELOCITY_SPACING = 3.0
-#: Squarings of the exponentials of :func:`as_velocity` and :func:`sampled_velocity` (``v / 64`` integrated).
+#: Most squarings of the exponentials of :func:`as_velocity` and :func:`sampled_velocity` (``v / 64`` integrated).
 SQUARINGS = 6
+#: Largest first step ``max |v| / 2^K`` of those exponentials, as a fraction of the grid spacing.
+STEP_FRACTION = 0.125
 
 
 def exponential(velocity: torch.Tensor, grid: Grid, squarings: int) -> torch.Tensor:
@@ -37,12 +41,25 @@ def exponential(velocity: torch.Tensor, grid: Grid, squarings: int) -> torch.Ten
     return u
 
 
+def squarings_for(velocity: torch.Tensor, grid: Grid) -> int:
+    """The fewest squarings ``K >= 1`` whose first step ``max |v| / 2^K`` is at most :data:`STEP_FRACTION` of the
+    grid spacing, at most :data:`SQUARINGS`. The scaling-and-squaring error (against the flow of ``v``) halves with
+    each squaring, about ``|v| |Dv| / 2^K``: on copd1's lung-kernel corrections on the 3 mm grid (``max |v|`` 2.1 and
+    1.2 mm: 3 and 2 squarings instead of 6) ``exp(v)`` and ``exp(-v)`` move by at most 0.012 mm (median 0.0002 mm);
+    its anisotropic correction (``max |v|`` 16 mm) keeps 6."""
+    largest = float(velocity.detach().norm(dim=0).max()) if velocity.numel() else 0.0
+    if largest <= 0.0:
+        return 1
+    return int(min(SQUARINGS, max(1, math.ceil(math.log2(largest / (STEP_FRACTION * grid.spacing))))))
+
+
 def as_velocity(transform: Transform, low: np.ndarray, high: np.ndarray, spacing: float = VELOCITY_SPACING,
-                squarings: int = SQUARINGS) -> GridTransform:
+                squarings: int | None = None) -> GridTransform:
     """A diffeomorphic stand-in for a small correction ``phi = id + u`` (the post-processing spline): ``u``
     sampled on the grid spanning ``low``-``high`` mm at ``spacing`` mm, taken as a stationary velocity and
-    exponentiated, ``exp(u) = id + u + O(|u| |Du|)``. Where ``u`` varies faster than the grid can fold (nearby
-    vessels matched in different directions), ``exp(u)`` stays invertible."""
+    exponentiated, ``exp(u) = id + u + O(|u| |Du|)`` (``squarings``, default :func:`squarings_for`). Where ``u``
+    varies faster than the grid can fold (nearby vessels matched in different directions), ``exp(u)`` stays
+    invertible."""
     grid = Grid(low, high, spacing)
     nodes = grid.nodes(torch.float64, torch.device("cpu")).reshape(-1, 3)
     with torch.no_grad():
@@ -50,9 +67,10 @@ def as_velocity(transform: Transform, low: np.ndarray, high: np.ndarray, spacing
     return velocity_transform(u, grid, squarings)
 
 
-def velocity_transform(u: torch.Tensor, grid: Grid, squarings: int = SQUARINGS) -> GridTransform:
+def velocity_transform(u: torch.Tensor, grid: Grid, squarings: int | None = None) -> GridTransform:
     """``exp(u)`` of a velocity ``u`` (3, *grid.shape) mm as a :class:`~.grids.GridTransform`, with ``exp(-u)`` as
-    its stored inverse (:func:`exponential`, ``squarings`` squarings each)."""
+    its stored inverse (:func:`exponential`, ``squarings`` squarings each; default :func:`squarings_for`)."""
+    squarings = squarings_for(u, grid) if squarings is None else int(squarings)
     with torch.no_grad():
         return GridTransform(None, exponential(u, grid, squarings), grid, exponential(-u, grid, squarings))
 
