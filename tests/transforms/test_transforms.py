@@ -212,6 +212,8 @@ def test_spline_displacement_on_grid_nodes_is_the_kernel_ratio():
         before = np.linalg.norm(interpolated - truth, axis=1)
         assert np.median(error) < 0.002 and error.max() < 0.01, (prior, np.median(error), error.max())
         assert np.median(error) < np.median(before) and error.max() < before.max()
+    refined = phi.displacement_on(grid, prior=0.03, minor=0.0)  # the 3 mm scale (1.3 % of the integral) refined too
+    assert (refined - on_nodes).norm(dim=0).max() < 0.005
     constant = fit_spline(x, np.tile([[2.0, -1.0, 0.5]], (len(x), 1)), w, kernel=LUNG_KERNEL)
     u = constant.displacement_on(grid).reshape(3, -1).T.numpy()
     np.testing.assert_allclose(u[near], np.tile([[2.0, -1.0, 0.5]], (len(near), 1)), atol=1e-4)

@@ -112,14 +112,17 @@ class SplineTransform(Transform):
             out.prior = fraction * float(np.median(out.sums(c.numpy())[:, 3]))
         return out
 
-    def displacement_on(self, grid: Grid, prior: float = 0.0, resolution: float = 0.5) -> torch.Tensor:
+    def displacement_on(self, grid: Grid, prior: float = 0.0, resolution: float = 0.5, minor: float = 0.05
+                        ) -> torch.Tensor:
         r"""The displacement ``num / (den + prior mass)`` of the sampled spline at the nodes of ``grid``,
         (3, *grid.shape) float32 mm: :meth:`sampled`'s ratio (``prior`` a fraction of the median ``den`` at the
         control points, the same truncations) evaluated on the grid's own nodes instead of interpolated there.
 
         For each kernel scale ``sigma_s`` the masses ``(w_i v_i, w_i)`` are splatted (trilinear, float32) on the grid
         refined ``m_s = ceil(spacing / (resolution * sigma_s))`` times (spacing ``h_s = spacing / m_s``; the lattice
-        is extended by whole cells to hold every control point, so the sums are complete on any grid), filtered
+        is extended by whole cells to hold every control point, so the sums are complete on any grid), or
+        ``ceil(spacing / sigma_s)`` times for a minor scale, one whose share ``a_s sigma_s^3 / sum_t a_t sigma_t^3``
+        of the kernel's integral is below ``minor`` (its sampling error weighs that share of the sums), filtered
         along each axis by a normalised sampled Gaussian (zero beyond the lattice, truncated at
         :data:`SAMPLED_TRUNCATION_PRIOR` or :data:`SAMPLED_TRUNCATION` ``sigma_s``) and read every ``m_s``-th
         node. A trilinear splat spreads a point's mass over a variance ``h_s^2 f (1 - f)`` per axis (``f`` its
@@ -130,8 +133,9 @@ class SplineTransform(Transform):
         interpolation add ``spacing^2 / 6`` each; floored at ``spacing^2 / 4``).
 
         Error against the exact kernel sums (with the exact ``den`` for the prior), on copd1's corrections on the
-        3 mm velocity grid at 20k nodes within 15 mm of the tree: lung kernel on 60k control points, 0.0013 mm
-        median and 0.012 mm max (:meth:`sampled` interpolated at the nodes: 0.015 and 0.23 mm); the ``sigma = 3``
+        3 mm velocity grid at 20k nodes within 15 mm of the tree: lung kernel on 60k control points (its 3 mm scale,
+        1.3 % of the integral, minor), 0.0014 mm median and 0.016 mm max (all scales refined: 0.0013 and 0.012 mm;
+        :meth:`sampled` interpolated at the nodes: 0.015 and 0.23 mm); the ``sigma = 3``
         mm stand-in of the anisotropic correction on 10k centres, 0.005 mm median and 0.24 mm max (:meth:`sampled`:
         0.029 and 3.0 mm, its box clipping included).
         """
@@ -140,6 +144,7 @@ class SplineTransform(Transform):
         truncate = SAMPLED_TRUNCATION_PRIOR if fraction > 0 else SAMPLED_TRUNCATION
         c, values = self._masses()
         spacing = grid.spacing
+        integral = sum(a * sigma**3 for sigma, a in zip(self.kernel.sigmas, self.kernel.weights, strict=True))
         # the lattice extended by whole grid cells to hold every control point with a cell to spare
         cp = c.numpy()
         below = np.maximum(np.ceil((grid.origin - cp.min(0)) / spacing).astype(int) + 1, 0)
@@ -148,21 +153,29 @@ class SplineTransform(Transform):
         shape = np.asarray(grid.shape) + below + above
         origin = grid.origin - spacing * below
         crop = tuple(slice(int(b), int(b) + n) for b, n in zip(below, grid.shape, strict=True))
+        splats: dict[int, np.ndarray] = {}  # the masses splatted on the lattice refined m times, by m
+
+        def splatted(m: int) -> np.ndarray:
+            if m not in splats:
+                fine = Grid.from_shape(origin, spacing / m, (shape - 1) * m + 1)
+                splats[m] = splat(c.float(), values.float(), fine).numpy()
+            return splats[m]
+
         total = np.zeros((4, *grid.shape), dtype=np.float32)
         coarse = Grid.from_shape(origin, spacing, shape)
-        mass = splat(c.float(), values[:, 3].float(), coarse).numpy()[None] if fraction > 0 else None
         den_c = np.zeros(len(cp))
         for sigma, a in zip(self.kernel.sigmas, self.kernel.weights, strict=True):
-            m = max(1, math.ceil(spacing / (resolution * sigma) - 1e-9))
+            step = 1.0 if a * sigma**3 < minor * integral else resolution  # the scale's largest h / sigma
+            m = max(1, math.ceil(spacing / (step * sigma) - 1e-9))
             h = spacing / m
-            sums = splat(c.float(), values.float(), Grid.from_shape(origin, h, (shape - 1) * m + 1)).numpy()
+            sums = splatted(m)
             scale = a * (2.0 * math.pi * sigma * sigma) ** 1.5
             width = math.sqrt(max(sigma * sigma - h * h / 6.0, h * h / 4.0)) / h
             smoothed = _smoothed(sums, [width] * 4, int(truncate * sigma / h + 0.5), m)
             total += scale / h**3 * smoothed[(slice(None), *crop)]
-            if mass is not None:  # den at the control points for the prior, from the unrefined lattice
+            if fraction > 0:  # den at the control points for the prior, from the unrefined lattice
                 width = math.sqrt(max(sigma * sigma - spacing * spacing / 3.0, spacing * spacing / 4.0)) / spacing
-                den = _smoothed(mass, [width], int(truncate * sigma / spacing + 0.5), 1)
+                den = _smoothed(splatted(1)[3:], [width], int(truncate * sigma / spacing + 0.5), 1)
                 den_c += scale / spacing**3 * sample(torch.from_numpy(den), coarse, c.float()).numpy()[:, 0]
         den = total[3] + fraction * float(np.median(den_c))
         tiny = np.finfo(np.float32).tiny
