@@ -47,7 +47,7 @@ def squarings_for(velocity: torch.Tensor, grid: Grid) -> int:
     each squaring, about ``|v| |Dv| / 2^K``: on copd1's lung-kernel corrections on the 3 mm grid (``max |v|`` 2.1 and
     1.2 mm: 3 and 2 squarings instead of 6) ``exp(v)`` and ``exp(-v)`` move by at most 0.012 mm (median 0.0002 mm);
     its anisotropic correction (``max |v|`` 16 mm) keeps 6."""
-    largest = float(velocity.detach().norm(dim=0).max()) if velocity.numel() else 0.0
+    largest = float(velocity.detach().square().sum(dim=0).max()) ** 0.5 if velocity.numel() else 0.0
     if largest <= 0.0:
         return 1
     return int(min(SQUARINGS, max(1, math.ceil(math.log2(largest / (STEP_FRACTION * grid.spacing))))))
