@@ -125,7 +125,9 @@ def vessel_covariances(points: np.ndarray, centers: np.ndarray, weights: np.ndar
     if second_pass:
         c, i = _neighbour_pairs(pts, ctr, 3.0 * s, tree)  # the largest deviation of Sigma_c is <= s_local
         d = pts[i] - ctr[c]
-        m2 = np.einsum("na,nab,nb->n", d, np.linalg.inv(sigma)[c], d)
+        prec = np.linalg.inv(sigma)  # m^2 = d^T P_c d from P_c's 6 distinct entries, gathered per pair
+        m2 = sum(prec[c, a, a] * d[:, a] ** 2 for a in range(3)) + 2.0 * sum(
+            prec[c, a, b] * d[:, a] * d[:, b] for a, b in ((0, 1), (0, 2), (1, 2)))
         sigma = _anisotropic_covariances(
             _weighted_covariances(pts, c, i, w_pt[i] * np.exp(-0.5 * m2), len(ctr)), s, eigenvalue_min)
     return sigma
