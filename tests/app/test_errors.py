@@ -74,3 +74,15 @@ def test_a_register_command_line_parses_without_the_training_code():
     assert vars(build_parser(argv).parse_args(argv)) == vars(build_parser().parse_args(argv))
     train = ["train", "--epochs", "2", "--out", "t"]
     assert build_parser(train).parse_args(train).epochs == 2
+
+
+def test_the_command_freezes_the_imported_objects_for_the_collector():
+    """``main`` moves what is imported before it runs into the collector's permanent generation (a process-wide
+    setting: checked in a child process); the collector stays enabled."""
+    import subprocess
+    import sys
+
+    code = ("import gc; from RobotSlicer.Logic.app.cli import main; code = main(['--help']); "
+            "print(gc.get_freeze_count() > 10000, gc.isenabled(), code)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip().splitlines()[-1] == "True True 0"

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import gc
 import json
 import math
 import signal
@@ -394,7 +395,12 @@ def _fail(message: str, code: int, log_json: bool, trace: str | None = None) -> 
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Entry point of the ``robotslicer`` console script; returns the exit code (module docstring)."""
+    """Entry point of the ``robotslicer`` console script; returns the exit code (module docstring).
+
+    The objects of the modules imported so far (torch and the library) live as long as the process: they are moved
+    to the collector's permanent generation (``gc.freeze``), so that the run's full collections do not traverse
+    them again."""
+    gc.freeze()
     argv = sys.argv[1:] if argv is None else list(argv)
     log_json = "--log-json" in argv
     with logging_to_stderr(verbose="-v" in argv or "--verbose" in argv, quiet="-q" in argv or "--quiet" in argv,
