@@ -53,3 +53,36 @@ def test_flag_of_a_parameter(parameter, flag):
 def test_a_line_without_a_flag_is_the_message_itself():
     assert input_error_line(InputError("x, y: the plan is too large\nmore")) == "x, y: the plan is too large"
     assert input_error_line(FileNotFoundError("--fixed: no such file: b.vtk")) == "--fixed: no such file: b.vtk"
+
+
+def test_a_register_command_line_parses_without_the_training_code():
+    """``build_parser(argv)`` for a command line that is not ``train`` leaves the training code (its synthetic pairs,
+    scipy.optimize) unimported and parses exactly as the full parser does; ``train`` and ``--help`` get the
+    training options."""
+    import subprocess
+    import sys
+
+    argv = ["--threads", "1", "register", "--moving", "m.vtk", "--fixed", "f.vtk", "--out", "o", "--blur", "2"]
+    code = ("import sys; from RobotSlicer.Logic.app.cli import build_parser; "
+            f"args = build_parser({argv!r}).parse_args({argv!r}); "
+            "print(sorted(m for m in ('RobotSlicer.Logic.drobot.training', 'RobotSlicer.Logic.synthetic') "
+            "if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]"
+    from RobotSlicer.Logic.app.cli import build_parser
+
+    assert vars(build_parser(argv).parse_args(argv)) == vars(build_parser().parse_args(argv))
+    train = ["train", "--epochs", "2", "--out", "t"]
+    assert build_parser(train).parse_args(train).epochs == 2
+
+
+def test_the_command_freezes_the_imported_objects_for_the_collector():
+    """``main`` moves what is imported before it runs into the collector's permanent generation (a process-wide
+    setting: checked in a child process); the collector stays enabled."""
+    import subprocess
+    import sys
+
+    code = ("import gc; from RobotSlicer.Logic.app.cli import main; code = main(['--help']); "
+            "print(gc.get_freeze_count() > 10000, gc.isenabled(), code)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip().splitlines()[-1] == "True True 0"

@@ -10,6 +10,8 @@ whenever ``v / 2^K`` is small against the grid spacing, and ``exp(-v)`` is its i
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import torch
 
@@ -19,6 +21,12 @@ from .spline import AnisotropicSplineTransform, SplineTransform
 
 #: Margin (mm) of the grid of a sampled post-processing spline beyond its matched points.
 SAMPLED_MARGIN = 10.0
+#: Spacing (mm) of the velocity grids of :func:`as_velocity` and :func:`sampled_velocity`.
+VELOCITY_SPACING = 3.0
+#: Most squarings of the exponentials of :func:`as_velocity` and :func:`sampled_velocity` (``v / 64`` integrated).
+SQUARINGS = 6
+#: Largest first step ``max |v| / 2^K`` of those exponentials, as a fraction of the grid spacing.
+STEP_FRACTION = 0.125
 
 
 def exponential(velocity: torch.Tensor, grid: Grid, squarings: int) -> torch.Tensor:
@@ -33,23 +41,47 @@ def exponential(velocity: torch.Tensor, grid: Grid, squarings: int) -> torch.Ten
     return u
 
 
-def as_velocity(transform: Transform, low: np.ndarray, high: np.ndarray, spacing: float = 3.0,
-                squarings: int = 6) -> GridTransform:
+def squarings_for(velocity: torch.Tensor, grid: Grid) -> int:
+    """The fewest squarings ``K >= 1`` whose first step ``max |v| / 2^K`` is at most :data:`STEP_FRACTION` of the
+    grid spacing, at most :data:`SQUARINGS`. The scaling-and-squaring error (against the flow of ``v``) halves with
+    each squaring, about ``|v| |Dv| / 2^K``: on copd1's lung-kernel corrections on the 3 mm grid (``max |v|`` 2.1 and
+    1.2 mm: 3 and 2 squarings instead of 6) ``exp(v)`` and ``exp(-v)`` move by at most 0.012 mm (median 0.0002 mm);
+    its anisotropic correction (``max |v|`` 16 mm) keeps 6."""
+    largest = float(velocity.detach().square().sum(dim=0).max()) ** 0.5 if velocity.numel() else 0.0
+    if largest <= 0.0:
+        return 1
+    return int(min(SQUARINGS, max(1, math.ceil(math.log2(largest / (STEP_FRACTION * grid.spacing))))))
+
+
+def as_velocity(transform: Transform, low: np.ndarray, high: np.ndarray, spacing: float = VELOCITY_SPACING,
+                squarings: int | None = None) -> GridTransform:
     """A diffeomorphic stand-in for a small correction ``phi = id + u`` (the post-processing spline): ``u``
     sampled on the grid spanning ``low``-``high`` mm at ``spacing`` mm, taken as a stationary velocity and
-    exponentiated, ``exp(u) = id + u + O(|u| |Du|)``. Where ``u`` varies faster than the grid can fold (nearby
-    vessels matched in different directions), ``exp(u)`` stays invertible."""
+    exponentiated, ``exp(u) = id + u + O(|u| |Du|)`` (``squarings``, default :func:`squarings_for`). Where ``u``
+    varies faster than the grid can fold (nearby vessels matched in different directions), ``exp(u)`` stays
+    invertible."""
     grid = Grid(low, high, spacing)
     nodes = grid.nodes(torch.float64, torch.device("cpu")).reshape(-1, 3)
     with torch.no_grad():
         u = (transform._apply(nodes) - nodes).T.reshape(3, *grid.shape).float()
-    return GridTransform(None, exponential(u, grid, squarings), grid, exponential(-u, grid, squarings))
+    return velocity_transform(u, grid, squarings)
+
+
+def velocity_transform(u: torch.Tensor, grid: Grid, squarings: int | None = None) -> GridTransform:
+    """``exp(u)`` of a velocity ``u`` (3, *grid.shape) mm as a :class:`~.grids.GridTransform`, with ``exp(-u)`` as
+    its stored inverse (:func:`exponential`, ``squarings`` squarings each; default :func:`squarings_for`)."""
+    squarings = squarings_for(u, grid) if squarings is None else int(squarings)
+    with torch.no_grad():
+        return GridTransform(None, exponential(u, grid, squarings), grid, exponential(-u, grid, squarings))
 
 
 def sampled_velocity(spline: SplineTransform | AnisotropicSplineTransform, x: torch.Tensor,
                      prior: float) -> Transform:
-    """A correction spline fitted at the points ``x`` as a diffeomorphism: its sampled stand-in (with the
-    zero-displacement ``prior``, a fraction of the median kernel mass at its centres) over the box of ``x`` plus
-    :data:`SAMPLED_MARGIN` mm, taken as a stationary velocity and exponentiated (:func:`as_velocity`)."""
+    """A correction spline fitted at the points ``x`` as a diffeomorphism: its sampled displacement (with the
+    zero-displacement ``prior``, a fraction of the median kernel mass at its centres) at the nodes of the
+    :data:`VELOCITY_SPACING` mm grid over the box of ``x`` plus :data:`SAMPLED_MARGIN` mm
+    (:meth:`~.spline.SplineTransform.displacement_on`), taken as a stationary velocity and exponentiated
+    (:func:`velocity_transform`)."""
     pts = x.detach().cpu().double().numpy()
-    return as_velocity(spline.sampled(prior=prior), pts.min(0) - SAMPLED_MARGIN, pts.max(0) + SAMPLED_MARGIN)
+    grid = Grid(pts.min(0) - SAMPLED_MARGIN, pts.max(0) + SAMPLED_MARGIN, VELOCITY_SPACING)
+    return velocity_transform(spline.displacement_on(grid, prior=prior), grid)
