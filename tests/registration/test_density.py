@@ -84,6 +84,22 @@ def test_sample_is_trilinear_in_lps_axes():
     assert torch.allclose(sample(field, grid, pts), expected, atol=1e-9)
 
 
+def test_written_out_adam_equals_torch_adam_bit_for_bit():
+    """density.Adam takes the same steps as torch.optim.Adam (defaults) on an L1 problem."""
+    from RobotSlicer.Logic.registration.density import Adam
+
+    gen = torch.Generator().manual_seed(0)
+    a, b = torch.randn(40, 30, generator=gen), torch.randn(40, generator=gen)
+    ours, theirs = torch.zeros(30, requires_grad=True), torch.zeros(30, requires_grad=True)
+    mine, reference = Adam(ours, lr=0.05), torch.optim.Adam([theirs], lr=0.05)
+    for _ in range(100):
+        for param, opt in ((ours, mine), (theirs, reference)):
+            param.grad = None
+            (a @ param - b).abs().sum().backward()
+            opt.step()
+    assert torch.equal(ours, theirs) and float(ours.detach().abs().max()) > 0.5
+
+
 def test_fixed_point_sampler_equals_sample_in_values_and_gradient():
     """TrilinearSampler (the sparse matrix of the corner weights) gives sample()'s values and field gradient, points
     outside the grid (border values) and on its faces included; gradcheck of its adjoint."""

@@ -275,8 +275,9 @@ class GridTransform(Transform):
     def _invert(self, points: torch.Tensor) -> torch.Tensor:
         """With a stored inverse ``psi``: ``x_0 = psi(z)``, then ``x_{k+1} = x_k + psi(z) - psi(phi(x_k))`` (the
         fixed point ``phi(x) = z`` preconditioned by ``psi``, a contraction wherever ``D psi D phi`` is close to
-        the identity, folds of ``u`` or not), keeping each point's iterate of smallest residual, until
-        :data:`~RobotSlicer.Logic.transforms.INVERSE_TOL_MM` or 20 rounds."""
+        the identity, folds of ``u`` or not), keeping each point's iterate of smallest residual; a point stops
+        once that residual is below :data:`~RobotSlicer.Logic.transforms.INVERSE_TOL_MM`, every point after 20
+        rounds (the map acts point by point: the iterates of one point do not depend on the others)."""
         if self.inverse is None:
             return super()._invert(points)
         from .base import INVERSE_TOL_MM
@@ -284,14 +285,17 @@ class GridTransform(Transform):
         start = self._approximate_inverse(points)
         x, best = start.clone(), start.clone()
         best_residual = torch.full((points.shape[0],), math.inf, dtype=points.dtype, device=points.device)
+        active = torch.arange(points.shape[0], device=points.device)  # the points still iterated, rows of x
         for _ in range(20):
             image = self._apply(x)
-            residual = (image - points).norm(dim=1)
-            better = residual < best_residual
-            best[better], best_residual[better] = x[better], residual[better]
-            if float(best_residual.max()) < INVERSE_TOL_MM:
+            residual = (image - points[active]).norm(dim=1)
+            better = residual < best_residual[active]
+            best[active[better]], best_residual[active[better]] = x[better], residual[better]
+            going = best_residual[active] >= INVERSE_TOL_MM
+            if not bool(going.any()):
                 break
-            x = x + start - self._approximate_inverse(image)
+            x = (x + start[active] - self._approximate_inverse(image))[going]
+            active = active[going]
         return best
 
     def parameters(self) -> dict:
