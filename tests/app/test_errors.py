@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import pickle
+import sys
 
 import pytest
 
@@ -86,3 +87,23 @@ def test_the_command_freezes_the_imported_objects_for_the_collector():
             "print(gc.get_freeze_count() > 10000, gc.isenabled(), code)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip().splitlines()[-1] == "True True 0"
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's mallopt")
+def test_freed_memory_is_reused_without_new_page_faults():
+    """After keep_freed_memory(), an 8 MB block freed and allocated again is served from the heap (a few page
+    faults), where glibc's default maps it afresh (one fault per 4 KB page touched). Child processes: the setting
+    is process-wide."""
+    import subprocess
+
+    code = ("import resource, sys, numpy as np\n"
+            "from RobotSlicer.Logic.app.cli import keep_freed_memory\n"
+            "taken = keep_freed_memory() if sys.argv[1] == 'on' else None\n"
+            "a = np.ones(1 << 20); del a\n"
+            "before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt\n"
+            "b = np.ones(1 << 20)\n"
+            "print(taken, resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)\n")
+    runs = {mode: subprocess.run([sys.executable, "-c", code, mode], capture_output=True, text=True,
+                                 check=True).stdout.split() for mode in ("on", "off")}
+    assert runs["on"][0] == "True"
+    assert int(runs["on"][1]) < 200 < int(runs["off"][1])

@@ -394,13 +394,30 @@ def _fail(message: str, code: int, log_json: bool, trace: str | None = None) -> 
     return code
 
 
+def keep_freed_memory() -> bool:
+    """Let glibc's allocator keep freed blocks of up to 32 MB for reuse (``M_MMAP_THRESHOLD``) and up to 1 GB of free
+    heap (``M_TRIM_THRESHOLD``) instead of returning them to the system: a fit reallocates its grids (MBs each) at
+    every step, and each block handed back is page-faulted in afresh by the next step. True when both settings
+    were taken (Linux with glibc); elsewhere nothing changes."""
+    if not sys.platform.startswith("linux"):
+        return False
+    import ctypes
+
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+        return bool(libc.mallopt(-3, 32 << 20)) and bool(libc.mallopt(-1, 1 << 30))  # M_MMAP_ / M_TRIM_THRESHOLD
+    except (OSError, AttributeError):  # not glibc
+        return False
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``robotslicer`` console script; returns the exit code (module docstring).
 
     The objects of the modules imported so far (torch and the library) live as long as the process: they are moved
     to the collector's permanent generation (``gc.freeze``), so that the run's full collections do not traverse
-    them again."""
+    them again; freed memory is kept for reuse (:func:`keep_freed_memory`)."""
     gc.freeze()
+    keep_freed_memory()
     argv = sys.argv[1:] if argv is None else list(argv)
     log_json = "--log-json" in argv
     with logging_to_stderr(verbose="-v" in argv or "--verbose" in argv, quiet="-q" in argv or "--quiet" in argv,
