@@ -80,40 +80,56 @@ def _corners(points: torch.Tensor, grid: Grid, border: bool = False
     """The cell corners of (N, 3) world ``points`` on ``grid``, corner ``(a, b, c)`` (0: lower node, 1: upper, along
     L, P, S) in row ``4 a + 2 b + c``: flat node indices (8, N) (increasing along each row's corners), trilinear
     weights (8, N), and per axis the two factors (3, 2, N) whose products are the weights and their derivatives
-    (3, 2, N) per grid unit (:func:`_weight_derivatives`). Corner-major layout: every operation runs on contiguous
+    (3, 2, N) per grid unit (:func:`_corner_gradient`). Corner-major layout: every operation runs on contiguous
     rows of N.
 
     ``border=False`` (splatting): corners outside the grid weigh zero. ``border=True`` (sampling): coordinates are
     first clamped to the grid, so points outside take the value at the nearest border point and the derivative of
     a clamped coordinate is zero (``grid_sample``'s ``padding_mode="border"``)."""
     origin = torch.as_tensor(grid.origin, dtype=points.dtype, device=points.device)
-    size = torch.as_tensor(grid.shape, device=points.device)[:, None]
-    t = ((points - origin) / grid.spacing).T  # (3, N)
-    slope = torch.ones_like(t)
+    top = torch.as_tensor(grid.shape, dtype=points.dtype, device=points.device)[:, None] - 1.0  # last node, (3, 1)
+    t = ((points - origin) / grid.spacing).T.contiguous()  # (3, N), grid units
+    inside = None
     if border:
-        top = (size - 1).to(points.dtype)
-        slope = ((t >= 0) & (t <= top)).to(points.dtype)
+        inside = ((t >= 0) & (t <= top)).to(points.dtype)
         t = torch.minimum(t.clamp_min(0.0), top)
-    base = torch.floor(t)
-    frac = t - base
-    lower = base.long()
-    index = torch.stack([lower, lower + 1], dim=1)  # (3, 2, N)
-    inside = ((index >= 0) & (index < size[:, :, None])).to(points.dtype)
-    factors = torch.stack([1.0 - frac, frac], dim=1) * inside
-    slopes = torch.stack([-slope, slope], dim=1) * inside
-    index = torch.minimum(index.clamp_min(0), size[:, :, None] - 1)
+    # the cell [lower, lower + 1] nearest to t, and the hat weights max(0, 1 - |t - node|) of its two nodes: the
+    # trilinear weights inside the grid, zero for nodes beyond its faces (a point within one cell outside keeps the
+    # weight of the face node only); slopes are the right derivatives of the hats
+    lower = torch.minimum(torch.floor(t), (top - 1.0).clamp_min(0.0)).clamp_min(0.0)
+    r = t - lower  # offset from the lower node: in [0, 1) inside the grid
+    hats, slopes = [], []
+    for offset in (r, r - 1.0):
+        hats.append((1.0 - offset.abs()).clamp_min(0.0))
+        slopes.append(((offset >= -1.0) & (offset < 0.0)).to(t.dtype) - ((offset >= 0.0) & (offset < 1.0)).to(t.dtype))
+    factors = torch.stack(hats, dim=1)  # (3, 2, N)
+    slopes = torch.stack(slopes, dim=1)
+    if inside is not None:
+        slopes = slopes * inside[:, None, :]
     s1, s2 = grid.shape[1], grid.shape[2]
-    flat = (index[0][:, None, None] * (s1 * s2) + index[1][None, :, None] * s2 + index[2][None, None, :]).reshape(8, -1)
+    low = lower.long()
+    corner = [a * s1 * s2 + b * s2 + c for a in (0, 1) for b in (0, 1) for c in (0, 1)]
+    base = (low[0] * s1 + low[1]) * s2 + low[2]  # (N,): the cell's lower node
+    flat = base[None, :] + torch.as_tensor(corner, device=points.device)[:, None]  # (8, N), increasing per point
     weights = (factors[0][:, None, None] * factors[1][None, :, None] * factors[2][None, None, :]).reshape(8, -1)
     return flat, weights, factors, slopes
 
 
-def _weight_derivatives(factors: torch.Tensor, slopes: torch.Tensor) -> torch.Tensor:
-    """The derivatives (3, 8, N) of the trilinear weights of :func:`_corners` along the grid axes (per grid unit)."""
+def _corner_gradient(corner_values: torch.Tensor, factors: torch.Tensor, slopes: torch.Tensor) -> torch.Tensor:
+    """``sum_c g_c grad w_c`` (N, 3), per grid unit: the gradient along the grid axes of the trilinear interpolant
+    of the values ``g_c`` (8, N) at the 8 corners of :func:`_corners`, with ``w_c`` the products of its per-axis
+    ``factors`` and ``slopes`` (3, 2, N). Contracted one axis at a time (S, then P, then L), so that no (3, 8, N)
+    array of weight derivatives is formed."""
+    g = corner_values.reshape(2, 2, 2, -1)  # [a, b, c, n]: L, P, S corners
     f, d = factors, slopes
-    return torch.stack([(d[0][:, None, None] * f[1][None, :, None] * f[2][None, None, :]).reshape(8, -1),
-                        (f[0][:, None, None] * d[1][None, :, None] * f[2][None, None, :]).reshape(8, -1),
-                        (f[0][:, None, None] * f[1][None, :, None] * d[2][None, None, :]).reshape(8, -1)])
+    along_s = g[:, :, 0] * f[2, 0] + g[:, :, 1] * f[2, 1]  # (2, 2, N): S contracted with its factors
+    slope_s = g[:, :, 0] * d[2, 0] + g[:, :, 1] * d[2, 1]  # ... with its slopes
+    both = along_s[:, 0] * f[1, 0] + along_s[:, 1] * f[1, 1]  # (2, N): P and S with factors
+    slope_p = along_s[:, 0] * d[1, 0] + along_s[:, 1] * d[1, 1]
+    slope_s = slope_s[:, 0] * f[1, 0] + slope_s[:, 1] * f[1, 1]
+    return torch.stack([both[0] * d[0, 0] + both[1] * d[0, 1],
+                        slope_p[0] * f[0, 0] + slope_p[1] * f[0, 1],
+                        slope_s[0] * f[0, 0] + slope_s[1] * f[0, 1]], dim=1)
 
 
 class TrilinearSampler:
@@ -179,7 +195,7 @@ class _Splat(torch.autograd.Function):
         grad_points = grad_values = None
         if ctx.needs_input_grad[0]:
             gv = (g * values.T[:, None, :]).sum(dim=0)  # (8, N)
-            grad_points = (_weight_derivatives(factors, slopes) * gv).sum(dim=1).T / ctx.grid.spacing
+            grad_points = _corner_gradient(gv, factors, slopes) / ctx.grid.spacing
         if ctx.needs_input_grad[1]:
             grad_values = (g * weights).sum(dim=1).T
         return grad_points, grad_values, None
