@@ -251,7 +251,7 @@ def test_support_update_keeps_every_pair_above_the_truncation(monkeypatch, index
     p, q = rng.normal(size=(300, 3)) * 10 * scale, rng.normal(size=(280, 3)) * 10 * scale + 2
     a, b = np.full(300, 1 / 300), np.full(280, 1 / 280)
     eps = 4.0 * scale
-    level = sparse_ot._Level(p, q, a, b, sparse_ot.TRUNCATION, 10**9)
+    level = sparse_ot._Level(p, q, a, b, sparse_ot.TRUNCATION, 10**9, support_index.BLOCK)
     f, g = level.build(np.zeros(300), np.zeros(280), eps)
     cost = ((p[:, None] - q[None]) ** 2).sum(-1) / 2
     updates = added = 0

@@ -89,7 +89,7 @@ import scipy.sparse.linalg
 import torch
 
 from ..arrays import parallel_map
-from .support_index import BLOCK, BlockIndex, cell_index, indexed_pairs, joined
+from .support_index import BlockIndex, cell_index, indexed_pairs, joined
 
 log = logging.getLogger(__name__)
 
@@ -111,6 +111,11 @@ SLACK = 8.0
 #: index (:class:`BlockIndex`): the index serves the later support updates until the potentials move by more, then
 #: it is rebuilt. Correctness does not depend on it; larger values mean larger KD-trees and fewer rebuilds.
 INDEX_SLACK = 100.0
+#: Edge of the cubes of moving points of the support's query index (:class:`BlockIndex`), in units of the level's
+#: sigma: the support's bound grows as sigma^2, so its neighbourhoods (and the scale on which the potentials are
+#: close to quadratic) grow as sigma. The pairs found are the same for any edge; it only trades the cost of the
+#: cubes (a fit and trees each) against that of loose lifted coordinates in large ones.
+BLOCK_SIGMAS = 40.0
 #: Above this many kept pairs per point the plan is "not sparse": use an exact backend (the support's memory and
 #: the sparse products' cost then exceed those of a dense or KeOps reduction).
 MAX_PAIRS_PER_POINT = 500
@@ -280,11 +285,12 @@ class _Level:
     Its operations keep the invariant of the module docstring: :meth:`build` and :meth:`update` make the support
     valid for given potentials, :meth:`absorb` / :meth:`rebase` fold potentials into the kernel, and
     :meth:`row_sums` / :meth:`col_sums` are the sparse products of the Sinkhorn updates. No solver policy lives
-    here. ``block``: the edge (feature units) of the cubes of the support's query index (:class:`BlockIndex`).
+    here. ``block``: the edge (feature units) of the cubes of the support's query index (:class:`BlockIndex`;
+    ``BLOCK_SIGMAS`` sigma).
     """
 
     def __init__(self, p: np.ndarray, q: np.ndarray, a: np.ndarray, b: np.ndarray, truncation: float,
-                 max_pairs: int, block: float = BLOCK) -> None:
+                 max_pairs: int, block: float) -> None:
         self.p, self.q, self.a, self.b = p, q, a, b
         self.truncation, self.max_pairs, self.block = truncation, max_pairs, block
         # log-masses of the truncation test: pi_ij / alpha_i = exp(-gap_ij / eps) / alpha_i with
@@ -816,7 +822,8 @@ def sparse_potentials(
     order_p, order_q = spatial_order(p), spatial_order(q)
     p, q, alpha, beta = p[order_p], q[order_q], alpha[order_p], beta[order_q]
     # not sparse: more pairs per point than allowed, or a good part of all pairs (a dense backend is then better)
-    fine = _Level(p, q, alpha, beta, truncation, int(min(max_pairs_per_point * (n + m), DENSE_FRACTION * n * m)))
+    fine = _Level(p, q, alpha, beta, truncation, int(min(max_pairs_per_point * (n + m), DENSE_FRACTION * n * m)),
+                  BLOCK_SIGMAS * blur)
     levels, rebuilds, updates, corrections, it_coarse = 1, 0, 0, 0, 0
     both = np.vstack([p, q])
     lo = both.min(0)
@@ -826,9 +833,8 @@ def sparse_potentials(
     for lv in range(max(1, math.ceil(math.log2(diameter / blur)) - 1), 0, -1):
         sigma = blur * 2.0**lv
         gp, gq = grid_clusters(p, alpha, 2 * sigma, lo), grid_clusters(q, beta, 2 * sigma, lo)
-        # cubes of the query index in proportion to sigma: the bound grows as sigma^2, the centroids thin out
         new = _Level(gp.points, gq.points, gp.mass, gq.mass, min(truncation, COARSE_TRUNCATION),
-                     len(gp.points) * len(gq.points), BLOCK * 2.0**lv)
+                     len(gp.points) * len(gq.points), BLOCK_SIGMAS * sigma)
         if level is None:
             f, g = np.zeros(len(gp.points)), np.zeros(len(gq.points))
         else:
