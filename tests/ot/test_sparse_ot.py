@@ -334,9 +334,14 @@ def test_matching_sequence_of_moving_points_converges_on_the_sparse_backend(vess
         previous = result.potentials
         assert previous.backend == "sparse+sparse" and previous.converged, (k, previous.residual)
         assert bool(torch.isfinite(previous.f).all() and torch.isfinite(previous.g).all())
-    # the warm start does not change the answer: a fresh matching of the last points gives the same v
+    # the warm starts (moved_start) change the answer only as much as tol allows: the chain's last matching is as
+    # close to a tightly converged one as a fresh matching of the same points (both stop at residual 1e-3, where a
+    # few light rows of this subset still differ by many mm from the converged plan; on average 0.1-0.2 mm)
     fresh = layer.match(x, y, alpha=a, beta=b)
-    assert float((fresh.v - result.v).norm(dim=1).max()) <= 1e-4
+    tight = RobotMatching(blur=1.0, reach=None, backend="sparse", normalize=True, tol=1e-6, max_iter=5000).match(
+        x, y, alpha=a, beta=b)
+    off_chain, off_fresh = (float((r.v - tight.v).norm(dim=1).mean()) for r in (result, fresh))
+    assert off_chain <= 1.5 * off_fresh, (off_chain, off_fresh)
 
 
 
@@ -383,3 +388,44 @@ def test_sparse_potentials_are_a_fixed_point_of_the_exact_sinkhorn_map_on_the_re
     exact = backends.softmax_average(s.p, s.q, h, 1.0, lse, s.y, "torch")
     assert float((got.v - (exact - x)).norm(dim=1).max()) <= 1e-3  # mm
     assert bool(((got.w - s.alpha * torch.exp(pot.f + lse)).abs() <= 1e-5 * s.alpha).all())  # of each row's mass
+
+
+def test_warm_started_matching_of_moved_points_is_the_cold_one_in_fewer_iterations(real_head):
+    # Run.match's re-matchings: the moving points moved a little (here 0.3 mm and 0.2 % of scaling) since the
+    # previous matching, whose potentials start the next one (sparse.moved_start: f carried along with the points,
+    # no coarse levels). At reach 10 mm (the registrations' refinements) it converges in fewer iterations to
+    # potentials that are a fixed point of the exact Sinkhorn map as the cold ones are, with the same matching to
+    # within what tol allows
+    x, y, a, b = (torch.tensor(v) for v in real_head)
+    layer = RobotMatching(blur=1.0, reach=10.0, backend="sparse", tol=1e-3, max_iter=1000)
+    first = layer.match(x, y, alpha=a, beta=b)
+    centre = x.mean(0)
+    moved = (x - centre) * 1.002 + centre + torch.tensor([0.3, -0.2, 0.1], dtype=x.dtype)
+    warm = layer.match(moved, y, alpha=a, beta=b, init=first.potentials)
+    cold = layer.match(moved, y, alpha=a, beta=b)
+    assert warm.potentials.converged and warm.potentials.iterations < cold.potentials.iterations
+    s = layer.shapes(moved, y, a, b)
+    h = s.beta.log() + warm.potentials.g
+    lse = backends.logsumexp_cost(s.p, s.q, h, 1.0, "torch")
+    assert float((-lse / (1.0 + 1.0 / 100.0) - warm.potentials.f).abs().max()) <= 0.05  # mm^2, i.e. 0.05 eps
+    exact = backends.softmax_average(s.p, s.q, h, 1.0, lse, s.y, "torch")
+    assert float((warm.v - (exact - moved)).norm(dim=1).max()) <= 1e-3  # mm
+    gap = (warm.v - cold.v).norm(dim=1)
+    assert float(gap.mean()) <= 0.02 and float(gap.max()) <= 1.0  # mm
+
+
+def test_moved_start_carries_the_potentials_along_with_the_points():
+    # f'_i = f_i + <d_i, p0_i - p_bar_i> + |d_i|^2 / 2 is the f-update at the moved points to first order in d: for a
+    # plan that sends each point to one fixed point (p_bar_i = q_j), exactly the change of its cost
+    rng = np.random.default_rng(0)
+    p0, q = rng.normal(size=(50, 3)) * 10, rng.normal(size=(40, 3)) * 10
+    f, g = rng.normal(size=50), rng.normal(size=40)
+    p_bar = q[rng.integers(0, 40, 50)]
+    warm = sparse_ot.WarmStart(f=f, g=g, p=p0, q=q, p_bar=p_bar)
+    d = rng.normal(size=(50, 3)) * 0.3
+    f2, g2 = sparse_ot.moved_start(warm, p0 + d, q, blur=1.0, rho=None)
+    cost_change = 0.5 * ((p0 + d - p_bar) ** 2).sum(1) - 0.5 * ((p0 - p_bar) ** 2).sum(1)
+    assert np.allclose(f2 - f, cost_change) and g2 is g
+    # no warm start when the fixed features differ or the points moved by more than WARM_MOVE blur
+    assert sparse_ot.moved_start(warm, p0 + d, q + 1e-3, blur=1.0, rho=None) is None
+    assert sparse_ot.moved_start(warm, p0 + 3 * sparse_ot.WARM_MOVE, q, blur=1.0, rho=None) is None

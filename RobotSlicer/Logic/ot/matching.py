@@ -98,6 +98,7 @@ class Potentials:
     converged: bool
     backend: str
     support: Any = None  # sparse.Support of the "sparse" backend: the pairs the plan is kept on
+    warm: Any = None  # sparse.WarmStart of the "sparse" backend: what a matching of moved points starts from
 
 
 @dataclass
@@ -304,7 +305,9 @@ class RobotMatching:
         """Dual potentials ``(f, g)`` at ``eps = blur^2``, converged to ``tol`` on :func:`marginal_residual`.
 
         ``init``: the potentials of a nearby problem (same points, slightly moved) to start from instead of
-        the GeomLoss warm start -- what the re-matching rounds of the rigid and affine models use.
+        the GeomLoss warm start -- what the re-matching rounds of a registration use. The sparse backend starts
+        from them only when ``init`` is its own (``warm``: the features and plan it was solved for) at the same
+        scales: it moves ``f`` with the points (:func:`sparse.moved_start`) and skips its coarse levels.
 
         The iterations run without autograd; if an input requires gradients, one last Sinkhorn update of both
         potentials is taken with autograd on (GeomLoss's "last extrapolation"), so that ``f`` and ``g`` -- and the
@@ -364,14 +367,14 @@ class RobotMatching:
         """Potentials from :func:`sparse.sparse_potentials`; None (logged) when the plan is not sparse."""
         from . import sparse
 
-        # ``init`` is not used: after the points moved, a restart from the previous potentials at blur ~ sampling
-        # distance converges far worse than the (cheap) coarse-to-fine schedule from scratch.
-        del init
+        p, q = s.p.detach().double().cpu().numpy(), s.q.detach().double().cpu().numpy()
+        start = None
+        if init is not None and init.warm is not None and (init.eps, init.rho) == (self.eps, self.rho):
+            start = sparse.moved_start(init.warm, p, q, self.blur, self.rho)
         try:
             sol = sparse.sparse_potentials(
-                s.p.detach().double().cpu().numpy(), s.q.detach().double().cpu().numpy(),
-                s.alpha.detach().double().cpu().numpy(), s.beta.detach().double().cpu().numpy(),
-                blur=self.blur, reach=self.reach, tol=self.tol, max_iter=self.max_iter,
+                p, q, s.alpha.detach().double().cpu().numpy(), s.beta.detach().double().cpu().numpy(),
+                blur=self.blur, reach=self.reach, tol=self.tol, max_iter=self.max_iter, init=start,
             )
         except sparse.SparseUnavailableError as exc:
             log.info("RobOT sparse backend unavailable for this problem (%s); using an exact backend", exc)
@@ -385,7 +388,8 @@ class RobotMatching:
         g = torch.as_tensor(sol.g, dtype=s.p.dtype, device=s.p.device)
         f, g = self._extrapolate(s, f, g, "sparse", support)
         return Potentials(f=f, g=g, eps=self.eps, rho=self.rho, residual=sol.residual, iterations=sol.iterations,
-                          converged=converged, backend="sparse+sparse", support=support)
+                          converged=converged, backend="sparse+sparse", support=support,
+                          warm=sparse.warm_record(sol, p, q))
 
     # ---------------------------------------------------------------- outputs
     def match(self, x: Any, y: Any, *, alpha: Any = None, beta: Any = None, p: Any = None, q: Any = None,

@@ -52,6 +52,10 @@ move to the next finer level by one Sinkhorn update at the finer ``eps`` against
 the finer points (:func:`_refine`). At ``eps = blur^2`` the full clouds iterate until the marginal residual of
 :func:`RobotSlicer.Logic.ot.matching.marginal_residual` is below ``tol``.
 
+**Warm starts.** A matching of moving points that moved little since a previous one (the re-matching rounds of a
+registration) starts on the full clouds from that one's potentials, ``f`` carried along with the points to first
+order (:func:`moved_start`), instead of from the coarse levels; it stops at the same test.
+
 **Acceleration.** Balanced Sinkhorn at small ``eps`` converges slowly: weakly coupled pieces of the clouds exchange
 mass through exponentially small kernel entries, and over-relaxation with a fixed omega in (1, 2) does not remove
 that. The iterations are therefore Anderson-accelerated (:class:`Anderson`, with a restart safeguard).
@@ -111,6 +115,11 @@ SLACK = 8.0
 #: index (:class:`BlockIndex`): the index serves the later support updates until the potentials move by more, then
 #: it is rebuilt. Correctness does not depend on it; larger values mean larger KD-trees and fewer rebuilds.
 INDEX_SLACK = 100.0
+#: A matching starts from the potentials of a previous one (:func:`moved_start`) only when its moving points moved
+#: by at most WARM_MOVE blur (root mean square) since: further, the plan itself changes (the first round of an
+#: affine re-matching moves the points by many mm) and the coarse levels find the new one for less than iterations
+#: from the stale start.
+WARM_MOVE = 2.0
 #: Edge of the cubes of moving points of the support's query index (:class:`BlockIndex`), in units of the level's
 #: sigma: the support's bound grows as sigma^2, so its neighbourhoods (and the scale on which the potentials are
 #: close to quadratic) grow as sigma. The pairs found are the same for any edge; it only trades the cost of the
@@ -791,6 +800,7 @@ def sparse_potentials(
     max_pairs_per_point: int = MAX_PAIRS_PER_POINT,
     memory: int = MEMORY,
     coarse_iter: int = COARSE_ITER,
+    init: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> SparseSolution:
     r"""Potentials of Eq. ``unbalanced_Sinkhorn`` at ``eps = blur^2`` by truncated multiscale Sinkhorn.
 
@@ -812,9 +822,13 @@ def sparse_potentials(
         Sinkhorn (without the cell corrections of :meth:`_Sinkhorn.cell_correction` either).
     coarse_iter : int
         Most Sinkhorn iterations on each coarse level (each stops earlier at ``tol``).
+    init : ((N,), (M,)) float64, optional
+        Potentials ``(f, g)`` at ``eps = blur^2`` of a nearby problem (:func:`moved_start`) to start the iterations
+        on the full clouds from, instead of the coarse levels.
 
     Levels: sigma_l = blur 2^l on grids of cell 2 sigma_l, coarsest first, each solved at eps_l = sigma_l^2 from
-    the potentials of the level above; then the full clouds at eps = blur^2.
+    the potentials of the level above; then the full clouds at eps = blur^2. The iterations stop at the same test
+    from any start, so a warm start changes the potentials returned by no more than ``tol`` allows.
     """
     rho = None if reach is None else reach * reach
     n, m = len(p), len(q)
@@ -830,7 +844,8 @@ def sparse_potentials(
     diameter = max(float(np.linalg.norm(both.max(0) - lo)), blur)
     level, grids = None, None
     f = g = np.zeros(0)
-    for lv in range(max(1, math.ceil(math.log2(diameter / blur)) - 1), 0, -1):
+    coarsest = 0 if init is not None else max(1, math.ceil(math.log2(diameter / blur)) - 1)
+    for lv in range(coarsest, 0, -1):
         sigma = blur * 2.0**lv
         gp, gq = grid_clusters(p, alpha, 2 * sigma, lo), grid_clusters(q, beta, 2 * sigma, lo)
         new = _Level(gp.points, gq.points, gp.mass, gq.mass, min(truncation, COARSE_TRUNCATION),
@@ -850,7 +865,10 @@ def sparse_potentials(
         level, grids = new, (gp, gq)
         del solver  # it holds the previous level: freed as soon as the next one is built
     eps = blur * blur
-    f, g = _refine(level, rho, f, g, grids, (None, None), p, q, eps)
+    if init is None:
+        f, g = _refine(level, rho, f, g, grids, (None, None), p, q, eps)
+    else:
+        f, g = init[0][order_p], init[1][order_q]
     del level, grids  # the coarse kernels go before the fine support is built (peak memory)
     solver = _Sinkhorn(fine, rho)
     f, g, residual, it = solver.solve(f, g, eps, tol, max_iter, memory)
@@ -869,6 +887,53 @@ def sparse_potentials(
     f_out[order_p], g_out[order_q] = f, g
     return SparseSolution(f=f_out, g=g_out, support=support, residual=residual, iterations=it, rebuilds=rebuilds,
                           updates=updates, levels=levels, corrections=corrections)
+
+
+@dataclass
+class WarmStart:
+    """What a later matching of moved points needs to start from a solution: its potentials ``f``, ``g``
+    (float64, mm^2), the features ``p`` (N, D) and ``q`` (M, D) it was solved for, and the plan's barycentres
+    ``p_bar_i = sum_j pi_ij q_j / sum_j pi_ij`` (``p_i`` on rows without pairs)."""
+
+    f: np.ndarray
+    g: np.ndarray
+    p: np.ndarray
+    q: np.ndarray
+    p_bar: np.ndarray
+
+
+def warm_record(sol: SparseSolution, p: np.ndarray, q: np.ndarray) -> WarmStart:
+    """The :class:`WarmStart` of the solution ``sol`` of the problem with features ``p``, ``q`` (one sparse product
+    with the plan stored on its support)."""
+    p_bar = sol.support.weights @ q
+    empty = sol.support.mass <= 0
+    p_bar[empty] = p[empty]
+    return WarmStart(f=sol.f, g=sol.g, p=p, q=q, p_bar=p_bar)
+
+
+def moved_start(warm: WarmStart, p: np.ndarray, q: np.ndarray, blur: float, rho: float | None
+                ) -> tuple[np.ndarray, np.ndarray] | None:
+    r"""Starting potentials at ``eps = blur^2`` for the problem of ``warm`` with its moving features moved to ``p``
+    (the fixed ones ``q`` unchanged), or None -- start from the coarse levels -- when ``q`` or the sizes differ, or
+    when the points moved by more than ``WARM_MOVE * blur`` (root mean square).
+
+    With ``d_i = p_i - p0_i``, the cost changes by ``C'_ij - C_ij = <d_i, p0_i - q_j> + |d_i|^2 / 2``, and the
+    f-update ``f_i = -lambda eps LSE_j [log beta_j + (g_j - C_ij) / eps]`` at fixed ``g`` changes, to first order
+    in ``d_i``, by ``lambda`` times the mean of that change under row ``i`` of the plan::
+
+        f'_i = f_i + lambda (<d_i, p0_i - p_bar_i> + |d_i|^2 / 2),        g' = g
+
+    (``lambda = 1 / (1 + eps / rho)``, 1 when balanced): the points carry their potentials along, so that the rows
+    start near their converged marginals instead of at the stale costs.
+    """
+    if warm.p.shape != p.shape or warm.q.shape != q.shape or not np.array_equal(warm.q, q):
+        return None
+    d = p - warm.p
+    moved = np.einsum("nd,nd->n", d, d)
+    if float(moved.mean()) > (WARM_MOVE * blur) ** 2:
+        return None
+    lam = 1.0 if rho is None else 1.0 / (1.0 + blur * blur / rho)
+    return warm.f + lam * (np.einsum("nd,nd->n", d, warm.p - warm.p_bar) + 0.5 * moved), warm.g
 
 
 def _support_with_plan(rows: np.ndarray, cols: np.ndarray, gap: np.ndarray, n: int, m: int, eps: float,
