@@ -235,6 +235,17 @@ def _csr_order(i: np.ndarray, j: np.ndarray, n: int, m: int) -> tuple[np.ndarray
     return by_col[by_row], indptr
 
 
+def _segment_min(values: np.ndarray, indptr: np.ndarray) -> np.ndarray:
+    """The smallest of ``values[indptr[k]:indptr[k + 1]]`` for each segment k (inf for an empty one): one
+    ``minimum.reduceat`` over the segments' starts, where ``np.minimum.at`` would take an unbuffered pass per
+    element."""
+    out = np.full(len(indptr) - 1, np.inf)
+    nonempty = np.flatnonzero(np.diff(indptr))
+    if nonempty.size:
+        out[nonempty] = np.minimum.reduceat(values, indptr[nonempty])
+    return out
+
+
 def _member(sorted_keys: np.ndarray, keys: np.ndarray) -> np.ndarray:
     """Whether each of ``keys`` is in ``sorted_keys`` (increasing)."""
     if not sorted_keys.size:
@@ -943,10 +954,7 @@ def _support_with_plan(rows: np.ndarray, cols: np.ndarray, gap: np.ndarray, n: i
     log-masses in, ``total = |alpha| |beta|``), each row summed from its smallest gap so that no row underflows."""
     order, indptr = _counting_sort(rows, n)  # grouped by row
     rows, cols, gap = rows[order], cols[order], gap[order]
-    least = np.full(n, np.inf)
-    nonempty = np.flatnonzero(np.diff(indptr))
-    if nonempty.size:
-        least[nonempty] = np.minimum.reduceat(gap, indptr[nonempty])
+    least = _segment_min(gap, indptr)
     scaled = np.exp(-(gap - least[rows]) / eps)
     sums = np.bincount(rows, scaled, minlength=n)
     mass = np.zeros(n)
@@ -975,10 +983,9 @@ def _refine(level: _Level, rho: float | None, f: np.ndarray, g: np.ndarray, coar
     level.merge()  # the pairs added by its support updates join the CSR arrays read here
     lam = 1.0 if rho is None else 1.0 / (1.0 + eps / rho)
     gap = level.cost - (f + level.eps * level.log_a)[level.rows] - (g + level.eps * level.log_b)[level.cols]
-    col_min = np.full(len(level.q), np.inf)
-    np.minimum.at(col_min, level.cols, gap)
+    col_min = _segment_min(gap[level.by_col], level.indptr_t)  # the columns' pairs, in the transpose's order
     # every coarse cell keeps at least its best pair (unbalanced OT: a cell may carry hardly any mass)
-    keep = ((gap <= EXTEND * level.eps) | (gap <= np.minimum.reduceat(gap, level.indptr[:-1])[level.rows])
+    keep = ((gap <= EXTEND * level.eps) | (gap <= _segment_min(gap, level.indptr)[level.rows])
             | (gap <= col_min[level.cols]))
     shape = (len(level.p), len(level.q))
     kept_rows = level.rows[keep]  # CSR order
