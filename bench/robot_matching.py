@@ -57,7 +57,8 @@ row with the smallest residual at that size.
 
 Threads: unchanged unless ``--threads N`` (sets ``OMP_NUM_THREADS`` and ``torch.set_num_threads`` in every case). On
 a small machine whose cores are busy with other work, multithreaded torch and KeOps reductions can stall (seen here:
-up to 10x slower and erratic, the multiscale backend worst); ``--threads 1`` then gives steadier numbers.
+up to 10x slower and erratic, the multiscale backend worst); ``--threads 1`` then gives steadier numbers, and the
+``cpu s`` column (process CPU time of the timed call) leaves out the time spent waiting for a busy core.
 
 Run from the repository root::
 
@@ -292,16 +293,16 @@ def worker(args: argparse.Namespace) -> int:
     del warm_data
 
     with torch.no_grad(), PeakMemory() as mem:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         v, info = _run_method(args.worker_method, data, args)
-        seconds = time.perf_counter() - t0
+        seconds, cpu_s = time.perf_counter() - t0, time.process_time() - c0
     v = v.detach().double().numpy()
     # the real pair has no point-to-point correspondence
     gt_err = (float(np.linalg.norm(source.points + v - target.points, axis=1).mean())
               if args.worker_pair == "bench" else None)
     out = Path(args.worker_out)
     np.save(out.with_suffix(".npy"), v)
-    info.update(seconds=seconds, warmup_s=warmup_s, peak_mb=mem.rise_mb, proc_mb=_maxrss_kb() / 1024,
+    info.update(seconds=seconds, cpu_s=cpu_s, warmup_s=warmup_s, peak_mb=mem.rise_mb, proc_mb=_maxrss_kb() / 1024,
                 gt_err_mm=gt_err, threads=torch.get_num_threads(), mean_disp_mm=float(np.linalg.norm(v, axis=1).mean()))
     out.write_text(json.dumps(info))
     return 0
@@ -393,7 +394,7 @@ def table_rows(rows: list[Row]) -> list[list[str]]:
         for r in group:
             label = LABELS[r.method]
             if r.status != "ok":
-                cells.append([f"{size:,}", label, r.status] + ["-"] * 10)
+                cells.append([f"{size:,}", label, r.status] + ["-"] * 11)
                 continue
             i = r.info
             if r.method in ROBOT_METHODS:
@@ -408,7 +409,8 @@ def table_rows(rows: list[Row]) -> list[list[str]]:
                 rel = _fmt(dv.max() / max(np.linalg.norm(ref.v, axis=1).max(), 1e-12), ".2e")
                 mean = _fmt(dv.mean(), ".3f")
             ratio = _fmt(i["seconds"] / fastest, ".2f") if fastest else "-"
-            cells.append([f"{size:,}", label, _fmt(i["seconds"], ".2f"), ratio, _fmt(i["warmup_s"], ".2f"),
+            cells.append([f"{size:,}", label, _fmt(i["seconds"], ".2f"), _fmt(i["cpu_s"], ".2f"), ratio,
+                          _fmt(i["warmup_s"], ".2f"),
                           _fmt(i["peak_mb"], ".0f"), _fmt(i["proc_mb"], ".0f"), iters, residual, conv, rel, mean,
                           "-" if i["gt_err_mm"] is None else _fmt(i["gt_err_mm"], ".2f")])
     return cells
@@ -426,8 +428,8 @@ def growth_line(rows: list[Row]) -> str:
     return "Growth of the time between sizes: " + ("; ".join(parts) if parts else "-")
 
 
-HEADER = ["N=M", "method [reduction+warm start]", "time s", "x fastest RobOT", "warm-up s", "peak +MB", "proc MB",
-          "iters", "residual", "conv", "max rel |dv|", "mean |dv| mm", "GT err mm"]
+HEADER = ["N=M", "method [reduction+warm start]", "time s", "cpu s", "x fastest RobOT", "warm-up s", "peak +MB",
+          "proc MB", "iters", "residual", "conv", "max rel |dv|", "mean |dv| mm", "GT err mm"]
 
 
 def render(cells: list[list[str]]) -> str:
@@ -452,7 +454,8 @@ def notes(args: argparse.Namespace, rows: list[Row]) -> str:
         "- time s: one RobotMatching.match call (GeomLoss warm start + final Sinkhorn + matching); POT: cost + "
         "ot.sinkhorn + matching; NN: cKDTree build + query. Kernels are warmed up once per process before timing, "
         f"with the same method on {WARMUP_POINTS} points: 'warm-up s' (includes the first KeOps compile if the cache "
-        "was cold) is not in 'time s'.",
+        "was cold) is not in 'time s'. cpu s: the CPU time of that call's process (all its threads): with one thread "
+        "it is 'time s' less the time the process waited for a core, the steadier figure on a shared machine.",
         "- x fastest RobOT: time / fastest RobOT backend at that size. peak +MB: rise of the resident set during the "
         "timed call (fresh process per case); proc MB: peak RSS of that whole process.",
         "- iters: final Sinkhorn iterations at eps after the warm start (POT: all iterations, cold start). residual: "
