@@ -43,6 +43,14 @@ SPLIT_MIN_POINTS = 1024
 LEAFSIZE = 64
 
 
+def _tree(points: np.ndarray) -> cKDTree:
+    """A KD-tree of the support queries: leaves of ``LEAFSIZE`` points, sliding-midpoint splits
+    (``balanced_tree=False``) and node boxes left at the split bounds (``compact_nodes=False``), both cheaper to
+    build than scipy's default median splits and shrunk boxes. Each of these trees serves one query or a few, so
+    its build is a good part of the cost; the pairs a query returns do not depend on the tree's shape."""
+    return cKDTree(points, leafsize=LEAFSIZE, balanced_tree=False, compact_nodes=False)
+
+
 def _affine_change_of_variables(p: np.ndarray, q: np.ndarray, fp: np.ndarray, gq: np.ndarray
                                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     r"""Move the quadratic trend of ``fp`` into the positions, exactly: returns ``(p^, q^, f~, g~)`` with
@@ -165,7 +173,7 @@ class Cube:
         the updates re-query a few hundred rows, in a few cubes)."""
         if self.tree_q is None:
             lifted, self.top_q = _lift(self.q, self.g0, 1)
-            self.tree_q = cKDTree(lifted, leafsize=LEAFSIZE)
+            self.tree_q = _tree(lifted)
         return self.tree_q, self.top_q
 
 
@@ -200,7 +208,7 @@ class BlockIndex:
         self.local = np.zeros(len(p), np.int64)  # position of each moving point in its cube
         ph, qh, f_t, g_t = _affine_change_of_variables(p, q, fp, gq)
         lifted, top_g = _lift(qh, g_t, 0)  # |q^_j - x|^2 / 2 - g~_j + G: a lifted distance to (x, 0)
-        near_tree = cKDTree(lifted, leafsize=LEAFSIZE)
+        near_tree = _tree(lifted)
 
         def cube(rows: np.ndarray) -> list[Cube]:
             lo, hi = ph[rows].min(0), ph[rows].max(0)
@@ -229,8 +237,8 @@ class BlockIndex:
             lifted_p, top_p = _lift(bp, bf, 0)
             lifted_q, top_tight = _lift(bq[tight], bg[tight], 1)
             return [Cube(rows=rows, p=bp, offset_p=fp[rows] - bf, top_p=top_p,
-                          tree_p=cKDTree(lifted_p, leafsize=LEAFSIZE), cand=cand, q=bq, offset_q=gq[cand] - bg,
-                          g0=bg, tight=tight, top_tight=top_tight, tree_tight=cKDTree(lifted_q, leafsize=LEAFSIZE))]
+                          tree_p=_tree(lifted_p), cand=cand, q=bq, offset_q=gq[cand] - bg,
+                          g0=bg, tight=tight, top_tight=top_tight, tree_tight=_tree(lifted_q))]
 
         top = [order[a:b] for a, b in zip(starts[:-1], starts[1:], strict=True)]
         self.cubes = [c for part in parallel_map(cube, top) for c in part]
@@ -267,7 +275,7 @@ class BlockIndex:
             loc = self.local[sel]
             lifted, top = _lift(c.p[loc], fp[sel] - c.offset_p[loc], 0)
             radius = math.sqrt(2.0 * max(self.bound + top + top_q + drift, 0.0))
-            found = cKDTree(lifted, leafsize=LEAFSIZE).sparse_distance_matrix(tree_q, radius, output_type="ndarray")
+            found = _tree(lifted).sparse_distance_matrix(tree_q, radius, output_type="ndarray")
             return self._exact(sel[found["i"]], c.cand[found["j"]], fp, gq)
 
         return joined(parallel_map(rows_of, np.split(rows[order], np.flatnonzero(np.diff(label[order])) + 1)))
@@ -288,7 +296,7 @@ class BlockIndex:
             loc = np.flatnonzero(wanted[c.cand])
             lifted, top = _lift(c.q[loc], gq[c.cand[loc]] - c.offset_q[loc], 1)
             radius = math.sqrt(2.0 * max(self.bound + c.top_p + top + drift, 0.0))
-            found = c.tree_p.sparse_distance_matrix(cKDTree(lifted, leafsize=LEAFSIZE), radius, output_type="ndarray")
+            found = c.tree_p.sparse_distance_matrix(_tree(lifted), radius, output_type="ndarray")
             i, j, gap = self._exact(c.rows[found["i"]], c.cand[loc[found["j"]]], fp, gq)
             keep = allowed[i]
             return i[keep], j[keep], gap[keep]
