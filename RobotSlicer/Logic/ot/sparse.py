@@ -117,8 +117,8 @@ SLACK = 8.0
 INDEX_SLACK = 100.0
 #: A matching starts from the potentials of a previous one (:func:`moved_start`) only when its moving points moved
 #: by at most WARM_MOVE blur (root mean square) since: further, the plan itself changes (the first round of an
-#: affine re-matching moves the points by many mm) and the coarse levels find the new one for less than iterations
-#: from the stale start.
+#: affine re-matching moves the points by many mm), and the coarse levels find the new one at less cost than
+#: iterations from the stale start.
 WARM_MOVE = 2.0
 #: Edge of the cubes of moving points of the support's query index (:class:`BlockIndex`), in units of the level's
 #: sigma: the support's bound grows as sigma^2, so its neighbourhoods (and the scale on which the potentials are
