@@ -52,6 +52,10 @@ move to the next finer level by one Sinkhorn update at the finer ``eps`` against
 the finer points (:func:`_refine`). At ``eps = blur^2`` the full clouds iterate until the marginal residual of
 :func:`RobotSlicer.Logic.ot.matching.marginal_residual` is below ``tol``.
 
+**Warm starts.** A matching of moving points that moved little since a previous one (the re-matching rounds of a
+registration) starts on the full clouds from that one's potentials, ``f`` carried along with the points to first
+order (:func:`moved_start`), instead of from the coarse levels; it stops at the same test.
+
 **Acceleration.** Balanced Sinkhorn at small ``eps`` converges slowly: weakly coupled pieces of the clouds exchange
 mass through exponentially small kernel entries, and over-relaxation with a fixed omega in (1, 2) does not remove
 that. The iterations are therefore Anderson-accelerated (:class:`Anderson`, with a restart safeguard).
@@ -89,7 +93,7 @@ import scipy.sparse.linalg
 import torch
 
 from ..arrays import parallel_map
-from .support_index import BLOCK, BlockIndex, cell_index, indexed_pairs, joined
+from .support_index import BlockIndex, cell_index, indexed_pairs, joined
 
 log = logging.getLogger(__name__)
 
@@ -111,6 +115,16 @@ SLACK = 8.0
 #: index (:class:`BlockIndex`): the index serves the later support updates until the potentials move by more, then
 #: it is rebuilt. Correctness does not depend on it; larger values mean larger KD-trees and fewer rebuilds.
 INDEX_SLACK = 100.0
+#: A matching starts from the potentials of a previous one (:func:`moved_start`) only when its moving points moved
+#: by at most WARM_MOVE blur (root mean square) since: further, the plan itself changes (the first round of an
+#: affine re-matching moves the points by many mm), and the coarse levels find the new one at less cost than
+#: iterations from the stale start.
+WARM_MOVE = 2.0
+#: Edge of the cubes of moving points of the support's query index (:class:`BlockIndex`), in units of the level's
+#: sigma: the support's bound grows as sigma^2, so its neighbourhoods (and the scale on which the potentials are
+#: close to quadratic) grow as sigma. The pairs found are the same for any edge; it only trades the cost of the
+#: cubes (a fit and trees each) against that of loose lifted coordinates in large ones.
+BLOCK_SIGMAS = 40.0
 #: Above this many kept pairs per point the plan is "not sparse": use an exact backend (the support's memory and
 #: the sparse products' cost then exceed those of a dense or KeOps reduction).
 MAX_PAIRS_PER_POINT = 500
@@ -221,6 +235,17 @@ def _csr_order(i: np.ndarray, j: np.ndarray, n: int, m: int) -> tuple[np.ndarray
     return by_col[by_row], indptr
 
 
+def _segment_min(values: np.ndarray, indptr: np.ndarray) -> np.ndarray:
+    """The smallest of ``values[indptr[k]:indptr[k + 1]]`` for each segment k (inf for an empty one): one
+    ``minimum.reduceat`` over the segments' starts, where ``np.minimum.at`` would take an unbuffered pass per
+    element."""
+    out = np.full(len(indptr) - 1, np.inf)
+    nonempty = np.flatnonzero(np.diff(indptr))
+    if nonempty.size:
+        out[nonempty] = np.minimum.reduceat(values, indptr[nonempty])
+    return out
+
+
 def _member(sorted_keys: np.ndarray, keys: np.ndarray) -> np.ndarray:
     """Whether each of ``keys`` is in ``sorted_keys`` (increasing)."""
     if not sorted_keys.size:
@@ -280,11 +305,12 @@ class _Level:
     Its operations keep the invariant of the module docstring: :meth:`build` and :meth:`update` make the support
     valid for given potentials, :meth:`absorb` / :meth:`rebase` fold potentials into the kernel, and
     :meth:`row_sums` / :meth:`col_sums` are the sparse products of the Sinkhorn updates. No solver policy lives
-    here. ``block``: the edge (feature units) of the cubes of the support's query index (:class:`BlockIndex`).
+    here. ``block``: the edge (feature units) of the cubes of the support's query index (:class:`BlockIndex`;
+    ``BLOCK_SIGMAS`` sigma).
     """
 
     def __init__(self, p: np.ndarray, q: np.ndarray, a: np.ndarray, b: np.ndarray, truncation: float,
-                 max_pairs: int, block: float = BLOCK) -> None:
+                 max_pairs: int, block: float) -> None:
         self.p, self.q, self.a, self.b = p, q, a, b
         self.truncation, self.max_pairs, self.block = truncation, max_pairs, block
         # log-masses of the truncation test: pi_ij / alpha_i = exp(-gap_ij / eps) / alpha_i with
@@ -785,6 +811,7 @@ def sparse_potentials(
     max_pairs_per_point: int = MAX_PAIRS_PER_POINT,
     memory: int = MEMORY,
     coarse_iter: int = COARSE_ITER,
+    init: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> SparseSolution:
     r"""Potentials of Eq. ``unbalanced_Sinkhorn`` at ``eps = blur^2`` by truncated multiscale Sinkhorn.
 
@@ -806,9 +833,13 @@ def sparse_potentials(
         Sinkhorn (without the cell corrections of :meth:`_Sinkhorn.cell_correction` either).
     coarse_iter : int
         Most Sinkhorn iterations on each coarse level (each stops earlier at ``tol``).
+    init : ((N,), (M,)) float64, optional
+        Potentials ``(f, g)`` at ``eps = blur^2`` of a nearby problem (:func:`moved_start`) to start the iterations
+        on the full clouds from, instead of the coarse levels.
 
     Levels: sigma_l = blur 2^l on grids of cell 2 sigma_l, coarsest first, each solved at eps_l = sigma_l^2 from
-    the potentials of the level above; then the full clouds at eps = blur^2.
+    the potentials of the level above; then the full clouds at eps = blur^2. The iterations stop at the same test
+    from any start, so a warm start changes the potentials returned by no more than ``tol`` allows.
     """
     rho = None if reach is None else reach * reach
     n, m = len(p), len(q)
@@ -816,19 +847,20 @@ def sparse_potentials(
     order_p, order_q = spatial_order(p), spatial_order(q)
     p, q, alpha, beta = p[order_p], q[order_q], alpha[order_p], beta[order_q]
     # not sparse: more pairs per point than allowed, or a good part of all pairs (a dense backend is then better)
-    fine = _Level(p, q, alpha, beta, truncation, int(min(max_pairs_per_point * (n + m), DENSE_FRACTION * n * m)))
+    fine = _Level(p, q, alpha, beta, truncation, int(min(max_pairs_per_point * (n + m), DENSE_FRACTION * n * m)),
+                  BLOCK_SIGMAS * blur)
     levels, rebuilds, updates, corrections, it_coarse = 1, 0, 0, 0, 0
     both = np.vstack([p, q])
     lo = both.min(0)
     diameter = max(float(np.linalg.norm(both.max(0) - lo)), blur)
     level, grids = None, None
     f = g = np.zeros(0)
-    for lv in range(max(1, math.ceil(math.log2(diameter / blur)) - 1), 0, -1):
+    coarsest = 0 if init is not None else max(1, math.ceil(math.log2(diameter / blur)) - 1)
+    for lv in range(coarsest, 0, -1):
         sigma = blur * 2.0**lv
         gp, gq = grid_clusters(p, alpha, 2 * sigma, lo), grid_clusters(q, beta, 2 * sigma, lo)
-        # cubes of the query index in proportion to sigma: the bound grows as sigma^2, the centroids thin out
         new = _Level(gp.points, gq.points, gp.mass, gq.mass, min(truncation, COARSE_TRUNCATION),
-                     len(gp.points) * len(gq.points), BLOCK * 2.0**lv)
+                     len(gp.points) * len(gq.points), BLOCK_SIGMAS * sigma)
         if level is None:
             f, g = np.zeros(len(gp.points)), np.zeros(len(gq.points))
         else:
@@ -844,7 +876,10 @@ def sparse_potentials(
         level, grids = new, (gp, gq)
         del solver  # it holds the previous level: freed as soon as the next one is built
     eps = blur * blur
-    f, g = _refine(level, rho, f, g, grids, (None, None), p, q, eps)
+    if init is None:
+        f, g = _refine(level, rho, f, g, grids, (None, None), p, q, eps)
+    else:
+        f, g = init[0][order_p], init[1][order_q]
     del level, grids  # the coarse kernels go before the fine support is built (peak memory)
     solver = _Sinkhorn(fine, rho)
     f, g, residual, it = solver.solve(f, g, eps, tol, max_iter, memory)
@@ -865,6 +900,53 @@ def sparse_potentials(
                           updates=updates, levels=levels, corrections=corrections)
 
 
+@dataclass
+class WarmStart:
+    """What a later matching of moved points needs to start from a solution: its potentials ``f``, ``g``
+    (float64, mm^2), the features ``p`` (N, D) and ``q`` (M, D) it was solved for, and the plan's barycentres
+    ``p_bar_i = sum_j pi_ij q_j / sum_j pi_ij`` (``p_i`` on rows without pairs)."""
+
+    f: np.ndarray
+    g: np.ndarray
+    p: np.ndarray
+    q: np.ndarray
+    p_bar: np.ndarray
+
+
+def warm_record(sol: SparseSolution, p: np.ndarray, q: np.ndarray) -> WarmStart:
+    """The :class:`WarmStart` of the solution ``sol`` of the problem with features ``p``, ``q`` (one sparse product
+    with the plan stored on its support)."""
+    p_bar = sol.support.weights @ q
+    empty = sol.support.mass <= 0
+    p_bar[empty] = p[empty]
+    return WarmStart(f=sol.f, g=sol.g, p=p, q=q, p_bar=p_bar)
+
+
+def moved_start(warm: WarmStart, p: np.ndarray, q: np.ndarray, blur: float, rho: float | None
+                ) -> tuple[np.ndarray, np.ndarray] | None:
+    r"""Starting potentials at ``eps = blur^2`` for the problem of ``warm`` with its moving features moved to ``p``
+    (the fixed ones ``q`` unchanged), or None -- start from the coarse levels -- when ``q`` or the sizes differ, or
+    when the points moved by more than ``WARM_MOVE * blur`` (root mean square).
+
+    With ``d_i = p_i - p0_i``, the cost changes by ``C'_ij - C_ij = <d_i, p0_i - q_j> + |d_i|^2 / 2``, and the
+    f-update ``f_i = -lambda eps LSE_j [log beta_j + (g_j - C_ij) / eps]`` at fixed ``g`` changes, to first order
+    in ``d_i``, by ``lambda`` times the mean of that change under row ``i`` of the plan::
+
+        f'_i = f_i + lambda (<d_i, p0_i - p_bar_i> + |d_i|^2 / 2),        g' = g
+
+    (``lambda = 1 / (1 + eps / rho)``, 1 when balanced): the points carry their potentials along, so that the rows
+    start near their converged marginals instead of at the stale costs.
+    """
+    if warm.p.shape != p.shape or warm.q.shape != q.shape or not np.array_equal(warm.q, q):
+        return None
+    d = p - warm.p
+    moved = np.einsum("nd,nd->n", d, d)
+    if float(moved.mean()) > (WARM_MOVE * blur) ** 2:
+        return None
+    lam = 1.0 if rho is None else 1.0 / (1.0 + blur * blur / rho)
+    return warm.f + lam * (np.einsum("nd,nd->n", d, warm.p - warm.p_bar) + 0.5 * moved), warm.g
+
+
 def _support_with_plan(rows: np.ndarray, cols: np.ndarray, gap: np.ndarray, n: int, m: int, eps: float,
                        total: float) -> Support:
     """The :class:`Support` of the pairs ``(rows, cols)`` (no duplicates, any order) with the plan on them:
@@ -872,10 +954,7 @@ def _support_with_plan(rows: np.ndarray, cols: np.ndarray, gap: np.ndarray, n: i
     log-masses in, ``total = |alpha| |beta|``), each row summed from its smallest gap so that no row underflows."""
     order, indptr = _counting_sort(rows, n)  # grouped by row
     rows, cols, gap = rows[order], cols[order], gap[order]
-    least = np.full(n, np.inf)
-    nonempty = np.flatnonzero(np.diff(indptr))
-    if nonempty.size:
-        least[nonempty] = np.minimum.reduceat(gap, indptr[nonempty])
+    least = _segment_min(gap, indptr)
     scaled = np.exp(-(gap - least[rows]) / eps)
     sums = np.bincount(rows, scaled, minlength=n)
     mass = np.zeros(n)
@@ -904,10 +983,9 @@ def _refine(level: _Level, rho: float | None, f: np.ndarray, g: np.ndarray, coar
     level.merge()  # the pairs added by its support updates join the CSR arrays read here
     lam = 1.0 if rho is None else 1.0 / (1.0 + eps / rho)
     gap = level.cost - (f + level.eps * level.log_a)[level.rows] - (g + level.eps * level.log_b)[level.cols]
-    col_min = np.full(len(level.q), np.inf)
-    np.minimum.at(col_min, level.cols, gap)
+    col_min = _segment_min(gap[level.by_col], level.indptr_t)  # the columns' pairs, in the transpose's order
     # every coarse cell keeps at least its best pair (unbalanced OT: a cell may carry hardly any mass)
-    keep = ((gap <= EXTEND * level.eps) | (gap <= np.minimum.reduceat(gap, level.indptr[:-1])[level.rows])
+    keep = ((gap <= EXTEND * level.eps) | (gap <= _segment_min(gap, level.indptr)[level.rows])
             | (gap <= col_min[level.cols]))
     shape = (len(level.p), len(level.q))
     kept_rows = level.rows[keep]  # CSR order
