@@ -350,11 +350,11 @@ def truncated_gaussian_sum(x: torch.Tensor, c: torch.Tensor, values: torch.Tenso
     return out.new_empty(out.shape).index_copy_(0, order_t, out)
 
 
-def choose(pairs: int, backend: str = "auto", *, device: torch.device | None = None, grad: bool = False) -> str:
+def choose(pairs: int, backend: str = "auto", *, device: torch.device | None = None) -> str:
     """Reduction backend for a kernel sum over ``pairs`` (i, j) pairs: on CPU ``"truncated"`` above
-    ``CPU_TRUNCATED_MIN_PAIRS`` (with or without gradients, ``grad``: its blocks are :class:`_BlockGaussianSum`
-    sub-blocks, whose hand-written backward beats KeOps's on CPU); otherwise small or KeOps-less problems use
-    torch, large ones KeOps. ``"torch"`` stays the exact dense path."""
+    ``CPU_TRUNCATED_MIN_PAIRS`` (with or without gradients: its blocks are :class:`_BlockGaussianSum` sub-blocks,
+    whose hand-written backward beats KeOps's on CPU); otherwise small or KeOps-less problems use torch, large
+    ones KeOps. ``"torch"`` stays the exact dense path."""
     if backend == "auto":
         if device is not None and device.type == "cpu" and pairs > CPU_TRUNCATED_MIN_PAIRS:
             return "truncated"

@@ -46,8 +46,7 @@ class MultiGaussianKernel:
     def weighted_sum(self, x: torch.Tensor, c: torch.Tensor, values: torch.Tensor, backend: str = "auto"
                      ) -> torch.Tensor:
         """``sum_j k(x_i, c_j) values_j``: (N, 3), (M, 3), (M, K) -> (N, K), O(N + M) memory with KeOps."""
-        grad = torch.is_grad_enabled() and any(t.requires_grad for t in (x, c, values))
-        name = backends.choose(x.shape[0] * c.shape[0], backend, device=x.device, grad=grad)
+        name = backends.choose(x.shape[0] * c.shape[0], backend, device=x.device)
         return backends.gaussian_sum(x, c, values, self.sigmas, self.weights, name)
 
     def describe(self) -> dict:

@@ -98,9 +98,8 @@ def test_truncated_gaussian_sum_equals_the_dense_one_and_auto_uses_it_on_cpu(ves
     truncated = backends.gaussian_sum(x, c, values, *args, "truncated")
     np.testing.assert_allclose(truncated.numpy(), dense.numpy(), rtol=1e-6, atol=1e-8 * float(dense.abs().max()))
     cpu = torch.device("cpu")
-    assert backends.choose(10**8, device=cpu) == "truncated"
-    assert backends.choose(10**8, device=cpu, grad=True) == "truncated"
-    assert backends.choose(10**8, "torch", device=cpu, grad=True) == "torch"  # the exact dense path, on request
+    assert backends.choose(10**8, device=cpu) == "truncated"  # with or without gradients
+    assert backends.choose(10**8, "torch", device=cpu) == "torch"  # the exact dense path, on request
     assert backends.choose(10**4, device=cpu) == "torch"
     phi = fit_spline(x, values[:, :3], values[:, 3], kernel=LUNG_KERNEL, backend="truncated")
     np.testing.assert_allclose(phi(x[:200]), fit_spline(x, values[:, :3], values[:, 3], kernel=LUNG_KERNEL,
