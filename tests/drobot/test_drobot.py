@@ -211,6 +211,47 @@ def test_training_resumes_exactly(tmp_path: Path, shared):
     assert len((tmp_path / "b" / "log.jsonl").read_text().splitlines()) == 2
 
 
+def test_training_continues_from_a_weights_record(tmp_path: Path, shared):
+    """A run started from exported weights (``init``) begins with exactly those weights and counts its steps on
+    from the record's step, so that it trains on pairs the first run never drew."""
+    from RobotSlicer.Logic.drobot.training import train
+    from RobotSlicer.Logic.drobot.weights import export_weights
+
+    def config(**kw) -> TrainConfig:
+        return TrainConfig(network=TINY.to_dict(), epochs=1, steps_per_epoch=2, n_validation=1, shared=str(shared),
+                           data=DataConfig(base_points=3000, shared_fraction=1.0), **kw)
+
+    train(config(), tmp_path / "first")
+    record = export_weights(tmp_path / "first" / "best.pt", tmp_path / "w" / "tiny.pt")
+    assert record["step"] == 2
+    import RobotSlicer.Logic.drobot.training as training
+
+    seeds: list[int] = []
+    real_make_pair = training.make_pair
+
+    def spy(seed, *args):
+        seeds.append(seed)
+        return real_make_pair(seed, *args)
+
+    init = str(tmp_path / "w" / "tiny.json")
+    start = load_network(init, expected=TINY)[0].state_dict()
+    training.make_pair = spy
+    try:
+        run = train(config(init=init, start_step=2), tmp_path / "second")
+    finally:
+        training.make_pair = real_make_pair
+    assert [h["step"] for h in run["history"]] == [4]
+    assert [s for s in seeds if s < drobot_data.VALIDATION_SEED_BASE] == [2, 3]
+    second = torch.load(tmp_path / "second" / "last.pt", weights_only=True)["model"]
+    assert any(not torch.equal(start[k], second[k]) for k in start)  # it trained
+    zero = train(config(init=init, start_step=2, lr=0.0, lr_final=0.0), tmp_path / "frozen")["history"]
+    frozen = torch.load(tmp_path / "frozen" / "last.pt", weights_only=True)["model"]
+    assert zero[-1]["step"] == 4 and all(torch.equal(start[k], frozen[k]) for k in start)
+    other = replace(TINY, hidden=8)
+    with pytest.raises(ValueError, match="architecture"):
+        train(replace(config(init=init, start_step=2), network=other.to_dict()), tmp_path / "bad")
+
+
 def test_train_command_refuses_bad_input(tmp_path: Path, capsys):
     from RobotSlicer.Logic.app.cli import main
 
@@ -218,3 +259,6 @@ def test_train_command_refuses_bad_input(tmp_path: Path, capsys):
     assert "--resume: no checkpoint" in capsys.readouterr().err
     assert main(["train", "--out", str(tmp_path / "run"), "--epochs", "0"]) == 2
     assert main(["train", "--network", "tpu"]) == 2
+    capsys.readouterr()
+    assert main(["train", "--out", str(tmp_path / "run"), "--init", str(tmp_path / "none.json")]) == 2
+    assert "none.json is missing" in capsys.readouterr().err

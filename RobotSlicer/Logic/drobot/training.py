@@ -50,7 +50,12 @@ SEED_STRIDE = 1_000_000
 class TrainConfig:
     """A training run. ``network``: ``"cpu"`` or ``"gpu"`` (:data:`~.network.CONFIGS`) or a
     :class:`~.network.NetworkConfig` as a dict; ``shared``: the shared
-    data folder (its ``data/synthetic_vessel_pair`` source tree is one of the base trees; None: grown trees only)."""
+    data folder (its ``data/synthetic_vessel_pair`` source tree is one of the base trees; None: grown trees only).
+
+    ``init``: a weights record (:mod:`.weights`, e.g. the shipped ``drobot_cpu.json``) whose network the run starts
+    from instead of a random one (same architecture; a fresh optimiser), and ``start_step`` the step that network
+    had reached (its record's ``step``): the run's steps are ``start_step .. start_step + epochs * steps_per_epoch``,
+    so a continued training draws pairs the first run never saw; the cosine schedule spans the run's own steps."""
 
     network: str | dict = "cpu"
     epochs: int = 40
@@ -62,13 +67,18 @@ class TrainConfig:
     seed: int = 0
     shared: str | None = None
     data: DataConfig = field(default_factory=DataConfig)
+    init: str | None = None
+    start_step: int = 0
 
     def __post_init__(self) -> None:
         for name in ("epochs", "steps_per_epoch", "n_validation"):
             if isinstance(getattr(self, name), bool) or int(getattr(self, name)) < 1:
                 raise InputError(f"{name}: must be an integer >= 1, got {getattr(self, name)!r}")
-        last = int(self.seed) * SEED_STRIDE + int(self.epochs) * int(self.steps_per_epoch)
-        if self.seed < 0 or self.epochs * self.steps_per_epoch > SEED_STRIDE or last >= VALIDATION_SEED_BASE:
+        if isinstance(self.start_step, bool) or int(self.start_step) < 0:
+            raise InputError(f"start_step: must be an integer >= 0, got {self.start_step!r}")
+        steps = int(self.start_step) + int(self.epochs) * int(self.steps_per_epoch)
+        last = int(self.seed) * SEED_STRIDE + steps
+        if self.seed < 0 or steps > SEED_STRIDE or last >= VALIDATION_SEED_BASE:
             raise InputError(f"seed, epochs, steps_per_epoch: training seeds up to {last} would reach the "
                              f"validation seeds (from {VALIDATION_SEED_BASE}); use seed < "
                              f"{VALIDATION_SEED_BASE // SEED_STRIDE - 1} and at most {SEED_STRIDE} steps")
@@ -147,9 +157,9 @@ def validation_pairs(config: TrainConfig) -> list[TrainingPair]:
 
 
 def _learning_rate(config: TrainConfig, step: int) -> float:
-    """Cosine decay from ``lr`` to ``lr_final`` over the run."""
+    """Cosine decay from ``lr`` to ``lr_final`` over the run's steps (from ``start_step``)."""
     total = max(1, config.epochs * config.steps_per_epoch)
-    t = min(1.0, step / total)
+    t = min(1.0, max(0, step - config.start_step) / total)
     return config.lr_final + 0.5 * (config.lr - config.lr_final) * (1.0 + math.cos(math.pi * t))
 
 
@@ -161,7 +171,8 @@ def _save(path: Path, payload: dict) -> None:
 
 def train(config: TrainConfig, out: Path, *, resume: bool = False, progress: Callable[[int, int, str], None] | None
           = None, device: str = "cpu") -> dict:
-    """Train (or, ``resume``, continue from ``out/last.pt``) and return the log.
+    """Train (or, ``resume``, continue from ``out/last.pt``) and return the log; a new run starts from the network
+    of ``config.init`` when given (:class:`TrainConfig`).
 
     Writes ``out/last.pt`` (model, optimiser, step, log, configs) after every epoch, ``out/best.pt`` (model and
     its validation error) when the spline model's validation error improves, and ``out/log.jsonl`` (one line per
@@ -175,8 +186,12 @@ def train(config: TrainConfig, out: Path, *, resume: bool = False, progress: Cal
     torch.manual_seed(config.seed)
     model = DrobotNet(net_cfg).to(dev)
     optim = torch.optim.Adam(model.parameters(), lr=config.lr)
-    step, history, best = 0, [], math.inf
+    step, history, best = int(config.start_step), [], math.inf
     last = out / "last.pt"
+    if config.init is not None and not resume:
+        from .weights import load_network
+
+        model.load_state_dict(load_network(config.init, expected=net_cfg, device=dev)[0].state_dict())
     if resume:
         if not last.exists():
             raise FileNotFoundError(f"resume: no checkpoint {last}")
@@ -192,7 +207,7 @@ def train(config: TrainConfig, out: Path, *, resume: bool = False, progress: Cal
     shared = None if config.shared is None else load_shared_tree(
         str(Path(config.shared) / "data" / "synthetic_vessel_pair"))
     val = validation_pairs(config)
-    total = config.epochs * config.steps_per_epoch
+    total = config.start_step + config.epochs * config.steps_per_epoch
     model.train()
     t_run = time.perf_counter() - (history[-1]["run_s"] if history else 0.0)  # run_s counts resumed runs whole
     while step < total:
@@ -257,6 +272,10 @@ def add_train_arguments(parser) -> None:
                         help="shared data folder whose data/synthetic_vessel_pair source tree is a base tree "
                              "(default $ROBOTSLICER_SHARED, else grown trees only)")
     parser.add_argument("--resume", action="store_true", help="continue from OUT/last.pt with its configuration")
+    parser.add_argument("--init", default=None, metavar="RECORD",
+                        help="start a new run from the network of a weights record (e.g. "
+                             "RobotSlicer/Resources/drobot_cpu.json), counting steps on from its recorded step "
+                             "(new training pairs, a fresh optimiser)")
     parser.add_argument("--export", default=None, metavar="FILE",
                         help="after training, write OUT/best.pt as a weights file (with its SHA-256 record)")
 
@@ -282,17 +301,24 @@ def run_train_command(args, reporter) -> str:
                 raise InputError(f"--{name.replace('_', '-')}: must be >= 1, got {getattr(args, name)}")
         if (out / "last.pt").exists():
             raise InputError(f"--out: {out} already holds a run (last.pt); pass --resume or another folder")
+        init, start_step = None, 0
+        if args.init is not None:
+            from .weights import read_record
+
+            record = read_record(args.init)
+            init, start_step = str(Path(args.init).resolve()), int(record.get("step", 0))
         config = TrainConfig(network=args.network, epochs=args.epochs, steps_per_epoch=args.steps_per_epoch,
                              lr=args.lr, n_validation=args.validation_pairs, seed=args.seed or 0,
-                             shared=None if shared is None else str(Path(shared).resolve()))
+                             shared=None if shared is None else str(Path(shared).resolve()), init=init,
+                             start_step=start_step)
     device = "cpu" if args.device in (None, "auto") and not torch.cuda.is_available() else (
         "cuda" if args.device in (None, "auto") else args.device)
     total = config.epochs * config.steps_per_epoch
     with reporter.stage("training", total=total) as stage:
-        done = {"step": 0}
+        done = {"step": config.start_step}
         if args.resume:
             done["step"] = int(torch.load(out / "last.pt", map_location="cpu", weights_only=True)["step"])
-            stage.advance(done["step"])
+            stage.advance(done["step"] - config.start_step)
 
         def progress(step: int, total: int, text: str) -> None:
             stage.advance(step - done["step"])
