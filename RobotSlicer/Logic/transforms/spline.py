@@ -132,12 +132,8 @@ class SplineTransform(Transform):
         splatted on the unrefined lattice and filtered at variance ``sigma_s^2 - spacing^2 / 3`` (splat and
         interpolation add ``spacing^2 / 6`` each; floored at ``spacing^2 / 4``).
 
-        Error against the exact kernel sums (with the exact ``den`` for the prior), on copd1's corrections on the
-        3 mm velocity grid at 20k nodes within 15 mm of the tree: lung kernel on 60k control points (its 3 mm scale,
-        1.3 % of the integral, minor), 0.0014 mm median and 0.016 mm max (all scales refined: 0.0013 and 0.012 mm;
-        :meth:`sampled` interpolated at the nodes: 0.015 and 0.23 mm); the ``sigma = 3``
-        mm stand-in of the anisotropic correction on 10k centres, 0.005 mm median and 0.24 mm max (:meth:`sampled`:
-        0.029 and 3.0 mm, its box clipping included).
+        ``bench/corrections.py`` measures the error against the exact kernel sums (with the exact ``den`` for the
+        prior) on real corrections, beside :meth:`sampled` interpolated at the same nodes.
         """
         fraction = check_non_negative(prior, "prior")
         resolution = check_positive(resolution, "resolution")

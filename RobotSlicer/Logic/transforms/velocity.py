@@ -44,9 +44,9 @@ def exponential(velocity: torch.Tensor, grid: Grid, squarings: int) -> torch.Ten
 def squarings_for(velocity: torch.Tensor, grid: Grid) -> int:
     """The fewest squarings ``K >= 1`` whose first step ``max |v| / 2^K`` is at most :data:`STEP_FRACTION` of the
     grid spacing, at most :data:`SQUARINGS`. The scaling-and-squaring error (against the flow of ``v``) halves with
-    each squaring, about ``|v| |Dv| / 2^K``: on copd1's lung-kernel corrections on the 3 mm grid (``max |v|`` 2.1 and
-    1.2 mm: 3 and 2 squarings instead of 6) ``exp(v)`` and ``exp(-v)`` move by at most 0.012 mm (median 0.0002 mm);
-    its anisotropic correction (``max |v|`` 16 mm) keeps 6."""
+    each squaring, about ``|v| |Dv| / 2^K``, so a small velocity needs few squarings and a large one keeps all of
+    them (``bench/corrections.py`` compares the library's exponentials with the interpolated construction at
+    :data:`SQUARINGS` squarings)."""
     largest = float(velocity.detach().square().sum(dim=0).max()) ** 0.5 if velocity.numel() else 0.0
     if largest <= 0.0:
         return 1
