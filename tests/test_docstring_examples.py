@@ -11,7 +11,8 @@ from RobotSlicer.Logic import backends
 
 #: Modules whose public functions carry numpydoc Examples.
 MODULES = ("registration.pipeline", "registration.density", "transforms.linear", "transforms.spline",
-           "transforms.lddmm", "io.clouds", "ot.matching", "particles.extract", "outputs.transfer")
+           "transforms.lddmm", "io.clouds", "io.landmarks",
+           "io.volumes", "io.transforms", "ot.matching", "particles.extract", "outputs.transfer")
 
 
 @pytest.mark.parametrize("name", MODULES)

@@ -56,10 +56,43 @@ Landmarks = tuple[list[str], np.ndarray]
 
 def read_landmarks(path: str | os.PathLike, name: str = "landmarks", *,
                    geometry: ImageGeometry | None = None) -> Landmarks:
-    """Read landmarks from ``.csv``, ``.fcsv``, ``.mrk.json`` or DIR-Lab ``.txt`` (see module doc).
+    """Read landmarks from ``.csv``, ``.fcsv``, ``.mrk.json`` or DIR-Lab ``.txt`` (module docstring: the formats
+    and how each states its coordinate system).
 
-    ``geometry`` is the image grid DIR-Lab voxel indices refer to; it is required for ``.txt`` and unused otherwise.
-    Returns ``(labels, points)``, points (N, 3) mm in LPS. Errors name the argument ``name`` and the file.
+    Parameters
+    ----------
+    path : str or PathLike
+        The file; its extension chooses the format.
+    name : str
+        The argument name that errors about this file give (a CLI flag, a GUI field).
+    geometry : ImageGeometry, optional
+        The image grid DIR-Lab voxel indices refer to: required for ``.txt``, unused otherwise.
+
+    Returns
+    -------
+    labels : list of str
+        One label a landmark (generated ``"1"``, ``"2"``, ... where the file has none).
+    points : (N, 3) float64 ndarray
+        Positions in mm, LPS, whatever the file's own system.
+
+    Raises
+    ------
+    InputError
+        A missing or unreadable file, an unknown extension, a malformed row, a non-finite coordinate; the message
+        names ``name`` and the file.
+
+    Examples
+    --------
+    A landmark written in RAS comes back in LPS (the first two axes negated):
+
+    >>> import tempfile, pathlib
+    >>> path = pathlib.Path(tempfile.mkdtemp()) / "points.fcsv"
+    >>> _ = write_landmarks(path, ["carina"], np.array([[10.0, -20.0, 30.0]]), coordinate_system="RAS")
+    >>> labels, points = read_landmarks(path)
+    >>> labels, points.tolist()
+    (['carina'], [[10.0, -20.0, 30.0]])
+    >>> "CoordinateSystem = RAS" in path.read_text()
+    True
     """
     p = existing_file(path, name)
     suffix = full_suffix(p)
@@ -85,7 +118,27 @@ def read_landmarks(path: str | os.PathLike, name: str = "landmarks", *,
 def write_landmarks(path: str | os.PathLike, labels: list[str], points: np.ndarray, *,
                     coordinate_system: str = "LPS", geometry: ImageGeometry | None = None) -> Path:
     """Write landmarks (LPS, mm) as ``.csv``, ``.fcsv``, ``.mrk.json`` (stating ``coordinate_system``) or DIR-Lab
-    ``.txt`` (1-based voxel indices of ``geometry``)."""
+    ``.txt`` (1-based voxel indices of ``geometry``), atomically: a failed write leaves no file.
+
+    Parameters
+    ----------
+    path : str or PathLike
+        The target; its extension chooses the format.
+    labels : list of str
+        One label a landmark.
+    points : (N, 3) array
+        Positions in mm, LPS.
+    coordinate_system : {"LPS", "RAS"}
+        The system the file is written in and states (``.csv`` column names, ``.fcsv`` header line, ``.mrk.json``
+        ``coordinateSystem``); ignored for ``.txt``.
+    geometry : ImageGeometry, optional
+        The image grid of the voxel indices of a ``.txt`` file (required there).
+
+    Returns
+    -------
+    Path
+        The file written. See :func:`read_landmarks` for an example.
+    """
     target = Path(path)
     suffix = full_suffix(target)
     writers = {".csv": _write_csv, ".fcsv": _write_fcsv, ".mrk.json": _write_markups_json}

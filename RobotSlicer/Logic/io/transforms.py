@@ -137,8 +137,22 @@ class DisplacementField(Transform):
 
 # -------------------------------------------------------------------------------------------- writing
 def write_transform(path: str | os.PathLike, transform: DisplacementField | AffineTransform) -> Path:
-    """Write a displacement field (``.h5`` / ``.nrrd``) or an affine transform (``.tfm``/``.txt``/``.h5``/``.mat``)
-    in ITK's resampling convention (see module doc), atomically."""
+    r"""Write a displacement field (``.h5`` / ``.nrrd``) or an affine transform (``.tfm``/``.txt``/``.h5``/``.mat``)
+    in ITK's resampling convention (module docstring: the file holds the fixed -> moving map), atomically: a
+    failed write leaves no file.
+
+    Parameters
+    ----------
+    path : str or PathLike
+        The target; its extension chooses the format.
+    transform : DisplacementField or AffineTransform
+        :math:`\varphi`, moving -> fixed, LPS mm.
+
+    Returns
+    -------
+    Path
+        The file written (see :func:`read_transform` for an example).
+    """
     target = Path(path)
     suffix = full_suffix(target)
     if isinstance(transform, DisplacementField):
@@ -173,6 +187,31 @@ def read_transform(path: str | os.PathLike, name: str = "transform") -> Displace
 
     ``.nrrd``: a displacement-field vector image. ``.h5``/``.tfm``/``.txt``/``.mat``: a ``DisplacementFieldTransform``
     or any linear ITK transform (read as an :class:`AffineTransform`, inverted from ITK's fixed -> moving sense).
+
+    Parameters
+    ----------
+    path : str or PathLike
+        The transform file.
+    name : str
+        The argument name that errors about this file give.
+
+    Returns
+    -------
+    DisplacementField or AffineTransform
+        :math:`\varphi`, moving -> fixed, LPS mm: ``transform_points`` maps exhale points to inhale.
+
+    Examples
+    --------
+    An affine :math:`\varphi` (10 mm to patient left) written as ITK stores it and read back: the file holds the
+    inverse (ITK resamples the moving image at :math:`\varphi^{-1}(y)`), the reader returns :math:`\varphi` again:
+
+    >>> import tempfile, pathlib
+    >>> phi = AffineTransform(np.eye(3), [10.0, 0.0, 0.0])
+    >>> path = write_transform(pathlib.Path(tempfile.mkdtemp()) / "phi.tfm", phi)
+    >>> "Parameters: 1 0 0 0 1 0 0 0 1 -10 0 0" in path.read_text()
+    True
+    >>> read_transform(path).transform_points(np.zeros((1, 3))).tolist()
+    [[10.0, 0.0, 0.0]]
     """
     p = existing_file(path, name)
     suffix = full_suffix(p)

@@ -131,6 +131,32 @@ def read_volume(path: str | os.PathLike, name: str = "path") -> Volume:
 
     Geometry (origin, spacing, direction) comes from the file, in LPS as SimpleITK reports it (NIfTI's RAS is
     converted by ITK). A DIR-Lab ``.img`` has no header: read it with :func:`read_dirlab_image`.
+
+    Parameters
+    ----------
+    path : str or PathLike
+        A volume file (``.nrrd``, ``.nhdr``, ``.nii``, ``.nii.gz``, ``.mha``, ``.mhd``) or a folder of one DICOM
+        series.
+    name : str
+        The argument name that errors about this input give.
+
+    Returns
+    -------
+    Volume
+        ``array[k, j, i]`` (the file's voxel type) and its :class:`ImageGeometry` (mm, LPS).
+
+    Examples
+    --------
+    A round trip through NRRD keeps voxels and geometry, the axis flip of the direction included:
+
+    >>> import tempfile, pathlib
+    >>> geometry = ImageGeometry(size=(4, 3, 2), spacing=(0.625, 0.625, 2.5), origin=(0.0, 0.0, 2.5),
+    ...                          direction=(1, 0, 0, 0, 1, 0, 0, 0, -1))
+    >>> volume = Volume(np.arange(24, dtype=np.int16).reshape(2, 3, 4), geometry)
+    >>> path = write_volume(pathlib.Path(tempfile.mkdtemp()) / "ct.nrrd", volume)
+    >>> back = read_volume(path)
+    >>> bool((back.array == volume.array).all()), back.geometry.spacing, back.geometry.direction[8]
+    (True, (0.625, 0.625, 2.5), -1.0)
     """
     p = Path(path)
     if p.is_dir():
@@ -189,7 +215,9 @@ def _read_dicom_series(folder: Path, name: str) -> Volume:
 
 
 def write_volume(path: str | os.PathLike, volume: Volume) -> Path:
-    """Write ``volume`` with its geometry (NRRD by default: ``space: left-posterior-superior``), atomically."""
+    """Write ``volume`` with its geometry (NRRD: ``space: left-posterior-superior``), atomically: a failed write
+    leaves no file. The extension chooses the format (:data:`VOLUME_WRITE_SUFFIXES`); returns the path written
+    (see :func:`read_volume` for an example)."""
     target = Path(path)
     if full_suffix(target) not in VOLUME_WRITE_SUFFIXES:
         raise InputError(f"path: cannot write a volume as {full_suffix(target)!r} "
