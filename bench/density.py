@@ -35,8 +35,8 @@ from scipy.spatial import cKDTree
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from RobotSlicer.Logic.app.demo import load_synthetic_pair  # noqa: E402
 from RobotSlicer.Logic.cloud import VesselCloud  # noqa: E402
+from RobotSlicer.Logic.io import read_synthetic_vessel_pair  # noqa: E402
 from RobotSlicer.Logic.outputs.evaluation import tre_stats  # noqa: E402
 from RobotSlicer.Logic.outputs.transfer import quality  # noqa: E402
 from RobotSlicer.Logic.registration.density import DensityLevel, DensityOptions, fit_density  # noqa: E402
@@ -53,14 +53,14 @@ SHARED = Path(os.environ.get("ROBOTSLICER_SHARED", REPO.parent / "shared"))
 
 
 def shared_set(seed: int = 0):
-    source, target = load_synthetic_pair(SHARED / "data" / "synthetic_vessel_pair")
+    source, target = read_synthetic_vessel_pair(SHARED / "data" / "synthetic_vessel_pair")
     idx = np.random.default_rng(seed).choice(len(source), 300, replace=False)
     return source, target, source.points[idx], target.points[idx]
 
 
 def inconsistent_set(seed: int = 0, diaphragm_mm: float = 45.0, n_points: int = 30000):
     rng = np.random.default_rng(seed)
-    source, _ = load_synthetic_pair(SHARED / "data" / "synthetic_vessel_pair")
+    source, _ = read_synthetic_vessel_pair(SHARED / "data" / "synthetic_vessel_pair")
     base = voxel_grid_resample(source, 1.0)
     p = base.points
     low, high = p.min(0), p.max(0)

@@ -39,8 +39,8 @@ os.environ["ROBOTSLICER_CACHE"] = tempfile.mkdtemp(prefix="robotslicer-bench-cac
 
 from RobotSlicer.Logic import io  # noqa: E402
 from RobotSlicer.Logic.app.config import PRESETS, build_config  # noqa: E402
-from RobotSlicer.Logic.app.demo import load_synthetic_pair  # noqa: E402
 from RobotSlicer.Logic.app.job import JobInputs, run_job  # noqa: E402
+from RobotSlicer.Logic.io import read_synthetic_vessel_pair  # noqa: E402
 from RobotSlicer.Logic.progress import Reporter  # noqa: E402
 from RobotSlicer.Logic.synthetic import voxel_grid_resample  # noqa: E402
 
@@ -57,7 +57,7 @@ def _demo_pair(folder: Path) -> dict[str, Path]:
 
 
 def _shared_pair(shared: Path, folder: Path) -> dict[str, Path]:
-    source, target = load_synthetic_pair(shared / "data" / "synthetic_vessel_pair")
+    source, target = read_synthetic_vessel_pair(shared / "data" / "synthetic_vessel_pair")
     idx = np.sort(np.random.default_rng(0).choice(len(source), size=300, replace=False))
     labels = [f"P{i}" for i in idx]
     paths = {"moving": folder / "moving.vtk", "fixed": folder / "fixed.vtk",

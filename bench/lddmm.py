@@ -47,8 +47,8 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from robot_matching import default_shared, make_pair  # noqa: E402 (the bench folder is not a package)
 
-from RobotSlicer.Logic.app.demo import load_synthetic_pair  # noqa: E402
 from RobotSlicer.Logic.cloud import VesselCloud  # noqa: E402
+from RobotSlicer.Logic.io import read_synthetic_vessel_pair  # noqa: E402
 from RobotSlicer.Logic.kernels import MultiGaussianKernel  # noqa: E402
 from RobotSlicer.Logic.ot.matching import RobotMatching  # noqa: E402
 from RobotSlicer.Logic.registration.pipeline import RegistrationOptions, register  # noqa: E402
@@ -161,7 +161,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"# options: {json.dumps(bench_options(args).describe())}")
     print("| points | method | mean error mm | p50 mm | p95 mm | time s (this CPU) | paper GPU s (60k) |")
     print("|---|---|---|---|---|---|---|")
-    pair = load_synthetic_pair(args.shared / "data" / "synthetic_vessel_pair")
+    pair = read_synthetic_vessel_pair(args.shared / "data" / "synthetic_vessel_pair")
     for n in args.pair_points:
         for method in args.methods:
             rows = register_in_stages(*pair, method, bench_options(args, max_points=n), pair)

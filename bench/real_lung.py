@@ -292,9 +292,9 @@ def load_copd1(shared: Path) -> Case:
 
 
 def load_shared_pair(shared: Path, seed: int, n_landmarks: int) -> Case:
-    from RobotSlicer.Logic.app.demo import load_synthetic_pair
+    from RobotSlicer.Logic.io import read_synthetic_vessel_pair
 
-    source, target = load_synthetic_pair(shared / "data" / "synthetic_vessel_pair")
+    source, target = read_synthetic_vessel_pair(shared / "data" / "synthetic_vessel_pair")
     idx = np.sort(np.random.default_rng(seed).choice(len(source), size=min(n_landmarks, len(source)),
                                                      replace=False))
     return Case("shared-pair", source, target, source.points[idx], target.points[idx],

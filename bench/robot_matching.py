@@ -19,7 +19,7 @@ and two baselines at the same size:
 - ``NN``: :func:`RobotSlicer.Logic.ot.projection.nearest_neighbour_matching` (scipy cKDTree, tree build included).
 
 Data: the shared synthetic lung vessel pair (``<shared>/data/synthetic_vessel_pair``, 30,000 points each, read in mm
-by :func:`RobotSlicer.Logic.app.demo.load_synthetic_pair`; source = moving, target = fixed, point i of one corresponds
+by :func:`RobotSlicer.Logic.io.read_synthetic_vessel_pair`; source = moving, target = fixed, point i of one corresponds
 to point i of the other). Smaller sizes take one seeded random subset of indices (the same indices in both clouds, so
 the correspondence is kept); larger sizes add copies of every point with a seeded Gaussian jitter (``--jitter``,
 default 0.5 mm per coordinate, independent in the two clouds; the radius is copied too), then take a seeded subset
@@ -118,10 +118,10 @@ def make_pair(shared: Path, size: int, seed: int, jitter: float, growth: str = "
     """Source (moving) and target (fixed) clouds of ``size`` points in mm, point i corresponding to point i; above
     the pair's size, jittered copies of every point (``growth="jitter"``) or translated copies of the pair
     (``"tile"``)."""
-    from RobotSlicer.Logic.app.demo import load_synthetic_pair
     from RobotSlicer.Logic.cloud import VesselCloud
+    from RobotSlicer.Logic.io import read_synthetic_vessel_pair
 
-    source, target = load_synthetic_pair(shared / "data" / "synthetic_vessel_pair")
+    source, target = read_synthetic_vessel_pair(shared / "data" / "synthetic_vessel_pair")
     rng = np.random.default_rng(seed)
     n = len(source)
     if size <= n:

@@ -49,7 +49,7 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     torch.set_num_threads(args.threads)
-    from RobotSlicer.Logic.app.demo import load_synthetic_pair
+    from RobotSlicer.Logic.io import read_synthetic_vessel_pair
     from RobotSlicer.Logic.synthetic.augmentation import AugmentationParameters, augment_pair
     from RobotSlicer.Logic.synthetic.pair import make_breathing_pair, write_breathing_pair
     from RobotSlicer.Logic.synthetic.trees import grow_tree
@@ -76,7 +76,7 @@ def main(argv: list[str] | None = None) -> int:
     timed_augment("augment 60k", grow_tree(terminal_radius=0.42).centerline(0.5))
     pair_dir = args.shared / "data" / "synthetic_vessel_pair"
     if pair_dir.is_dir():
-        timed_augment("augment real 30k", load_synthetic_pair(pair_dir)[0])
+        timed_augment("augment real 30k", read_synthetic_vessel_pair(pair_dir)[0])
 
     if not args.skip_ct:
         clock = time.perf_counter()

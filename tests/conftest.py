@@ -55,9 +55,9 @@ def dirlab_folder() -> Path:
 @pytest.fixture(scope="session")
 def vessel_pair():
     """The shared synthetic lung vessel pair in mm (source, target), point i corresponding to point i."""
-    from RobotSlicer.Logic.app.demo import load_synthetic_pair
+    from RobotSlicer.Logic.io import read_synthetic_vessel_pair
 
-    return load_synthetic_pair(data_folder("synthetic_vessel_pair"))
+    return read_synthetic_vessel_pair(data_folder("synthetic_vessel_pair"))
 
 
 @pytest.fixture(scope="session")

@@ -93,10 +93,19 @@ def test_raw_image_with_the_wrong_size_is_refused_naming_the_file(tmp_path):
     assert volume.array.shape == (121, 512, 512) and volume.geometry == io.dirlab_geometry("copd1")
 
 
-def test_dirlab_landmarks_need_a_geometry(dirlab_folder):
+def test_dirlab_landmarks_need_a_geometry(dirlab_folder, tmp_path, capsys):
+    """The library names its argument and how to get the grid; the command names its flags."""
+    from RobotSlicer.Logic.app.cli import main
+
     path = dirlab_folder / "copd1_300_iBH_xyz_r1.txt"
-    with pytest.raises(ValueError, match="^lm: .*DIR-Lab voxel indices.*--dirlab-case"):
+    with pytest.raises(ValueError, match=r"^lm: .*DIR-Lab voxel indices.*dirlab_geometry\('copdN'\)"):
         io.read_landmarks(path, "lm")
+    other = dirlab_folder / "copd1_300_eBH_xyz_r1.txt"
+    assert main(["evaluate", "--moving-landmarks", str(other), "--fixed-landmarks", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert "--moving-landmarks:" in err and "give --dirlab-case copdN or --moving-image" in err
+    assert main(["evaluate", "--dirlab-folder", str(tmp_path)]) == 2
+    assert "--dirlab-folder: no copdN_300_eBH_xyz_r1.txt" in capsys.readouterr().err
 
 
 def test_evaluate_command_prints_the_initial_tre(dirlab_folder, capsys):

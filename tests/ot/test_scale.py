@@ -17,10 +17,10 @@ SCRIPT = textwrap.dedent(
     import numpy as np, torch
     from RobotSlicer.Logic import RobotMatching
     from RobotSlicer.Logic.ot.matching import Potentials
-    from RobotSlicer.Logic.app.demo import load_synthetic_pair
+    from RobotSlicer.Logic.io import read_synthetic_vessel_pair
     from pathlib import Path
 
-    source, target = load_synthetic_pair(Path(sys.argv[1]))
+    source, target = read_synthetic_vessel_pair(Path(sys.argv[1]))
     rng = np.random.default_rng(0)
     def doubled(points):  # 60k vessel points: each point twice, jittered by 0.5 mm
         return np.concatenate([points, points + rng.normal(scale=0.5, size=points.shape)])

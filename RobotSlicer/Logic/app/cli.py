@@ -301,7 +301,7 @@ def _landmark_pair(args: argparse.Namespace) -> tuple[io.ImageGeometry | None, t
 def _evaluate(args: argparse.Namespace) -> tuple[int, str]:
     if args.dirlab_folder:
         table = dirlab_table(Path(args.dirlab_folder), Path(args.results) if args.results else None,
-                             snap=args.snap_to_voxel)
+                             snap=args.snap_to_voxel, name="--dirlab-folder")
         print(table["markdown"], file=sys.stderr)
         return 0, json.dumps({k: v for k, v in table.items() if k != "markdown"}, indent=2)
     fixed_grid, lm_moving, lm_fixed = _landmark_pair(args)

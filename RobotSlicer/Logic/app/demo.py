@@ -4,34 +4,15 @@ The pair (:func:`RobotSlicer.Logic.synthetic.make_breathing_pair`: a vessel tree
 phantom at DIR-Lab resolution, a breathing motion of 20 mm mean displacement, 300 bifurcation landmarks) is written to
 ``OUT/inputs``; the job (:func:`RobotSlicer.Logic.app.job.run_job`) extracts the vessel particles of both CTs, registers
 them and writes every output to ``OUT/registration``. The demo prints the landmark error before and after.
-
-This module also reads the shared synthetic vessel pair of the tests and benchmarks (:func:`load_synthetic_pair`).
 """
 
 from __future__ import annotations
 
 from pathlib import Path
 
-from .. import io
-from ..cloud import VesselCloud
 from ..progress import Reporter
 from .config import JobConfig
 from .job import JobInputs, run_job
-
-MM_PER_UNIT = 100.0
-RADIUS_PER_WEIGHT = 30000.0
-
-
-def load_synthetic_pair(folder: Path) -> tuple[VesselCloud, VesselCloud]:
-    """The shared source / target clouds (``shared/data/synthetic_vessel_pair``) in mm (LPS), with ``radius`` in
-    mm from the authors' ``weights``: their files are in normalised units (1 unit = 100 mm; radius about
-    ``weights * 30000`` mm); point i of the target corresponds to point i of the source."""
-    clouds = []
-    for name in ("synth_source.vtk", "synth_target.vtk"):
-        raw = io.read_cloud(folder / name, name)
-        radius = None if raw.weights is None else raw.weights * RADIUS_PER_WEIGHT
-        clouds.append(VesselCloud(raw.points * MM_PER_UNIT, radius=radius))
-    return clouds[0], clouds[1]
 
 
 def run_demo(out: Path, config: JobConfig, *, size: tuple[int, int, int] | None = None,

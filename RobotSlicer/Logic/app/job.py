@@ -56,7 +56,7 @@ from ..outputs.transfer import (
     resampled_geometry,
     warp_volume,
 )
-from ..particles.extract import check_mask
+from ..particles import check_mask
 from ..progress import Reporter
 from ..registration.pipeline import SMOOTH_METHODS, register, warp_cloud
 from .config import JobConfig, to_dict
@@ -161,7 +161,11 @@ def landmark_grids(dirlab_case: str | None, moving_image: Path | None, fixed_ima
 def read_landmark_pair(moving: Path | None, fixed: Path | None, moving_grid: io.ImageGeometry | None,
                        fixed_grid: io.ImageGeometry | None) -> tuple[tuple | None, tuple | None]:
     """``(labels, LPS points)`` of the moving and fixed landmark files given (None for a missing one); refuses two
-    files whose rows cannot correspond."""
+    files whose rows cannot correspond, and DIR-Lab voxel indices without the flags that give their grid."""
+    for path, grid, flag, image in ((moving, moving_grid, "--moving-landmarks", "--moving-image"),
+                                    (fixed, fixed_grid, "--fixed-landmarks", "--fixed-image")):
+        if path is not None and grid is None and str(path).lower().endswith(".txt"):
+            raise InputError(f"{flag}: {path} holds DIR-Lab voxel indices; give --dirlab-case copdN or {image}")
     lm_moving = io.read_landmarks(moving, "--moving-landmarks", geometry=moving_grid) if moving else None
     lm_fixed = io.read_landmarks(fixed, "--fixed-landmarks", geometry=fixed_grid) if fixed else None
     if lm_moving is not None and lm_fixed is not None and len(lm_moving[0]) != len(lm_fixed[0]):

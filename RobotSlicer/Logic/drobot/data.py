@@ -86,9 +86,9 @@ class TrainingPair:
 @functools.lru_cache(maxsize=4)
 def load_shared_tree(folder: str) -> VesselCloud:
     """The source cloud of the shared synthetic pair (mm, radius in mm)."""
-    from ..app.demo import load_synthetic_pair
+    from ..io import read_synthetic_vessel_pair
 
-    return load_synthetic_pair(Path(folder))[0]
+    return read_synthetic_vessel_pair(Path(folder))[0]
 
 
 @functools.lru_cache(maxsize=TREE_POOL + 16)

@@ -102,6 +102,26 @@ def read_cloud(path: str | os.PathLike, name: str = "path") -> VesselCloud:
         raise InputError(f"{name}: cannot read {p}: {exc}") from None
 
 
+#: The RobOT authors' demo clouds (``shared/data/synthetic_vessel_pair``): 1 normalised unit is 100 mm, and the vessel
+#: radius is about ``weights * 30000`` mm.
+MM_PER_UNIT = 100.0
+RADIUS_PER_WEIGHT = 30000.0
+
+
+def read_synthetic_vessel_pair(folder: str | os.PathLike) -> tuple[VesselCloud, VesselCloud]:
+    """The source and target clouds of the RobOT authors' synthetic vessel pair (``synth_source.vtk``,
+    ``synth_target.vtk`` in ``folder``, the tests' and benchmarks' ``synthetic_vessel_pair``) in mm (LPS, as
+    :func:`read_cloud` reads files that state no system), with ``radius`` in mm from the authors' ``weights``:
+    their files are in normalised units (:data:`MM_PER_UNIT`, :data:`RADIUS_PER_WEIGHT`). Point i of the target
+    corresponds to point i of the source."""
+    clouds = []
+    for name in ("synth_source.vtk", "synth_target.vtk"):
+        raw = read_cloud(Path(folder) / name, name)
+        radius = None if raw.weights is None else raw.weights * RADIUS_PER_WEIGHT
+        clouds.append(VesselCloud(raw.points * MM_PER_UNIT, radius=radius))
+    return clouds[0], clouds[1]
+
+
 def write_cloud(path: str | os.PathLike, cloud: VesselCloud, coordinate_system: str = "LPS") -> Path:
     """Write ``cloud`` (LPS inside) as ``.vtk`` (binary), ``.vtp``, ``.csv`` or ``.npz`` in ``coordinate_system``.
 

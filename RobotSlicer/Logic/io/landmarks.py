@@ -99,8 +99,8 @@ def read_landmarks(path: str | os.PathLike, name: str = "landmarks", *,
     readers = {".csv": _read_csv, ".fcsv": _read_fcsv, ".mrk.json": _read_markups_json}
     if suffix == ".txt":
         if geometry is None:
-            raise InputError(f"{name}: {p} holds DIR-Lab voxel indices; give the image geometry it belongs to "
-                             "(--dirlab-case copdN or the image)")
+            raise InputError(f"{name}: {p} holds DIR-Lab voxel indices; give the geometry of the image they index "
+                             "(dirlab_geometry('copdN') for a DIR-Lab case, else the image's header)")
         reader = functools.partial(_read_dirlab, geometry=geometry)
     elif suffix in readers:
         reader = readers[suffix]

@@ -42,13 +42,14 @@ def snap_to_voxel(points: np.ndarray, geometry) -> np.ndarray:
     return geometry.index_to_world(np.round(geometry.world_to_index(points)))
 
 
-def dirlab_table(folder: Path, results: Path | None = None, snap: bool = False) -> dict:
+def dirlab_table(folder: Path, results: Path | None = None, snap: bool = False, name: str = "folder") -> dict:
     """The DIR-Lab COPD table: per case, the initial TRE of the expert landmarks beside the published value, and
     (``results``: a folder with one ``copdN/`` register output per case) the TRE of ``moving_landmarks_warped.csv``
     (``snap``: rounded to the fixed voxel centres first, as DIR-Lab evaluates).
 
     ``folder`` holds DIR-Lab's ``copdN_300_eBH_xyz_r1.txt`` / ``copdN_300_iBH_xyz_r1.txt`` (1-based voxel indices).
-    Returns ``{"cases": [...], "mean": {...}, "markdown": str}``; mm.
+    Returns ``{"cases": [...], "mean": {...}, "markdown": str}``; mm. A folder without any such pair is refused,
+    naming the argument ``name``.
     """
     from .. import io
 
@@ -68,7 +69,7 @@ def dirlab_table(folder: Path, results: Path | None = None, snap: bool = False) 
             row["registered"] = tre_stats(snap_to_voxel(warped, grid) if snap else warped, fixed)
         rows.append(row)
     if not rows:
-        raise InputError(f"--dirlab-folder: no copdN_300_eBH_xyz_r1.txt / _iBH_ pair in {folder}")
+        raise InputError(f"{name}: no copdN_300_eBH_xyz_r1.txt / _iBH_ pair in {folder}")
     columns = ("initial", "registered")
     mean = {c: float(np.mean([r[c]["mean"] for r in rows if c in r])) for c in columns if any(c in r for r in rows)}
     lines = ["| case | initial mean (sd) mm | published initial | registered mean (sd) mm |", "|---|---|---|---|"]

@@ -8,8 +8,8 @@
 """
 
 from .centerlines import radius_from_scale
-from .extract import DEFAULT_CACHE, ParticleParameters, extract_particles
+from .extract import DEFAULT_CACHE, ParticleParameters, check_ct, check_mask, extract_particles
 from .lungmask import LEFT_LUNG, RIGHT_LUNG, segment_lungs
 
-__all__ = ["DEFAULT_CACHE", "LEFT_LUNG", "RIGHT_LUNG", "ParticleParameters", "extract_particles",
-           "radius_from_scale", "segment_lungs"]
+__all__ = ["DEFAULT_CACHE", "LEFT_LUNG", "RIGHT_LUNG", "ParticleParameters", "check_ct", "check_mask",
+           "extract_particles", "radius_from_scale", "segment_lungs"]
