@@ -148,6 +148,11 @@ def write_transform(path: str | os.PathLike, transform: DisplacementField | Affi
     transform : DisplacementField or AffineTransform
         :math:`\varphi`, moving -> fixed, LPS mm.
 
+    Raises
+    ------
+    InputError
+        An extension that cannot hold this kind of transform (a field as ``.tfm``, an affine as ``.nrrd``).
+
     Returns
     -------
     Path
