@@ -148,15 +148,15 @@ def write_transform(path: str | os.PathLike, transform: DisplacementField | Affi
     transform : DisplacementField or AffineTransform
         :math:`\varphi`, moving -> fixed, LPS mm.
 
-    Raises
-    ------
-    InputError
-        An extension that cannot hold this kind of transform (a field as ``.tfm``, an affine as ``.nrrd``).
-
     Returns
     -------
     Path
         The file written (see :func:`read_transform` for an example).
+
+    Raises
+    ------
+    InputError
+        An extension that cannot hold this kind of transform (a field as ``.tfm``, an affine as ``.nrrd``).
     """
     target = Path(path)
     suffix = full_suffix(target)
