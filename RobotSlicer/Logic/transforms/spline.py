@@ -89,9 +89,9 @@ class SplineTransform(Transform):
         ratio still takes the nearest ones' displacement; with a ``prior`` at :data:`SAMPLED_TRUNCATION_PRIOR`: the
         terms beyond weigh below ``exp(-12.5) = 4e-6`` of a control point's peak, negligible against the prior,
         and the displacement there fades to zero anyway. Splat and
-        interpolation blur each scale by about ``resolution^2 / 3`` of its variance: on the shared 30k-point vessel
-        pair (27 mm mean displacement) the sampled displacement is within 0.13 mm (median) and 0.28 mm (95 %) of
-        the exact one near the tree at ``resolution = 0.5``. Cost O(box volume / sigma^3) instead of
+        interpolation blur each scale by about ``resolution^2 / 3`` of its variance (a relative error of that
+        order where the displacement varies on the kernel's scale; ``bench/corrections.py`` measures it against
+        the exact sums). Cost O(box volume / sigma^3) instead of
         O(N_points x N_controls). :meth:`displacement_on` evaluates the same ratio on the nodes of a given grid
         without the interpolation and with the splat's blur compensated.
         """
