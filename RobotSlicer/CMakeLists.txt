@@ -35,6 +35,8 @@ set(MODULE_PYTHON_SCRIPTS
   Logic/ot/features.py
   Logic/ot/matching.py
   Logic/ot/projection.py
+  Logic/ot/reductions.py
+  Logic/ot/sinkhorn.py
   Logic/ot/sparse.py
   Logic/ot/support_index.py
   Logic/outputs/__init__.py

@@ -1,16 +1,17 @@
 """The computational backends of the library: KeOps symbolic reductions, dense (row-chunked) torch and, for
 Gaussian sums on CPU, truncated torch.
 
-Every N x M interaction in RobotSlicer -- the log-sum-exp of the Sinkhorn updates, the soft-max averages of the RobOT
-matching, the Gaussian sums of the spline models -- goes through the functions of this module, which have one
-signature and two implementations:
+The N x M interactions of RobotSlicer have two exact implementations, named by :data:`REDUCTION_BACKENDS`:
 
 - ``"keops"``: KeOps ``LazyTensor`` reductions. The N x M matrix is never stored: O(N + M) memory, on CPU and CUDA.
-- ``"torch"``: dense torch, processed by blocks of rows so that at most ``block_elements`` pairs are held at once.
-  Exact same formulas; used for small problems, on machines where KeOps cannot compile, and for Gaussian sums with
-  gradients on CPU: :class:`_BlockGaussianSum` recomputes its blocks in a hand-written backward (O(block) memory;
-  on CPU faster than KeOps's generic backward for an LDDMM shooting). The log-sum-exp and soft-max blocks are plain
-  autograd, which keeps each block for the backward pass (O(N x M) memory): small problems only.
+- ``"torch"``: dense torch, processed by blocks of rows (:func:`row_blocks`) so that at most ``BLOCK_ELEMENTS``
+  pairs are held at once, on exact squared distances (:func:`sqdist_block`).
+
+The matching layer's reductions (log-sum-exp, soft-max average, argmax of the Sinkhorn logits) are the classes of
+:mod:`RobotSlicer.Logic.ot.reductions`, built on these names and helpers. This module holds the Gaussian sums of the
+spline and LDDMM models (:func:`gaussian_sum`): with gradients on CPU, :class:`_BlockGaussianSum` recomputes its
+blocks in a hand-written backward (O(block) memory; on CPU faster than KeOps's generic backward for an LDDMM
+shooting).
 
 Gaussian sums have a third implementation, ``"truncated"`` (:func:`truncated_gaussian_sum`): only the pairs closer
 than ``TRUNCATION_SIGMAS`` kernel deviations, found by spatial blocks (each dropped term weighs at most
@@ -72,73 +73,17 @@ def resolve(backend: str) -> str:
     return backend
 
 
-def _row_blocks(n: int, m: int, d: int) -> list[slice]:
-    """Slices of rows such that a block of the (N, M, D) difference tensor holds <= BLOCK_ELEMENTS numbers."""
+def row_blocks(n: int, m: int, d: int) -> list[slice]:
+    """Slices of the ``n`` rows such that a block of the (N, M, D) difference tensor holds <= ``BLOCK_ELEMENTS``
+    numbers (``m`` columns, ``d`` features)."""
     step = max(1, BLOCK_ELEMENTS // max(1, m * d))
     return [slice(s, min(s + step, n)) for s in range(0, n, step)]
 
 
-def _sqdist_block(p: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
-    """Exact squared distances |p_i - q_j|^2 of a block (differences first: no cancellation at mm scale), one
-    coordinate at a time (no (N, M, D) temporary)."""
+def sqdist_block(p: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
+    """Exact squared distances ``|p_i - q_j|^2`` of a block, (N, D), (M, D) -> (N, M) in the squared units of the
+    inputs (differences first: no cancellation at mm scale), one coordinate at a time (no (N, M, D) temporary)."""
     return sum((p[:, None, k] - q[None, :, k]) ** 2 for k in range(p.shape[1]))
-
-
-def _keops_logits(p: torch.Tensor, q: torch.Tensor, h: torch.Tensor, eps: float):
-    from pykeops.torch import LazyTensor
-
-    p_i = LazyTensor(p[:, None, :].contiguous())
-    q_j = LazyTensor(q[None, :, :].contiguous())
-    h_j = LazyTensor(h[None, :, None].contiguous())
-    return h_j - (p_i - q_j).sqnorm2() / (2 * eps)
-
-
-def logsumexp_cost(p: torch.Tensor, q: torch.Tensor, h: torch.Tensor, eps: float, backend: str) -> torch.Tensor:
-    """``LSE_j [ h_j - |p_i - q_j|^2 / (2 eps) ]`` for every i, shape (N,).
-
-    The Sinkhorn "softmin" of GeomLoss: with ``h_j = log beta_j + g_j / eps`` it is the log of the row marginal
-    of the plan of Eq. ``trans_plan`` up to the factor ``alpha_i exp(f_i / eps)``.
-    """
-    if backend == "keops":
-        return _keops_logits(p, q, h, eps).logsumexp(dim=1).view(-1)
-    out = [
-        torch.logsumexp(h[None, :] - _sqdist_block(p[rows], q) / (2 * eps), dim=1)
-        for rows in _row_blocks(p.shape[0], q.shape[0], p.shape[1])
-    ]
-    return torch.cat(out)
-
-
-def softmax_average(
-    p: torch.Tensor, q: torch.Tensor, h: torch.Tensor, eps: float, lse: torch.Tensor, values: torch.Tensor, backend: str
-) -> torch.Tensor:
-    """``sum_j exp(h_j - |p_i - q_j|^2 / (2 eps) - lse_i) * values_j``, shape (N, K).
-
-    With ``lse`` from :func:`logsumexp_cost` this is the average of ``values_j`` under the normalised row i of the
-    plan: every exponent is <= 0, so the sum is stable in float32.
-    """
-    if backend == "keops":
-        from pykeops.torch import LazyTensor
-
-        logits = _keops_logits(p, q, h, eps) - LazyTensor(lse[:, None, None].contiguous())
-        return (logits.exp() * LazyTensor(values[None, :, :].contiguous())).sum(dim=1)
-    out = []
-    for rows in _row_blocks(p.shape[0], q.shape[0], p.shape[1]):
-        logits = h[None, :] - _sqdist_block(p[rows], q) / (2 * eps) - lse[rows, None]
-        out.append(logits.exp() @ values)
-    return torch.cat(out)
-
-
-def argmax_cost(p: torch.Tensor, q: torch.Tensor, h: torch.Tensor, eps: float, backend: str) -> torch.Tensor:
-    """``argmax_j [ h_j - |p_i - q_j|^2 / (2 eps) ]`` for every i, shape (N,), int64."""
-    with torch.no_grad():
-        if backend == "keops":
-            return _keops_logits(p, q, h, eps).argmax(dim=1).view(-1).long()
-        return torch.cat(
-            [
-                torch.argmax(h[None, :] - _sqdist_block(p[rows], q) / (2 * eps), dim=1)
-                for rows in _row_blocks(p.shape[0], q.shape[0], p.shape[1])
-            ]
-        )
 
 
 def gaussian_sum(
@@ -168,8 +113,8 @@ def _gaussian_blocks(x: torch.Tensor, c: torch.Tensor, sigmas: tuple[float, ...]
                      slope: bool) -> Iterator[tuple[slice, torch.Tensor, torch.Tensor | None]]:
     """Row blocks of the kernel matrix ``K_ij = sum_s a_s exp(-|x_i - c_j|^2 / (2 s^2))`` and, with ``slope``, of
     ``K'_ij = sum_s a_s / s^2 exp(...)`` (so that ``grad_x K_ij = -K'_ij (x_i - c_j)``); one exp per scale."""
-    for rows in _row_blocks(x.shape[0], c.shape[0], x.shape[1]):
-        d2 = _sqdist_block(x[rows], c)
+    for rows in row_blocks(x.shape[0], c.shape[0], x.shape[1]):
+        d2 = sqdist_block(x[rows], c)
         k = torch.zeros_like(d2)
         k_slope = torch.zeros_like(d2) if slope else None
         for s, a in zip(sigmas, coefficients, strict=True):
@@ -340,7 +285,7 @@ def truncated_gaussian_sum(x: torch.Tensor, c: torch.Tensor, values: torch.Tenso
             continue
         origin = torch.as_tensor(o, dtype=x.dtype, device=x.device)
         near_t = torch.as_tensor(near, device=c.device)
-        d2 = _sqdist_block(xp[start:stop] - origin, c[near_t] - origin.to(c.device)).to(values.dtype)
+        d2 = sqdist_block(xp[start:stop] - origin, c[near_t] - origin.to(c.device)).to(values.dtype)
         block = values[near_t]
         for s, a, n in zip(sigmas, coefficients, counts, strict=True):
             e = torch.exp((d2[:, :n] * (-0.5 / (s * s))).clamp_(min=EXPONENT_FLOOR))

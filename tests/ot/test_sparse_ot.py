@@ -10,11 +10,11 @@ import pytest
 import torch
 from scipy.spatial import cKDTree
 
-from RobotSlicer.Logic import backends
 from RobotSlicer.Logic.ot import matching as ot
 from RobotSlicer.Logic.ot import sparse as sparse_ot
 from RobotSlicer.Logic.ot import support_index
 from RobotSlicer.Logic.ot.matching import RobotMatching
+from RobotSlicer.Logic.ot.reductions import DenseReductions
 
 
 @pytest.fixture(scope="module")
@@ -113,8 +113,8 @@ def test_plan_matching_equals_the_softmax_matching_of_the_kept_pairs(vessel_patc
     s = layer.shapes(x, y, a, b, None, None)
     pot = layer.potentials(s)
     h = s.beta.log() + pot.g / pot.eps
-    lse, y_bar = sparse_ot.softmax_matching(pot.support, s.p, s.q, h, pot.eps, s.y)
-    w, y_plan = sparse_ot.plan_matching(pot.support, s.y)
+    lse, y_bar = pot.reductions.row_average(h, pot.eps, s.y)
+    w, y_plan = pot.reductions.stored_average(s.y)
     torch.testing.assert_close(w, s.alpha * torch.exp(pot.f / pot.eps + lse), rtol=1e-8, atol=0)
     torch.testing.assert_close(y_plan, y_bar, rtol=0, atol=1e-8)  # mm
     assert 0.2 < float(w.sum() / a.sum()) < 0.8  # unbalanced at reach 5 mm: part of the mass is not matched
@@ -122,8 +122,7 @@ def test_plan_matching_equals_the_softmax_matching_of_the_kept_pairs(vessel_patc
     light = w < ot.LIGHT_ROW * s.alpha
     assert 0 < int(light.sum()) < 0.2 * len(x)
     torch.testing.assert_close(result.v[~light], (y_plan - x)[~light], rtol=0, atol=1e-8)
-    lse_all = backends.logsumexp_cost(s.p[light], s.q, h, pot.eps, "torch")  # dense, over all fixed points
-    exact = backends.softmax_average(s.p[light], s.q, h, pot.eps, lse_all, s.y, "torch")
+    lse_all, exact = DenseReductions(s.p[light], s.q).row_average(h, pot.eps, s.y)  # over all fixed points
     torch.testing.assert_close(result.v[light], exact - x[light], rtol=0, atol=1e-6)
     torch.testing.assert_close(result.w[light], s.alpha[light] * torch.exp(pot.f[light] / pot.eps + lse_all))
 
@@ -374,8 +373,9 @@ def test_sparse_potentials_are_a_fixed_point_of_the_exact_sinkhorn_map_on_the_re
     s = layer.shapes(x, y, a, b)
     lam = 1.0 if reach is None else 1.0 / (1.0 + 1.0 / reach**2)  # eps = 1 mm^2
     h = s.beta.log() + pot.g
-    lse = backends.logsumexp_cost(s.p, s.q, h, 1.0, "torch")  # over all fixed points
-    col_lse = backends.logsumexp_cost(s.q, s.p, s.alpha.log() + pot.f, 1.0, "torch")
+    dense = DenseReductions(s.p, s.q)  # over all pairs
+    lse = dense.lse(h, 1.0)
+    col_lse = dense.T.lse(s.alpha.log() + pot.f, 1.0)
     assert float((-lam * lse - pot.f).abs().max()) <= 0.05  # mm^2, i.e. 0.05 eps
     assert ot.marginal_residual(s.alpha, pot.f, lse, 1.0, layer.rho) <= 1.5e-3
     # columns: the g-update ends every iteration, so they hold to rounding -- except, unbalanced, on the fixed
@@ -385,7 +385,7 @@ def test_sparse_potentials_are_a_fixed_point_of_the_exact_sinkhorn_map_on_the_re
     heavy = s.beta * torch.exp(pot.g + col_lse) >= ot.LIGHT_ROW * s.beta
     assert float((-lam * col_lse - pot.g)[heavy].abs().max()) <= 1e-3
     assert (reach is None) == bool(heavy.all())
-    exact = backends.softmax_average(s.p, s.q, h, 1.0, lse, s.y, "torch")
+    exact = dense.softmax_average(h, 1.0, lse, s.y)
     assert float((got.v - (exact - x)).norm(dim=1).max()) <= 1e-3  # mm
     assert bool(((got.w - s.alpha * torch.exp(pot.f + lse)).abs() <= 1e-5 * s.alpha).all())  # of each row's mass
 
@@ -406,9 +406,8 @@ def test_warm_started_matching_of_moved_points_is_the_cold_one_in_fewer_iteratio
     assert warm.potentials.converged and warm.potentials.iterations < cold.potentials.iterations
     s = layer.shapes(moved, y, a, b)
     h = s.beta.log() + warm.potentials.g
-    lse = backends.logsumexp_cost(s.p, s.q, h, 1.0, "torch")
+    lse, exact = DenseReductions(s.p, s.q).row_average(h, 1.0, s.y)
     assert float((-lse / (1.0 + 1.0 / 100.0) - warm.potentials.f).abs().max()) <= 0.05  # mm^2, i.e. 0.05 eps
-    exact = backends.softmax_average(s.p, s.q, h, 1.0, lse, s.y, "torch")
     assert float((warm.v - (exact - moved)).norm(dim=1).max()) <= 1e-3  # mm
     gap = (warm.v - cold.v).norm(dim=1)
     assert float(gap.mean()) <= 0.02 and float(gap.max()) <= 1.0  # mm

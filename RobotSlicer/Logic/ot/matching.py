@@ -23,14 +23,16 @@ The weighted RobOT matching of Eq. ``robot_matching`` summarises the plan with O
 
 How the potentials are computed: GeomLoss (``debias=False``) runs epsilon-scaling down to ``eps``; GeomLoss has no
 convergence test, and the plan rebuilt from its potentials can violate the marginals by tens of percent. This layer
-therefore finishes with plain log-domain Sinkhorn iterations at the target ``eps`` until the marginal residual
-(defined in :func:`marginal_residual`) is below ``tol``, and reports the residual reached.
+therefore finishes with the log-domain Sinkhorn iterations of :func:`~RobotSlicer.Logic.ot.sinkhorn.sinkhorn_loop`
+at the target ``eps`` until the marginal residual (:func:`~RobotSlicer.Logic.ot.sinkhorn.marginal_residual`) is
+below ``tol``, and reports the residual reached. Every reduction of a problem -- those iterations, the matching, the
+hard matching -- goes through one :class:`~RobotSlicer.Logic.ot.reductions.Reductions` object built for it: the
+exact ones of the backend, or the sparse solver's support.
 """
 
 from __future__ import annotations
 
 import logging
-import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -39,10 +41,17 @@ import torch
 from .. import backends
 from ..arrays import as_tensor, check_points, check_positive, check_weights, like_input, reference_tensor
 from ..errors import InputError
+from .reductions import Reductions, SupportReductions, reductions_for
+from .sinkhorn import ReductionsOperator, damping, epsilon_schedule, marginal_residual, sinkhorn_loop
+
+__all__ = ["MATCHING_BACKENDS", "MatchingResult", "Potentials", "RobotMatching", "Shapes", "epsilon_schedule",
+           "marginal_residual", "robot_matching"]
 
 log = logging.getLogger(__name__)
 
-#: Backends of the matching layer: (reduction backend, GeomLoss warm-start backend).
+#: Backends of the matching layer (the user's names): (reduction backend, GeomLoss warm-start backend); the
+#: reductions are :func:`~RobotSlicer.Logic.ot.reductions.reductions_for`'s ``"torch"`` and ``"keops"``, or the
+#: sparse solver's support (``"sparse"``).
 MATCHING_BACKENDS = {
     "tensorized": ("torch", "tensorized"),
     "online": ("keops", "online"),
@@ -87,7 +96,12 @@ class Shapes:
 
 @dataclass
 class Potentials:
-    """Dual potentials of Eq. ``unbalanced_Sinkhorn`` (mm^2) and how they were obtained."""
+    """Dual potentials of Eq. ``unbalanced_Sinkhorn`` (mm^2) and how they were obtained.
+
+    ``backend`` is a label for reports, ``"<reductions>+<warm start>"`` (e.g. ``"sparse+sparse"``,
+    ``"keops+online"``, ``"torch+previous"``); ``reductions`` the reductions of the problem they were solved on,
+    which the matching built from them uses.
+    """
 
     f: torch.Tensor
     g: torch.Tensor
@@ -99,6 +113,7 @@ class Potentials:
     backend: str
     support: Any = None  # sparse.Support of the "sparse" backend: the pairs the plan is kept on
     warm: Any = None  # sparse.WarmStart of the "sparse" backend: what a matching of moved points starts from
+    reductions: Reductions | None = None
 
 
 @dataclass
@@ -112,34 +127,6 @@ class MatchingResult:
     v: torch.Tensor
     w: torch.Tensor
     potentials: Potentials
-
-
-def _damping(eps: float, rho: float | None) -> float:
-    return 1.0 if rho is None else 1.0 / (1.0 + eps / rho)
-
-
-def marginal_residual(
-    alpha: torch.Tensor, f: torch.Tensor, lse: torch.Tensor, eps: float, rho: float | None
-) -> float:
-    r"""Relative L1 violation of the source optimality condition of Eq. ``unbalanced_Sinkhorn``.
-
-    At the optimum the row marginal satisfies ``sum_j pi_ij = alpha_i exp(-f_i / rho)`` (``= alpha_i`` when balanced);
-    with ``lse_i = LSE_j[log beta_j + (g_j - C_ij) / eps]`` the row marginal is ``alpha_i exp(f_i / eps + lse_i)``::
-
-        residual = sum_i | alpha_i exp(f_i/eps + lse_i) - alpha_i exp(-f_i/rho) | / sum_i alpha_i
-
-    For balanced OT this is the relative marginal error of the plan. Computed in float64.
-    """
-    a, f64, l64 = alpha.double(), f.double(), lse.double()
-    row = a * torch.exp(f64 / eps + l64)
-    target = a if rho is None else a * torch.exp(-f64 / rho)
-    return float((row - target).abs().sum() / a.sum())
-
-
-def epsilon_schedule(diameter: float, blur: float, scaling: float) -> list[float]:
-    """Epsilon-scaling schedule from ``diameter^2`` down to ``blur^2`` with ratio ``scaling^2`` per step (mm^2)."""
-    steps = max(0, math.ceil(math.log(blur / diameter) / math.log(scaling)))
-    return [max(diameter * scaling**k, blur) ** 2 for k in range(steps)] + [blur**2]
 
 
 class RobotMatching:
@@ -274,88 +261,73 @@ class RobotMatching:
             f, g = loss(s.alpha.detach(), s.p.detach().contiguous(), s.beta.detach(), s.q.detach().contiguous())
         return f.view(-1), g.view(-1)
 
-    def _warm_start(self, s: Shapes, reduction: str, warm: str) -> tuple[torch.Tensor, torch.Tensor, str]:
+    def _geomloss_start(self, s: Shapes, warm: str) -> tuple[torch.Tensor, torch.Tensor, str]:
+        """GeomLoss's potentials (``warm``: its backend), restarted online when multiscale is not finite."""
         if warm == "multiscale":
             f, g = self._geomloss_potentials(s, "multiscale")
             if bool(torch.isfinite(f).all() and torch.isfinite(g).all()):
                 return f, g, warm
             log.warning("GeomLoss multiscale returned non-finite potentials; restarting from the online warm start")
             warm = "online"
-        if warm in ("online", "tensorized"):
-            f, g = self._geomloss_potentials(s, warm)
-            return f, g, warm
-        # Epsilon-scaling with the chunked torch reductions (no KeOps, problem too large for dense GeomLoss).
-        f = torch.zeros_like(s.alpha)
-        g = torch.zeros_like(s.beta)
-        both = torch.cat([s.p, s.q])
-        diameter = float((both.amax(0) - both.amin(0)).norm())
-        for eps in epsilon_schedule(max(diameter, self.blur), self.blur, self.scaling):
-            f, g = self._sinkhorn_step(s, f, g, eps, reduction)
-        return f, g, "annealing"
-
-    def _sinkhorn_step(
-        self, s: Shapes, f: torch.Tensor, g: torch.Tensor, eps: float, reduction: str
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        lam = _damping(eps, self.rho)
-        f = -lam * eps * backends.logsumexp_cost(s.p, s.q, s.beta.log() + g / eps, eps, reduction)
-        g = -lam * eps * backends.logsumexp_cost(s.q, s.p, s.alpha.log() + f / eps, eps, reduction)
-        return f, g
+        f, g = self._geomloss_potentials(s, warm)
+        return f, g, warm
 
     def potentials(self, s: Shapes, init: Potentials | None = None) -> Potentials:
         """Dual potentials ``(f, g)`` at ``eps = blur^2``, converged to ``tol`` on :func:`marginal_residual`.
 
         ``init``: the potentials of a nearby problem (same points, slightly moved) to start from instead of
-        the GeomLoss warm start -- what the re-matching rounds of a registration use. The sparse backend starts
+        the warm start -- what the re-matching rounds of a registration use. The sparse backend starts
         from them only when ``init`` is its own (``warm``: the features and plan it was solved for) at the same
         scales: it moves ``f`` with the points (:func:`sparse.moved_start`) and skips its coarse levels.
 
-        The iterations run without autograd; if an input requires gradients, one last Sinkhorn update of both
-        potentials is taken with autograd on (GeomLoss's "last extrapolation"), so that ``f`` and ``g`` -- and the
-        matching built from them -- are differentiable with respect to positions, features and weights.
+        The exact backends start from GeomLoss's potentials, or (``"annealing"``: dense problems too large for
+        GeomLoss's tensorized backend, without KeOps) from 0 with the epsilon-scaling of
+        :func:`~RobotSlicer.Logic.ot.sinkhorn.epsilon_schedule` in the same loop. The iterations run without
+        autograd; if an input requires gradients, one last Sinkhorn update of both potentials is taken with
+        autograd on (GeomLoss's "last extrapolation"), so that ``f`` and ``g`` -- and the matching built from
+        them -- are differentiable with respect to positions, features and weights.
         """
         reduction, warm = self._backend_for(s)
-        eps, rho, lam = self.eps, self.rho, _damping(self.eps, self.rho)
         if reduction == "sparse":
             pot = self._sparse_potentials(s, init)
             if pot is not None:
                 return pot
             reduction, warm = self._exact_backend(s)
+        reductions = reductions_for(s.p, s.q, reduction)
+        eps, rho = self.eps, self.rho
         with torch.no_grad():
-            if init is None:
-                f, g, warm = self._warm_start(s, reduction, warm)
-            else:
+            schedule = [eps]
+            if init is not None:
                 f, g, warm = init.f.detach().to(s.alpha), init.g.detach().to(s.beta), "previous"
                 if f.shape != s.alpha.shape or g.shape != s.beta.shape:
                     raise InputError("init: potentials do not match the sizes of the two clouds")
-            residual, it = math.inf, 0
-            while True:
-                lse = backends.logsumexp_cost(s.p, s.q, s.beta.log() + g / eps, eps, reduction)
-                residual = marginal_residual(s.alpha, f, lse, eps, rho)
-                if residual <= self.tol or it >= self.max_iter:
-                    break
-                f = -lam * eps * lse
-                g = -lam * eps * backends.logsumexp_cost(s.q, s.p, s.alpha.log() + f / eps, eps, reduction)
-                it += 1
-        converged = residual <= self.tol
+            elif warm == "annealing":
+                f, g = torch.zeros_like(s.alpha), torch.zeros_like(s.beta)
+                both = torch.cat([s.p, s.q])
+                schedule = epsilon_schedule(float((both.amax(0) - both.amin(0)).norm()), self.blur, self.scaling)
+            else:
+                f, g, warm = self._geomloss_start(s, warm)
+            run = sinkhorn_loop(ReductionsOperator(reductions, s.alpha.log(), s.beta.log()), s.alpha, f, g,
+                                schedule, rho, tol=self.tol, max_iter=self.max_iter)
+        converged = run.residual <= self.tol
         if not converged:
             log.warning(
                 "RobOT Sinkhorn stopped after %d iterations with marginal residual %.3g > tol %.3g",
-                it, residual, self.tol,
+                run.iterations, run.residual, self.tol,
             )
-        f, g = self._extrapolate(s, f, g, reduction, None)
-        return Potentials(f=f, g=g, eps=eps, rho=rho, residual=residual, iterations=it, converged=converged,
-                          backend=f"{reduction}+{warm}")
+        f, g = self._extrapolate(s, run.f, run.g, reductions)
+        return Potentials(f=f, g=g, eps=eps, rho=rho, residual=run.residual, iterations=run.iterations,
+                          converged=converged, backend=f"{reductions.label}+{warm}", reductions=reductions)
 
-    def _extrapolate(self, s: Shapes, f: torch.Tensor, g: torch.Tensor, reduction: str, support: Any
+    def _extrapolate(self, s: Shapes, f: torch.Tensor, g: torch.Tensor, reductions: Reductions
                      ) -> tuple[torch.Tensor, torch.Tensor]:
-        """GeomLoss's "last extrapolation": one Sinkhorn update with autograd on, when an input needs gradients."""
+        """GeomLoss's "last extrapolation": one Sinkhorn update of both potentials from ``(f, g)`` with autograd on,
+        when an input needs gradients."""
         if not _differentiable(s):
             return f, g
-        eps, lam = self.eps, _damping(self.eps, self.rho)
-        f_new = -lam * eps * _lse(s.p, s.q, s.beta.log() + g / eps, eps, reduction, support)
-        g_new = -lam * eps * _lse(s.q, s.p, s.alpha.log() + f / eps, eps, reduction,
-                                  None if support is None else support.transpose())
-        return f_new, g_new
+        eps, lam = self.eps, damping(self.eps, self.rho)
+        op = ReductionsOperator(reductions, s.alpha.log(), s.beta.log())
+        return -lam * eps * op.row_lse(f, g, eps), -lam * eps * op.col_lse(f, g, eps)
 
     def _exact_backend(self, s: Shapes) -> tuple[str, str]:
         """The exact backend the sparse one falls back to: KeOps online when it works, else chunked torch."""
@@ -384,12 +356,13 @@ class RobotMatching:
             log.warning("RobOT sparse Sinkhorn stopped after %d iterations with marginal residual %.3g > tol %.3g",
                         sol.iterations, sol.residual, self.tol)
         support = sol.support.to(s.p.device)
+        reductions = SupportReductions(support, s.p, s.q)
         f = torch.as_tensor(sol.f, dtype=s.p.dtype, device=s.p.device)
         g = torch.as_tensor(sol.g, dtype=s.p.dtype, device=s.p.device)
-        f, g = self._extrapolate(s, f, g, "sparse", support)
+        f, g = self._extrapolate(s, f, g, reductions)
         return Potentials(f=f, g=g, eps=self.eps, rho=self.rho, residual=sol.residual, iterations=sol.iterations,
-                          converged=converged, backend="sparse+sparse", support=support,
-                          warm=sparse.warm_record(sol, p, q))
+                          converged=converged, backend=f"{reductions.label}+sparse", support=support,
+                          warm=sparse.warm_record(sol, p, q), reductions=reductions)
 
     # ---------------------------------------------------------------- outputs
     def match(self, x: Any, y: Any, *, alpha: Any = None, beta: Any = None, p: Any = None, q: Any = None,
@@ -400,25 +373,22 @@ class RobotMatching:
         """
         s = self.shapes(x, y, alpha, beta, p, q)
         pot = self.potentials(s, init)
-        reduction = pot.backend.split("+")[0]
+        reductions = pot.reductions
         h = s.beta.log() + pot.g / pot.eps
-        if reduction != "sparse":
-            lse = _lse(s.p, s.q, h, pot.eps, reduction, pot.support)
-            y_bar = backends.softmax_average(s.p, s.q, h, pot.eps, lse, s.y, reduction)
-            return MatchingResult(v=y_bar - s.x, w=_row_masses(s, pot, lse), potentials=pot)
-        from . import sparse
-
-        if pot.support.weights is not None and not _differentiable(s):
-            w, y_bar = sparse.plan_matching(pot.support, s.y)
-        else:
-            lse, y_bar = sparse.softmax_matching(pot.support, s.p, s.q, h, pot.eps, s.y)
+        stored = None if _differentiable(s) else reductions.stored_average(s.y)
+        if stored is None:
+            lse, y_bar = reductions.row_average(h, pot.eps, s.y)
             w = _row_masses(s, pot, lse)
-        w, y_bar = self._exact_light_rows(s, pot, h, w, y_bar)
+        else:
+            w, y_bar = stored
+        if not reductions.exact:
+            w, y_bar = self._exact_light_rows(s, pot, h, w, y_bar)
         return MatchingResult(v=y_bar - s.x, w=w, potentials=pot)
 
     def _exact_light_rows(self, s: Shapes, pot: Potentials, h: torch.Tensor, w: torch.Tensor, y_bar: torch.Tensor
                           ) -> tuple[torch.Tensor, torch.Tensor]:
-        """``(w, y_bar)`` of the sparse backend with the rows of ``w_i < LIGHT_ROW alpha_i`` recomputed exactly.
+        """``(w, y_bar)`` of the sparse support's reductions with the rows of ``w_i < LIGHT_ROW alpha_i`` recomputed
+        exactly.
 
         The sparse support keeps the pairs above ``exp(-TRUNCATION)`` times a uniform share of the whole plan, which
         is that fraction of a row that carries its mass; the barycentre of a row that carries almost none of it (an
@@ -430,10 +400,7 @@ class RobotMatching:
         light = torch.nonzero(w < LIGHT_ROW * s.alpha).view(-1)
         if not light.numel():
             return w, y_bar
-        reduction = self._exact_backend(s)[0]
-        p_light = s.p[light]
-        lse = backends.logsumexp_cost(p_light, s.q, h, pot.eps, reduction)
-        average = backends.softmax_average(p_light, s.q, h, pot.eps, lse, s.y, reduction)
+        lse, average = reductions_for(s.p[light], s.q, self._exact_backend(s)[0]).row_average(h, pot.eps, s.y)
         log.debug("RobOT sparse matching: %d rows below %.3g of their mass reduced over all %d fixed points",
                   light.numel(), LIGHT_ROW, s.q.shape[0])
         w_light = _row_masses(s, pot, lse, light)
@@ -444,14 +411,7 @@ class RobotMatching:
         """Hard matching: ``j*(i) = argmax_j pi_ij`` and the displacement ``y_{j*(i)} - x_i``; returns (v, j*)."""
         s = self.shapes(x, y, alpha, beta, p, q)
         pot = self.potentials(s)
-        reduction = pot.backend.split("+")[0]
-        h = s.beta.log() + pot.g / pot.eps
-        if reduction == "sparse":
-            from . import sparse
-
-            idx = sparse.argmax_cost(pot.support, s.p, s.q, h, pot.eps)
-        else:
-            idx = backends.argmax_cost(s.p, s.q, h, pot.eps, reduction)
+        idx = pot.reductions.argmax(s.beta.log() + pot.g / pot.eps, pot.eps)
         return s.y[idx] - s.x, idx
 
     def plan(self, x: Any, y: Any, *, alpha: Any = None, beta: Any = None, p: Any = None, q: Any = None
@@ -479,16 +439,6 @@ def _row_masses(s: Shapes, pot: Potentials, lse: torch.Tensor, rows: torch.Tenso
 def _differentiable(s: Shapes) -> bool:
     """Whether an input of the matching needs gradients."""
     return any(t.requires_grad for t in (s.x, s.y, s.p, s.q, s.alpha, s.beta))
-
-
-def _lse(p: torch.Tensor, q: torch.Tensor, h: torch.Tensor, eps: float, reduction: str, support: Any
-         ) -> torch.Tensor:
-    """:func:`backends.logsumexp_cost`, or its restriction to the kept pairs for the sparse backend."""
-    if reduction == "sparse":
-        from . import sparse
-
-        return sparse.logsumexp_cost(support, p, q, h, eps)
-    return backends.logsumexp_cost(p, q, h, eps, reduction)
 
 
 def robot_matching(

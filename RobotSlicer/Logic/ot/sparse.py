@@ -5,7 +5,7 @@ At the blur scales used for lung vessels (about the sampling distance) the entro
 each point exchanges mass with the few points within a few ``sigma`` of it. This module solves the unbalanced
 problem of Eq. ``unbalanced_Sinkhorn`` on the pairs that can carry mass only, in the spirit of Schmitzer's
 stabilised sparse scaling (SIAM J. Sci. Comput. 2019). Everything below is float64 numpy without autograd; the
-differentiable reductions on the final support are the torch functions at the end of the module.
+differentiable reductions on the final support are :class:`RobotSlicer.Logic.ot.reductions.SupportReductions`.
 
 **Truncation (the support).** With the log-masses folded into the potentials, ``f'_i = f_i + eps log alpha_i`` and
 ``g'_j = g_j + eps log beta_j`` (masses normalised to 1), the *gap* of a pair is ``gap_ij = C_ij - f'_i - g'_j``
@@ -28,8 +28,12 @@ balanced)::
     f_i <- lambda f^b_i - lambda eps log sum_j K_ij beta_j v_j
     g_j <- lambda g^b_j - lambda eps log sum_i K_ij alpha_i u_i
 
-which is the log-domain update of :mod:`RobotSlicer.Logic.ot.matching` restricted to the support. The potentials
-are re-absorbed whenever they move by more than ``ABSORB * eps``, so that the scalings stay far from overflow.
+which is the log-domain update of :mod:`RobotSlicer.Logic.ot.sinkhorn` restricted to the support: a level
+(:class:`_Level`) gives :func:`~RobotSlicer.Logic.ot.sinkhorn.sinkhorn_loop` its row and column log-sum-exps,
+``LSE_j [log beta_j + (g_j - C_ij) / eps] = log sum_j K_ij beta_j v_j - f^b_i / eps``, and the loop applies the
+damped update and the stopping test, as it does for the exact backends. The potentials are re-absorbed whenever
+they move by more than ``ABSORB * eps`` (checked before each reduction), so that the scalings stay far from
+overflow.
 
 **Validity of the support (invariant).** The support stays exact for the truncated problem while every pair
 outside it still has a gap above ``truncation * eps``. Those pairs had a gap above ``(truncation + slack) eps^b``
@@ -45,7 +49,8 @@ and adds their new pairs; it never removes pairs, so no row or column becomes em
 matters: a truncated problem left to iterate on a stale support can drift far from the full one (pieces of the
 clouds cut off from the mass they must exchange), until kernel entries underflow.
 
-**Multiscale epsilon-scaling.** Levels ``sigma_l = blur 2^l`` from about the diameter down: on each, both clouds are
+**Multiscale epsilon-scaling.** Levels ``sigma_l = blur 2^l`` from about the diameter down (the schedule of
+:func:`~RobotSlicer.Logic.ot.sinkhorn.epsilon_schedule`, from half the diameter): on each, both clouds are
 replaced by the mass-weighted centroids of a regular grid of cell ``2 sigma_l`` (few points, few pairs) and solved
 at ``eps = sigma_l^2`` with the looser ``COARSE_TRUNCATION`` (they only provide starting potentials); the potentials
 move to the next finer level by one Sinkhorn update at the finer ``eps`` against the coarse measures, evaluated at
@@ -59,6 +64,13 @@ order (:func:`moved_start`), instead of from the coarse levels; it stops at the 
 **Acceleration.** Balanced Sinkhorn at small ``eps`` converges slowly: weakly coupled pieces of the clouds exchange
 mass through exponentially small kernel entries, and over-relaxation with a fixed omega in (1, 2) does not remove
 that. The iterations are therefore Anderson-accelerated (:class:`Anderson`, with a restart safeguard).
+
+**One loop, the solver's policy as hooks.** The iterations of a level are those of
+:func:`~RobotSlicer.Logic.ot.sinkhorn.sinkhorn_loop`; :class:`_Sinkhorn` is its hooks: before each update it checks
+the support's validity (and updates it) and detects stalled iterations (cell corrections, below), and it
+accelerates each f-update. The reductions stay the level's own (scipy CSR products on absorbed scalings, not the
+torch :class:`~RobotSlicer.Logic.ot.reductions.SupportReductions`): a log-sum-exp over the stored pairs in the log
+domain would cost an exp per pair and iteration, where the scalings cost one per point.
 
 **Cell corrections.** Anderson too stalls where mass must travel between weakly coupled pieces of the clouds (e.g.
 a small mass imbalance between the two lungs, which can cross only on pairs far apart in units of ``eps``): that
@@ -93,6 +105,7 @@ import scipy.sparse.linalg
 import torch
 
 from ..arrays import parallel_map
+from .sinkhorn import Restart, damping, epsilon_schedule, sinkhorn_loop
 from .support_index import BlockIndex, cell_index, indexed_pairs, joined
 
 log = logging.getLogger(__name__)
@@ -187,7 +200,8 @@ class SparseUnavailableError(RuntimeError):
 class Support:
     """The kept pairs ``(rows[k], cols[k])`` of an N x M plan, sorted by row (CSR order), as int64 torch tensors, and
     (from :func:`sparse_potentials`) the plan ``pi_ij`` of Eq. ``trans_plan`` on them at the potentials returned,
-    which gives the matching without gradients in one sparse product (:func:`plan_matching`): its row masses
+    which gives the matching without gradients in one sparse product
+    (:meth:`~RobotSlicer.Logic.ot.reductions.SupportReductions.stored_average`): its row masses
     ``mass`` (float64, (N,)) and ``weights = pi_ij / mass_i`` (float64 scipy CSR; rows of 0 where no pair is kept),
     kept apart so that rows of vanishing mass still have their averages."""
 
@@ -304,9 +318,10 @@ class _Level:
     transpose, the references of the validity test (:meth:`valid_for`), and the query index that finds new pairs.
     Its operations keep the invariant of the module docstring: :meth:`build` and :meth:`update` make the support
     valid for given potentials, :meth:`absorb` / :meth:`rebase` fold potentials into the kernel, and
-    :meth:`row_sums` / :meth:`col_sums` are the sparse products of the Sinkhorn updates. No solver policy lives
-    here. ``block``: the edge (feature units) of the cubes of the support's query index (:class:`BlockIndex`;
-    ``BLOCK_SIGMAS`` sigma).
+    :meth:`row_sums` / :meth:`col_sums` are the sparse products of the Sinkhorn updates, :meth:`row_lse` /
+    :meth:`col_lse` the log-sum-exps :func:`~RobotSlicer.Logic.ot.sinkhorn.sinkhorn_loop` reads from them (a
+    :class:`~RobotSlicer.Logic.ot.sinkhorn.SinkhornOperator`). No solver policy lives here. ``block``: the edge
+    (feature units) of the cubes of the support's query index (:class:`BlockIndex`; ``BLOCK_SIGMAS`` sigma).
     """
 
     def __init__(self, p: np.ndarray, q: np.ndarray, a: np.ndarray, b: np.ndarray, truncation: float,
@@ -538,6 +553,19 @@ class _Level:
         sums = self.kernel_t @ scaled
         return sums + self.pending_kernel.T @ scaled if self.pending[0].size else sums
 
+    def row_lse(self, f: np.ndarray, g: np.ndarray, eps: float) -> np.ndarray:
+        """``LSE_j [log beta_j + (g_j - C_ij) / eps]`` over the support, ``log(row_sums(g)) - f^b / eps``, after
+        re-absorbing ``(f, g)`` when they moved too far (:meth:`rebase`); ``-inf`` on a row without pairs."""
+        self.rebase(f, g, eps)
+        return np.log(self.row_sums(g)) - self.fb / self.eps
+
+    def col_lse(self, f: np.ndarray, g: np.ndarray, eps: float) -> np.ndarray:
+        """``LSE_i [log alpha_i + (f_i - C_ij) / eps]`` over the support, ``log(col_sums(f)) - g^b / eps``, after
+        :meth:`rebase` (an extrapolated or corrected ``f`` can jump by hundreds of eps, and the scalings
+        ``exp((f - f^b) / eps)`` would overflow)."""
+        self.rebase(f, g, eps)
+        return np.log(self.col_sums(f)) - self.gb / self.eps
+
     def rebase(self, f: np.ndarray, g: np.ndarray, eps: float) -> None:
         """Absorb ``(f, g)`` into the kernel once either moved by more than ``ABSORB * eps`` from the absorbed
         potentials, so that the scalings ``exp((f - f^b) / eps)`` of the next sums stay far from overflow."""
@@ -557,22 +585,16 @@ class _Level:
 
 
 class _Sinkhorn:
-    """The Sinkhorn iterations of one level, on its truncated kernel (:class:`_Level`), and the policy around them:
-    when to update or rebuild the support (``LAG``), the :class:`Anderson` acceleration and its restarts, the
-    detection of stalled balanced iterations (``STALL``) and their cell corrections (``CELL``, ``CELL_SHIFT``).
-    ``rho``: ``tau^2`` (None: balanced)."""
+    """The hooks (:class:`~RobotSlicer.Logic.ot.sinkhorn.LoopHooks`) with which one level's truncated kernel
+    (:class:`_Level`) runs :func:`~RobotSlicer.Logic.ot.sinkhorn.sinkhorn_loop`: when to update or rebuild the
+    support (``LAG``), the :class:`Anderson` acceleration and its restarts, the detection of stalled balanced
+    iterations (``STALL``) and their cell corrections (``CELL``, ``CELL_SHIFT``). ``rho``: ``tau^2`` (None:
+    balanced)."""
 
     def __init__(self, level: _Level, rho: float | None) -> None:
         self.level, self.rho = level, rho
         self.cell_corrections = 0
         self._cells: dict[float, tuple[np.ndarray, np.ndarray]] = {}  # cell of each point, by eps
-
-    def residual(self, f: np.ndarray, sums: np.ndarray) -> float:
-        """:func:`RobotSlicer.Logic.ot.matching.marginal_residual` of the truncated plan."""
-        level = self.level
-        row = level.row_scaling(f) * sums
-        target = level.a if self.rho is None else level.a * np.exp(-f / self.rho)
-        return float(np.abs(row - target).sum() / level.a.sum())
 
     def solve(self, f: np.ndarray, g: np.ndarray, eps: float, tol: float, max_iter: int, memory: int
               ) -> tuple[np.ndarray, np.ndarray, float, int]:
@@ -591,46 +613,42 @@ class _Sinkhorn:
         """
         level = self.level
         f, g = level.build(f, g, eps)
-        lam = 1.0 if self.rho is None else 1.0 / (1.0 + eps / self.rho)
-        it = 0
-        accel = Anderson(np.sqrt(level.a / level.a.sum()), memory)
-        history: list[float] = []  # residuals since the start or the last cell correction
-        while True:
-            level.rebase(f, g, eps)
-            sums = level.row_sums(g)
-            residual = self.residual(f, sums)
-            if not math.isfinite(residual):
-                raise SparseUnavailableError(f"non-finite marginal residual after {it} iterations at blur "
-                                             f"{math.sqrt(eps):.3g}")
-            done = residual <= tol or it >= max_iter
-            if not level.valid_for(f, g, eps, 0.0 if done else LAG * eps):
-                # the potentials left the support's validity bound: update (or rebuild) it, go on with the new one
-                updated = level.update(f, g, eps)
-                if updated is None:
-                    updated = level.build(f, g, eps)
-                    accel.reset()
-                f, g = updated
-                continue
-            if done:
-                break
-            history.append(residual)
-            if memory and self.rho is None and len(history) > STALL and residual > 0.5 * history[-1 - STALL]:
-                f, g = self.cell_correction(f, g, eps)
-                # the g-update of an iteration: the stopping test measures the rows only, the columns must be exact
-                g = self.g_update(f, g, eps, lam)
-                history = []
-                accel.reset()
-                continue
-            f = accel.step(f, lam * (level.fb - eps * np.log(sums)), residual)
-            g = self.g_update(f, g, eps, lam)
-            it += 1
-        return f, g, residual, it
+        self.eps, self.memory, self.iterations = eps, memory, 0
+        self.accel = Anderson(np.sqrt(level.a / level.a.sum()), memory)
+        self.history: list[float] = []  # residuals since the start or the last cell correction
+        run = sinkhorn_loop(level, level.a, f, g, [eps], self.rho, tol=tol, max_iter=max_iter, hooks=self)
+        return run.f, run.g, run.residual, run.iterations
 
-    def g_update(self, f: np.ndarray, g: np.ndarray, eps: float, lam: float) -> np.ndarray:
-        """``g_j <- lambda g^b_j - lambda eps log sum_i K_ij alpha_i u_i`` at ``f``, rebased first: an extrapolated
-        or corrected ``f`` can jump by hundreds of eps, and the scalings ``exp((f - f^b) / eps)`` would overflow."""
-        self.level.rebase(f, g, eps)
-        return lam * (self.level.gb - eps * np.log(self.level.col_sums(f)))
+    def check(self, f: np.ndarray, g: np.ndarray, residual: float, done: bool) -> Restart | None:
+        """The loop's check: a non-finite residual raises :class:`SparseUnavailableError`; potentials past the
+        support's validity bound update (or rebuild) it and go on from the potentials it was built for; stalled
+        balanced iterations get a cell correction and a g-update."""
+        level, eps = self.level, self.eps
+        if not math.isfinite(residual):
+            raise SparseUnavailableError(f"non-finite marginal residual after {self.iterations} iterations at blur "
+                                         f"{math.sqrt(eps):.3g}")
+        if not level.valid_for(f, g, eps, 0.0 if done else LAG * eps):
+            updated = level.update(f, g, eps)
+            if updated is None:
+                updated = level.build(f, g, eps)
+                self.accel.reset()
+            return Restart(*updated)
+        if done:
+            return None
+        history = self.history
+        history.append(residual)
+        if self.memory and self.rho is None and len(history) > STALL and residual > 0.5 * history[-1 - STALL]:
+            f, g = self.cell_correction(f, g, eps)
+            self.history = []
+            self.accel.reset()
+            # the stopping test measures the rows only: the columns must be exact, hence the g-update
+            return Restart(f, g, update_g=True)
+        return None
+
+    def accelerate(self, f: np.ndarray, f_next: np.ndarray, residual: float) -> np.ndarray:
+        """The Anderson step from ``f``, its plain update ``f_next`` and the residual of ``f``."""
+        self.iterations += 1
+        return self.accel.step(f, f_next, residual)
 
     def cell_correction(self, f: np.ndarray, g: np.ndarray, eps: float) -> tuple[np.ndarray, np.ndarray]:
         r"""Balanced potentials corrected by the best shifts that are constant on the cells of a grid of edge
@@ -855,18 +873,19 @@ def sparse_potentials(
     diameter = max(float(np.linalg.norm(both.max(0) - lo)), blur)
     level, grids = None, None
     f = g = np.zeros(0)
-    coarsest = 0 if init is not None else max(1, math.ceil(math.log2(diameter / blur)) - 1)
-    for lv in range(coarsest, 0, -1):
-        sigma = blur * 2.0**lv
+    # the coarse levels sigma_l = blur 2^l from the first at or above half the diameter (at least one) down to 2 blur
+    coarse = [] if init is not None else epsilon_schedule(max(diameter / 2, 2 * blur), blur, 0.5)[:-1]
+    for eps_level in coarse:
+        sigma = math.sqrt(eps_level)
         gp, gq = grid_clusters(p, alpha, 2 * sigma, lo), grid_clusters(q, beta, 2 * sigma, lo)
         new = _Level(gp.points, gq.points, gp.mass, gq.mass, min(truncation, COARSE_TRUNCATION),
                      len(gp.points) * len(gq.points), BLOCK_SIGMAS * sigma)
         if level is None:
             f, g = np.zeros(len(gp.points)), np.zeros(len(gq.points))
         else:
-            f, g = _refine(level, rho, f, g, grids, (gp, gq), p, q, sigma * sigma)
+            f, g = _refine(level, rho, f, g, grids, (gp, gq), p, q, eps_level)
         solver = _Sinkhorn(new, rho)
-        f, g, res, its = solver.solve(f, g, sigma * sigma, tol, coarse_iter, memory)
+        f, g, res, its = solver.solve(f, g, eps_level, tol, coarse_iter, memory)
         log.debug("sparse: level sigma %.3g: %d x %d points, %d iterations, residual %.3g", sigma,
                   len(gp.points), len(gq.points), its, res)
         it_coarse += its
@@ -943,7 +962,7 @@ def moved_start(warm: WarmStart, p: np.ndarray, q: np.ndarray, blur: float, rho:
     moved = np.einsum("nd,nd->n", d, d)
     if float(moved.mean()) > (WARM_MOVE * blur) ** 2:
         return None
-    lam = 1.0 if rho is None else 1.0 / (1.0 + blur * blur / rho)
+    lam = damping(blur * blur, rho)
     return warm.f + lam * (np.einsum("nd,nd->n", d, warm.p - warm.p_bar) + 0.5 * moved), warm.g
 
 
@@ -981,7 +1000,7 @@ def _refine(level: _Level, rho: float | None, f: np.ndarray, g: np.ndarray, coar
     (plan masses far above the marginals at the start, and a support larger than needed).
     """
     level.merge()  # the pairs added by its support updates join the CSR arrays read here
-    lam = 1.0 if rho is None else 1.0 / (1.0 + eps / rho)
+    lam = damping(eps, rho)
     gap = level.cost - (f + level.eps * level.log_a)[level.rows] - (g + level.eps * level.log_b)[level.cols]
     col_min = _segment_min(gap[level.by_col], level.indptr_t)  # the columns' pairs, in the transpose's order
     # every coarse cell keeps at least its best pair (unbalanced OT: a cell may carry hardly any mass)
@@ -1022,59 +1041,3 @@ def _softmin(points: np.ndarray, parent: np.ndarray, pairs: scipy.sparse.csr_mat
     logit = (offset[partner] - 0.5 * np.einsum("kd,kd->k", diff, diff)) / eps
     top = np.maximum.reduceat(logit, seg[:-1])
     return -lam * eps * (top + np.log(np.add.reduceat(np.exp(logit - top[k]), seg[:-1])))
-
-
-# ------------------------------------------------------------------------- differentiable reductions (torch)
-def _logits(support: Support, p: torch.Tensor, q: torch.Tensor, h: torch.Tensor, eps: float) -> torch.Tensor:
-    diff = p[support.rows] - q[support.cols]
-    return h[support.cols] - (diff * diff).sum(-1) / (2 * eps)
-
-
-def logsumexp_cost(support: Support, p: torch.Tensor, q: torch.Tensor, h: torch.Tensor, eps: float) -> torch.Tensor:
-    """``LSE_{j in support(i)} [h_j - |p_i - q_j|^2 / (2 eps)]``, shape (N,): :func:`backends.logsumexp_cost` on
-    the kept pairs (rows without pairs give -inf). Differentiable in ``p``, ``q`` and ``h``."""
-    return _row_logsumexp(support, _logits(support, p, q, h, eps))
-
-
-def _row_logsumexp(support: Support, t: torch.Tensor) -> torch.Tensor:
-    """``LSE_{j in support(i)} t_ij`` for the logits ``t`` of the kept pairs, shape (N,)."""
-    shift = torch.full((support.n,), -math.inf, dtype=t.dtype, device=t.device)
-    shift = shift.scatter_reduce(0, support.rows, t.detach(), reduce="amax", include_self=True)
-    safe = torch.where(torch.isfinite(shift), shift, torch.zeros_like(shift))
-    sums = torch.zeros(support.n, dtype=t.dtype, device=t.device).index_add(0, support.rows,
-                                                                           torch.exp(t - safe[support.rows]))
-    return safe + torch.log(sums)
-
-
-def softmax_matching(support: Support, p: torch.Tensor, q: torch.Tensor, h: torch.Tensor, eps: float,
-                     values: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """``lse_i`` of :func:`logsumexp_cost` and the softmax average
-    ``sum_{j in support(i)} exp(h_j - |p_i - q_j|^2 / (2 eps) - lse_i) values_j``, shape (N, K), from one
-    evaluation of the logits (their cost dominates on large supports). Differentiable."""
-    t = _logits(support, p, q, h, eps)
-    lse = _row_logsumexp(support, t)
-    weight = torch.exp(t - lse[support.rows])
-    out = torch.zeros(support.n, values.shape[1], dtype=values.dtype, device=values.device)
-    return lse, out.index_add(0, support.rows, weight[:, None] * values[support.cols])
-
-
-def plan_matching(support: Support, values: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Without gradients, from the plan stored on the support: the row masses ``w_i = sum_j pi_ij`` and the
-    averages ``sum_j pi_ij values_j / w_i`` (the barycentres of Eq. ``robot_matching`` for ``values = y``; 0 on rows
-    without pairs, as :func:`softmax_matching`), in the dtype and on the device of ``values`` (one sparse product
-    instead of the logits of every kept pair)."""
-    average = support.weights @ values.detach().double().cpu().numpy()
-    return (torch.as_tensor(support.mass, dtype=values.dtype, device=values.device),
-            torch.as_tensor(average, dtype=values.dtype, device=values.device))
-
-
-def argmax_cost(support: Support, p: torch.Tensor, q: torch.Tensor, h: torch.Tensor, eps: float) -> torch.Tensor:
-    """``argmax_{j in support(i)} [h_j - |p_i - q_j|^2 / (2 eps)]``, shape (N,), int64."""
-    with torch.no_grad():
-        t = _logits(support, p, q, h, eps)
-        best = torch.full((support.n,), -math.inf, dtype=t.dtype, device=t.device)
-        best = best.scatter_reduce(0, support.rows, t, reduce="amax", include_self=True)
-        hit = t >= best[support.rows]
-        idx = torch.zeros(support.n, dtype=torch.int64, device=t.device)
-        idx[support.rows[hit]] = support.cols[hit]
-        return idx
