@@ -23,7 +23,7 @@ pooled percentiles) and the time per pair (s, this machine).
 Run from the repository root, one thread::
 
     ROBOTSLICER_SHARED=../shared .venv/bin/python bench/drobot.py --threads 1 [--datasets heldout,shared-pair,copd1]
-        [--pairs 3] [--points 20000] [--json out.json]
+        [--pairs 3] [--points 20000] [--json out.json] [--weights other_record.json]
 """
 
 from __future__ import annotations
@@ -51,6 +51,7 @@ from RobotSlicer.Logic.app.config import build_config  # noqa: E402
 from RobotSlicer.Logic.cloud import VesselCloud  # noqa: E402
 from RobotSlicer.Logic.drobot.data import VALIDATION_SEED_BASE, DataConfig, load_shared_tree, make_pair  # noqa: E402
 from RobotSlicer.Logic.drobot.inference import drobot_deform  # noqa: E402
+from RobotSlicer.Logic.registration import DrobotOptions  # noqa: E402
 from RobotSlicer.Logic.registration.pipeline import RegistrationOptions, Run, prealign_affine, register  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -139,10 +140,13 @@ def main() -> None:
     parser.add_argument("--points", type=int, default=20_000)
     parser.add_argument("--no-srobot", action="store_true")
     parser.add_argument("--json", default=None)
+    parser.add_argument("--weights", default=None, help="a weights record to compare (default: the shipped one)")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     shared = Path(os.environ.get("ROBOTSLICER_SHARED", Path(__file__).resolve().parents[2] / "shared"))
     options = build_config("lung", []).registration
+    if args.weights is not None:
+        options = dataclasses.replace(options, drobot=DrobotOptions(weights=args.weights))
     names = [d for d in args.datasets.split(",") if d]
     unknown = set(names) - set(DATASETS)
     if unknown:
