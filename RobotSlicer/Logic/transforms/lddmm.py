@@ -39,6 +39,7 @@ import torch
 from ..arrays import as_tensor, check_points, check_positive, check_weights, reference_tensor
 from ..errors import InputError
 from ..kernels import LUNG_KERNEL, MultiGaussianKernel
+from . import flow
 from .base import Transform
 
 log = logging.getLogger(__name__)
@@ -77,7 +78,16 @@ class Integrator:
 
 def hamiltonian(q: torch.Tensor, p: torch.Tensor, kernel: MultiGaussianKernel, backend: str = "auto") -> torch.Tensor:
     """``H(q, p) = 1/2 <p, K_q p>`` (Eq. ``lddmm_hamiltonian``), mm^2; also the kernel norm of ``Reg``."""
-    return 0.5 * (p * kernel.weighted_sum(q, q, p, backend)).sum()
+    return 0.5 * (p * _kernel_sum(kernel, q, q, p, backend)).sum()
+
+
+def _kernel_sum(kernel: MultiGaussianKernel, x: torch.Tensor, c: torch.Tensor, values: torch.Tensor,
+                backend: str) -> torch.Tensor:
+    """``sum_j k(x_i, c_j) values_j``: :func:`~.flow.kernel_sum` where it serves ``backend`` (``"auto"`` on CPU),
+    else :meth:`~RobotSlicer.Logic.kernels.MultiGaussianKernel.weighted_sum`; both differentiable."""
+    if flow.serves(backend, x.device):
+        return flow.kernel_sum(x, c, values, kernel)
+    return kernel.weighted_sum(x, c, values, backend)
 
 
 def _momentum_force(q: torch.Tensor, p: torch.Tensor, kernel: MultiGaussianKernel, backend: str) -> torch.Tensor:
@@ -90,7 +100,7 @@ def _momentum_force(q: torch.Tensor, p: torch.Tensor, kernel: MultiGaussianKerne
     values = torch.cat([p, (p[:, :, None] * q[:, None, :]).reshape(c, 9)], dim=1)
     slope = MultiGaussianKernel(kernel.sigmas,
                                 [a / (s * s) for s, a in zip(kernel.sigmas, kernel.weights, strict=True)])
-    sums = slope.weighted_sum(q, q, values, backend)
+    sums = _kernel_sum(slope, q, q, values, backend)
     a, b = sums[:, :3], sums[:, 3:].reshape(c, 3, 3)
     return q * (p * a).sum(1, keepdim=True) - torch.einsum("ic,icd->id", p, b)
 
@@ -100,7 +110,7 @@ def geodesic_velocity(q: torch.Tensor, p: torch.Tensor, x: torch.Tensor, kernel:
     """Time derivative ``(dq/dt, dp/dt, dx/dt)`` of the shooting system for control points ``q``, momentum ``p``
     and passive points ``x`` (module docstring)."""
     qx = torch.cat([q, x], dim=0)
-    v = kernel.weighted_sum(qx, q, p, backend)
+    v = _kernel_sum(kernel, qx, q, p, backend)
     return v[: q.shape[0]], _momentum_force(q, p, kernel, backend), v[q.shape[0]:]
 
 
@@ -151,11 +161,52 @@ def shoot(q: torch.Tensor, p: torch.Tensor, points: torch.Tensor | None = None, 
     return q1 + origin, p1, x1 + origin
 
 
+def control_stages(q: torch.Tensor, p: torch.Tensor, *, kernel: MultiGaussianKernel = LUNG_KERNEL,
+                   integrator: Integrator | None = None, backend: str = "auto", reverse: bool = False
+                   ) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """The ``(q, p)`` states at which the fixed-step ``integrator`` (Euler or RK4) of :func:`shoot` evaluates the
+    velocity field, in order: the control points do not depend on the passive points, so one integration of the
+    controls serves any number of points (:func:`flow_points`). No gradients."""
+    integrator = integrator or Integrator()
+    if integrator.method == "dopri5":
+        raise InputError("integrator: the stages of an adaptive integrator depend on the points; use shoot")
+    stages: list[tuple[torch.Tensor, torch.Tensor]] = []
+
+    def rhs(state: State) -> State:
+        stages.append((state[0], state[1]))
+        return geodesic_velocity(*state, kernel, backend)
+
+    with torch.no_grad():
+        _integrate(rhs, (q, p, q.new_zeros((0, 3))), integrator, reverse)
+    return stages
+
+
+def flow_points(stages: list[tuple[torch.Tensor, torch.Tensor]], points: torch.Tensor, *,
+                kernel: MultiGaussianKernel = LUNG_KERNEL, integrator: Integrator | None = None,
+                reverse: bool = False) -> torch.Tensor:
+    """``x(1)`` (``reverse``: ``x(0)``) of the (N, 3) ``points`` carried by the geodesic whose velocity evaluations
+    happen at ``stages`` (:func:`control_stages` with the same ``integrator`` and direction): the same scheme as
+    :func:`shoot`, with the velocity sums of :func:`~.flow.velocity` (truncated at 6 deviations, one exponential per
+    pair for the lung kernel). No gradients."""
+    integrator = integrator or Integrator()
+    blocks = flow.PointBlocks(points)
+    remaining = iter(stages)
+
+    def rhs(state: tuple[torch.Tensor]) -> tuple[torch.Tensor]:
+        q, p = next(remaining)
+        return (flow.velocity(state[0], q, p, kernel, blocks),)
+
+    with torch.no_grad():
+        return _integrate(rhs, (points,), integrator, reverse)[0]  # type: ignore[arg-type, return-value]
+
+
 class LddmmTransform(Transform):
     r"""The LDDMM diffeomorphism ``phi = Morph(p_0, .)`` of control points ``q_0`` and momentum ``p_0`` (mm).
 
-    Points are flown along the geodesic in chunks of ``chunk`` points (every chunk re-integrates the ``C`` control
-    points with it: memory O(chunk + C) with KeOps). :meth:`inverse_points` flows backwards from ``(q_1, p_1)``.
+    On CPU with ``backend="auto"`` and a fixed-step integrator, the controls are integrated once per direction
+    (:func:`control_stages`, kept) and points flown by :func:`flow_points`; otherwise points are flown along the
+    geodesic in chunks of ``chunk`` points (every chunk re-integrates the ``C`` control points with it: memory
+    O(chunk + C) with KeOps). :meth:`inverse_points` flows backwards from ``(q_1, p_1)``.
     """
 
     def __init__(self, control_points: Any, momentum: Any, *, kernel: MultiGaussianKernel = LUNG_KERNEL,
@@ -174,6 +225,7 @@ class LddmmTransform(Transform):
         self.backend = backend
         self.chunk = int(chunk)
         self._final: tuple[torch.Tensor, torch.Tensor] | None = None
+        self._stages: dict[bool, list[tuple[torch.Tensor, torch.Tensor]]] = {}
 
     def _device_dtype(self, points: Any) -> tuple[torch.device, torch.dtype]:
         return self.control_points.device, self.control_points.dtype
@@ -190,6 +242,14 @@ class LddmmTransform(Transform):
     def _flow(self, points: torch.Tensor, reverse: bool) -> torch.Tensor:
         q, p = self.final_state() if reverse else (self.control_points, self.momentum)
         x = points.to(q.device, q.dtype)
+        if flow.serves(self.backend, q.device) and self.integrator.method != "dopri5":
+            origin = self.control_points.mean(0)
+            if reverse not in self._stages:
+                self._stages[reverse] = control_stages(q - origin, p, kernel=self.kernel, integrator=self.integrator,
+                                                       backend=self.backend, reverse=reverse)
+            moved = flow_points(self._stages[reverse], x - origin, kernel=self.kernel, integrator=self.integrator,
+                                reverse=reverse)
+            return (moved + origin).to(points.dtype)
         out = [shoot(q, p, x[s:s + self.chunk], kernel=self.kernel, integrator=self.integrator,
                      backend=self.backend, reverse=reverse)[2] for s in range(0, x.shape[0], self.chunk)]
         return torch.cat(out).to(points.dtype)
@@ -377,12 +437,14 @@ def fit_lddmm(x: Any, v: Any, w: Any = None, *, control: Any = None, n_control: 
     wt = wt / wt.sum()
     target = xt + vt
 
+    def energy(mom: torch.Tensor, x1: torch.Tensor) -> torch.Tensor:
+        fidelity = (wt * ((target - x1) ** 2).sum(1)).sum()
+        return opts.regularization * 2.0 * hamiltonian(q, mom, kernel, backend) / n_c + fidelity
+
     def objective(mom: torch.Tensor) -> torch.Tensor:
         # the points that are control points follow the control points' trajectory: shoot only the others
         q1, _, x1 = shoot(q, mom, xt[free], kernel=kernel, integrator=opts.integrator, backend=backend)
-        x1 = torch.cat([x1, q1[same_control]])[back]
-        fidelity = (wt * ((target - x1) ** 2).sum(1)).sum()
-        return opts.regularization * 2.0 * hamiltonian(q, mom, kernel, backend) / n_c + fidelity
+        return energy(mom, torch.cat([x1, q1[same_control]])[back])
 
     if init is not None:
         q = init.control_points.to(device, dtype)
@@ -397,8 +459,11 @@ def fit_lddmm(x: Any, v: Any, w: Any = None, *, control: Any = None, n_control: 
     if init is not None:
         p0 = init.momentum.to(device, dtype)
         with torch.no_grad():  # add the first-order correction of the residual, if it lowers the objective
-            corrected = p0 + linearized_momentum(xt, target - init._apply(xt), wt, q, kernel, opts.regularization)
-            if float(objective(corrected)) < float(objective(p0)):
+            moved = init._apply(xt)
+            same_model = init.kernel == kernel and init.integrator == opts.integrator
+            start = energy(p0, moved) if same_model else objective(p0)  # init(x) is the shooting of p0
+            corrected = p0 + linearized_momentum(xt, target - moved, wt, q, kernel, opts.regularization)
+            if float(objective(corrected)) < float(start):
                 p0 = corrected
     else:
         p0 = linearized_momentum(xt, vt, wt, q, kernel, opts.regularization)

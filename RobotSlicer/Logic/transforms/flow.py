@@ -1,0 +1,234 @@
+r"""The multi-Gaussian kernel sums of LDDMM on CPU: flows of many passive points, and the shooting with gradients.
+
+A point ``x`` carried by the geodesic of :mod:`.lddmm` moves with ``dx/dt = v_t(x) = sum_j k(x, q_j(t)) p_j(t)``,
+``k(x, q) = sum_s a_s exp(-|x - q|^2 / (2 sigma_s^2))`` (mm). :func:`velocity` evaluates that sum at (N, 3) points
+for given control points ``q`` and momenta ``p`` (no gradients) on a :class:`PointBlocks` partition of the points,
+computed once per flow; :func:`kernel_sum` is the same sum with first-order gradients (the shooting of
+:func:`~.lddmm.fit_lddmm`), ``lddmm`` uses both where ``backend="auto"`` runs on CPU.
+
+**Truncation.** As :func:`~RobotSlicer.Logic.backends.truncated_gaussian_sum`: scale ``s`` sums only the centres
+within ``TRUNCATION_SIGMAS sigma_s`` of the bounding box of a block of points, so a dropped term weighs at most
+``exp(-TRUNCATION_SIGMAS^2 / 2)`` (1.5e-8) of the same term at distance 0. Blocks are ``BLOCK`` consecutive points
+in the k-d tree order of the points at the start of the flow (a smooth flow keeps them compact); their boxes and
+neighbours are recomputed at every evaluation.
+
+**Arithmetic.** In each block, coordinates are taken relative to the centre ``o`` of its box and the squared
+distances come from one matrix product, ``d^2 = |x - o|^2 + |q - o|^2 - 2 (x - o) . (q - o)``: a rounding of about
+``eps (|x - o|^2 + |q - o|^2)``, the order of the rounding of ``d^2`` itself for the centres that count. When every
+``m_s = (sigma_0 / sigma_s)^2`` is an integer of at most :data:`MAX_POWER` for ``sigma_0`` one of the first four
+multiples of the largest ``sigma_s`` (the lung kernel 3, 6, 9 mm: ``sigma_0`` = 18 mm, ``m`` = 36, 9, 4), each
+pair takes one exponential ``u = exp(-d^2 / (2 sigma_0^2))`` and ``exp(-d^2 / (2 sigma_s^2)) = u^{m_s}`` by repeated
+squaring (a relative rounding about ``m_s`` times that of ``u``: the order of the float32 exponential of the
+scale's own exponent); otherwise one exponential per scale. Subnormal numbers are flushed to zero during the sums
+(``torch.set_flush_denormal``; they are slow on CPU): a term below 1.2e-38 reads as 0.
+
+**Gradients.** :func:`kernel_sum` is differentiable (first order) in the points, the centres and the values: the
+forward pass keeps its kernel blocks ``K`` and ``K'`` for the backward one (memory: two floats per kept pair).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+
+import numpy as np
+import torch
+from scipy.spatial import cKDTree
+
+from ..backends import TRUNCATION_SIGMAS
+from ..kernels import MultiGaussianKernel
+
+#: Points per block of :func:`velocity`.
+BLOCK = 512
+#: Largest exponent ``m_s`` computed by repeated squaring (else one exponential per scale).
+MAX_POWER = 64
+#: Blocks whose box-to-centre distances are computed at once (bounds a (chunk, C) array).
+_DISTANCE_PAIRS = 1 << 22
+
+
+def power_plan(kernel: MultiGaussianKernel) -> tuple[float, tuple[int, ...]] | None:
+    """``(sigma_0, (m_s, ...))`` with ``sigma_s = sigma_0 / sqrt(m_s)`` and integer ``m_s <= MAX_POWER``, for
+    ``sigma_0`` = r max(sigma), r = 1..4; None when the kernel's scales have no such common base."""
+    top = max(kernel.sigmas)
+    for r in range(1, 5):
+        ratios = [(r * top / s) ** 2 for s in kernel.sigmas]
+        powers = [round(v) for v in ratios]
+        if all(abs(v - m) < 1e-9 * v and 1 <= m <= MAX_POWER for v, m in zip(ratios, powers, strict=True)):
+            return r * top, tuple(powers)
+    return None
+
+
+class PointBlocks:
+    """The partition of (N, 3) points into blocks of :data:`BLOCK` consecutive points in k-d tree order (scipy's
+    ``cKDTree`` leaf order): ``order`` (N,) a permutation of the rows, ``starts`` the first position of each
+    block in it."""
+
+    def __init__(self, points: torch.Tensor, size: int = BLOCK) -> None:
+        xs = points.detach().cpu().double().numpy()
+        order = cKDTree(xs, leafsize=64).indices if len(xs) else np.zeros(0, np.int64)
+        self.order = torch.as_tensor(np.asarray(order, dtype=np.int64), device=points.device)
+        self.starts = np.arange(0, len(xs), int(size))
+        self.size = int(size)
+
+
+def _neighbours(xs: np.ndarray, cs: np.ndarray, starts: np.ndarray, reaches: np.ndarray, size: int
+                ) -> Iterator[tuple[int, int, np.ndarray, np.ndarray, np.ndarray]]:
+    """For each block ``xs[start:start + size]`` (points already in block order): ``(start, stop, o, near,
+    counts)`` with ``o`` the centre of its box, ``near`` the centres within ``max(reaches)`` of the box sorted by
+    that distance and ``counts[s]`` how many of them lie within ``reaches[s]``."""
+    lo = np.minimum.reduceat(xs, starts, axis=0)
+    hi = np.maximum.reduceat(xs, starts, axis=0)
+    chunk = max(1, _DISTANCE_PAIRS // max(1, 3 * len(cs)))
+    for b0 in range(0, len(starts), chunk):
+        box_lo, box_hi = lo[b0:b0 + chunk, None, :], hi[b0:b0 + chunk, None, :]
+        distance = np.sqrt((np.maximum(np.maximum(box_lo - cs[None], cs[None] - box_hi), 0.0) ** 2).sum(-1))
+        counts = (distance[:, :, None] <= reaches).sum(1)
+        by_distance = np.argsort(distance, axis=1, kind="stable")
+        for k, b in enumerate(range(b0, min(b0 + chunk, len(starts)))):
+            start = int(starts[b])
+            yield (start, min(start + size, len(xs)), (lo[b] + hi[b]) / 2,
+                   by_distance[k, :counts[k].max(initial=0)], counts[k])
+
+
+def _block_kernel(d2: torch.Tensor, counts: np.ndarray, weights: list[tuple[float, ...]],
+                  kernel: MultiGaussianKernel, plan: tuple[float, tuple[int, ...]] | None) -> list[torch.Tensor]:
+    """For each coefficient set ``b`` of ``weights``: ``sum_s b_s exp(-d2 / (2 sigma_s^2))`` restricted to the
+    first ``counts[s]`` rows for scale ``s``, on the (n, B) squared distances ``d2`` (rows: centres by distance;
+    overwritten); the module docstring's arithmetic."""
+    out = [torch.zeros_like(d2) for _ in weights]
+    if plan is None:
+        terms = [torch.exp(d2[:n] * (-0.5 / (s * s))) for s, n in zip(kernel.sigmas, counts, strict=True)]
+    else:
+        sigma0, powers = plan
+        squares = [torch.exp(d2.mul_(-0.5 / (sigma0 * sigma0)))]  # squares[j] = u^(2^j), on the rows needing it
+        for level in range(1, max(powers).bit_length()):
+            rows = max((int(n) for m, n in zip(powers, counts, strict=True) if m >> level), default=0)
+            squares.append(squares[-1][:rows].square())
+        terms = []
+        for m, n in zip(powers, counts, strict=True):
+            bits = [j for j in range(m.bit_length()) if m >> j & 1]
+            term = squares[bits[0]][:n]
+            for j in bits[1:]:
+                term = term * squares[j][:n]
+            terms.append(term)
+    for k, coefficients in zip(out, weights, strict=True):
+        for term, b, n in zip(terms, coefficients, counts, strict=True):
+            k[:n].add_(term, alpha=b)
+    return out
+
+
+def _kernel_blocks(x: torch.Tensor, q: torch.Tensor, kernel: MultiGaussianKernel, blocks: PointBlocks,
+                   weights: list[tuple[float, ...]], dtype: torch.dtype
+                   ) -> Iterator[tuple[int, int, torch.Tensor, torch.Tensor, torch.Tensor, list[torch.Tensor]]]:
+    """``(start, stop, near, xl, cl, kernels)`` for each block of ``x`` (sorted by ``blocks.order``) that meets a
+    centre: ``near`` the indices of its centres, ``xl``, ``cl`` the block's points and those centres relative to
+    its box centre (float64), and the (len(near), stop - start) kernel blocks of :func:`_block_kernel` (rows:
+    centres) in ``dtype``. Call with denormals flushed and no gradients."""
+    reaches = TRUNCATION_SIGMAS * np.asarray(kernel.sigmas, dtype=np.float64)
+    plan = power_plan(kernel)
+    xs = x.detach()[blocks.order].double()
+    qd = q.detach().double()
+    for start, stop, o, near, counts in _neighbours(xs.cpu().numpy(), qd.cpu().numpy(), blocks.starts, reaches,
+                                                    blocks.size):
+        if near.size == 0:
+            continue
+        origin = torch.as_tensor(o, dtype=torch.float64, device=x.device)
+        near_t = torch.as_tensor(near, device=q.device)
+        xl = xs[start:stop] - origin
+        cl = qd[near_t] - origin
+        d2 = torch.addmm((xl * xl).sum(1)[None, :], cl, xl.T, alpha=-2.0).add_((cl * cl).sum(1)[:, None])
+        yield start, stop, near_t, xl, cl, _block_kernel(d2.clamp_(min=0.0).to(dtype), counts, weights, kernel, plan)
+
+
+class _FlushDenormals:
+    """Flush subnormal floats to zero inside the block (slow on CPU; every such term is below 1.2e-38)."""
+
+    def __enter__(self) -> None:
+        self.set = torch.set_flush_denormal(True)
+
+    def __exit__(self, *exc: object) -> None:
+        if self.set:
+            torch.set_flush_denormal(False)
+
+
+def velocity(x: torch.Tensor, q: torch.Tensor, p: torch.Tensor, kernel: MultiGaussianKernel,
+             blocks: PointBlocks) -> torch.Tensor:
+    """``v(x_i) = sum_j k(x_i, q_j) p_j`` at the (N, 3) points ``x`` (rows as when ``blocks`` was built) for
+    centres ``q`` (C, 3) and values ``p`` (C, K) (the momenta: mm per unit time), shape (N, K); truncated and
+    computed as the module docstring states. No gradients (:func:`kernel_sum` has them)."""
+    out = p.new_zeros((x.shape[0], p.shape[1]))
+    if x.shape[0] == 0 or q.shape[0] == 0:
+        return out
+    with torch.no_grad(), _FlushDenormals():
+        sorted_out = torch.zeros_like(out)
+        for start, stop, near, _, _, (k,) in _kernel_blocks(x, q, kernel, blocks, [kernel.weights], p.dtype):
+            sorted_out[start:stop] = (p[near].T @ k).T
+        out[blocks.order] = sorted_out
+    return out
+
+
+class _KernelSum(torch.autograd.Function):
+    r"""``S = K(x, q) V`` by the blocks of :func:`_kernel_blocks`, keeping ``K`` and ``K' = sum_s a_s / sigma_s^2
+    exp(...)`` for the backward (the formulas of :class:`~RobotSlicer.Logic.backends._BlockGaussianSum`): with
+    ``G = dL/dS`` and ``A_ij = K'_ij <G_i, V_j>``, ``dL/dV = K^T G``, ``dL/dx_i = sum_j A_ij (q_j - x_i)``,
+    ``dL/dq_j = sum_i A_ij (x_i - q_j)``. First-order only."""
+
+    @staticmethod
+    def forward(ctx, x, q, values, kernel):  # type: ignore[override]
+        blocks = PointBlocks(x)
+        slope = tuple(a / (s * s) for s, a in zip(kernel.sigmas, kernel.weights, strict=True))
+        kept = []
+        with _FlushDenormals():
+            sorted_out = values.new_zeros((x.shape[0], values.shape[1]))
+            for start, stop, near, xl, cl, (k, k_slope) in _kernel_blocks(x, q, kernel, blocks,
+                                                                          [kernel.weights, slope], values.dtype):
+                sorted_out[start:stop] = (values[near].T @ k).T
+                kept.append((start, stop, near, xl.to(values.dtype), cl.to(values.dtype), k, k_slope))
+        out = torch.empty_like(sorted_out)
+        out[blocks.order] = sorted_out
+        ctx.save_for_backward(values)
+        ctx.kept, ctx.order, ctx.shapes = kept, blocks.order, (x.shape, q.shape)
+        return out
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad):  # type: ignore[override]
+        (values,) = ctx.saved_tensors
+        need_x, need_q, need_v = ctx.needs_input_grad[:3]
+        g_sorted = grad[ctx.order]
+        gx = grad.new_zeros(ctx.shapes[0]) if need_x else None
+        gq = grad.new_zeros(ctx.shapes[1]) if need_q else None
+        gv = torch.zeros_like(values) if need_v else None
+        with _FlushDenormals():
+            for start, stop, near, xl, cl, k, k_slope in ctx.kept:
+                g = g_sorted[start:stop]  # products as (small, .) @ (., .) on contiguous rows: the fast layout
+                if gv is not None:
+                    gv.index_add_(0, near, (g.T.contiguous() @ k.T).T)
+                if gx is None and gq is None:
+                    continue
+                a = k_slope.mul_(values[near] @ g.T)  # (centres, points)
+                if gx is not None:
+                    gx[start:stop] = (cl.T.contiguous() @ a).T - xl * a.sum(0)[:, None]
+                if gq is not None:
+                    gq.index_add_(0, near, (xl.T.contiguous() @ a.T).T - cl * a.sum(1)[:, None])
+        if gx is not None:
+            gx_out = torch.empty_like(gx)
+            gx_out[ctx.order] = gx
+            gx = gx_out
+        ctx.kept = None
+        return gx, gq, gv, None
+
+
+def kernel_sum(x: torch.Tensor, q: torch.Tensor, values: torch.Tensor, kernel: MultiGaussianKernel
+               ) -> torch.Tensor:
+    """``sum_j k(x_i, q_j) values_j``, (N, 3), (C, 3), (C, K) -> (N, K), truncated and computed as the module
+    docstring states, differentiable (first order) in ``x``, ``q`` and ``values``."""
+    if x.shape[0] == 0 or q.shape[0] == 0:
+        return values.new_zeros((x.shape[0], values.shape[1]))
+    if torch.is_grad_enabled() and any(t.requires_grad for t in (x, q, values)):
+        return _KernelSum.apply(x, q, values, kernel)
+    return velocity(x, q, values, kernel, PointBlocks(x))
+
+
+def serves(backend: str, device: torch.device) -> bool:
+    """Whether the sums of this module stand for the kernel sums of ``backend`` (``"auto"`` on CPU)."""
+    return backend == "auto" and device.type == "cpu"
