@@ -21,6 +21,7 @@ from RobotSlicer.Logic.outputs.transfer import (
     jacobian_determinant,
     jacobian_volume,
     quality,
+    quality_and_jacobian,
     warp_volume,
 )
 from RobotSlicer.Logic.registration import LddmmOptions, RegistrationOptions, register
@@ -168,6 +169,17 @@ def test_jacobian_volume_file_matches_simpleitk_and_counts_folds(tmp_path):
     assert folds.array.dtype == np.float32 and folded_fraction(folds) == pytest.approx(1 / 3, abs=0.02)
     with pytest.raises(ValueError, match="mask"):
         folded_fraction(folds, mask=np.ones((2, 2, 2), bool))
+
+
+def test_quality_and_jacobian_share_one_map_of_the_quality_grid():
+    """quality_and_jacobian: the summary of quality and the volume jacobian_volume writes on the same grid."""
+    region = lung_points(300, 7)
+    phi = AffineTransform(np.diag([1.05, 0.97, 1.1]), [3.0, -2.0, 5.0]).then(BreathingTransform(MOTION))
+    summary, volume = quality_and_jacobian(phi, region, 6.0)
+    assert summary == quality(phi, region, 6.0)
+    expected = jacobian_volume(phi, bounding_geometry(region, 6.0, margin=0.0))
+    assert volume.geometry.size == expected.geometry.size and volume.array.dtype == np.float32
+    np.testing.assert_array_equal(volume.array, expected.array)
 
 
 # -------------------------------------------------------------------------------- field and warped volume

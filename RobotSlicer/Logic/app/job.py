@@ -52,7 +52,7 @@ from ..outputs.transfer import (
     displacement_field,
     folded_fraction,
     jacobian_volume,
-    quality,
+    quality_and_jacobian,
     resampled_geometry,
     warp_volume,
 )
@@ -327,10 +327,9 @@ def _quality(transform, moving_points: np.ndarray, moving_ct: io.Volume | None, 
     """The ``quality`` report over the moving cloud's box and ``jacobian.nrrd``: det D phi on the moving CT's
     extent (else the moving cloud's box) at ``outputs.quality_spacing`` mm, moving (exhale) space."""
     spacing = config.outputs.quality_spacing
-    summary = quality(transform, moving_points, spacing)
-    grid = (resampled_geometry(moving_ct.geometry, spacing) if moving_ct is not None
-            else bounding_geometry(moving_points, spacing, margin=0.0))
-    jacobian = jacobian_volume(transform, grid)
+    summary, jacobian = quality_and_jacobian(transform, moving_points, spacing)  # the cloud's box, margin 0
+    if moving_ct is not None:
+        jacobian = jacobian_volume(transform, resampled_geometry(moving_ct.geometry, spacing))
     io.write_volume(stage_dir / "jacobian.nrrd", jacobian)
     return {"quality": {"region": "bounding box of the moving cloud", "splines": "sampled (transfer.dense_view)",
                         **summary},

@@ -288,6 +288,13 @@ def quality(transform: Transform, region: np.ndarray, spacing: float = 8.0, marg
     ``inverse_consistency_p95_mm`` and ``..._max_mm`` (``|phi^{-1}(phi(x)) - x|`` at the voxel centres), with the
     grid used.
     """
+    return quality_and_jacobian(transform, region, spacing, margin, mask)[0]
+
+
+def quality_and_jacobian(transform: Transform, region: np.ndarray, spacing: float = 8.0, margin: float = 0.0,
+                         mask: np.ndarray | None = None) -> tuple[dict, Volume]:
+    """:func:`quality` and the Jacobian-determinant map of its grid (``bounding_geometry(region, spacing,
+    margin)``) as :func:`jacobian_volume` writes it: the same values, from one evaluation of ``phi`` for both."""
     grid = bounding_geometry(region, spacing, margin)
     _check_jacobian_grid(grid)
     x = _slab_points(grid, 0, grid.size[2])
@@ -298,9 +305,10 @@ def quality(transform: Transform, region: np.ndarray, spacing: float = 8.0, marg
         raise InputError(f"mask: expected shape {det.shape} (the quality grid, [k, j, i]), got {keep.shape}")
     error = np.linalg.norm(_map(transform, phi[keep], inverse=True) - x[keep], axis=1)
     values = det[keep]
-    return {"jacobian_min": float(values.min()), "jacobian_max": float(values.max()),
-            "folded_fraction": folded_fraction(values),
-            "inverse_consistency_p95_mm": float(np.percentile(error, 95)),
-            "inverse_consistency_max_mm": float(error.max()),
-            "grid": {"size": list(grid.size), "spacing_mm": list(grid.spacing), "origin_mm": list(grid.origin),
-                     "n_voxels": int(keep.sum()), "coordinate_system": "LPS"}}
+    summary = {"jacobian_min": float(values.min()), "jacobian_max": float(values.max()),
+               "folded_fraction": folded_fraction(values),
+               "inverse_consistency_p95_mm": float(np.percentile(error, 95)),
+               "inverse_consistency_max_mm": float(error.max()),
+               "grid": {"size": list(grid.size), "spacing_mm": list(grid.spacing), "origin_mm": list(grid.origin),
+                        "n_voxels": int(keep.sum()), "coordinate_system": "LPS"}}
+    return summary, Volume(det.astype(np.float32), grid)
