@@ -66,3 +66,20 @@ def test_fast_flow_of_an_lddmm_matches_the_joint_shooting():
         q1, p1, _ = shoot(q, p, integrator=integrator, backend="torch")
         back = shoot(q1, p1, moved, integrator=integrator, backend="torch", reverse=True)[2]
         torch.testing.assert_close(phi.inverse_points(moved), back, rtol=0, atol=1e-7 * scale)
+
+
+def test_shooting_gradients_through_the_fused_sums_match_the_dense_ones():
+    """shoot with backend "auto" on CPU (flow.kernel_sums: the velocity of the controls and points and the force's
+    slope-kernel sums from one set of kernel blocks, a hand-written first-order backward) against the dense torch
+    sums with autograd, float64: same end state and same gradients in q, p and x up to the 6-sigma truncation."""
+    rng = np.random.default_rng(0)
+    q, x = (torch.as_tensor(rng.uniform(-60, 60, (n, 3))) for n in (150, 700))
+    p = torch.as_tensor(rng.normal(size=(150, 3))) * 4.0
+    results = {}
+    for backend in ("auto", "torch"):
+        leaves = [t.clone().requires_grad_(True) for t in (q, p, x)]
+        q1, p1, x1 = shoot(*leaves, integrator=Integrator("rk4", 3), backend=backend)
+        ((x1 ** 2).sum() + (q1 * p1).sum() + (p1 ** 2).sum()).backward()
+        results[backend] = [q1.detach(), p1.detach(), x1.detach(), *(t.grad for t in leaves)]
+    for fast, dense in zip(results["auto"], results["torch"], strict=True):
+        torch.testing.assert_close(fast, dense, rtol=0, atol=1e-8 * float(dense.abs().max()))

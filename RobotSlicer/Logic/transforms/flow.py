@@ -58,35 +58,46 @@ def power_plan(kernel: MultiGaussianKernel) -> tuple[float, tuple[int, ...]] | N
 
 
 class PointBlocks:
-    """The partition of (N, 3) points into blocks of :data:`BLOCK` consecutive points in k-d tree order (scipy's
-    ``cKDTree`` leaf order): ``order`` (N,) a permutation of the rows, ``starts`` the first position of each
-    block in it."""
+    """The partition of (N, 3) points into blocks of at most :data:`BLOCK` consecutive points in k-d tree order
+    (scipy's ``cKDTree`` leaf order): ``order`` (N,) a permutation of the rows, ``starts`` the first position of
+    each block in it. With ``split``, the rows before it and the others are ordered and blocked apart (a block
+    holds rows of one side only; the first side comes first)."""
 
-    def __init__(self, points: torch.Tensor, size: int = BLOCK) -> None:
+    def __init__(self, points: torch.Tensor, size: int = BLOCK, split: int = 0) -> None:
         xs = points.detach().cpu().double().numpy()
-        order = cKDTree(xs, leafsize=64).indices if len(xs) else np.zeros(0, np.int64)
-        self.order = torch.as_tensor(np.asarray(order, dtype=np.int64), device=points.device)
-        self.starts = np.arange(0, len(xs), int(size))
-        self.size = int(size)
+        orders, starts = [], []
+        for lo, hi in ((0, split), (split, len(xs))):
+            if hi > lo:
+                orders.append(lo + np.asarray(cKDTree(xs[lo:hi], leafsize=64).indices, dtype=np.int64))
+                starts.append(np.arange(lo, hi, int(size)))
+        order = np.concatenate(orders) if orders else np.zeros(0, np.int64)
+        self.order = torch.as_tensor(order, device=points.device)
+        self.starts = np.concatenate(starts) if starts else np.zeros(0, np.int64)
+        self.split = int(split)
 
 
-def _neighbours(xs: np.ndarray, cs: np.ndarray, starts: np.ndarray, reaches: np.ndarray, size: int
+def _neighbours(xs: np.ndarray, cs: np.ndarray, starts: np.ndarray, reaches: np.ndarray
                 ) -> Iterator[tuple[int, int, np.ndarray, np.ndarray, np.ndarray]]:
-    """For each block ``xs[start:start + size]`` (points already in block order): ``(start, stop, o, near,
-    counts)`` with ``o`` the centre of its box, ``near`` the centres within ``max(reaches)`` of the box sorted by
-    that distance and ``counts[s]`` how many of them lie within ``reaches[s]``."""
-    lo = np.minimum.reduceat(xs, starts, axis=0)
-    hi = np.maximum.reduceat(xs, starts, axis=0)
-    chunk = max(1, _DISTANCE_PAIRS // max(1, 3 * len(cs)))
-    for b0 in range(0, len(starts), chunk):
-        box_lo, box_hi = lo[b0:b0 + chunk, None, :], hi[b0:b0 + chunk, None, :]
-        distance = np.sqrt((np.maximum(np.maximum(box_lo - cs[None], cs[None] - box_hi), 0.0) ** 2).sum(-1))
-        counts = (distance[:, :, None] <= reaches).sum(1)
-        by_distance = np.argsort(distance, axis=1, kind="stable")
-        for k, b in enumerate(range(b0, min(b0 + chunk, len(starts)))):
-            start = int(starts[b])
-            yield (start, min(start + size, len(xs)), (lo[b] + hi[b]) / 2,
-                   by_distance[k, :counts[k].max(initial=0)], counts[k])
+    """For each block ``xs[start:stop]`` (points in block order; ``stop``: the next start, or N): ``(start, stop,
+    o, near, counts)`` with ``o`` the centre of its box, ``near`` the centres within ``max(reaches)`` of the box
+    sorted by that distance and ``counts[s]`` how many of them lie within ``reaches[s]`` (a binary search in the
+    sorted distances). A centre's distance to a box is the norm of its per-axis gaps
+    ``max(lo - c, 0) + max(c - hi, 0)``."""
+    lo = torch.as_tensor(np.minimum.reduceat(xs, starts, axis=0))
+    hi = torch.as_tensor(np.maximum.reduceat(xs, starts, axis=0))
+    centres = torch.as_tensor(cs)[None]
+    radius = torch.as_tensor(np.asarray(reaches, dtype=np.float64))
+    stops = np.append(starts[1:], len(xs))
+    step = max(1, _DISTANCE_PAIRS // max(1, 3 * len(cs)))
+    for first in range(0, len(starts), step):
+        low, high = lo[first:first + step, None], hi[first:first + step, None]
+        gap = (low - centres).clamp_(min=0.0) + (centres - high).clamp_(min=0.0)
+        distance, by_distance = gap.square_().sum(-1).sqrt_().sort(dim=1, stable=True)
+        within = torch.searchsorted(distance, radius.expand(len(distance), -1).contiguous(), right=True).numpy()
+        order = by_distance.numpy()
+        for row in range(len(distance)):
+            yield (int(starts[first + row]), int(stops[first + row]), ((low[row, 0] + high[row, 0]) / 2).numpy(),
+                   order[row, :within[row].max(initial=0)], within[row])
 
 
 def _block_kernel(d2: torch.Tensor, counts: np.ndarray, weights: list[tuple[float, ...]],
@@ -117,18 +128,18 @@ def _block_kernel(d2: torch.Tensor, counts: np.ndarray, weights: list[tuple[floa
 
 
 def _kernel_blocks(x: torch.Tensor, q: torch.Tensor, kernel: MultiGaussianKernel, blocks: PointBlocks,
-                   weights: list[tuple[float, ...]], dtype: torch.dtype
+                   weights: list[tuple[float, ...]], dtype: torch.dtype, extra: int | None = None
                    ) -> Iterator[tuple[int, int, torch.Tensor, torch.Tensor, torch.Tensor, list[torch.Tensor]]]:
     """``(start, stop, near, xl, cl, kernels)`` for each block of ``x`` (sorted by ``blocks.order``) that meets a
     centre: ``near`` the indices of its centres, ``xl``, ``cl`` the block's points and those centres relative to
     its box centre (float64), and the (len(near), stop - start) kernel blocks of :func:`_block_kernel` (rows:
-    centres) in ``dtype``. Call with denormals flushed and no gradients."""
+    centres) in ``dtype``, one per coefficient set of ``weights`` (only the first ``extra`` of them for the blocks
+    after ``blocks.split``). Call with denormals flushed and no gradients."""
     reaches = TRUNCATION_SIGMAS * np.asarray(kernel.sigmas, dtype=np.float64)
     plan = power_plan(kernel)
     xs = x.detach()[blocks.order].double()
     qd = q.detach().double()
-    for start, stop, o, near, counts in _neighbours(xs.cpu().numpy(), qd.cpu().numpy(), blocks.starts, reaches,
-                                                    blocks.size):
+    for start, stop, o, near, counts in _neighbours(xs.cpu().numpy(), qd.cpu().numpy(), blocks.starts, reaches):
         if near.size == 0:
             continue
         origin = torch.as_tensor(o, dtype=torch.float64, device=x.device)
@@ -136,7 +147,8 @@ def _kernel_blocks(x: torch.Tensor, q: torch.Tensor, kernel: MultiGaussianKernel
         xl = xs[start:stop] - origin
         cl = qd[near_t] - origin
         d2 = torch.addmm((xl * xl).sum(1)[None, :], cl, xl.T, alpha=-2.0).add_((cl * cl).sum(1)[:, None])
-        yield start, stop, near_t, xl, cl, _block_kernel(d2.clamp_(min=0.0).to(dtype), counts, weights, kernel, plan)
+        sets = weights if start < blocks.split else weights[:extra]
+        yield start, stop, near_t, xl, cl, _block_kernel(d2.clamp_(min=0.0).to(dtype), counts, sets, kernel, plan)
 
 
 class _FlushDenormals:
@@ -160,52 +172,65 @@ def velocity(x: torch.Tensor, q: torch.Tensor, p: torch.Tensor, kernel: MultiGau
         return out
     with torch.no_grad(), _FlushDenormals():
         sorted_out = torch.zeros_like(out)
-        for start, stop, near, _, _, (k,) in _kernel_blocks(x, q, kernel, blocks, [kernel.weights], p.dtype):
+        for start, stop, near, _, _, (k,) in _kernel_blocks(x, q, kernel, blocks, [kernel.weights], p.dtype, 1):
             sorted_out[start:stop] = (p[near].T @ k).T
         out[blocks.order] = sorted_out
     return out
 
 
 class _KernelSum(torch.autograd.Function):
-    r"""``S = K(x, q) V`` by the blocks of :func:`_kernel_blocks`, keeping ``K`` and ``K' = sum_s a_s / sigma_s^2
-    exp(...)`` for the backward (the formulas of :class:`~RobotSlicer.Logic.backends._BlockGaussianSum`): with
-    ``G = dL/dS`` and ``A_ij = K'_ij <G_i, V_j>``, ``dL/dV = K^T G``, ``dL/dx_i = sum_j A_ij (q_j - x_i)``,
-    ``dL/dq_j = sum_i A_ij (x_i - q_j)``. First-order only."""
+    r"""``S = K(x, q) V`` and, on the first ``rows`` rows of ``x``, ``T = K'(x, q) W`` with the slope kernel
+    ``K' = sum_s a_s / sigma_s^2 exp(...)`` (LDDMM's force, when ``x`` starts with ``q``), by the blocks of
+    :func:`_kernel_blocks`, keeping ``K``, ``K'`` and (first rows) ``K'' = sum_s a_s / sigma_s^4 exp(...)`` for
+    the backward (the formulas of :class:`~RobotSlicer.Logic.backends._BlockGaussianSum`): with ``G = dL/dS``,
+    ``H = dL/dT`` and ``A_ij = K'_ij <G_i, V_j> + K''_ij <H_i, W_j>``: ``dL/dV = K^T G``, ``dL/dW = K'^T H``,
+    ``dL/dx_i = sum_j A_ij (q_j - x_i)``, ``dL/dq_j = sum_i A_ij (x_i - q_j)``. First-order only."""
 
     @staticmethod
-    def forward(ctx, x, q, values, kernel):  # type: ignore[override]
-        blocks = PointBlocks(x)
-        slope = tuple(a / (s * s) for s, a in zip(kernel.sigmas, kernel.weights, strict=True))
+    def forward(ctx, x, q, values, kernel, slope_values, rows):  # type: ignore[override]
+        blocks = PointBlocks(x, split=rows)
+        sets = [tuple(a / s ** (2 * n) for s, a in zip(kernel.sigmas, kernel.weights, strict=True)) for n in range(3)]
         kept = []
         with _FlushDenormals():
             sorted_out = values.new_zeros((x.shape[0], values.shape[1]))
-            for start, stop, near, xl, cl, (k, k_slope) in _kernel_blocks(x, q, kernel, blocks,
-                                                                          [kernel.weights, slope], values.dtype):
-                sorted_out[start:stop] = (values[near].T @ k).T
-                kept.append((start, stop, near, xl.to(values.dtype), cl.to(values.dtype), k, k_slope))
+            sorted_slope = slope_values.new_zeros((rows, slope_values.shape[1]))
+            for start, stop, near, xl, cl, ks in _kernel_blocks(x, q, kernel, blocks, sets, values.dtype, 2):
+                sorted_out[start:stop] = (values[near].T @ ks[0]).T
+                if len(ks) == 3:
+                    sorted_slope[start:stop] = (slope_values[near].T @ ks[1]).T
+                kept.append((start, stop, near, xl.to(values.dtype), cl.to(values.dtype), ks))
         out = torch.empty_like(sorted_out)
         out[blocks.order] = sorted_out
-        ctx.save_for_backward(values)
-        ctx.kept, ctx.order, ctx.shapes = kept, blocks.order, (x.shape, q.shape)
-        return out
+        slope = torch.empty_like(sorted_slope)
+        slope[blocks.order[:rows]] = sorted_slope
+        ctx.save_for_backward(values, slope_values)
+        ctx.kept, ctx.order, ctx.shapes, ctx.rows = kept, blocks.order, (x.shape, q.shape), rows
+        return out, slope
 
     @staticmethod
     @torch.autograd.function.once_differentiable
-    def backward(ctx, grad):  # type: ignore[override]
-        (values,) = ctx.saved_tensors
-        need_x, need_q, need_v = ctx.needs_input_grad[:3]
+    def backward(ctx, grad, grad_slope):  # type: ignore[override]
+        values, slope_values = ctx.saved_tensors
+        need_x, need_q, need_v, _, need_w = ctx.needs_input_grad[:5]
         g_sorted = grad[ctx.order]
+        h_sorted = grad_slope[ctx.order[:ctx.rows]]
         gx = grad.new_zeros(ctx.shapes[0]) if need_x else None
         gq = grad.new_zeros(ctx.shapes[1]) if need_q else None
         gv = torch.zeros_like(values) if need_v else None
+        gw = torch.zeros_like(slope_values) if need_w else None
         with _FlushDenormals():
-            for start, stop, near, xl, cl, k, k_slope in ctx.kept:
+            for start, stop, near, xl, cl, ks in ctx.kept:
                 g = g_sorted[start:stop]  # products as (small, .) @ (., .) on contiguous rows: the fast layout
+                h = h_sorted[start:stop] if len(ks) == 3 else None
                 if gv is not None:
-                    gv.index_add_(0, near, (g.T.contiguous() @ k.T).T)
+                    gv.index_add_(0, near, (g.T.contiguous() @ ks[0].T).T)
+                if gw is not None and h is not None:
+                    gw.index_add_(0, near, (h.T.contiguous() @ ks[1].T).T)
                 if gx is None and gq is None:
                     continue
-                a = k_slope.mul_(values[near] @ g.T)  # (centres, points)
+                a = ks[1].mul_(values[near] @ g.T)  # (centres, points)
+                if h is not None:
+                    a.add_(ks[2].mul_(slope_values[near] @ h.T))
                 if gx is not None:
                     gx[start:stop] = (cl.T.contiguous() @ a).T - xl * a.sum(0)[:, None]
                 if gq is not None:
@@ -215,18 +240,29 @@ class _KernelSum(torch.autograd.Function):
             gx_out[ctx.order] = gx
             gx = gx_out
         ctx.kept = None
-        return gx, gq, gv, None
+        return gx, gq, gv, None, gw, None
 
 
 def kernel_sum(x: torch.Tensor, q: torch.Tensor, values: torch.Tensor, kernel: MultiGaussianKernel
                ) -> torch.Tensor:
     """``sum_j k(x_i, q_j) values_j``, (N, 3), (C, 3), (C, K) -> (N, K), truncated and computed as the module
     docstring states, differentiable (first order) in ``x``, ``q`` and ``values``."""
+    return kernel_sums(x, q, values, kernel, values.new_zeros((q.shape[0], 0)), 0)[0]
+
+
+def kernel_sums(x: torch.Tensor, q: torch.Tensor, values: torch.Tensor, kernel: MultiGaussianKernel,
+                slope_values: torch.Tensor, rows: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(sum_j k(x_i, q_j) values_j, sum_j k'(x_i, q_j) slope_values_j)``, the second on the first ``rows``
+    points only (``k' = sum_s a_s / sigma_s^2 exp(...)``): (N, K) and (rows, K'), from the same kernel blocks;
+    truncated and computed as the module docstring states, differentiable (first order) in every tensor."""
     if x.shape[0] == 0 or q.shape[0] == 0:
-        return values.new_zeros((x.shape[0], values.shape[1]))
-    if torch.is_grad_enabled() and any(t.requires_grad for t in (x, q, values)):
-        return _KernelSum.apply(x, q, values, kernel)
-    return velocity(x, q, values, kernel, PointBlocks(x))
+        return values.new_zeros((x.shape[0], values.shape[1])), values.new_zeros((rows, slope_values.shape[1]))
+    if not (torch.is_grad_enabled() and any(t.requires_grad for t in (x, q, values, slope_values))):
+        if rows == 0:
+            return velocity(x, q, values, kernel, PointBlocks(x)), values.new_zeros((0, slope_values.shape[1]))
+        with torch.no_grad():
+            return _KernelSum.apply(x, q, values, kernel, slope_values, rows)
+    return _KernelSum.apply(x, q, values, kernel, slope_values, rows)
 
 
 def serves(backend: str, device: torch.device) -> bool:

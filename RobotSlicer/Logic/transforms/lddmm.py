@@ -96,12 +96,19 @@ def _momentum_force(q: torch.Tensor, p: torch.Tensor, kernel: MultiGaussianKerne
     One Gaussian sum of the 12 channels ``(p_j, p_j q_j^T)`` gives ``A_i = sum_j k' p_j`` and
     ``B_i = sum_j k' p_j q_j^T``; then ``-dH/dq_i = q_i <p_i, A_i> - B_i^T p_i``.
     """
-    c = q.shape[0]
-    values = torch.cat([p, (p[:, :, None] * q[:, None, :]).reshape(c, 9)], dim=1)
     slope = MultiGaussianKernel(kernel.sigmas,
                                 [a / (s * s) for s, a in zip(kernel.sigmas, kernel.weights, strict=True)])
-    sums = _kernel_sum(slope, q, q, values, backend)
-    a, b = sums[:, :3], sums[:, 3:].reshape(c, 3, 3)
+    return _force(q, p, _kernel_sum(slope, q, q, _force_values(q, p), backend))
+
+
+def _force_values(q: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
+    """The 12 channels ``(p_j, p_j q_j^T)`` of :func:`_momentum_force`'s Gaussian sum."""
+    return torch.cat([p, (p[:, :, None] * q[:, None, :]).reshape(q.shape[0], 9)], dim=1)
+
+
+def _force(q: torch.Tensor, p: torch.Tensor, sums: torch.Tensor) -> torch.Tensor:
+    """``-dH/dq_i = q_i <p_i, A_i> - B_i^T p_i`` from the sums ``(A_i, B_i)`` of :func:`_momentum_force`."""
+    a, b = sums[:, :3], sums[:, 3:].reshape(q.shape[0], 3, 3)
     return q * (p * a).sum(1, keepdim=True) - torch.einsum("ic,icd->id", p, b)
 
 
@@ -110,8 +117,12 @@ def geodesic_velocity(q: torch.Tensor, p: torch.Tensor, x: torch.Tensor, kernel:
     """Time derivative ``(dq/dt, dp/dt, dx/dt)`` of the shooting system for control points ``q``, momentum ``p``
     and passive points ``x`` (module docstring)."""
     qx = torch.cat([q, x], dim=0)
-    v = _kernel_sum(kernel, qx, q, p, backend)
-    return v[: q.shape[0]], _momentum_force(q, p, kernel, backend), v[q.shape[0]:]
+    c = q.shape[0]
+    if flow.serves(backend, q.device):  # the force's sums from the kernel blocks of the control rows
+        v, sums = flow.kernel_sums(qx, q, p, kernel, _force_values(q, p), c)
+        return v[:c], _force(q, p, sums), v[c:]
+    v = kernel.weighted_sum(qx, q, p, backend)
+    return v[:c], _momentum_force(q, p, kernel, backend), v[c:]
 
 
 def _integrate(rhs: Callable[[State], State], state: State, integrator: Integrator, reverse: bool) -> State:
