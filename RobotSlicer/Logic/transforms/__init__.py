@@ -5,6 +5,7 @@
 - :mod:`.spline` -- the Nadaraya--Watson spline, the vessel-preserving anisotropic spline and their grid-sampled form.
 - :mod:`.nearest` -- the raw matching extended by nearest neighbour.
 - :mod:`.lddmm` -- geodesic shooting of control-point momenta (LDDMM) and its fit.
+- :mod:`.flow` -- the truncated kernel sums of LDDMM on CPU: flows of many passive points, shooting with gradients.
 - :mod:`.grids` -- regular grids: splatting, separable Gaussian blur, trilinear sampling, dense displacement fields.
 - :mod:`.velocity` -- stationary velocity fields on grids: the exponential by scaling and squaring, and the
   diffeomorphic stand-in of a small correction (a post-processing spline).

@@ -23,7 +23,8 @@ scale's own exponent); otherwise one exponential per scale. Subnormal numbers ar
 (``torch.set_flush_denormal``; they are slow on CPU): a term below 1.2e-38 reads as 0.
 
 **Gradients.** :func:`kernel_sum` is differentiable (first order) in the points, the centres and the values: the
-forward pass keeps its kernel blocks ``K`` and ``K'`` for the backward one (memory: two floats per kept pair).
+forward pass keeps its kernel blocks ``K`` and ``K'`` (and ``K''`` on the control rows of :func:`kernel_sums`) for
+the backward one (memory: two or three floats per kept pair).
 """
 
 from __future__ import annotations
