@@ -106,7 +106,6 @@ def _block_kernel(d2: torch.Tensor, counts: np.ndarray, weights: list[tuple[floa
     """For each coefficient set ``b`` of ``weights``: ``sum_s b_s exp(-d2 / (2 sigma_s^2))`` restricted to the
     first ``counts[s]`` rows for scale ``s``, on the (n, B) squared distances ``d2`` (rows: centres by distance;
     overwritten); the module docstring's arithmetic."""
-    out = [torch.zeros_like(d2) for _ in weights]
     if plan is None:
         terms = [torch.exp(d2[:n] * (-0.5 / (s * s))) for s, n in zip(kernel.sigmas, counts, strict=True)]
     else:
@@ -122,9 +121,14 @@ def _block_kernel(d2: torch.Tensor, counts: np.ndarray, weights: list[tuple[floa
             for j in bits[1:]:
                 term = term * squares[j][:n]
             terms.append(term)
-    for k, coefficients in zip(out, weights, strict=True):
-        for term, b, n in zip(terms, coefficients, counts, strict=True):
-            k[:n].add_(term, alpha=b)
+    widest = int(np.argmax(counts))  # its rows are all rows of d2: the sum starts from its term, scaled
+    out = []
+    for coefficients in weights:
+        k = terms[widest] * coefficients[widest]
+        for s, (term, b, n) in enumerate(zip(terms, coefficients, counts, strict=True)):
+            if s != widest:
+                k[:n].add_(term, alpha=b)
+        out.append(k)
     return out
 
 
