@@ -65,6 +65,7 @@ set(MODULE_PYTHON_SCRIPTS
   Logic/synthetic/trees.py
   Logic/transforms/__init__.py
   Logic/transforms/base.py
+  Logic/transforms/flow.py
   Logic/transforms/grids.py
   Logic/transforms/lddmm.py
   Logic/transforms/linear.py
