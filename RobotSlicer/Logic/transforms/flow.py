@@ -103,14 +103,14 @@ def _neighbours(xs: np.ndarray, cs: np.ndarray, starts: np.ndarray, reaches: np.
 
 def _block_kernel(d2: torch.Tensor, counts: np.ndarray, weights: list[tuple[float, ...]],
                   kernel: MultiGaussianKernel, plan: tuple[float, tuple[int, ...]] | None) -> list[torch.Tensor]:
-    """For each coefficient set ``b`` of ``weights``: ``sum_s b_s exp(-d2 / (2 sigma_s^2))`` restricted to the
-    first ``counts[s]`` rows for scale ``s``, on the (n, B) squared distances ``d2`` (rows: centres by distance;
-    overwritten); the module docstring's arithmetic."""
+    """For each coefficient set ``b`` of ``weights``: ``sum_s b_s exp(-d^2 / (2 sigma_s^2))`` restricted to the
+    first ``counts[s]`` rows for scale ``s``, from the (n, B) ``d2`` of :func:`_exponents` (rows: centres by
+    distance; overwritten); the module docstring's arithmetic."""
     if plan is None:
         terms = [torch.exp(d2[:n] * (-0.5 / (s * s))) for s, n in zip(kernel.sigmas, counts, strict=True)]
     else:
-        sigma0, powers = plan
-        squares = [torch.exp(d2.mul_(-0.5 / (sigma0 * sigma0)))]  # squares[j] = u^(2^j), on the rows needing it
+        powers = plan[1]
+        squares = [torch.exp(d2)]  # squares[j] = u^(2^j), on the rows that need it
         for level in range(1, max(powers).bit_length()):
             rows = max((int(n) for m, n in zip(powers, counts, strict=True) if m >> level), default=0)
             squares.append(squares[-1][:rows].square())
@@ -151,9 +151,20 @@ def _kernel_blocks(x: torch.Tensor, q: torch.Tensor, kernel: MultiGaussianKernel
         near_t = torch.as_tensor(near, device=q.device)
         xl = xs[start:stop] - origin
         cl = qd[near_t] - origin
-        d2 = torch.addmm((xl * xl).sum(1)[None, :], cl, xl.T, alpha=-2.0).add_((cl * cl).sum(1)[:, None])
         sets = weights if start < blocks.split else weights[:extra]
-        yield start, stop, near_t, xl, cl, _block_kernel(d2.clamp_(min=0.0).to(dtype), counts, sets, kernel, plan)
+        yield start, stop, near_t, xl, cl, _block_kernel(_exponents(xl, cl, plan, dtype), counts, sets, kernel, plan)
+
+
+def _exponents(xl: torch.Tensor, cl: torch.Tensor, plan: tuple[float, tuple[int, ...]] | None,
+               dtype: torch.dtype) -> torch.Tensor:
+    """The (centres, points) squared distances ``|c - x|^2`` of a block from one float64 product of the rows
+    ``(c, |c|^2, 1)`` and the columns ``(-2 x, 1, |x|^2)`` (local coordinates), in ``dtype``; with a power
+    ``plan``, already times ``-1 / (2 sigma_0^2)`` (the exponent of ``u``)."""
+    scale = 1.0 if plan is None else -0.5 / (plan[0] * plan[0])
+    rows = torch.cat([cl, (cl * cl).sum(1, keepdim=True), torch.ones_like(cl[:, :1])], dim=1)
+    columns = torch.cat([xl.T * (-2.0 * scale), torch.full_like(xl[:, :1].T, scale), (xl * xl).sum(1)[None] * scale])
+    out = (rows @ columns).to(dtype)
+    return out.clamp_(min=0.0) if plan is None else out.clamp_(max=0.0)
 
 
 class _FlushDenormals:
