@@ -252,8 +252,10 @@ def test_training_continues_from_a_weights_record(tmp_path: Path, shared):
         train(replace(config(init=init, start_step=2), network=other.to_dict()), tmp_path / "bad")
 
 
-def test_train_command_refuses_bad_input(tmp_path: Path, capsys):
+def test_train_command_refuses_bad_input(tmp_path: Path, capsys, monkeypatch):
     from RobotSlicer.Logic.app.cli import main
+
+    monkeypatch.delenv("ROBOTSLICER_SHARED", raising=False)  # a shared folder the command would check first
 
     assert main(["train", "--out", str(tmp_path / "run"), "--resume"]) == 2
     assert "--resume: no checkpoint" in capsys.readouterr().err
