@@ -205,34 +205,47 @@ def spatial_blocks(points: np.ndarray, size: int) -> Iterator[tuple[np.ndarray, 
         yield rows, centre, float(np.sqrt(((points[rows] - centre) ** 2).sum(1).max()))
 
 
+#: Blocks whose box-to-centre distances :func:`block_neighbours` computes at once (bounds a (chunk, C, 3) array).
+_DISTANCE_PAIRS = 1 << 22
+
+
+def block_neighbours(xs: np.ndarray, cs: np.ndarray, starts: np.ndarray, reaches: np.ndarray
+                     ) -> Iterator[tuple[int, int, np.ndarray, np.ndarray, np.ndarray]]:
+    """For each block ``xs[start:stop]`` of the (N, 3) float64 points (``starts``: the first row of each block;
+    ``stop``: the next start, or N): ``(start, stop, o, near, counts)`` with ``o`` the centre of its bounding box,
+    ``near`` the centres ``cs`` within ``max(reaches)`` of that box sorted by that distance (stable), and
+    ``counts[s]`` how many of them lie within ``reaches[s]`` of it (every other centre is farther than
+    ``reaches[s]`` from every point of the block). A centre's distance to a box is the norm of its per-axis gaps
+    ``max(lo - c, 0) + max(c - hi, 0)``; the distances are computed for chunks of blocks at once."""
+    lo = torch.as_tensor(np.minimum.reduceat(xs, starts, axis=0))
+    hi = torch.as_tensor(np.maximum.reduceat(xs, starts, axis=0))
+    centres = torch.as_tensor(cs)[None]
+    radius = torch.as_tensor(np.asarray(reaches, dtype=np.float64))
+    stops = np.append(starts[1:], len(xs))
+    step = max(1, _DISTANCE_PAIRS // max(1, 3 * len(cs)))
+    for first in range(0, len(starts), step):
+        low, high = lo[first:first + step, None], hi[first:first + step, None]
+        gap = (low - centres).clamp_(min=0.0) + (centres - high).clamp_(min=0.0)
+        distance, by_distance = gap.square_().sum(-1).sqrt_().sort(dim=1, stable=True)
+        within = torch.searchsorted(distance, radius.expand(len(distance), -1).contiguous(), right=True).numpy()
+        order = by_distance.numpy()
+        for row in range(len(distance)):
+            yield (int(starts[first + row]), int(stops[first + row]), ((low[row, 0] + high[row, 0]) / 2).numpy(),
+                   order[row, :within[row].max(initial=0)], within[row])
+
+
 def _truncated_neighbours(x: torch.Tensor, c: torch.Tensor, reaches: np.ndarray
                           ) -> tuple[np.ndarray, list[tuple[int, int, np.ndarray, np.ndarray, np.ndarray]]]:
     """Blocks of ``TRUNCATED_BLOCK`` consecutive points of ``x`` in k-d tree leaf order (the order of
-    :func:`spatial_blocks`): returns ``(order, blocks)`` with, for each block ``order[start:stop]``, ``(start, stop,
-    o, near, counts)``: ``o`` the centre of its bounding box, ``near`` the centres ``c_j`` within ``max(reaches)``
-    of that box sorted by that distance, and ``counts[s]`` how many of them lie within ``reaches[s]`` of it (every
-    other centre is farther than ``reaches[s]`` from every point of the block). Recomputed at each call: the
-    centres move during a shooting. Box-to-centre distances are computed for chunks of blocks at once."""
+    :func:`spatial_blocks`) and their neighbouring centres ``c``: ``(order, blocks)``, each block
+    ``order[start:stop]`` with the ``(start, stop, o, near, counts)`` of :func:`block_neighbours`. Recomputed at
+    each call: the centres move during a shooting."""
     from scipy.spatial import cKDTree
 
     xs = x.detach().cpu().double().numpy()
-    cs = c.detach().cpu().double().numpy()
     order = cKDTree(xs, leafsize=64).indices
     starts = np.arange(0, len(order), TRUNCATED_BLOCK)
-    lo = np.minimum.reduceat(xs[order], starts, axis=0)
-    hi = np.maximum.reduceat(xs[order], starts, axis=0)
-    blocks = []
-    chunk = max(1, (1 << 22) // max(1, 3 * len(cs)))
-    for b0 in range(0, len(starts), chunk):
-        box_lo, box_hi = lo[b0:b0 + chunk, None, :], hi[b0:b0 + chunk, None, :]
-        distance = np.sqrt((np.maximum(np.maximum(box_lo - cs[None], cs[None] - box_hi), 0.0) ** 2).sum(-1))
-        counts = (distance[:, :, None] <= reaches).sum(1)
-        by_distance = np.argsort(distance, axis=1, kind="stable")
-        for k, b in enumerate(range(b0, min(b0 + chunk, len(starts)))):
-            stop = min(int(starts[b]) + TRUNCATED_BLOCK, len(order))
-            blocks.append((int(starts[b]), stop, (lo[b] + hi[b]) / 2, by_distance[k, :counts[k].max(initial=0)],
-                           counts[k]))
-    return order, blocks
+    return order, list(block_neighbours(xs[order], c.detach().cpu().double().numpy(), starts, reaches))
 
 
 #: With gradients, :func:`truncated_gaussian_sum` keeps its kernel blocks for the backward pass (instead of

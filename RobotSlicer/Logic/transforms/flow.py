@@ -35,15 +35,13 @@ import numpy as np
 import torch
 from scipy.spatial import cKDTree
 
-from ..backends import TRUNCATION_SIGMAS
+from ..backends import TRUNCATION_SIGMAS, block_neighbours
 from ..kernels import MultiGaussianKernel
 
 #: Points per block of :func:`velocity`.
 BLOCK = 512
 #: Largest exponent ``m_s`` computed by repeated squaring (else one exponential per scale).
 MAX_POWER = 64
-#: Blocks whose box-to-centre distances are computed at once (bounds a (chunk, C) array).
-_DISTANCE_PAIRS = 1 << 22
 
 
 def power_plan(kernel: MultiGaussianKernel) -> tuple[float, tuple[int, ...]] | None:
@@ -75,30 +73,6 @@ class PointBlocks:
         self.order = torch.as_tensor(order, device=points.device)
         self.starts = np.concatenate(starts) if starts else np.zeros(0, np.int64)
         self.split = int(split)
-
-
-def _neighbours(xs: np.ndarray, cs: np.ndarray, starts: np.ndarray, reaches: np.ndarray
-                ) -> Iterator[tuple[int, int, np.ndarray, np.ndarray, np.ndarray]]:
-    """For each block ``xs[start:stop]`` (points in block order; ``stop``: the next start, or N): ``(start, stop,
-    o, near, counts)`` with ``o`` the centre of its box, ``near`` the centres within ``max(reaches)`` of the box
-    sorted by that distance and ``counts[s]`` how many of them lie within ``reaches[s]`` (a binary search in the
-    sorted distances). A centre's distance to a box is the norm of its per-axis gaps
-    ``max(lo - c, 0) + max(c - hi, 0)``."""
-    lo = torch.as_tensor(np.minimum.reduceat(xs, starts, axis=0))
-    hi = torch.as_tensor(np.maximum.reduceat(xs, starts, axis=0))
-    centres = torch.as_tensor(cs)[None]
-    radius = torch.as_tensor(np.asarray(reaches, dtype=np.float64))
-    stops = np.append(starts[1:], len(xs))
-    step = max(1, _DISTANCE_PAIRS // max(1, 3 * len(cs)))
-    for first in range(0, len(starts), step):
-        low, high = lo[first:first + step, None], hi[first:first + step, None]
-        gap = (low - centres).clamp_(min=0.0) + (centres - high).clamp_(min=0.0)
-        distance, by_distance = gap.square_().sum(-1).sqrt_().sort(dim=1, stable=True)
-        within = torch.searchsorted(distance, radius.expand(len(distance), -1).contiguous(), right=True).numpy()
-        order = by_distance.numpy()
-        for row in range(len(distance)):
-            yield (int(starts[first + row]), int(stops[first + row]), ((low[row, 0] + high[row, 0]) / 2).numpy(),
-                   order[row, :within[row].max(initial=0)], within[row])
 
 
 def _block_kernel(d2: torch.Tensor, counts: np.ndarray, weights: list[tuple[float, ...]],
@@ -144,7 +118,7 @@ def _kernel_blocks(x: torch.Tensor, q: torch.Tensor, kernel: MultiGaussianKernel
     plan = power_plan(kernel)
     xs = x.detach()[blocks.order].double()
     qd = q.detach().double()
-    for start, stop, o, near, counts in _neighbours(xs.cpu().numpy(), qd.cpu().numpy(), blocks.starts, reaches):
+    for start, stop, o, near, counts in block_neighbours(xs.cpu().numpy(), qd.cpu().numpy(), blocks.starts, reaches):
         if near.size == 0:
             continue
         origin = torch.as_tensor(o, dtype=torch.float64, device=x.device)
