@@ -211,7 +211,7 @@ def test_training_resumes_exactly(tmp_path: Path, shared):
     assert len((tmp_path / "b" / "log.jsonl").read_text().splitlines()) == 2
 
 
-def test_training_continues_from_a_weights_record(tmp_path: Path, shared):
+def test_training_continues_from_a_weights_record(tmp_path: Path, shared, monkeypatch):
     """A run started from exported weights (``init``) begins with exactly those weights and counts its steps on
     from the record's step, so that it trains on pairs the first run never drew."""
     from RobotSlicer.Logic.drobot.training import train
@@ -235,11 +235,9 @@ def test_training_continues_from_a_weights_record(tmp_path: Path, shared):
 
     init = str(tmp_path / "w" / "tiny.json")
     start = load_network(init, expected=TINY)[0].state_dict()
-    training.make_pair = spy
-    try:
-        run = train(config(init=init, start_step=2), tmp_path / "second")
-    finally:
-        training.make_pair = real_make_pair
+    monkeypatch.setattr(training, "make_pair", spy)
+    run = train(config(init=init, start_step=2), tmp_path / "second")
+    monkeypatch.undo()
     assert [h["step"] for h in run["history"]] == [4]
     assert [s for s in seeds if s < drobot_data.VALIDATION_SEED_BASE] == [2, 3]
     second = torch.load(tmp_path / "second" / "last.pt", weights_only=True)["model"]
