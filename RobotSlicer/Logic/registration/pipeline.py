@@ -8,7 +8,8 @@ every RobOT matching, and the building blocks the methods share -- :meth:`Run.ma
 warped moving points), :meth:`Run.linear` (rigid / affine models re-matched until they settle),
 :meth:`Run.passes` (one matching + fit per reach, composed), :meth:`Run.lddmm` (coarse-to-fine momentum fits) and
 :meth:`Run.smooth` (the paper's post-processing: a matching at ``smoothing_reach`` = 10 mm smoothed by the
-vessel-preserving anisotropic spline, composed with the transform; the paper applies it twice).
+vessel-preserving anisotropic spline, composed with the transform; the paper applies it twice) and
+:meth:`Run.density` (density alignment from a start transform and its corrections: ``density``).
 
 **Why unbalanced refinements.** Balanced OT moves all the mass of one cloud onto the other, so any difference in the
 clouds' mass *distribution* becomes displacement. Two CT extractions never carry the same mass where the lung
@@ -257,6 +258,28 @@ class Run:
 
         return self.passes(transform, "smoothing", (opts.smoothing_reach,) * n, fit)
 
+    def density(self, start: Transform) -> Transform:
+        """The density refinement of ``start`` (any transform of the moving space: the affine pre-alignment of
+        ``density``): the velocity fit of
+        :func:`~.density.fit_density`, ``phi = exp(v) o start`` (options ``density``; its inverse
+        ``start^{-1} o exp(-v)``), then ``density.smoothing_passes`` rounds of sampled post-processing, then one
+        RobOT + lung-kernel spline pass per reach of ``density.spline_reaches``, every correction stored as the
+        exponential of its sampled field (:func:`~RobotSlicer.Logic.transforms.velocity.sampled_velocity`, prior
+        ``post_prior``). Timed as ``density`` (the fit), ``matching`` and ``fit``; each level of the fit is logged
+        in :attr:`matchings` (``density sigma ...``)."""
+        options = self.options
+        start_time = time.perf_counter()
+        self.progress("density alignment")
+        log: list[dict] = []
+        phi = fit_density(self.x, self.y, self.alpha, self.beta, start=start, options=options.density, log=log)
+        self.timed("density", start_time)
+        self.matchings.extend({"stage": f"density sigma {lvl['sigma_mm']:g}", **lvl} for lvl in log)
+        phi = self.smooth(phi, options.density.smoothing_passes, options.post_centres, sampled=True,
+                          prior=options.post_prior)
+        return self.passes(phi, "spline", options.density.spline_reaches,
+                           lambda x, v, w: sampled_velocity(fit_spline(x, v, w, kernel=options.kernel), x,
+                                                            options.post_prior))
+
 
 def prealign_affine(run: Run, moving: VesselCloud, fixed: VesselCloud, blur: float | None) -> Transform:
     """The affine RobOT pre-alignment of the ``density`` and ``drobot-*`` methods on ``prealign_points``
@@ -367,28 +390,17 @@ class SrobotLddmm(Method):
 
 
 class Density(Method):
-    """``density``: :func:`prealign_affine`, density alignment (:func:`~.density.fit_density`), then
-    ``density.smoothing_passes`` rounds of sampled post-processing, then one RobOT + lung-kernel spline pass per
-    reach of ``density.spline_reaches``; every correction after the density fit is stored as the exponential of its
-    sampled field (:func:`~RobotSlicer.Logic.transforms.velocity.sampled_velocity`), so phi stays a diffeomorphism."""
+    """``density``: :func:`prealign_affine`, then its density refinement (:meth:`Run.density`): density alignment
+    (:func:`~.density.fit_density`), ``density.smoothing_passes`` rounds of sampled post-processing, one RobOT +
+    lung-kernel spline pass per reach of ``density.spline_reaches``; every correction after the density fit is stored
+    as the exponential of its sampled field (:func:`~RobotSlicer.Logic.transforms.velocity.sampled_velocity`), so phi
+    stays a diffeomorphism."""
 
     name = "density"
     smooth = True
 
     def transform(self, run: Run, moving: VesselCloud, fixed: VesselCloud, blur: float | None) -> Transform:
-        options = run.options
-        prealign = prealign_affine(run, moving, fixed, blur)
-        start = time.perf_counter()
-        run.progress("density alignment")
-        log: list[dict] = []
-        phi = fit_density(run.x, run.y, run.alpha, run.beta, start=prealign, options=options.density, log=log)
-        run.timed("density", start)
-        run.matchings.extend({"stage": f"density sigma {lvl['sigma_mm']:g}", **lvl} for lvl in log)
-        phi = run.smooth(phi, options.density.smoothing_passes, options.post_centres, sampled=True,
-                         prior=options.post_prior)
-        return run.passes(phi, "spline", options.density.spline_reaches,
-                          lambda x, v, w: sampled_velocity(fit_spline(x, v, w, kernel=options.kernel), x,
-                                                           options.post_prior))
+        return run.density(prealign_affine(run, moving, fixed, blur))
 
 
 class Drobot(Method):
