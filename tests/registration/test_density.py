@@ -158,6 +158,44 @@ def test_fit_density_recovers_a_smooth_deformation_of_a_vessel_tree():
     assert q["inverse_consistency_p95_mm"] < 0.2  # phi^-1 = A^-1 o exp(-v)
 
 
+def test_fit_density_from_a_non_affine_start_and_its_inverse():
+    """``start`` a deformation (an affine, then the exponential of a bump velocity: what D-RobOT's network map is
+    to ``drobot.refine = "density"``): the fit goes on from it (``phi = exp(v) o start``), lowers the error left by
+    the start, and ``phi^{-1} = start^{-1} o exp(-v)`` undoes it -- through the start's own inverse, the stored one
+    without iteration and the iterated one."""
+    from RobotSlicer.Logic.transforms import AffineTransform
+    from RobotSlicer.Logic.transforms.velocity import velocity_transform
+
+    rng = np.random.default_rng(4)
+    pts = TREE.points
+    centre = pts.mean(0)
+    motion = lambda p: bump(p, centre + np.array([-15.0, 5.0, 10.0]), np.array([4.0, 7.0, -9.0]))  # noqa: E731
+    moving = pts[rng.choice(len(pts), len(pts) * 3 // 4, replace=False)]
+    fixed = motion(pts[rng.choice(len(pts), len(pts) * 3 // 4, replace=False)])
+    check = pts[rng.choice(len(pts), 300, replace=False)]
+    # the start: a small affine, then half of a different bump as a velocity on a 6 mm grid (non-affine)
+    affine = AffineTransform(np.eye(3) * 1.01, [0.5, -0.5, 0.3])
+    grid = Grid(moving.min(0) - 20.0, moving.max(0) + 20.0, 6.0)
+    nodes = grid.nodes(torch.float64, torch.device("cpu")).reshape(-1, 3).numpy()
+    field = bump(nodes, centre + np.array([10.0, -5.0, 0.0]), np.array([0.0, 3.0, -4.0]), 35.0) - nodes
+    start = affine.then(velocity_transform(torch.as_tensor(field.T.reshape(3, *grid.shape)).float(), grid))
+    assert np.abs(start.transform_points(check) - affine.transform_points(check)).max() > 2.0  # not affine
+    phi = fit_density(torch.as_tensor(moving), torch.as_tensor(fixed), start=start, options=FAST)
+    assert phi.start is start
+    before = np.linalg.norm(start.transform_points(check) - motion(check), axis=1).mean()
+    after = np.linalg.norm(phi.transform_points(check) - motion(check), axis=1).mean()
+    assert before > 3.0 and after < 0.4 * before, (before, after)
+    image = torch.as_tensor(phi.transform_points(check))
+    with torch.no_grad():
+        stored = phi._approximate_inverse(image).numpy()  # start^{-1}(z + u'(z)): no fixed-point iteration
+    assert np.abs(stored - check).max() < 0.3
+    back, residual = phi.inverse_with_residual(phi.transform_points(check))
+    np.testing.assert_allclose(back, check, atol=0.02)
+    assert residual.max() < 0.01
+    forward = phi.transform_points(phi.inverse_points(motion(check)))  # phi o phi^{-1} = id on fixed points
+    np.testing.assert_allclose(forward, motion(check), atol=0.02)
+
+
 def test_density_transform_through_an_itk_field_read_by_simpleitk(tmp_path):
     """The written field maps phi(x) back to x in SimpleITK (resampling convention): sign and axes are right."""
     grid = Grid(np.array([-50.0, -50.0, -50.0]), np.array([50.0, 50.0, 50.0]), 5.0)

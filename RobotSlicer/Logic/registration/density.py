@@ -7,7 +7,8 @@ Gaussian of width ``sigma`` mm::
     D_f = G_sigma * sum_j beta_j delta_{y_j},        D_m(phi) = G_sigma * sum_i alpha_i delta_{phi(x_i)}
 
 ``D_m`` is the push-forward of the moving measure, so mass is conserved however the lung expands (no Jacobian
-factor is needed). The map is ``phi = exp(v) o A``: an affine start ``A`` (the RobOT affine pre-alignment), then
+factor is needed). The map is ``phi = exp(v) o A``: a start ``A`` (the RobOT affine pre-alignment for the
+``density`` method; any invertible transform, e.g. D-RobOT's network map after it), then
 the exponential of a stationary velocity field ``v`` on a control grid of spacing ``h`` mm, integrated by scaling
 and squaring (:func:`~RobotSlicer.Logic.transforms.velocity.exponential`: ``u_0 = v / 2^K``,
 ``u_{k+1} = u_k + u_k o (id + u_k)``, trilinear interpolation), so ``exp(v)`` is a diffeomorphism whenever
@@ -148,7 +149,7 @@ def fit_density(x: torch.Tensor, y: torch.Tensor, alpha: torch.Tensor | None = N
     alpha, beta : (N,), (M,) tensors, optional
         Non-negative point masses, normalised to sum 1 (None: uniform).
     start : Transform, optional
-        The affine start ``A`` (None: identity).
+        The start ``A`` (None: identity): affine or not; ``phi^{-1}`` uses its inverse ``A^{-1}``.
     options : DensityOptions, optional
         The coarse-to-fine levels and the optimiser.
     log : list, optional
