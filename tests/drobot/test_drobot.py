@@ -155,7 +155,7 @@ def test_drobot_methods_register_small_clouds(vessel_subset):
     source, target = vessel_subset
     landmarks = source.points[::15]
     before = np.linalg.norm(landmarks - target.points[::15], axis=1).mean()
-    opts = RegistrationOptions(drobot=DrobotOptions(smoothing_passes=1))
+    opts = RegistrationOptions(drobot=DrobotOptions(smoothing_passes=1, refine=None))
     result = register(source, target, "drobot-spline", opts)
     assert isinstance(result.transform, Transform)
     warped = result.transform.transform_points(landmarks)
@@ -170,6 +170,38 @@ def test_drobot_methods_register_small_clouds(vessel_subset):
 
     dense = dense_view(result.transform).transform_points(landmarks)  # what fields and Jacobian maps evaluate
     assert np.linalg.norm(dense - warped, axis=1).mean() < 0.5
+
+
+def test_density_refinement_goes_on_from_the_network_map(vessel_subset):
+    """``drobot.refine = "density"`` (the default): the density fit starts from the network's map ``N o A`` (the
+    composed start of its grid transform), lowers its density loss at every level, ends closer to the target than
+    the paper's post-processing alone (``refine = None``) on the same pair, and phi^{-1} o phi = id."""
+    from RobotSlicer.Logic.registration import DensityMethodOptions
+    from RobotSlicer.Logic.registration.density import DensityLevel
+    from RobotSlicer.Logic.registration.pipeline import RegistrationOptions, register
+
+    source, target = vessel_subset
+    check, truth = source.points[::10], target.points[::10]
+    density = DensityMethodOptions(levels=(DensityLevel(8.0, 10.0, 24.0, 30), DensityLevel(5.0, 10.0, 16.0, 30)),
+                                   min_voxel=4.0, spline_reaches=(10.0,))
+    base = RegistrationOptions(density=density, prealign_points=1500, post_centres=1500)
+    paper = register(source, target, "drobot-spline", replace(base, drobot=DrobotOptions(refine=None)))
+    refined = register(source, target, "drobot-spline", base)
+    assert refined.options.drobot.refine == "density"
+    stages = [m["stage"] for m in refined.matchings]
+    assert stages[-2:] == ["smoothing 1", "spline 1"], stages
+    levels = [m for m in refined.matchings if m["stage"].startswith("density sigma")]
+    assert len(levels) == 2 and all(m["loss_last"] < m["loss_first"] for m in levels)
+    assert {"network", "density"} <= set(refined.timings_s)
+    factors = refined.transform.transforms
+    assert [type(f).__name__ for f in factors] == ["GridTransform"] * 3, factors  # density fit, smoothing, spline
+    start = factors[0].start  # exp(v) o N o A: the network's map is the fit's start
+    assert [type(t).__name__ for t in start.transforms] == ["AffineTransform", "GridTransform"]
+    error = {name: np.linalg.norm(r.transform.transform_points(check) - truth, axis=1).mean()
+             for name, r in (("paper", paper), ("refined", refined))}
+    assert error["refined"] < 0.8 * error["paper"], error
+    back = refined.transform.inverse_points(refined.transform.transform_points(check))
+    np.testing.assert_allclose(back, check, atol=0.05)
 
 
 def test_lddmm_deformation_model_is_a_diffeomorphism_of_the_prediction(tiny_pair):

@@ -52,6 +52,9 @@ def test_a_bare_fit_options_object_takes_the_methods_defaults_for_the_rest():
     (lambda: DensityMethodOptions(smoothing_passes=-1), "smoothing_passes"),
     (lambda: DensityMethodOptions(spline_reaches=[10.0]), "spline_reaches"),
     (lambda: DrobotOptions(smoothing_passes=False), "smoothing_passes"),
+    (lambda: DrobotOptions(refine="spline"), "refine"),
+    (lambda: DrobotOptions(refine="none"), "refine"),
+    (lambda: DrobotOptions(refine=1), "refine"),
 ])
 def test_bad_values_are_refused_naming_the_parameter(build, parameter):
     with pytest.raises(InputError) as info:
@@ -63,10 +66,10 @@ def test_the_plain_form_is_json_and_rebuilds_the_same_options():
     opts = RegistrationOptions(blur=1.5, reach=None, spline_reaches=(20.0, None), max_points=30000,
                                lddmm=LddmmOptions(control=500, reaches=(10.0,)),
                                density=DensityMethodOptions(spline_reaches=(5.0,)),
-                               drobot=DrobotOptions(smoothing_passes=1))
+                               drobot=DrobotOptions(smoothing_passes=1, refine=None))
     plain = json.loads(json.dumps(to_plain(opts)))
     assert plain["lddmm"]["control"] == 500 and plain["density"]["spline_reaches"] == [5.0]
-    assert plain["spline_reaches"] == [20.0, None]
+    assert plain["spline_reaches"] == [20.0, None] and plain["drobot"]["refine"] is None
     assert {f.name for f in dataclasses.fields(RegistrationOptions)} == set(plain)
     rebuilt = merged(RegistrationOptions(), plain, "registration")
     assert rebuilt == opts
@@ -80,3 +83,16 @@ def test_the_plain_form_is_json_and_rebuilds_the_same_options():
 def test_former_flat_names_are_refused_with_their_new_name(old, new):
     with pytest.raises(InputError, match=f"registration.{old}: renamed; use registration.{new}"):
         merged(RegistrationOptions(), {old: 1}, "registration")
+
+
+def test_drobot_refine_through_the_config_layers():
+    """``registration.drobot.refine``: ``"density"`` by default, ``null`` in a config file turns it off, and a bad
+    value is refused naming ``registration.drobot.refine``."""
+    assert RegistrationOptions().drobot.refine == "density"
+    off = merged(RegistrationOptions(), {"drobot": {"refine": None}}, "registration")
+    assert off.drobot.refine is None and off.drobot.smoothing_passes == DrobotOptions().smoothing_passes
+    back = merged(off, {"drobot": {"refine": "density"}}, "registration")
+    assert back == RegistrationOptions()
+    with pytest.raises(InputError) as info:
+        merged(RegistrationOptions(), {"drobot": {"refine": "lddmm"}}, "registration")
+    assert info.value.parameter == "registration.drobot.refine" and "'lddmm'" in str(info.value)

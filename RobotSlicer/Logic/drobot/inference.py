@@ -1,4 +1,4 @@
-r"""A trained D-RobOT network as a transform (step 2 of D-RobOT, between the RobOT pre-alignment and post-processing).
+r"""A trained D-RobOT network as a transform (step 2 of D-RobOT, between the RobOT pre-alignment and step 3).
 
 :func:`deep_transform` samples ``levels[0]`` points of each (pre-aligned) cloud (:func:`sample_cloud`), runs the
 network in eval mode and turns its output into a :class:`~RobotSlicer.Logic.transforms.Transform` of the moving space
@@ -112,14 +112,21 @@ def _cached_network(record: str, device: str) -> DrobotNet:
 
 
 def drobot_deform(run: Run, prealign: Transform | None, moving: VesselCloud, fixed: VesselCloud,
-                  deformation: str, passes: int | None = None) -> Transform:
-    """Steps 2 and 3 of D-RobOT after ``prealign`` (None: the identity): the network (``drobot.weights``) with
-    ``deformation`` on the pre-aligned moving cloud and the fixed cloud, then ``passes`` (default
-    ``drobot.smoothing_passes``) rounds of RobOT + anisotropic spline post-processing (``smoothing_reach``,
-    ``s_local``; splines on ``post_centres`` matched points). The ``spline`` model and every
-    post-processing spline are stored as the exponential of their sampled field with the zero-displacement prior
-    ``post_prior`` (:func:`~RobotSlicer.Logic.transforms.velocity.sampled_velocity`), as ``density``
-    stores its corrections: a diffeomorphism, where the exact spline of the network's control points can fold."""
+                  deformation: str, post: bool = True) -> Transform:
+    """Steps 2 and 3 of D-RobOT after ``prealign`` ``A`` (None: the identity). Step 2: the network
+    (``drobot.weights``) with ``deformation`` on the pre-aligned moving cloud and the fixed cloud, its map ``N``
+    composed after ``A``. Step 3 (skipped when ``post`` is False: ``N o A`` itself), by ``drobot.refine``:
+
+    - ``"density"``: the density refinement of ``N o A`` (:meth:`~RobotSlicer.Logic.registration.pipeline.Run.density`:
+      ``exp(v) o N o A`` fitted by :func:`~RobotSlicer.Logic.registration.density.fit_density`, then the ``density``
+      method's post-processing and spline corrections);
+    - None: ``drobot.smoothing_passes`` rounds of RobOT + anisotropic spline post-processing (``smoothing_reach``,
+      ``s_local``; splines on ``post_centres`` matched points), the paper's step 3.
+
+    The ``spline`` model and every post-processing spline are stored as the exponential of their sampled field with
+    the zero-displacement prior ``post_prior`` (:func:`~RobotSlicer.Logic.transforms.velocity.sampled_velocity`),
+    as ``density`` stores its corrections: a diffeomorphism, where the exact spline of the network's control points
+    can fold."""
     opts = run.options
     start = time.perf_counter()
     run.progress(f"D-RobOT network ({deformation})")
@@ -134,7 +141,11 @@ def drobot_deform(run: Run, prealign: Transform | None, moving: VesselCloud, fix
         deep = sampled_velocity(deep, torch.as_tensor(aligned), opts.post_prior)
     run.timed("network", start)
     transform = deep if prealign is None else prealign.then(deep)
-    n = opts.drobot.smoothing_passes if passes is None else passes
+    if not post:
+        return transform
+    if opts.drobot.refine == "density":
+        return run.density(transform)
+    n = opts.drobot.smoothing_passes
     if not n:
         return transform
     return run.smooth(transform, n, opts.post_centres, sampled=True, prior=opts.post_prior)

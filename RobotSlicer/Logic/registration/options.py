@@ -85,16 +85,32 @@ class DensityMethodOptions(DensityOptions):
         _check_reaches(self.spline_reaches, "spline_reaches")
 
 
+#: The refinements of ``drobot.refine`` between the D-RobOT network and the end of the method (besides None).
+DROBOT_REFINEMENTS = ("density",)
+
+
 @dataclass(frozen=True)
 class DrobotOptions:
     """``drobot-*``: ``weights``, the D-RobOT weights record (:mod:`~RobotSlicer.Logic.drobot.weights`; None: the
-    shipped one), and ``smoothing_passes``, the rounds of sampled post-processing after the network (the paper: 2)."""
+    shipped one), and step 3, what follows the network's map ``N o A`` (``A`` the affine pre-alignment):
+
+    - ``refine = "density"`` (the default): the ``density`` method's refinement from ``N o A`` instead of from ``A``
+      (:meth:`~.pipeline.Run.density`): ``phi = exp(v) o N o A`` with ``v`` fitted by
+      :func:`~.density.fit_density` (the options ``registration.density``), then the corrections of
+      ``density.smoothing_passes`` and ``density.spline_reaches``; ``smoothing_passes`` is not used;
+    - ``refine = None``: the paper's post-processing alone, ``smoothing_passes`` rounds of sampled RobOT +
+      anisotropic spline corrections after ``N o A`` (the paper: 2).
+    """
 
     weights: str | None = None
     smoothing_passes: int = 2
+    refine: str | None = "density"
 
     def __post_init__(self) -> None:
         _check_count(self.smoothing_passes, "smoothing_passes", minimum=0)
+        if self.refine is not None and (not isinstance(self.refine, str) or self.refine not in DROBOT_REFINEMENTS):
+            raise InputError(f"refine: expected None (JSON null) or one of {DROBOT_REFINEMENTS}, "
+                             f"got {self.refine!r}")
 
 
 @dataclass

@@ -9,7 +9,7 @@ warped moving points), :meth:`Run.linear` (rigid / affine models re-matched unti
 :meth:`Run.passes` (one matching + fit per reach, composed), :meth:`Run.lddmm` (coarse-to-fine momentum fits) and
 :meth:`Run.smooth` (the paper's post-processing: a matching at ``smoothing_reach`` = 10 mm smoothed by the
 vessel-preserving anisotropic spline, composed with the transform; the paper applies it twice) and
-:meth:`Run.density` (density alignment from a start transform and its corrections: ``density``).
+:meth:`Run.density` (density alignment from a start transform and its corrections: ``density``, ``drobot-*``).
 
 **Why unbalanced refinements.** Balanced OT moves all the mass of one cloud onto the other, so any difference in the
 clouds' mass *distribution* becomes displacement. Two CT extractions never carry the same mass where the lung
@@ -260,7 +260,7 @@ class Run:
 
     def density(self, start: Transform) -> Transform:
         """The density refinement of ``start`` (any transform of the moving space: the affine pre-alignment of
-        ``density``): the velocity fit of
+        ``density``, or the network's map of ``drobot-*`` with ``drobot.refine = "density"``): the velocity fit of
         :func:`~.density.fit_density`, ``phi = exp(v) o start`` (options ``density``; its inverse
         ``start^{-1} o exp(-v)``), then ``density.smoothing_passes`` rounds of sampled post-processing, then one
         RobOT + lung-kernel spline pass per reach of ``density.spline_reaches``, every correction stored as the
@@ -405,8 +405,10 @@ class Density(Method):
 
 class Drobot(Method):
     """``drobot-<model>``: D-RobOT with the deformation model ``raw``, ``spline`` or ``lddmm``:
-    :func:`prealign_affine` (step 1), then the network and the post-processing
-    (:func:`~RobotSlicer.Logic.drobot.inference.drobot_deform`, steps 2 and 3)."""
+    :func:`prealign_affine` (step 1), then the network and step 3
+    (:func:`~RobotSlicer.Logic.drobot.inference.drobot_deform`): with ``drobot.refine = "density"`` (the default)
+    the density refinement of the network's map (:meth:`Run.density`), with ``refine = None`` the paper's
+    ``drobot.smoothing_passes`` rounds of post-processing."""
 
     def __init__(self, model: str) -> None:
         self.model = model
