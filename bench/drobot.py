@@ -13,10 +13,13 @@ Datasets (``--datasets``):
 
 Rows, for each dataset, all with the ``lung`` preset's registration options and the shipped weights:
 ``affine`` (the D-RobOT pre-alignment alone), ``affine + post`` (pre-alignment and the two post-processing
-passes, no network: what the network adds is the difference to the ``drobot-*`` rows), ``net spline`` without
-pre-alignment, ``affine + net {raw, spline, lddmm}`` without post-processing, the three ``drobot-*`` methods
-(pre-alignment, network, post-processing x 2; the methods of ``robotslicer register``), and ``srobot-spline``
-(``--no-srobot`` skips it). One pre-alignment per pair is shared by the rows that use it; each row's time adds the
+passes, no network: what the network adds is the difference to the ``drobot-* refine=null`` rows), ``net spline``
+without pre-alignment, ``affine + net {raw, spline, lddmm}`` without step 3, the three ``drobot-*`` methods with
+``drobot.refine = null`` (pre-alignment, network, post-processing x 2: the paper's D-RobOT), ``density`` (the
+product's method: pre-alignment, density fit, its corrections), the three ``drobot-*`` methods as
+``robotslicer register`` runs them (``drobot.refine = "density"``: pre-alignment, network, the density refinement
+of the network's map; what the network adds to ``density`` is the difference to that row), and ``srobot-spline``
+(``--no-srobot`` skips it). One pre-alignment per pair is shared by the ``affine*`` rows; each row's time adds the
 pre-alignment's. Columns: mean / median / p75 / p95 TRE (mm; held-out: averaged per pair, then over pairs, and
 pooled percentiles) and the time per pair (s, this machine).
 
@@ -51,7 +54,6 @@ from RobotSlicer.Logic.app.config import build_config  # noqa: E402
 from RobotSlicer.Logic.cloud import VesselCloud  # noqa: E402
 from RobotSlicer.Logic.drobot.data import VALIDATION_SEED_BASE, DataConfig, load_shared_tree, make_pair  # noqa: E402
 from RobotSlicer.Logic.drobot.inference import drobot_deform  # noqa: E402
-from RobotSlicer.Logic.registration import DrobotOptions  # noqa: E402
 from RobotSlicer.Logic.registration.pipeline import RegistrationOptions, Run, prealign_affine, register  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -107,14 +109,21 @@ def ablation(case: tuple, options: RegistrationOptions, srobot: bool) -> list[di
     add("affine", prealign, t_pre)
     post, t = _timed(lambda: run.smooth(prealign, 2, options.post_centres, sampled=True))
     add("affine + post", post, t_pre + t)
-    deep, t = _timed(lambda: drobot_deform(run, None, moving, fixed, "spline", passes=0))
+    deep, t = _timed(lambda: drobot_deform(run, None, moving, fixed, "spline", post=False))
     add("net spline (no affine)", deep, t)
     for model in ("raw", "spline", "lddmm"):
-        deep, t = _timed(lambda model=model: drobot_deform(run, prealign, moving, fixed, model, passes=0))
+        deep, t = _timed(lambda model=model: drobot_deform(run, prealign, moving, fixed, model, post=False))
         add(f"affine + net {model}", deep, t_pre + t)
+    paper = dataclasses.replace(options, drobot=dataclasses.replace(options.drobot, refine=None))
     for model in ("raw", "spline", "lddmm"):
-        result = register(moving, fixed, f"drobot-{model}", options)
-        add(f"drobot-{model}", result.transform, result.timings_s["total"])
+        result = register(moving, fixed, f"drobot-{model}", paper)
+        add(f"drobot-{model} refine=null", result.transform, result.timings_s["total"])
+    result = register(moving, fixed, "density", options)
+    add("density", result.transform, result.timings_s["total"])
+    for model in ("raw", "spline", "lddmm"):
+        result = register(moving, fixed, f"drobot-{model}", dataclasses.replace(
+            options, drobot=dataclasses.replace(options.drobot, refine="density")))
+        add(f"drobot-{model} refine=density", result.transform, result.timings_s["total"])
     if srobot:
         result = register(moving, fixed, "srobot-spline", options)
         add("srobot-spline", result.transform, result.timings_s["total"])
@@ -146,7 +155,7 @@ def main() -> None:
     shared = Path(os.environ.get("ROBOTSLICER_SHARED", Path(__file__).resolve().parents[2] / "shared"))
     options = build_config("lung", []).registration
     if args.weights is not None:
-        options = dataclasses.replace(options, drobot=DrobotOptions(weights=args.weights))
+        options = dataclasses.replace(options, drobot=dataclasses.replace(options.drobot, weights=args.weights))
     names = [d for d in args.datasets.split(",") if d]
     unknown = set(names) - set(DATASETS)
     if unknown:
