@@ -82,9 +82,10 @@ class JobConfig:
 #: multi-Gaussian lung kernel (3, 6, 9 mm; weights 0.2, 0.3, 0.5); particles every 1 mm along the centerlines. The
 #: paper's post-processing of the S-RobOT methods (reach 10 mm, vessel-preserving kernel of scale
 #: s_local = 8 mm, applied twice) is ``smoothing_passes = 2``, off in the presets for time (its effect and cost:
-#: bench/lddmm.py); ``density`` and ``drobot-*`` run their own post-processing (``density.smoothing_passes``,
-#: ``drobot.smoothing_passes``). ``lung-fast``: the same on at most 20k points per cloud and coarser particles
-#: (1.5 mm), for a CPU in a hurry. :func:`build_config` starts from a copy.
+#: bench/lddmm.py); ``density`` and ``drobot-*`` run their own post-processing (``density.smoothing_passes``;
+#: ``drobot-*`` the density refinement's, or ``drobot.smoothing_passes`` with ``drobot.refine = null``).
+#: ``lung-fast``: the same on at most 20k points per cloud and coarser particles (1.5 mm), for a CPU in a hurry.
+#: :func:`build_config` starts from a copy.
 PRESETS: dict[str, JobConfig] = {
     "lung": JobConfig(preset="lung"),
     "lung-fast": JobConfig(preset="lung-fast", registration=RegistrationOptions(max_points=20000),
