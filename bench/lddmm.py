@@ -4,7 +4,7 @@ What is measured
 ----------------
 :func:`RobotSlicer.Logic.registration.register` with ``srobot-spline`` and ``srobot-lddmm`` (affine pre-alignment
 included in both; the pipeline's default options unless given: lung kernel 3/6/9 mm; LDDMM on 1,000 farthest-point
-control points, a 4,000-point data term, RK4 with 5 steps, 10 L-BFGS evaluations from the first-order momentum,
+control points, a 4,000-point data term, RK4 with 4 steps, 10 L-BFGS evaluations from the first-order momentum,
 refitted at the reaches of ``lddmm.reaches``),
 followed by ``--smoothing-passes`` (default 2, as the paper) vessel-preserving post-processing passes (unbalanced
 RobOT, reach 10 mm, then the anisotropic spline with s_local = 8 mm). One row per stage of the same run: the model

@@ -80,6 +80,25 @@ def test_integrators_agree_and_conserve_the_hamiltonian(lung_lddmm):
     assert float(hamiltonian(*results["rk4"][:2], LUNG_KERNEL, "torch")) == pytest.approx(h0, rel=1e-6)
 
 
+
+def test_default_fit_integrator_is_fourth_order_and_close_to_a_fine_reference(lung_lddmm):
+    """RK4's end-point error falls as steps^-4 (halving the step: about 16x smaller), and the fit's default
+    integrator (LddmmFitOptions) carries points within 0.1 mm of 40 RK4 steps on a lung-scale geodesic, doubled
+    in strength (displacements up to about 30 mm): far below the 1 mm blur of the matchings it is fitted to."""
+    q, p = lung_lddmm.control_points.double(), lung_lddmm.momentum.double() * 2.0
+    x = torch.as_tensor(lung_points(500, 2))
+    reference = shoot(q, p, x, integrator=Integrator("rk4", 40), backend="torch")[2]
+    assert float((reference - x).norm(dim=1).max()) > 25.0
+
+    def error(steps: int) -> float:
+        return float((shoot(q, p, x, integrator=Integrator("rk4", steps), backend="torch")[2] - reference)
+                     .norm(dim=1).max())
+
+    default = LddmmFitOptions().integrator
+    assert default.method == "rk4"
+    assert error(default.steps) < 0.1
+    assert error(4) / error(8) > 10.0
+
 def test_gradients_flow_through_shooting():
     g = torch.Generator().manual_seed(2)
     q = torch.rand(20, 3, generator=g, dtype=torch.float64) * 20

@@ -13,7 +13,7 @@ network in eval mode and turns its output into a :class:`~RobotSlicer.Logic.tran
   displacements at the sampled moving points (radius weights, regularisation ``lddmm_reg``): the first-order
   momentum :func:`~RobotSlicer.Logic.transforms.lddmm.linearized_momentum` (``lddmm_iterations = 0``, the default: one
   linear solve), or that many L-BFGS evaluations of :func:`~RobotSlicer.Logic.transforms.lddmm.fit_lddmm` from it
-  (minutes on a CPU); the geodesic is integrated by RK4 in ``lddmm_steps`` steps (default 3, against 5 in
+  (minutes on a CPU); the geodesic is integrated by RK4 in ``lddmm_steps`` steps (default 3, against 4 in
   :class:`~RobotSlicer.Logic.transforms.lddmm.LddmmFitOptions`: the post-processing flows every point of the cloud).
   The shipped network is trained with the spline model; this is its projection on diffeomorphisms, not a network
   trained through the shooting.

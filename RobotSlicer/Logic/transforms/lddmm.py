@@ -285,14 +285,16 @@ class LddmmFitOptions:
     ``regularization`` is ``lambda_reg`` of Eq. ``shooting``, applied to ``<p, K p> / C`` (the paper's D-RobOT
     normalisation) against the data term ``sum_i w_i |x_i + v_i - Morph(p, x_i)|^2`` with ``sum_i w_i = 1`` (mm^2).
     ``optimizer``: ``"lbfgs"`` (strong-Wolfe line search, ``iterations`` function evaluations at most) or
-    ``"adam"`` (``iterations`` steps of learning rate ``lr``, mm per step).
+    ``"adam"`` (``iterations`` steps of learning rate ``lr``, mm per step). ``integrator``: the time integration of
+    the shooting, in the fit and in the fitted transform; fixed-step RK4's error falls as ``steps^-4``, and
+    ``bench/integrator.py`` measures it against 20 steps on a lung registration.
     """
 
     regularization: float = 0.1
     optimizer: str = "lbfgs"
     iterations: int = 10
     lr: float = 0.5
-    integrator: Integrator = Integrator("rk4", 5)
+    integrator: Integrator = Integrator("rk4", 4)
 
     def __post_init__(self) -> None:
         if self.optimizer not in OPTIMIZERS:
