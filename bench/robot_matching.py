@@ -55,6 +55,12 @@ plan (:func:`RobotSlicer.Logic.ot.matching.marginal_residual`); the table prints
 ``tol``, so that the reader sees how converged each timing is. The matchings are compared with a reference: the RobOT
 row with the smallest residual at that size.
 
+Device: ``--device cuda`` (any torch device; default ``cpu``) puts the clouds on that device, so that the layer's
+``auto`` / ``online`` / ``multiscale`` / ``tensorized`` backends run there (KeOps compiles its CUDA kernels in the
+warm-up call); the ``sparse`` backend and the baselines compute on the CPU whatever the device. The timed call ends
+with ``torch.cuda.synchronize()`` on a CUDA device, and ``gpu MB`` (peak ``torch.cuda.max_memory_allocated`` of the
+timed call) joins the case's record; the machine line names the device and its card.
+
 Threads: unchanged unless ``--threads N`` (sets ``OMP_NUM_THREADS`` and ``torch.set_num_threads`` in every case). On
 a small machine whose cores are busy with other work, multithreaded torch and KeOps reductions can stall (seen here:
 up to 10x slower and erratic, the multiscale backend worst); ``--threads 1`` then gives steadier numbers, and the
@@ -213,11 +219,11 @@ class PeakMemory:
 
 
 # ------------------------------------------------------------------------------------------------------ worker
-def _tensors(source: Any, target: Any) -> dict[str, Any]:
+def _tensors(source: Any, target: Any, device: str = "cpu") -> dict[str, Any]:
     import torch
 
     def t(a: np.ndarray) -> torch.Tensor:
-        return torch.as_tensor(np.ascontiguousarray(a), dtype=torch.float32)
+        return torch.as_tensor(np.ascontiguousarray(a), dtype=torch.float32, device=device)
 
     return {"x": t(source.points), "y": t(target.points), "alpha": t(source.masses()), "beta": t(target.masses())}
 
@@ -282,21 +288,29 @@ def worker(args: argparse.Namespace) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     source, target = load_pair(args, args.worker_pair, args.worker_size)
-    data = _tensors(source, target)
+    cuda = torch.device(args.device).type == "cuda"
+    data = _tensors(source, target, args.device)
     small = np.sort(np.random.default_rng(args.seed + 1).choice(min(len(source), len(target)),
                                                                 size=min(WARMUP_POINTS, len(source), len(target)),
                                                                 replace=False))
-    warm_data = _tensors(source.subset(small), target.subset(small))
+    warm_data = _tensors(source.subset(small), target.subset(small), args.device)
     t0 = time.perf_counter()
     _run_method(args.worker_method, warm_data, args)
     warmup_s = time.perf_counter() - t0
     del warm_data
 
+    if cuda:
+        torch.cuda.synchronize()
+        torch.cuda.reset_peak_memory_stats()
     with torch.no_grad(), PeakMemory() as mem:
         t0, c0 = time.perf_counter(), time.process_time()
         v, info = _run_method(args.worker_method, data, args)
+        if cuda:
+            torch.cuda.synchronize()
         seconds, cpu_s = time.perf_counter() - t0, time.process_time() - c0
-    v = v.detach().double().numpy()
+    if cuda:
+        info["gpu_mb"] = torch.cuda.max_memory_allocated() / 2**20
+    v = v.detach().cpu().double().numpy()
     # the real pair has no point-to-point correspondence
     gt_err = (float(np.linalg.norm(source.points + v - target.points, axis=1).mean())
               if args.worker_pair == "bench" else None)
@@ -331,7 +345,7 @@ def run_case(pair: str, size: int, method: str, args: argparse.Namespace, tmp: P
     cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", "--worker-pair", pair, "--worker-size", str(size),
            "--worker-method", method, "--worker-out", str(out), "--shared", str(args.shared), "--tol", str(args.tol),
            "--max-iter", str(args.max_iter), "--blur", str(args.blur), "--seed", str(args.seed),
-           "--jitter", str(args.jitter), "--growth", args.growth]
+           "--jitter", str(args.jitter), "--growth", args.growth, "--device", args.device]
     if args.peer_max_iter is not None:
         cmd += ["--peer-max-iter", str(args.peer_max_iter)]
     env = os.environ.copy()
@@ -356,7 +370,7 @@ def run_case(pair: str, size: int, method: str, args: argparse.Namespace, tmp: P
     return Row(size, method, pair, info=info, v=np.load(out.with_suffix(".npy")))
 
 
-def machine_line(threads: str) -> str:
+def machine_line(threads: str, device: str = "cpu") -> str:
     import torch
 
     cpu = platform.processor()
@@ -376,7 +390,16 @@ def machine_line(threads: str) -> str:
     return (f"Machine: {cpu or platform.machine()} | {os.cpu_count()} CPUs (threads per case: {threads}) "
             f"| {platform.system()} {platform.release()} | Python {platform.python_version()} "
             f"| torch {torch.__version__} | CUDA available: {torch.cuda.is_available()} | pykeops {version('pykeops')} "
-            f"| geomloss {version('geomloss')} | POT {version('POT')} | device used: CPU")
+            f"| geomloss {version('geomloss')} | POT {version('POT')} | device used: {_device_name(device)}")
+
+
+def _device_name(device: str) -> str:
+    """``device`` and, for CUDA, the card's name."""
+    import torch
+
+    if torch.device(device).type == "cuda" and torch.cuda.is_available():
+        return f"{device} ({torch.cuda.get_device_name(torch.device(device))})"
+    return device
 
 
 def _fmt(value: float, spec: str) -> str:
@@ -500,6 +523,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--threads", type=int, default=None,
                         help="CPU threads per case (OMP_NUM_THREADS and torch.set_num_threads); None: unchanged")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--device", default="cpu",
+                        help="torch device of the clouds (cpu, cuda, cuda:1, ...): the layer's dense and KeOps "
+                             "backends run there; sparse and the baselines compute on the CPU")
     parser.add_argument("--jitter", type=float, default=0.5, help="std (mm per coordinate) of the duplicates' jitter")
     parser.add_argument("--growth", choices=("jitter", "tile"), default="jitter",
                         help="sizes above the pair's 30k points: jittered duplicates (denser clouds) or translated "
@@ -529,6 +555,14 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         for name in args.pairs:
             if name not in PAIRS:
                 parser.error(f"--pairs: unknown pair {name!r}; choose from {PAIRS}")
+        import torch
+
+        try:
+            device = torch.device(args.device)
+        except RuntimeError as exc:
+            parser.error(f"--device: {exc}")
+        if device.type == "cuda" and not torch.cuda.is_available():
+            parser.error(f"--device: {args.device} asked for, but torch sees no CUDA device")
     if "bench" in (args.pairs if not args.worker else [args.worker_pair]) and not (
             args.shared / "data" / "synthetic_vessel_pair").is_dir():
         parser.error(f"--shared: {args.shared}/data/synthetic_vessel_pair not found")
@@ -560,7 +594,7 @@ def main(argv: list[str] | None = None) -> int:
     used = sorted({str(r.info["threads"]) for r in rows if r.status == "ok"})
     omp = "OMP_NUM_THREADS=" + (str(args.threads) if args.threads else os.environ.get("OMP_NUM_THREADS", "unset"))
     print()
-    print(machine_line(f"torch {'/'.join(used) or 'default'}, {omp}"))
+    print(machine_line(f"torch {'/'.join(used) or 'default'}, {omp}", args.device))
     for pair in pairs:
         group = [r for r in rows if r.pair == pair]
         print()
