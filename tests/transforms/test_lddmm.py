@@ -80,7 +80,6 @@ def test_integrators_agree_and_conserve_the_hamiltonian(lung_lddmm):
     assert float(hamiltonian(*results["rk4"][:2], LUNG_KERNEL, "torch")) == pytest.approx(h0, rel=1e-6)
 
 
-
 def test_default_fit_integrator_is_fourth_order_and_close_to_a_fine_reference(lung_lddmm):
     """RK4's end-point error falls as steps^-4 (halving the step: about 16x smaller), and the fit's default
     integrator (LddmmFitOptions) carries points within 0.1 mm of 40 RK4 steps on a lung-scale geodesic, doubled
@@ -98,6 +97,7 @@ def test_default_fit_integrator_is_fourth_order_and_close_to_a_fine_reference(lu
     assert default.method == "rk4"
     assert error(default.steps) < 0.1
     assert error(4) / error(8) > 10.0
+
 
 def test_gradients_flow_through_shooting():
     g = torch.Generator().manual_seed(2)
