@@ -111,9 +111,14 @@ class Potentials:
     iterations: int
     converged: bool
     backend: str
-    support: Any = None  # sparse.Support of the "sparse" backend: the pairs the plan is kept on
     warm: Any = None  # sparse.WarmStart of the "sparse" backend: what a matching of moved points starts from
     reductions: Reductions | None = None
+
+    @property
+    def support(self) -> Any:
+        """The ``sparse.Support`` of the sparse backend's reductions (the pairs the plan is kept on); None for the
+        exact backends."""
+        return self.reductions.support if isinstance(self.reductions, SupportReductions) else None
 
 
 @dataclass
@@ -355,13 +360,12 @@ class RobotMatching:
         if not converged:
             log.warning("RobOT sparse Sinkhorn stopped after %d iterations with marginal residual %.3g > tol %.3g",
                         sol.iterations, sol.residual, self.tol)
-        support = sol.support.to(s.p.device)
-        reductions = SupportReductions(support, s.p, s.q)
+        reductions = SupportReductions(sol.support.to(s.p.device), s.p, s.q)
         f = torch.as_tensor(sol.f, dtype=s.p.dtype, device=s.p.device)
         g = torch.as_tensor(sol.g, dtype=s.p.dtype, device=s.p.device)
         f, g = self._extrapolate(s, f, g, reductions)
         return Potentials(f=f, g=g, eps=self.eps, rho=self.rho, residual=sol.residual, iterations=sol.iterations,
-                          converged=converged, backend=f"{reductions.label}+sparse", support=support,
+                          converged=converged, backend=f"{reductions.label}+sparse",
                           warm=sparse.warm_record(sol, p, q), reductions=reductions)
 
     # ---------------------------------------------------------------- outputs
