@@ -192,13 +192,20 @@ TRUNCATION_SIGMAS = 6.0
 TRUNCATED_BLOCK = 128
 
 
-def spatial_blocks(points: np.ndarray, size: int) -> Iterator[tuple[np.ndarray, np.ndarray, float]]:
-    """Spatially coherent blocks of at most ``size`` of the (N, 3) numpy ``points`` (k-d tree leaf order, scipy's
-    ``cKDTree``): yields ``(rows, centre, radius)`` with ``rows`` the indices of a block, ``centre`` their mean and
-    ``radius`` their largest distance to it (units of ``points``)."""
+def kd_order(points: np.ndarray) -> np.ndarray:
+    """The rows of the (N, D) numpy ``points`` in the leaf order of scipy's ``cKDTree`` (leaves of at most 64
+    points), int64: consecutive rows of the order are neighbours in space, so that cutting it every ``size`` rows
+    gives spatially compact blocks (:func:`spatial_blocks`, the truncated sums, ``transforms.flow``)."""
     from scipy.spatial import cKDTree
 
-    order = cKDTree(points, leafsize=64).indices
+    return np.asarray(cKDTree(points, leafsize=64).indices, dtype=np.int64)
+
+
+def spatial_blocks(points: np.ndarray, size: int) -> Iterator[tuple[np.ndarray, np.ndarray, float]]:
+    """Spatially coherent blocks of at most ``size`` of the (N, 3) numpy ``points`` (:func:`kd_order` cut every
+    ``size`` rows): yields ``(rows, centre, radius)`` with ``rows`` the indices of a block, ``centre`` their mean and
+    ``radius`` their largest distance to it (units of ``points``)."""
+    order = kd_order(points)
     for start in range(0, len(order), size):
         rows = order[start:start + size]
         centre = points[rows].mean(axis=0)
@@ -240,10 +247,8 @@ def _truncated_neighbours(x: torch.Tensor, c: torch.Tensor, reaches: np.ndarray
     :func:`spatial_blocks`) and their neighbouring centres ``c``: ``(order, blocks)``, each block
     ``order[start:stop]`` with the ``(start, stop, o, near, counts)`` of :func:`block_neighbours`. Recomputed at
     each call: the centres move during a shooting."""
-    from scipy.spatial import cKDTree
-
     xs = x.detach().cpu().double().numpy()
-    order = cKDTree(xs, leafsize=64).indices
+    order = kd_order(xs)
     starts = np.arange(0, len(order), TRUNCATED_BLOCK)
     return order, list(block_neighbours(xs[order], c.detach().cpu().double().numpy(), starts, reaches))
 

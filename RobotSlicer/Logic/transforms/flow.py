@@ -33,9 +33,8 @@ from collections.abc import Iterator
 
 import numpy as np
 import torch
-from scipy.spatial import cKDTree
 
-from ..backends import TRUNCATION_SIGMAS, block_neighbours
+from ..backends import TRUNCATION_SIGMAS, block_neighbours, kd_order
 from ..kernels import MultiGaussianKernel
 
 #: Points per block of :func:`velocity`.
@@ -58,16 +57,16 @@ def power_plan(kernel: MultiGaussianKernel) -> tuple[float, tuple[int, ...]] | N
 
 class PointBlocks:
     """The partition of (N, 3) points into blocks of at most :data:`BLOCK` consecutive points in k-d tree order
-    (scipy's ``cKDTree`` leaf order): ``order`` (N,) a permutation of the rows, ``starts`` the first position of
-    each block in it. With ``split``, the rows before it and the others are ordered and blocked apart (a block
-    holds rows of one side only; the first side comes first)."""
+    (:func:`~RobotSlicer.Logic.backends.kd_order`): ``order`` (N,) a permutation of the rows, ``starts`` the first
+    position of each block in it. With ``split``, the rows before it and the others are ordered and blocked apart
+    (a block holds rows of one side only; the first side comes first)."""
 
     def __init__(self, points: torch.Tensor, size: int = BLOCK, split: int = 0) -> None:
         xs = points.detach().cpu().double().numpy()
         orders, starts = [], []
         for lo, hi in ((0, split), (split, len(xs))):
             if hi > lo:
-                orders.append(lo + np.asarray(cKDTree(xs[lo:hi], leafsize=64).indices, dtype=np.int64))
+                orders.append(lo + kd_order(xs[lo:hi]))
                 starts.append(np.arange(lo, hi, int(size)))
         order = np.concatenate(orders) if orders else np.zeros(0, np.int64)
         self.order = torch.as_tensor(order, device=points.device)
