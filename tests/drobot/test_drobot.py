@@ -294,3 +294,37 @@ def test_train_command_refuses_bad_input(tmp_path: Path, capsys, monkeypatch):
     capsys.readouterr()
     assert main(["train", "--out", str(tmp_path / "run"), "--init", str(tmp_path / "none.json")]) == 2
     assert "none.json is missing" in capsys.readouterr().err
+
+
+def test_pair_workers_and_time_limit_leave_the_run_unchanged(tmp_path: Path, shared):
+    """Pairs generated ahead in worker processes are those of the serial run (same losses, same weights), and a
+    run stopped by its time limit resumes to the same end."""
+    from RobotSlicer.Logic.drobot.training import train
+
+    config = TrainConfig(network=TINY.to_dict(), epochs=2, steps_per_epoch=2, lr=1e-3, lr_final=1e-3,
+                         n_validation=1, shared=str(shared), data=DataConfig(base_points=3000, shared_fraction=0.5))
+    serial = train(config, tmp_path / "serial")
+    ahead = train(config, tmp_path / "ahead", workers=2)
+    assert serial["stopped"] == ahead["stopped"] == "done"
+    assert [h["loss"] for h in ahead["history"]] == pytest.approx([h["loss"] for h in serial["history"]], rel=1e-6)
+    a = torch.load(tmp_path / "serial" / "last.pt", weights_only=True)["model"]
+    b = torch.load(tmp_path / "ahead" / "last.pt", weights_only=True)["model"]
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    limited = train(config, tmp_path / "limited", time_limit_s=1e-3)
+    assert limited["stopped"] == "time limit" and [h["step"] for h in limited["history"]] == [2]
+    resumed = train(config, tmp_path / "limited", resume=True)
+    assert resumed["stopped"] == "done" and [h["step"] for h in resumed["history"]] == [2, 4]
+    c = torch.load(tmp_path / "limited" / "last.pt", weights_only=True)["model"]
+    assert all(torch.equal(a[k], c[k]) for k in a)
+    with pytest.raises(ValueError, match="workers"):
+        train(config, tmp_path / "bad", workers=-1)
+
+
+def test_train_command_refuses_bad_workers_and_time_limit(tmp_path: Path, capsys):
+    from RobotSlicer.Logic.app.cli import main
+
+    assert main(["train", "--out", str(tmp_path / "run"), "--data-workers", "-1"]) == 2
+    assert "--data-workers" in capsys.readouterr().err
+    assert main(["train", "--out", str(tmp_path / "run"), "--time-limit", "0"]) == 2
+    assert "--time-limit" in capsys.readouterr().err
+    assert not (tmp_path / "run").exists()

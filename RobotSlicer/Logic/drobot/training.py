@@ -163,6 +163,59 @@ def _learning_rate(config: TrainConfig, step: int) -> float:
     return config.lr_final + 0.5 * (config.lr - config.lr_final) * (1.0 + math.cos(math.pi * t))
 
 
+def _worker_init() -> None:
+    torch.set_num_threads(1)
+
+
+def _worker_pair(seed: int, data: DataConfig, shared: str | None) -> TrainingPair:
+    tree = None if shared is None else load_shared_tree(str(Path(shared) / "data" / "synthetic_vessel_pair"))
+    return make_pair(seed, data, tree)
+
+
+class PairStream:
+    """The training pairs of steps ``start, start + 1, ...`` of a run, in order: pair ``k`` is
+    ``make_pair(seed * SEED_STRIDE + k)``, a function of its seed alone, so the stream is the same whatever
+    ``workers`` is. ``workers = 0`` generates each pair when asked; ``workers > 0`` keeps ``2 workers`` pairs in
+    flight in that many spawned processes (one torch thread each), which overlaps the data generation with the
+    network's steps. Use as a context manager (the processes are shut down on exit)."""
+
+    def __init__(self, config: TrainConfig, data: DataConfig, start: int, workers: int = 0) -> None:
+        if isinstance(workers, bool) or int(workers) < 0:
+            raise InputError(f"workers: must be an integer >= 0, got {workers!r}")
+        self.config, self.data, self.next_step, self.workers = config, data, int(start), int(workers)
+        self._tree = None if config.shared is None or workers else load_shared_tree(
+            str(Path(config.shared) / "data" / "synthetic_vessel_pair"))
+        self._pool = None
+        self._pending: dict[int, object] = {}
+        if self.workers:
+            import multiprocessing
+            from concurrent.futures import ProcessPoolExecutor
+
+            self._pool = ProcessPoolExecutor(self.workers, mp_context=multiprocessing.get_context("spawn"),
+                                             initializer=_worker_init)
+
+    def _seed(self, step: int) -> int:
+        return self.config.seed * SEED_STRIDE + step
+
+    def pair(self, step: int) -> TrainingPair:
+        """The pair of ``step`` (steps must be asked for in increasing order when ``workers > 0``)."""
+        if self._pool is None:
+            return make_pair(self._seed(step), self.data, self._tree)
+        for k in range(step, step + 2 * self.workers):
+            if k not in self._pending:
+                self._pending[k] = self._pool.submit(_worker_pair, self._seed(k), self.data, self.config.shared)
+        for k in [k for k in self._pending if k < step]:
+            self._pending.pop(k).cancel()
+        return self._pending.pop(step).result()
+
+    def __enter__(self) -> PairStream:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+
+
 def _save(path: Path, payload: dict) -> None:
     tmp = path.with_name(path.name + ".tmp")
     torch.save(payload, tmp)
@@ -170,9 +223,14 @@ def _save(path: Path, payload: dict) -> None:
 
 
 def train(config: TrainConfig, out: Path, *, resume: bool = False, progress: Callable[[int, int, str], None] | None
-          = None, device: str = "cpu") -> dict:
+          = None, device: str = "cpu", workers: int = 0, time_limit_s: float | None = None) -> dict:
     """Train (or, ``resume``, continue from ``out/last.pt``) and return the log; a new run starts from the network
     of ``config.init`` when given (:class:`TrainConfig`).
+
+    ``workers``: processes generating the pairs ahead of the steps (:class:`PairStream`; the same pairs, the same
+    run). ``time_limit_s``: stop after the first epoch whose end leaves less than one more epoch's time (its last
+    duration) within the limit, counted from this call; the checkpoint then resumes the run exactly, and the returned
+    ``"stopped"`` is ``"time limit"`` (else ``"done"``).
 
     Writes ``out/last.pt`` (model, optimiser, step, log, configs) after every epoch, ``out/best.pt`` (model and
     its validation error) when the spline model's validation error improves, and ``out/log.jsonl`` (one line per
@@ -203,55 +261,63 @@ def train(config: TrainConfig, out: Path, *, resume: bool = False, progress: Cal
         step, history, best = int(state["step"]), list(json.loads(state["log"])), float(state["best"])
         if json.loads(state["train"])["epochs"] != config.epochs:
             log.info("resume: the run's length changes to %d epochs", config.epochs)
+    if time_limit_s is not None and not time_limit_s > 0:
+        raise InputError(f"time_limit_s: must be positive, got {time_limit_s!r}")
     data = DataConfig(**{**asdict(config.data), "n_points": net_cfg.n_points})
-    shared = None if config.shared is None else load_shared_tree(
-        str(Path(config.shared) / "data" / "synthetic_vessel_pair"))
     val = validation_pairs(config)
     total = config.start_step + config.epochs * config.steps_per_epoch
     model.train()
-    t_run = time.perf_counter() - (history[-1]["run_s"] if history else 0.0)  # run_s counts resumed runs whole
-    while step < total:
-        t_epoch = time.perf_counter()
-        sums: dict[str, float] = {}
-        n = 0
-        for _ in range(config.steps_per_epoch):
-            if step >= total:
+    t_call = time.perf_counter()
+    t_run = t_call - (history[-1]["run_s"] if history else 0.0)  # run_s counts resumed runs whole
+    deadline = None if time_limit_s is None else t_call + float(time_limit_s)
+    stopped = "done"
+    with PairStream(config, data, step, workers) as stream:
+        while step < total:
+            t_epoch = time.perf_counter()
+            sums: dict[str, float] = {}
+            n = 0
+            for _ in range(config.steps_per_epoch):
+                if step >= total:
+                    break
+                pair = stream.pair(step)
+                x, rx, y, ry, flow = _tensors(pair, dev)
+                for group in optim.param_groups:
+                    group["lr"] = _learning_rate(config, step)
+                pred = model(x, rx, y, ry)
+                loss, terms = training_loss(pred, flow, rx)
+                optim.zero_grad()
+                loss.backward()
+                torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
+                optim.step()
+                step += 1
+                n += 1
+                for k, v in {"loss": float(loss.detach()), **terms}.items():
+                    sums[k] = sums.get(k, 0.0) + v
+                if progress is not None:
+                    progress(step, total, f"loss {float(loss.detach()):.2f}")
+            errors = endpoint_errors(model, val)
+            entry = {"epoch": len(history) + 1, "step": step, **{k: v / max(n, 1) for k, v in sums.items()},
+                     "val_epe_spline_mm": errors["spline"], "val_epe_raw_mm": errors["raw"],
+                     "val_epe_identity_mm": errors["identity"], "epoch_s": time.perf_counter() - t_epoch,
+                     "run_s": time.perf_counter() - t_run}
+            history.append(entry)
+            with open(out / "log.jsonl", "a") as fh:
+                fh.write(json.dumps(entry) + "\n")
+            log.info("epoch %d: loss %.3f, validation EPE spline %.3f raw %.3f mm (identity %.3f)", entry["epoch"],
+                     entry["loss"], errors["spline"], errors["raw"], errors["identity"])
+            payload = {"model": model.state_dict(), "optimizer": optim.state_dict(), "step": step,
+                       "log": json.dumps(history), "best": min(best, errors["spline"]),
+                       "network": net_cfg.to_dict(), "train": json.dumps(config.to_dict())}
+            if errors["spline"] < best:
+                best = errors["spline"]
+                _save(out / "best.pt", {"model": model.state_dict(), "network": net_cfg.to_dict(), "step": step,
+                                        "validation": json.dumps(errors), "train": json.dumps(config.to_dict())})
+            _save(last, payload)
+            if deadline is not None and step < total and time.perf_counter() + entry["epoch_s"] > deadline:
+                log.info("time limit: stopping at step %d of %d (resume with --resume)", step, total)
+                stopped = "time limit"
                 break
-            pair = make_pair(config.seed * SEED_STRIDE + step, data, shared)
-            x, rx, y, ry, flow = _tensors(pair, dev)
-            for group in optim.param_groups:
-                group["lr"] = _learning_rate(config, step)
-            pred = model(x, rx, y, ry)
-            loss, terms = training_loss(pred, flow, rx)
-            optim.zero_grad()
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
-            optim.step()
-            step += 1
-            n += 1
-            for k, v in {"loss": float(loss.detach()), **terms}.items():
-                sums[k] = sums.get(k, 0.0) + v
-            if progress is not None:
-                progress(step, total, f"loss {float(loss.detach()):.2f}")
-        errors = endpoint_errors(model, val)
-        entry = {"epoch": len(history) + 1, "step": step, **{k: v / max(n, 1) for k, v in sums.items()},
-                 "val_epe_spline_mm": errors["spline"], "val_epe_raw_mm": errors["raw"],
-                 "val_epe_identity_mm": errors["identity"], "epoch_s": time.perf_counter() - t_epoch,
-                 "run_s": time.perf_counter() - t_run}
-        history.append(entry)
-        with open(out / "log.jsonl", "a") as fh:
-            fh.write(json.dumps(entry) + "\n")
-        log.info("epoch %d: loss %.3f, validation EPE spline %.3f raw %.3f mm (identity %.3f)", entry["epoch"],
-                 entry["loss"], errors["spline"], errors["raw"], errors["identity"])
-        payload = {"model": model.state_dict(), "optimizer": optim.state_dict(), "step": step,
-                   "log": json.dumps(history), "best": min(best, errors["spline"]),
-                   "network": net_cfg.to_dict(), "train": json.dumps(config.to_dict())}
-        if errors["spline"] < best:
-            best = errors["spline"]
-            _save(out / "best.pt", {"model": model.state_dict(), "network": net_cfg.to_dict(), "step": step,
-                                    "validation": json.dumps(errors), "train": json.dumps(config.to_dict())})
-        _save(last, payload)
-    return {"history": history, "best_val_epe_spline_mm": best}
+    return {"history": history, "best_val_epe_spline_mm": best, "stopped": stopped}
 
 
 # ------------------------------------------------------------------------------------------- command line
@@ -276,6 +342,12 @@ def add_train_arguments(parser) -> None:
                         help="start a new run from the network of a weights record (e.g. "
                              "RobotSlicer/Resources/drobot_cpu.json), counting steps on from its recorded step "
                              "(new training pairs, a fresh optimiser)")
+    parser.add_argument("--data-workers", type=int, default=0,
+                        help="processes generating the training pairs ahead of the steps (default 0: in the "
+                             "training process); the pairs and the run are the same for any value")
+    parser.add_argument("--time-limit", type=float, default=None, metavar="MINUTES",
+                        help="stop at the end of the last epoch that fits in this many minutes, leaving a "
+                             "checkpoint that --resume continues exactly")
     parser.add_argument("--export", default=None, metavar="FILE",
                         help="after training, write OUT/best.pt as a weights file (with its SHA-256 record)")
 
@@ -283,6 +355,10 @@ def add_train_arguments(parser) -> None:
 def run_train_command(args, reporter) -> str:
     """``robotslicer train``: train, then optionally export; returns a JSON summary."""
     out = Path(args.out)
+    if args.data_workers < 0:
+        raise InputError(f"--data-workers: must be >= 0, got {args.data_workers}")
+    if args.time_limit is not None and not args.time_limit > 0:
+        raise InputError(f"--time-limit: must be a positive number of minutes, got {args.time_limit}")
     if args.resume:
         last = out / "last.pt"
         if not last.exists():
@@ -324,8 +400,9 @@ def run_train_command(args, reporter) -> str:
             stage.advance(step - done["step"])
             done["step"] = step
 
-        result = train(config, out, resume=args.resume, progress=progress, device=device)
-    summary = {"out": str(out), "epochs": len(result["history"]),
+        result = train(config, out, resume=args.resume, progress=progress, device=device, workers=args.data_workers,
+                       time_limit_s=None if args.time_limit is None else 60.0 * args.time_limit)
+    summary = {"out": str(out), "epochs": len(result["history"]), "stopped": result["stopped"],
                "best_val_epe_spline_mm": result["best_val_epe_spline_mm"],
                "last": result["history"][-1] if result["history"] else None}
     if args.export:
