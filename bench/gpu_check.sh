@@ -8,6 +8,10 @@
 #   bash bench/gpu_check.sh --prepare     # here: wheels into .whl/, copd1 + the synthetic pair into .gpu_shared/
 #   # then one `run` call, carry [".whl", ".gpu_shared"], timeout_s about 540:
 #   bash bench/gpu_check.sh               # there: writes $OUT/gpu_check.log and the bench's tables
+#   bash bench/gpu_check.sh --train 8     # or there: 8 minutes of D-RobOT training on the GPU (issue 20), from the
+#                                         # shipped weights, pairs made by nproc - 2 processes; $OUT/train/ holds
+#                                         # the run (log.jsonl, last.pt to --resume here) and the exported best
+#                                         # weights drobot_gpu.pt + .json; EPOCHS, SEED, LR override the run
 #
 # Both folders are git-ignored (.git/info/exclude); together with the tree they stay under the 64 MiB a call
 # carries (SimpleITK's wheel is most of it). SIZES, BACKENDS (the matching bench's), DEVICE override the defaults.
@@ -43,6 +47,22 @@ else
     export PYTHONPATH=$PWD
 fi
 export ROBOTSLICER_SHARED=${ROBOTSLICER_SHARED:-$PWD/.gpu_shared} PYTHONUNBUFFERED=1
+if [ "${1:-}" = "--train" ]; then
+    minutes=${2:?--train MINUTES}
+    workers=$(( $(nproc) > 3 ? $(nproc) - 2 : 1 ))
+    {
+        nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv 2>/dev/null || echo "no nvidia-smi"
+        echo "== robotslicer train on $DEVICE for $minutes min, $workers data workers"
+        $PYTHON -m RobotSlicer.Logic.app.cli --device "$DEVICE" --seed "${SEED:-2}" train --out "$OUT/train" \
+            --init RobotSlicer/Resources/drobot_cpu.json --epochs "${EPOCHS:-200}" --lr "${LR:-3e-4}" \
+            --shared "$ROBOTSLICER_SHARED" --data-workers "$workers" --time-limit "$minutes" \
+            --export "$OUT/train/drobot_gpu.pt"
+        echo "exit $?"
+        rm -f "$OUT/train/best.pt"
+    } 2>&1 | grep -v "does not state its coordinate system" | tee "$OUT/gpu_train.log"
+    exit 0
+fi
+
 log=$OUT/gpu_check.log
 {
     nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv 2>/dev/null || echo "no nvidia-smi"
