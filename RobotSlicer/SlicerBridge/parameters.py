@@ -14,6 +14,7 @@ the library's dependencies are installed.
 from __future__ import annotations
 
 import argparse
+import json
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
@@ -26,7 +27,8 @@ class Parameter:
     automatic blur, balanced OT, all points), because a parameter node stores plain values and has no "None".
     ``choices`` (a combo box) or ``minimum`` / ``maximum`` (a spin box) are the values the GUI offers; the parameter
     node wrapper sets them on the bound widget. ``key``: for ``--param``, the configuration name it sets
-    (``--param key=JSON value``); a ``str`` field then holds comma-separated numbers, passed as a JSON list.
+    (``--param key=JSON value``); a ``str`` field then holds comma-separated numbers, passed as a JSON list, or,
+    with ``choices``, one of them, passed as a JSON string (``"null"`` as JSON null).
     """
 
     name: str
@@ -48,12 +50,15 @@ METHOD_CHOICES = ("auto", "nn", "robot-raw", "robot-rigid", "robot-affine", "sro
 PRESET_CHOICES = ("lung", "lung-fast")
 BACKEND_CHOICES = ("auto", "tensorized", "online", "multiscale", "sparse")
 DEVICE_CHOICES = ("auto", "cpu", "cuda")
+#: ``registration.drobot.refine``: step 3 of the drobot-* methods (the density refinement, or ``null``: the paper's
+#: RobOT + anisotropic spline post-processing; a test checks these against the library's).
+REFINE_CHOICES = ("density", "null")
 
 
 #: Settings of ``robotslicer register`` (``--method``, RobOT scales in mm, backend, subsampling, field spacing ...).
 REGISTER_PARAMETERS: tuple[Parameter, ...] = (
     Parameter("method", str, "auto", "--method", choices=METHOD_CHOICES,
-              help="registration method; auto: the most accurate available (srobot-spline)"),
+              help="registration method; auto: the most accurate available (density)"),
     Parameter("preset", str, "lung", "--preset", choices=PRESET_CHOICES,
               help="parameter preset: the paper's lung settings, or the same on fewer points"),
     Parameter("blur", float, 0.0, "--blur", unset=0.0, minimum=0.0, maximum=50.0,
@@ -73,6 +78,10 @@ REGISTER_PARAMETERS: tuple[Parameter, ...] = (
               help="scales of the multi-Gaussian spline / LDDMM kernel, mm, comma-separated; empty: the preset's"),
     Parameter("controlPoints", int, 0, "--param", unset=0, minimum=0, maximum=100_000,
               key="registration.lddmm.control", help="LDDMM control points; 0: the preset's"),
+    Parameter("drobotRefine", str, "density", "--param", unset="density", choices=REFINE_CHOICES,
+              key="registration.drobot.refine",
+              help="step 3 of drobot-raw / -spline / -lddmm: the density refinement of the network's map, or null: "
+                   "the paper's RobOT + anisotropic spline post-processing, twice (registration.drobot.smoothing_passes)"),
     Parameter("device", str, "auto", "--device", unset="auto", choices=DEVICE_CHOICES,
               help="where to compute: auto (CUDA when present), cpu or cuda"),
 )
@@ -92,7 +101,11 @@ def _option_values(parameters: Sequence[Parameter], values: Mapping[str, object]
             continue
         text = repr(value) if p.type is float else str(value)
         if p.key:
-            text = f"{p.key}={_number_list(p.name, value) if p.type is str else text}"
+            if p.type is str and p.choices:
+                text = "null" if value == "null" else json.dumps(value)
+            elif p.type is str:
+                text = _number_list(p.name, value)
+            text = f"{p.key}={text}"
         out += [p.option, text]
     return out
 

@@ -285,6 +285,12 @@ def test_parameter_node_values_become_the_commands_configuration():
     assert c.outputs.field_spacing == 2.0
     with pytest.raises(ValueError, match="kernelScales"):
         bridge.register_arguments({"kernelScales": "3, six"}, moving="m", fixed="f", out="o")
+    from RobotSlicer.Logic.registration.options import DROBOT_REFINEMENTS
+
+    assert bridge.REFINE_CHOICES == (*DROBOT_REFINEMENTS, "null")
+    assert preset.registration.drobot.refine == "density"
+    assert config({"method": "drobot-lddmm", "drobotRefine": "null"})[1].registration.drobot.refine is None
+    assert config({"drobotRefine": "density"})[1].registration.drobot.refine == "density"
     ext = build_parser().parse_args(bridge.extract_arguments({"particleSpacing": 1.5}, ct="ct.nrrd", out="p.vtk",
                                                              mask="m.nrrd"))
     assert (ext.command, ext.ct, ext.out, ext.mask, ext.spacing) == ("extract", "ct.nrrd", "p.vtk", "m.nrrd", 1.5)
