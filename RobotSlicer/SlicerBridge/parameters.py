@@ -81,7 +81,8 @@ REGISTER_PARAMETERS: tuple[Parameter, ...] = (
     Parameter("drobotRefine", str, "density", "--param", unset="density", choices=REFINE_CHOICES,
               key="registration.drobot.refine",
               help="step 3 of drobot-raw / -spline / -lddmm: the density refinement of the network's map, or null: "
-                   "the paper's RobOT + anisotropic spline post-processing, twice (registration.drobot.smoothing_passes)"),
+                   "the paper's RobOT + anisotropic spline post-processing, twice "
+                   "(registration.drobot.smoothing_passes)"),
     Parameter("device", str, "auto", "--device", unset="auto", choices=DEVICE_CHOICES,
               help="where to compute: auto (CUDA when present), cpu or cuda"),
 )
