@@ -103,7 +103,7 @@ def test_dirlab_landmarks_need_a_geometry(dirlab_folder, tmp_path, capsys):
     other = dirlab_folder / "copd1_300_eBH_xyz_r1.txt"
     assert main(["evaluate", "--moving-landmarks", str(other), "--fixed-landmarks", str(path)]) == 2
     err = capsys.readouterr().err
-    assert "--moving-landmarks:" in err and "give --dirlab-case copdN or --moving-image" in err
+    assert "--moving-landmarks:" in err and "(--dirlab-case copdN or --moving-image)" in err
     assert main(["evaluate", "--dirlab-folder", str(tmp_path)]) == 2
     assert "--dirlab-folder: no copdN_300_eBH_xyz_r1.txt" in capsys.readouterr().err
 

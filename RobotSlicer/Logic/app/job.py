@@ -162,12 +162,12 @@ def read_landmark_pair(moving: Path | None, fixed: Path | None, moving_grid: io.
                        fixed_grid: io.ImageGeometry | None) -> tuple[tuple | None, tuple | None]:
     """``(labels, LPS points)`` of the moving and fixed landmark files given (None for a missing one); refuses two
     files whose rows cannot correspond, and DIR-Lab voxel indices without the flags that give their grid."""
-    for path, grid, flag, image in ((moving, moving_grid, "--moving-landmarks", "--moving-image"),
-                                    (fixed, fixed_grid, "--fixed-landmarks", "--fixed-image")):
-        if path is not None and grid is None and str(path).lower().endswith(".txt"):
-            raise InputError(f"{flag}: {path} holds DIR-Lab voxel indices; give --dirlab-case copdN or {image}")
-    lm_moving = io.read_landmarks(moving, "--moving-landmarks", geometry=moving_grid) if moving else None
-    lm_fixed = io.read_landmarks(fixed, "--fixed-landmarks", geometry=fixed_grid) if fixed else None
+    def read(path: Path | None, flag: str, grid: io.ImageGeometry | None, image: str) -> tuple | None:
+        return None if path is None else io.read_landmarks(path, flag, geometry=grid,
+                                                            geometry_hint=f"--dirlab-case copdN or {image}")
+
+    lm_moving = read(moving, "--moving-landmarks", moving_grid, "--moving-image")
+    lm_fixed = read(fixed, "--fixed-landmarks", fixed_grid, "--fixed-image")
     if lm_moving is not None and lm_fixed is not None and len(lm_moving[0]) != len(lm_fixed[0]):
         raise InputError(f"--fixed-landmarks: {len(lm_fixed[0])} landmarks, but --moving-landmarks has "
                          f"{len(lm_moving[0])}; rows must correspond")

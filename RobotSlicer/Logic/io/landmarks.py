@@ -54,8 +54,9 @@ FCSV_CODES = {"0": "RAS", "1": "LPS", "RAS": "RAS", "LPS": "LPS"}
 Landmarks = tuple[list[str], np.ndarray]
 
 
-def read_landmarks(path: str | os.PathLike, name: str = "landmarks", *,
-                   geometry: ImageGeometry | None = None) -> Landmarks:
+def read_landmarks(path: str | os.PathLike, name: str = "landmarks", *, geometry: ImageGeometry | None = None,
+                   geometry_hint: str = "dirlab_geometry('copdN') for a DIR-Lab case, else the image's header"
+                   ) -> Landmarks:
     """Read landmarks from ``.csv``, ``.fcsv``, ``.mrk.json`` or DIR-Lab ``.txt`` (module docstring: the formats
     and how each states its coordinate system).
 
@@ -67,6 +68,8 @@ def read_landmarks(path: str | os.PathLike, name: str = "landmarks", *,
         The argument name that errors about this file give (a CLI flag, a GUI field).
     geometry : ImageGeometry, optional
         The image grid DIR-Lab voxel indices refer to: required for ``.txt``, unused otherwise.
+    geometry_hint : str
+        How the caller gives that grid, quoted by the error for a ``.txt`` file without it (a CLI names its flags).
 
     Returns
     -------
@@ -100,7 +103,7 @@ def read_landmarks(path: str | os.PathLike, name: str = "landmarks", *,
     if suffix == ".txt":
         if geometry is None:
             raise InputError(f"{name}: {p} holds DIR-Lab voxel indices; give the geometry of the image they index "
-                             "(dirlab_geometry('copdN') for a DIR-Lab case, else the image's header)")
+                             f"({geometry_hint})")
         reader = functools.partial(_read_dirlab, geometry=geometry)
     elif suffix in readers:
         reader = readers[suffix]
