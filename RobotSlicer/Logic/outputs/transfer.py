@@ -23,8 +23,7 @@ import torch
 
 from ..arrays import check_non_negative, check_positive
 from ..errors import InputError
-from ..io.transforms import DisplacementField
-from ..io.volumes import ImageGeometry, Volume
+from ..io import DisplacementField, ImageGeometry, Volume
 from ..transforms import AffineTransform, AnisotropicSplineTransform, ComposedTransform, SplineTransform, Transform
 
 
