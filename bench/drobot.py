@@ -114,16 +114,16 @@ def ablation(case: tuple, options: RegistrationOptions, srobot: bool) -> list[di
     for model in ("raw", "spline", "lddmm"):
         deep, t = _timed(lambda model=model: drobot_deform(run, prealign, moving, fixed, model, post=False))
         add(f"affine + net {model}", deep, t_pre + t)
-    paper = dataclasses.replace(options, drobot=dataclasses.replace(options.drobot, refine=None))
-    for model in ("raw", "spline", "lddmm"):
-        result = register(moving, fixed, f"drobot-{model}", paper)
-        add(f"drobot-{model} refine=null", result.transform, result.timings_s["total"])
+    def drobot_rows(refine: str | None) -> None:
+        run_options = dataclasses.replace(options, drobot=dataclasses.replace(options.drobot, refine=refine))
+        for model in ("raw", "spline", "lddmm"):
+            result = register(moving, fixed, f"drobot-{model}", run_options)
+            add(f"drobot-{model} refine={refine or 'null'}", result.transform, result.timings_s["total"])
+
+    drobot_rows(None)
     result = register(moving, fixed, "density", options)
     add("density", result.transform, result.timings_s["total"])
-    for model in ("raw", "spline", "lddmm"):
-        result = register(moving, fixed, f"drobot-{model}", dataclasses.replace(
-            options, drobot=dataclasses.replace(options.drobot, refine="density")))
-        add(f"drobot-{model} refine=density", result.transform, result.timings_s["total"])
+    drobot_rows("density")
     if srobot:
         result = register(moving, fixed, "srobot-spline", options)
         add("srobot-spline", result.transform, result.timings_s["total"])
