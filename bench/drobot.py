@@ -27,6 +27,9 @@ Run from the repository root, one thread::
 
     ROBOTSLICER_SHARED=../shared .venv/bin/python bench/drobot.py --threads 1 [--datasets heldout,shared-pair,copd1]
         [--pairs 3] [--points 20000] [--json out.json] [--weights other_record.json]
+    ROBOTSLICER_SHARED=../shared .venv/bin/python bench/drobot.py --threads 1 --probe 6 [--weights ...]
+
+``--probe N`` prints only :func:`probe`: what the network reads from the fixed cloud, on N validation pairs.
 """
 
 from __future__ import annotations
@@ -141,6 +144,37 @@ def table(title: str, per_case: list[list[dict]]) -> str:
     return "\n".join(lines)
 
 
+def probe(record: str | None, n_pairs: int, shared: Path) -> str:
+    """What the network reads from the fixed cloud, on the first ``n_pairs`` validation pairs of a training run
+    (with the training's pre-alignment stand-in): the end-point error (mm, spline model) with the pair's fixed
+    cloud, with an *exact* fixed cloud (the moving sample moved by its ground truth: the same points, a trivial
+    correspondence), and the mean predicted displacement when the fixed cloud is the moving cloud itself (the
+    answer is 0). An exact-fixed error near the own-fixed one says the network does not resolve correspondences it
+    is handed, whatever the sampling."""
+    from RobotSlicer.Logic.drobot.data import validation_seeds
+    from RobotSlicer.Logic.drobot.weights import DEFAULT_RECORD, load_network
+
+    model = load_network(str(record or DEFAULT_RECORD))[0].eval()
+    tree = load_shared_tree(str(shared / "data" / "synthetic_vessel_pair"))
+    cfg = DataConfig(n_points=model.config.n_points)
+    lines = ["| validation pair | identity | own fixed | exact fixed | fixed = moving: mean prediction |",
+             "|---|---|---|---|---|"]
+
+    def tensor(a):
+        return torch.as_tensor(a, dtype=torch.float32)
+
+    with torch.no_grad():
+        for seed in validation_seeds(n_pairs):
+            p = make_pair(seed, cfg, tree)
+            x, rx, flow = tensor(p.moving), tensor(p.moving_radius), tensor(p.flow)
+            own = model(x, rx, tensor(p.fixed), tensor(p.fixed_radius)).spline
+            exact = model(x, rx, x + flow, rx).spline
+            same = model(x, rx, x, rx).spline
+            lines.append(f"| {seed} ({p.kind}) | {flow.norm(dim=1).mean():.2f} | {(own - flow).norm(dim=1).mean():.2f}"
+                         f" | {(exact - flow).norm(dim=1).mean():.2f} | {same.norm(dim=1).mean():.2f} |")
+    return "\n".join(lines)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--threads", type=int, default=1)
@@ -150,12 +184,17 @@ def main() -> None:
     parser.add_argument("--no-srobot", action="store_true")
     parser.add_argument("--json", default=None)
     parser.add_argument("--weights", default=None, help="a weights record to compare (default: the shipped one)")
+    parser.add_argument("--probe", type=int, default=0, metavar="N",
+                        help="only the probe of what the network reads from the fixed cloud, on N validation pairs")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     shared = Path(os.environ.get("ROBOTSLICER_SHARED", Path(__file__).resolve().parents[2] / "shared"))
     options = build_config("lung", []).registration
     if args.weights is not None:
         options = dataclasses.replace(options, drobot=dataclasses.replace(options.drobot, weights=args.weights))
+    if args.probe:
+        print(probe(args.weights, args.probe, shared))
+        return
     names = [d for d in args.datasets.split(",") if d]
     unknown = set(names) - set(DATASETS)
     if unknown:
