@@ -177,7 +177,9 @@ class PairStream:
     ``make_pair(seed * SEED_STRIDE + k)``, a function of its seed alone, so the stream is the same whatever
     ``workers`` is. ``workers = 0`` generates each pair when asked; ``workers > 0`` keeps ``2 workers`` pairs in
     flight in that many spawned processes (one torch thread each), which overlaps the data generation with the
-    network's steps. Use as a context manager (the processes are shut down on exit)."""
+    network's steps. Use as a context manager (the processes are shut down on exit). The processes are spawned (a
+    fork would inherit torch's thread pools), so a script that trains with workers must guard its entry point with
+    ``if __name__ == "__main__":``, as every multiprocessing script does; ``robotslicer train`` does."""
 
     def __init__(self, config: TrainConfig, data: DataConfig, start: int, workers: int = 0) -> None:
         if isinstance(workers, bool) or int(workers) < 0:
@@ -206,7 +208,14 @@ class PairStream:
                 self._pending[k] = self._pool.submit(_worker_pair, self._seed(k), self.data, self.config.shared)
         for k in [k for k in self._pending if k < step]:
             self._pending.pop(k).cancel()
-        return self._pending.pop(step).result()
+        from concurrent.futures.process import BrokenProcessPool
+
+        try:
+            return self._pending.pop(step).result()
+        except BrokenProcessPool as err:
+            raise RuntimeError(f"workers: a process generating the training pairs died ({err}); a script that "
+                               "trains with workers must guard its entry point with "
+                               "if __name__ == '__main__'") from err
 
     def __enter__(self) -> PairStream:
         return self
