@@ -27,6 +27,7 @@ import math
 import os
 import time
 from collections.abc import Callable
+from concurrent.futures import Future
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -173,7 +174,7 @@ def _worker_pair(seed: int, data: DataConfig, shared: str | None) -> TrainingPai
 
 
 class PairStream:
-    """The training pairs of steps ``start, start + 1, ...`` of a run, in order: pair ``k`` is
+    """The training pairs of a run's steps, asked for in increasing order: the pair of step ``k`` is
     ``make_pair(seed * SEED_STRIDE + k)``, a function of its seed alone, so the stream is the same whatever
     ``workers`` is. ``workers = 0`` generates each pair when asked; ``workers > 0`` keeps ``2 workers`` pairs in
     flight in that many spawned processes (one torch thread each), which overlaps the data generation with the
@@ -181,14 +182,14 @@ class PairStream:
     fork would inherit torch's thread pools), so a script that trains with workers must guard its entry point with
     ``if __name__ == "__main__":``, as every multiprocessing script does; ``robotslicer train`` does."""
 
-    def __init__(self, config: TrainConfig, data: DataConfig, start: int, workers: int = 0) -> None:
+    def __init__(self, config: TrainConfig, data: DataConfig, workers: int = 0) -> None:
         if isinstance(workers, bool) or int(workers) < 0:
             raise InputError(f"workers: must be an integer >= 0, got {workers!r}")
-        self.config, self.data, self.next_step, self.workers = config, data, int(start), int(workers)
+        self.config, self.data, self.workers = config, data, int(workers)
         self._tree = None if config.shared is None or workers else load_shared_tree(
             str(Path(config.shared) / "data" / "synthetic_vessel_pair"))
         self._pool = None
-        self._pending: dict[int, object] = {}
+        self._pending: dict[int, Future] = {}
         if self.workers:
             import multiprocessing
             from concurrent.futures import ProcessPoolExecutor
@@ -246,6 +247,8 @@ def train(config: TrainConfig, out: Path, *, resume: bool = False, progress: Cal
     epoch: epoch, step, mean loss and terms, validation errors, wall time). ``progress(step, total, text)`` is
     called after every step.
     """
+    if time_limit_s is not None and not time_limit_s > 0:
+        raise InputError(f"time_limit_s: must be positive, got {time_limit_s!r}")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     dev = torch.device(device)
@@ -270,8 +273,6 @@ def train(config: TrainConfig, out: Path, *, resume: bool = False, progress: Cal
         step, history, best = int(state["step"]), list(json.loads(state["log"])), float(state["best"])
         if json.loads(state["train"])["epochs"] != config.epochs:
             log.info("resume: the run's length changes to %d epochs", config.epochs)
-    if time_limit_s is not None and not time_limit_s > 0:
-        raise InputError(f"time_limit_s: must be positive, got {time_limit_s!r}")
     data = DataConfig(**{**asdict(config.data), "n_points": net_cfg.n_points})
     val = validation_pairs(config)
     total = config.start_step + config.epochs * config.steps_per_epoch
@@ -280,7 +281,7 @@ def train(config: TrainConfig, out: Path, *, resume: bool = False, progress: Cal
     t_run = t_call - (history[-1]["run_s"] if history else 0.0)  # run_s counts resumed runs whole
     deadline = None if time_limit_s is None else t_call + float(time_limit_s)
     stopped = "done"
-    with PairStream(config, data, step, workers) as stream:
+    with PairStream(config, data, workers) as stream:
         while step < total:
             t_epoch = time.perf_counter()
             sums: dict[str, float] = {}
