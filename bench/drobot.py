@@ -55,7 +55,7 @@ import torch  # noqa: E402
 
 from RobotSlicer.Logic.app.config import build_config  # noqa: E402
 from RobotSlicer.Logic.cloud import VesselCloud  # noqa: E402
-from RobotSlicer.Logic.drobot.data import VALIDATION_SEED_BASE, DataConfig, load_shared_tree, make_pair  # noqa: E402
+from RobotSlicer.Logic.drobot.data import VALIDATION_SEED_BASE, DataConfig, make_pair, shared_source_tree  # noqa: E402
 from RobotSlicer.Logic.drobot.inference import drobot_deform  # noqa: E402
 from RobotSlicer.Logic.registration.pipeline import RegistrationOptions, Run, prealign_affine, register  # noqa: E402
 
@@ -68,7 +68,7 @@ HELDOUT_OFFSET = 1000
 
 
 def heldout_cases(shared: Path, n_pairs: int, n_points: int) -> list[tuple]:
-    tree = load_shared_tree(str(shared / "data" / "synthetic_vessel_pair"))
+    tree = shared_source_tree(shared)
     cfg = DataConfig(n_points=n_points, base_points=max(16_000, int(1.3 * n_points)), prealign=False)
     cases = []
     for k in range(n_pairs):
@@ -155,7 +155,7 @@ def probe(record: str | None, n_pairs: int, shared: Path) -> str:
     from RobotSlicer.Logic.drobot.weights import DEFAULT_RECORD, load_network
 
     model = load_network(str(record or DEFAULT_RECORD))[0].eval()
-    tree = load_shared_tree(str(shared / "data" / "synthetic_vessel_pair"))
+    tree = shared_source_tree(shared)
     cfg = DataConfig(n_points=model.config.n_points)
     lines = ["| validation pair | identity | own fixed | exact fixed | fixed = moving: mean prediction |",
              "|---|---|---|---|---|"]

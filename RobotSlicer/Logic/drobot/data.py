@@ -91,6 +91,12 @@ def load_shared_tree(folder: str) -> VesselCloud:
     return read_synthetic_vessel_pair(Path(folder))[0]
 
 
+def shared_source_tree(shared: str | Path | None) -> VesselCloud | None:
+    """The base tree of a shared data folder (the one holding ``data/synthetic_vessel_pair``): the source cloud of
+    the shared synthetic pair, cached per process; None for no folder (grown trees only)."""
+    return None if shared is None else load_shared_tree(str(Path(shared) / "data" / "synthetic_vessel_pair"))
+
+
 @functools.lru_cache(maxsize=TREE_POOL + 16)
 def grown_tree(seed: int) -> VesselCloud:
     """A grown tree with seeded random lungs (scale 0.85-1.15), hilum radius 5-8 mm, 3-6 points per leaf and

@@ -28,6 +28,7 @@ import os
 import time
 from collections.abc import Callable
 from concurrent.futures import Future
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -35,7 +36,7 @@ import numpy as np
 import torch
 
 from ..errors import InputError
-from .data import VALIDATION_SEED_BASE, DataConfig, TrainingPair, load_shared_tree, make_pair, validation_seeds
+from .data import VALIDATION_SEED_BASE, DataConfig, TrainingPair, make_pair, shared_source_tree, validation_seeds
 from .network import CONFIGS, DrobotNet, NetworkConfig, Prediction
 
 log = logging.getLogger(__name__)
@@ -151,10 +152,9 @@ def endpoint_errors(model: DrobotNet, pairs: list[TrainingPair]) -> dict[str, fl
 
 def validation_pairs(config: TrainConfig) -> list[TrainingPair]:
     """The run's validation pairs (seeds :func:`~.data.validation_seeds`), generated once."""
-    shared = None if config.shared is None else load_shared_tree(
-        str(Path(config.shared) / "data" / "synthetic_vessel_pair"))
     data = DataConfig(**{**asdict(config.data), "n_points": config.network_config().n_points})
-    return [make_pair(s, data, shared) for s in validation_seeds(config.n_validation)]
+    tree = shared_source_tree(config.shared)
+    return [make_pair(s, data, tree) for s in validation_seeds(config.n_validation)]
 
 
 def _learning_rate(config: TrainConfig, step: int) -> float:
@@ -169,8 +169,7 @@ def _worker_init() -> None:
 
 
 def _worker_pair(seed: int, data: DataConfig, shared: str | None) -> TrainingPair:
-    tree = None if shared is None else load_shared_tree(str(Path(shared) / "data" / "synthetic_vessel_pair"))
-    return make_pair(seed, data, tree)
+    return make_pair(seed, data, shared_source_tree(shared))
 
 
 class PairStream:
@@ -186,8 +185,7 @@ class PairStream:
         if isinstance(workers, bool) or int(workers) < 0:
             raise InputError(f"workers: must be an integer >= 0, got {workers!r}")
         self.config, self.data, self.workers = config, data, int(workers)
-        self._tree = None if config.shared is None or workers else load_shared_tree(
-            str(Path(config.shared) / "data" / "synthetic_vessel_pair"))
+        self._tree = shared_source_tree(config.shared)
         self._pool = None
         self._pending: dict[int, Future] = {}
         if self.workers:
@@ -207,10 +205,6 @@ class PairStream:
         for k in range(step, step + 2 * self.workers):
             if k not in self._pending:
                 self._pending[k] = self._pool.submit(_worker_pair, self._seed(k), self.data, self.config.shared)
-        for k in [k for k in self._pending if k < step]:
-            self._pending.pop(k).cancel()
-        from concurrent.futures.process import BrokenProcessPool
-
         try:
             return self._pending.pop(step).result()
         except BrokenProcessPool as err:
