@@ -119,7 +119,6 @@ ICP_ITERATIONS = 50
 CPD_OUTLIERS = 0.1
 CPD_BETA = 2.0
 CPD_LAMBDA = 3.0
-DIRLAB_FOV_MM = (512 * 0.625, 512 * 0.625, 121 * 2.5)
 _FEATURES = {"features": {"radius": 2.0, "direction": 2.0}}
 #: Variant name -> (method, changes to the ``lung`` preset's registration options, in config.json's names).
 VARIANTS: dict[str, tuple[str, dict]] = {
@@ -307,9 +306,8 @@ def make_ct_case(size: tuple[int, int, int], seed: int) -> Case:
     from RobotSlicer.Logic.particles import DEFAULT_CACHE, extract_particles
     from RobotSlicer.Logic.synthetic import VolumeGrid, make_breathing_pair
 
-    spacing = tuple(f / n for f, n in zip(DIRLAB_FOV_MM, size, strict=True))
     start = time.perf_counter()
-    pair = make_breathing_pair(seed, grid=VolumeGrid.centered(size, spacing))
+    pair = make_breathing_pair(seed, grid=VolumeGrid.dirlab_field_of_view(size))
     made = time.perf_counter() - start
     grid = pair.grid
     geometry = io.ImageGeometry(grid.size, grid.spacing, grid.origin)
@@ -319,7 +317,7 @@ def make_ct_case(size: tuple[int, int, int], seed: int) -> Case:
     extracted = time.perf_counter() - start
     return Case("synthetic-ct", clouds[0], clouds[1], pair.exhale_landmarks, pair.inhale_landmarks,
                 f"synthetic CT pair seed {seed}, {'x'.join(map(str, size))} voxels of "
-                f"{' x '.join(f'{s:.3g}' for s in spacing)} mm, {len(clouds[0])} / {len(clouds[1])} extracted "
+                f"{' x '.join(f'{s:.3g}' for s in grid.spacing)} mm, {len(clouds[0])} / {len(clouds[1])} extracted "
                 f"particles, {len(pair.labels)} bifurcation landmarks (pair {made:.0f} s, extraction "
                 f"{extracted:.0f} s with the particle cache)")
 

@@ -327,4 +327,42 @@ def test_train_command_refuses_bad_workers_and_time_limit(tmp_path: Path, capsys
     assert "--data-workers" in capsys.readouterr().err
     assert main(["train", "--out", str(tmp_path / "run"), "--time-limit", "0"]) == 2
     assert "--time-limit" in capsys.readouterr().err
+    assert main(["train", "--out", str(tmp_path / "run"), "--ct-fraction", "1.5"]) == 2
+    assert "--ct-fraction" in capsys.readouterr().err
     assert not (tmp_path / "run").exists()
+
+
+def test_ct_particle_pairs_carry_the_ct_motion(vessel_pair):
+    """A ``ct`` pair is two independent extractions (exhale, inhale) of one synthetic CT pair: the moving particles
+    moved by their ground truth lie on the fixed particles, much nearer than unmoved or moved the wrong way; with
+    ``ct_fraction`` the other pairs are drawn exactly as without it."""
+    from scipy.spatial import cKDTree
+
+    size = (96, 96, 48)
+    cfg = DataConfig(n_points=2048, base_points=3000, ct_fraction=1.0, ct_size=size, prealign=False)
+    pair = make_pair(3, cfg)
+    assert pair.kind == "ct" and pair.moving.shape == pair.fixed.shape == pair.flow.shape == (2048, 3)
+    assert (pair.moving_radius > 0).all() and (pair.fixed_radius > 0).all()
+    np.testing.assert_array_equal(pair.flow, make_pair(3, cfg).flow)
+    tree = cKDTree(pair.fixed)
+    moved, still, wrong = (float(np.median(tree.query(pts)[0]))
+                           for pts in (pair.moving + pair.flow, pair.moving, pair.moving - pair.flow))
+    assert np.linalg.norm(pair.flow, axis=1).mean() > 5.0
+    assert moved < 0.6 * still and moved < 0.5 * wrong, (moved, still, wrong)
+    ct = drobot_data.ct_particle_pair(drobot_data.VALIDATION_TREE_BASE, size)
+    assert len(ct.exhale) != len(ct.inhale)  # two extractions, not one cloud resampled
+    mixed = replace(cfg, n_points=200, ct_fraction=0.5, prealign=True, shared_fraction=0.5)
+    plain = replace(mixed, ct_fraction=0.0)
+    kinds = []
+    for seed in range(8):
+        a = make_pair(seed, mixed, vessel_pair[0])
+        kinds.append(a.kind)
+        b = make_pair(seed, plain, vessel_pair[0])
+        assert b.kind != "ct"
+        if a.kind != "ct":
+            np.testing.assert_array_equal(a.flow, b.flow)
+        else:
+            assert b.kind == "grown"  # the shared tree is drawn first: ct pairs replace grown trees only
+    assert {"ct", "shared"} <= set(kinds), kinds
+    with pytest.raises(ValueError, match="ct_fraction"):
+        DataConfig(ct_fraction=1.5)

@@ -81,6 +81,16 @@ def test_lung_volume_and_mask_match_the_ellipsoid_formula():
     assert mask.sum() * 2.0 == pytest.approx(exact, rel=0.01)
 
 
+def test_dirlab_field_of_view_grids_keep_the_extent_and_centre():
+    full = VolumeGrid.centered()
+    half = VolumeGrid.dirlab_field_of_view((256, 256, 121))
+    assert VolumeGrid.dirlab_field_of_view((512, 512, 121)) == full
+    assert half.spacing == (1.25, 1.25, 2.5) and half.size == (256, 256, 121)
+    for grid in (full, half):  # a voxel centre at +-(n - 1) s / 2: the same 320 x 320 x 302.5 mm box, centred
+        np.testing.assert_allclose(np.array(grid.size) * grid.spacing, (320.0, 320.0, 302.5))
+        np.testing.assert_allclose(np.array(grid.origin), -(np.array(grid.size) - 1) * grid.spacing / 2)
+
+
 # --------------------------------------------------------------------------------------------- breathing
 def test_breathing_is_invertible_with_positive_jacobian_on_a_dense_grid():
     lungs = LungPair.default()

@@ -346,6 +346,9 @@ def add_train_arguments(parser) -> None:
                         help="start a new run from the network of a weights record (e.g. "
                              "RobotSlicer/Resources/drobot_cpu.json), counting steps on from its recorded step "
                              "(new training pairs, a fresh optimiser)")
+    parser.add_argument("--ct-fraction", type=float, default=defaults.data.ct_fraction,
+                        help="share of the pairs not built on the shared tree that are particles extracted from "
+                             "synthetic CT pairs (default 0: grown trees only)")
     parser.add_argument("--data-workers", type=int, default=0,
                         help="processes generating the training pairs ahead of the steps (default 0: in the "
                              "training process); the pairs and the run are the same for any value")
@@ -363,6 +366,8 @@ def run_train_command(args, reporter) -> str:
         raise InputError(f"--data-workers: must be >= 0, got {args.data_workers}")
     if args.time_limit is not None and not args.time_limit > 0:
         raise InputError(f"--time-limit: must be a positive number of minutes, got {args.time_limit}")
+    if not 0.0 <= args.ct_fraction <= 1.0:
+        raise InputError(f"--ct-fraction: must be a share in [0, 1], got {args.ct_fraction}")
     if args.resume:
         last = out / "last.pt"
         if not last.exists():
@@ -390,7 +395,7 @@ def run_train_command(args, reporter) -> str:
         config = TrainConfig(network=args.network, epochs=args.epochs, steps_per_epoch=args.steps_per_epoch,
                              lr=args.lr, n_validation=args.validation_pairs, seed=args.seed or 0,
                              shared=None if shared is None else str(Path(shared).resolve()), init=init,
-                             start_step=start_step)
+                             start_step=start_step, data=DataConfig(ct_fraction=args.ct_fraction))
     device = "cpu" if args.device in (None, "auto") and not torch.cuda.is_available() else (
         "cuda" if args.device in (None, "auto") else args.device)
     total = config.epochs * config.steps_per_epoch

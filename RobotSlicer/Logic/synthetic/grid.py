@@ -46,6 +46,13 @@ class VolumeGrid:
         origin = tuple(-(n - 1) * s / 2.0 for n, s in zip(probe.size, probe.spacing, strict=True))
         return cls(probe.size, probe.spacing, origin)
 
+    @classmethod
+    def dirlab_field_of_view(cls, size: tuple[int, int, int]) -> VolumeGrid:
+        """A centred grid of ``size`` voxels (nx, ny, nz) over DIR-Lab's field of view: the spacing is
+        ``DIRLAB_SIZE * DIRLAB_SPACING / size`` mm (320 x 320 x 302.5 mm whatever the size)."""
+        spacing = tuple(float(n0) * s0 / int(n) for n0, s0, n in zip(DIRLAB_SIZE, DIRLAB_SPACING, size, strict=True))
+        return cls.centered(tuple(int(n) for n in size), spacing)
+
     @property
     def shape(self) -> tuple[int, int, int]:
         """Array shape ``(nz, ny, nx)``."""
