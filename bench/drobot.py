@@ -6,6 +6,9 @@ Datasets (``--datasets``):
   training run draws (validation seed base + 1000 + k, grown or shared-tree bases as in training), *without* the
   training's pre-alignment stand-in, ``--points`` points per cloud; 300 seeded moving points as landmarks, their
   ground-truth positions as the fixed landmarks;
+- ``heldout-ct``: as ``heldout``, every pair particles extracted from a synthetic CT pair (``ct`` pairs of
+  :func:`~RobotSlicer.Logic.drobot.data.make_pair`: exhale and inhale CTs of 256 x 256 x 121 voxels extracted
+  independently, the ground truth through the pair's known motion), seeds that no training run draws;
 - ``shared-pair``: the shared synthetic vessel pair (30k points, point i <-> point i), the 300 seeded landmarks
   of ``bench/real_lung.py`` (seed 0);
 - ``copd1``: the real DIR-Lab copd1 pair (``data/copd1_vessels``, 300 expert landmarks, read by
@@ -19,7 +22,8 @@ without pre-alignment, ``affine + net {raw, spline, lddmm}`` without step 3, the
 product's method: pre-alignment, density fit, its corrections), the three ``drobot-*`` methods as
 ``robotslicer register`` runs them (``drobot.refine = "density"``: pre-alignment, network, the density refinement
 of the network's map; what the network adds to ``density`` is the difference to that row), and ``srobot-spline``
-(``--no-srobot`` skips it). One pre-alignment per pair is shared by the ``affine*`` rows; each row's time adds the
+(``--no-srobot`` skips it; ``--rows network`` keeps only ``affine`` and the rows that read the weights, to compare
+two weights records). One pre-alignment per pair is shared by the ``affine*`` rows; each row's time adds the
 pre-alignment's. Columns: mean / median / p75 / p95 TRE (mm; held-out: averaged per pair, then over pairs, and
 pooled percentiles) and the time per pair (s, this machine).
 
@@ -62,14 +66,15 @@ from RobotSlicer.Logic.registration.pipeline import RegistrationOptions, Run, pr
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from real_lung import load_copd1, load_shared_pair  # noqa: E402
 
-DATASETS = ("heldout", "shared-pair", "copd1")
+DATASETS = ("heldout", "heldout-ct", "shared-pair", "copd1")
 #: Held-out pairs start here: beyond every validation pair a training run uses.
 HELDOUT_OFFSET = 1000
 
 
-def heldout_cases(shared: Path, n_pairs: int, n_points: int) -> list[tuple]:
-    tree = shared_source_tree(shared)
-    cfg = DataConfig(n_points=n_points, base_points=max(16_000, int(1.3 * n_points)), prealign=False)
+def heldout_cases(shared: Path, n_pairs: int, n_points: int, ct: bool = False) -> list[tuple]:
+    tree = None if ct else shared_source_tree(shared)
+    cfg = DataConfig(n_points=n_points, base_points=max(16_000, int(1.3 * n_points)), prealign=False,
+                     ct_fraction=1.0 if ct else 0.0)
     cases = []
     for k in range(n_pairs):
         seed = VALIDATION_SEED_BASE + HELDOUT_OFFSET + k
@@ -97,8 +102,9 @@ def _timed(fn):
     return out, time.perf_counter() - start
 
 
-def ablation(case: tuple, options: RegistrationOptions, srobot: bool) -> list[dict]:
-    """Every row of the module docstring on one case: ``{"row", "errors" (per landmark, mm), "seconds"}``."""
+def ablation(case: tuple, options: RegistrationOptions, srobot: bool, every_row: bool = True) -> list[dict]:
+    """Every row of the module docstring on one case (``every_row=False``: ``affine`` and the rows that read the
+    weights): ``{"row", "errors" (per landmark, mm), "seconds"}``."""
     name, moving, fixed, lm_m, lm_f = case
     rows = []
 
@@ -110,8 +116,9 @@ def ablation(case: tuple, options: RegistrationOptions, srobot: bool) -> list[di
     run = Run(moving, fixed, dataclasses.replace(options), None)
     prealign, t_pre = _timed(lambda: prealign_affine(run, moving, fixed, options.blur))
     add("affine", prealign, t_pre)
-    post, t = _timed(lambda: run.smooth(prealign, 2, options.post_centres, sampled=True))
-    add("affine + post", post, t_pre + t)
+    if every_row:
+        post, t = _timed(lambda: run.smooth(prealign, 2, options.post_centres, sampled=True))
+        add("affine + post", post, t_pre + t)
     deep, t = _timed(lambda: drobot_deform(run, None, moving, fixed, "spline", post=False))
     add("net spline (no affine)", deep, t)
     for model in ("raw", "spline", "lddmm"):
@@ -124,10 +131,11 @@ def ablation(case: tuple, options: RegistrationOptions, srobot: bool) -> list[di
             add(f"drobot-{model} refine={refine or 'null'}", result.transform, result.timings_s["total"])
 
     drobot_rows(None)
-    result = register(moving, fixed, "density", options)
-    add("density", result.transform, result.timings_s["total"])
+    if every_row:
+        result = register(moving, fixed, "density", options)
+        add("density", result.transform, result.timings_s["total"])
     drobot_rows("density")
-    if srobot:
+    if srobot and every_row:
         result = register(moving, fixed, "srobot-spline", options)
         add("srobot-spline", result.transform, result.timings_s["total"])
     return rows
@@ -184,6 +192,8 @@ def main() -> None:
     parser.add_argument("--no-srobot", action="store_true")
     parser.add_argument("--json", default=None)
     parser.add_argument("--weights", default=None, help="a weights record to compare (default: the shipped one)")
+    parser.add_argument("--rows", choices=("all", "network"), default="all",
+                        help="network: only affine and the rows that read the weights")
     parser.add_argument("--probe", type=int, default=0, metavar="N",
                         help="only the probe of what the network reads from the fixed cloud, on N validation pairs")
     args = parser.parse_args()
@@ -204,9 +214,10 @@ def main() -> None:
     out, tables = {}, []
     for dataset in names:
         cases = {"heldout": lambda: heldout_cases(shared, args.pairs, args.points),
+                 "heldout-ct": lambda: heldout_cases(shared, args.pairs, args.points, ct=True),
                  "shared-pair": lambda: [shared_case(shared)], "copd1": lambda: [copd1_case(shared)]}[dataset]()
         initial = [float(np.linalg.norm(c[3] - c[4], axis=1).mean()) for c in cases]
-        per_case = [ablation(c, options, not args.no_srobot) for c in cases]
+        per_case = [ablation(c, options, not args.no_srobot, args.rows == "all") for c in cases]
         title = f"{dataset} ({len(cases)} pair(s), initial mean TRE {np.mean(initial):.2f} mm)"
         tables.append(table(title, per_case))
         print(tables[-1], flush=True)
