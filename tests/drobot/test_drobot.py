@@ -329,6 +329,8 @@ def test_train_command_refuses_bad_workers_and_time_limit(tmp_path: Path, capsys
     assert "--time-limit" in capsys.readouterr().err
     assert main(["train", "--out", str(tmp_path / "run"), "--ct-fraction", "1.5"]) == 2
     assert "--ct-fraction" in capsys.readouterr().err
+    assert main(["train", "--out", str(tmp_path / "run"), "--resume", "--ct-fraction", "0.5"]) == 2
+    assert "--ct-fraction: a resumed run" in capsys.readouterr().err
     assert not (tmp_path / "run").exists()
 
 

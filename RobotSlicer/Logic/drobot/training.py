@@ -368,6 +368,9 @@ def run_train_command(args, reporter) -> str:
         raise InputError(f"--time-limit: must be a positive number of minutes, got {args.time_limit}")
     if not 0.0 <= args.ct_fraction <= 1.0:
         raise InputError(f"--ct-fraction: must be a share in [0, 1], got {args.ct_fraction}")
+    if args.resume and args.ct_fraction != TrainConfig().data.ct_fraction:
+        raise InputError("--ct-fraction: a resumed run keeps the data of its checkpoint; start a new run (--init) "
+                         "to change it")
     if args.resume:
         last = out / "last.pt"
         if not last.exists():
