@@ -29,8 +29,9 @@ pooled percentiles) and the time per pair (s, this machine).
 
 Run from the repository root, one thread::
 
-    ROBOTSLICER_SHARED=../shared .venv/bin/python bench/drobot.py --threads 1 [--datasets heldout,shared-pair,copd1]
-        [--pairs 3] [--points 20000] [--json out.json] [--weights other_record.json]
+    ROBOTSLICER_SHARED=../shared .venv/bin/python bench/drobot.py --threads 1
+        [--datasets heldout,heldout-ct,shared-pair,copd1] [--pairs 3] [--points 20000] [--json out.json]
+        [--weights other_record.json] [--rows network]
     ROBOTSLICER_SHARED=../shared .venv/bin/python bench/drobot.py --threads 1 --probe 6 [--weights ...]
 
 ``--probe N`` prints only :func:`probe`: what the network reads from the fixed cloud, on N validation pairs.
