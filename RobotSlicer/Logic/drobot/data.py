@@ -175,7 +175,7 @@ class CtParticlePair:
 
 
 @functools.lru_cache(maxsize=CT_POOL + 4)
-def ct_particle_pair(seed: int, size: tuple[int, int, int] = (256, 256, 121)) -> CtParticlePair:
+def ct_particle_pair(seed: int, size: tuple[int, int, int]) -> CtParticlePair:
     """The synthetic CT pair of ``seed`` on a ``size`` (nx, ny, nz) grid of DIR-Lab's field of view, mean motion
     ``U[10, 25]`` mm, and the particles :func:`~RobotSlicer.Logic.particles.extract_particles` finds in each CT
     within its lung mask (default particle parameters; the particle cache is used). Cached per process."""
@@ -193,8 +193,10 @@ def ct_particle_pair(seed: int, size: tuple[int, int, int] = (256, 256, 121)) ->
     return CtParticlePair(exhale, inhale, pair.motion)
 
 
-def _tree_seed(seed: int, validation: bool, pool: int, rng: np.random.Generator) -> int:
-    return VALIDATION_TREE_BASE + int(seed - VALIDATION_SEED_BASE) if validation else int(rng.integers(pool))
+def _tree_seed(seed: int, validation: bool, pool: int, rng: np.random.Generator, base: int = 0) -> int:
+    """The seed of the base tree (or CT pair) of pair ``seed``: ``VALIDATION_TREE_BASE + j`` for validation pair
+    ``j``, else ``base`` + a draw among ``pool``."""
+    return VALIDATION_TREE_BASE + int(seed - VALIDATION_SEED_BASE) if validation else base + int(rng.integers(pool))
 
 
 def make_pair(seed: int, config: DataConfig | None = None, shared_tree: VesselCloud | None = None) -> TrainingPair:
@@ -205,8 +207,7 @@ def make_pair(seed: int, config: DataConfig | None = None, shared_tree: VesselCl
     use_shared = shared_tree is not None and rng.uniform() < cfg.shared_fraction
     n = int(cfg.n_points)
     if not use_shared and cfg.ct_fraction > 0 and np.random.default_rng([int(seed), 13]).uniform() < cfg.ct_fraction:
-        ct_seed = _tree_seed(seed, validation, CT_POOL, rng)
-        ct = ct_particle_pair(ct_seed if validation else CT_SEED_BASE + ct_seed, tuple(cfg.ct_size))
+        ct = ct_particle_pair(_tree_seed(seed, validation, CT_POOL, rng, CT_SEED_BASE), tuple(cfg.ct_size))
         source, target = (c.subsample(max(cfg.base_points, 2 * n), int(rng.integers(2**31)))
                           for c in (ct.exhale, ct.inhale))
         extra = motion_for_points(source.points, float(rng.uniform(*cfg.diaphragm_mm)), rng)
