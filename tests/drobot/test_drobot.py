@@ -172,21 +172,28 @@ def test_drobot_methods_register_small_clouds(vessel_subset):
     assert np.linalg.norm(dense - warped, axis=1).mean() < 0.5
 
 
-def test_density_refinement_goes_on_from_the_network_map(vessel_subset):
-    """``drobot.refine = "density"`` (the default): the density fit starts from the network's map ``N o A`` (the
-    composed start of its grid transform), lowers its density loss at every level, ends closer to the target than
-    the paper's post-processing alone (``refine = None``) on the same pair, and phi^{-1} o phi = id."""
+def _small_density_options():
     from RobotSlicer.Logic.registration import DensityMethodOptions
     from RobotSlicer.Logic.registration.density import DensityLevel
-    from RobotSlicer.Logic.registration.pipeline import RegistrationOptions, register
+    from RobotSlicer.Logic.registration.pipeline import RegistrationOptions
+
+    density = DensityMethodOptions(levels=(DensityLevel(8.0, 10.0, 24.0, 30), DensityLevel(5.0, 10.0, 16.0, 30)),
+                                   min_voxel=4.0, spline_reaches=(10.0,))
+    return RegistrationOptions(density=density, prealign_points=1500, post_centres=1500)
+
+
+def test_density_refinement_goes_on_from_the_network_map(vessel_subset):
+    """``drobot.refine = "density"`` (the default) with ``refine_start = "network"``: the density fit starts
+    from the network's map ``N o A`` (the composed start of its grid transform), lowers its density loss at every
+    level, ends closer to the target than the paper's post-processing alone (``refine = None``) on the same pair,
+    and phi^{-1} o phi = id."""
+    from RobotSlicer.Logic.registration.pipeline import register
 
     source, target = vessel_subset
     check, truth = source.points[::10], target.points[::10]
-    density = DensityMethodOptions(levels=(DensityLevel(8.0, 10.0, 24.0, 30), DensityLevel(5.0, 10.0, 16.0, 30)),
-                                   min_voxel=4.0, spline_reaches=(10.0,))
-    base = RegistrationOptions(density=density, prealign_points=1500, post_centres=1500)
+    base = _small_density_options()
     paper = register(source, target, "drobot-spline", replace(base, drobot=DrobotOptions(refine=None)))
-    refined = register(source, target, "drobot-spline", base)
+    refined = register(source, target, "drobot-spline", replace(base, drobot=DrobotOptions(refine_start="network")))
     assert refined.options.drobot.refine == "density"
     stages = [m["stage"] for m in refined.matchings]
     assert stages[-2:] == ["smoothing 1", "spline 1"], stages
@@ -202,6 +209,41 @@ def test_density_refinement_goes_on_from_the_network_map(vessel_subset):
     assert error["refined"] < 0.8 * error["paper"], error
     back = refined.transform.inverse_points(refined.transform.transform_points(check))
     np.testing.assert_allclose(back, check, atol=0.05)
+
+
+def test_density_refinement_keeps_the_start_of_lower_mismatch(vessel_subset, monkeypatch):
+    """``drobot.refine_start = "best"`` (the default): the velocity is fitted from ``N o A`` and from ``A``, both
+    fits are logged with their start, and the corrections go on from the one of lower density mismatch. A network
+    map that mirrors the cloud left-right (a start no smooth velocity undoes) loses to ``A``: the result is then the
+    ``density`` method's, to float precision, and better than going on from the mirrored start."""
+    from RobotSlicer.Logic.drobot import inference
+    from RobotSlicer.Logic.registration.pipeline import register
+    from RobotSlicer.Logic.transforms import AffineTransform
+
+    source, target = vessel_subset
+    check, truth = source.points[::10], target.points[::10]
+    base = _small_density_options()
+    honest = register(source, target, "drobot-spline", base)  # the shipped network: either start may win
+    entry = [m for m in honest.matchings if m["stage"] == "density start"]
+    assert len(entry) == 1 and set(entry[0]["mismatch"]) == {"given", "affine"}
+    assert entry[0]["chosen"] == min(entry[0]["mismatch"], key=entry[0]["mismatch"].get)
+    levels = [m for m in honest.matchings if m["stage"].startswith("density sigma")]
+    assert [m["start"] for m in levels] == ["given", "given", "affine", "affine"]
+
+    centre = source.points.mean(0)
+    mirror = AffineTransform(np.diag([-1.0, 1.0, 1.0]), [2.0 * centre[0], 0.0, 0.0])
+    monkeypatch.setattr(inference, "deep_transform", lambda *args, **kwargs: mirror)
+    best = register(source, target, "drobot-raw", base)  # raw: the network's map used as it is returned
+    stuck = register(source, target, "drobot-raw", replace(base, drobot=DrobotOptions(refine_start="network")))
+    density = register(source, target, "density", base)
+    entry = [m for m in best.matchings if m["stage"] == "density start"][0]
+    assert entry["chosen"] == "affine" and entry["mismatch"]["affine"] < entry["mismatch"]["given"], entry
+    assert not any(m["stage"] == "density start" for m in stuck.matchings)
+    np.testing.assert_allclose(best.transform.transform_points(check), density.transform.transform_points(check),
+                               atol=1e-4)
+    error = {name: np.linalg.norm(r.transform.transform_points(check) - truth, axis=1).mean()
+             for name, r in (("best", best), ("stuck", stuck))}
+    assert error["best"] < 0.5 * error["stuck"], error
 
 
 def test_lddmm_deformation_model_is_a_diffeomorphism_of_the_prediction(tiny_pair):

@@ -196,6 +196,37 @@ def test_fit_density_from_a_non_affine_start_and_its_inverse():
     np.testing.assert_allclose(forward, motion(check), atol=0.02)
 
 
+def test_density_mismatch_scores_maps_on_one_grid_over_the_fixed_cloud():
+    """``density_mismatch``: 0 for the fixed cloud itself, growing with a shift of it, and for a cloud moved off the
+    grid the L1 of the fixed density alone, ``sum D_f / max D_f`` (the grid is the fixed cloud's, margin 10 mm, so
+    mass moved away counts in full): compared with scipy's Gaussian filter of the same trilinear splat; the ranking
+    of two fits agrees with their error to the ground truth; a bad sigma is refused naming it."""
+    from RobotSlicer.Logic.errors import InputError
+    from RobotSlicer.Logic.registration.density import density_mismatch
+
+    y = torch.as_tensor(TREE.points, dtype=torch.float32)
+    score = lambda moved: density_mismatch(torch.as_tensor(moved), y, sigma=3.0, options=FAST)  # noqa: E731
+    shift = torch.tensor([0.0, 0.0, 1.0])
+    values = [score(y + d * shift) for d in (0.0, 1.0, 3.0, 1000.0)]
+    assert values[0] == 0.0 and values[0] < values[1] < values[2] < values[3], values
+    grid = Grid(TREE.points.min(0) - FAST.margin, TREE.points.max(0) + FAST.margin, max(FAST.voxel * 3.0, 2.0))
+    with torch.no_grad():
+        histogram = splat(y, torch.full((len(y),), 1.0 / len(y)), grid).double().numpy()
+    density = gaussian_filter(histogram, 3.0 / grid.spacing, mode="constant", truncate=3.0)
+    assert values[3] == pytest.approx(density.sum() / density.max(), rel=1e-3)
+    rng = np.random.default_rng(5)
+    motion = lambda p: bump(p, TREE.points.mean(0), np.array([0.0, 6.0, -8.0]))  # noqa: E731
+    moving = TREE.points[rng.choice(len(TREE.points), len(TREE.points) * 3 // 4, replace=False)]
+    fixed = torch.as_tensor(motion(TREE.points), dtype=torch.float32)
+    short = DensityOptions(levels=(DensityLevel(8.0, 8.0, 24.0, 5),), min_voxel=2.0)
+    fits = [fit_density(torch.as_tensor(moving), fixed, options=o) for o in (short, FAST)]
+    errors = [np.linalg.norm(f.transform_points(moving) - motion(moving), axis=1).mean() for f in fits]
+    scores = [density_mismatch(torch.as_tensor(f.transform_points(moving)), fixed, options=FAST) for f in fits]
+    assert errors[1] < errors[0] and scores[1] < scores[0], (errors, scores)
+    with pytest.raises(InputError, match="sigma"):
+        density_mismatch(y, y, sigma=0.0)
+
+
 def test_density_transform_through_an_itk_field_read_by_simpleitk(tmp_path):
     """The written field maps phi(x) back to x in SimpleITK (resampling convention): sign and axes are right."""
     grid = Grid(np.array([-50.0, -50.0, -50.0]), np.array([50.0, 50.0, 50.0]), 5.0)

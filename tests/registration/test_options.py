@@ -96,3 +96,9 @@ def test_drobot_refine_through_the_config_layers():
     with pytest.raises(InputError) as info:
         merged(RegistrationOptions(), {"drobot": {"refine": "lddmm"}}, "registration")
     assert info.value.parameter == "registration.drobot.refine" and "'lddmm'" in str(info.value)
+    assert RegistrationOptions().drobot.refine_start == "best"
+    network = merged(RegistrationOptions(), {"drobot": {"refine_start": "network"}}, "registration")
+    assert network.drobot.refine_start == "network" and network.drobot.refine == "density"
+    with pytest.raises(InputError) as info:
+        merged(RegistrationOptions(), {"drobot": {"refine_start": "affine"}}, "registration")
+    assert info.value.parameter == "registration.drobot.refine_start" and "'affine'" in str(info.value)

@@ -136,6 +136,37 @@ def _masses(masses: torch.Tensor | None, n: int, name: str, ref: torch.Tensor) -
     return m / m.sum()
 
 
+def _smoothed(points: torch.Tensor, masses: torch.Tensor, grid: Grid, sigma_voxels: float) -> torch.Tensor:
+    """``G_sigma * sum_i m_i delta_{x_i}`` on ``grid`` (``sigma`` in voxels): a density of the module docstring."""
+    return blur(splat(points, masses, grid)[None], sigma_voxels)[0]
+
+
+def _mismatch(difference: torch.Tensor, loss: str) -> torch.Tensor:
+    """The L1 or squared L2 sum of a (scaled) density difference."""
+    return difference.abs().sum() if loss == "l1" else (difference * difference).sum()
+
+
+def density_mismatch(moved: torch.Tensor, y: torch.Tensor, alpha: torch.Tensor | None = None,
+                     beta: torch.Tensor | None = None, *, sigma: float | None = None,
+                     options: DensityOptions | None = None) -> float:
+    """The fit's loss between the moved points ``phi(x)`` and ``y`` (mm) at blur ``sigma`` (None: the last
+    level's), ``sum |D_m(phi) - D_f| / max(D_f)`` (``options.loss``), on a grid over the fixed cloud alone
+    (``options.margin`` beyond it, voxel as in the fit): every map of one pair is scored on the same grid, so two
+    fits from different starts compare; mass moved off that grid counts as mismatch."""
+    opts = options or DensityOptions()
+    sigma = opts.levels[-1].sigma if sigma is None else check_positive(sigma, "sigma")
+    moved = torch.as_tensor(moved, dtype=torch.float32)
+    y = torch.as_tensor(y, dtype=torch.float32)
+    a = _masses(alpha, moved.shape[0], "alpha", moved)
+    b = _masses(beta, y.shape[0], "beta", y)
+    bounds = y.detach().cpu().numpy()
+    grid = Grid(bounds.min(0) - opts.margin, bounds.max(0) + opts.margin, max(opts.voxel * sigma, opts.min_voxel))
+    with torch.no_grad():
+        target = _smoothed(y, b, grid, sigma / grid.spacing)
+        difference = (_smoothed(moved, a, grid, sigma / grid.spacing) - target) / float(target.max())
+        return float(_mismatch(difference, opts.loss))
+
+
 def fit_density(x: torch.Tensor, y: torch.Tensor, alpha: torch.Tensor | None = None,
                 beta: torch.Tensor | None = None, *, start: Transform | None = None,
                 options: DensityOptions | None = None, log: list | None = None) -> GridTransform:
@@ -200,7 +231,7 @@ def fit_density(x: torch.Tensor, y: torch.Tensor, alpha: torch.Tensor | None = N
         dgrid = Grid(low, high, max(opts.voxel * lvl.sigma, opts.min_voxel))
         sig = lvl.sigma / dgrid.spacing
         with torch.no_grad():
-            target = blur(splat(y, b, dgrid)[None], sig)[0]
+            target = _smoothed(y, b, dgrid, sig)
             scale = 1.0 / float(target.max())
         at_points = TrilinearSampler(control, x0)  # x0 -> u(x0) on this level's control grid
         theta = torch.zeros((3, *control.shape), dtype=torch.float32, requires_grad=True)
@@ -211,8 +242,7 @@ def fit_density(x: torch.Tensor, y: torch.Tensor, alpha: torch.Tensor | None = N
             v = frozen + blur(theta, lvl.smoothing / control.spacing)
             u = exponential(v, control, opts.squarings)
             moved = x0 + at_points(u)
-            diff = (blur(splat(moved, a, dgrid)[None], sig)[0] - target) * scale
-            loss = diff.abs().sum() if opts.loss == "l1" else (diff * diff).sum()
+            loss = _mismatch((_smoothed(moved, a, dgrid, sig) - target) * scale, opts.loss)
             loss.backward()
             optimizer.step()
             last = float(loss.detach())

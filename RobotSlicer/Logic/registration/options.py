@@ -87,6 +87,8 @@ class DensityMethodOptions(DensityOptions):
 
 #: The refinements of ``drobot.refine`` between the D-RobOT network and the end of the method (besides None).
 DROBOT_REFINEMENTS = ("density",)
+#: ``drobot.refine_start``: where the density refinement of ``drobot-*`` starts (:class:`DrobotOptions`).
+DROBOT_REFINE_STARTS = ("best", "network")
 
 
 @dataclass(frozen=True)
@@ -100,17 +102,26 @@ class DrobotOptions:
       ``density.smoothing_passes`` and ``density.spline_reaches``; ``smoothing_passes`` is not used;
     - ``refine = None``: the paper's post-processing alone, ``smoothing_passes`` rounds of sampled RobOT +
       anisotropic spline corrections after ``N o A`` (the paper: 2).
+
+    ``refine_start`` (with ``refine = "density"``): ``"best"`` (the default) fits the density velocity from both
+    ``N o A`` and ``A`` and goes on with the fit whose map has the lower density mismatch
+    (:func:`~.density.density_mismatch` at the last level's blur, one grid over the fixed cloud): a label-free
+    choice, so a network map that leads the fit astray costs one more fit instead of accuracy;
+    ``"network"``: from ``N o A`` alone.
     """
 
     weights: str | None = None
     smoothing_passes: int = 2
     refine: str | None = "density"
+    refine_start: str = "best"
 
     def __post_init__(self) -> None:
         _check_count(self.smoothing_passes, "smoothing_passes", minimum=0)
         if self.refine is not None and (not isinstance(self.refine, str) or self.refine not in DROBOT_REFINEMENTS):
             raise InputError(f"refine: expected None (JSON null) or one of {DROBOT_REFINEMENTS}, "
                              f"got {self.refine!r}")
+        if not isinstance(self.refine_start, str) or self.refine_start not in DROBOT_REFINE_STARTS:
+            raise InputError(f"refine_start: expected one of {DROBOT_REFINE_STARTS}, got {self.refine_start!r}")
 
 
 @dataclass

@@ -51,7 +51,7 @@ from ..transforms import (
     sampled_velocity,
 )
 from ..transforms.lddmm import LddmmTransform, fit_lddmm
-from .density import fit_density
+from .density import density_mismatch, fit_density
 from .options import BACKENDS, RegistrationOptions, to_plain
 
 __all__ = ["BACKENDS", "METHODS", "REGISTRY", "RegistrationOptions", "RegistrationResult", "register", "to_plain",
@@ -258,7 +258,7 @@ class Run:
 
         return self.passes(transform, "smoothing", (opts.smoothing_reach,) * n, fit)
 
-    def density(self, start: Transform) -> Transform:
+    def density(self, start: Transform, alternatives: dict[str, Transform] | None = None) -> Transform:
         """The density refinement of ``start`` (any transform of the moving space: the affine pre-alignment of
         ``density``, or the network's map of ``drobot-*`` with ``drobot.refine = "density"``): the velocity fit of
         :func:`~.density.fit_density`, ``phi = exp(v) o start`` (options ``density``; its inverse
@@ -266,15 +266,34 @@ class Run:
         RobOT + lung-kernel spline pass per reach of ``density.spline_reaches``, every correction stored as the
         exponential of its sampled field (:func:`~RobotSlicer.Logic.transforms.velocity.sampled_velocity`, prior
         ``post_prior``). Timed as ``density`` (the fit), ``matching`` and ``fit``; each level of the fit is logged
-        in :attr:`matchings` (``density sigma ...``)."""
+        in :attr:`matchings` (``density sigma ...``).
+
+        ``alternatives`` (name -> start): the velocity is fitted from each of them too, and the corrections go on
+        from the fit of least :func:`~.density.density_mismatch` (``start`` on a tie); the levels of every fit
+        are logged with their ``start`` (``"given"`` for ``start``) and one ``density start`` entry records each
+        fit's mismatch and the choice."""
         options = self.options
         start_time = time.perf_counter()
         self.progress("density alignment")
-        log: list[dict] = []
-        phi = fit_density(self.x, self.y, self.alpha, self.beta, start=start, options=options.density, log=log)
+        fits: dict[str, tuple[Transform, list[dict]]] = {}
+        for name, begin in {"given": start, **(alternatives or {})}.items():
+            log: list[dict] = []
+            fits[name] = fit_density(self.x, self.y, self.alpha, self.beta, start=begin, options=options.density,
+                                     log=log), log
+        chosen = "given"
+        if len(fits) > 1:
+            with torch.no_grad():
+                mismatch = {name: density_mismatch(phi._apply(self.x.double()), self.y, self.alpha, self.beta,
+                                                   options=options.density) for name, (phi, _) in fits.items()}
+            chosen = min(mismatch, key=lambda name: (mismatch[name], name != "given"))
         self.timed("density", start_time)
-        self.matchings.extend({"stage": f"density sigma {lvl['sigma_mm']:g}", **lvl} for lvl in log)
-        phi = self.smooth(phi, options.density.smoothing_passes, options.post_centres, sampled=True,
+        for name, (_, log) in fits.items():
+            extra = {"start": name} if len(fits) > 1 else {}
+            self.matchings.extend({"stage": f"density sigma {lvl['sigma_mm']:g}", **extra, **lvl} for lvl in log)
+        if len(fits) > 1:
+            self.matchings.append({"stage": "density start", "chosen": chosen, "mismatch": mismatch,
+                                   "sigma_mm": options.density.levels[-1].sigma})
+        phi = self.smooth(fits[chosen][0], options.density.smoothing_passes, options.post_centres, sampled=True,
                           prior=options.post_prior)
         return self.passes(phi, "spline", options.density.spline_reaches,
                            lambda x, v, w: sampled_velocity(fit_spline(x, v, w, kernel=options.kernel), x,
