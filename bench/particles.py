@@ -102,7 +102,7 @@ def main(argv: list[str] | None = None) -> int:
             ct_path, mask_path = Path(tmp) / f"ct{key}.nrrd", Path(tmp) / f"mask{key}.nrrd"
             write_nrrd(ct_path, add_noise(phantom.hu, 20.0, np.random.default_rng(2)), grid)
             write_nrrd(mask_path, phantom.mask, grid)
-            geometry = io.ImageGeometry(grid.size, grid.spacing, grid.origin)
+            geometry = io.ImageGeometry.axis_aligned(grid)
             del phantom
             for mode, given in (("segmented", "-"), ("given", str(mask_path))):
                 out = Path(tmp) / f"particles{key}{mode}.npz"

@@ -310,7 +310,7 @@ def make_ct_case(size: tuple[int, int, int], seed: int) -> Case:
     pair = make_breathing_pair(seed, grid=VolumeGrid.dirlab_field_of_view(size))
     made = time.perf_counter() - start
     grid = pair.grid
-    geometry = io.ImageGeometry(grid.size, grid.spacing, grid.origin)
+    geometry = io.ImageGeometry.axis_aligned(grid)
     start = time.perf_counter()
     clouds = [extract_particles(io.Volume(ct, geometry), None, cache_dir=DEFAULT_CACHE)
               for ct in (pair.exhale_ct, pair.inhale_ct)]

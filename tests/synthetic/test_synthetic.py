@@ -91,6 +91,19 @@ def test_dirlab_field_of_view_grids_keep_the_extent_and_centre():
         np.testing.assert_allclose(np.array(grid.origin), -(np.array(grid.size) - 1) * grid.spacing / 2)
 
 
+def test_axis_aligned_geometry_of_a_volume_grid_is_simpleitks():
+    """``io.ImageGeometry.axis_aligned(grid)``: the geometry SimpleITK gives the grid's own image, and the voxel
+    centres the grid's axes give (LPS, mm)."""
+    from RobotSlicer.Logic.io import ImageGeometry
+
+    grid = VolumeGrid((6, 5, 4), (1.25, 1.5, 2.5), (-3.0, 7.5, 20.0))
+    geometry = ImageGeometry.axis_aligned(grid)
+    assert geometry == ImageGeometry.of(grid.to_sitk(np.zeros(grid.shape, dtype=np.float32)))
+    index = np.array([[0, 0, 0], [5, 4, 3], [2, 1, 3]])
+    expected = np.stack([grid.axis(k)[index[:, k]] for k in range(3)], axis=1)
+    np.testing.assert_allclose(geometry.index_to_world(index), expected)
+
+
 # --------------------------------------------------------------------------------------------- breathing
 def test_breathing_is_invertible_with_positive_jacobian_on_a_dense_grid():
     lungs = LungPair.default()

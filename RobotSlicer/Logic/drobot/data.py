@@ -187,7 +187,7 @@ def ct_particle_pair(seed: int, size: tuple[int, int, int]) -> CtParticlePair:
     pair = make_breathing_pair(int(seed), grid=VolumeGrid.dirlab_field_of_view(size),
                                mean_displacement_mm=float(rng.uniform(10.0, 25.0)), n_landmarks=1)
     grid = pair.grid
-    geometry = ImageGeometry(grid.size, grid.spacing, grid.origin)
+    geometry = ImageGeometry.axis_aligned(grid)
     exhale, inhale = (extract_particles(Volume(ct, geometry), mask, cache_dir=DEFAULT_CACHE)
                       for ct, mask in ((pair.exhale_ct, pair.exhale_mask), (pair.inhale_ct, pair.inhale_mask)))
     return CtParticlePair(exhale, inhale, pair.motion)

@@ -92,6 +92,12 @@ class ImageGeometry:
         image.SetDirection(self.direction)
 
     @classmethod
+    def axis_aligned(cls, grid) -> ImageGeometry:
+        """The geometry of any grid with ``size`` (voxels), ``spacing`` (mm) and ``origin`` (mm, LPS) attributes
+        and LPS-aligned axes, such as the synthetic engine's ``VolumeGrid`` (identity direction)."""
+        return cls(tuple(grid.size), tuple(grid.spacing), tuple(grid.origin))
+
+    @classmethod
     def of(cls, image) -> ImageGeometry:
         """The geometry of a SimpleITK image (or image file reader after ReadImageInformation)."""
         return cls(tuple(image.GetSize()), tuple(image.GetSpacing()), tuple(image.GetOrigin()),
