@@ -71,13 +71,15 @@ class DensityOptions:
         DensityLevel(sigma=8.0, spacing=8.0, smoothing=24.0, steps=60),
         DensityLevel(sigma=5.0, spacing=8.0, smoothing=16.0, steps=60),
         DensityLevel(sigma=3.0, spacing=8.0, smoothing=10.0, steps=60),
+        DensityLevel(sigma=2.0, spacing=8.0, smoothing=12.0, steps=60),
+        DensityLevel(sigma=1.5, spacing=8.0, smoothing=12.0, steps=60),
     )
     lr: float = 0.05
     loss: str = "l1"
     margin: float = 10.0
     squarings: int = 3
     voxel: float = 0.6
-    min_voxel: float = 2.5
+    min_voxel: float = 2.0
 
     def __post_init__(self) -> None:
         if not self.levels:
