@@ -246,6 +246,36 @@ def test_density_refinement_keeps_the_start_of_lower_mismatch(vessel_subset, mon
     assert error["best"] < 0.5 * error["stuck"], error
 
 
+def test_density_refinement_chooses_its_start_after_the_screening_levels(vessel_subset, monkeypatch):
+    """``drobot.refine_choose_after = k``: both fits run through the first ``k`` levels only, the mismatch is
+    scored at the blur of level ``k`` (the first level's for ``k = 0``), and only the chosen fit goes on through
+    every level: a mirrored network map loses to ``A`` after one level as after all, and the result is then the
+    ``density`` method's."""
+    from RobotSlicer.Logic.drobot import inference
+    from RobotSlicer.Logic.registration.pipeline import register
+    from RobotSlicer.Logic.transforms import AffineTransform
+
+    source, target = vessel_subset
+    check = source.points[::10]
+    base = _small_density_options()
+    centre = source.points.mean(0)
+    mirror = AffineTransform(np.diag([-1.0, 1.0, 1.0]), [2.0 * centre[0], 0.0, 0.0])
+    monkeypatch.setattr(inference, "deep_transform", lambda *args, **kwargs: mirror)
+    density = register(source, target, "density", base)
+    sigmas = [lvl.sigma for lvl in base.density.levels]
+    for after, expected_sigma in ((1, sigmas[0]), (0, sigmas[0])):
+        options = replace(base, drobot=DrobotOptions(refine_choose_after=after))
+        result = register(source, target, "drobot-raw", options)
+        entry = [m for m in result.matchings if m["stage"] == "density start"][0]
+        assert entry["chosen"] == "affine" and entry["sigma_mm"] == expected_sigma, entry
+        levels = [(m["start"], m["sigma_mm"]) for m in result.matchings if m["stage"].startswith("density sigma")]
+        given = [(s, sigma) for s, sigma in levels if s == "given"]
+        assert given == [("given", sigma) for sigma in sigmas[:after]], levels
+        assert [sigma for s, sigma in levels if s == "affine"] == sigmas, levels
+        np.testing.assert_allclose(result.transform.transform_points(check),
+                                   density.transform.transform_points(check), atol=1e-4)
+
+
 def test_lddmm_deformation_model_is_a_diffeomorphism_of_the_prediction(tiny_pair):
     torch.manual_seed(2)
     model = DrobotNet(TINY).eval()

@@ -16,7 +16,7 @@ from scipy.ndimage import gaussian_filter
 from RobotSlicer.Logic import RegistrationOptions, VesselCloud, io, register
 from RobotSlicer.Logic.outputs.transfer import bounding_geometry, displacement_field, quality
 from RobotSlicer.Logic.registration import DensityMethodOptions
-from RobotSlicer.Logic.registration.density import DensityLevel, DensityOptions, fit_density
+from RobotSlicer.Logic.registration.density import DensityFit, DensityLevel, DensityOptions, fit_density
 from RobotSlicer.Logic.synthetic import LungPair, grow_tree
 from RobotSlicer.Logic.transforms.grids import Grid, GridTransform, TrilinearSampler, blur, sample, splat
 from RobotSlicer.Logic.transforms.velocity import as_velocity, exponential
@@ -225,6 +225,36 @@ def test_density_mismatch_scores_maps_on_one_grid_over_the_fixed_cloud():
     assert errors[1] < errors[0] and scores[1] < scores[0], (errors, scores)
     with pytest.raises(InputError, match="sigma"):
         density_mismatch(y, y, sigma=0.0)
+
+
+def test_density_fit_stopped_between_levels_goes_on_to_the_same_map():
+    """``DensityFit``: one level, then the rest, gives ``fit_density``'s map (same levels, same start); ``moved``
+    is the map so far on the moving points (the start before any level); ``run`` past the last level does nothing;
+    ``transform`` before any level is refused."""
+    from RobotSlicer.Logic.errors import InputError
+    from RobotSlicer.Logic.transforms import AffineTransform
+
+    rng = np.random.default_rng(4)
+    motion = lambda p: bump(p, TREE.points.mean(0), np.array([0.0, 5.0, -6.0]))  # noqa: E731
+    moving = torch.as_tensor(TREE.points[rng.choice(len(TREE.points), 3000, replace=False)], dtype=torch.float32)
+    fixed = torch.as_tensor(motion(TREE.points), dtype=torch.float32)
+    start = AffineTransform(np.eye(3), [0.0, 1.0, 0.0])
+    whole = fit_density(moving, fixed, start=start, options=FAST)
+    fit = DensityFit(moving, fixed, start=start, options=FAST)
+    with pytest.raises(InputError, match="no level"):
+        fit.transform()
+    np.testing.assert_allclose(fit.moved().numpy(), moving.numpy() + [0.0, 1.0, 0.0], atol=1e-5)
+    log: list[dict] = []
+    fit.run(1, log=log)
+    assert fit.levels_done == 1 and [lvl["sigma_mm"] for lvl in log] == [8.0]
+    after_one = fit.moved().numpy()
+    np.testing.assert_allclose(after_one, fit.transform().transform_points(moving.numpy().astype(np.float64)),
+                               atol=1e-3)
+    fit.run(log=log).run(5, log=log)
+    assert fit.levels_done == 2 and [lvl["sigma_mm"] for lvl in log] == [8.0, 4.0]
+    check = moving.numpy()[::7].astype(np.float64)
+    np.testing.assert_allclose(fit.transform().transform_points(check), whole.transform_points(check), atol=1e-4)
+    assert np.abs(fit.moved().numpy() - after_one).max() > 0.1  # the second level moved points
 
 
 def test_density_transform_through_an_itk_field_read_by_simpleitk(tmp_path):

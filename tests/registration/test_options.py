@@ -102,3 +102,11 @@ def test_drobot_refine_through_the_config_layers():
     with pytest.raises(InputError) as info:
         merged(RegistrationOptions(), {"drobot": {"refine_start": "affine"}}, "registration")
     assert info.value.parameter == "registration.drobot.refine_start" and "'affine'" in str(info.value)
+    assert RegistrationOptions().drobot.refine_choose_after == 2
+    whole = merged(RegistrationOptions(), {"drobot": {"refine_choose_after": None}}, "registration")
+    assert whole.drobot.refine_choose_after is None
+    assert merged(whole, {"drobot": {"refine_choose_after": 2}}, "registration") == RegistrationOptions()
+    for bad in (-1, 1.5, True):
+        with pytest.raises(InputError) as info:
+            merged(RegistrationOptions(), {"drobot": {"refine_choose_after": bad}}, "registration")
+        assert info.value.parameter == "registration.drobot.refine_choose_after", bad

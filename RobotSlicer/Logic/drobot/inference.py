@@ -120,8 +120,9 @@ def drobot_deform(run: Run, prealign: Transform | None, moving: VesselCloud, fix
     - ``"density"``: the density refinement of ``N o A`` (:meth:`~RobotSlicer.Logic.registration.pipeline.Run.density`:
       ``exp(v) o N o A`` fitted by :func:`~RobotSlicer.Logic.registration.density.fit_density`, then the ``density``
       method's post-processing and spline corrections); with ``drobot.refine_start = "best"`` the velocity is also
-      fitted from ``A`` alone (the ``density`` method's fit) and the corrections go on from the fit of lower density
-      mismatch, so the result follows the network's map only where its fit matches the fixed cloud better;
+      fitted from ``A`` alone (the ``density`` method's fit) through the first ``drobot.refine_choose_after``
+      levels, and the fit of lower density mismatch goes on alone to the last level and the corrections, so the
+      result follows the network's map only where its fit matches the fixed cloud better;
     - None: ``drobot.smoothing_passes`` rounds of RobOT + anisotropic spline post-processing (``smoothing_reach``,
       ``s_local``; splines on ``post_centres`` matched points), the paper's step 3.
 
@@ -147,7 +148,7 @@ def drobot_deform(run: Run, prealign: Transform | None, moving: VesselCloud, fix
         return transform
     if opts.drobot.refine == "density":
         alternatives = {"affine": prealign} if opts.drobot.refine_start == "best" and prealign is not None else None
-        return run.density(transform, alternatives)
+        return run.density(transform, alternatives, opts.drobot.refine_choose_after)
     n = opts.drobot.smoothing_passes
     if not n:
         return transform

@@ -208,57 +208,94 @@ def fit_density(x: torch.Tensor, y: torch.Tensor, alpha: torch.Tensor | None = N
     >>> bool((shift[:, 2].mean() - 3.0).abs() < 1.0 and shift[:, :2].abs().mean() < 0.5)
     True
     """
-    opts = options or DensityOptions()
-    x = torch.as_tensor(x, dtype=torch.float32)
-    y = torch.as_tensor(y, dtype=torch.float32)
-    if x.ndim != 2 or x.shape[1] != 3 or y.ndim != 2 or y.shape[1] != 3:
-        raise InputError("x, y: expected (N, 3) point arrays")
-    a = _masses(alpha, x.shape[0], "alpha", x)
-    b = _masses(beta, y.shape[0], "beta", y)
-    with torch.no_grad():
-        x0 = x if start is None else start._apply(x.double()).float()
-    both = torch.cat([x0, y]).detach().cpu().numpy()
-    low, high = both.min(0) - opts.margin, both.max(0) + opts.margin
-    control: Grid | None = None
-    velocity: torch.Tensor | None = None
-    for lvl in opts.levels:
-        t0 = time.perf_counter()
-        grid = Grid(low, high, lvl.spacing)
-        frozen = torch.zeros((3, *grid.shape), dtype=torch.float32)
-        if velocity is not None and control is not None:
-            with torch.no_grad():  # the previous levels' velocity, resampled on this level's control grid
-                frozen = sample(velocity, control, grid.nodes(torch.float32, x.device).reshape(-1, 3)).T
-                frozen = frozen.reshape(3, *grid.shape)
-        control = grid
-        dgrid = Grid(low, high, max(opts.voxel * lvl.sigma, opts.min_voxel))
-        sig = lvl.sigma / dgrid.spacing
+    return DensityFit(x, y, alpha, beta, start=start, options=options).run(log=log).transform()
+
+
+class DensityFit:
+    """A coarse-to-fine fit of :func:`fit_density` that can stop between levels and go on: :meth:`run` fits the
+    next levels of ``options.levels``, :meth:`moved` is the moving cloud under the map so far and :meth:`transform`
+    that map. ``DensityFit(...).run(log=log).transform()`` is :func:`fit_density`; stopping after ``k`` levels and
+    going on gives the same map as one run of all levels (each level only reads the velocity summed so far).
+
+    The grids span the box of the started moving cloud ``A(x)`` and ``y``, ``options.margin`` beyond it."""
+
+    def __init__(self, x: torch.Tensor, y: torch.Tensor, alpha: torch.Tensor | None = None,
+                 beta: torch.Tensor | None = None, *, start: Transform | None = None,
+                 options: DensityOptions | None = None) -> None:
+        self.options = opts = options or DensityOptions()
+        x = torch.as_tensor(x, dtype=torch.float32)
+        y = torch.as_tensor(y, dtype=torch.float32)
+        if x.ndim != 2 or x.shape[1] != 3 or y.ndim != 2 or y.shape[1] != 3:
+            raise InputError("x, y: expected (N, 3) point arrays")
+        self.y, self.start = y, start
+        self.alpha = _masses(alpha, x.shape[0], "alpha", x)
+        self.beta = _masses(beta, y.shape[0], "beta", y)
         with torch.no_grad():
-            target = _smoothed(y, b, dgrid, sig)
-            scale = 1.0 / float(target.max())
-        at_points = TrilinearSampler(control, x0)  # x0 -> u(x0) on this level's control grid
-        theta = torch.zeros((3, *control.shape), dtype=torch.float32, requires_grad=True)
-        optimizer = Adam(theta, lr=opts.lr * lvl.spacing)
-        first = last = math.nan
-        for step in range(int(lvl.steps)):
-            theta.grad = None
-            v = frozen + blur(theta, lvl.smoothing / control.spacing)
-            u = exponential(v, control, opts.squarings)
-            moved = x0 + at_points(u)
-            loss = _mismatch((_smoothed(moved, a, dgrid, sig) - target) * scale, opts.loss)
-            loss.backward()
-            optimizer.step()
-            last = float(loss.detach())
-            if step == 0:
-                first = last
+            self.x0 = x if start is None else start._apply(x.double()).float()
+        both = torch.cat([self.x0, y]).detach().cpu().numpy()
+        self.low, self.high = both.min(0) - opts.margin, both.max(0) + opts.margin
+        self.control: Grid | None = None
+        self.velocity: torch.Tensor | None = None
+        self.levels_done = 0
+
+    def run(self, levels: int | None = None, log: list | None = None) -> DensityFit:
+        """Fits the next ``levels`` levels (None: all that are left; fewer if fewer are left); ``log`` as in
+        :func:`fit_density`. Returns ``self``."""
+        opts, x0, y, a, b = self.options, self.x0, self.y, self.alpha, self.beta
+        end = len(opts.levels) if levels is None else min(len(opts.levels), self.levels_done + int(levels))
+        for lvl in opts.levels[self.levels_done:end]:
+            t0 = time.perf_counter()
+            grid = Grid(self.low, self.high, lvl.spacing)
+            frozen = torch.zeros((3, *grid.shape), dtype=torch.float32)
+            if self.velocity is not None and self.control is not None:
+                with torch.no_grad():  # the previous levels' velocity, resampled on this level's control grid
+                    frozen = sample(self.velocity, self.control, grid.nodes(torch.float32, x0.device).reshape(-1, 3)).T
+                    frozen = frozen.reshape(3, *grid.shape)
+            control = self.control = grid
+            dgrid = Grid(self.low, self.high, max(opts.voxel * lvl.sigma, opts.min_voxel))
+            sig = lvl.sigma / dgrid.spacing
+            with torch.no_grad():
+                target = _smoothed(y, b, dgrid, sig)
+                scale = 1.0 / float(target.max())
+            at_points = TrilinearSampler(control, x0)  # x0 -> u(x0) on this level's control grid
+            theta = torch.zeros((3, *control.shape), dtype=torch.float32, requires_grad=True)
+            optimizer = Adam(theta, lr=opts.lr * lvl.spacing)
+            first = last = math.nan
+            for step in range(int(lvl.steps)):
+                theta.grad = None
+                v = frozen + blur(theta, lvl.smoothing / control.spacing)
+                u = exponential(v, control, opts.squarings)
+                moved = x0 + at_points(u)
+                loss = _mismatch((_smoothed(moved, a, dgrid, sig) - target) * scale, opts.loss)
+                loss.backward()
+                optimizer.step()
+                last = float(loss.detach())
+                if step == 0:
+                    first = last
+            with torch.no_grad():
+                self.velocity = frozen + blur(theta.detach(), lvl.smoothing / control.spacing)
+            self.levels_done += 1
+            if log is not None:
+                log.append({"sigma_mm": lvl.sigma, "spacing_mm": lvl.spacing, "smoothing_mm": lvl.smoothing,
+                            "steps": int(lvl.steps), "loss_first": first, "loss_last": last,
+                            "density_grid": list(dgrid.shape), "control_grid": list(control.shape),
+                            "seconds": time.perf_counter() - t0})
+        return self
+
+    def moved(self) -> torch.Tensor:
+        """``phi(x)`` (N, 3) float32 mm under the levels fitted so far (``A(x)`` before any)."""
+        if self.velocity is None or self.control is None:
+            return self.x0.detach()
         with torch.no_grad():
-            velocity = frozen + blur(theta.detach(), lvl.smoothing / control.spacing)
-        if log is not None:
-            log.append({"sigma_mm": lvl.sigma, "spacing_mm": lvl.spacing, "smoothing_mm": lvl.smoothing,
-                        "steps": int(lvl.steps), "loss_first": first, "loss_last": last,
-                        "density_grid": list(dgrid.shape), "control_grid": list(control.shape),
-                        "seconds": time.perf_counter() - t0})
-    assert velocity is not None and control is not None
-    with torch.no_grad():
-        u = exponential(velocity, control, opts.squarings)
-        u_inverse = exponential(-velocity, control, opts.squarings)
-    return GridTransform(start, u, control, u_inverse)
+            u = exponential(self.velocity, self.control, self.options.squarings)
+            return self.x0 + sample(u, self.control, self.x0)
+
+    def transform(self) -> GridTransform:
+        """The map so far: ``phi(x) = A x + u(A x)``, ``u = exp(v) - id`` on the last fitted level's control grid,
+        with its inverse ``A^{-1} o exp(-v)``; refused before any level is fitted."""
+        if self.velocity is None or self.control is None:
+            raise InputError("density fit: no level has been fitted yet")
+        with torch.no_grad():
+            u = exponential(self.velocity, self.control, self.options.squarings)
+            u_inverse = exponential(-self.velocity, self.control, self.options.squarings)
+        return GridTransform(self.start, u, self.control, u_inverse)

@@ -105,15 +105,18 @@ class DrobotOptions:
 
     ``refine_start`` (with ``refine = "density"``): ``"best"`` (the default) fits the density velocity from both
     ``N o A`` and ``A`` and goes on with the fit whose map has the lower density mismatch
-    (:func:`~.density.density_mismatch` at the last level's blur, one grid over the fixed cloud): a label-free
-    choice, so a network map that leads the fit astray costs one more fit instead of accuracy;
-    ``"network"``: from ``N o A`` alone.
+    (:func:`~.density.density_mismatch`, one grid over the fixed cloud): a label-free choice, so a network map
+    that leads the fit astray costs the screening levels of one more fit instead of accuracy;
+    ``"network"``: from ``N o A`` alone. ``refine_choose_after``: with ``"best"``, both fits run through this
+    many levels of ``density.levels`` and only the chosen one goes on (mismatch at the blur of the last level
+    fitted; 0: the starts themselves at the first level's blur; None: after all levels, two whole fits).
     """
 
     weights: str | None = None
     smoothing_passes: int = 2
     refine: str | None = "density"
     refine_start: str = "best"
+    refine_choose_after: int | None = 2
 
     def __post_init__(self) -> None:
         _check_count(self.smoothing_passes, "smoothing_passes", minimum=0)
@@ -122,6 +125,8 @@ class DrobotOptions:
                              f"got {self.refine!r}")
         if not isinstance(self.refine_start, str) or self.refine_start not in DROBOT_REFINE_STARTS:
             raise InputError(f"refine_start: expected one of {DROBOT_REFINE_STARTS}, got {self.refine_start!r}")
+        if self.refine_choose_after is not None:
+            _check_count(self.refine_choose_after, "refine_choose_after", minimum=0)
 
 
 @dataclass

@@ -51,7 +51,7 @@ from ..transforms import (
     sampled_velocity,
 )
 from ..transforms.lddmm import LddmmTransform, fit_lddmm
-from .density import density_mismatch, fit_density
+from .density import DensityFit, density_mismatch
 from .options import BACKENDS, RegistrationOptions, to_plain
 
 __all__ = ["BACKENDS", "METHODS", "REGISTRY", "RegistrationOptions", "RegistrationResult", "register", "to_plain",
@@ -258,7 +258,8 @@ class Run:
 
         return self.passes(transform, "smoothing", (opts.smoothing_reach,) * n, fit)
 
-    def density(self, start: Transform, alternatives: dict[str, Transform] | None = None) -> Transform:
+    def density(self, start: Transform, alternatives: dict[str, Transform] | None = None,
+                choose_after: int | None = None) -> Transform:
         """The density refinement of ``start`` (any transform of the moving space: the affine pre-alignment of
         ``density``, or the network's map of ``drobot-*`` with ``drobot.refine = "density"``): the velocity fit of
         :func:`~.density.fit_density`, ``phi = exp(v) o start`` (options ``density``; its inverse
@@ -268,32 +269,38 @@ class Run:
         ``post_prior``). Timed as ``density`` (the fit), ``matching`` and ``fit``; each level of the fit is logged
         in :attr:`matchings` (``density sigma ...``).
 
-        ``alternatives`` (name -> start): the velocity is fitted from each of them too, and the corrections go on
-        from the fit of least :func:`~.density.density_mismatch` (``start`` on a tie); the levels of every fit
-        are logged with their ``start`` (``"given"`` for ``start``) and one ``density start`` entry records each
-        fit's mismatch and the choice."""
+        ``alternatives`` (name -> start): the velocity is fitted from each of them too, through the first
+        ``choose_after`` levels (None: all), and the fit of least :func:`~.density.density_mismatch` at the blur
+        of the last level fitted (the first level's when ``choose_after`` is 0; ``start`` on a tie) goes on alone
+        through the remaining levels to the corrections; the levels of every fit are logged with their ``start``
+        (``"given"`` for ``start``) and one ``density start`` entry records each fit's mismatch, the blur and the
+        choice."""
         options = self.options
         start_time = time.perf_counter()
         self.progress("density alignment")
-        fits: dict[str, tuple[Transform, list[dict]]] = {}
+        fits: dict[str, tuple[DensityFit, list[dict]]] = {}
+        levels = options.density.levels
+        screen = None if not alternatives or choose_after is None else min(int(choose_after), len(levels))
         for name, begin in {"given": start, **(alternatives or {})}.items():
-            log: list[dict] = []
-            fits[name] = fit_density(self.x, self.y, self.alpha, self.beta, start=begin, options=options.density,
-                                     log=log), log
+            fit = DensityFit(self.x, self.y, self.alpha, self.beta, start=begin, options=options.density)
+            fits[name] = fit, []
+            fit.run(screen, log=fits[name][1])
         chosen = "given"
         if len(fits) > 1:
-            with torch.no_grad():
-                mismatch = {name: density_mismatch(phi._apply(self.x.double()), self.y, self.alpha, self.beta,
-                                                   options=options.density) for name, (phi, _) in fits.items()}
+            sigma = levels[max(fits["given"][0].levels_done, 1) - 1].sigma
+            mismatch = {name: density_mismatch(fit.moved(), self.y, self.alpha, self.beta, sigma=sigma,
+                                               options=options.density) for name, (fit, _) in fits.items()}
             chosen = min(mismatch, key=lambda name: (mismatch[name], name != "given"))
+        fitted, log = fits[chosen]
+        fitted.run(log=log)
         self.timed("density", start_time)
         for name, (_, log) in fits.items():
             extra = {"start": name} if len(fits) > 1 else {}
             self.matchings.extend({"stage": f"density sigma {lvl['sigma_mm']:g}", **extra, **lvl} for lvl in log)
         if len(fits) > 1:
             self.matchings.append({"stage": "density start", "chosen": chosen, "mismatch": mismatch,
-                                   "sigma_mm": options.density.levels[-1].sigma})
-        phi = self.smooth(fits[chosen][0], options.density.smoothing_passes, options.post_centres, sampled=True,
+                                   "sigma_mm": sigma})
+        phi = self.smooth(fitted.transform(), options.density.smoothing_passes, options.post_centres, sampled=True,
                           prior=options.post_prior)
         return self.passes(phi, "spline", options.density.spline_reaches,
                            lambda x, v, w: sampled_velocity(fit_spline(x, v, w, kernel=options.kernel), x,
