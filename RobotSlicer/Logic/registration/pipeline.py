@@ -279,15 +279,14 @@ class Run:
         start_time = time.perf_counter()
         self.progress("density alignment")
         fits: dict[str, tuple[DensityFit, list[dict]]] = {}
-        levels = options.density.levels
-        screen = None if not alternatives or choose_after is None else min(int(choose_after), len(levels))
+        screen = choose_after if alternatives else None  # DensityFit.run stops at the last level by itself
         for name, begin in {"given": start, **(alternatives or {})}.items():
             fit = DensityFit(self.x, self.y, self.alpha, self.beta, start=begin, options=options.density)
             fits[name] = fit, []
             fit.run(screen, log=fits[name][1])
         chosen = "given"
         if len(fits) > 1:
-            sigma = levels[max(fits["given"][0].levels_done, 1) - 1].sigma
+            sigma = options.density.levels[max(fits["given"][0].levels_done, 1) - 1].sigma
             mismatch = {name: density_mismatch(fit.moved(), self.y, self.alpha, self.beta, sigma=sigma,
                                                options=options.density) for name, (fit, _) in fits.items()}
             chosen = min(mismatch, key=lambda name: (mismatch[name], name != "given"))
