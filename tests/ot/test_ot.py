@@ -10,6 +10,8 @@ entropy and KL(pi || a x b) differ by a constant). The matching is then ``v = P 
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 import ot
 import pytest
@@ -38,18 +40,25 @@ def _rel(a, b):
     return float(np.abs(a - b).max() / np.abs(b).max())
 
 
-@pytest.mark.parametrize("reach", [None, 15.0])
-@pytest.mark.parametrize("backend", ["tensorized", "online"])
-def test_matching_equals_pot(reach, backend):
+@functools.lru_cache(maxsize=2)
+def _pot_matching(blur, reach):
+    """POT's matching of :func:`_clouds` at ``blur`` and ``reach`` (None: balanced), solved once for both backends."""
     x, y, a, b = _clouds()
-    blur = 4.0
     cost = ot.dist(x, y) / 2
     if reach is None:
         plan = ot.sinkhorn(a, b, cost, reg=blur**2, numItermax=100_000, stopThr=1e-13)
     else:
         plan = ot.unbalanced.sinkhorn_unbalanced(a, b, cost, reg=blur**2, reg_m=reach**2, numItermax=100_000,
                                                  stopThr=1e-13)
-    v_ref, w_ref = _matching_from_plan(plan, x, y)
+    return _matching_from_plan(plan, x, y)
+
+
+@pytest.mark.parametrize("reach", [None, 15.0])
+@pytest.mark.parametrize("backend", ["tensorized", "online"])
+def test_matching_equals_pot(reach, backend):
+    x, y, a, b = _clouds()
+    blur = 4.0
+    v_ref, w_ref = _pot_matching(blur, reach)
     v, w = robot_matching(x, y, alpha=a, beta=b, blur=blur, reach=reach, backend=backend, tol=1e-9, max_iter=20_000)
     assert isinstance(v, np.ndarray) and v.shape == (1000, 3) and w.shape == (1000,)
     assert _rel(v, v_ref) <= 1e-3

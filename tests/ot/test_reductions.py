@@ -122,6 +122,32 @@ def test_gradients_of_the_support_and_keops_reductions_equal_the_dense_ones():
         torch.testing.assert_close(g, grads[0], rtol=1e-9, atol=1e-9)
 
 
+def test_dense_reductions_keep_their_distances_only_without_gradients_and_in_one_block(monkeypatch):
+    # the Sinkhorn loop reduces the same pairs at every iteration: a one-block problem keeps its squared distances;
+    # blocked problems and differentiable features recompute them, with the same results
+    p, q, h, values = _problem(torch.float64)
+    eps = 3.0
+    t = _logits(p, q, h, eps)
+    kept = DenseReductions(p, q)
+    for _ in range(2):  # the second reduction reads the kept distances
+        torch.testing.assert_close(kept.lse(h, eps), torch.logsumexp(t, 1), rtol=1e-12, atol=1e-12)
+    assert kept._distances is not None and kept._distances.shape == (len(p), len(q))
+    col_h = torch.linspace(-1.0, 1.0, len(p), dtype=p.dtype)  # the transpose keeps its own, (M, N)
+    torch.testing.assert_close(kept.T.lse(col_h, eps), torch.logsumexp(_logits(q, p, col_h, eps), 1), rtol=1e-12,
+                               atol=1e-12)
+    monkeypatch.setattr(backends, "BLOCK_ELEMENTS", 3 * len(q) * 8)  # blocks of 8 rows
+    blocked = DenseReductions(p, q)
+    assert len(blocked._blocks()) > 1
+    torch.testing.assert_close(blocked.softmax_average(h, eps, blocked.lse(h, eps), values),
+                               torch.softmax(t, 1) @ values, rtol=1e-12, atol=1e-12)
+    assert blocked._distances is None
+    monkeypatch.undo()
+    pg = p.clone().requires_grad_(True)
+    graded = DenseReductions(pg, q)
+    graded.lse(h, eps).sum().backward()
+    assert graded._distances is None and pg.grad is not None and bool(pg.grad.abs().sum() > 0)
+
+
 def test_reductions_for_names_the_exact_backends(monkeypatch):
     p, q, _, _ = _problem(torch.float64)
     assert isinstance(reductions_for(p, q, "torch"), DenseReductions)

@@ -99,12 +99,25 @@ class _PairReductions(Reductions):
 
 class DenseReductions(_PairReductions):
     """Dense torch, by blocks of rows (``backends.row_blocks``) so that at most ``BLOCK_ELEMENTS`` pairs are held
-    at once; exact squared distances (:func:`backends.sqdist_block`)."""
+    at once; exact squared distances (:func:`backends.sqdist_block`). A problem of one block whose features need no
+    gradient keeps its (N, M) squared distances between reductions (the Sinkhorn loop reduces the same pairs at
+    every iteration); otherwise each reduction recomputes them, block by block."""
 
     label = "torch"
 
+    def __init__(self, p: torch.Tensor, q: torch.Tensor) -> None:
+        super().__init__(p, q)
+        self._distances: torch.Tensor | None = None
+
+    def _squared_distances(self, rows: slice) -> torch.Tensor:
+        if self.p.requires_grad or self.q.requires_grad or len(self._blocks()) > 1:
+            return backends.sqdist_block(self.p[rows], self.q)
+        if self._distances is None:
+            self._distances = backends.sqdist_block(self.p, self.q)
+        return self._distances[rows]
+
     def _logits(self, rows: slice, h: torch.Tensor, eps: float) -> torch.Tensor:
-        return h[None, :] - backends.sqdist_block(self.p[rows], self.q) / (2 * eps)
+        return h[None, :] - self._squared_distances(rows) / (2 * eps)
 
     def _blocks(self) -> list[slice]:
         return backends.row_blocks(self.p.shape[0], self.q.shape[0], self.p.shape[1])
