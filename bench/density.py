@@ -7,7 +7,13 @@ tree, a different lung from DIR-Lab copd1):
 - ``inconsistent``: the source tree resampled on a 1 mm voxel grid, moved by the paper's local deformation, a 10 mm
   global deformation and a breathing motion (diaphragm 45 mm, anterior and lateral expansion), both sides sampled
   independently with 0.3 mm jitter, radius noise on the fixed side, and 95 % of the thin points near 150 random
-  seeds (10 mm) removed from the moving tree only: vessels that only the fixed (inhale) tree holds.
+  seeds (10 mm) removed from the moving tree only: vessels that only the fixed (inhale) tree holds;
+- ``resampled``: ``inconsistent`` with the fixed tree resampled after the motion, one point per 1 mm cell of the
+  inhale tree (masses from the radius alone): a stretched vessel holds more points at inhale, as two extractions
+  from two scans sample it, so the moving cloud's mass is no longer pushed forward onto the fixed one's;
+- ``ct``: particles extracted from a synthetic exhale / inhale CT pair (256 x 256 x 121 voxels, 1.25 x 1.25 x 2.5
+  mm), the first held-out CT pair of ``bench/drobot.py`` (20k points a side, 300 exhale particles as landmarks):
+  two independent extractions of thick vessels only (mean radius about 1.5 mm against 0.85 on copd1).
 
 For each set: the RobOT affine start (cached per run), then ``fit_density`` with the library's options and with
 each ``--schedule`` / ``--option`` variant, then the D-RobOT post-processing passes as the ``density`` method runs
@@ -15,7 +21,8 @@ them (sampled, with its zero-displacement prior; ``--exact-post`` for the exact 
 spline passes (``density.spline_reaches``, sampled and exponentiated; not with ``--exact-post``); the table
 gives the TRE after every stage, the Jacobian minimum and folded share on the 8 mm quality grid, and its time.
 
-    ROBOTSLICER_SHARED=../shared .venv/bin/python bench/density.py [--sets shared,inconsistent] [--passes 1]
+    ROBOTSLICER_SHARED=../shared .venv/bin/python bench/density.py [--sets shared,inconsistent,resampled,ct]
+        [--passes 1]
         [--schedule "8,8,24,60;5,6,16,60;3,6,10,60"] [--option "squarings=4 min_voxel=3"] [--threads 2]
 """
 
@@ -58,7 +65,7 @@ def shared_set(seed: int = 0):
     return source, target, source.points[idx], target.points[idx]
 
 
-def inconsistent_set(seed: int = 0, diaphragm_mm: float = 45.0, n_points: int = 30000):
+def inconsistent_set(seed: int = 0, diaphragm_mm: float = 45.0, n_points: int = 30000, resample_fixed: bool = False):
     rng = np.random.default_rng(seed)
     source, _ = read_synthetic_vessel_pair(SHARED / "data" / "synthetic_vessel_pair")
     base = voxel_grid_resample(source, 1.0)
@@ -83,11 +90,23 @@ def inconsistent_set(seed: int = 0, diaphragm_mm: float = 45.0, n_points: int = 
     radius_f = base.radius * np.exp(0.1 * rng.standard_normal(len(p)))
     moving = VesselCloud(p[im] + 0.3 * rng.standard_normal((len(im), 3)), base.radius[im])
     fixed = VesselCloud(fixed_points[jf] + 0.3 * rng.standard_normal((len(jf), 3)), radius_f[jf])
+    if resample_fixed:  # one point per 1 mm cell of the inhale tree, as an extraction from the inhale scan samples it
+        cells = voxel_grid_resample(VesselCloud(fixed_points, radius_f), 1.0)
+        jr = np.sort(rng.choice(len(cells), min(n_points, len(cells)), replace=False))
+        fixed = VesselCloud(cells.points[jr] + 0.3 * rng.standard_normal((len(jr), 3)), cells.radius[jr])
     landmarks = rng.choice(np.flatnonzero(keep & (base.radius > np.median(base.radius))), 300, replace=False)
     return moving, fixed, p[landmarks], fixed_points[landmarks]
 
 
-SETS = {"shared": shared_set, "inconsistent": inconsistent_set}
+def ct_set():
+    from drobot import heldout_cases  # bench/drobot.py's held-out pairs
+
+    _, moving, fixed, lm, lf = heldout_cases(SHARED, 1, 20000, ct=True)[0]
+    return moving, fixed, lm, lf
+
+
+SETS = {"shared": shared_set, "inconsistent": inconsistent_set, "ct": ct_set,
+        "resampled": lambda: inconsistent_set(resample_fixed=True)}
 
 
 class _Identity:
