@@ -1,7 +1,7 @@
 """Density alignment on synthetic pairs: how its schedule and post-processing were chosen (never on copd1).
 
-Two synthetic sets with a dense ground truth, both built from the shared synthetic pair (the RobOT authors' demo
-tree, a different lung from DIR-Lab copd1):
+Synthetic sets with a dense ground truth, the first three built from the shared synthetic pair (the RobOT authors'
+demo tree, a different lung from DIR-Lab copd1), the last from a synthetic CT pair of its own grown tree:
 
 - ``shared``: the pair itself (source -> target, 30k points, 26.6 mm mean displacement), 300 seeded points;
 - ``inconsistent``: the source tree resampled on a 1 mm voxel grid, moved by the paper's local deformation, a 10 mm
@@ -22,8 +22,7 @@ spline passes (``density.spline_reaches``, sampled and exponentiated; not with `
 gives the TRE after every stage, the Jacobian minimum and folded share on the 8 mm quality grid, and its time.
 
     ROBOTSLICER_SHARED=../shared .venv/bin/python bench/density.py [--sets shared,inconsistent,resampled,ct]
-        [--passes 1]
-        [--schedule "8,8,24,60;5,6,16,60;3,6,10,60"] [--option "squarings=4 min_voxel=3"] [--threads 2]
+        [--passes 1] [--schedule "8,8,24,60;5,6,16,60;3,6,10,60"] [--option "squarings=4 min_voxel=3"] [--threads 2]
 """
 
 from __future__ import annotations
