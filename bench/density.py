@@ -16,10 +16,11 @@ demo tree, a different lung from DIR-Lab copd1), the last from a synthetic CT pa
   two independent extractions of thick vessels only (mean radius about 1.5 mm against 0.85 on copd1).
 
 For each set: the RobOT affine start (cached per run), then ``fit_density`` with the library's options and with
-each ``--schedule`` / ``--option`` variant, then the D-RobOT post-processing passes as the ``density`` method runs
-them (sampled, with its zero-displacement prior; ``--exact-post`` for the exact anisotropic spline) and its
-spline passes (``density.spline_reaches``, sampled and exponentiated; not with ``--exact-post``); the table
-gives the TRE after every stage, the Jacobian minimum and folded share on the 8 mm quality grid, and its time.
+each ``--schedule`` / ``--option`` variant, then the RobOT corrections the ``density`` method can add after it
+(``CORRECTIONS`` of ``registration/options.py``, ``lung-fast``'s; off in ``lung``): ``--passes`` post-processing
+passes (sampled, with the zero-displacement prior; ``--exact-post`` for the exact anisotropic spline) and the
+spline passes (sampled and exponentiated; not with ``--exact-post``); the table gives the TRE after every stage,
+the Jacobian minimum and folded share on the 8 mm quality grid, and its time.
 
     ROBOTSLICER_SHARED=../shared .venv/bin/python bench/density.py [--sets shared,inconsistent,resampled,ct]
         [--passes 1] [--schedule "8,8,24,60;5,6,16,60;3,6,10,60"] [--option "squarings=4 min_voxel=3"] [--threads 2]
@@ -46,6 +47,7 @@ from RobotSlicer.Logic.io import read_synthetic_vessel_pair  # noqa: E402
 from RobotSlicer.Logic.outputs.evaluation import tre_stats  # noqa: E402
 from RobotSlicer.Logic.outputs.transfer import quality  # noqa: E402
 from RobotSlicer.Logic.registration.density import DensityLevel, DensityOptions, fit_density  # noqa: E402
+from RobotSlicer.Logic.registration.options import CORRECTIONS  # noqa: E402
 from RobotSlicer.Logic.registration.pipeline import RegistrationOptions, Run, register  # noqa: E402
 from RobotSlicer.Logic.synthetic.augmentation import (  # noqa: E402
     global_deformation,
@@ -189,12 +191,12 @@ def main() -> None:
                                            prior=defaults.post_prior)
                 row(f"+ post-processing pass {k + 1}{' (exact)' if args.exact_post else ''}", transform,
                     time.perf_counter() - t0, jacobian=not args.exact_post)
-            if defaults.density.spline_reaches and not args.exact_post:
+            if CORRECTIONS["spline_reaches"] and not args.exact_post:
                 t0 = time.perf_counter()
-                transform = run.passes(transform, "spline", defaults.density.spline_reaches,
+                transform = run.passes(transform, "spline", CORRECTIONS["spline_reaches"],
                                        lambda x, v, w: sampled_velocity(fit_spline(x, v, w, kernel=defaults.kernel),
                                                                         x, defaults.post_prior))
-                reaches = ", ".join(f"{r:g}" for r in defaults.density.spline_reaches)
+                reaches = ", ".join(f"{r:g}" for r in CORRECTIONS["spline_reaches"])
                 row(f"+ spline passes (reach {reaches})", transform, time.perf_counter() - t0)
 
 

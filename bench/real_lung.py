@@ -26,8 +26,9 @@ changed (:data:`VARIANTS`), in the same table:
   local direction at 2 mm-equivalents each, ``features.radius = features.direction = 2``);
 - ``srobot-spline+post``: the paper's post-processing, ``smoothing_passes = 2`` (reach 10 mm, vessel-preserving
   anisotropic spline, twice; off in the preset);
-- ``density-no-post``: the density fit alone after its affine pre-alignment (no post-processing pass, no spline
-  passes); ``density+post2``: two post-processing passes instead of one.
+- ``density+post``: the density fit followed by RobOT corrections (one post-processing pass, then spline passes at
+  reach 10 and 5 mm: ``registration.options.CORRECTIONS``, the default before 2026-12-25 and ``lung-fast``'s);
+  ``density+post2``: the same with two post-processing passes.
 
 Peers (``--peers``, default all five), in the same table; ``--max-points`` applies to the ICPs as well:
 
@@ -58,7 +59,7 @@ Run from the repository root (one thread: the machine is shared)::
 
     ROBOTSLICER_SHARED=../shared .venv/bin/python bench/real_lung.py --threads 1 \
         [--datasets copd1,shared-pair,synthetic-ct] [--methods nn,robot-affine] [--peers cpd-affine,icp-rigid] \
-        [--variants srobot-spline+post,density-no-post] \
+        [--variants srobot-spline+post,density+post] \
         [--max-points 20000] [--cpd-points 3000] [--ct-size 256,256,121] [--seed 0] [--markdown] [--json out.json]
 
 The optional peers come with the ``bench`` extra (``pip install -e ".[bench]"``); a peer whose package is missing
@@ -125,8 +126,8 @@ VARIANTS: dict[str, tuple[str, dict]] = {
     "srobot-spline+features": ("srobot-spline", _FEATURES),
     "srobot-spline+post": ("srobot-spline", {"smoothing_passes": 2}),
     "density+features": ("density", _FEATURES),
-    "density-no-post": ("density", {"density": {"smoothing_passes": 0, "spline_reaches": []}}),
-    "density+post2": ("density", {"density": {"smoothing_passes": 2}}),
+    "density+post": ("density", {"density": {"smoothing_passes": 1, "spline_reaches": [10.0, 5.0]}}),
+    "density+post2": ("density", {"density": {"smoothing_passes": 2, "spline_reaches": [10.0, 5.0]}}),
 }
 
 

@@ -114,4 +114,9 @@ def test_variants_are_valid_options_of_registered_methods(real_lung):
         options = merged(base, changes, "registration")
         changed = {k for k in vars(base) if getattr(options, k) != getattr(base, k)}
         assert changed == set(changes), name
-    assert real_lung.VARIANTS["density-no-post"][1]["density"]["spline_reaches"] == []
+    from RobotSlicer.Logic.registration.options import CORRECTIONS
+
+    post = merged(base, real_lung.VARIANTS["density+post"][1], "registration").density
+    assert (post.smoothing_passes, tuple(post.spline_reaches)) == (CORRECTIONS["smoothing_passes"],
+                                                                   CORRECTIONS["spline_reaches"])
+    assert (base.density.smoothing_passes, base.density.spline_reaches) == (0, ())  # the default: the fit alone

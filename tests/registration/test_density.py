@@ -17,6 +17,7 @@ from RobotSlicer.Logic import RegistrationOptions, VesselCloud, io, register
 from RobotSlicer.Logic.outputs.transfer import bounding_geometry, displacement_field, quality
 from RobotSlicer.Logic.registration import DensityMethodOptions
 from RobotSlicer.Logic.registration.density import DensityFit, DensityLevel, DensityOptions, fit_density
+from RobotSlicer.Logic.registration.options import CORRECTIONS
 from RobotSlicer.Logic.synthetic import LungPair, grow_tree
 from RobotSlicer.Logic.transforms.grids import Grid, GridTransform, TrilinearSampler, blur, sample, splat
 from RobotSlicer.Logic.transforms.velocity import as_velocity, exponential
@@ -276,7 +277,7 @@ def test_density_transform_through_an_itk_field_read_by_simpleitk(tmp_path):
 
 def test_density_method_registers_and_reports():
     """``register(..., "density")`` on a small breathing-like pair: error falls, stages timed, transform composed
-    (affine pre-alignment, density field, post-processing)."""
+    (affine pre-alignment, density field, then the corrections when asked for; none by default)."""
     rng = np.random.default_rng(1)
     pts = TREE.points
     centre = pts.mean(0)
@@ -284,7 +285,7 @@ def test_density_method_registers_and_reports():
                             np.array([0.0, -5.0, -8.0]), 50.0)
     moving = VesselCloud(pts[rng.choice(len(pts), 4000, replace=False)], radius=None)
     fixed = VesselCloud(motion(pts[rng.choice(len(pts), 4000, replace=False)]))
-    density = DensityMethodOptions(**dataclasses.asdict(FAST) | {"levels": FAST.levels}, smoothing_passes=1)
+    density = DensityMethodOptions(**dataclasses.asdict(FAST) | {"levels": FAST.levels}, **CORRECTIONS)
     options = RegistrationOptions(density=density, prealign_points=2000)
     result = register(moving, fixed, "density", options)
     check = pts[rng.choice(len(pts), 200, replace=False)]
@@ -306,6 +307,14 @@ def test_density_method_registers_and_reports():
                      dataclasses.replace(options, density=dataclasses.replace(density, spline_reaches=())))
     assert [m["stage"] for m in fewer.matchings][-1] == "smoothing 1"
     assert len(fewer.transform.transforms) == len(factors) - 2
+    # the default (DensityMethodOptions' smoothing_passes = 0, spline_reaches = ()): the density fit ends phi
+    alone = register(moving, fixed, "density", dataclasses.replace(options, density=dataclasses.replace(
+        density, smoothing_passes=DensityMethodOptions().smoothing_passes,
+        spline_reaches=DensityMethodOptions().spline_reaches)))
+    assert (DensityMethodOptions().smoothing_passes, DensityMethodOptions().spline_reaches) == (0, ())
+    assert [m["stage"] for m in alone.matchings][-1].startswith("density sigma")
+    assert isinstance(alone.transform, GridTransform)  # exp(v) o A, the fit's own map
+    assert np.linalg.norm(alone.transform.transform_points(check) - motion(check), axis=1).mean() < 1.5
 
 
 @pytest.mark.parametrize(("kwargs", "message"), [

@@ -26,7 +26,7 @@ from typing import Any
 
 from ..errors import InputError
 from ..particles import ParticleParameters
-from ..registration.options import DensityMethodOptions, RegistrationOptions, to_plain
+from ..registration.options import CORRECTIONS, DensityMethodOptions, RegistrationOptions, to_plain
 from ..registration.pipeline import METHODS
 
 #: The method ``auto`` resolves to: the most accurate method available (see the README's accuracy table).
@@ -82,17 +82,18 @@ class JobConfig:
 #: multi-Gaussian lung kernel (3, 6, 9 mm; weights 0.2, 0.3, 0.5); particles every 1 mm along the centerlines. The
 #: paper's post-processing of the S-RobOT methods (reach 10 mm, vessel-preserving kernel of scale
 #: s_local = 8 mm, applied twice) is ``smoothing_passes = 2``, off in the presets for time (its effect and cost:
-#: bench/lddmm.py); ``density`` and ``drobot-*`` run their own post-processing (``density.smoothing_passes``;
-#: ``drobot-*`` the density refinement's, or ``drobot.smoothing_passes`` with ``drobot.refine = null``).
-#: ``lung-fast``: the same on at most 20k points per cloud and coarser particles (1.5 mm), and a density fit of
-#: only the three coarsest levels of ``lung``'s (blur 8, 5, 3 mm) on a density voxel of at least 2.5 mm, for a CPU in
+#: bench/lddmm.py); ``density`` and ``drobot-*`` end with the density fit (``density.smoothing_passes`` and
+#: ``density.spline_reaches`` add RobOT corrections after it; ``drobot.smoothing_passes`` is the post-processing of
+#: ``drobot.refine = null``). ``lung-fast``: the same on at most 20k points per cloud and coarser particles (1.5 mm),
+#: and a density fit of only the three coarsest levels of ``lung``'s (blur 8, 5, 3 mm) on a density voxel of at least
+#: 2.5 mm, followed by the corrections of :data:`~RobotSlicer.Logic.registration.options.CORRECTIONS`, for a CPU in
 #: a hurry. :func:`build_config` starts from a copy.
 PRESETS: dict[str, JobConfig] = {
     "lung": JobConfig(preset="lung"),
     "lung-fast": JobConfig(
         preset="lung-fast",
         registration=RegistrationOptions(max_points=20000, density=DensityMethodOptions(
-            levels=DensityMethodOptions().levels[:3], min_voxel=2.5)),
+            levels=DensityMethodOptions().levels[:3], min_voxel=2.5, **CORRECTIONS)),
         particles=ParticleParameters(spacing_mm=1.5)),
 }
 

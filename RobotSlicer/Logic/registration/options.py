@@ -73,16 +73,24 @@ class LddmmOptions(LddmmFitOptions):
 @dataclass(frozen=True)
 class DensityMethodOptions(DensityOptions):
     """``density``: the density fit of :func:`~.density.fit_density` (the fields of :class:`~.density.DensityOptions`)
-    and the corrections after it: ``smoothing_passes`` rounds of sampled post-processing (at ``smoothing_reach``,
-    ``s_local``), then one RobOT + lung-kernel spline pass per reach of ``spline_reaches`` (may be empty)."""
+    and the RobOT corrections after it: ``smoothing_passes`` rounds of sampled post-processing (at
+    ``smoothing_reach``, ``s_local``), then one RobOT + lung-kernel spline pass per reach of ``spline_reaches`` (may
+    be empty). None by default: on particles extracted independently from two CTs the fit alone is the more accurate
+    (``bench/real_lung.py --variants density+post``); :data:`CORRECTIONS` are the ones ``lung-fast`` keeps after
+    its coarser fit."""
 
-    smoothing_passes: int = 1
-    spline_reaches: tuple[float | None, ...] = (10.0, 5.0)
+    smoothing_passes: int = 0
+    spline_reaches: tuple[float | None, ...] = ()
 
     def __post_init__(self) -> None:
         super().__post_init__()
         _check_count(self.smoothing_passes, "smoothing_passes", minimum=0)
         _check_reaches(self.spline_reaches, "spline_reaches")
+
+
+#: The corrections after a density fit that ends at a coarse blur (``lung-fast``): one post-processing pass, then
+#: RobOT + spline passes at reach 10 and 5 mm (:class:`DensityMethodOptions` fields).
+CORRECTIONS: dict = {"smoothing_passes": 1, "spline_reaches": (10.0, 5.0)}
 
 
 #: The refinements of ``drobot.refine`` between the D-RobOT network and the end of the method (besides None).

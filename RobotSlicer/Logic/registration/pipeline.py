@@ -417,9 +417,10 @@ class SrobotLddmm(Method):
 class Density(Method):
     """``density``: :func:`prealign_affine`, then its density refinement (:meth:`Run.density`): density alignment
     (:func:`~.density.fit_density`), ``density.smoothing_passes`` rounds of sampled post-processing, one RobOT +
-    lung-kernel spline pass per reach of ``density.spline_reaches``; every correction after the density fit is stored
-    as the exponential of its sampled field (:func:`~RobotSlicer.Logic.transforms.velocity.sampled_velocity`), so phi
-    stays a diffeomorphism."""
+    lung-kernel spline pass per reach of ``density.spline_reaches`` (none of either by default:
+    :class:`~.options.DensityMethodOptions`); every correction after the density fit is stored as the exponential of
+    its sampled field (:func:`~RobotSlicer.Logic.transforms.velocity.sampled_velocity`), so phi stays a
+    diffeomorphism."""
 
     name = "density"
     smooth = True
