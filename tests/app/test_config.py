@@ -11,15 +11,16 @@ from RobotSlicer.Logic.errors import InputError
 from RobotSlicer.Logic.registration.density import DensityLevel
 
 
-def test_lung_fast_fits_the_density_on_the_coarse_levels_of_lung():
+def test_lung_fast_fits_the_density_on_the_coarse_levels_of_lung_then_corrects_it():
     lung, fast = build_config("lung").registration, build_config("lung-fast").registration
     assert len(lung.density.levels) == 5 and lung.density.min_voxel == 2.0
     assert fast.density.levels == lung.density.levels[:3]
     assert [lvl.sigma for lvl in fast.density.levels] == [8.0, 5.0, 3.0]
     assert fast.density.min_voxel == 2.5 and fast.max_points == 20000
-    # everything else of the density method is lung's
-    assert fast.density.spline_reaches == lung.density.spline_reaches
-    assert fast.density.smoothing_passes == lung.density.smoothing_passes and fast.density.lr == lung.density.lr
+    # after its coarse fit lung-fast keeps the RobOT corrections, which lung leaves off; the rest is lung's
+    assert (fast.density.smoothing_passes, fast.density.spline_reaches) == (1, (10.0, 5.0))
+    assert (lung.density.smoothing_passes, lung.density.spline_reaches) == (0, ())
+    assert fast.density.lr == lung.density.lr and fast.density.squarings == lung.density.squarings
 
 
 def test_a_saved_lung_fast_configuration_gives_the_preset_back():

@@ -178,7 +178,7 @@ def _small_density_options():
     from RobotSlicer.Logic.registration.pipeline import RegistrationOptions
 
     density = DensityMethodOptions(levels=(DensityLevel(8.0, 10.0, 24.0, 30), DensityLevel(5.0, 10.0, 16.0, 30)),
-                                   min_voxel=4.0, spline_reaches=(10.0,))
+                                   min_voxel=4.0, smoothing_passes=1, spline_reaches=(10.0,))
     return RegistrationOptions(density=density, prealign_points=1500, post_centres=1500)
 
 
