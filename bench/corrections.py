@@ -1,6 +1,7 @@
 """The sampled corrections of the ``density`` method on copd1: cost and error of each way of sampling them.
 
-The registration runs once (``density``, preset ``lung``); each correction spline it stores as a diffeomorphism
+The registration runs once (``density``, preset ``lung`` with ``registration.options.CORRECTIONS``: the corrections
+are off in ``lung``); each correction spline it stores as a diffeomorphism
 (one anisotropic post-processing spline, two lung-kernel splines) is then sampled on its velocity grid (3 mm over
 the matched points' box + 10 mm) and exponentiated two ways:
 
@@ -36,6 +37,7 @@ sys.path.insert(0, str(REPO))
 from RobotSlicer.Logic import backends, io  # noqa: E402
 from RobotSlicer.Logic.app.config import build_config  # noqa: E402
 from RobotSlicer.Logic.registration import pipeline  # noqa: E402
+from RobotSlicer.Logic.registration.options import CORRECTIONS  # noqa: E402
 from RobotSlicer.Logic.transforms import AnisotropicSplineTransform, SplineTransform  # noqa: E402
 from RobotSlicer.Logic.transforms.velocity import SAMPLED_MARGIN, as_velocity, sampled_velocity  # noqa: E402
 
@@ -79,7 +81,9 @@ def main() -> int:
         return sampled_velocity(spline, x, prior)
 
     pipeline.sampled_velocity = capture
-    config = build_config("lung", [])
+    # the density method with its RobOT corrections (off in the lung preset; lung-fast's, after a coarser fit)
+    config = build_config("lung", [{"registration": {"density": {k: list(v) if isinstance(v, tuple) else v
+                                                                 for k, v in CORRECTIONS.items()}}}])
     result = pipeline.register(moving, fixed, config.resolved_method, config.registration)
     print(f"copd1 {config.resolved_method}: registration {result.timings_s['total']:.1f} s; "
           f"{len(calls)} sampled corrections; {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, "
