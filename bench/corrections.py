@@ -82,8 +82,7 @@ def main() -> int:
 
     pipeline.sampled_velocity = capture
     # the density method with its RobOT corrections (off in the lung preset; lung-fast's, after a coarser fit)
-    config = build_config("lung", [{"registration": {"density": {k: list(v) if isinstance(v, tuple) else v
-                                                                 for k, v in CORRECTIONS.items()}}}])
+    config = build_config("lung", [{"registration": {"density": dict(CORRECTIONS)}}])
     result = pipeline.register(moving, fixed, config.resolved_method, config.registration)
     print(f"copd1 {config.resolved_method}: registration {result.timings_s['total']:.1f} s; "
           f"{len(calls)} sampled corrections; {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, "

@@ -103,6 +103,7 @@ import torch  # noqa: E402
 
 from RobotSlicer.Logic.cloud import VesselCloud  # noqa: E402
 from RobotSlicer.Logic.outputs.evaluation import tre_summary  # noqa: E402
+from RobotSlicer.Logic.registration.options import CORRECTIONS  # noqa: E402
 from RobotSlicer.Logic.transforms import (  # noqa: E402
     AffineTransform,
     ComposedTransform,
@@ -126,8 +127,8 @@ VARIANTS: dict[str, tuple[str, dict]] = {
     "srobot-spline+features": ("srobot-spline", _FEATURES),
     "srobot-spline+post": ("srobot-spline", {"smoothing_passes": 2}),
     "density+features": ("density", _FEATURES),
-    "density+post": ("density", {"density": {"smoothing_passes": 1, "spline_reaches": [10.0, 5.0]}}),
-    "density+post2": ("density", {"density": {"smoothing_passes": 2, "spline_reaches": [10.0, 5.0]}}),
+    "density+post": ("density", {"density": dict(CORRECTIONS)}),
+    "density+post2": ("density", {"density": {**CORRECTIONS, "smoothing_passes": 2}}),
 }
 
 

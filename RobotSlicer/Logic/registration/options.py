@@ -13,8 +13,10 @@ from __future__ import annotations
 
 import dataclasses
 import numbers
+from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import ClassVar
+from types import MappingProxyType
+from typing import Any, ClassVar
 
 from ..arrays import check_non_negative, check_positive, resolve_device
 from ..errors import InputError
@@ -90,7 +92,7 @@ class DensityMethodOptions(DensityOptions):
 
 #: The corrections after a density fit that ends at a coarse blur (``lung-fast``): one post-processing pass, then
 #: RobOT + spline passes at reach 10 and 5 mm (:class:`DensityMethodOptions` fields).
-CORRECTIONS: dict = {"smoothing_passes": 1, "spline_reaches": (10.0, 5.0)}
+CORRECTIONS: Mapping[str, Any] = MappingProxyType({"smoothing_passes": 1, "spline_reaches": (10.0, 5.0)})
 
 
 #: The refinements of ``drobot.refine`` between the D-RobOT network and the end of the method (besides None).
