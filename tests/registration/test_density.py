@@ -60,6 +60,25 @@ def test_blur_equals_scipy_gaussian_filter():
     assert np.abs(ours - ref).max() < 1e-3 * vol.max()
 
 
+def test_blocked_blur_equals_whole_volume_passes_and_scipy(monkeypatch):
+    """The in-plane passes of a large volume run one block of slices at a time: the same values as the passes over
+    the whole volume, bit for bit (the same sums in the same order), for several channels, a last block shorter
+    than the others and a filter wider than a block; scipy's gaussian_filter as the independent reference."""
+    from RobotSlicer.Logic.transforms import grids
+
+    rng = np.random.default_rng(3)
+    vol = torch.as_tensor(rng.random((2, 23, 17, 19)))
+    whole = blur(vol, 1.7)
+    monkeypatch.setattr(grids, "FILTER_BLOCK_MIN_VALUES", 0)
+    monkeypatch.setattr(grids, "FILTER_BLOCK_SLICES", 5)  # 23 slices: blocks of 5, 5, 5, 5, 3
+    blocked = blur(vol, 1.7)
+    assert torch.equal(blocked, whole)
+    for c in range(2):
+        ref = gaussian_filter(vol[c].numpy(), 1.7, mode="constant", truncate=3.0)
+        assert np.abs(blocked[c].numpy() - ref).max() < 1e-3
+    assert torch.autograd.gradcheck(lambda v: blur(v, 1.3), (vol[:, :9, :6, :7].clone().requires_grad_(True),))
+
+
 def test_splat_and_blur_gradients_equal_finite_differences():
     """The hand-written adjoints of splat (points and masses) and blur agree with torch.autograd.gradcheck,
     corners outside the grid included."""

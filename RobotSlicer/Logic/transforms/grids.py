@@ -15,6 +15,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F  # noqa: N812 (torch's spelling)
 
+from . import grid_kernels
 from .base import Transform
 
 
@@ -61,6 +62,8 @@ def sample(field: torch.Tensor, grid: Grid, points: torch.Tensor) -> torch.Tenso
     copies of the field: torch's 3D ``grid_sample`` runs its batches in parallel, not the points
     of one batch. The values are the same.
     """
+    if grid_kernels.usable(grid.shape, field, points):
+        return _CompiledSample.apply(field, points, grid)
     n = points.shape[0]
     batches = 1
     if field.device.type == "cpu":
@@ -73,6 +76,52 @@ def sample(field: torch.Tensor, grid: Grid, points: torch.Tensor) -> torch.Tenso
     source = field[None] if batches == 1 else field[None].expand(batches, *field.shape).contiguous()
     out = F.grid_sample(source, coords, mode="bilinear", padding_mode="border", align_corners=True)
     return out.reshape(batches, field.shape[0], per).permute(0, 2, 1).reshape(batches * per, field.shape[0])[:n]
+
+
+def _grid_units(points: torch.Tensor, grid: Grid) -> np.ndarray:
+    """``(points - origin) / spacing`` (N, 3) as a contiguous float64 array, for :mod:`.grid_kernels`."""
+    t = (points.detach().double() - torch.as_tensor(grid.origin, dtype=torch.float64)) / grid.spacing
+    return t.contiguous().numpy()
+
+
+def _flat(volume: torch.Tensor) -> np.ndarray:
+    """A (C, *shape) tensor as a contiguous (C, nodes) array sharing its memory where it can."""
+    return volume.detach().reshape(volume.shape[0], -1).contiguous().numpy()
+
+
+class _CompiledSample(torch.autograd.Function):
+    """:func:`sample` by the compiled kernels of :mod:`.grid_kernels` (the same values; the gradients in the field
+    and in the points, with ``grid_sample``'s zero derivative along a clamped coordinate)."""
+
+    @staticmethod
+    def forward(ctx, field: torch.Tensor, points: torch.Tensor, grid: Grid) -> torch.Tensor:  # noqa: ANN001
+        grid_kernels.set_threads(torch.get_num_threads())
+        t = _grid_units(points, grid)
+        values = _flat(field)
+        out = np.empty((t.shape[0], values.shape[0]), dtype=values.dtype)
+        grid_kernels.sample_forward(values, np.asarray(grid.shape, dtype=np.int64), t, out)
+        ctx.save_for_backward(field, points)
+        ctx.grid = grid
+        return torch.from_numpy(out)
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor) -> tuple[torch.Tensor | None, torch.Tensor | None, None]:  # noqa: ANN001
+        field, points = ctx.saved_tensors
+        grid = ctx.grid
+        grid_kernels.set_threads(torch.get_num_threads())
+        t = _grid_units(points, grid)
+        shape = np.asarray(grid.shape, dtype=np.int64)
+        g = grad.detach().to(field.dtype).contiguous().numpy()
+        grad_field = grad_points = None
+        if ctx.needs_input_grad[0]:
+            out = np.zeros((field.shape[0], math.prod(grid.shape)), dtype=g.dtype)
+            grid_kernels.sample_field_gradient(shape, t, g, out)
+            grad_field = torch.from_numpy(out).reshape(field.shape)
+        if ctx.needs_input_grad[1]:
+            out = np.empty((t.shape[0], 3), dtype=np.float64)
+            grid_kernels.sample_points_gradient(_flat(field), shape, t, g, out)
+            grad_points = torch.from_numpy(out / grid.spacing).to(points.dtype)
+        return grad_field, grad_points, None
 
 
 def _corners(points: torch.Tensor, grid: Grid, border: bool = False
@@ -177,6 +226,14 @@ class _Splat(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, points: torch.Tensor, values: torch.Tensor, grid: Grid) -> torch.Tensor:  # noqa: ANN001
+        ctx.grid = grid
+        ctx.compiled = grid_kernels.usable(grid.shape, points, values)
+        if ctx.compiled:  # the same splat, one loop over the points
+            v = values.detach().contiguous().numpy()
+            out = np.zeros((v.shape[1], math.prod(grid.shape)), dtype=v.dtype)
+            grid_kernels.splat_forward(np.asarray(grid.shape, dtype=np.int64), _grid_units(points, grid), v, out)
+            ctx.save_for_backward(points, values)
+            return torch.from_numpy(out).reshape(v.shape[1], *grid.shape)
         flat, weights, factors, slopes = _corners(points.detach(), grid)
         v = values.detach().T  # (K, N)
         out = torch.zeros((v.shape[0], math.prod(grid.shape)), dtype=values.dtype, device=values.device)
@@ -189,6 +246,8 @@ class _Splat(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, grad: torch.Tensor) -> tuple[torch.Tensor | None, torch.Tensor | None, None]:  # noqa: ANN001
+        if ctx.compiled:
+            return _Splat.compiled_backward(ctx, grad)
         values, flat, weights, factors, slopes = ctx.saved_tensors
         g = grad.reshape(grad.shape[0], -1).index_select(1, flat.reshape(-1)).reshape(grad.shape[0], *flat.shape)
         # g: (K, 8, N), the adjoint's values at the 8 corners
@@ -199,6 +258,21 @@ class _Splat(torch.autograd.Function):
         if ctx.needs_input_grad[1]:
             grad_values = (g * weights).sum(dim=1).T
         return grad_points, grad_values, None
+
+    @staticmethod
+    def compiled_backward(ctx, grad: torch.Tensor) -> tuple[torch.Tensor | None, torch.Tensor | None, None]:  # noqa: ANN001
+        """:meth:`backward` by :func:`.grid_kernels.splat_backward`."""
+        points, values = ctx.saved_tensors
+        grid_kernels.set_threads(torch.get_num_threads())
+        v = values.detach().contiguous().numpy()
+        wants_points, wants_values = bool(ctx.needs_input_grad[0]), bool(ctx.needs_input_grad[1])
+        grad_points = np.zeros((points.shape[0], 3), dtype=np.float64)
+        grad_values = np.zeros(v.shape, dtype=v.dtype)
+        grid_kernels.splat_backward(np.asarray(ctx.grid.shape, dtype=np.int64), _grid_units(points, ctx.grid), v,
+                                    _flat(grad.to(values.dtype)), grad_points, grad_values, wants_points,
+                                    wants_values)
+        return (torch.from_numpy(grad_points / ctx.grid.spacing).to(points.dtype) if wants_points else None,
+                torch.from_numpy(grad_values) if wants_values else None, None)
 
 
 def splat(points: torch.Tensor, masses: torch.Tensor, grid: Grid) -> torch.Tensor:
@@ -222,20 +296,46 @@ def gaussian_taps(sigma_voxels: float, dtype: torch.dtype, device: torch.device)
     return taps / taps.sum()
 
 
-def _filter(volume: torch.Tensor, taps: torch.Tensor) -> torch.Tensor:
-    """``taps`` applied along each spatial axis of (C, D, H, W) ``volume`` with zero padding: per axis and tap, the
-    volume shifted by the tap's offset, weighted and added to the overlapping part of the output (one pass per tap
-    over contiguous memory, no padded copy)."""
+#: Slices (along the first spatial axis) per block of the in-plane passes of :func:`_filter`, and the fewest values
+#: of a volume for which they are blocked: a block of a lung density grid (8 x 113 x 150 floats) stays in cache
+#: through its 2 (2 r + 1) in-plane passes, where a whole-volume pass streams the volume through memory each time.
+FILTER_BLOCK_SLICES = 8
+FILTER_BLOCK_MIN_VALUES = 1 << 20
+
+
+def _filter_axis(volume: torch.Tensor, axis: int, taps: torch.Tensor, out: torch.Tensor | None = None
+                 ) -> torch.Tensor:
+    """``taps`` (symmetric, ``2 r + 1``) along ``axis`` of ``volume`` with zero padding, into ``out`` if given: per
+    tap, the volume shifted by the tap's offset, weighted and added to the overlapping part of the output (one pass
+    per tap over contiguous memory, no padded copy)."""
     radius = (taps.shape[0] - 1) // 2
-    out = volume
-    for axis in (1, 2, 3):
-        n = out.shape[axis]
-        acc = out * float(taps[radius])
-        for offset in range(1, min(radius, n - 1) + 1):
-            tap = float(taps[radius + offset])  # symmetric: the same weight at -offset
-            acc.narrow(axis, 0, n - offset).add_(out.narrow(axis, offset, n - offset), alpha=tap)
-            acc.narrow(axis, offset, n - offset).add_(out.narrow(axis, 0, n - offset), alpha=tap)
-        out = acc
+    n = volume.shape[axis]
+    acc = torch.mul(volume, float(taps[radius]), out=out) if out is not None else volume * float(taps[radius])
+    for offset in range(1, min(radius, n - 1) + 1):
+        tap = float(taps[radius + offset])  # symmetric: the same weight at -offset
+        acc.narrow(axis, 0, n - offset).add_(volume.narrow(axis, offset, n - offset), alpha=tap)
+        acc.narrow(axis, offset, n - offset).add_(volume.narrow(axis, 0, n - offset), alpha=tap)
+    return acc
+
+
+def _filter(volume: torch.Tensor, taps: torch.Tensor) -> torch.Tensor:
+    """``taps`` applied along each spatial axis of (C, D, H, W) ``volume`` with zero padding: by
+    :func:`.grid_kernels.filter_volume` where it runs (:func:`.grid_kernels.usable`), else by :func:`_filter_axis`,
+    first along D over the whole volume, then along H and W one block of :data:`FILTER_BLOCK_SLICES` slices at a
+    time (every value is the same sum in the same order as unblocked passes; small volumes are not blocked)."""
+    if volume.ndim == 4 and grid_kernels.usable(tuple(volume.shape[1:]), volume, taps):
+        grid_kernels.set_threads(torch.get_num_threads())
+        v = volume.detach().contiguous().numpy()
+        work, out = np.empty_like(v), np.empty_like(v)
+        grid_kernels.filter_volume(v, taps.detach().to(volume.dtype).numpy(), work, out)
+        return torch.from_numpy(out)
+    across = _filter_axis(volume, 1, taps)
+    if across.numel() < FILTER_BLOCK_MIN_VALUES:
+        return _filter_axis(_filter_axis(across, 2, taps), 3, taps)
+    out = torch.empty_like(across)
+    for start in range(0, across.shape[1], FILTER_BLOCK_SLICES):
+        size = min(FILTER_BLOCK_SLICES, across.shape[1] - start)
+        _filter_axis(_filter_axis(across.narrow(1, start, size), 2, taps), 3, taps, out=out.narrow(1, start, size))
     return out
 
 

@@ -1,0 +1,270 @@
+r"""Compiled CPU kernels of the grid operations of :mod:`.grids`: trilinear sampling, splatting and the separable
+Gaussian filter, each with its adjoint, as loops over points or grid lines compiled by numba.
+
+The definitions are those of :mod:`.grids` (torch's ``grid_sample`` conventions for sampling), written as one pass
+over the points or the grid instead of the dozens of whole-array tensor operations that torch needs for them; only
+the order of floating-point sums differs. Coordinates ``t`` are in grid units (``(x - origin) / spacing``), fields
+are flat ``(C, nodes)`` arrays in the grid's C order (``[i, j, k]`` along L, P, S). Every axis of a grid has at
+least two nodes here (:func:`usable` says when a call may come here).
+
+- **Sampling** (border values outside): per axis ``a = clamp(t, 0, n - 1)``, the cell ``l = min(floor(a), n - 2)``
+  and ``f = a - l``; the value is ``sum_c w_c F[c]`` over the cell's 8 corners, ``w_c`` the products of ``1 - f``
+  or ``f``. Its gradient in ``t`` is that of the trilinear interpolant inside the cell, and zero along an axis
+  whose coordinate was clamped (``t <= 0`` or ``t >= n - 1``, as ``grid_sample``); in the field it is the splat of
+  the incoming gradient with the same weights.
+- **Splatting** (mass outside the grid lost): per axis the cell ``l = clamp(floor(t), 0, n - 2)``, ``r = t - l``
+  and the hats ``h_0 = max(0, 1 - |r|)``, ``h_1 = max(0, 1 - |r - 1|)`` (the trilinear weights inside the grid, zero
+  beyond one cell outside), with their right derivatives as slopes: the adjoint is the hat-weighted gather of the
+  incoming gradient, and its gradient in ``t`` uses the slopes.
+- **Filtering**: ``out[i] = sum_o taps[r + o] in[i + o]`` along each axis in turn, zero outside (a symmetric filter:
+  self-adjoint).
+
+Points are processed in parallel (``numba.prange``, as many threads as torch uses); the scatters (splat, the field
+gradient of sampling) run serially, as their targets collide.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+
+import numpy as np
+import torch
+
+try:  # numba is a dependency; without it (or with ROBOTSLICER_NUMBA=0) the torch implementations of .grids run
+    import numba
+    from numba import njit, prange
+except ImportError:  # pragma: no cover - exercised where numba is not installed
+    numba = None
+
+
+_FLOATS = (torch.float32, torch.float64)
+
+
+def enabled() -> bool:
+    """Whether the compiled kernels may be used: numba imports and ``ROBOTSLICER_NUMBA`` is not ``0``."""
+    return numba is not None and os.environ.get("ROBOTSLICER_NUMBA", "1") != "0"
+
+
+def usable(shape: tuple[int, ...], *tensors) -> bool:  # noqa: ANN002 (torch tensors)
+    """Whether a grid operation on ``tensors`` over a grid of ``shape`` runs here: :func:`enabled`, every tensor on
+    the CPU in float32 or float64, and at least two nodes along each axis."""
+    if not enabled() or len(shape) != 3 or min(shape) < 2:
+        return False
+    return all(t.device.type == "cpu" and t.dtype in _FLOATS for t in tensors)
+
+
+def set_threads(threads: int) -> None:
+    """Run the parallel loops on ``threads`` threads (at most numba's pool)."""
+    numba.set_num_threads(max(1, min(int(threads), numba.config.NUMBA_NUM_THREADS)))
+
+
+if numba is not None:
+    _jit = njit(cache=True, nogil=True)
+    _pjit = njit(cache=True, nogil=True, parallel=True)
+
+    @_jit
+    def _cell(t: float, n: int) -> tuple[int, float, float]:
+        """Sampling along one axis: the cell's lower node, the offset in it and the clamp derivative (0 or 1)."""
+        if t <= 0.0:
+            return 0, 0.0, 0.0
+        if t >= n - 1.0:
+            return n - 2, 1.0, 0.0
+        low = min(int(math.floor(t)), n - 2)
+        return low, t - low, 1.0
+
+    @_pjit
+    def sample_forward(field: np.ndarray, shape: np.ndarray, t: np.ndarray, out: np.ndarray) -> None:
+        """``out[i, k]``: the trilinear value of channel ``k`` of ``field`` (C, nodes) at ``t[i]`` (border)."""
+        n0, n1, n2 = shape[0], shape[1], shape[2]
+        s1, s0 = n2, n1 * n2
+        for i in prange(t.shape[0]):
+            l0, f0, _ = _cell(t[i, 0], n0)
+            l1, f1, _ = _cell(t[i, 1], n1)
+            l2, f2, _ = _cell(t[i, 2], n2)
+            b = l0 * s0 + l1 * s1 + l2
+            g0, g1, g2 = 1.0 - f0, 1.0 - f1, 1.0 - f2
+            for k in range(field.shape[0]):
+                f = field[k]
+                low = g1 * (g2 * f[b] + f2 * f[b + 1]) + f1 * (g2 * f[b + s1] + f2 * f[b + s1 + 1])
+                high = (g1 * (g2 * f[b + s0] + f2 * f[b + s0 + 1])
+                        + f1 * (g2 * f[b + s0 + s1] + f2 * f[b + s0 + s1 + 1]))
+                out[i, k] = g0 * low + f0 * high
+
+    @_pjit
+    def sample_points_gradient(field: np.ndarray, shape: np.ndarray, t: np.ndarray, grad: np.ndarray,
+                               out: np.ndarray) -> None:
+        """``out[i]``: the gradient in ``t[i]`` (per grid unit) of ``sum_k grad[i, k] value_k(t[i])``."""
+        n0, n1, n2 = shape[0], shape[1], shape[2]
+        s1, s0 = n2, n1 * n2
+        for i in prange(t.shape[0]):
+            l0, f0, d0 = _cell(t[i, 0], n0)
+            l1, f1, d1 = _cell(t[i, 1], n1)
+            l2, f2, d2 = _cell(t[i, 2], n2)
+            b = l0 * s0 + l1 * s1 + l2
+            g0, g1, g2 = 1.0 - f0, 1.0 - f1, 1.0 - f2
+            a0 = a1 = a2 = 0.0
+            for k in range(field.shape[0]):
+                f = field[k]
+                c000, c001, c010, c011 = f[b], f[b + 1], f[b + s1], f[b + s1 + 1]
+                c100, c101, c110, c111 = f[b + s0], f[b + s0 + 1], f[b + s0 + s1], f[b + s0 + s1 + 1]
+                low = g1 * (g2 * c000 + f2 * c001) + f1 * (g2 * c010 + f2 * c011)
+                high = g1 * (g2 * c100 + f2 * c101) + f1 * (g2 * c110 + f2 * c111)
+                along1 = g0 * ((g2 * c010 + f2 * c011) - (g2 * c000 + f2 * c001)) + f0 * (
+                    (g2 * c110 + f2 * c111) - (g2 * c100 + f2 * c101))
+                along2 = g0 * (g1 * (c001 - c000) + f1 * (c011 - c010)) + f0 * (
+                    g1 * (c101 - c100) + f1 * (c111 - c110))
+                w = grad[i, k]
+                a0 += w * (high - low)
+                a1 += w * along1
+                a2 += w * along2
+            out[i, 0] = a0 * d0
+            out[i, 1] = a1 * d1
+            out[i, 2] = a2 * d2
+
+    @_jit
+    def sample_field_gradient(shape: np.ndarray, t: np.ndarray, grad: np.ndarray, out: np.ndarray) -> None:
+        """``out`` (C, nodes) += the adjoint of sampling at ``t`` applied to ``grad`` (N, C): each ``grad[i]``
+        spread on the 8 corners of its cell with the sampling weights (serial: the corners of points collide)."""
+        n0, n1, n2 = shape[0], shape[1], shape[2]
+        s1, s0 = n2, n1 * n2
+        for i in range(t.shape[0]):
+            l0, f0, _ = _cell(t[i, 0], n0)
+            l1, f1, _ = _cell(t[i, 1], n1)
+            l2, f2, _ = _cell(t[i, 2], n2)
+            b = l0 * s0 + l1 * s1 + l2
+            g0, g1, g2 = 1.0 - f0, 1.0 - f1, 1.0 - f2
+            for k in range(grad.shape[1]):
+                o, w = out[k], grad[i, k]
+                o[b] += g0 * g1 * g2 * w
+                o[b + 1] += g0 * g1 * f2 * w
+                o[b + s1] += g0 * f1 * g2 * w
+                o[b + s1 + 1] += g0 * f1 * f2 * w
+                o[b + s0] += f0 * g1 * g2 * w
+                o[b + s0 + 1] += f0 * g1 * f2 * w
+                o[b + s0 + s1] += f0 * f1 * g2 * w
+                o[b + s0 + s1 + 1] += f0 * f1 * f2 * w
+
+    @_jit
+    def _hats(t: float, n: int) -> tuple[int, float, float, float, float]:
+        """Splatting along one axis: the cell's lower node, the hats of its two nodes and their right slopes."""
+        low = min(max(int(math.floor(t)), 0), n - 2)
+        r = t - low
+        h0 = max(0.0, 1.0 - abs(r))
+        h1 = max(0.0, 1.0 - abs(r - 1.0))
+        d0 = (1.0 if -1.0 <= r < 0.0 else 0.0) - (1.0 if 0.0 <= r < 1.0 else 0.0)
+        d1 = (1.0 if -1.0 <= r - 1.0 < 0.0 else 0.0) - (1.0 if 0.0 <= r - 1.0 < 1.0 else 0.0)
+        return low, h0, h1, d0, d1
+
+    @_jit
+    def splat_forward(shape: np.ndarray, t: np.ndarray, values: np.ndarray, out: np.ndarray) -> None:
+        """``out`` (K, nodes) += ``values[i]`` (N, K) spread on the 8 nodes around ``t[i]`` with the hats."""
+        n0, n1, n2 = shape[0], shape[1], shape[2]
+        s1, s0 = n2, n1 * n2
+        for i in range(t.shape[0]):
+            l0, a0, a1, _, _ = _hats(t[i, 0], n0)
+            l1, b0, b1, _, _ = _hats(t[i, 1], n1)
+            l2, c0, c1, _, _ = _hats(t[i, 2], n2)
+            if a0 + a1 == 0.0 or b0 + b1 == 0.0 or c0 + c1 == 0.0:
+                continue
+            b = l0 * s0 + l1 * s1 + l2
+            for k in range(values.shape[1]):
+                o, v = out[k], values[i, k]
+                o[b] += a0 * b0 * c0 * v
+                o[b + 1] += a0 * b0 * c1 * v
+                o[b + s1] += a0 * b1 * c0 * v
+                o[b + s1 + 1] += a0 * b1 * c1 * v
+                o[b + s0] += a1 * b0 * c0 * v
+                o[b + s0 + 1] += a1 * b0 * c1 * v
+                o[b + s0 + s1] += a1 * b1 * c0 * v
+                o[b + s0 + s1 + 1] += a1 * b1 * c1 * v
+
+    @_pjit
+    def splat_backward(shape: np.ndarray, t: np.ndarray, values: np.ndarray, grad: np.ndarray,
+                       grad_points: np.ndarray, grad_values: np.ndarray, points: bool, masses: bool) -> None:
+        """The adjoint of :func:`splat_forward` applied to ``grad`` (K, nodes): ``grad_values[i, k]`` the
+        hat-weighted gather of ``grad[k]`` at ``t[i]``; ``grad_points[i]`` (per grid unit) the gradient in ``t[i]``
+        of ``sum_k values[i, k]`` times that gather (slopes instead of hats along each axis)."""
+        n0, n1, n2 = shape[0], shape[1], shape[2]
+        s1, s0 = n2, n1 * n2
+        for i in prange(t.shape[0]):
+            l0, a0, a1, da0, da1 = _hats(t[i, 0], n0)
+            l1, b0, b1, db0, db1 = _hats(t[i, 1], n1)
+            l2, c0, c1, dc0, dc1 = _hats(t[i, 2], n2)
+            b = l0 * s0 + l1 * s1 + l2
+            p0 = p1 = p2 = 0.0
+            for k in range(grad.shape[0]):
+                g = grad[k]
+                e000, e001, e010, e011 = g[b], g[b + 1], g[b + s1], g[b + s1 + 1]
+                e100, e101, e110, e111 = g[b + s0], g[b + s0 + 1], g[b + s0 + s1], g[b + s0 + s1 + 1]
+                low = b0 * (c0 * e000 + c1 * e001) + b1 * (c0 * e010 + c1 * e011)
+                high = b0 * (c0 * e100 + c1 * e101) + b1 * (c0 * e110 + c1 * e111)
+                if masses:
+                    grad_values[i, k] = a0 * low + a1 * high
+                if points:
+                    v = values[i, k]
+                    p0 += v * (da0 * low + da1 * high)
+                    p1 += v * (a0 * (db0 * (c0 * e000 + c1 * e001) + db1 * (c0 * e010 + c1 * e011))
+                               + a1 * (db0 * (c0 * e100 + c1 * e101) + db1 * (c0 * e110 + c1 * e111)))
+                    p2 += v * (a0 * (b0 * (dc0 * e000 + dc1 * e001) + b1 * (dc0 * e010 + dc1 * e011))
+                               + a1 * (b0 * (dc0 * e100 + dc1 * e101) + b1 * (dc0 * e110 + dc1 * e111)))
+            if points:
+                grad_points[i, 0] = p0
+                grad_points[i, 1] = p1
+                grad_points[i, 2] = p2
+
+    @_pjit
+    def filter_volume(volume: np.ndarray, taps: np.ndarray, work: np.ndarray, out: np.ndarray) -> None:
+        """``taps`` (symmetric, ``2 r + 1``) along each axis of (C, D, H, W) ``volume``, zero outside, into
+        ``out``; ``work`` is scratch of the same shape. Along D into ``work``, one output slice per task, then
+        along H (into ``out``) and W (back into ``work``, copied to ``out``) within each slice while it is in
+        cache."""
+        nc, nd, nh, nw = volume.shape
+        r = (taps.shape[0] - 1) // 2
+        centre = taps[r]
+        for task in prange(nc * nd):
+            c, d = task // nd, task % nd
+            dst = work[c, d]
+            src = volume[c, d]
+            for h in range(nh):
+                for w in range(nw):
+                    dst[h, w] = centre * src[h, w]
+            for o in range(1, r + 1):
+                tap = taps[r + o]
+                if d + o < nd:
+                    up = volume[c, d + o]
+                    for h in range(nh):
+                        for w in range(nw):
+                            dst[h, w] += tap * up[h, w]
+                if d - o >= 0:
+                    down = volume[c, d - o]
+                    for h in range(nh):
+                        for w in range(nw):
+                            dst[h, w] += tap * down[h, w]
+        for task in prange(nc * nd):
+            c, d = task // nd, task % nd
+            src = work[c, d]
+            mid = out[c, d]
+            for h in range(nh):
+                for w in range(nw):
+                    mid[h, w] = centre * src[h, w]
+                for o in range(1, r + 1):
+                    tap = taps[r + o]
+                    if h + o < nh:
+                        for w in range(nw):
+                            mid[h, w] += tap * src[h + o, w]
+                    if h - o >= 0:
+                        for w in range(nw):
+                            mid[h, w] += tap * src[h - o, w]
+            for h in range(nh):
+                row, res = mid[h], src[h]
+                for w in range(nw):
+                    res[w] = centre * row[w]
+                for o in range(1, r + 1):
+                    tap = taps[r + o]
+                    for w in range(nw - o):
+                        res[w] += tap * row[w + o]
+                    for w in range(o, nw):
+                        res[w] += tap * row[w - o]
+                for w in range(nw):
+                    row[w] = res[w]
