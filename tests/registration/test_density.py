@@ -19,6 +19,7 @@ from RobotSlicer.Logic.registration import DensityMethodOptions
 from RobotSlicer.Logic.registration.density import DensityFit, DensityLevel, DensityOptions, fit_density
 from RobotSlicer.Logic.registration.options import CORRECTIONS
 from RobotSlicer.Logic.synthetic import LungPair, grow_tree
+from RobotSlicer.Logic.transforms import grid_kernels
 from RobotSlicer.Logic.transforms.grids import Grid, GridTransform, TrilinearSampler, blur, sample, splat
 from RobotSlicer.Logic.transforms.velocity import as_velocity, exponential
 
@@ -79,6 +80,28 @@ def test_blocked_blur_equals_whole_volume_passes_and_scipy(monkeypatch):
     assert torch.autograd.gradcheck(lambda v: blur(v, 1.3), (vol[:, :9, :6, :7].clone().requires_grad_(True),))
 
 
+@pytest.mark.parametrize("loss", ["l1", "l2"])
+def test_mismatch_and_its_gradient_equal_the_autograd_formula(loss):
+    """The fused loss of the fit: the L1 / squared L2 sum of the scaled difference and its gradient in the moving
+    density, as autograd differentiates the plain formula."""
+    from RobotSlicer.Logic.registration.density import _mismatch
+
+    rng = np.random.default_rng(4)
+    target = torch.as_tensor(rng.random((6, 5, 7)))
+    density = torch.as_tensor(rng.random((6, 5, 7)), dtype=torch.float64).requires_grad_(True)
+    fused = _mismatch(density, target, 0.7, loss)
+    (fused * 1.3).backward()
+    ours = density.grad.clone()
+    density.grad = None
+    difference = (density - target) * 0.7
+    plain = difference.abs().sum() if loss == "l1" else (difference * difference).sum()
+    (plain * 1.3).backward()
+    assert float(fused.detach()) == pytest.approx(float(plain.detach()), rel=1e-12)
+    assert torch.allclose(ours, density.grad, atol=1e-12)
+    assert torch.autograd.gradcheck(lambda d: _mismatch(d, target, 0.7, loss), (density.detach().clone()
+                                                                              .requires_grad_(True),))
+
+
 def test_splat_and_blur_gradients_equal_finite_differences():
     """The hand-written adjoints of splat (points and masses) and blur agree with torch.autograd.gradcheck,
     corners outside the grid included."""
@@ -120,10 +143,13 @@ def test_written_out_adam_equals_torch_adam_bit_for_bit():
     assert torch.equal(ours, theirs) and float(ours.detach().abs().max()) > 0.5
 
 
-def test_fixed_point_sampler_equals_sample_in_values_and_gradient():
-    """TrilinearSampler (the sparse matrix of the corner weights) gives sample()'s values and field gradient, points
-    outside the grid (border values) and on its faces included; gradcheck of its adjoint."""
+@pytest.mark.parametrize("compiled", ["1", "0"])
+def test_fixed_point_sampler_equals_sample_in_values_and_gradient(compiled, monkeypatch):
+    """TrilinearSampler (the compiled kernels at precomputed grid coordinates, or the sparse matrix of the corner
+    weights) gives sample()'s values and field gradient, points outside the grid (border values) and on its faces
+    included; gradcheck of its adjoint. The reference is sample() by grid_sample."""
     rng = np.random.default_rng(2)
+    monkeypatch.setenv("ROBOTSLICER_NUMBA", compiled)
     grid = Grid(np.array([-4.0, 1.0, 2.0]), np.array([20.0, 17.0, 30.0]), 3.0)
     pts = np.concatenate([rng.uniform([-4.0, 1.0, 2.0], [20.0, 17.0, 30.0], (40, 3)),
                           [[-9.0, 5.0, 6.0], [25.0, 30.0, -3.0], [-4.0, 1.0, 2.0], [20.0, 19.0, 32.0]]])
@@ -132,7 +158,10 @@ def test_fixed_point_sampler_equals_sample_in_values_and_gradient():
     field = torch.tensor(rng.standard_normal((3, *grid.shape)), requires_grad=True)
     probe = torch.as_tensor(rng.standard_normal((len(pts), 3)))
     ours = sampler(field)
+    assert sampler.compiled(field) == (compiled == "1" and grid_kernels.enabled())
+    monkeypatch.setenv("ROBOTSLICER_NUMBA", "0")
     reference = sample(field, grid, points)
+    monkeypatch.setenv("ROBOTSLICER_NUMBA", compiled)
     assert torch.allclose(ours, reference, atol=1e-12)
     (g_ours,) = torch.autograd.grad((ours * probe).sum(), field)
     (g_ref,) = torch.autograd.grad((reference * probe).sum(), field)

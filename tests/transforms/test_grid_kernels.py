@@ -27,6 +27,15 @@ def _points(rng: np.random.Generator, n: int = 60) -> np.ndarray:
     return np.concatenate([inside, near, far, faces])
 
 
+@pytest.fixture(params=[1, 2], ids=["serial", "parallel"])
+def threads(request: pytest.FixtureRequest):  # noqa: ANN201
+    """torch's thread count, which picks the kernels' serial (1) or parallel (2) variants."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(request.param)
+    yield request.param
+    torch.set_num_threads(before)
+
+
 def _with_and_without(monkeypatch: pytest.MonkeyPatch, compute):  # noqa: ANN001, ANN202
     """``compute()`` with the compiled kernels, then with the torch implementations."""
     monkeypatch.setenv("ROBOTSLICER_NUMBA", "1")
@@ -47,7 +56,7 @@ def test_the_switch_turns_the_kernels_off(monkeypatch: pytest.MonkeyPatch):
 
 
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
-def test_compiled_sampling_equals_grid_sample_in_values_and_gradients(monkeypatch, dtype):
+def test_compiled_sampling_equals_grid_sample_in_values_and_gradients(monkeypatch, dtype, threads):
     """Trilinear values with border padding, and the gradients in the field and in the points (zero along a
     clamped coordinate), as torch's grid_sample gives them."""
     rng = np.random.default_rng(0)
@@ -73,7 +82,7 @@ def test_compiled_sampling_equals_grid_sample_in_values_and_gradients(monkeypatc
 
 
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
-def test_compiled_splat_equals_the_corner_implementation(monkeypatch, dtype):
+def test_compiled_splat_equals_the_corner_implementation(monkeypatch, dtype, threads):
     """The splat (mass of corners outside the grid lost) and its gradients in the points and the masses."""
     rng = np.random.default_rng(1)
     points = torch.tensor(_points(rng), dtype=dtype, requires_grad=True)
@@ -100,7 +109,7 @@ def test_compiled_splat_equals_the_corner_implementation(monkeypatch, dtype):
         assert float(compiled[0][k].sum()) == pytest.approx(float((masses.detach()[:, k] * kept).sum()), rel=1e-5)
 
 
-def test_compiled_kernels_pass_gradcheck():
+def test_compiled_kernels_pass_gradcheck(threads):
     rng = np.random.default_rng(2)
     pts = _points(rng, 12)[:-3]  # not on the faces (kinks of the clamp)
     field = torch.tensor(rng.standard_normal((2, *GRID.shape)), requires_grad=True)
@@ -114,7 +123,7 @@ def test_compiled_kernels_pass_gradcheck():
 
 
 @pytest.mark.parametrize("sigma", [0.75, 1.7, 4.0])
-def test_compiled_blur_equals_shifted_passes_and_scipy(monkeypatch, sigma):
+def test_compiled_blur_equals_shifted_passes_and_scipy(monkeypatch, sigma, threads):
     """The separable filter, zero outside, with a filter wider than an axis (sigma 4: 25 taps on 9 slices)."""
     rng = np.random.default_rng(3)
     volume = torch.tensor(rng.random((2, 9, 23, 17)))

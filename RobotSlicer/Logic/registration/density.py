@@ -140,12 +140,34 @@ def _masses(masses: torch.Tensor | None, n: int, name: str, ref: torch.Tensor) -
 
 def _smoothed(points: torch.Tensor, masses: torch.Tensor, grid: Grid, sigma_voxels: float) -> torch.Tensor:
     """``G_sigma * sum_i m_i delta_{x_i}`` on ``grid`` (``sigma`` in voxels): a density of the module docstring."""
-    return blur(splat(points, masses, grid)[None], sigma_voxels)[0]
+    return blur(splat(points, masses, grid).unsqueeze(0), sigma_voxels).squeeze(0)  # views, in both passes
 
 
-def _mismatch(difference: torch.Tensor, loss: str) -> torch.Tensor:
-    """The L1 or squared L2 sum of a (scaled) density difference."""
-    return difference.abs().sum() if loss == "l1" else (difference * difference).sum()
+class _Mismatch(torch.autograd.Function):
+    """``sum |s (D - T)|`` (L1) or ``sum (s (D - T))^2`` (L2) of a density ``D`` against a fixed ``T`` at scale
+    ``s > 0``, with its gradient in ``D``, ``s sign(D - T)`` or ``2 s^2 (D - T)``: one difference array, reduced
+    by a norm and turned in place into the gradient, instead of autograd's chain of whole-grid temporaries."""
+
+    @staticmethod
+    def forward(ctx, density: torch.Tensor, target: torch.Tensor, scale: float, loss: str) -> torch.Tensor:  # noqa: ANN001
+        difference = torch.sub(density.detach(), target)
+        ctx.save_for_backward(difference)
+        ctx.scale, ctx.loss = scale, loss
+        if loss == "l1":
+            return torch.linalg.vector_norm(difference, 1) * scale
+        return torch.linalg.vector_norm(difference, 2).square() * (scale * scale)
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor) -> tuple[torch.Tensor, None, None, None]:  # noqa: ANN001
+        (difference,) = ctx.saved_tensors
+        if ctx.loss == "l1":
+            return difference.sign().mul_(grad * ctx.scale), None, None, None
+        return difference.mul(grad * (2.0 * ctx.scale * ctx.scale)), None, None, None
+
+
+def _mismatch(density: torch.Tensor, target: torch.Tensor, scale: float, loss: str) -> torch.Tensor:
+    """The fit's loss, the L1 or squared L2 sum of ``scale (density - target)`` (:class:`_Mismatch`)."""
+    return _Mismatch.apply(density, target, float(scale), loss)
 
 
 def density_mismatch(moved: torch.Tensor, y: torch.Tensor, alpha: torch.Tensor | None = None,
@@ -165,8 +187,8 @@ def density_mismatch(moved: torch.Tensor, y: torch.Tensor, alpha: torch.Tensor |
     grid = Grid(bounds.min(0) - opts.margin, bounds.max(0) + opts.margin, max(opts.voxel * sigma, opts.min_voxel))
     with torch.no_grad():
         target = _smoothed(y, b, grid, sigma / grid.spacing)
-        difference = (_smoothed(moved, a, grid, sigma / grid.spacing) - target) / float(target.max())
-        return float(_mismatch(difference, opts.loss))
+        return float(_mismatch(_smoothed(moved, a, grid, sigma / grid.spacing), target, 1.0 / float(target.max()),
+                               opts.loss))
 
 
 def fit_density(x: torch.Tensor, y: torch.Tensor, alpha: torch.Tensor | None = None,
@@ -266,7 +288,7 @@ class DensityFit:
                 v = frozen + blur(theta, lvl.smoothing / control.spacing)
                 u = exponential(v, control, opts.squarings)
                 moved = x0 + at_points(u)
-                loss = _mismatch((_smoothed(moved, a, dgrid, sig) - target) * scale, opts.loss)
+                loss = _mismatch(_smoothed(moved, a, dgrid, sig), target, scale, opts.loss)
                 loss.backward()
                 optimizer.step()
                 last = float(loss.detach())

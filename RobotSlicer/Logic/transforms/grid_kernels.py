@@ -3,9 +3,10 @@ Gaussian filter, each with its adjoint, as loops over points or grid lines compi
 
 The definitions are those of :mod:`.grids` (torch's ``grid_sample`` conventions for sampling), written as one pass
 over the points or the grid instead of the dozens of whole-array tensor operations that torch needs for them; only
-the order of floating-point sums differs. Coordinates ``t`` are in grid units (``(x - origin) / spacing``), fields
-are flat ``(C, nodes)`` arrays in the grid's C order (``[i, j, k]`` along L, P, S). Every axis of a grid has at
-least two nodes here (:func:`usable` says when a call may come here).
+the order of floating-point sums differs. Points ``x`` (N, 3) are world mm; each kernel takes the grid's node counts
+``shape``, ``origin`` (mm) and ``inverse = 1 / spacing`` and works in grid units ``t = (x - origin) / spacing``
+(float64); fields are flat ``(C, nodes)`` arrays in the grid's C order (``[i, j, k]`` along L, P, S). Every axis
+of a grid has at least two nodes here (:func:`usable` says when a call may come here).
 
 - **Sampling** (border values outside): per axis ``a = clamp(t, 0, n - 1)``, the cell ``l = min(floor(a), n - 2)``
   and ``f = a - l``; the value is ``sum_c w_c F[c]`` over the cell's 8 corners, ``w_c`` the products of ``1 - f``
@@ -19,14 +20,15 @@ least two nodes here (:func:`usable` says when a call may come here).
 - **Filtering**: ``out[i] = sum_o taps[r + o] in[i + o]`` along each axis in turn, zero outside (a symmetric filter:
   self-adjoint).
 
-Points are processed in parallel (``numba.prange``, as many threads as torch uses); the scatters (splat, the field
-gradient of sampling) run serially, as their targets collide.
+Points and slices are processed in parallel on as many threads as torch uses (:func:`kernels`); the scatters (splat,
+the field gradient of sampling) run serially, as their targets collide.
 """
 
 from __future__ import annotations
 
 import math
 import os
+from types import SimpleNamespace
 
 import numpy as np
 import torch
@@ -54,14 +56,24 @@ def usable(shape: tuple[int, ...], *tensors) -> bool:  # noqa: ANN002 (torch ten
     return all(t.device.type == "cpu" and t.dtype in _FLOATS for t in tensors)
 
 
-def set_threads(threads: int) -> None:
-    """Run the parallel loops on ``threads`` threads (at most numba's pool)."""
-    numba.set_num_threads(max(1, min(int(threads), numba.config.NUMBA_NUM_THREADS)))
+_BUILT: dict[bool, SimpleNamespace] = {}
+
+
+def kernels(threads: int) -> SimpleNamespace:
+    """The kernels for ``threads`` threads (torch's count): with one, loops compiled without parallelism, so that
+    no thread pool is started (an idle pool's threads spin for a while after every parallel loop: on a machine
+    shared by single-threaded workers they would take the other workers' cores); with more, the parallel loops on
+    ``threads`` threads of numba's pool (at most its size). The scatters are serial in both."""
+    parallel = int(threads) > 1
+    if parallel:
+        numba.set_num_threads(min(int(threads), numba.config.NUMBA_NUM_THREADS))
+    if parallel not in _BUILT:
+        _BUILT[parallel] = _build(parallel)
+    return _BUILT[parallel]
 
 
 if numba is not None:
     _jit = njit(cache=True, nogil=True)
-    _pjit = njit(cache=True, nogil=True, parallel=True)
 
     @_jit
     def _cell(t: float, n: int) -> tuple[int, float, float]:
@@ -73,65 +85,17 @@ if numba is not None:
         low = min(int(math.floor(t)), n - 2)
         return low, t - low, 1.0
 
-    @_pjit
-    def sample_forward(field: np.ndarray, shape: np.ndarray, t: np.ndarray, out: np.ndarray) -> None:
-        """``out[i, k]``: the trilinear value of channel ``k`` of ``field`` (C, nodes) at ``t[i]`` (border)."""
-        n0, n1, n2 = shape[0], shape[1], shape[2]
-        s1, s0 = n2, n1 * n2
-        for i in prange(t.shape[0]):
-            l0, f0, _ = _cell(t[i, 0], n0)
-            l1, f1, _ = _cell(t[i, 1], n1)
-            l2, f2, _ = _cell(t[i, 2], n2)
-            b = l0 * s0 + l1 * s1 + l2
-            g0, g1, g2 = 1.0 - f0, 1.0 - f1, 1.0 - f2
-            for k in range(field.shape[0]):
-                f = field[k]
-                low = g1 * (g2 * f[b] + f2 * f[b + 1]) + f1 * (g2 * f[b + s1] + f2 * f[b + s1 + 1])
-                high = (g1 * (g2 * f[b + s0] + f2 * f[b + s0 + 1])
-                        + f1 * (g2 * f[b + s0 + s1] + f2 * f[b + s0 + s1 + 1]))
-                out[i, k] = g0 * low + f0 * high
-
-    @_pjit
-    def sample_points_gradient(field: np.ndarray, shape: np.ndarray, t: np.ndarray, grad: np.ndarray,
-                               out: np.ndarray) -> None:
-        """``out[i]``: the gradient in ``t[i]`` (per grid unit) of ``sum_k grad[i, k] value_k(t[i])``."""
-        n0, n1, n2 = shape[0], shape[1], shape[2]
-        s1, s0 = n2, n1 * n2
-        for i in prange(t.shape[0]):
-            l0, f0, d0 = _cell(t[i, 0], n0)
-            l1, f1, d1 = _cell(t[i, 1], n1)
-            l2, f2, d2 = _cell(t[i, 2], n2)
-            b = l0 * s0 + l1 * s1 + l2
-            g0, g1, g2 = 1.0 - f0, 1.0 - f1, 1.0 - f2
-            a0 = a1 = a2 = 0.0
-            for k in range(field.shape[0]):
-                f = field[k]
-                c000, c001, c010, c011 = f[b], f[b + 1], f[b + s1], f[b + s1 + 1]
-                c100, c101, c110, c111 = f[b + s0], f[b + s0 + 1], f[b + s0 + s1], f[b + s0 + s1 + 1]
-                low = g1 * (g2 * c000 + f2 * c001) + f1 * (g2 * c010 + f2 * c011)
-                high = g1 * (g2 * c100 + f2 * c101) + f1 * (g2 * c110 + f2 * c111)
-                along1 = g0 * ((g2 * c010 + f2 * c011) - (g2 * c000 + f2 * c001)) + f0 * (
-                    (g2 * c110 + f2 * c111) - (g2 * c100 + f2 * c101))
-                along2 = g0 * (g1 * (c001 - c000) + f1 * (c011 - c010)) + f0 * (
-                    g1 * (c101 - c100) + f1 * (c111 - c110))
-                w = grad[i, k]
-                a0 += w * (high - low)
-                a1 += w * along1
-                a2 += w * along2
-            out[i, 0] = a0 * d0
-            out[i, 1] = a1 * d1
-            out[i, 2] = a2 * d2
-
     @_jit
-    def sample_field_gradient(shape: np.ndarray, t: np.ndarray, grad: np.ndarray, out: np.ndarray) -> None:
+    def sample_field_gradient(shape: np.ndarray, origin: np.ndarray, inverse: float, points: np.ndarray,
+                              grad: np.ndarray, out: np.ndarray) -> None:
         """``out`` (C, nodes) += the adjoint of sampling at ``t`` applied to ``grad`` (N, C): each ``grad[i]``
         spread on the 8 corners of its cell with the sampling weights (serial: the corners of points collide)."""
         n0, n1, n2 = shape[0], shape[1], shape[2]
         s1, s0 = n2, n1 * n2
-        for i in range(t.shape[0]):
-            l0, f0, _ = _cell(t[i, 0], n0)
-            l1, f1, _ = _cell(t[i, 1], n1)
-            l2, f2, _ = _cell(t[i, 2], n2)
+        for i in range(points.shape[0]):
+            l0, f0, _ = _cell((points[i, 0] - origin[0]) * inverse, n0)
+            l1, f1, _ = _cell((points[i, 1] - origin[1]) * inverse, n1)
+            l2, f2, _ = _cell((points[i, 2] - origin[2]) * inverse, n2)
             b = l0 * s0 + l1 * s1 + l2
             g0, g1, g2 = 1.0 - f0, 1.0 - f1, 1.0 - f2
             for k in range(grad.shape[1]):
@@ -157,14 +121,15 @@ if numba is not None:
         return low, h0, h1, d0, d1
 
     @_jit
-    def splat_forward(shape: np.ndarray, t: np.ndarray, values: np.ndarray, out: np.ndarray) -> None:
+    def splat_forward(shape: np.ndarray, origin: np.ndarray, inverse: float, points: np.ndarray, values: np.ndarray,
+                      out: np.ndarray) -> None:
         """``out`` (K, nodes) += ``values[i]`` (N, K) spread on the 8 nodes around ``t[i]`` with the hats."""
         n0, n1, n2 = shape[0], shape[1], shape[2]
         s1, s0 = n2, n1 * n2
-        for i in range(t.shape[0]):
-            l0, a0, a1, _, _ = _hats(t[i, 0], n0)
-            l1, b0, b1, _, _ = _hats(t[i, 1], n1)
-            l2, c0, c1, _, _ = _hats(t[i, 2], n2)
+        for i in range(points.shape[0]):
+            l0, a0, a1, _, _ = _hats((points[i, 0] - origin[0]) * inverse, n0)
+            l1, b0, b1, _, _ = _hats((points[i, 1] - origin[1]) * inverse, n1)
+            l2, c0, c1, _, _ = _hats((points[i, 2] - origin[2]) * inverse, n2)
             if a0 + a1 == 0.0 or b0 + b1 == 0.0 or c0 + c1 == 0.0:
                 continue
             b = l0 * s0 + l1 * s1 + l2
@@ -179,18 +144,77 @@ if numba is not None:
                 o[b + s0 + s1] += a1 * b1 * c0 * v
                 o[b + s0 + s1 + 1] += a1 * b1 * c1 * v
 
-    @_pjit
-    def splat_backward(shape: np.ndarray, t: np.ndarray, values: np.ndarray, grad: np.ndarray,
-                       grad_points: np.ndarray, grad_values: np.ndarray, points: bool, masses: bool) -> None:
+
+def _build(parallel: bool) -> SimpleNamespace:
+    """The kernels, their point and slice loops compiled with (``numba.prange``) or without parallelism (the
+    variants are cached apart: ``loop`` is part of each function's closure, which numba's cache key includes)."""
+    loop = prange if parallel else range
+    jit = njit(cache=True, nogil=True, parallel=parallel)
+
+    @jit
+    def sample_forward(field: np.ndarray, shape: np.ndarray, origin: np.ndarray, inverse: float, points: np.ndarray,
+                       out: np.ndarray) -> None:
+        """``out[i, k]``: the trilinear value of channel ``k`` of ``field`` (C, nodes) at ``points[i]`` (border)."""
+        n0, n1, n2 = shape[0], shape[1], shape[2]
+        s1, s0 = n2, n1 * n2
+        for i in loop(points.shape[0]):
+            l0, f0, _ = _cell((points[i, 0] - origin[0]) * inverse, n0)
+            l1, f1, _ = _cell((points[i, 1] - origin[1]) * inverse, n1)
+            l2, f2, _ = _cell((points[i, 2] - origin[2]) * inverse, n2)
+            b = l0 * s0 + l1 * s1 + l2
+            g0, g1, g2 = 1.0 - f0, 1.0 - f1, 1.0 - f2
+            for k in range(field.shape[0]):
+                f = field[k]
+                low = g1 * (g2 * f[b] + f2 * f[b + 1]) + f1 * (g2 * f[b + s1] + f2 * f[b + s1 + 1])
+                high = (g1 * (g2 * f[b + s0] + f2 * f[b + s0 + 1])
+                        + f1 * (g2 * f[b + s0 + s1] + f2 * f[b + s0 + s1 + 1]))
+                out[i, k] = g0 * low + f0 * high
+
+    @jit
+    def sample_points_gradient(field: np.ndarray, shape: np.ndarray, origin: np.ndarray, inverse: float,
+                               points: np.ndarray, grad: np.ndarray, out: np.ndarray) -> None:
+        """``out[i]``: the gradient in ``t[i]`` (per grid unit) of ``sum_k grad[i, k] value_k(t[i])``, ``t[i]``
+        the grid units of ``points[i]``."""
+        n0, n1, n2 = shape[0], shape[1], shape[2]
+        s1, s0 = n2, n1 * n2
+        for i in loop(points.shape[0]):
+            l0, f0, d0 = _cell((points[i, 0] - origin[0]) * inverse, n0)
+            l1, f1, d1 = _cell((points[i, 1] - origin[1]) * inverse, n1)
+            l2, f2, d2 = _cell((points[i, 2] - origin[2]) * inverse, n2)
+            b = l0 * s0 + l1 * s1 + l2
+            g0, g1, g2 = 1.0 - f0, 1.0 - f1, 1.0 - f2
+            a0 = a1 = a2 = 0.0
+            for k in range(field.shape[0]):
+                f = field[k]
+                c000, c001, c010, c011 = f[b], f[b + 1], f[b + s1], f[b + s1 + 1]
+                c100, c101, c110, c111 = f[b + s0], f[b + s0 + 1], f[b + s0 + s1], f[b + s0 + s1 + 1]
+                low = g1 * (g2 * c000 + f2 * c001) + f1 * (g2 * c010 + f2 * c011)
+                high = g1 * (g2 * c100 + f2 * c101) + f1 * (g2 * c110 + f2 * c111)
+                along1 = g0 * ((g2 * c010 + f2 * c011) - (g2 * c000 + f2 * c001)) + f0 * (
+                    (g2 * c110 + f2 * c111) - (g2 * c100 + f2 * c101))
+                along2 = g0 * (g1 * (c001 - c000) + f1 * (c011 - c010)) + f0 * (
+                    g1 * (c101 - c100) + f1 * (c111 - c110))
+                w = grad[i, k]
+                a0 += w * (high - low)
+                a1 += w * along1
+                a2 += w * along2
+            out[i, 0] = a0 * d0
+            out[i, 1] = a1 * d1
+            out[i, 2] = a2 * d2
+
+    @jit
+    def splat_backward(shape: np.ndarray, origin: np.ndarray, inverse: float, points: np.ndarray,
+                       values: np.ndarray, grad: np.ndarray, grad_points: np.ndarray, grad_values: np.ndarray,
+                       want_points: bool, want_values: bool) -> None:
         """The adjoint of :func:`splat_forward` applied to ``grad`` (K, nodes): ``grad_values[i, k]`` the
         hat-weighted gather of ``grad[k]`` at ``t[i]``; ``grad_points[i]`` (per grid unit) the gradient in ``t[i]``
         of ``sum_k values[i, k]`` times that gather (slopes instead of hats along each axis)."""
         n0, n1, n2 = shape[0], shape[1], shape[2]
         s1, s0 = n2, n1 * n2
-        for i in prange(t.shape[0]):
-            l0, a0, a1, da0, da1 = _hats(t[i, 0], n0)
-            l1, b0, b1, db0, db1 = _hats(t[i, 1], n1)
-            l2, c0, c1, dc0, dc1 = _hats(t[i, 2], n2)
+        for i in loop(points.shape[0]):
+            l0, a0, a1, da0, da1 = _hats((points[i, 0] - origin[0]) * inverse, n0)
+            l1, b0, b1, db0, db1 = _hats((points[i, 1] - origin[1]) * inverse, n1)
+            l2, c0, c1, dc0, dc1 = _hats((points[i, 2] - origin[2]) * inverse, n2)
             b = l0 * s0 + l1 * s1 + l2
             p0 = p1 = p2 = 0.0
             for k in range(grad.shape[0]):
@@ -199,72 +223,81 @@ if numba is not None:
                 e100, e101, e110, e111 = g[b + s0], g[b + s0 + 1], g[b + s0 + s1], g[b + s0 + s1 + 1]
                 low = b0 * (c0 * e000 + c1 * e001) + b1 * (c0 * e010 + c1 * e011)
                 high = b0 * (c0 * e100 + c1 * e101) + b1 * (c0 * e110 + c1 * e111)
-                if masses:
+                if want_values:
                     grad_values[i, k] = a0 * low + a1 * high
-                if points:
+                if want_points:
                     v = values[i, k]
                     p0 += v * (da0 * low + da1 * high)
                     p1 += v * (a0 * (db0 * (c0 * e000 + c1 * e001) + db1 * (c0 * e010 + c1 * e011))
                                + a1 * (db0 * (c0 * e100 + c1 * e101) + db1 * (c0 * e110 + c1 * e111)))
                     p2 += v * (a0 * (b0 * (dc0 * e000 + dc1 * e001) + b1 * (dc0 * e010 + dc1 * e011))
                                + a1 * (b0 * (dc0 * e100 + dc1 * e101) + b1 * (dc0 * e110 + dc1 * e111)))
-            if points:
+            if want_points:
                 grad_points[i, 0] = p0
                 grad_points[i, 1] = p1
                 grad_points[i, 2] = p2
 
-    @_pjit
+    @jit
     def filter_volume(volume: np.ndarray, taps: np.ndarray, work: np.ndarray, out: np.ndarray) -> None:
         """``taps`` (symmetric, ``2 r + 1``) along each axis of (C, D, H, W) ``volume``, zero outside, into
         ``out``; ``work`` is scratch of the same shape. Along D into ``work``, one output slice per task, then
         along H (into ``out``) and W (back into ``work``, copied to ``out``) within each slice while it is in
-        cache."""
+        cache. Indices are unsigned, so that no negative-index wraparound test keeps the inner loops from being
+        vectorised."""
         nc, nd, nh, nw = volume.shape
-        r = (taps.shape[0] - 1) // 2
+        r = numba.uint64((taps.shape[0] - 1) // 2)
+        one = numba.uint64(1)
+        nd_, nh_, nw_ = numba.uint64(nd), numba.uint64(nh), numba.uint64(nw)
         centre = taps[r]
-        for task in prange(nc * nd):
-            c, d = task // nd, task % nd
+        for task in loop(nc * nd):
+            c, d = numba.uint64(task // nd), numba.uint64(task % nd)
             dst = work[c, d]
             src = volume[c, d]
-            for h in range(nh):
-                for w in range(nw):
+            for h in range(nh_):
+                for w in range(nw_):
                     dst[h, w] = centre * src[h, w]
-            for o in range(1, r + 1):
+            for o in range(one, r + one):
                 tap = taps[r + o]
-                if d + o < nd:
+                if d + o < nd_:
                     up = volume[c, d + o]
-                    for h in range(nh):
-                        for w in range(nw):
+                    for h in range(nh_):
+                        for w in range(nw_):
                             dst[h, w] += tap * up[h, w]
-                if d - o >= 0:
+                if d >= o:
                     down = volume[c, d - o]
-                    for h in range(nh):
-                        for w in range(nw):
+                    for h in range(nh_):
+                        for w in range(nw_):
                             dst[h, w] += tap * down[h, w]
-        for task in prange(nc * nd):
-            c, d = task // nd, task % nd
+        for task in loop(nc * nd):
+            c, d = numba.uint64(task // nd), numba.uint64(task % nd)
             src = work[c, d]
             mid = out[c, d]
-            for h in range(nh):
-                for w in range(nw):
+            for h in range(nh_):
+                for w in range(nw_):
                     mid[h, w] = centre * src[h, w]
-                for o in range(1, r + 1):
+                for o in range(one, r + one):
                     tap = taps[r + o]
-                    if h + o < nh:
-                        for w in range(nw):
+                    if h + o < nh_:
+                        for w in range(nw_):
                             mid[h, w] += tap * src[h + o, w]
-                    if h - o >= 0:
-                        for w in range(nw):
+                    if h >= o:
+                        for w in range(nw_):
                             mid[h, w] += tap * src[h - o, w]
-            for h in range(nh):
+            for h in range(nh_):
                 row, res = mid[h], src[h]
-                for w in range(nw):
+                for w in range(nw_):
                     res[w] = centre * row[w]
-                for o in range(1, r + 1):
+                for o in range(one, r + one):
+                    if o >= nw_:
+                        break
                     tap = taps[r + o]
-                    for w in range(nw - o):
+                    for w in range(nw_ - o):
                         res[w] += tap * row[w + o]
-                    for w in range(o, nw):
+                    for w in range(o, nw_):
                         res[w] += tap * row[w - o]
-                for w in range(nw):
+                for w in range(nw_):
                     row[w] = res[w]
+
+    return SimpleNamespace(sample_forward=sample_forward, sample_points_gradient=sample_points_gradient,
+                           splat_backward=splat_backward, filter_volume=filter_volume,
+                           sample_field_gradient=sample_field_gradient, splat_forward=splat_forward)

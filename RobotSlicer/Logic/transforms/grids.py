@@ -78,10 +78,14 @@ def sample(field: torch.Tensor, grid: Grid, points: torch.Tensor) -> torch.Tenso
     return out.reshape(batches, field.shape[0], per).permute(0, 2, 1).reshape(batches * per, field.shape[0])[:n]
 
 
-def _grid_units(points: torch.Tensor, grid: Grid) -> np.ndarray:
-    """``(points - origin) / spacing`` (N, 3) as a contiguous float64 array, for :mod:`.grid_kernels`."""
-    t = (points.detach().double() - torch.as_tensor(grid.origin, dtype=torch.float64)) / grid.spacing
-    return t.contiguous().numpy()
+def _frame(grid: Grid) -> tuple[np.ndarray, np.ndarray, float]:
+    """The grid as :mod:`.grid_kernels` takes it: node counts, origin (mm) and ``1 / spacing``."""
+    return np.asarray(grid.shape, dtype=np.int64), np.asarray(grid.origin, dtype=np.float64), 1.0 / grid.spacing
+
+
+def _rows(points: torch.Tensor) -> np.ndarray:
+    """(N, 3) points as a contiguous array sharing their memory where it can."""
+    return points.detach().contiguous().numpy()
 
 
 def _flat(volume: torch.Tensor) -> np.ndarray:
@@ -95,11 +99,10 @@ class _CompiledSample(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, field: torch.Tensor, points: torch.Tensor, grid: Grid) -> torch.Tensor:  # noqa: ANN001
-        grid_kernels.set_threads(torch.get_num_threads())
-        t = _grid_units(points, grid)
+        kernels = grid_kernels.kernels(torch.get_num_threads())
         values = _flat(field)
-        out = np.empty((t.shape[0], values.shape[0]), dtype=values.dtype)
-        grid_kernels.sample_forward(values, np.asarray(grid.shape, dtype=np.int64), t, out)
+        out = np.empty((points.shape[0], values.shape[0]), dtype=values.dtype)
+        kernels.sample_forward(values, *_frame(grid), _rows(points), out)
         ctx.save_for_backward(field, points)
         ctx.grid = grid
         return torch.from_numpy(out)
@@ -108,18 +111,17 @@ class _CompiledSample(torch.autograd.Function):
     def backward(ctx, grad: torch.Tensor) -> tuple[torch.Tensor | None, torch.Tensor | None, None]:  # noqa: ANN001
         field, points = ctx.saved_tensors
         grid = ctx.grid
-        grid_kernels.set_threads(torch.get_num_threads())
-        t = _grid_units(points, grid)
-        shape = np.asarray(grid.shape, dtype=np.int64)
+        kernels = grid_kernels.kernels(torch.get_num_threads())
+        frame, rows = _frame(grid), _rows(points)
         g = grad.detach().to(field.dtype).contiguous().numpy()
         grad_field = grad_points = None
         if ctx.needs_input_grad[0]:
             out = np.zeros((field.shape[0], math.prod(grid.shape)), dtype=g.dtype)
-            grid_kernels.sample_field_gradient(shape, t, g, out)
+            kernels.sample_field_gradient(*frame, rows, g, out)
             grad_field = torch.from_numpy(out).reshape(field.shape)
         if ctx.needs_input_grad[1]:
-            out = np.empty((t.shape[0], 3), dtype=np.float64)
-            grid_kernels.sample_points_gradient(_flat(field), shape, t, g, out)
+            out = np.empty((rows.shape[0], 3), dtype=np.float64)
+            kernels.sample_points_gradient(_flat(field), *frame, rows, g, out)
             grad_points = torch.from_numpy(out / grid.spacing).to(points.dtype)
         return grad_field, grad_points, None
 
@@ -183,23 +185,38 @@ def _corner_gradient(corner_values: torch.Tensor, factors: torch.Tensor, slopes:
 
 class TrilinearSampler:
     """Trilinear sampling (border values outside, as :func:`sample`) at fixed world ``points`` (N, 3) on ``grid``,
-    as the sparse (N, nodes) matrix ``S`` of the 8 corner weights of each point: sampling a field ``F`` (C, *shape)
-    is ``S F^T``, and its gradient in ``F`` is ``S^T G``, two sparse-dense products (both matrices are built once).
-    For fields that change while the points stay put: the data points of a fit. Differentiable in the field only.
+    for fields that change while the points stay put (the data points of a fit); differentiable in the field only.
+
+    On the CPU the compiled kernels of :mod:`.grid_kernels` sample at the points;
+    elsewhere (or for a field they do not take) sampling is the sparse (N, nodes) matrix ``S`` of the 8 corner
+    weights of each point: a field ``F`` (C, *shape) gives ``S F^T`` and the gradient ``S^T G``, two sparse-dense
+    products (``S`` and ``S^T`` built on first use, then kept).
     """
 
     def __init__(self, grid: Grid, points: torch.Tensor) -> None:
-        flat, weights, _, _ = _corners(points.detach(), grid, border=True)
-        n, nodes = points.shape[0], math.prod(grid.shape)
-        rows = torch.arange(0, 8 * n + 1, 8, device=points.device)  # 8 corners a row, columns non-decreasing
-        with warnings.catch_warnings():  # torch flags its sparse CSR layout as beta; these products are plain
-            warnings.simplefilter("ignore", UserWarning)
-            self.matrix = torch.sparse_csr_tensor(rows, flat.T.reshape(-1), weights.T.reshape(-1), (n, nodes),
-                                                  check_invariants=False)
-            by_column = self.matrix.to_sparse_csc()  # S in CSC = S^T in CSR
-            self.adjoint = torch.sparse_csr_tensor(by_column.ccol_indices(), by_column.row_indices(),
-                                                   by_column.values(), (nodes, n), check_invariants=False)
-        self.grid = grid
+        self.grid, self.points = grid, points.detach()
+        self.rows = _rows(self.points) if grid_kernels.usable(grid.shape, self.points) else None
+        self._matrices: tuple[torch.Tensor, torch.Tensor] | None = None
+
+    def compiled(self, field: torch.Tensor) -> bool:
+        """Whether ``field`` is sampled by the compiled kernels."""
+        return self.rows is not None and grid_kernels.usable(self.grid.shape, field)
+
+    def matrices(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """``S`` (N, nodes) and ``S^T`` (nodes, N), sparse CSR."""
+        if self._matrices is None:
+            flat, weights, _, _ = _corners(self.points, self.grid, border=True)
+            n, nodes = self.points.shape[0], math.prod(self.grid.shape)
+            rows = torch.arange(0, 8 * n + 1, 8, device=self.points.device)  # 8 corners a row, columns increasing
+            with warnings.catch_warnings():  # torch flags its sparse CSR layout as beta; these products are plain
+                warnings.simplefilter("ignore", UserWarning)
+                matrix = torch.sparse_csr_tensor(rows, flat.T.reshape(-1), weights.T.reshape(-1), (n, nodes),
+                                                 check_invariants=False)
+                by_column = matrix.to_sparse_csc()  # S in CSC = S^T in CSR
+                adjoint = torch.sparse_csr_tensor(by_column.ccol_indices(), by_column.row_indices(),
+                                                  by_column.values(), (nodes, n), check_invariants=False)
+            self._matrices = matrix, adjoint
+        return self._matrices
 
     def __call__(self, field: torch.Tensor) -> torch.Tensor:
         """The values (N, C) of ``field`` (C, *grid.shape) at the points."""
@@ -207,16 +224,31 @@ class TrilinearSampler:
 
 
 class _FixedSample(torch.autograd.Function):
-    """``S F^T`` of :class:`TrilinearSampler`, with the adjoint ``S^T G`` as its gradient."""
+    """The values of :class:`TrilinearSampler`, with the adjoint (the splat of the incoming gradient with the same
+    weights) as their gradient in the field."""
 
     @staticmethod
     def forward(ctx, field: torch.Tensor, sampler: TrilinearSampler) -> torch.Tensor:  # noqa: ANN001
-        ctx.sampler, ctx.shape = sampler, field.shape
-        return sampler.matrix @ field.detach().reshape(field.shape[0], -1).T
+        ctx.sampler, ctx.shape, ctx.dtype = sampler, field.shape, field.dtype
+        ctx.compiled = sampler.compiled(field)
+        if ctx.compiled:
+            kernels = grid_kernels.kernels(torch.get_num_threads())
+            values = _flat(field)
+            out = np.empty((sampler.rows.shape[0], values.shape[0]), dtype=values.dtype)
+            kernels.sample_forward(values, *_frame(sampler.grid), sampler.rows, out)
+            return torch.from_numpy(out)
+        return sampler.matrices()[0] @ field.detach().reshape(field.shape[0], -1).T
 
     @staticmethod
     def backward(ctx, grad: torch.Tensor) -> tuple[torch.Tensor, None]:  # noqa: ANN001
-        return (ctx.sampler.adjoint @ grad).T.reshape(ctx.shape), None
+        sampler = ctx.sampler
+        if ctx.compiled:
+            g = grad.detach().to(ctx.dtype).contiguous().numpy()
+            out = np.zeros((ctx.shape[0], math.prod(sampler.grid.shape)), dtype=g.dtype)
+            kernels = grid_kernels.kernels(torch.get_num_threads())
+            kernels.sample_field_gradient(*_frame(sampler.grid), sampler.rows, g, out)
+            return torch.from_numpy(out).reshape(ctx.shape), None
+        return (sampler.matrices()[1] @ grad).T.reshape(ctx.shape), None
 
 
 class _Splat(torch.autograd.Function):
@@ -231,7 +263,7 @@ class _Splat(torch.autograd.Function):
         if ctx.compiled:  # the same splat, one loop over the points
             v = values.detach().contiguous().numpy()
             out = np.zeros((v.shape[1], math.prod(grid.shape)), dtype=v.dtype)
-            grid_kernels.splat_forward(np.asarray(grid.shape, dtype=np.int64), _grid_units(points, grid), v, out)
+            grid_kernels.kernels(torch.get_num_threads()).splat_forward(*_frame(grid), _rows(points), v, out)
             ctx.save_for_backward(points, values)
             return torch.from_numpy(out).reshape(v.shape[1], *grid.shape)
         flat, weights, factors, slopes = _corners(points.detach(), grid)
@@ -263,14 +295,13 @@ class _Splat(torch.autograd.Function):
     def compiled_backward(ctx, grad: torch.Tensor) -> tuple[torch.Tensor | None, torch.Tensor | None, None]:  # noqa: ANN001
         """:meth:`backward` by :func:`.grid_kernels.splat_backward`."""
         points, values = ctx.saved_tensors
-        grid_kernels.set_threads(torch.get_num_threads())
+        kernels = grid_kernels.kernels(torch.get_num_threads())
         v = values.detach().contiguous().numpy()
         wants_points, wants_values = bool(ctx.needs_input_grad[0]), bool(ctx.needs_input_grad[1])
         grad_points = np.zeros((points.shape[0], 3), dtype=np.float64)
         grad_values = np.zeros(v.shape, dtype=v.dtype)
-        grid_kernels.splat_backward(np.asarray(ctx.grid.shape, dtype=np.int64), _grid_units(points, ctx.grid), v,
-                                    _flat(grad.to(values.dtype)), grad_points, grad_values, wants_points,
-                                    wants_values)
+        kernels.splat_backward(*_frame(ctx.grid), _rows(points), v, _flat(grad.to(values.dtype)), grad_points,
+                                    grad_values, wants_points, wants_values)
         return (torch.from_numpy(grad_points / ctx.grid.spacing).to(points.dtype) if wants_points else None,
                 torch.from_numpy(grad_values) if wants_values else None, None)
 
@@ -284,7 +315,7 @@ def splat(points: torch.Tensor, masses: torch.Tensor, grid: Grid) -> torch.Tenso
     """
     values = masses[:, None] if masses.ndim == 1 else masses
     out = _Splat.apply(points, values.to(points.dtype), grid)
-    return out[0] if masses.ndim == 1 else out
+    return out.reshape(grid.shape) if masses.ndim == 1 else out  # a view: no copy in the backward pass
 
 
 def gaussian_taps(sigma_voxels: float, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
@@ -324,10 +355,10 @@ def _filter(volume: torch.Tensor, taps: torch.Tensor) -> torch.Tensor:
     first along D over the whole volume, then along H and W one block of :data:`FILTER_BLOCK_SLICES` slices at a
     time (every value is the same sum in the same order as unblocked passes; small volumes are not blocked)."""
     if volume.ndim == 4 and grid_kernels.usable(tuple(volume.shape[1:]), volume, taps):
-        grid_kernels.set_threads(torch.get_num_threads())
+        kernels = grid_kernels.kernels(torch.get_num_threads())
         v = volume.detach().contiguous().numpy()
         work, out = np.empty_like(v), np.empty_like(v)
-        grid_kernels.filter_volume(v, taps.detach().to(volume.dtype).numpy(), work, out)
+        kernels.filter_volume(v, taps.detach().to(volume.dtype).numpy(), work, out)
         return torch.from_numpy(out)
     across = _filter_axis(volume, 1, taps)
     if across.numel() < FILTER_BLOCK_MIN_VALUES:
