@@ -68,6 +68,7 @@ set(MODULE_PYTHON_SCRIPTS
   Logic/transforms/__init__.py
   Logic/transforms/base.py
   Logic/transforms/flow.py
+  Logic/transforms/grid_kernels.py
   Logic/transforms/grids.py
   Logic/transforms/lddmm.py
   Logic/transforms/linear.py

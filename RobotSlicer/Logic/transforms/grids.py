@@ -4,6 +4,10 @@ A :class:`Grid` is axis-aligned in LPS mm: node ``(i, j, k)`` lies at ``origin +
 are indexed ``[i, j, k]`` (L, P, S), torch's ``(D, H, W)``, with channels first. Sampling (:func:`sample`) is
 trilinear with border values outside; splatting (:func:`splat`) is its adjoint, ``sum_i m_i delta_{x_i}`` spread on
 the 8 nodes around each point with the trilinear weights, so it conserves mass and first moments.
+
+On CPU tensors these operations run the compiled loops of :mod:`.grid_kernels` (same definitions, one pass over the
+points or the grid; :func:`.grid_kernels.usable` says when); the torch implementations below run on GPU tensors and
+wherever the kernels do not (``ROBOTSLICER_NUMBA=0``).
 """
 
 from __future__ import annotations
