@@ -86,28 +86,47 @@ if numba is not None:
         return low, t - low, 1.0
 
     @_jit
+    def _sampling_cell(points: np.ndarray, i: int, shape: np.ndarray, origin: np.ndarray, inverse: float
+                       ) -> tuple[int, float, float, float, float, float, float]:
+        """Sampling at ``points[i]``: the flat index of its cell's lower corner, the offsets ``f`` in the cell
+        and the clamp derivatives ``d`` (0 or 1) along L, P, S (:func:`_cell`)."""
+        l0, f0, d0 = _cell((points[i, 0] - origin[0]) * inverse, shape[0])
+        l1, f1, d1 = _cell((points[i, 1] - origin[1]) * inverse, shape[1])
+        l2, f2, d2 = _cell((points[i, 2] - origin[2]) * inverse, shape[2])
+        return (l0 * shape[1] + l1) * shape[2] + l2, f0, f1, f2, d0, d1, d2
+
+    @_jit
+    def _corners(f: np.ndarray, b: int, s0: int, s1: int) -> tuple[float, float, float, float, float, float,
+                                                                      float, float]:
+        """The values of the flat array ``f`` at the 8 corners of the cell of lower corner ``b`` (strides ``s0``,
+        ``s1`` along L, P), corner ``(a, b, c)`` the ``4 a + 2 b + c``-th."""
+        return (f[b], f[b + 1], f[b + s1], f[b + s1 + 1], f[b + s0], f[b + s0 + 1], f[b + s0 + s1],
+                f[b + s0 + s1 + 1])
+
+    @_jit
+    def _add_corners(o: np.ndarray, b: int, s0: int, s1: int, u0: float, u1: float, v0: float, v1: float,
+                     w0: float, w1: float, value: float) -> None:
+        """``o`` += ``value`` times the separable weights ``u_a v_b w_c`` at the 8 corners of the cell of lower
+        corner ``b`` (as :func:`_corners`)."""
+        o[b] += u0 * v0 * w0 * value
+        o[b + 1] += u0 * v0 * w1 * value
+        o[b + s1] += u0 * v1 * w0 * value
+        o[b + s1 + 1] += u0 * v1 * w1 * value
+        o[b + s0] += u1 * v0 * w0 * value
+        o[b + s0 + 1] += u1 * v0 * w1 * value
+        o[b + s0 + s1] += u1 * v1 * w0 * value
+        o[b + s0 + s1 + 1] += u1 * v1 * w1 * value
+
+    @_jit
     def sample_field_gradient(shape: np.ndarray, origin: np.ndarray, inverse: float, points: np.ndarray,
                               grad: np.ndarray, out: np.ndarray) -> None:
         """``out`` (C, nodes) += the adjoint of sampling at ``t`` applied to ``grad`` (N, C): each ``grad[i]``
         spread on the 8 corners of its cell with the sampling weights (serial: the corners of points collide)."""
-        n0, n1, n2 = shape[0], shape[1], shape[2]
-        s1, s0 = n2, n1 * n2
+        s1, s0 = shape[2], shape[1] * shape[2]
         for i in range(points.shape[0]):
-            l0, f0, _ = _cell((points[i, 0] - origin[0]) * inverse, n0)
-            l1, f1, _ = _cell((points[i, 1] - origin[1]) * inverse, n1)
-            l2, f2, _ = _cell((points[i, 2] - origin[2]) * inverse, n2)
-            b = l0 * s0 + l1 * s1 + l2
-            g0, g1, g2 = 1.0 - f0, 1.0 - f1, 1.0 - f2
+            b, f0, f1, f2, _, _, _ = _sampling_cell(points, i, shape, origin, inverse)
             for k in range(grad.shape[1]):
-                o, w = out[k], grad[i, k]
-                o[b] += g0 * g1 * g2 * w
-                o[b + 1] += g0 * g1 * f2 * w
-                o[b + s1] += g0 * f1 * g2 * w
-                o[b + s1 + 1] += g0 * f1 * f2 * w
-                o[b + s0] += f0 * g1 * g2 * w
-                o[b + s0 + 1] += f0 * g1 * f2 * w
-                o[b + s0 + s1] += f0 * f1 * g2 * w
-                o[b + s0 + s1 + 1] += f0 * f1 * f2 * w
+                _add_corners(out[k], b, s0, s1, 1.0 - f0, f0, 1.0 - f1, f1, 1.0 - f2, f2, grad[i, k])
 
     @_jit
     def _hats(t: float, n: int) -> tuple[int, float, float, float, float]:
@@ -121,28 +140,27 @@ if numba is not None:
         return low, h0, h1, d0, d1
 
     @_jit
+    def _splatting_cell(points: np.ndarray, i: int, shape: np.ndarray, origin: np.ndarray, inverse: float
+                        ) -> tuple[int, float, float, float, float, float, float, float, float, float, float,
+                                   float, float]:
+        """Splatting at ``points[i]``: the flat index of its cell's lower corner, then the two hats along L, P, S
+        (``a``, ``b``, ``c``) and their slopes (:func:`_hats`)."""
+        l0, a0, a1, da0, da1 = _hats((points[i, 0] - origin[0]) * inverse, shape[0])
+        l1, b0, b1, db0, db1 = _hats((points[i, 1] - origin[1]) * inverse, shape[1])
+        l2, c0, c1, dc0, dc1 = _hats((points[i, 2] - origin[2]) * inverse, shape[2])
+        return ((l0 * shape[1] + l1) * shape[2] + l2, a0, a1, b0, b1, c0, c1, da0, da1, db0, db1, dc0, dc1)
+
+    @_jit
     def splat_forward(shape: np.ndarray, origin: np.ndarray, inverse: float, points: np.ndarray, values: np.ndarray,
                       out: np.ndarray) -> None:
         """``out`` (K, nodes) += ``values[i]`` (N, K) spread on the 8 nodes around ``t[i]`` with the hats."""
-        n0, n1, n2 = shape[0], shape[1], shape[2]
-        s1, s0 = n2, n1 * n2
+        s1, s0 = shape[2], shape[1] * shape[2]
         for i in range(points.shape[0]):
-            l0, a0, a1, _, _ = _hats((points[i, 0] - origin[0]) * inverse, n0)
-            l1, b0, b1, _, _ = _hats((points[i, 1] - origin[1]) * inverse, n1)
-            l2, c0, c1, _, _ = _hats((points[i, 2] - origin[2]) * inverse, n2)
+            b, a0, a1, b0, b1, c0, c1, _, _, _, _, _, _ = _splatting_cell(points, i, shape, origin, inverse)
             if a0 + a1 == 0.0 or b0 + b1 == 0.0 or c0 + c1 == 0.0:
                 continue
-            b = l0 * s0 + l1 * s1 + l2
             for k in range(values.shape[1]):
-                o, v = out[k], values[i, k]
-                o[b] += a0 * b0 * c0 * v
-                o[b + 1] += a0 * b0 * c1 * v
-                o[b + s1] += a0 * b1 * c0 * v
-                o[b + s1 + 1] += a0 * b1 * c1 * v
-                o[b + s0] += a1 * b0 * c0 * v
-                o[b + s0 + 1] += a1 * b0 * c1 * v
-                o[b + s0 + s1] += a1 * b1 * c0 * v
-                o[b + s0 + s1 + 1] += a1 * b1 * c1 * v
+                _add_corners(out[k], b, s0, s1, a0, a1, b0, b1, c0, c1, values[i, k])
 
 
 def _build(parallel: bool) -> SimpleNamespace:
@@ -155,19 +173,14 @@ def _build(parallel: bool) -> SimpleNamespace:
     def sample_forward(field: np.ndarray, shape: np.ndarray, origin: np.ndarray, inverse: float, points: np.ndarray,
                        out: np.ndarray) -> None:
         """``out[i, k]``: the trilinear value of channel ``k`` of ``field`` (C, nodes) at ``points[i]`` (border)."""
-        n0, n1, n2 = shape[0], shape[1], shape[2]
-        s1, s0 = n2, n1 * n2
+        s1, s0 = shape[2], shape[1] * shape[2]
         for i in loop(points.shape[0]):
-            l0, f0, _ = _cell((points[i, 0] - origin[0]) * inverse, n0)
-            l1, f1, _ = _cell((points[i, 1] - origin[1]) * inverse, n1)
-            l2, f2, _ = _cell((points[i, 2] - origin[2]) * inverse, n2)
-            b = l0 * s0 + l1 * s1 + l2
+            b, f0, f1, f2, _, _, _ = _sampling_cell(points, i, shape, origin, inverse)
             g0, g1, g2 = 1.0 - f0, 1.0 - f1, 1.0 - f2
             for k in range(field.shape[0]):
-                f = field[k]
-                low = g1 * (g2 * f[b] + f2 * f[b + 1]) + f1 * (g2 * f[b + s1] + f2 * f[b + s1 + 1])
-                high = (g1 * (g2 * f[b + s0] + f2 * f[b + s0 + 1])
-                        + f1 * (g2 * f[b + s0 + s1] + f2 * f[b + s0 + s1 + 1]))
+                c000, c001, c010, c011, c100, c101, c110, c111 = _corners(field[k], b, s0, s1)
+                low = g1 * (g2 * c000 + f2 * c001) + f1 * (g2 * c010 + f2 * c011)
+                high = g1 * (g2 * c100 + f2 * c101) + f1 * (g2 * c110 + f2 * c111)
                 out[i, k] = g0 * low + f0 * high
 
     @jit
@@ -175,19 +188,13 @@ def _build(parallel: bool) -> SimpleNamespace:
                                points: np.ndarray, grad: np.ndarray, out: np.ndarray) -> None:
         """``out[i]``: the gradient in ``t[i]`` (per grid unit) of ``sum_k grad[i, k] value_k(t[i])``, ``t[i]``
         the grid units of ``points[i]``."""
-        n0, n1, n2 = shape[0], shape[1], shape[2]
-        s1, s0 = n2, n1 * n2
+        s1, s0 = shape[2], shape[1] * shape[2]
         for i in loop(points.shape[0]):
-            l0, f0, d0 = _cell((points[i, 0] - origin[0]) * inverse, n0)
-            l1, f1, d1 = _cell((points[i, 1] - origin[1]) * inverse, n1)
-            l2, f2, d2 = _cell((points[i, 2] - origin[2]) * inverse, n2)
-            b = l0 * s0 + l1 * s1 + l2
+            b, f0, f1, f2, d0, d1, d2 = _sampling_cell(points, i, shape, origin, inverse)
             g0, g1, g2 = 1.0 - f0, 1.0 - f1, 1.0 - f2
             a0 = a1 = a2 = 0.0
             for k in range(field.shape[0]):
-                f = field[k]
-                c000, c001, c010, c011 = f[b], f[b + 1], f[b + s1], f[b + s1 + 1]
-                c100, c101, c110, c111 = f[b + s0], f[b + s0 + 1], f[b + s0 + s1], f[b + s0 + s1 + 1]
+                c000, c001, c010, c011, c100, c101, c110, c111 = _corners(field[k], b, s0, s1)
                 low = g1 * (g2 * c000 + f2 * c001) + f1 * (g2 * c010 + f2 * c011)
                 high = g1 * (g2 * c100 + f2 * c101) + f1 * (g2 * c110 + f2 * c111)
                 along1 = g0 * ((g2 * c010 + f2 * c011) - (g2 * c000 + f2 * c001)) + f0 * (
@@ -209,18 +216,13 @@ def _build(parallel: bool) -> SimpleNamespace:
         """The adjoint of :func:`splat_forward` applied to ``grad`` (K, nodes): ``grad_values[i, k]`` the
         hat-weighted gather of ``grad[k]`` at ``t[i]``; ``grad_points[i]`` (per grid unit) the gradient in ``t[i]``
         of ``sum_k values[i, k]`` times that gather (slopes instead of hats along each axis)."""
-        n0, n1, n2 = shape[0], shape[1], shape[2]
-        s1, s0 = n2, n1 * n2
+        s1, s0 = shape[2], shape[1] * shape[2]
         for i in loop(points.shape[0]):
-            l0, a0, a1, da0, da1 = _hats((points[i, 0] - origin[0]) * inverse, n0)
-            l1, b0, b1, db0, db1 = _hats((points[i, 1] - origin[1]) * inverse, n1)
-            l2, c0, c1, dc0, dc1 = _hats((points[i, 2] - origin[2]) * inverse, n2)
-            b = l0 * s0 + l1 * s1 + l2
+            b, a0, a1, b0, b1, c0, c1, da0, da1, db0, db1, dc0, dc1 = _splatting_cell(points, i, shape, origin,
+                                                                                     inverse)
             p0 = p1 = p2 = 0.0
             for k in range(grad.shape[0]):
-                g = grad[k]
-                e000, e001, e010, e011 = g[b], g[b + 1], g[b + s1], g[b + s1 + 1]
-                e100, e101, e110, e111 = g[b + s0], g[b + s0 + 1], g[b + s0 + s1], g[b + s0 + s1 + 1]
+                e000, e001, e010, e011, e100, e101, e110, e111 = _corners(grad[k], b, s0, s1)
                 low = b0 * (c0 * e000 + c1 * e001) + b1 * (c0 * e010 + c1 * e011)
                 high = b0 * (c0 * e100 + c1 * e101) + b1 * (c0 * e110 + c1 * e111)
                 if want_values:
