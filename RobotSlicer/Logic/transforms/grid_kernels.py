@@ -59,14 +59,15 @@ def usable(shape: tuple[int, ...], *tensors) -> bool:  # noqa: ANN002 (torch ten
 _BUILT: dict[bool, SimpleNamespace] = {}
 
 
-def kernels(threads: int) -> SimpleNamespace:
-    """The kernels for ``threads`` threads (torch's count): with one, loops compiled without parallelism, so that
-    no thread pool is started (an idle pool's threads spin for a while after every parallel loop: on a machine
-    shared by single-threaded workers they would take the other workers' cores); with more, the parallel loops on
-    ``threads`` threads of numba's pool (at most its size). The scatters are serial in both."""
-    parallel = int(threads) > 1
+def kernels() -> SimpleNamespace:
+    """The kernels for torch's thread count (``torch.get_num_threads()``): with one thread, loops compiled without
+    parallelism, so that no thread pool is started (an idle pool's threads spin for a while after every parallel
+    loop: on a machine shared by single-threaded workers they would take the other workers' cores); with more, the
+    parallel loops on that many threads of numba's pool (at most its size). The scatters are serial in both."""
+    threads = torch.get_num_threads()
+    parallel = threads > 1
     if parallel:
-        numba.set_num_threads(min(int(threads), numba.config.NUMBA_NUM_THREADS))
+        numba.set_num_threads(min(threads, numba.config.NUMBA_NUM_THREADS))
     if parallel not in _BUILT:
         _BUILT[parallel] = _build(parallel)
     return _BUILT[parallel]

@@ -97,35 +97,46 @@ def _flat(volume: torch.Tensor) -> np.ndarray:
     return volume.detach().reshape(volume.shape[0], -1).contiguous().numpy()
 
 
+def _compiled_values(field: torch.Tensor, grid: Grid, rows: np.ndarray) -> torch.Tensor:
+    """The trilinear values (N, C) of ``field`` (C, *grid.shape) at the points ``rows`` (:func:`_rows`), border
+    values outside, by :func:`.grid_kernels.kernels`' ``sample_forward``."""
+    values = _flat(field)
+    out = np.empty((rows.shape[0], values.shape[0]), dtype=values.dtype)
+    grid_kernels.kernels().sample_forward(values, *_frame(grid), rows, out)
+    return torch.from_numpy(out)
+
+
+def _compiled_field_gradient(grad: torch.Tensor, grid: Grid, rows: np.ndarray, shape: torch.Size,
+                             dtype: torch.dtype) -> torch.Tensor:
+    """The gradient in the field (``shape``, ``dtype``) of sampling at ``rows``, given the gradient (N, C) of its
+    values: the splat of ``grad`` with the sampling weights (``sample_field_gradient``)."""
+    g = grad.detach().to(dtype).contiguous().numpy()
+    out = np.zeros((shape[0], math.prod(grid.shape)), dtype=g.dtype)
+    grid_kernels.kernels().sample_field_gradient(*_frame(grid), rows, g, out)
+    return torch.from_numpy(out).reshape(shape)
+
+
 class _CompiledSample(torch.autograd.Function):
     """:func:`sample` by the compiled kernels of :mod:`.grid_kernels` (the same values; the gradients in the field
     and in the points, with ``grid_sample``'s zero derivative along a clamped coordinate)."""
 
     @staticmethod
     def forward(ctx, field: torch.Tensor, points: torch.Tensor, grid: Grid) -> torch.Tensor:  # noqa: ANN001
-        kernels = grid_kernels.kernels(torch.get_num_threads())
-        values = _flat(field)
-        out = np.empty((points.shape[0], values.shape[0]), dtype=values.dtype)
-        kernels.sample_forward(values, *_frame(grid), _rows(points), out)
         ctx.save_for_backward(field, points)
         ctx.grid = grid
-        return torch.from_numpy(out)
+        return _compiled_values(field, grid, _rows(points))
 
     @staticmethod
     def backward(ctx, grad: torch.Tensor) -> tuple[torch.Tensor | None, torch.Tensor | None, None]:  # noqa: ANN001
         field, points = ctx.saved_tensors
-        grid = ctx.grid
-        kernels = grid_kernels.kernels(torch.get_num_threads())
-        frame, rows = _frame(grid), _rows(points)
-        g = grad.detach().to(field.dtype).contiguous().numpy()
+        grid, rows = ctx.grid, _rows(points)
         grad_field = grad_points = None
         if ctx.needs_input_grad[0]:
-            out = np.zeros((field.shape[0], math.prod(grid.shape)), dtype=g.dtype)
-            kernels.sample_field_gradient(*frame, rows, g, out)
-            grad_field = torch.from_numpy(out).reshape(field.shape)
+            grad_field = _compiled_field_gradient(grad, grid, rows, field.shape, field.dtype)
         if ctx.needs_input_grad[1]:
             out = np.empty((rows.shape[0], 3), dtype=np.float64)
-            kernels.sample_points_gradient(_flat(field), *frame, rows, g, out)
+            grid_kernels.kernels().sample_points_gradient(_flat(field), *_frame(grid), rows,
+                                                          grad.detach().to(field.dtype).contiguous().numpy(), out)
             grad_points = torch.from_numpy(out / grid.spacing).to(points.dtype)
         return grad_field, grad_points, None
 
@@ -236,22 +247,14 @@ class _FixedSample(torch.autograd.Function):
         ctx.sampler, ctx.shape, ctx.dtype = sampler, field.shape, field.dtype
         ctx.compiled = sampler.compiled(field)
         if ctx.compiled:
-            kernels = grid_kernels.kernels(torch.get_num_threads())
-            values = _flat(field)
-            out = np.empty((sampler.rows.shape[0], values.shape[0]), dtype=values.dtype)
-            kernels.sample_forward(values, *_frame(sampler.grid), sampler.rows, out)
-            return torch.from_numpy(out)
+            return _compiled_values(field, sampler.grid, sampler.rows)
         return sampler.matrices()[0] @ field.detach().reshape(field.shape[0], -1).T
 
     @staticmethod
     def backward(ctx, grad: torch.Tensor) -> tuple[torch.Tensor, None]:  # noqa: ANN001
         sampler = ctx.sampler
         if ctx.compiled:
-            g = grad.detach().to(ctx.dtype).contiguous().numpy()
-            out = np.zeros((ctx.shape[0], math.prod(sampler.grid.shape)), dtype=g.dtype)
-            kernels = grid_kernels.kernels(torch.get_num_threads())
-            kernels.sample_field_gradient(*_frame(sampler.grid), sampler.rows, g, out)
-            return torch.from_numpy(out).reshape(ctx.shape), None
+            return _compiled_field_gradient(grad, sampler.grid, sampler.rows, ctx.shape, ctx.dtype), None
         return (sampler.matrices()[1] @ grad).T.reshape(ctx.shape), None
 
 
@@ -267,7 +270,7 @@ class _Splat(torch.autograd.Function):
         if ctx.compiled:  # the same splat, one loop over the points
             v = values.detach().contiguous().numpy()
             out = np.zeros((v.shape[1], math.prod(grid.shape)), dtype=v.dtype)
-            grid_kernels.kernels(torch.get_num_threads()).splat_forward(*_frame(grid), _rows(points), v, out)
+            grid_kernels.kernels().splat_forward(*_frame(grid), _rows(points), v, out)
             ctx.save_for_backward(points, values)
             return torch.from_numpy(out).reshape(v.shape[1], *grid.shape)
         flat, weights, factors, slopes = _corners(points.detach(), grid)
@@ -299,13 +302,12 @@ class _Splat(torch.autograd.Function):
     def compiled_backward(ctx, grad: torch.Tensor) -> tuple[torch.Tensor | None, torch.Tensor | None, None]:  # noqa: ANN001
         """:meth:`backward` by :func:`.grid_kernels.splat_backward`."""
         points, values = ctx.saved_tensors
-        kernels = grid_kernels.kernels(torch.get_num_threads())
         v = values.detach().contiguous().numpy()
         wants_points, wants_values = bool(ctx.needs_input_grad[0]), bool(ctx.needs_input_grad[1])
         grad_points = np.zeros((points.shape[0], 3), dtype=np.float64)
         grad_values = np.zeros(v.shape, dtype=v.dtype)
-        kernels.splat_backward(*_frame(ctx.grid), _rows(points), v, _flat(grad.to(values.dtype)), grad_points,
-                                    grad_values, wants_points, wants_values)
+        grid_kernels.kernels().splat_backward(*_frame(ctx.grid), _rows(points), v, _flat(grad.to(values.dtype)),
+                                              grad_points, grad_values, wants_points, wants_values)
         return (torch.from_numpy(grad_points / ctx.grid.spacing).to(points.dtype) if wants_points else None,
                 torch.from_numpy(grad_values) if wants_values else None, None)
 
@@ -359,10 +361,9 @@ def _filter(volume: torch.Tensor, taps: torch.Tensor) -> torch.Tensor:
     first along D over the whole volume, then along H and W one block of :data:`FILTER_BLOCK_SLICES` slices at a
     time (every value is the same sum in the same order as unblocked passes; small volumes are not blocked)."""
     if volume.ndim == 4 and grid_kernels.usable(tuple(volume.shape[1:]), volume, taps):
-        kernels = grid_kernels.kernels(torch.get_num_threads())
         v = volume.detach().contiguous().numpy()
         work, out = np.empty_like(v), np.empty_like(v)
-        kernels.filter_volume(v, taps.detach().to(volume.dtype).numpy(), work, out)
+        grid_kernels.kernels().filter_volume(v, taps.detach().to(volume.dtype).numpy(), work, out)
         return torch.from_numpy(out)
     across = _filter_axis(volume, 1, taps)
     if across.numel() < FILTER_BLOCK_MIN_VALUES:
