@@ -38,6 +38,7 @@ set(MODULE_PYTHON_SCRIPTS
   Logic/ot/reductions.py
   Logic/ot/sinkhorn.py
   Logic/ot/sparse.py
+  Logic/ot/sparse_kernels.py
   Logic/ot/support_index.py
   Logic/outputs/__init__.py
   Logic/outputs/evaluation.py

@@ -1,4 +1,4 @@
-"""The truncated support of the sparse backend: exact lifted KD-tree queries against brute force over all pairs."""
+"""The truncated support of the sparse backend: the cubes' candidate tests against brute force over all pairs."""
 
 from __future__ import annotations
 
@@ -15,11 +15,11 @@ def test_truncated_pairs_are_exactly_the_pairs_below_the_bound(block, split, mon
     if block is not None:
         monkeypatch.setattr(support_index, "BLOCK_MIN_POINTS", 0)
     if split:
-        monkeypatch.setattr(support_index, "SPLIT_SPREAD", 0.0)
+        monkeypatch.setattr(support_index, "SPLIT_TESTS", 0)
         monkeypatch.setattr(support_index, "SPLIT_MIN_POINTS", 8)
     rng = np.random.default_rng(0)
     p, q = rng.normal(size=(300, 3)) * 10, rng.normal(size=(280, 3)) * 10 + 3
-    # potentials with a strong quadratic trend (moved into the positions by the lifted query) and noise
+    # potentials with a strong quadratic trend (moved into the positions by the change of variables) and noise
     fp = rng.normal(size=300) * 20 + p @ [1.0, -2.0, 0.5] + 0.2 * (p**2).sum(1)
     gq = rng.normal(size=280) * 20 - 150.0
     cost = ((p[:, None] - q[None]) ** 2).sum(-1) / 2
@@ -41,12 +41,12 @@ def test_truncated_pairs_are_exactly_the_pairs_below_the_bound(block, split, mon
 
 @pytest.mark.parametrize("split", [False, True])
 def test_block_index_queries_at_moved_potentials_are_exact(monkeypatch, split):
-    # the stored KD-trees of a support's index (built at fp, gq) give exactly the pairs below the bound of any moving
+    # the candidates stored by a support's index (built at fp, gq) give exactly the pairs below the bound of any moving
     # or fixed points at potentials that moved by less than its slack (brute force over all pairs), and refuse
     # (None) once they moved by more; split: the cubes halved down to 16 points (parts with their own variables)
     monkeypatch.setattr(support_index, "BLOCK_MIN_POINTS", 0)
     if split:
-        monkeypatch.setattr(support_index, "SPLIT_SPREAD", 0.0)
+        monkeypatch.setattr(support_index, "SPLIT_TESTS", 0)
         monkeypatch.setattr(support_index, "SPLIT_MIN_POINTS", 16)
     rng = np.random.default_rng(5)
     p, q = rng.uniform(-100, 100, (1500, 3)), rng.uniform(-100, 100, (1400, 3))

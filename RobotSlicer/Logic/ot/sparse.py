@@ -16,7 +16,7 @@ with::
 
 so that every dropped pair weighs less than ``exp(-(truncation + slack))`` times a uniform share
 ``|alpha| |beta| / max(N, M)`` of the plan. The support is found exactly (no pair within the bound is missed), by
-lifted KD-tree queries (:mod:`RobotSlicer.Logic.ot.support_index`). The iterations solve the problem restricted to
+testing each cube of moving points against its candidate fixed points (:mod:`RobotSlicer.Logic.ot.support_index`). The iterations solve the problem restricted to
 the support; the final support handed to the matching keeps the pairs within ``truncation`` (no slack) of the
 final potentials.
 
@@ -105,6 +105,7 @@ import scipy.sparse.linalg
 import torch
 
 from ..arrays import parallel_map
+from . import sparse_kernels
 from .sinkhorn import Restart, damping, epsilon_schedule, sinkhorn_loop
 from .support_index import BlockIndex, cell_index, indexed_pairs, joined
 
@@ -126,7 +127,7 @@ COARSE_TRUNCATION = 5.0
 SLACK = 8.0
 #: Extra margin, in units of eps, of the fixed points kept near each cube of moving points by the support's query
 #: index (:class:`BlockIndex`): the index serves the later support updates until the potentials move by more, then
-#: it is rebuilt. Correctness does not depend on it; larger values mean larger KD-trees and fewer rebuilds.
+#: it is rebuilt. Correctness does not depend on it; larger values mean more candidates to test and fewer rebuilds.
 INDEX_SLACK = 100.0
 #: A matching starts from the potentials of a previous one (:func:`moved_start`) only when its moving points moved
 #: by at most WARM_MOVE blur (root mean square) since: further, the plan itself changes (the first round of an
@@ -136,7 +137,7 @@ WARM_MOVE = 2.0
 #: Edge of the cubes of moving points of the support's query index (:class:`BlockIndex`), in units of the level's
 #: sigma: the support's bound grows as sigma^2, so its neighbourhoods (and the scale on which the potentials are
 #: close to quadratic) grow as sigma. The pairs found are the same for any edge; it only trades the cost of the
-#: cubes (a fit and trees each) against that of loose lifted coordinates in large ones.
+#: cubes (a fit and a selection of candidates each) against that of loose candidate bounds in large ones.
 BLOCK_SIGMAS = 40.0
 #: Above this many kept pairs per point the plan is "not sparse": use an exact backend (the support's memory and
 #: the sparse products' cost then exceed those of a dense or KeOps reduction).
@@ -381,7 +382,7 @@ class _Level:
         :meth:`valid_for`, a pair outside the support can only have fallen below the truncation if ``df_i > t_f``
         or ``dg_j > t_g``, for any split ``t_f + t_g = b`` (the one, among 65, with the fewest such rows and columns;
         it follows the gauge of balanced OT). Those rows (against all columns) and columns
-        (against the other rows) are queried again with the full margin at ``(f, g)``, on the KD-trees of the
+        (against the other rows) are queried again with the full margin at ``(f, g)``, against the candidates of the
         support's :class:`BlockIndex` (:meth:`_query_moved`), and the pairs found that are
         not stored yet are inserted (the pairs already stored stay: a superset is harmless, and no row or column
         can become empty). Their references become ``f``, ``g``, the others ``min(f^b + s, f)``,
@@ -859,6 +860,8 @@ def sparse_potentials(
     the potentials of the level above; then the full clouds at eps = blur^2. The iterations stop at the same test
     from any start, so a warm start changes the potentials returned by no more than ``tol`` allows.
     """
+    if not sparse_kernels.available():
+        raise SparseUnavailableError("the sparse backend's compiled loops need numba, which is not installed")
     rho = None if reach is None else reach * reach
     n, m = len(p), len(q)
     # solved with both clouds in Z-order: neighbours in space are neighbours in memory (see spatial_order)
@@ -1031,13 +1034,9 @@ def _refine(level: _Level, rho: float | None, f: np.ndarray, g: np.ndarray, coar
 def _softmin(points: np.ndarray, parent: np.ndarray, pairs: scipy.sparse.csr_matrix, other_pts: np.ndarray,
              other_mass: np.ndarray, other_pot: np.ndarray, eps: float, lam: float) -> np.ndarray:
     """``-lam eps LSE_J [log m_J + (h_J - |x_k - y_J|^2 / 2) / eps]`` for each point ``x_k``, over the ``J`` of row
-    ``parent[k]`` of ``pairs`` (``m``, ``h``, ``y``: ``other_mass``, ``other_pot``, ``other_pts``)."""
-    start, count = pairs.indptr[parent], np.diff(pairs.indptr)[parent]
-    seg = np.concatenate([[0], np.cumsum(count)])
-    k = np.repeat(np.arange(len(points)), count)
-    partner = pairs.indices[np.arange(seg[-1]) + np.repeat(start - seg[:-1], count)]
-    diff = points[k] - other_pts[partner]
-    offset = np.log(np.maximum(other_mass, 1e-300)) * eps + other_pot  # per coarse point, gathered once per pair
-    logit = (offset[partner] - 0.5 * np.einsum("kd,kd->k", diff, diff)) / eps
-    top = np.maximum.reduceat(logit, seg[:-1])
-    return -lam * eps * (top + np.log(np.add.reduceat(np.exp(logit - top[k]), seg[:-1])))
+    ``parent[k]`` of ``pairs`` (``m``, ``h``, ``y``: ``other_mass``, ``other_pot``, ``other_pts``), by the compiled
+    :func:`.sparse_kernels.softmin`."""
+    offset = np.log(np.maximum(other_mass, 1e-300)) * eps + other_pot
+    return sparse_kernels.softmin(np.ascontiguousarray(points, np.float64), parent.astype(np.int64, copy=False),
+                                  pairs.indptr, pairs.indices, np.ascontiguousarray(other_pts, np.float64), offset,
+                                  float(eps), float(lam))
