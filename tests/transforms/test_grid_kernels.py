@@ -1,6 +1,6 @@
 """The compiled CPU kernels of the grid operations (transforms/grid_kernels.py) against the torch implementations
-they replace (grid_sample for sampling, the corner arrays of _Splat, the shifted passes of _filter) and against
-finite differences; the switch that turns them off."""
+they replace (grid_sample for sampling and the exponential's squarings, the corner arrays of _Splat, the shifted
+passes of _filter, the density fit's mismatch) and against finite differences; the switch that turns them off."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import torch
 from scipy.ndimage import gaussian_filter
 
 from RobotSlicer.Logic.transforms import grid_kernels
-from RobotSlicer.Logic.transforms.grids import Grid, blur, sample, splat
+from RobotSlicer.Logic.transforms.grids import Grid, blur, sample, splat, squaring
 
 pytestmark = pytest.mark.skipif(not grid_kernels.enabled(), reason="numba is not installed")
 
@@ -120,6 +120,60 @@ def test_compiled_kernels_pass_gradcheck(threads):
     assert torch.autograd.gradcheck(lambda p, m: (splat(p, m, GRID) * weights).sum(), (points, masses))
     volume = torch.tensor(rng.random((2, 7, 6, 8)), requires_grad=True)
     assert torch.autograd.gradcheck(lambda v: blur(v, 1.3), (volume,))
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_compiled_squaring_equals_sampling_at_the_displaced_nodes(monkeypatch, dtype, threads):
+    """``u + u o (id + u)`` and its gradient in ``u``, the compiled pass against the torch path (grid_sample at the
+    nodes displaced by u), with displacements that carry nodes beyond the grid's faces (border values there)."""
+    rng = np.random.default_rng(4)
+    u = torch.tensor(rng.standard_normal((3, *GRID.shape)) * 2.5, dtype=dtype, requires_grad=True)
+    weights = torch.tensor(rng.standard_normal((3, *GRID.shape)), dtype=dtype)
+
+    def compute():
+        u.grad = None
+        out = squaring(squaring(u, GRID), GRID)  # two squarings: the gradient through both
+        (out * weights).sum().backward()
+        return out.detach(), u.grad.clone()
+
+    compiled, reference = _with_and_without(monkeypatch, compute)
+    tol = 1e-11 if dtype == torch.float64 else 2e-4
+    for ours, theirs in zip(compiled, reference, strict=True):
+        assert ours.dtype == dtype and ours.shape == (3, *GRID.shape)
+        assert torch.allclose(ours, theirs, atol=tol, rtol=0), float((ours - theirs).abs().max())
+    nodes = GRID.nodes(dtype, torch.device("cpu")).reshape(-1, 3) + u.detach().reshape(3, -1).T
+    low = torch.tensor(GRID.origin, dtype=dtype)
+    high = low + GRID.spacing * (torch.tensor(GRID.shape, dtype=dtype) - 1)
+    assert int(((nodes < low) | (nodes > high)).any(dim=1).sum()) > 20  # displaced beyond a face: clamped
+    field = torch.tensor(rng.standard_normal((3, *GRID.shape)) * 0.5, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda f: squaring(f, GRID), (field,))
+
+
+@pytest.mark.parametrize("loss", ["l1", "l2"])
+def test_compiled_mismatch_equals_its_formula(monkeypatch, loss):
+    """The density fit's L1 / squared L2 sum of s (D - T) and its gradient s sign(D - T) / 2 s^2 (D - T)."""
+    from RobotSlicer.Logic.registration.density import _mismatch
+
+    rng = np.random.default_rng(5)
+    target = torch.tensor(rng.random((9, 7, 11)), dtype=torch.float32)
+    density = torch.tensor(rng.random((9, 7, 11)), dtype=torch.float32, requires_grad=True)
+    with torch.no_grad():
+        density[0, 0, :3] = target[0, 0, :3]  # D == T: a zero L1 gradient there
+
+    def compute():
+        density.grad = None
+        value = _mismatch(density, target, 0.7, loss)
+        (3.0 * value).backward()
+        return value.detach(), density.grad.clone()
+
+    compiled, reference = _with_and_without(monkeypatch, compute)
+    d = (density.detach() - target).double()
+    want = 0.7 * d.abs().sum() if loss == "l1" else (0.7 * d).square().sum()
+    grad = 3.0 * (0.7 * d.sign() if loss == "l1" else 2 * 0.49 * d)
+    for value, gradient in (compiled, reference):
+        assert float(value) == pytest.approx(float(want), rel=1e-5)
+        assert torch.allclose(gradient.double(), grad, atol=1e-5, rtol=0)
+    assert float(compiled[1][0, 0, :3].abs().max()) == (0.0 if loss == "l1" else pytest.approx(0.0, abs=1e-6))
 
 
 @pytest.mark.parametrize("sigma", [0.75, 1.7, 4.0])

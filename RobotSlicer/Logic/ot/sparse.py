@@ -16,9 +16,9 @@ with::
 
 so that every dropped pair weighs less than ``exp(-(truncation + slack))`` times a uniform share
 ``|alpha| |beta| / max(N, M)`` of the plan. The support is found exactly (no pair within the bound is missed), by
-testing each cube of moving points against its candidate fixed points (:mod:`RobotSlicer.Logic.ot.support_index`). The iterations solve the problem restricted to
-the support; the final support handed to the matching keeps the pairs within ``truncation`` (no slack) of the
-final potentials.
+testing each cube of moving points against its candidate fixed points (:mod:`RobotSlicer.Logic.ot.support_index`).
+The iterations solve the problem restricted to the support; the final support handed to the matching keeps the pairs
+within ``truncation`` (no slack) of the final potentials.
 
 **Stabilised scaling.** The potentials ``(f^b, g^b)`` of the last absorption are folded into the kernel
 ``K_ij = exp[(f^b_i + g^b_j - C_ij) / eps]`` (a scipy CSR matrix and its transpose), and the Sinkhorn updates act

@@ -35,7 +35,7 @@ import torch
 
 from ..arrays import check_positive, check_weights
 from ..errors import InputError
-from ..transforms import Transform
+from ..transforms import Transform, grid_kernels
 from ..transforms.grids import Grid, GridTransform, TrilinearSampler, blur, sample, splat
 from ..transforms.velocity import exponential
 
@@ -145,24 +145,34 @@ def _smoothed(points: torch.Tensor, masses: torch.Tensor, grid: Grid, sigma_voxe
 
 class _Mismatch(torch.autograd.Function):
     """``sum |s (D - T)|`` (L1) or ``sum (s (D - T))^2`` (L2) of a density ``D`` against a fixed ``T`` at scale
-    ``s > 0``, with its gradient in ``D``, ``s sign(D - T)`` or ``2 s^2 (D - T)``: one difference array, reduced
-    by a norm and turned in place into the gradient, instead of autograd's chain of whole-grid temporaries."""
+    ``s > 0``, with its gradient in ``D``, ``s sign(D - T)`` or ``2 s^2 (D - T)``, formed with the loss: on CPU in
+    one compiled pass (:func:`~RobotSlicer.Logic.transforms.grid_kernels.mismatch`), else from one difference array
+    reduced by a norm and turned in place into the gradient, instead of autograd's chain of whole-grid
+    temporaries."""
 
     @staticmethod
     def forward(ctx, density: torch.Tensor, target: torch.Tensor, scale: float, loss: str) -> torch.Tensor:  # noqa: ANN001
+        if grid_kernels.usable(tuple(density.shape), density, target) and density.dtype == target.dtype:
+            d = density.detach().contiguous()
+            gradient = torch.empty_like(d)
+            value = grid_kernels.mismatch(d.reshape(-1).numpy(), target.contiguous().reshape(-1).numpy(),
+                                          float(scale), loss == "l2", gradient.reshape(-1).numpy())
+            ctx.save_for_backward(gradient)
+            return torch.tensor(value, dtype=density.dtype)
         difference = torch.sub(density.detach(), target)
-        ctx.save_for_backward(difference)
-        ctx.scale, ctx.loss = scale, loss
         if loss == "l1":
-            return torch.linalg.vector_norm(difference, 1) * scale
-        return torch.linalg.vector_norm(difference, 2).square() * (scale * scale)
+            value = torch.linalg.vector_norm(difference, 1) * scale
+            gradient = difference.sign_().mul_(scale)
+        else:
+            value = torch.linalg.vector_norm(difference, 2).square() * (scale * scale)
+            gradient = difference.mul_(2.0 * scale * scale)
+        ctx.save_for_backward(gradient)
+        return value
 
     @staticmethod
     def backward(ctx, grad: torch.Tensor) -> tuple[torch.Tensor, None, None, None]:  # noqa: ANN001
-        (difference,) = ctx.saved_tensors
-        if ctx.loss == "l1":
-            return difference.sign().mul_(grad * ctx.scale), None, None, None
-        return difference.mul(grad * (2.0 * ctx.scale * ctx.scale)), None, None, None
+        (gradient,) = ctx.saved_tensors
+        return (gradient if float(grad) == 1.0 else gradient * grad), None, None, None
 
 
 def _mismatch(density: torch.Tensor, target: torch.Tensor, scale: float, loss: str) -> torch.Tensor:

@@ -19,6 +19,10 @@ of a grid has at least two nodes here (:func:`usable` says when a call may come 
   incoming gradient, and its gradient in ``t`` uses the slopes.
 - **Filtering**: ``out[i] = sum_o taps[r + o] in[i + o]`` along each axis in turn, zero outside (a symmetric filter:
   self-adjoint).
+- **Squaring** (one step of the exponential's scaling and squaring): ``u + u o (id + u)`` at every node, sampled as
+  above at the node displaced by ``u``, and its adjoint in one pass per node (the direct term, the splat of the
+  incoming gradient at the displaced node, the transposed derivative of the sampled ``u``).
+- **Mismatch**: the density fit's L1 or squared L2 sum of ``s (D - T)`` with its gradient in ``D``, in one pass.
 
 Points and slices are processed in parallel on as many threads as torch uses (:func:`kernels`); the scatters (splat,
 the field gradient of sampling) run serially, as their targets collide.
@@ -119,6 +123,64 @@ if numba is not None:
         o[b + s0 + s1 + 1] += u1 * v1 * w1 * value
 
     @_jit
+    def _interpolated(f: np.ndarray, b: int, s0: int, s1: int, f0: float, f1: float, f2: float) -> float:
+        """The trilinear value in the cell of lower corner ``b`` of the flat array ``f`` at offsets ``f0, f1, f2``."""
+        c000, c001, c010, c011, c100, c101, c110, c111 = _corners(f, b, s0, s1)
+        g0, g1, g2 = 1.0 - f0, 1.0 - f1, 1.0 - f2
+        low = g1 * (g2 * c000 + f2 * c001) + f1 * (g2 * c010 + f2 * c011)
+        high = g1 * (g2 * c100 + f2 * c101) + f1 * (g2 * c110 + f2 * c111)
+        return g0 * low + f0 * high
+
+    @_jit
+    def _slopes(f: np.ndarray, b: int, s0: int, s1: int, f0: float, f1: float, f2: float
+                ) -> tuple[float, float, float]:
+        """The derivatives of :func:`_interpolated` in the three offsets (per grid unit, inside the cell)."""
+        c000, c001, c010, c011, c100, c101, c110, c111 = _corners(f, b, s0, s1)
+        g0, g1, g2 = 1.0 - f0, 1.0 - f1, 1.0 - f2
+        low = g1 * (g2 * c000 + f2 * c001) + f1 * (g2 * c010 + f2 * c011)
+        high = g1 * (g2 * c100 + f2 * c101) + f1 * (g2 * c110 + f2 * c111)
+        along1 = g0 * ((g2 * c010 + f2 * c011) - (g2 * c000 + f2 * c001)) + f0 * (
+            (g2 * c110 + f2 * c111) - (g2 * c100 + f2 * c101))
+        along2 = g0 * (g1 * (c001 - c000) + f1 * (c011 - c010)) + f0 * (g1 * (c101 - c100) + f1 * (c111 - c110))
+        return high - low, along1, along2
+
+    @_jit
+    def _node_cell(u: np.ndarray, i: int, j: int, k: int, n: int, shape: np.ndarray, inverse: float
+                   ) -> tuple[int, float, float, float, float, float, float]:
+        """:func:`_sampling_cell` at node ``(i, j, k)`` (flat index ``n``) displaced by ``u[:, n]`` (mm): grid units
+        ``index + u * inverse``."""
+        l0, f0, d0 = _cell(i + u[0, n] * inverse, shape[0])
+        l1, f1, d1 = _cell(j + u[1, n] * inverse, shape[1])
+        l2, f2, d2 = _cell(k + u[2, n] * inverse, shape[2])
+        return (l0 * shape[1] + l1) * shape[2] + l2, f0, f1, f2, d0, d1, d2
+
+    @_jit
+    def square_backward(u: np.ndarray, shape: np.ndarray, inverse: float, grad: np.ndarray, out: np.ndarray
+                        ) -> None:
+        """``out`` (3, nodes) = the gradient in ``u`` of ``sum grad * (u + u o (id + u))`` (:func:`square_forward`):
+        ``grad`` itself, its splat at the displaced nodes with the sampling weights, and at each node the
+        transposed derivative of the sampled ``u`` times ``grad`` (per mm; zero along a clamped coordinate). One
+        pass computes each node's cell once for both; serial, as the splat's corners collide."""
+        s1, s0 = shape[2], shape[1] * shape[2]
+        out[:] = grad
+        for i in range(shape[0]):
+            for j in range(shape[1]):
+                for k in range(shape[2]):
+                    n = i * s0 + j * s1 + k
+                    b, f0, f1, f2, d0, d1, d2 = _node_cell(u, i, j, k, n, shape, inverse)
+                    a0 = a1 = a2 = 0.0
+                    for c in range(3):
+                        w = grad[c, n]
+                        e0, e1, e2 = _slopes(u[c], b, s0, s1, f0, f1, f2)
+                        a0 += w * e0
+                        a1 += w * e1
+                        a2 += w * e2
+                        _add_corners(out[c], b, s0, s1, 1.0 - f0, f0, 1.0 - f1, f1, 1.0 - f2, f2, w)
+                    out[0, n] += a0 * d0 * inverse
+                    out[1, n] += a1 * d1 * inverse
+                    out[2, n] += a2 * d2 * inverse
+
+    @_jit
     def sample_field_gradient(shape: np.ndarray, origin: np.ndarray, inverse: float, points: np.ndarray,
                               grad: np.ndarray, out: np.ndarray) -> None:
         """``out`` (C, nodes) += the adjoint of sampling at ``t`` applied to ``grad`` (N, C): each ``grad[i]``
@@ -164,6 +226,27 @@ if numba is not None:
                 _add_corners(out[k], b, s0, s1, a0, a1, b0, b1, c0, c1, values[i, k])
 
 
+if numba is not None:
+
+    @njit(cache=True, nogil=True, fastmath={"reassoc"})  # the sums may be reassociated: vectorised
+    def mismatch(density: np.ndarray, target: np.ndarray, scale: float, squared: bool, grad: np.ndarray) -> float:
+        """``sum |s (D - T)|`` (``squared`` False) or ``sum (s (D - T))^2`` of flat arrays ``D``, ``T``, summed in
+        float64, with its gradient in ``D`` written to ``grad``: ``s sign(D - T)`` or ``2 s^2 (D - T)``."""
+        total = 0.0
+        if squared:
+            factor = 2.0 * scale * scale
+            for i in range(density.shape[0]):
+                d = density[i] - target[i]
+                total += d * d
+                grad[i] = factor * d
+            return scale * scale * total
+        for i in range(density.shape[0]):
+            d = density[i] - target[i]
+            total += abs(d)
+            grad[i] = scale * ((d > 0) - (d < 0))
+        return scale * total
+
+
 def _build(parallel: bool) -> SimpleNamespace:
     """The kernels, their point and slice loops compiled with (``numba.prange``) or without parallelism (the
     variants are cached apart: ``loop`` is part of each function's closure, which numba's cache key includes)."""
@@ -177,12 +260,8 @@ def _build(parallel: bool) -> SimpleNamespace:
         s1, s0 = shape[2], shape[1] * shape[2]
         for i in loop(points.shape[0]):
             b, f0, f1, f2, _, _, _ = _sampling_cell(points, i, shape, origin, inverse)
-            g0, g1, g2 = 1.0 - f0, 1.0 - f1, 1.0 - f2
             for k in range(field.shape[0]):
-                c000, c001, c010, c011, c100, c101, c110, c111 = _corners(field[k], b, s0, s1)
-                low = g1 * (g2 * c000 + f2 * c001) + f1 * (g2 * c010 + f2 * c011)
-                high = g1 * (g2 * c100 + f2 * c101) + f1 * (g2 * c110 + f2 * c111)
-                out[i, k] = g0 * low + f0 * high
+                out[i, k] = _interpolated(field[k], b, s0, s1, f0, f1, f2)
 
     @jit
     def sample_points_gradient(field: np.ndarray, shape: np.ndarray, origin: np.ndarray, inverse: float,
@@ -192,23 +271,30 @@ def _build(parallel: bool) -> SimpleNamespace:
         s1, s0 = shape[2], shape[1] * shape[2]
         for i in loop(points.shape[0]):
             b, f0, f1, f2, d0, d1, d2 = _sampling_cell(points, i, shape, origin, inverse)
-            g0, g1, g2 = 1.0 - f0, 1.0 - f1, 1.0 - f2
             a0 = a1 = a2 = 0.0
             for k in range(field.shape[0]):
-                c000, c001, c010, c011, c100, c101, c110, c111 = _corners(field[k], b, s0, s1)
-                low = g1 * (g2 * c000 + f2 * c001) + f1 * (g2 * c010 + f2 * c011)
-                high = g1 * (g2 * c100 + f2 * c101) + f1 * (g2 * c110 + f2 * c111)
-                along1 = g0 * ((g2 * c010 + f2 * c011) - (g2 * c000 + f2 * c001)) + f0 * (
-                    (g2 * c110 + f2 * c111) - (g2 * c100 + f2 * c101))
-                along2 = g0 * (g1 * (c001 - c000) + f1 * (c011 - c010)) + f0 * (
-                    g1 * (c101 - c100) + f1 * (c111 - c110))
+                e0, e1, e2 = _slopes(field[k], b, s0, s1, f0, f1, f2)
                 w = grad[i, k]
-                a0 += w * (high - low)
-                a1 += w * along1
-                a2 += w * along2
+                a0 += w * e0
+                a1 += w * e1
+                a2 += w * e2
             out[i, 0] = a0 * d0
             out[i, 1] = a1 * d1
             out[i, 2] = a2 * d2
+
+    @jit
+    def square_forward(u: np.ndarray, shape: np.ndarray, inverse: float, out: np.ndarray) -> None:
+        """``out`` (3, nodes) = ``u + u o (id + u)``: each node's ``u`` plus the trilinear value of ``u`` at the
+        node displaced by it (border values; ``u`` in mm, ``inverse = 1 / spacing``), one squaring of the
+        exponential."""
+        s1, s0 = shape[2], shape[1] * shape[2]
+        for i in loop(shape[0]):
+            for j in range(shape[1]):
+                for k in range(shape[2]):
+                    n = i * s0 + j * s1 + k
+                    b, f0, f1, f2, _, _, _ = _node_cell(u, i, j, k, n, shape, inverse)
+                    for c in range(3):
+                        out[c, n] = u[c, n] + _interpolated(u[c], b, s0, s1, f0, f1, f2)
 
     @jit
     def splat_backward(shape: np.ndarray, origin: np.ndarray, inverse: float, points: np.ndarray,
@@ -303,4 +389,5 @@ def _build(parallel: bool) -> SimpleNamespace:
 
     return SimpleNamespace(sample_forward=sample_forward, sample_points_gradient=sample_points_gradient,
                            splat_backward=splat_backward, filter_volume=filter_volume,
-                           sample_field_gradient=sample_field_gradient, splat_forward=splat_forward)
+                           sample_field_gradient=sample_field_gradient, splat_forward=splat_forward,
+                           square_forward=square_forward, square_backward=square_backward)

@@ -141,6 +141,40 @@ class _CompiledSample(torch.autograd.Function):
         return grad_field, grad_points, None
 
 
+def squaring(u: torch.Tensor, grid: Grid) -> torch.Tensor:
+    """``u + u o (id + u)`` (3, *grid.shape) mm for a displacement ``u`` (3, *grid.shape) mm on ``grid``: one
+    squaring of the exponential (``exp(v) - id`` from ``v / 2^K``), ``u`` sampled (:func:`sample`, border values) at
+    every node displaced by it. On CPU by the compiled ``square_forward`` / ``square_backward`` of
+    :mod:`.grid_kernels`, which work on the grid's own layout (the same values up to rounding)."""
+    if grid_kernels.usable(grid.shape, u):
+        return _CompiledSquaring.apply(u, grid)
+    nodes = grid.nodes(u.dtype, u.device).reshape(-1, 3)
+    return u + sample(u, grid, nodes + u.reshape(3, -1).T).T.reshape(u.shape)
+
+
+class _CompiledSquaring(torch.autograd.Function):
+    """:func:`squaring` by the compiled kernels (its gradient in ``u``: the direct term, the splat of the incoming
+    gradient at the displaced nodes and the transposed derivative of the sampled ``u``)."""
+
+    @staticmethod
+    def forward(ctx, u: torch.Tensor, grid: Grid) -> torch.Tensor:  # noqa: ANN001
+        ctx.save_for_backward(u)
+        ctx.grid = grid
+        values = _flat(u)
+        out = np.empty_like(values)
+        grid_kernels.kernels().square_forward(values, _frame(grid)[0], 1.0 / grid.spacing, out)
+        return torch.from_numpy(out).reshape(u.shape)
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor) -> tuple[torch.Tensor, None]:  # noqa: ANN001
+        (u,) = ctx.saved_tensors
+        values = _flat(u)
+        out = np.empty_like(values)
+        grid_kernels.kernels().square_backward(values, _frame(ctx.grid)[0], 1.0 / ctx.grid.spacing,
+                                               _flat(grad.to(u.dtype)), out)
+        return torch.from_numpy(out).reshape(u.shape), None
+
+
 def _corners(points: torch.Tensor, grid: Grid, border: bool = False
              ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """The cell corners of (N, 3) world ``points`` on ``grid``, corner ``(a, b, c)`` (0: lower node, 1: upper, along

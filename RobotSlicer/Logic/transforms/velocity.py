@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from .base import Transform
-from .grids import Grid, GridTransform, sample
+from .grids import Grid, GridTransform, squaring
 from .spline import AnisotropicSplineTransform, SplineTransform
 
 #: Margin (mm) of the grid of a sampled post-processing spline beyond its matched points.
@@ -30,14 +30,11 @@ STEP_FRACTION = 0.125
 
 
 def exponential(velocity: torch.Tensor, grid: Grid, squarings: int) -> torch.Tensor:
-    """``exp(v) - id`` on ``grid`` by scaling and squaring: ``u <- v / 2^K``, then K times ``u <- u + u o (id + u)``."""
+    """``exp(v) - id`` on ``grid`` by scaling and squaring: ``u <- v / 2^K``, then K times ``u <- u + u o (id + u)``
+    (:func:`~.grids.squaring`)."""
     u = velocity / (2.0 ** squarings)
-    if squarings == 0:
-        return u
-    nodes = grid.nodes(velocity.dtype, velocity.device).reshape(-1, 3)
     for _ in range(squarings):
-        moved = nodes + u.reshape(3, -1).T
-        u = u + sample(u, grid, moved).T.reshape(u.shape)
+        u = squaring(u, grid)
     return u
 
 
