@@ -331,18 +331,31 @@ def _build(parallel: bool) -> SimpleNamespace:
         """``taps`` (symmetric, ``2 r + 1``) along each axis of (C, D, H, W) ``volume``, zero outside, into
         ``out``; ``work`` is scratch of the same shape. Along D into ``work``, one output slice per task, then
         along H (into ``out``) and W (back into ``work``, copied to ``out``) within each slice while it is in
-        cache. Indices are unsigned, so that no negative-index wraparound test keeps the inner loops from being
-        vectorised."""
+        cache. Lines (along W) that are all zero are skipped in every pass: a splat of vessel points leaves about
+        half of them empty, and their filtered lines stay zero until a pass reaches them (the sums that are
+        computed are the same). Indices are unsigned, so that no negative-index wraparound test keeps the inner
+        loops from being vectorised."""
         nc, nd, nh, nw = volume.shape
         r = numba.uint64((taps.shape[0] - 1) // 2)
         one = numba.uint64(1)
         nd_, nh_, nw_ = numba.uint64(nd), numba.uint64(nh), numba.uint64(nw)
         centre = taps[r]
+        filled = np.zeros((nc, nd, nh), np.bool_)  # lines of the volume holding a non-zero value
+        across = np.zeros((nc, nd, nh), np.bool_)  # ... of the pass along D
+        for task in loop(nc * nd):
+            c, d = numba.uint64(task // nd), numba.uint64(task % nd)
+            for h in range(nh_):
+                line = volume[c, d, h]
+                for w in range(nw_):
+                    if line[w] != 0.0:
+                        filled[c, d, h] = True
+                        break
         for task in loop(nc * nd):
             c, d = numba.uint64(task // nd), numba.uint64(task % nd)
             dst = work[c, d]
             src = volume[c, d]
             for h in range(nh_):
+                across[c, d, h] = filled[c, d, h]
                 for w in range(nw_):
                     dst[h, w] = centre * src[h, w]
             for o in range(one, r + one):
@@ -350,30 +363,42 @@ def _build(parallel: bool) -> SimpleNamespace:
                 if d + o < nd_:
                     up = volume[c, d + o]
                     for h in range(nh_):
-                        for w in range(nw_):
-                            dst[h, w] += tap * up[h, w]
+                        if filled[c, d + o, h]:
+                            across[c, d, h] = True
+                            for w in range(nw_):
+                                dst[h, w] += tap * up[h, w]
                 if d >= o:
                     down = volume[c, d - o]
                     for h in range(nh_):
-                        for w in range(nw_):
-                            dst[h, w] += tap * down[h, w]
+                        if filled[c, d - o, h]:
+                            across[c, d, h] = True
+                            for w in range(nw_):
+                                dst[h, w] += tap * down[h, w]
         for task in loop(nc * nd):
             c, d = numba.uint64(task // nd), numba.uint64(task % nd)
             src = work[c, d]
             mid = out[c, d]
+            reached = across[c, d]
             for h in range(nh_):
                 for w in range(nw_):
                     mid[h, w] = centre * src[h, w]
                 for o in range(one, r + one):
                     tap = taps[r + o]
-                    if h + o < nh_:
+                    if h + o < nh_ and reached[h + o]:
                         for w in range(nw_):
                             mid[h, w] += tap * src[h + o, w]
-                    if h >= o:
+                    if h >= o and reached[h - o]:
                         for w in range(nw_):
                             mid[h, w] += tap * src[h - o, w]
             for h in range(nh_):
                 row, res = mid[h], src[h]
+                empty = not reached[h]
+                for o in range(one, r + one):
+                    if (h + o < nh_ and reached[h + o]) or (h >= o and reached[h - o]):
+                        empty = False
+                        break
+                if empty:  # the pass along H left this line zero, and so does the pass along W
+                    continue
                 for w in range(nw_):
                     res[w] = centre * row[w]
                 for o in range(one, r + one):
