@@ -178,14 +178,19 @@ def test_compiled_mismatch_equals_its_formula(monkeypatch, loss):
 
 @pytest.mark.parametrize("sigma", [0.75, 1.7, 4.0])
 def test_compiled_blur_equals_shifted_passes_and_scipy(monkeypatch, sigma, threads):
-    """The separable filter, zero outside, with a filter wider than an axis (sigma 4: 25 taps on 9 slices)."""
+    """The separable filter, zero outside, with a filter wider than an axis (sigma 4: 25 taps on 9 slices), on a
+    dense volume and on one whose lines are mostly zero."""
     rng = np.random.default_rng(3)
-    volume = torch.tensor(rng.random((2, 9, 23, 17)))
-    compiled, reference = _with_and_without(monkeypatch, lambda: blur(volume, sigma))
-    assert torch.allclose(compiled, reference, atol=1e-13, rtol=0)
-    for c in range(2):
-        ref = gaussian_filter(volume[c].numpy(), sigma, mode="constant", truncate=3.0)  # radius round(3 sigma)
-        assert np.abs(compiled[c].numpy() - ref).max() < 2e-3
+    dense = rng.random((2, 9, 23, 17))
+    sparse = dense * (rng.random((2, 9, 23, 1)) < 0.3)  # most lines all zero, as in a splat (skipped by the kernel)
+    sparse[1, :, 5:] = 0.0  # and whole slabs of them
+    for values in (dense, sparse):
+        volume = torch.tensor(values)
+        compiled, reference = _with_and_without(monkeypatch, lambda volume=volume: blur(volume, sigma))
+        assert torch.allclose(compiled, reference, atol=1e-13, rtol=0)
+        for c in range(2):
+            ref = gaussian_filter(volume[c].numpy(), sigma, mode="constant", truncate=3.0)  # radius round(3 sigma)
+            assert np.abs(compiled[c].numpy() - ref).max() < 2e-3
 
 
 def test_density_fit_is_the_same_with_and_without_the_kernels(monkeypatch):
