@@ -104,7 +104,10 @@ def _rowdot(u: np.ndarray, v: np.ndarray) -> np.ndarray:
 
 
 def _lift(p: np.ndarray, pot: np.ndarray, side: int) -> tuple[np.ndarray, float]:
-    """Points ``(p, sqrt(2 (max pot - pot)))``, the lifted coordinate in column ``D + side`` of ``D + 2``."""
+    """Points ``(p, sqrt(2 (max pot - pot)))``, the lifted coordinate in column ``D + side`` of ``D + 2``: with
+    ``a_i = sqrt(2 (F - fp_i))`` and ``b_j = sqrt(2 (G - gq_j))`` (``F``, ``G`` the maxima),
+    ``|(p_i, a_i, 0) - (q_j, 0, b_j)|^2 / 2 = gap_ij + F + G``, so the pair of smallest gap of a point is its
+    nearest neighbour among the lifted points of the other side (:func:`_raise_lone`)."""
     top = float(pot.max()) if pot.size else 0.0
     lifted = np.zeros((len(p), p.shape[1] + 2))
     lifted[:, : p.shape[1]] = p
