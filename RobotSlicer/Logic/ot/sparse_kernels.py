@@ -6,7 +6,7 @@ r"""Compiled CPU loops of the sparse Sinkhorn backend (:mod:`.sparse`, :mod:`.su
   for them, where building a KD-tree per query costs more than testing every candidate.
 - :func:`box_bound`: ``|q_j - box|^2 / 2 - g_j``, the lower bound of the gaps of a fixed point with every moving
   point in a box that selects the candidates of the cubes of the support's index.
-- :func:`softmin`: ``-lam eps LSE_J [offset_J - |x_k - y_J|^2 / 2) / eps]`` for each point ``x_k`` over the ``J``
+- :func:`softmin`: ``-lam eps LSE_J [(offset_J - |x_k - y_J|^2 / 2) / eps]`` for each point ``x_k`` over the ``J``
   of one CSR row per point: the extrapolation of potentials to a finer level (:func:`.sparse._refine`).
 
 Each is one pass over its pairs, where numpy needs several whole-array temporaries of the pairs' size; the values

@@ -225,9 +225,6 @@ if numba is not None:
             for k in range(values.shape[1]):
                 _add_corners(out[k], b, s0, s1, a0, a1, b0, b1, c0, c1, values[i, k])
 
-
-if numba is not None:
-
     @njit(cache=True, nogil=True, fastmath={"reassoc"})  # the sums may be reassociated: vectorised
     def mismatch(density: np.ndarray, target: np.ndarray, scale: float, squared: bool, grad: np.ndarray) -> float:
         """``sum |s (D - T)|`` (``squared`` False) or ``sum (s (D - T))^2`` of flat arrays ``D``, ``T``, summed in
@@ -392,6 +389,8 @@ def _build(parallel: bool) -> SimpleNamespace:
                             mid[h, w] += tap * src[h - o, w]
             for h in range(nh_):
                 row, res = mid[h], src[h]
+                # whether the pass along H reached this line, from the D pass's lines again: a flag stored inside
+                # the H pass's loop slows that loop down more than this test costs
                 empty = not reached[h]
                 for o in range(one, r + one):
                     if (h + o < nh_ and reached[h + o]) or (h >= o and reached[h - o]):
