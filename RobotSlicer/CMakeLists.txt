@@ -69,6 +69,7 @@ set(MODULE_PYTHON_SCRIPTS
   Logic/transforms/__init__.py
   Logic/transforms/base.py
   Logic/transforms/flow.py
+  Logic/transforms/flow_kernels.py
   Logic/transforms/grid_kernels.py
   Logic/transforms/grids.py
   Logic/transforms/lddmm.py

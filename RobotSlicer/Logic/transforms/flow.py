@@ -9,8 +9,8 @@ computed once per flow; :func:`kernel_sum` is the same sum with first-order grad
 **Truncation.** As :func:`~RobotSlicer.Logic.backends.truncated_gaussian_sum`: scale ``s`` sums only the centres
 within ``TRUNCATION_SIGMAS sigma_s`` of the bounding box of a block of points, so a dropped term weighs at most
 ``exp(-TRUNCATION_SIGMAS^2 / 2)`` (1.5e-8) of the same term at distance 0. Blocks are ``BLOCK`` consecutive points
-in the k-d tree order of the points at the start of the flow (a smooth flow keeps them compact); their boxes and
-neighbours are recomputed at every evaluation.
+(``COMPILED_BLOCK`` for the compiled sums below) in the k-d tree order of the points at the start of the flow (a
+smooth flow keeps them compact); their boxes and neighbours are recomputed at every evaluation.
 
 **Arithmetic.** In each block, coordinates are taken relative to the centre ``o`` of its box and the squared
 distances come from one matrix product, ``d^2 = |x - o|^2 + |q - o|^2 - 2 (x - o) . (q - o)``: a rounding of about
@@ -25,6 +25,12 @@ scale's own exponent); otherwise one exponential per scale. Subnormal numbers ar
 **Gradients.** :func:`kernel_sum` is differentiable (first order) in the points, the centres and the values: the
 forward pass keeps its kernel blocks ``K`` and ``K'`` (and ``K''`` on the control rows of :func:`kernel_sums`) for
 the backward one (memory: two or three floats per kept pair).
+
+**Compiled sums.** Where numba runs (:func:`compiled`: CPU tensors of one float type, three channels), the same
+truncated sums are loops over the block's pairs (:mod:`.flow_kernels`: one exponential per pair and scale, no kernel
+block in memory): :func:`velocity`, :func:`kernel_sum` and :func:`geodesic_sums` (LDDMM's velocity and momentum
+force ``f_i = sum_j k'(q_i, q_j) <p_i, p_j> (q_i - q_j)`` at once, the backward recomputing the pairs). The torch
+blocks above serve other devices, other channel counts and ``ROBOTSLICER_NUMBA=0``.
 """
 
 from __future__ import annotations
@@ -36,9 +42,12 @@ import torch
 
 from ..backends import TRUNCATION_SIGMAS, block_neighbours, kd_order
 from ..kernels import MultiGaussianKernel
+from . import flow_kernels
 
-#: Points per block of :func:`velocity`.
+#: Points per block of the torch sums (their kernel blocks are matrix products: large blocks amortise the calls).
 BLOCK = 512
+#: Points per block of the compiled sums (a loop per pair: small blocks have small boxes, so fewer centres each).
+COMPILED_BLOCK = 64
 #: Largest exponent ``m_s`` computed by repeated squaring (else one exponential per scale).
 MAX_POWER = 64
 
@@ -56,12 +65,14 @@ def power_plan(kernel: MultiGaussianKernel) -> tuple[float, tuple[int, ...]] | N
 
 
 class PointBlocks:
-    """The partition of (N, 3) points into blocks of at most :data:`BLOCK` consecutive points in k-d tree order
+    """The partition of (N, 3) points into blocks of at most ``size`` consecutive points in k-d tree order
     (:func:`~RobotSlicer.Logic.backends.kd_order`): ``order`` (N,) a permutation of the rows, ``starts`` the first
     position of each block in it. With ``split``, the rows before it and the others are ordered and blocked apart
     (a block holds rows of one side only; the first side comes first)."""
 
-    def __init__(self, points: torch.Tensor, size: int = BLOCK, split: int = 0) -> None:
+    def __init__(self, points: torch.Tensor, size: int | None = None, split: int = 0) -> None:
+        if size is None:  # the block of the sums that will run: compiled ones on the CPU where numba runs
+            size = COMPILED_BLOCK if flow_kernels.enabled() and points.device.type == "cpu" else BLOCK
         xs = points.detach().cpu().double().numpy()
         orders, starts = [], []
         for lo, hi in ((0, split), (split, len(xs))):
@@ -159,6 +170,10 @@ def velocity(x: torch.Tensor, q: torch.Tensor, p: torch.Tensor, kernel: MultiGau
     out = p.new_zeros((x.shape[0], p.shape[1]))
     if x.shape[0] == 0 or q.shape[0] == 0:
         return out
+    if compiled(x, q, p):
+        lists, scales = _neighbours(x, q, kernel, blocks)
+        return torch.from_numpy(flow_kernels.velocity(x.detach().numpy(), blocks.order.numpy(), blocks.starts, lists,
+                                                      q.detach().numpy(), p.detach().numpy(), *scales))
     with torch.no_grad(), _FlushDenormals():
         sorted_out = torch.zeros_like(out)
         for start, stop, near, _, _, (k,) in _kernel_blocks(x, q, kernel, blocks, [kernel.weights], p.dtype, 1):
@@ -232,10 +247,71 @@ class _KernelSum(torch.autograd.Function):
         return gx, gq, gv, None, gw, None
 
 
+def compiled(x: torch.Tensor, q: torch.Tensor, values: torch.Tensor) -> bool:
+    """Whether the sums of ``x``, ``q`` and 3-channel ``values`` run in :mod:`.flow_kernels`: numba enabled
+    (:func:`~.grid_kernels.enabled`), the three on the CPU in one float type (float32 or float64)."""
+    return (flow_kernels.enabled() and values.ndim == 2 and values.shape[1] == 3
+            and all(t.device.type == "cpu" and t.dtype == x.dtype for t in (q, values))
+            and x.dtype in (torch.float32, torch.float64))
+
+
+def _neighbours(x: torch.Tensor, q: torch.Tensor, kernel: MultiGaussianKernel, blocks: PointBlocks
+                ) -> tuple[tuple, tuple[np.ndarray, np.ndarray]]:
+    """The :func:`~.flow_kernels.neighbour_lists` of the blocks of ``x`` for the centres ``q`` and the kernel's
+    ``(sigmas, weights)`` by increasing sigma (the order those lists need)."""
+    by_width = np.argsort(np.asarray(kernel.sigmas, dtype=np.float64), kind="stable")
+    sigmas = np.asarray(kernel.sigmas, dtype=np.float64)[by_width]
+    weights = np.asarray(kernel.weights, dtype=np.float64)[by_width]
+    lists = flow_kernels.neighbour_lists(x.detach().numpy(), blocks.order.numpy(), blocks.starts,
+                                         q.detach().numpy(), TRUNCATION_SIGMAS * sigmas)
+    return lists, (sigmas, weights)
+
+
+class _GeodesicSums(torch.autograd.Function):
+    r"""``(v, f)`` of :mod:`.flow_kernels` (compiled): ``v = K(x, q) p`` at every row of ``x`` and, on its first
+    ``rows`` rows (the control points ``q`` themselves, momenta ``p``), the force
+    ``f_i = sum_j k'(x_i, q_j) <p_i, p_j> (x_i - q_j)``; first-order backward by the adjoint kernel (the pairs
+    recomputed, nothing kept but the neighbour lists)."""
+
+    @staticmethod
+    def forward(ctx, x, q, p, kernel, rows):  # type: ignore[override]
+        blocks = PointBlocks(x, split=rows)
+        lists, scales = _neighbours(x, q, kernel, blocks)
+        control_blocks = int(np.searchsorted(blocks.starts, rows))
+        args = (x.detach().numpy(), blocks.order.numpy(), blocks.starts, control_blocks, lists, q.detach().numpy(),
+                p.detach().numpy(), *scales)
+        v, f = flow_kernels.geodesic_forward(*args)
+        ctx.args, ctx.rows = args, rows
+        return torch.from_numpy(v), torch.from_numpy(f[:rows])
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad_v, grad_f):  # type: ignore[override]
+        full = grad_v.new_zeros(grad_v.shape)
+        full[:ctx.rows] = grad_f
+        gx, gq, gp = flow_kernels.geodesic_backward(*ctx.args, grad_v.contiguous().numpy(), full.numpy())
+        ctx.args = None
+        dtype = grad_v.dtype
+        return (torch.from_numpy(gx), torch.from_numpy(gq).to(dtype), torch.from_numpy(gp).to(dtype), None, None)
+
+
+def geodesic_sums(x: torch.Tensor, q: torch.Tensor, p: torch.Tensor, kernel: MultiGaussianKernel, rows: int
+                  ) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(sum_j k(x_i, q_j) p_j, sum_j k'(x_i, q_j) <p_i, p_j> (x_i - q_j))``, the second on the first ``rows``
+    rows of ``x``, which must be ``q`` (LDDMM's velocity and momentum force, ``k' = sum_s a_s / sigma_s^2
+    exp(...)``): (N, 3) and (rows, 3), compiled (:func:`compiled` must hold), truncated as the module docstring
+    states, differentiable (first order) in ``x``, ``q`` and ``p``."""
+    if x.shape[0] == 0 or q.shape[0] == 0:
+        return p.new_zeros((x.shape[0], 3)), p.new_zeros((rows, 3))
+    return _GeodesicSums.apply(x, q, p, kernel, int(rows))
+
+
 def kernel_sum(x: torch.Tensor, q: torch.Tensor, values: torch.Tensor, kernel: MultiGaussianKernel
                ) -> torch.Tensor:
     """``sum_j k(x_i, q_j) values_j``, (N, 3), (C, 3), (C, K) -> (N, K), truncated and computed as the module
     docstring states, differentiable (first order) in ``x``, ``q`` and ``values``."""
+    if compiled(x, q, values):
+        return geodesic_sums(x, q, values, kernel, 0)[0]
     return kernel_sums(x, q, values, kernel, values.new_zeros((q.shape[0], 0)), 0)[0]
 
 

@@ -118,6 +118,9 @@ def geodesic_velocity(q: torch.Tensor, p: torch.Tensor, x: torch.Tensor, kernel:
     and passive points ``x`` (module docstring)."""
     qx = torch.cat([q, x], dim=0)
     c = q.shape[0]
+    if flow.serves(backend, q.device) and flow.compiled(qx, q, p):  # velocity and force in one compiled pass
+        v, force = flow.geodesic_sums(qx, q, p, kernel, c)
+        return v[:c], force, v[c:]
     if flow.serves(backend, q.device):  # the force's sums from the kernel blocks of the control rows
         v, sums = flow.kernel_sums(qx, q, p, kernel, _force_values(q, p), c)
         return v[:c], _force(q, p, sums), v[c:]
