@@ -206,30 +206,6 @@ if numba is not None:
         return a0, a1, a2
 
     @_fast
-    def _velocity(first, last, x, order, starts, centres, values, origins, near, offsets, counts, weights,
-                  exponents, constants, out):  # noqa: ANN001, ANN202
-        """Body of :func:`velocity` for blocks ``first`` to ``last - 1``."""
-        n, zero = order.shape[0], constants[0] - constants[0]
-        for b in range(first, last):
-            m = offsets[b + 1] - offsets[b]
-            stop = starts[b + 1] if b + 1 < starts.shape[0] else n
-            local, vals = _gather(b, x, centres, values, near, offsets, origins)
-            d2 = np.empty(m, x.dtype)
-            point = np.empty(3, x.dtype)
-            for i in range(starts[b], stop):
-                row = order[i]
-                _squared_distances(x, row, origins[b], local, m, point, d2)
-                s0 = s1 = s2 = zero
-                for s in range(weights.shape[0]):
-                    w, g = weights[s], exponents[s]
-                    for t in range(counts[b, s]):
-                        e = w * _exp(d2[t] * g, constants)
-                        s0 += e * vals[0, t]
-                        s1 += e * vals[1, t]
-                        s2 += e * vals[2, t]
-                out[row, 0], out[row, 1], out[row, 2] = s0, s1, s2
-
-    @_fast
     def _geodesic_forward(first, last, control_blocks, x, order, starts, centres, values, origins, near, offsets,
                           counts, weights, slopes, exponents, constants, v, f):  # noqa: ANN001, ANN202
         """Body of :func:`geodesic_forward` for blocks ``first`` to ``last - 1``."""
@@ -386,14 +362,7 @@ def velocity(x: np.ndarray, order: np.ndarray, starts: np.ndarray, lists: tuple,
     ``centres`` and (C, 3) ``values`` (scales ``sigmas`` by increasing width, ``weights`` ``a_s``), for the blocks
     ``order[starts[b]:...]`` and their ``lists`` of :func:`neighbour_lists` (the truncation); (N, 3) in the type
     of ``x`` (float32 or float64), rows as ``x``."""
-    dtype = x.dtype
-    origins, near, offsets, counts = lists
-    a, _, _, exponents = _scale_arrays(sigmas, weights, dtype)
-    out = np.zeros((x.shape[0], 3), dtype)
-    args = (x, order, starts, centres.astype(dtype, copy=False), values.astype(dtype, copy=False), origins, near,
-            offsets, counts, a, exponents, _constants(dtype), out)
-    parallel_map(lambda r: _velocity(r[0], r[1], *args), _chunks(len(starts)))
-    return out
+    return geodesic_forward(x, order, starts, 0, lists, centres, values, sigmas, weights)[0]
 
 
 def geodesic_forward(x: np.ndarray, order: np.ndarray, starts: np.ndarray, control_blocks: int, lists: tuple,
@@ -401,7 +370,7 @@ def geodesic_forward(x: np.ndarray, order: np.ndarray, starts: np.ndarray, contr
                      ) -> tuple[np.ndarray, np.ndarray]:
     """``(v, f)`` of the module docstring: ``v`` (N, 3) at every point, ``f`` (N, 3) at the rows of the first
     ``control_blocks`` blocks (rows ``i < C`` of ``x``: ``x_i = centres_i``, ``values_i`` its momentum; zero
-    elsewhere); arguments as :func:`velocity`."""
+    elsewhere); arguments as :func:`velocity` (which is ``v`` with no control block)."""
     dtype = x.dtype
     origins, near, offsets, counts = lists
     a, b, _, exponents = _scale_arrays(sigmas, weights, dtype)
