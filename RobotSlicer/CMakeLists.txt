@@ -31,6 +31,7 @@ set(MODULE_PYTHON_SCRIPTS
   Logic/io/transforms.py
   Logic/io/volumes.py
   Logic/kernels.py
+  Logic/optim.py
   Logic/ot/__init__.py
   Logic/ot/features.py
   Logic/ot/matching.py

@@ -17,7 +17,7 @@ LOGIC = Path(__file__).resolve().parents[1] / "RobotSlicer" / "Logic"
 #: Layers, bottom to top, by the first component of the module name below ``RobotSlicer.Logic``.
 LAYERS = {
     "errors": 0, "progress": 0,
-    "arrays": 1, "backends": 1, "cloud": 1,
+    "arrays": 1, "backends": 1, "cloud": 1, "optim": 1,
     "kernels": 2, "ot": 2,
     "transforms": 3,
     "io": 4,

@@ -17,8 +17,8 @@ the grid and scaled by ``1 / max(D_f)``.
 
 Coarse to fine: each level ``(sigma, h, s, steps)`` adds its own velocity ``v_l = G_s * theta_l`` (``theta_l`` on
 the control grid, smoothed by a Gaussian of width ``s`` mm: the regularisation) to the frozen sum of the previous
-levels, and runs ``steps`` Adam steps (:class:`Adam`) of ``lr * h`` mm on ``theta_l``. Large density blurs and stiff
-fields first carry the gross motion; fine ones then align individual vessels.
+levels, and runs ``steps`` Adam steps (:class:`~RobotSlicer.Logic.optim.Adam`) of ``lr * h`` mm on ``theta_l``.
+Large density blurs and stiff fields first carry the gross motion; fine ones then align individual vessels.
 
 The result is a :class:`~RobotSlicer.Logic.transforms.grids.GridTransform`: ``phi(x) = A x + u(A x)`` with
 ``u = exp(v) - id`` sampled on the control grid (trilinear inside, border values outside), and its inverse
@@ -35,6 +35,7 @@ import torch
 
 from ..arrays import check_positive, check_weights
 from ..errors import InputError
+from ..optim import Adam
 from ..transforms import Transform, grid_kernels
 from ..transforms.grids import Grid, GridTransform, TrilinearSampler, blur, sample, splat
 from ..transforms.velocity import exponential
@@ -98,35 +99,6 @@ class DensityOptions:
 
 
 # ----------------------------------------------------------------------------------------------- the fit
-
-
-class Adam:
-    r"""Adam (Kingma and Ba, ICLR 2015) on one tensor with ``torch.optim.Adam``'s defaults, the same operations in
-    the same order (its results bit for bit)::
-
-        m <- b1 m + (1 - b1) g,   s <- b2 s + (1 - b2) g^2,
-        theta <- theta - lr / (1 - b1^t) * m / (sqrt(s) / sqrt(1 - b2^t) + eps)
-
-    with ``b1, b2 = 0.9, 0.999``, ``eps = 1e-8`` and ``t`` the step count. Written out because constructing a
-    ``torch.optim`` optimiser imports torch's compiler stack, seconds of start-up in a command-line run."""
-
-    def __init__(self, param: torch.Tensor, lr: float, betas: tuple[float, float] = (0.9, 0.999),
-                 eps: float = 1e-8) -> None:
-        self.param, self.lr, self.betas, self.eps = param, float(lr), betas, float(eps)
-        self.mean = torch.zeros_like(param)
-        self.square = torch.zeros_like(param)
-        self.steps = 0
-
-    @torch.no_grad()
-    def step(self) -> None:
-        """One update from ``param.grad``."""
-        b1, b2 = self.betas
-        grad = self.param.grad
-        self.steps += 1
-        self.mean.lerp_(grad, 1.0 - b1)
-        self.square.mul_(b2).addcmul_(grad, grad, value=1.0 - b2)
-        denominator = (self.square.sqrt() / math.sqrt(1.0 - b2 ** self.steps)).add_(self.eps)
-        self.param.addcdiv_(self.mean, denominator, value=-self.lr / (1.0 - b1 ** self.steps))
 
 
 def _masses(masses: torch.Tensor | None, n: int, name: str, ref: torch.Tensor) -> torch.Tensor:

@@ -267,6 +267,12 @@ if numba is not None:
                 kk[:] = zero
                 for s in range(weights.shape[0]):
                     w, ws, wc, g = weights[s], slopes[s], curvatures[s], exponents[s]
+                    if not control:  # the curvature kernel only serves the force
+                        for t in range(counts[b, s]):
+                            e = _exp(d2[t] * g, constants)
+                            kk[0, t] += w * e
+                            kk[1, t] += ws * e
+                        continue
                     for t in range(counts[b, s]):
                         e = _exp(d2[t] * g, constants)
                         kk[0, t] += w * e

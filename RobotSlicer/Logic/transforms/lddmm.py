@@ -22,7 +22,7 @@ torch, so gradients flow from the shot points back to the momentum and the contr
 :func:`shoot`).
 
 :func:`fit_lddmm` solves Eq. ``shooting`` (Eq. ``morph_optimization`` with ``Reg = <p, K p>``) for a RobOT
-matching with L-BFGS or Adam.
+matching with L-BFGS or Adam (:mod:`~RobotSlicer.Logic.optim`: ``torch.optim``'s algorithms without its import cost).
 """
 
 from __future__ import annotations
@@ -39,6 +39,7 @@ import torch
 from ..arrays import as_tensor, check_points, check_positive, check_weights, reference_tensor
 from ..errors import InputError
 from ..kernels import LUNG_KERNEL, MultiGaussianKernel
+from ..optim import Adam, lbfgs
 from . import flow
 from .base import Transform
 
@@ -486,20 +487,11 @@ def fit_lddmm(x: Any, v: Any, w: Any = None, *, control: Any = None, n_control: 
     momentum = p0.clone().requires_grad_(True)
 
     if opts.optimizer == "lbfgs":
-        solver = torch.optim.LBFGS([momentum], lr=1.0, max_iter=int(opts.iterations),
-                                   line_search_fn="strong_wolfe", tolerance_grad=1e-9, tolerance_change=1e-12)
-
-        def closure() -> torch.Tensor:
-            solver.zero_grad()
-            loss = objective(momentum)
-            loss.backward()
-            return loss
-
-        solver.step(closure)
+        lbfgs(objective, momentum, iterations=int(opts.iterations), tolerance_grad=1e-9, tolerance_change=1e-12)
     else:
-        solver = torch.optim.Adam([momentum], lr=opts.lr)
+        solver = Adam(momentum, lr=opts.lr)
         for _ in range(int(opts.iterations)):
-            solver.zero_grad()
+            momentum.grad = None
             objective(momentum).backward()
             solver.step()
     return LddmmTransform(q, momentum.detach(), kernel=kernel, integrator=opts.integrator, backend=backend)
