@@ -71,3 +71,24 @@ def test_block_index_queries_at_moved_potentials_are_exact(monkeypatch, split):
     fp2[rows[0]] += 30.0
     gq2[cols[0]] += 30.0
     assert index.query_rows(rows, fp2, gq2) is None and index.query_cols(cols, fp2, gq2, ~moved_rows) is None
+
+
+def test_pairs_stop_at_their_limit_without_testing_the_cubes_left(monkeypatch):
+    """A support denser than allowed (blur comparable to the clouds) is refused after about ``limit`` pairs, not
+    built whole and refused afterwards: the cubes after the limit are not tested."""
+    monkeypatch.setattr(support_index, "BLOCK_MIN_POINTS", 0)
+    rng = np.random.default_rng(1)
+    p, q = rng.normal(size=(400, 3)) * 10, rng.normal(size=(400, 3)) * 10
+    fp, gq = np.zeros(400), np.zeros(400)
+    index = support_index.BlockIndex(p, q, fp, gq, 1e6, block=4.0)  # every pair is below the bound
+    assert len(index.cubes) > 10
+    i, j, _ = index.pairs()
+    assert i.size == 400 * 400
+    tested = []
+    original = support_index.sparse_kernels.candidate_pairs
+    monkeypatch.setattr(support_index.sparse_kernels, "candidate_pairs",
+                        lambda *args: tested.append(1) or original(*args))
+    assert index.pairs(limit=10_000) is None
+    assert len(tested) < len(index.cubes) / 2
+    assert index.pairs(limit=400 * 400) is not None
+    assert support_index.indexed_pairs(p, q, fp, gq, 1e6, block=4.0, limit=10_000) is None

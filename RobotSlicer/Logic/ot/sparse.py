@@ -346,12 +346,13 @@ class _Level:
         t0 = time.perf_counter()
         n, m = len(self.p), len(self.q)
         margin = (self.truncation + SLACK) * eps
-        self.index, i, j, gap = indexed_pairs(self.p, self.q, f + eps * self.log_a, g + eps * self.log_b,
-                                              margin + eps * self.log_size, INDEX_SLACK * eps, self.block)
+        found = indexed_pairs(self.p, self.q, f + eps * self.log_a, g + eps * self.log_b,
+                              margin + eps * self.log_size, INDEX_SLACK * eps, self.block, self.max_pairs)
+        if found is None:
+            raise SparseUnavailableError(f"more than {self.max_pairs} pairs at blur {math.sqrt(eps):.3g}")
+        self.index, i, j, gap = found
         fp, gq = self.index.fp0, self.index.gq0
         f, g = fp - eps * self.log_a, gq - eps * self.log_b
-        if i.size > self.max_pairs:
-            raise SparseUnavailableError(f"{i.size} pairs at blur {math.sqrt(eps):.3g} (limit {self.max_pairs})")
         f, g = self._set_pairs(i, j, gap, f, g, eps)
         self.built_margin = margin
         self.f_built, self.g_built = f.copy(), g.copy()

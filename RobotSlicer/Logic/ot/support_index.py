@@ -201,16 +201,25 @@ class BlockIndex:
         for k, c in enumerate(self.cubes):
             self.label[c.rows] = k
 
-    def pairs(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def pairs(self, limit: int | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
         """``(i, j, gap)`` of all pairs with ``gap_ij <= bound`` at the reference potentials (unsorted, no
         duplicates): the moving points of each cube tested against its fixed points within the bound
-        (:func:`.sparse_kernels.candidate_pairs`)."""
+        (:func:`.sparse_kernels.candidate_pairs`). None as soon as more than ``limit`` pairs are found (the cubes
+        left are not tested: memory stays near ``limit`` pairs however dense the support would be)."""
+        found = [0]
 
-        def pairs_of(c: Cube) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-            return sparse_kernels.candidate_pairs(self.p, self.q, self.fp0, self.gq0, c.rows, c.cand[c.tight],
+        def pairs_of(c: Cube) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+            if limit is not None and found[0] > limit:
+                return None
+            part = sparse_kernels.candidate_pairs(self.p, self.q, self.fp0, self.gq0, c.rows, c.cand[c.tight],
                                                   self.bound)
+            found[0] += part[0].size  # one thread at a time: the GIL is held here
+            return part
 
-        return joined(parallel_map(pairs_of, self.cubes))
+        parts = parallel_map(pairs_of, self.cubes)
+        if limit is not None and found[0] > limit:
+            return None
+        return joined(parts)
 
     def query_rows(self, rows: np.ndarray, fp: np.ndarray, gq: np.ndarray
              ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
@@ -263,12 +272,16 @@ def joined(parts: list[tuple[np.ndarray, np.ndarray, np.ndarray]]) -> tuple[np.n
 
 
 def indexed_pairs(p: np.ndarray, q: np.ndarray, fp: np.ndarray, gq: np.ndarray, bound: float, slack: float = 0.0,
-                  block: float = BLOCK) -> tuple[BlockIndex, np.ndarray, np.ndarray, np.ndarray]:
+                  block: float = BLOCK, limit: int | None = None
+                  ) -> tuple[BlockIndex, np.ndarray, np.ndarray, np.ndarray] | None:
     """:func:`truncated_pairs`, returning the :class:`BlockIndex` it was found with (at the potentials returned:
-    ``index.fp0``, ``index.gq0``) and ``(i, j, gap)``."""
+    ``index.fp0``, ``index.gq0``) and ``(i, j, gap)``; None when there are more than ``limit`` pairs."""
     for _ in range(3):
         index = BlockIndex(p, q, fp, gq, bound, slack, block)
-        i, j, gap = index.pairs()
+        found = index.pairs(limit)
+        if found is None:
+            return None
+        i, j, gap = found
         lone_rows = np.flatnonzero(np.bincount(i, minlength=len(p)) == 0)
         lone_cols = np.flatnonzero(np.bincount(j, minlength=len(q)) == 0)
         if not (lone_rows.size or lone_cols.size):
