@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import logging
 import subprocess
 import sys
 from pathlib import Path
@@ -159,3 +160,19 @@ def test_register_reads_any_landmark_format_and_writes_all_three(cli_inputs, tmp
     for lab, pts in results:
         assert lab == labels
         np.testing.assert_array_equal(pts, results[0][1])
+
+
+def test_a_cloud_too_small_to_be_in_mm_is_reported(caplog):
+    """Clouds in another unit (here the shared pair's normalised units, 1 = 100 mm) get a warning naming the cloud
+    and the likely cause; lung-sized clouds none."""
+    rng = np.random.default_rng(0)
+    lung = rng.uniform(0.0, 200.0, (300, 3))
+    with caplog.at_level(logging.WARNING, logger="RobotSlicer"):
+        register(VesselCloud(lung / 100.0), VesselCloud(lung), "nn")
+    warnings = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
+    assert len(warnings) == 1 and warnings[0].startswith("moving: the cloud spans 3.")
+    assert "another unit" in warnings[0]
+    caplog.clear()
+    with caplog.at_level(logging.WARNING, logger="RobotSlicer"):
+        register(VesselCloud(lung), VesselCloud(lung + 1.0), "nn")
+    assert not [r for r in caplog.records if r.levelno == logging.WARNING]

@@ -25,6 +25,7 @@ shrinks as the registration closes in: the affine model settles balanced (``reac
 from __future__ import annotations
 
 import dataclasses
+import logging
 import math
 import time
 from collections.abc import Callable
@@ -53,6 +54,13 @@ from ..transforms import (
 from ..transforms.lddmm import LddmmTransform, fit_lddmm
 from .density import DensityFit, density_mismatch
 from .options import BACKENDS, RegistrationOptions, to_plain
+
+log = logging.getLogger(__name__)
+
+#: A cloud whose bounding box is smaller than this (diagonal, mm) is reported as probably not in mm: a lung vessel
+#: tree spans 150-400 mm, and clouds in cm, m or normalised units otherwise run at scales (blur, reach, kernels in
+#: mm) that cover them whole.
+PLAUSIBLE_EXTENT_MM = 20.0
 
 __all__ = ["BACKENDS", "METHODS", "REGISTRY", "RegistrationOptions", "RegistrationResult", "register", "to_plain",
            "warp_cloud"]
@@ -501,6 +509,11 @@ def register(moving: VesselCloud, fixed: VesselCloud, method: str = "srobot-spli
     """
     if method not in REGISTRY:
         raise InputError(f"method: expected one of {METHODS}, got {method!r}")
+    for name, cloud in (("moving", moving), ("fixed", fixed)):
+        extent = float(np.linalg.norm(np.ptp(np.asarray(cloud.points, dtype=np.float64), axis=0)))
+        if extent < PLAUSIBLE_EXTENT_MM:
+            log.warning("%s: the cloud spans %.3g mm (its box's diagonal) where a lung vessel tree spans 150-400 mm; "
+                        "coordinates are read as mm: are they in another unit (cm, m, normalised)?", name, extent)
     options = dataclasses.replace(options) if options is not None else RegistrationOptions()
     t0 = time.perf_counter()
     user_blur = options.blur

@@ -23,8 +23,8 @@ its value at distance 0, as in :mod:`.flow`'s torch sums.
 float type: ``|x_i - q_j|^2`` from the differences, each ``E_s`` by one exponential of its own exponent
 (:func:`_exp`: ``2^k exp(r)`` with ``|r| <= ln 2 / 2``, a Taylor polynomial of degree 7 in float32, 13 in float64,
 and ``2^k`` from its exponent bits: a relative rounding below 4 (float32) and 16 (float64) units in the last
-place, no power amplified). The pair loops run in the inputs' type with reassociated sums (``fastmath``) so that
-they vectorise.
+place, no power amplified; 0 below ``exp(-80)``, so that points beyond every centre's reach move by exactly 0). The
+pair loops run in the inputs' type with reassociated sums (``fastmath``) so that they vectorise.
 
 Block chunks run side by side on torch's threads (:func:`~RobotSlicer.Logic.arrays.parallel_map`; the loops release
 the GIL), each adjoint chunk into its own centre gradients, summed after.
