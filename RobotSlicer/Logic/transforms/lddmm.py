@@ -288,7 +288,8 @@ class LddmmFitOptions:
 
     ``regularization`` is ``lambda_reg`` of Eq. ``shooting``, applied to ``<p, K p> / C`` (the paper's D-RobOT
     normalisation) against the data term ``sum_i w_i |x_i + v_i - Morph(p, x_i)|^2`` with ``sum_i w_i = 1`` (mm^2).
-    ``optimizer``: ``"lbfgs"`` (strong-Wolfe line search, ``iterations`` function evaluations at most) or
+    ``optimizer``: ``"lbfgs"`` (:func:`~RobotSlicer.Logic.optim.lbfgs`: at most ``iterations`` iterations, each
+    with a strong-Wolfe line search, and ``iterations * 5 // 4`` evaluations of the objective and its gradient) or
     ``"adam"`` (``iterations`` steps of learning rate ``lr``, mm per step). ``integrator``: the time integration of
     the shooting, in the fit and in the fitted transform; fixed-step RK4's error falls as ``steps^-4``, and
     ``bench/integrator.py`` measures it against 20 steps on a lung registration.
@@ -393,7 +394,7 @@ def fit_lddmm(x: Any, v: Any, w: Any = None, *, control: Any = None, n_control: 
     (seeded): an even cover of the cloud. Starting momentum: the first-order solution :func:`linearized_momentum`
     (a kernel ridge regression); with ``init`` (a previous fit, whose control points are kept: coarse-to-fine
     annealing), its momentum plus the first-order correction of its residual ``x_i + v_i - init(x_i)`` when that
-    lowers the objective. Then ``options.iterations`` L-BFGS evaluations (strong-Wolfe line search) or Adam steps,
+    lowers the objective. Then ``options.iterations`` L-BFGS iterations (strong-Wolfe line search) or Adam steps,
     with gradients through the integrator. Computed in the dtype and on the device of ``x``.
 
     Parameters
