@@ -47,7 +47,7 @@ def test_lbfgs_follows_torch_lbfgs_with_strong_wolfe(function, start, iterations
         return loss
 
     solver.step(closure)
-    assert float(function(theirs)) < float(function(torch.tensor(start, dtype=dtype)))
+    assert float(function(theirs.detach())) < float(function(torch.tensor(start, dtype=dtype)))
     if dtype == torch.float32 and iterations > 10:
         assert final == pytest.approx(float(function(theirs.detach())), rel=1e-3)
     else:
