@@ -65,11 +65,12 @@ def _strong_wolfe(evaluate: Callable[[float], tuple[float, torch.Tensor]], t: fl
     """A step ``t`` along ``d`` that satisfies the strong Wolfe conditions ``f(t) <= f + c1 t g.d`` and
     ``|f'(t)| <= -c2 g.d``: bracketing from ``t`` (growing up to 10x by cubic extrapolation), then zooming by cubic
     interpolation with safeguards (Nocedal and Wright, Alg. 3.5 and 3.6). ``evaluate(t)``: the loss and gradient at
-    the current point plus ``t d``. Returns ``(f(t), g(t), t, evaluations)``, at most ``max_evaluations``."""
+    the current point plus ``t d``, the gradient a new tensor (none is updated in place here, so none is copied).
+    Returns ``(f(t), g(t), t, evaluations)``, at most ``max_evaluations``."""
     d_norm = float(d.abs().max())
     f_new, g_new = evaluate(t)
     evaluations, gtd_new = 1, float(g_new.dot(d))
-    t_prev, f_prev, g_prev, gtd_prev = 0.0, f, g.clone(), gtd
+    t_prev, f_prev, g_prev, gtd_prev = 0.0, f, g, gtd
     done = False
     bracket: list[float] = []
     values: list[float] = []
@@ -77,16 +78,16 @@ def _strong_wolfe(evaluate: Callable[[float], tuple[float, torch.Tensor]], t: fl
     slopes: list[float] = []
     while evaluations - 1 < max_evaluations:
         if f_new > f + c1 * t * gtd or (evaluations > 2 and f_new >= f_prev):  # a minimum lies before t
-            bracket, values, grads, slopes = [t_prev, t], [f_prev, f_new], [g_prev, g_new.clone()], [gtd_prev, gtd_new]
+            bracket, values, grads, slopes = [t_prev, t], [f_prev, f_new], [g_prev, g_new], [gtd_prev, gtd_new]
             break
         if abs(gtd_new) <= -c2 * gtd:  # t satisfies both conditions
             bracket, values, grads, done = [t], [f_new], [g_new], True
             break
         if gtd_new >= 0:  # the slope turned: a minimum lies between the last two steps
-            bracket, values, grads, slopes = [t_prev, t], [f_prev, f_new], [g_prev, g_new.clone()], [gtd_prev, gtd_new]
+            bracket, values, grads, slopes = [t_prev, t], [f_prev, f_new], [g_prev, g_new], [gtd_prev, gtd_new]
             break
         step = _cubic_minimum(t_prev, f_prev, gtd_prev, t, f_new, gtd_new, bounds=(t + 0.01 * (t - t_prev), t * 10))
-        t_prev, f_prev, g_prev, gtd_prev = t, f_new, g_new.clone(), gtd_new
+        t_prev, f_prev, g_prev, gtd_prev = t, f_new, g_new, gtd_new
         t = step
         f_new, g_new = evaluate(t)
         evaluations, gtd_new = evaluations + 1, float(g_new.dot(d))
@@ -111,7 +112,7 @@ def _strong_wolfe(evaluate: Callable[[float], tuple[float, torch.Tensor]], t: fl
         f_new, g_new = evaluate(t)
         evaluations, gtd_new = evaluations + 1, float(g_new.dot(d))
         if f_new > f + c1 * t * gtd or f_new >= values[low]:
-            bracket[high], values[high], grads[high], slopes[high] = t, f_new, g_new.clone(), gtd_new
+            bracket[high], values[high], grads[high], slopes[high] = t, f_new, g_new, gtd_new
             low, high = (0, 1) if values[0] <= values[1] else (1, 0)
             continue
         if abs(gtd_new) <= -c2 * gtd:
@@ -119,7 +120,7 @@ def _strong_wolfe(evaluate: Callable[[float], tuple[float, torch.Tensor]], t: fl
         elif gtd_new * (bracket[high] - bracket[low]) >= 0:
             bracket[high], values[high], grads[high], slopes[high] = (bracket[low], values[low], grads[low],
                                                                       slopes[low])
-        bracket[low], values[low], grads[low], slopes[low] = t, f_new, g_new.clone(), gtd_new
+        bracket[low], values[low], grads[low], slopes[low] = t, f_new, g_new, gtd_new
     return values[low], grads[low], bracket[low], evaluations
 
 
@@ -180,11 +181,12 @@ def lbfgs(objective: Callable[[torch.Tensor], torch.Tensor], param: torch.Tensor
             for i in range(len(steps)):
                 beta = float(changes[i].dot(d)) * inverse[i]
                 d = d + (alphas[i] - beta) * steps[i]
-        previous_grad, previous_loss = grad.clone(), loss
+        previous_grad, previous_loss = grad, loss
         t = min(1.0, 1.0 / float(grad.abs().sum())) * lr if k == 0 else lr
         gtd = float(grad.dot(d))
         if gtd > -tolerance_change:
             break
+
         def along(step: float, start: torch.Tensor = x, direction: torch.Tensor = d) -> tuple[float, torch.Tensor]:
             return evaluate_at(start + step * direction)
 

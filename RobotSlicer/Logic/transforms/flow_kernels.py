@@ -376,12 +376,13 @@ def geodesic_forward(x: np.ndarray, order: np.ndarray, starts: np.ndarray, contr
                      ) -> tuple[np.ndarray, np.ndarray]:
     """``(v, f)`` of the module docstring: ``v`` (N, 3) at every point, ``f`` (N, 3) at the rows of the first
     ``control_blocks`` blocks (rows ``i < C`` of ``x``: ``x_i = centres_i``, ``values_i`` its momentum; zero
-    elsewhere); arguments as :func:`velocity` (which is ``v`` with no control block)."""
+    elsewhere; (0, 3) without control blocks); arguments as :func:`velocity` (which is ``v`` with no control
+    block)."""
     dtype = x.dtype
     origins, near, offsets, counts = lists
     a, b, _, exponents = _scale_arrays(sigmas, weights, dtype)
     v = np.zeros((x.shape[0], 3), dtype)
-    f = np.zeros((x.shape[0], 3), dtype)
+    f = np.zeros((x.shape[0] if control_blocks else 0, 3), dtype)  # only control rows are written
     args = (int(control_blocks), x, order, starts, centres.astype(dtype, copy=False),
             values.astype(dtype, copy=False), origins, near, offsets, counts, a, b, exponents,
             _constants(dtype), v, f)
