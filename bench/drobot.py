@@ -23,15 +23,16 @@ product's method: pre-alignment, density fit, its corrections), the three ``drob
 ``robotslicer register`` runs them (``drobot.refine = "density"``: pre-alignment, network, the density refinement
 of the network's map; what the network adds to ``density`` is the difference to that row), and ``srobot-spline``
 (``--no-srobot`` skips it; ``--rows network`` keeps only ``affine`` and the rows that read the weights, to compare
-two weights records). One pre-alignment per pair is shared by the ``affine*`` rows; each row's time adds the
-pre-alignment's. Columns: mean / median / p75 / p95 TRE (mm; held-out: averaged per pair, then over pairs, and
-pooled percentiles) and the time per pair (s, this machine).
+two weights records; ``--rows paper`` those without the density refinement; ``--passes K`` runs the network in
+``K`` passes, ``drobot.network_passes``). One pre-alignment per pair is shared by the ``affine*`` rows; each row's
+time adds the pre-alignment's. Columns: mean / median / p75 / p95 TRE (mm; held-out: averaged per pair, then over
+pairs, and pooled percentiles) and the time per pair (s, this machine).
 
 Run from the repository root, one thread::
 
     ROBOTSLICER_SHARED=../shared .venv/bin/python bench/drobot.py --threads 1
         [--datasets heldout,heldout-ct,shared-pair,copd1] [--pairs 3] [--points 20000] [--json out.json]
-        [--weights other_record.json] [--rows network]
+        [--weights other_record.json] [--rows network|paper] [--passes K]
     ROBOTSLICER_SHARED=../shared .venv/bin/python bench/drobot.py --threads 1 --probe 6 [--weights ...]
 
 ``--probe N`` prints only :func:`probe`: what the network reads from the fixed cloud, on N validation pairs.
@@ -103,9 +104,11 @@ def _timed(fn):
     return out, time.perf_counter() - start
 
 
-def ablation(case: tuple, options: RegistrationOptions, srobot: bool, every_row: bool = True) -> list[dict]:
+def ablation(case: tuple, options: RegistrationOptions, srobot: bool, every_row: bool = True,
+             refined: bool = True) -> list[dict]:
     """Every row of the module docstring on one case (``every_row=False``: ``affine`` and the rows that read the
-    weights): ``{"row", "errors" (per landmark, mm), "seconds"}``."""
+    weights; ``refined=False``: without the ``refine="density"`` rows): ``{"row", "errors" (per landmark, mm),
+    "seconds"}``."""
     name, moving, fixed, lm_m, lm_f = case
     rows = []
 
@@ -135,7 +138,8 @@ def ablation(case: tuple, options: RegistrationOptions, srobot: bool, every_row:
     if every_row:
         result = register(moving, fixed, "density", options)
         add("density", result.transform, result.timings_s["total"])
-    drobot_rows("density")
+    if refined:
+        drobot_rows("density")
     if srobot and every_row:
         result = register(moving, fixed, "srobot-spline", options)
         add("srobot-spline", result.transform, result.timings_s["total"])
@@ -193,8 +197,11 @@ def main() -> None:
     parser.add_argument("--no-srobot", action="store_true")
     parser.add_argument("--json", default=None)
     parser.add_argument("--weights", default=None, help="a weights record to compare (default: the shipped one)")
-    parser.add_argument("--rows", choices=("all", "network"), default="all",
-                        help="network: only affine and the rows that read the weights")
+    parser.add_argument("--rows", choices=("all", "network", "paper"), default="all",
+                        help="network: only affine and the rows that read the weights; paper: those without the "
+                             "density refinement")
+    parser.add_argument("--passes", type=int, default=None,
+                        help="drobot.network_passes (default: the lung preset's)")
     parser.add_argument("--probe", type=int, default=0, metavar="N",
                         help="only the probe of what the network reads from the fixed cloud, on N validation pairs")
     args = parser.parse_args()
@@ -203,6 +210,9 @@ def main() -> None:
     options = build_config("lung", []).registration
     if args.weights is not None:
         options = dataclasses.replace(options, drobot=dataclasses.replace(options.drobot, weights=args.weights))
+    if args.passes is not None:
+        options = dataclasses.replace(options, drobot=dataclasses.replace(options.drobot,
+                                                                          network_passes=args.passes))
     if args.probe:
         print(probe(args.weights, args.probe, shared))
         return
@@ -218,7 +228,8 @@ def main() -> None:
                  "heldout-ct": lambda: heldout_cases(shared, args.pairs, args.points, ct=True),
                  "shared-pair": lambda: [shared_case(shared)], "copd1": lambda: [copd1_case(shared)]}[dataset]()
         initial = [float(np.linalg.norm(c[3] - c[4], axis=1).mean()) for c in cases]
-        per_case = [ablation(c, options, not args.no_srobot, args.rows == "all") for c in cases]
+        per_case = [ablation(c, options, not args.no_srobot, args.rows == "all", args.rows != "paper")
+                    for c in cases]
         title = f"{dataset} ({len(cases)} pair(s), initial mean TRE {np.mean(initial):.2f} mm)"
         tables.append(table(title, per_case))
         print(tables[-1], flush=True)

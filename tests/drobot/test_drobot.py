@@ -366,6 +366,9 @@ def test_train_command_refuses_bad_input(tmp_path: Path, capsys, monkeypatch):
     capsys.readouterr()
     assert main(["train", "--out", str(tmp_path / "run"), "--init", str(tmp_path / "none.json")]) == 2
     assert "none.json is missing" in capsys.readouterr().err
+    for args in (["--prewarp", "1.5"], ["--resume", "--prewarp", "0.5"]):
+        assert main(["train", "--out", str(tmp_path / "run"), *args]) == 2
+        assert "--prewarp" in capsys.readouterr().err, args
 
 
 def test_pair_workers_and_time_limit_leave_the_run_unchanged(tmp_path: Path, shared):
@@ -440,3 +443,52 @@ def test_ct_particle_pairs_carry_the_ct_motion(vessel_pair):
     assert {"ct", "shared"} <= set(kinds), kinds
     with pytest.raises(ValueError, match="ct_fraction"):
         DataConfig(ct_fraction=1.5)
+
+
+def test_residual_pairs_move_the_moving_points_part_of_the_way():
+    """``prewarp``: a step's pair is ``(x + a u, (1 - a) u)`` with ``a`` in ``prewarp_fraction`` for a share
+    ``prewarp`` of the steps, the same targets ``x + u``; a function of (seed, step); ``prewarp = 0`` changes nothing."""
+    from RobotSlicer.Logic.drobot.training import residual_pair
+
+    x = torch.randn(50, 3, generator=torch.Generator().manual_seed(0)) * 40.0
+    u = torch.randn(50, 3, generator=torch.Generator().manual_seed(1)) * 5.0
+    plain = TrainConfig()
+    assert residual_pair(plain, 7, x, u) == (x, u)
+    config = TrainConfig(prewarp=0.5, prewarp_fraction=(0.3, 0.9))
+    moved = 0
+    for step in range(200):
+        x2, u2 = residual_pair(config, step, x, u)
+        torch.testing.assert_close(x2 + u2, x + u)
+        a = float((x2 - x).norm() / u.norm())
+        if a > 0:
+            moved += 1
+            assert 0.3 - 1e-6 <= a <= 0.9 + 1e-6
+            torch.testing.assert_close(x2 - x, a * u, rtol=1e-5, atol=1e-5)
+        x3, _ = residual_pair(config, step, x, u)
+        torch.testing.assert_close(x3, x2)
+    assert 70 <= moved <= 130, moved
+    assert TrainConfig.from_dict(config.to_dict()) == config
+    for bad in ({"prewarp": 1.5}, {"prewarp_fraction": (0.5, 1.0)}, {"prewarp_fraction": (0.6, 0.2)}):
+        with pytest.raises(ValueError, match="prewarp"):
+            TrainConfig(**bad)
+
+
+def test_network_passes_run_the_network_again_on_the_moved_cloud(vessel_subset):
+    """``drobot.network_passes = 2``: ``N = N_2 o N_1``, ``N_1`` the one-pass map and ``N_2`` the network on the
+    moving cloud moved by ``A`` then ``N_1``."""
+    from RobotSlicer.Logic.registration.pipeline import RegistrationOptions, register
+
+    source, target = vessel_subset
+    check = source.points[::10]
+    maps = {}
+    for passes in (1, 2):
+        opts = RegistrationOptions(drobot=DrobotOptions(smoothing_passes=0, refine=None, network_passes=passes))
+        maps[passes] = register(source, target, "drobot-raw", opts).transform
+    one, two = maps[1], maps[2]
+    kinds = [type(t).__name__ for t in two.transforms]
+    assert kinds == ["AffineTransform", "NearestNeighbourTransform", "NearestNeighbourTransform"], kinds
+    first = two.transforms[0].then(two.transforms[1])
+    np.testing.assert_allclose(first.transform_points(check), one.transform_points(check), atol=1e-9)
+    assert not np.allclose(two.transform_points(check), one.transform_points(check), atol=1e-3)
+    with pytest.raises(ValueError, match="network_passes"):
+        DrobotOptions(network_passes=0)

@@ -115,7 +115,9 @@ def drobot_deform(run: Run, prealign: Transform | None, moving: VesselCloud, fix
                   deformation: str, post: bool = True) -> Transform:
     """Steps 2 and 3 of D-RobOT after ``prealign`` ``A`` (None: the identity). Step 2: the network
     (``drobot.weights``) with ``deformation`` on the pre-aligned moving cloud and the fixed cloud, its map ``N``
-    composed after ``A``. Step 3 (skipped when ``post`` is False: ``N o A`` itself), by ``drobot.refine``:
+    composed after ``A``; with ``drobot.network_passes = K > 1``, ``N = N_K o ... o N_1``, pass ``k`` run on the
+    moving cloud moved by ``N_{k-1} o ... o N_1`` (the same sampled points, moved) and the fixed cloud.
+    Step 3 (skipped when ``post`` is False: ``N o A`` itself), by ``drobot.refine``:
 
     - ``"density"``: the density refinement of ``N o A`` (:meth:`~RobotSlicer.Logic.registration.pipeline.Run.density`:
       ``exp(v) o N o A`` fitted by :func:`~RobotSlicer.Logic.registration.density.fit_density`, then the ``density``
@@ -135,13 +137,19 @@ def drobot_deform(run: Run, prealign: Transform | None, moving: VesselCloud, fix
     run.progress(f"D-RobOT network ({deformation})")
     record = str(Path(opts.drobot.weights) if opts.drobot.weights is not None else DEFAULT_RECORD)
     model = _cached_network(record, str(run.x.device))
-    aligned = moving.points
+    aligned = torch.as_tensor(moving.points, dtype=torch.float64)
     if prealign is not None:
         with torch.no_grad():
-            aligned = prealign._apply(torch.as_tensor(moving.points, dtype=torch.float64)).numpy()
-    deep = deep_transform(model, aligned, moving.radius, fixed.points, fixed.radius, deformation, seed=opts.seed)
-    if deformation == "spline":  # the network's spline as a diffeomorphism, as the corrections after it
-        deep = sampled_velocity(deep, torch.as_tensor(aligned), opts.post_prior)
+            aligned = prealign._apply(aligned)
+    deep: Transform | None = None
+    for _ in range(opts.drobot.network_passes):
+        current = aligned if deep is None else deep._apply(aligned)
+        step = deep_transform(model, current.numpy(), moving.radius, fixed.points, fixed.radius, deformation,
+                              seed=opts.seed)
+        if deformation == "spline":  # the network's spline as a diffeomorphism, as the corrections after it
+            step = sampled_velocity(step, current, opts.post_prior)
+        deep = step if deep is None else deep.then(step)
+    assert deep is not None
     run.timed("network", start)
     transform = deep if prealign is None else prealign.then(deep)
     if not post:

@@ -17,6 +17,13 @@ continues exactly as it would have gone. After every epoch (``steps_per_epoch`` 
 (mm) of both models on ``n_validation`` validation pairs (seeds disjoint from the training seeds) is logged with the
 epoch's mean loss, and a checkpoint is written (to a temporary name, then renamed); the best checkpoint by
 validation error of the spline model is kept beside it (``best.pt``).
+
+**Residual pairs** (``prewarp``, :func:`residual_pair`). With probability ``prewarp`` a step's moving points are first
+moved part of the way, ``x'_i = x_i + a u_i`` with ``a`` uniform in ``prewarp_fraction``, and the target is the rest,
+``(1 - a) u_i``: pairs that look like the input of a second pass of the network (its first prediction applied), so
+that the network learns to refine a nearly aligned pair instead of adding its mean motion again
+(:data:`~RobotSlicer.Logic.registration.options.DrobotOptions` ``network_passes``). ``a`` is drawn from the step alone
+(seed, step), so a resumed run draws the same.
 """
 
 from __future__ import annotations
@@ -71,8 +78,15 @@ class TrainConfig:
     data: DataConfig = field(default_factory=DataConfig)
     init: str | None = None
     start_step: int = 0
+    prewarp: float = 0.0
+    prewarp_fraction: tuple[float, float] = (0.3, 0.9)
 
     def __post_init__(self) -> None:
+        if not 0.0 <= float(self.prewarp) <= 1.0:
+            raise InputError(f"prewarp: must be a probability in [0, 1], got {self.prewarp!r}")
+        lo, hi = (float(v) for v in self.prewarp_fraction)
+        if not 0.0 <= lo <= hi < 1.0:
+            raise InputError(f"prewarp_fraction: expected 0 <= low <= high < 1, got {self.prewarp_fraction!r}")
         for name in ("epochs", "steps_per_epoch", "n_validation"):
             if isinstance(getattr(self, name), bool) or int(getattr(self, name)) < 1:
                 raise InputError(f"{name}: must be an integer >= 1, got {getattr(self, name)!r}")
@@ -102,12 +116,27 @@ class TrainConfig:
     def from_dict(cls, data: dict) -> TrainConfig:
         d = dict(data)
         d["data"] = DataConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.get("data", {}).items()})
+        if "prewarp_fraction" in d:
+            d["prewarp_fraction"] = tuple(d["prewarp_fraction"])
         return cls(**d)
 
 
 def _tensors(pair: TrainingPair, device: torch.device) -> tuple[torch.Tensor, ...]:
     return tuple(torch.as_tensor(a, dtype=torch.float32, device=device)
                  for a in (pair.moving, pair.moving_radius, pair.fixed, pair.fixed_radius, pair.flow))
+
+
+def residual_pair(config: TrainConfig, step: int, moving: torch.Tensor, flow: torch.Tensor
+            ) -> tuple[torch.Tensor, torch.Tensor]:
+    """The step's residual pair (module docstring): ``(x + a u, (1 - a) u)`` with probability ``config.prewarp``,
+    else ``(x, u)`` unchanged; (N, 3) tensors, mm. A function of ``(config.seed, step)``."""
+    if config.prewarp <= 0.0:
+        return moving, flow
+    rng = np.random.default_rng([int(config.seed), int(step), 0x5e5])
+    if rng.random() >= config.prewarp:
+        return moving, flow
+    a = float(rng.uniform(*config.prewarp_fraction))
+    return moving + a * flow, (1.0 - a) * flow
 
 
 def _weighted_sq(pred: torch.Tensor, goal: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
@@ -134,11 +163,12 @@ def training_loss(pred: Prediction, flow: torch.Tensor, radius: torch.Tensor) ->
 
 def endpoint_errors(model: DrobotNet, pairs: list[TrainingPair]) -> dict[str, float]:
     """Mean end-point error (mm, unweighted, over every moving point of every pair) of the ``spline`` and ``raw``
-    models and of the identity, in eval mode."""
+    models, of the identity, and of two passes of the spline model (``spline2``: the second pass on the moving points
+    moved by the first, the displacements added), in eval mode."""
     was_training = model.training
     model.eval()
     device = next(model.parameters()).device
-    errs: dict[str, list[float]] = {"spline": [], "raw": [], "identity": []}
+    errs: dict[str, list[float]] = {"spline": [], "raw": [], "identity": [], "spline2": []}
     with torch.no_grad():
         for pair in pairs:
             x, rx, y, ry, flow = _tensors(pair, device)
@@ -146,6 +176,8 @@ def endpoint_errors(model: DrobotNet, pairs: list[TrainingPair]) -> dict[str, fl
             errs["spline"].append(float((pred.spline - flow).norm(dim=1).mean()))
             errs["raw"].append(float((pred.flows[0] - flow).norm(dim=1).mean()))
             errs["identity"].append(float(flow.norm(dim=1).mean()))
+            second = pred.spline + model(x + pred.spline, rx, y, ry).spline
+            errs["spline2"].append(float((second - flow).norm(dim=1).mean()))
     model.train(was_training)
     return {k: float(np.mean(v)) for k, v in errs.items()}
 
@@ -285,6 +317,7 @@ def train(config: TrainConfig, out: Path, *, resume: bool = False, progress: Cal
                     break
                 pair = stream.pair(step)
                 x, rx, y, ry, flow = _tensors(pair, dev)
+                x, flow = residual_pair(config, step, x, flow)
                 for group in optim.param_groups:
                     group["lr"] = _learning_rate(config, step)
                 pred = model(x, rx, y, ry)
@@ -302,7 +335,8 @@ def train(config: TrainConfig, out: Path, *, resume: bool = False, progress: Cal
             errors = endpoint_errors(model, val)
             entry = {"epoch": len(history) + 1, "step": step, **{k: v / max(n, 1) for k, v in sums.items()},
                      "val_epe_spline_mm": errors["spline"], "val_epe_raw_mm": errors["raw"],
-                     "val_epe_identity_mm": errors["identity"], "epoch_s": time.perf_counter() - t_epoch,
+                     "val_epe_identity_mm": errors["identity"],
+                     "val_epe_spline2_mm": errors["spline2"], "epoch_s": time.perf_counter() - t_epoch,
                      "run_s": time.perf_counter() - t_run}
             history.append(entry)
             with open(out / "log.jsonl", "a") as fh:
@@ -349,6 +383,9 @@ def add_train_arguments(parser) -> None:
     parser.add_argument("--ct-fraction", type=float, default=defaults.data.ct_fraction,
                         help="share of the pairs not built on the shared tree that are particles extracted from "
                              "synthetic CT pairs (default 0: grown trees only)")
+    parser.add_argument("--prewarp", type=float, default=defaults.prewarp, metavar="P",
+                        help="share of the steps whose moving points are first moved part of the way to their "
+                             "targets (residual pairs, for networks run in several passes; default 0)")
     parser.add_argument("--data-workers", type=int, default=0,
                         help="processes generating the training pairs ahead of the steps (default 0: in the "
                              "training process); the pairs and the run are the same for any value")
@@ -368,6 +405,11 @@ def run_train_command(args, reporter) -> str:
         raise InputError(f"--time-limit: must be a positive number of minutes, got {args.time_limit}")
     if not 0.0 <= args.ct_fraction <= 1.0:
         raise InputError(f"--ct-fraction: must be a share in [0, 1], got {args.ct_fraction}")
+    if not 0.0 <= args.prewarp <= 1.0:
+        raise InputError(f"--prewarp: must be a share in [0, 1], got {args.prewarp}")
+    if args.resume and args.prewarp != TrainConfig().prewarp:
+        raise InputError("--prewarp: a resumed run keeps the settings of its checkpoint; start a new run (--init) "
+                         "to change it")
     if args.resume and args.ct_fraction != TrainConfig().data.ct_fraction:
         raise InputError("--ct-fraction: a resumed run keeps the data of its checkpoint; start a new run (--init) "
                          "to change it")
@@ -398,7 +440,8 @@ def run_train_command(args, reporter) -> str:
         config = TrainConfig(network=args.network, epochs=args.epochs, steps_per_epoch=args.steps_per_epoch,
                              lr=args.lr, n_validation=args.validation_pairs, seed=args.seed or 0,
                              shared=None if shared is None else str(Path(shared).resolve()), init=init,
-                             start_step=start_step, data=DataConfig(ct_fraction=args.ct_fraction))
+                             start_step=start_step, prewarp=args.prewarp,
+                             data=DataConfig(ct_fraction=args.ct_fraction))
     device = "cpu" if args.device in (None, "auto") and not torch.cuda.is_available() else (
         "cuda" if args.device in (None, "auto") else args.device)
     total = config.epochs * config.steps_per_epoch

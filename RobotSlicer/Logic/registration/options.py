@@ -120,9 +120,14 @@ class DrobotOptions:
     ``"network"``: from ``N o A`` alone. ``refine_choose_after``: with ``"best"``, both fits run through this
     many levels of ``density.levels`` and only the chosen one goes on (mismatch at the blur of the last level
     fitted; 0: the starts themselves at the first level's blur; None: after all levels, two whole fits).
+
+    ``network_passes``: the network's map is ``N = N_K o ... o N_1`` for ``K`` passes, each run on the moving cloud
+    moved by the passes before it (:func:`~RobotSlicer.Logic.drobot.inference.drobot_deform`; networks trained with
+    residual pairs, :mod:`~RobotSlicer.Logic.drobot.training`).
     """
 
     weights: str | None = None
+    network_passes: int = 1
     smoothing_passes: int = 2
     refine: str | None = "density"
     refine_start: str = "best"
@@ -130,6 +135,7 @@ class DrobotOptions:
 
     def __post_init__(self) -> None:
         _check_count(self.smoothing_passes, "smoothing_passes", minimum=0)
+        _check_count(self.network_passes, "network_passes", minimum=1)
         if self.refine is not None and (not isinstance(self.refine, str) or self.refine not in DROBOT_REFINEMENTS):
             raise InputError(f"refine: expected None (JSON null) or one of {DROBOT_REFINEMENTS}, "
                              f"got {self.refine!r}")
