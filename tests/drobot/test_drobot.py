@@ -297,14 +297,19 @@ def test_data_module_never_draws_validation_trees_in_training():
 
 
 def test_training_resumes_exactly(tmp_path: Path, shared):
+    """A run resumed from its checkpoint (residual pairs included) ends as the straight run does."""
     from RobotSlicer.Logic.drobot.training import train
 
     def config(epochs: int) -> TrainConfig:
         return TrainConfig(network=TINY.to_dict(), epochs=epochs, steps_per_epoch=2, lr=1e-3, lr_final=1e-3,
-                           n_validation=1, shared=str(shared),
+                           n_validation=1, shared=str(shared), prewarp=0.5,
                            data=DataConfig(base_points=3000, shared_fraction=1.0))
 
     straight = train(config(2), tmp_path / "a")
+    # with residual pairs the best checkpoint is the one of the lowest two-pass validation error
+    assert straight["best_by"] == "spline2"
+    best = json.loads(torch.load(tmp_path / "a" / "best.pt", weights_only=True)["validation"])
+    assert best["spline2"] == min(h["val_epe_spline2_mm"] for h in straight["history"])
     train(config(1), tmp_path / "b")
     resumed = train(config(2), tmp_path / "b", resume=True)
     assert [h["step"] for h in resumed["history"]] == [2, 4]
@@ -447,7 +452,8 @@ def test_ct_particle_pairs_carry_the_ct_motion(vessel_pair):
 
 def test_residual_pairs_move_the_moving_points_part_of_the_way():
     """``prewarp``: a step's pair is ``(x + a u, (1 - a) u)`` with ``a`` in ``prewarp_fraction`` for a share
-    ``prewarp`` of the steps, the same targets ``x + u``; a function of (seed, step); ``prewarp = 0`` changes nothing."""
+    ``prewarp`` of the steps, the same targets ``x + u``; a function of (seed, step); ``prewarp = 0`` changes
+    nothing."""
     from RobotSlicer.Logic.drobot.training import residual_pair
 
     x = torch.randn(50, 3, generator=torch.Generator().manual_seed(0)) * 40.0

@@ -16,7 +16,8 @@ serves both deformation models. ``Reg`` is the paper's squared Euclidean norm of
 continues exactly as it would have gone. After every epoch (``steps_per_epoch`` steps) the mean end-point error
 (mm) of both models on ``n_validation`` validation pairs (seeds disjoint from the training seeds) is logged with the
 epoch's mean loss, and a checkpoint is written (to a temporary name, then renamed); the best checkpoint by
-validation error of the spline model is kept beside it (``best.pt``).
+validation error of the spline model (of its two passes with residual pairs, below) is kept beside it
+(``best.pt``).
 
 **Residual pairs** (``prewarp``, :func:`residual_pair`). With probability ``prewarp`` a step's moving points are first
 moved part of the way, ``x'_i = x_i + a u_i`` with ``a`` uniform in ``prewarp_fraction``, and the target is the rest,
@@ -269,7 +270,8 @@ def train(config: TrainConfig, out: Path, *, resume: bool = False, progress: Cal
     ``"stopped"`` is ``"time limit"`` (else ``"done"``).
 
     Writes ``out/last.pt`` (model, optimiser, step, log, configs) after every epoch, ``out/best.pt`` (model and
-    its validation error) when the spline model's validation error improves, and ``out/log.jsonl`` (one line per
+    its validation error) when the spline model's validation error improves (that of two passes, ``spline2``, in a
+    run with residual pairs, ``prewarp > 0``), and ``out/log.jsonl`` (one line per
     epoch: epoch, step, mean loss and terms, validation errors, wall time). ``progress(step, total, text)`` is
     called after every step.
     """
@@ -301,6 +303,7 @@ def train(config: TrainConfig, out: Path, *, resume: bool = False, progress: Cal
             log.info("resume: the run's length changes to %d epochs", config.epochs)
     data = DataConfig(**{**asdict(config.data), "n_points": net_cfg.n_points})
     val = validation_pairs(config)
+    selected = "spline2" if config.prewarp > 0 else "spline"  # the model as it is used: in two passes if so trained
     total = config.start_step + config.epochs * config.steps_per_epoch
     model.train()
     t_call = time.perf_counter()
@@ -344,10 +347,10 @@ def train(config: TrainConfig, out: Path, *, resume: bool = False, progress: Cal
             log.info("epoch %d: loss %.3f, validation EPE spline %.3f raw %.3f mm (identity %.3f)", entry["epoch"],
                      entry["loss"], errors["spline"], errors["raw"], errors["identity"])
             payload = {"model": model.state_dict(), "optimizer": optim.state_dict(), "step": step,
-                       "log": json.dumps(history), "best": min(best, errors["spline"]),
+                       "log": json.dumps(history), "best": min(best, errors[selected]),
                        "network": net_cfg.to_dict(), "train": json.dumps(config.to_dict())}
-            if errors["spline"] < best:
-                best = errors["spline"]
+            if errors[selected] < best:
+                best = errors[selected]
                 _save(out / "best.pt", {"model": model.state_dict(), "network": net_cfg.to_dict(), "step": step,
                                         "validation": json.dumps(errors), "train": json.dumps(config.to_dict())})
             _save(last, payload)
@@ -355,7 +358,7 @@ def train(config: TrainConfig, out: Path, *, resume: bool = False, progress: Cal
                 log.info("time limit: stopping at step %d of %d (resume with --resume)", step, total)
                 stopped = "time limit"
                 break
-    return {"history": history, "best_val_epe_spline_mm": best, "stopped": stopped}
+    return {"history": history, "best_val_epe_spline_mm": best, "best_by": selected, "stopped": stopped}
 
 
 # ------------------------------------------------------------------------------------------- command line
@@ -458,7 +461,7 @@ def run_train_command(args, reporter) -> str:
         result = train(config, out, resume=args.resume, progress=progress, device=device, workers=args.data_workers,
                        time_limit_s=None if args.time_limit is None else 60.0 * args.time_limit)
     summary = {"out": str(out), "epochs": len(result["history"]), "stopped": result["stopped"],
-               "best_val_epe_spline_mm": result["best_val_epe_spline_mm"],
+               "best_val_epe_spline_mm": result["best_val_epe_spline_mm"], "best_by": result["best_by"],
                "last": result["history"][-1] if result["history"] else None}
     if args.export:
         from .weights import export_weights
