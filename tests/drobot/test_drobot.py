@@ -118,8 +118,9 @@ def test_shipped_model_reproduces_its_validation_error(shared):
     run = TrainConfig.from_dict(record["training"])
     run = replace(run, shared=str(shared), n_validation=record["training"]["n_validation"])
     errors = endpoint_errors(model, validation_pairs(run))
-    for name in ("spline", "raw"):
+    for name in ("spline", "raw", "spline2"):
         assert errors[name] == pytest.approx(record["validation"][name], rel=0.05), (name, errors)
+    assert errors["spline2"] < errors["spline"]  # trained for two passes (residual pairs)
     assert errors["spline"] < errors["identity"]
 
 
@@ -165,7 +166,7 @@ def test_drobot_methods_register_small_clouds(vessel_subset):
     assert "network" in result.timings_s and result.options.drobot.smoothing_passes == 1
     # the network's spline and the post-processing pass are stored as exponentials of sampled fields (no fold)
     kinds = [type(t).__name__ for t in result.transform.transforms]
-    assert kinds == ["AffineTransform", "GridTransform", "GridTransform"], kinds
+    assert kinds == ["AffineTransform", "GridTransform", "GridTransform", "GridTransform"], kinds  # 2 passes
     from RobotSlicer.Logic.outputs.transfer import dense_view
 
     dense = dense_view(result.transform).transform_points(landmarks)  # what fields and Jacobian maps evaluate
@@ -203,7 +204,7 @@ def test_density_refinement_goes_on_from_the_network_map(vessel_subset):
     factors = refined.transform.transforms
     assert [type(f).__name__ for f in factors] == ["GridTransform"] * 3, factors  # density fit, smoothing, spline
     start = factors[0].start  # exp(v) o N o A: the network's map is the fit's start
-    assert [type(t).__name__ for t in start.transforms] == ["AffineTransform", "GridTransform"]
+    assert [type(t).__name__ for t in start.transforms] == ["AffineTransform", "GridTransform", "GridTransform"]
     error = {name: np.linalg.norm(r.transform.transform_points(check) - truth, axis=1).mean()
              for name, r in (("paper", paper), ("refined", refined))}
     assert error["refined"] < 0.8 * error["paper"], error
@@ -233,8 +234,10 @@ def test_density_refinement_keeps_the_start_of_lower_mismatch(vessel_subset, mon
     centre = source.points.mean(0)
     mirror = AffineTransform(np.diag([-1.0, 1.0, 1.0]), [2.0 * centre[0], 0.0, 0.0])
     monkeypatch.setattr(inference, "deep_transform", lambda *args, **kwargs: mirror)
-    best = register(source, target, "drobot-raw", base)  # raw: the network's map used as it is returned
-    stuck = register(source, target, "drobot-raw", replace(base, drobot=DrobotOptions(refine_start="network")))
+    # raw: the network's map used as it is returned; one pass (two mirrors would be the identity)
+    best = register(source, target, "drobot-raw", replace(base, drobot=DrobotOptions(network_passes=1)))
+    stuck = register(source, target, "drobot-raw",
+                     replace(base, drobot=DrobotOptions(refine_start="network", network_passes=1)))
     density = register(source, target, "density", base)
     entry = [m for m in best.matchings if m["stage"] == "density start"][0]
     assert entry["chosen"] == "affine" and entry["mismatch"]["affine"] < entry["mismatch"]["given"], entry
@@ -264,7 +267,7 @@ def test_density_refinement_chooses_its_start_after_the_screening_levels(vessel_
     density = register(source, target, "density", base)
     sigmas = [lvl.sigma for lvl in base.density.levels]
     for after, expected_sigma in ((1, sigmas[0]), (0, sigmas[0])):
-        options = replace(base, drobot=DrobotOptions(refine_choose_after=after))
+        options = replace(base, drobot=DrobotOptions(refine_choose_after=after, network_passes=1))
         result = register(source, target, "drobot-raw", options)
         entry = [m for m in result.matchings if m["stage"] == "density start"][0]
         assert entry["chosen"] == "affine" and entry["sigma_mm"] == expected_sigma, entry

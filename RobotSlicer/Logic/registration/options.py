@@ -121,13 +121,13 @@ class DrobotOptions:
     many levels of ``density.levels`` and only the chosen one goes on (mismatch at the blur of the last level
     fitted; 0: the starts themselves at the first level's blur; None: after all levels, two whole fits).
 
-    ``network_passes``: the network's map is ``N = N_K o ... o N_1`` for ``K`` passes, each run on the moving cloud
-    moved by the passes before it (:func:`~RobotSlicer.Logic.drobot.inference.drobot_deform`; networks trained with
-    residual pairs, :mod:`~RobotSlicer.Logic.drobot.training`).
+    ``network_passes``: the network's map is ``N = N_K o ... o N_1`` for ``K`` passes (default 2), each run on the
+    moving cloud moved by the passes before it (:func:`~RobotSlicer.Logic.drobot.inference.drobot_deform`); the
+    shipped weights were trained for it with residual pairs (:mod:`~RobotSlicer.Logic.drobot.training`).
     """
 
     weights: str | None = None
-    network_passes: int = 1
+    network_passes: int = 2
     smoothing_passes: int = 2
     refine: str | None = "density"
     refine_start: str = "best"
