@@ -23,8 +23,8 @@ validation error of the spline model (of its two passes with residual pairs, bel
 moved part of the way, ``x'_i = x_i + a u_i`` with ``a`` uniform in ``prewarp_fraction``, and the target is the rest,
 ``(1 - a) u_i``: pairs that look like the input of a second pass of the network (its first prediction applied), so
 that the network learns to refine a nearly aligned pair instead of adding its mean motion again
-(:data:`~RobotSlicer.Logic.registration.options.DrobotOptions` ``network_passes``). ``a`` is drawn from the step alone
-(seed, step), so a resumed run draws the same.
+(``network_passes`` of :class:`~RobotSlicer.Logic.registration.options.DrobotOptions`). ``a`` is drawn from the
+step alone (seed, step), so a resumed run draws the same.
 """
 
 from __future__ import annotations
@@ -127,8 +127,8 @@ def _tensors(pair: TrainingPair, device: torch.device) -> tuple[torch.Tensor, ..
                  for a in (pair.moving, pair.moving_radius, pair.fixed, pair.fixed_radius, pair.flow))
 
 
-def residual_pair(config: TrainConfig, step: int, moving: torch.Tensor, flow: torch.Tensor
-            ) -> tuple[torch.Tensor, torch.Tensor]:
+def residual_pair(config: TrainConfig, step: int, moving: torch.Tensor,
+                  flow: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """The step's residual pair (module docstring): ``(x + a u, (1 - a) u)`` with probability ``config.prewarp``,
     else ``(x, u)`` unchanged; (N, 3) tensors, mm. A function of ``(config.seed, step)``."""
     if config.prewarp <= 0.0:
