@@ -19,6 +19,7 @@ updates of the iterations test the moved rows and columns at new potentials agai
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass
 
 import numpy as np
@@ -204,20 +205,25 @@ class BlockIndex:
     def pairs(self, limit: int | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
         """``(i, j, gap)`` of all pairs with ``gap_ij <= bound`` at the reference potentials (unsorted, no
         duplicates): the moving points of each cube tested against its fixed points within the bound
-        (:func:`.sparse_kernels.candidate_pairs`). None as soon as more than ``limit`` pairs are found (the cubes
-        left are not tested: memory stays near ``limit`` pairs however dense the support would be)."""
+        (:func:`.sparse_kernels.candidate_pairs`). None when there are more than ``limit`` pairs: the cubes are
+        no longer tested once more than ``limit`` pairs are found (memory stays near ``limit`` pairs however dense
+        the support would be), and the refusal itself is decided on the exact count of the pairs found."""
         found = [0]
+        lock = threading.Lock()
 
         def pairs_of(c: Cube) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
             if limit is not None and found[0] > limit:
                 return None
             part = sparse_kernels.candidate_pairs(self.p, self.q, self.fp0, self.gq0, c.rows, c.cand[c.tight],
                                                   self.bound)
-            found[0] += part[0].size  # one thread at a time: the GIL is held here
+            with lock:
+                found[0] += part[0].size
             return part
 
         parts = parallel_map(pairs_of, self.cubes)
-        if limit is not None and found[0] > limit:
+        if any(part is None for part in parts):
+            return None
+        if limit is not None and sum(part[0].size for part in parts) > limit:
             return None
         return joined(parts)
 
