@@ -143,7 +143,8 @@ def drobot_deform(run: Run, prealign: Transform | None, moving: VesselCloud, fix
             aligned = prealign._apply(aligned)
     deep: Transform | None = None
     for _ in range(opts.drobot.network_passes):
-        current = aligned if deep is None else deep._apply(aligned)
+        with torch.no_grad():
+            current = aligned if deep is None else deep._apply(aligned)
         step = deep_transform(model, current.numpy(), moving.radius, fixed.points, fixed.radius, deformation,
                               seed=opts.seed)
         if deformation == "spline":  # the network's spline as a diffeomorphism, as the corrections after it

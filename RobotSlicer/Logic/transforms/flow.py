@@ -167,13 +167,13 @@ def velocity(x: torch.Tensor, q: torch.Tensor, p: torch.Tensor, kernel: MultiGau
     """``v(x_i) = sum_j k(x_i, q_j) p_j`` at the (N, 3) points ``x`` (rows as when ``blocks`` was built) for
     centres ``q`` (C, 3) and values ``p`` (C, K) (the momenta: mm per unit time), shape (N, K); truncated and
     computed as the module docstring states. No gradients (:func:`kernel_sum` has them)."""
-    if x.shape[0] and q.shape[0] and compiled(x, q, p):
+    if x.shape[0] == 0 or q.shape[0] == 0:
+        return p.new_zeros((x.shape[0], p.shape[1]))
+    if compiled(x, q, p):
         lists, scales = _neighbours(x, q, kernel, blocks)
         return torch.from_numpy(flow_kernels.velocity(x.detach().numpy(), blocks.order.numpy(), blocks.starts, lists,
                                                       q.detach().numpy(), p.detach().numpy(), *scales))
     out = p.new_zeros((x.shape[0], p.shape[1]))
-    if x.shape[0] == 0 or q.shape[0] == 0:
-        return out
     with torch.no_grad(), _FlushDenormals():
         sorted_out = torch.zeros_like(out)
         for start, stop, near, _, _, (k,) in _kernel_blocks(x, q, kernel, blocks, [kernel.weights], p.dtype, 1):
